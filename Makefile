@@ -1,0 +1,36 @@
+# bmmplace — the two commands a newcomer needs: `make reproduce` and `make test`.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: install reproduce test test-fast bench sample clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+reproduce: $(STAMP)
+	$(BIN)/bmmplace run -c configs/sample.yaml -o runs/sample
+	$(BIN)/bmmplace report runs/sample
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
+
+bench: $(STAMP)
+	$(BIN)/python scripts/bench_laser.py
+	$(BIN)/python scripts/bench_em.py
+	$(BIN)/python scripts/bench_vision.py
+
+sample: $(STAMP)
+	$(BIN)/python scripts/make_sample.py --out data_samples/floor
+
+clean:
+	rm -rf runs .pytest_cache
