@@ -1,0 +1,1 @@
+../bmmplace/default.yaml
