@@ -58,4 +58,7 @@ match:
 evaluate:
   radius_m: 3.0               # a reference view within this distance of a working view is a true place
   heading_deg: null           # also require headings within this many degrees (cameras; null = ignore)
-  truth: auto                 # auto | poses | loops | csv: where ground truth comes from
+  truth: auto                 # auto | poses | loops | csv: where ground truth comes from (auto = csv, else poses, else loops)
+  add_loops: false            # poses: also count reference views joined by a g2o loop edge as true places
+  recall_ks: [1, 5, 10]       # recall@k is reported for these k (1, 5 and 10 always)
+  use_p_new: true             # multiply each query's confidence by (1 - p_new) when the match gives p_new
