@@ -1,0 +1,228 @@
+"""The command line: a thin layer over the stage modules.
+
+Only this module imports click and configures logging.  Library errors (``BmmError``)
+become one ``Error: …`` line on stderr and their exit code (see ``errors``); a traceback
+is shown only with ``-v``.
+"""
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import sys
+import traceback
+from pathlib import Path
+
+import click
+
+from . import __version__
+from .errors import EXIT_SKIPPED, EXIT_USAGE, BmmError, ConfigError
+
+log = logging.getLogger("bmmplace")
+
+STAGE_HELP = {
+    "extract": "Read the dataset and extract SIFT and laser features (features.h5).",
+    "binarise": "Turn features into binary blocks: Algorithm 1 databases, Tables I and II (binary.h5).",
+    "build-fim": "Stack the binary blocks into the Feature Incidence Matrix (fim.h5).",
+    "train-em": "Fit the Bernoulli mixture to the FIM by EM or variational Bayes (model.h5).",
+    "match": "Match every working view by the eq. 4 posterior over reference places (matches.h5).",
+    "evaluate": "Score the matches against ground truth (metrics.json, pr_curve.csv).",
+}
+
+
+def _setup_logging(quiet: bool, verbose: bool) -> None:
+    level = logging.WARNING if quiet else (logging.DEBUG if verbose else logging.INFO)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)-7s %(message)s", "%H:%M:%S"))
+    root = logging.getLogger("bmmplace")
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+    root.propagate = False
+
+
+def _fail(err: BaseException, verbose: bool, code: int) -> None:
+    if verbose:
+        traceback.print_exception(err, file=sys.stderr)
+    msg = err.format() if isinstance(err, BmmError) else str(err)
+    click.echo(f"Error: {msg}", err=True)
+    sys.exit(code)
+
+
+def guarded(fn):
+    """Run a command body; turn bmmplace errors into one ``Error:`` line and an exit code."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        verbose = kwargs.get("verbose", False)
+        try:
+            return fn(*args, **kwargs)
+        except BmmError as err:
+            _fail(err, verbose, err.exit_code)
+        except KeyboardInterrupt:
+            click.echo("Error: interrupted (finished artifacts are kept; rerun to resume)", err=True)
+            sys.exit(130)
+        except MemoryError as err:
+            _fail(RuntimeError("out of memory (use a smaller dataset.max_views or a machine with more memory)"),
+                  verbose, 1)
+        except Exception as err:  # noqa: BLE001 - the last line of defence against tracebacks
+            _fail(RuntimeError(f"internal error: {type(err).__name__}: {err} "
+                               f"(rerun with -v for the traceback and report it)"), verbose, 1)
+    return wrapper
+
+
+def common_options(fn):
+    fn = click.option("-v", "--verbose", is_flag=True, help="Debug logging; tracebacks on error.")(fn)
+    fn = click.option("-q", "--quiet", is_flag=True, help="Warnings and errors only; no progress bars.")(fn)
+    fn = click.option("--force", is_flag=True, help="Redo the stage(s) even if up to date.")(fn)
+    fn = click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+                      help="Override a config key (dotted), e.g. --set model.method=vb. Repeatable.")(fn)
+    fn = click.option("-o", "--out", "out", type=click.Path(file_okay=False), default="runs/default",
+                      show_default=True, help="Run directory holding the artifacts.")(fn)
+    fn = click.option("-c", "--config", "config_file", type=click.Path(dir_okay=False), default=None,
+                      help="YAML config (keys not given take their defaults).")(fn)
+    return fn
+
+
+def _context(config_file, sets, out, force, quiet):
+    from .config import load
+    from .pipeline import Context
+
+    cfg = load(config_file, sets)
+    progress = not quiet and sys.stderr.isatty()
+    return Context(cfg=cfg, run_dir=Path(out), progress=progress, force=force)
+
+
+def _skipped_summary(ctx) -> int:
+    """Exit code 3 (and a summary) when the run's features.h5 lists skipped input."""
+    from . import schema
+    p = ctx.path("extract")
+    if not p.exists():
+        return 0
+    try:
+        with schema.open_artifact(p, "features") as f:
+            skipped = schema.read_strings(f, "skipped")
+    except BmmError:
+        return 0
+    if not skipped:
+        return 0
+    click.echo(f"Warning: {len(skipped)} bad input(s) skipped (listed in {p} /skipped):", err=True)
+    for line in skipped[:10]:
+        click.echo(f"  {line}", err=True)
+    if len(skipped) > 10:
+        click.echo(f"  … and {len(skipped) - 10} more", err=True)
+    return EXIT_SKIPPED
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="bmmplace")
+def cli():
+    """bmmplace: multi-sensor place recognition with binary features and a Bernoulli mixture.
+
+    \b
+    Stages, each writing one artifact into the run directory (-o):
+      extract → binarise → build-fim → train-em → match → evaluate
+    \b
+    Example:
+      bmmplace run -c configs/laser-log.yaml \\
+          --set dataset.path=../shared/datasets/laser/intel-corrected.log.gz -o runs/intel
+    """
+
+
+def _make_stage_command(name: str):
+    @common_options
+    @guarded
+    def command(config_file, out, sets, force, quiet, verbose):
+        from .pipeline import RunLock, run_stage
+        _setup_logging(quiet, verbose)
+        ctx = _context(config_file, sets, out, force, quiet)
+        with RunLock(ctx.run_dir):
+            ran = run_stage(ctx, name)
+        if not ran and not quiet:
+            click.echo(f"{name}: up to date ({ctx.path(name)}); use --force to redo", err=True)
+        code = _skipped_summary(ctx) if name == "extract" else 0
+        if code:
+            sys.exit(code)
+    command.__doc__ = STAGE_HELP[name]
+    return cli.command(name, help=STAGE_HELP[name])(command)
+
+
+for _name in STAGE_HELP:
+    _make_stage_command(_name)
+
+
+@cli.command("run")
+@common_options
+@guarded
+def run_cmd(config_file, out, sets, force, quiet, verbose):
+    """Run every stage in order, skipping each one that is up to date.
+
+    \b
+    Example:
+      bmmplace run -c configs/sample.yaml -o runs/sample
+    """
+    from .pipeline import STAGES, RunLock, run_all
+    _setup_logging(quiet, verbose)
+    ctx = _context(config_file, sets, out, force, quiet)
+    with RunLock(ctx.run_dir):
+        run_all(ctx)
+    if not quiet:
+        for stage in STAGES:
+            t = ctx.timings.get(stage.name)
+            click.echo(f"  {stage.name:<10} {'up to date' if t is None else f'{t:8.2f} s'}", err=True)
+        metrics_path = ctx.path("evaluate")
+        if metrics_path.exists():
+            m = json.loads(metrics_path.read_text())
+            shown = {k: m[k] for k in ("recall_at_1", "recall_at_5", "auc_pr", "recall_at_100_precision",
+                                       "n_queries", "n_queries_with_match", "n_places") if k in m}
+            click.echo(json.dumps(shown, indent=2))
+            click.echo(f"artifacts in {ctx.run_dir}/", err=True)
+    code = _skipped_summary(ctx)
+    if code:
+        sys.exit(code)
+
+
+@cli.group("config")
+def config_group():
+    """Inspect configurations."""
+
+
+@config_group.command("show")
+@click.option("-c", "--config", "config_file", type=click.Path(dir_okay=False), default=None,
+              help="YAML config (keys not given take their defaults).")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Override a config key (dotted).")
+@click.option("-v", "--verbose", is_flag=True, help="Tracebacks on error.")
+@guarded
+def config_show(config_file, sets, verbose):
+    """Print the effective, fully defaulted configuration as YAML."""
+    from .config import dump, load
+    click.echo(dump(load(config_file, sets)), nl=False)
+
+
+@cli.command("inspect")
+@click.argument("artifact", type=click.Path(dir_okay=False))
+@click.option("-v", "--verbose", is_flag=True, help="Tracebacks on error.")
+@guarded
+def inspect_cmd(artifact, verbose):
+    """Show an artifact's kind, schema version, provenance, datasets and shapes."""
+    from .schema import describe
+    click.echo(describe(artifact))
+
+
+def main(argv=None) -> None:
+    """Console entry point: usage errors also end as one ``Error:`` line (exit code 2)."""
+    try:
+        cli.main(args=argv, prog_name="bmmplace", standalone_mode=False)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    except click.exceptions.Abort:
+        click.echo("Error: aborted", err=True)
+        sys.exit(130)
+    except click.ClickException as exc:
+        ctx = getattr(exc, "ctx", None)
+        where = f" (see `{ctx.command_path} --help`)" if ctx is not None else " (see `bmmplace --help`)"
+        click.echo(f"Error: {exc.format_message()}{where}", err=True)
+        sys.exit(exc.exit_code if exc.exit_code else EXIT_USAGE)
+    sys.exit(0)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,313 @@
+"""Datasets: turn the ``dataset`` config section into a reference and a working sequence.
+
+Three layouts (see the README):
+
+``laser-log``      one CARMEN / g2o laser log, split in time: the first ``split`` fraction of
+                   its scans is the reference, the rest the working sequence.  A view's id is the
+                   scan's 0-based position among the log's scans.
+``image-folders``  a reference folder and a working folder of images (files directly inside
+                   each; subfolders ignored).  A view's id is its file name.
+``sequences``      a reference and a working folder, each holding ``poses.csv``
+                   (``view,timestamp,x,y,theta``), optionally ``laser.log`` and one subfolder of
+                   images per camera (the folder name is the camera's name).  Each pose row is a
+                   view; it takes the image and the scan nearest to it in time.
+
+Paths in the config are taken relative to the current directory.  Nothing here writes files.
+"""
+from __future__ import annotations
+
+import csv
+import hashlib
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ConfigError, DataError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class LaserData:
+    ranges: np.ndarray     # float32 (n, beams)
+    angles: np.ndarray     # float64 (beams,)
+    max_range: np.ndarray  # float32 (n,)
+
+
+@dataclass
+class Sequence:
+    """One traversal: views with optional poses, camera images and laser scans."""
+    ids: list[str]
+    poses: np.ndarray                       # (n, 3), NaN when unknown
+    timestamps: np.ndarray                  # (n,), NaN when unknown
+    cameras: dict[str, list[Path]] = field(default_factory=dict)
+    laser: LaserData | None = None
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+@dataclass
+class Dataset:
+    kind: str
+    reference: Sequence
+    working: Sequence
+    input_files: list[Path]                 # every raw file read (hashed for the cache key)
+    loop_edges: list[tuple[str, str]] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    stats: dict = field(default_factory=dict)
+
+
+def file_sha256(path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while True:
+            block = fh.read(chunk)
+            if not block:
+                break
+            h.update(block)
+    return h.hexdigest()
+
+
+def _require(cfg: dict, key: str, example: str):
+    value = cfg.get(key)
+    if value in (None, ""):
+        raise ConfigError(f"dataset.{key} is not set", path="config",
+                          hint=f"give it, e.g. --set dataset.{key}={example}")
+    return value
+
+
+def _existing(path_value, key: str, want_dir: bool) -> Path:
+    p = Path(str(path_value)).expanduser()
+    if not p.exists():
+        raise ConfigError(f"dataset.{key} does not exist", path=p,
+                          hint=f"check the path given as dataset.{key}")
+    if want_dir and not p.is_dir():
+        raise ConfigError(f"dataset.{key} is not a folder", path=p, hint=f"give a folder as dataset.{key}")
+    if not want_dir and not p.is_file():
+        raise ConfigError(f"dataset.{key} is not a file", path=p, hint=f"give a file as dataset.{key}")
+    return p
+
+
+def _select(n: int, cfg: dict) -> np.ndarray:
+    """Indices kept by ``max_views`` (first n) then ``stride``."""
+    idx = np.arange(n)
+    if cfg.get("max_views") is not None:
+        if cfg["max_views"] < 1:
+            raise ConfigError("dataset.max_views must be at least 1", path="config",
+                              hint="e.g. --set dataset.max_views=200, or null for all")
+        idx = idx[: cfg["max_views"]]
+    stride = cfg.get("stride", 1)
+    if stride < 1:
+        raise ConfigError("dataset.stride must be at least 1", path="config", hint="e.g. --set dataset.stride=2")
+    return idx[::stride]
+
+
+def load_dataset(cfg: dict, *, need_images: bool = True) -> Dataset:
+    """Read the dataset described by the config's ``dataset`` section."""
+    d = cfg["dataset"]
+    kind = d["kind"]
+    if kind == "laser-log":
+        return _load_laser_log(d)
+    if kind == "image-folders":
+        return _load_image_folders(d)
+    if kind == "sequences":
+        return _load_sequences(d)
+    raise ConfigError(f"unknown dataset.kind {kind!r}", path="config",
+                      hint="use laser-log, image-folders or sequences")
+
+
+# --------------------------------------------------------------------------- laser-log
+
+def _load_laser_log(d: dict) -> Dataset:
+    from .laserlog import read_laser_log
+
+    path = _existing(_require(d, "path", "../shared/datasets/laser/intel-corrected.log.gz"), "path", False)
+    logdata = read_laser_log(path, on_bad_input=d["on_bad_input"])
+    n = len(logdata.ranges)
+    keep = _select(n, d)
+    split = d["split"]
+    if not 0.0 < split < 1.0:
+        raise ConfigError(f"dataset.split must be between 0 and 1 (exclusive), not {split}", path="config",
+                          hint="e.g. --set dataset.split=0.5")
+    n_ref = int(round(split * len(keep)))
+    if n_ref < 1 or n_ref >= len(keep):
+        raise DataError(f"{len(keep)} scans are too few to split at {split}", path=path,
+                        hint="use a longer log or another dataset.split")
+    ids = [str(i) for i in keep]
+
+    def seq(sel: np.ndarray, id_list: list[str]) -> Sequence:
+        return Sequence(
+            ids=id_list, poses=logdata.poses[sel].astype(np.float64),
+            timestamps=logdata.timestamps[sel].astype(np.float64),
+            laser=LaserData(ranges=logdata.ranges[sel], angles=logdata.angles,
+                            max_range=logdata.max_range[sel]))
+
+    ref = seq(keep[:n_ref], ids[:n_ref])
+    work = seq(keep[n_ref:], ids[n_ref:])
+    edges = [(str(a), str(b)) for a, b in np.asarray(logdata.loop_edges).reshape(-1, 2)]
+    skipped = [f"{path}:{line}: {reason}" for line, reason in logdata.skipped]
+    stats = {"n_scans": n, "n_invalid_readings": int(logdata.n_invalid),
+             "n_no_return_readings": int(getattr(logdata, "n_no_return", 0)),
+             "n_unordered_timestamps": int(getattr(logdata, "n_unordered_timestamps", 0))}
+    return Dataset("laser-log", ref, work, [path], edges, skipped, stats)
+
+
+# --------------------------------------------------------------------------- image-folders
+
+def _load_image_folders(d: dict) -> Dataset:
+    from .vision import list_images
+
+    ref_dir = _existing(_require(d, "reference", "DIR"), "reference", True)
+    work_dir = _existing(_require(d, "working", "DIR"), "working", True)
+    seqs = []
+    files: list[Path] = []
+    for folder in (ref_dir, work_dir):
+        images = list_images(folder)
+        images = [images[i] for i in _select(len(images), d)]
+        n = len(images)
+        seqs.append(Sequence(ids=[p.name for p in images], poses=np.full((n, 3), np.nan),
+                             timestamps=np.full(n, np.nan), cameras={"camera1": images}))
+        files.extend(images)
+    if d.get("ground_truth"):
+        files.append(_existing(d["ground_truth"], "ground_truth", False))
+    return Dataset("image-folders", seqs[0], seqs[1], files)
+
+
+# --------------------------------------------------------------------------- sequences
+
+def _read_poses_csv(path: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
+    if not path.is_file():
+        raise DataError("poses.csv not found", path=path,
+                        hint="a sequences folder needs poses.csv with columns view,timestamp,x,y,theta")
+    ids, stamps, poses = [], [], []
+    with open(path, newline="") as fh:
+        reader = csv.reader(fh)
+        header = next(reader, None)
+        want = ["view", "timestamp", "x", "y", "theta"]
+        if header is None or [h.strip() for h in header[:5]] != want:
+            raise DataError(f"header must be {','.join(want)}", path=path, line=1,
+                            hint="see the sequences layout in the README")
+        for lineno, row in enumerate(reader, start=2):
+            if not row or not "".join(row).strip():
+                continue
+            try:
+                if len(row) < 5:
+                    raise ValueError
+                t, x, y, th = (float(v) for v in row[1:5])
+            except ValueError:
+                raise DataError("expected view,timestamp,x,y,theta with numbers", path=path, line=lineno,
+                                hint="fix or remove the line") from None
+            ids.append(row[0].strip())
+            stamps.append(t)
+            poses.append((x, y, th))
+    if not ids:
+        raise DataError("no views", path=path, hint="poses.csv needs one row per view")
+    if len(set(ids)) != len(ids):
+        raise DataError("view ids are not unique", path=path, hint="give every row its own view id")
+    return ids, np.asarray(poses, dtype=np.float64), np.asarray(stamps, dtype=np.float64)
+
+
+def _image_time(path: Path) -> float:
+    try:
+        return float(path.stem)
+    except ValueError:
+        raise DataError("image file name is not a timestamp", path=path,
+                        hint="name camera images by their time in seconds, e.g. 00012.500000.jpg") from None
+
+
+def _nearest(times: np.ndarray, query: np.ndarray) -> np.ndarray:
+    order = np.argsort(times, kind="stable")
+    st = times[order]
+    pos = np.clip(np.searchsorted(st, query), 1, len(st) - 1) if len(st) > 1 else np.zeros(len(query), int)
+    if len(st) > 1:
+        left = st[pos - 1]
+        right = st[pos]
+        pos = np.where(np.abs(query - left) <= np.abs(right - query), pos - 1, pos)
+    return order[pos]
+
+
+def _load_one_sequence(folder: Path, d: dict) -> tuple[Sequence, list[Path], list[str]]:
+    from .laserlog import read_laser_log
+    from .vision import IMAGE_EXTENSIONS
+
+    ids, poses, stamps = _read_poses_csv(folder / "poses.csv")
+    keep = _select(len(ids), d)
+    ids = [ids[i] for i in keep]
+    poses, stamps = poses[keep], stamps[keep]
+    files = [folder / "poses.csv"]
+    skipped: list[str] = []
+    cameras: dict[str, list[Path]] = {}
+    for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
+        images = sorted(p for p in sub.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+        if not images:
+            continue
+        times = np.array([_image_time(p) for p in images])
+        pick = _nearest(times, stamps)
+        cameras[sub.name] = [images[i] for i in pick]
+        files.extend(sorted(set(cameras[sub.name])))
+    laser = None
+    log_path = folder / "laser.log"
+    if not log_path.exists() and (folder / "laser.log.gz").exists():
+        log_path = folder / "laser.log.gz"
+    if log_path.exists():
+        logdata = read_laser_log(log_path, on_bad_input=d["on_bad_input"])
+        skipped += [f"{log_path}:{line}: {reason}" for line, reason in logdata.skipped]
+        t = logdata.timestamps
+        if np.all(np.isfinite(t)) and np.all(np.isfinite(stamps)):
+            pick = _nearest(t, stamps)
+        elif len(logdata.ranges) >= len(ids):
+            pick = keep  # no usable times: scans pair with poses by order
+        else:
+            raise DataError(f"{len(logdata.ranges)} scans for {len(ids)} views and no timestamps to pair them",
+                            path=log_path, hint="give each scan the timestamp of its view")
+        laser = LaserData(ranges=logdata.ranges[pick], angles=logdata.angles, max_range=logdata.max_range[pick])
+        files.append(log_path)
+    if not cameras and laser is None:
+        raise DataError("no camera folders and no laser.log", path=folder,
+                        hint="a sequences folder holds camera subfolders of images and/or laser.log")
+    return Sequence(ids=ids, poses=poses, timestamps=stamps, cameras=cameras, laser=laser), files, skipped
+
+
+def _load_sequences(d: dict) -> Dataset:
+    ref_dir = _existing(_require(d, "reference", "data_samples/floor/reference"), "reference", True)
+    work_dir = _existing(_require(d, "working", "data_samples/floor/working"), "working", True)
+    ref, f1, s1 = _load_one_sequence(ref_dir, d)
+    work, f2, s2 = _load_one_sequence(work_dir, d)
+    if set(ref.cameras) != set(work.cameras) or (ref.laser is None) != (work.laser is None):
+        raise DataError(f"the working sequence has sensors {sorted(work.cameras) + (['laser'] if work.laser else [])}"
+                        f" but the reference has {sorted(ref.cameras) + (['laser'] if ref.laser else [])}",
+                        path=work_dir, hint="both sequences need the same cameras and laser")
+    files = f1 + f2
+    if d.get("ground_truth"):
+        files.append(_existing(d["ground_truth"], "ground_truth", False))
+    return Dataset("sequences", ref, work, files, [], s1 + s2)
+
+
+def list_input_files(d: dict) -> list[Path]:
+    """The raw files a dataset config reads, without parsing them (for cache keys).
+
+    Errors here are the same clear ones ``load_dataset`` gives for missing paths.
+    """
+    kind = d["kind"]
+    files: list[Path] = []
+    if kind == "laser-log":
+        files.append(_existing(_require(d, "path", "../shared/datasets/laser/intel-corrected.log.gz"), "path", False))
+    elif kind == "image-folders":
+        from .vision import list_images
+        for key in ("reference", "working"):
+            files.extend(list_images(_existing(_require(d, key, "DIR"), key, True)))
+    elif kind == "sequences":
+        from .vision import IMAGE_EXTENSIONS
+        for key in ("reference", "working"):
+            folder = _existing(_require(d, key, "DIR"), key, True)
+            files.append(folder / "poses.csv")
+            for name in ("laser.log", "laser.log.gz"):
+                if (folder / name).exists():
+                    files.append(folder / name)
+            for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
+                files.extend(sorted(p for p in sub.iterdir()
+                                    if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS))
+    return files

@@ -1,0 +1,49 @@
+"""Stage ``evaluate``: matches + ground truth → ``metrics.json`` (and ``pr_curve.csv``).
+
+Ground truth comes from the views' poses (within ``evaluate.radius_m``), the log's loop
+edges, or a CSV (``groundtruth.build_truth``); the metrics — recall@k, the precision–recall
+curve over the confidence, its area, recall at 100 % precision — from ``metrics``.
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from . import schema
+from .extract import read_sequence
+from .match import read_matches
+
+log = logging.getLogger(__name__)
+
+
+def load_truth(ctx, query_ids, place_ids):
+    from .groundtruth import build_truth
+
+    with schema.open_artifact(ctx.path("extract"), "features") as f:
+        ref = read_sequence(f, "reference")
+        work = read_sequence(f, "working")
+        edges = [tuple(e) for e in f["truth/loop_edges"].asstr()[()].tolist()] if f["truth/loop_edges"].size else []
+    qp = np.asarray(work["poses"]) if np.isfinite(work["poses"]).all() else None
+    pp = np.asarray(ref["poses"]) if np.isfinite(ref["poses"]).all() else None
+    return build_truth(ctx.cfg["evaluate"], query_ids=query_ids, place_ids=place_ids,
+                       query_poses=qp, place_poses=pp, loop_edges=edges or None,
+                       csv_path=ctx.cfg["dataset"].get("ground_truth"))
+
+
+def run(ctx, prov: schema.Provenance) -> None:
+    from .metrics import evaluate_matches, write_pr_csv
+
+    with schema.open_artifact(ctx.path("match"), "matches") as g:
+        m = read_matches(g)
+    truth, source = load_truth(ctx, m["query_ids"], m["place_ids"])
+    metrics = evaluate_matches(m["log_posterior"], truth, p_new=m["p_new"],
+                               radius_m=ctx.cfg["evaluate"]["radius_m"])
+    curve = metrics.pop("curve", None)
+    metrics["truth_source"] = source
+    metrics["provenance"] = {"cache_key": prov.key("metrics"), "inputs": prov.inputs, "config": prov.config}
+    if curve is not None:
+        write_pr_csv(ctx.run_dir / "pr_curve.csv", curve)
+    schema.write_json_atomic(ctx.path("evaluate"), metrics)
+    log.info("evaluate: recall@1 %.3f, AUC-PR %.3f over %d queries (%d with a true place)",
+             metrics["recall_at_1"], metrics["auc_pr"], metrics["n_queries"], metrics["n_queries_with_match"])

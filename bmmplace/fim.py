@@ -1,0 +1,97 @@
+"""Stage ``build-fim``: blocks of bits → the Feature Incidence Matrix (``fim.h5``).
+
+The FIM (Fig. 1b) has one row per binary feature and one column per reference view (place);
+a one means the feature was observed at that place.  Rows of every selected block are
+stacked, each labelled with its sensor (``camera1``, ``laser``) and feature type (``sift``,
+``lines``, …), so any combination of sensors can be fitted and compared.  The working views
+are stored in the same rows, as the observations matched later by eq. 4.
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import scipy.sparse as sp
+
+from . import schema
+from .binarise import read_blocks
+from .errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+
+def select_blocks(available: list[str], wanted) -> list[str]:
+    """Blocks named by ``fim.blocks`` (a block label, or a sensor name meaning all its blocks)."""
+    if wanted is None:
+        return list(available)
+    if isinstance(wanted, str):
+        wanted = [wanted]
+    out = []
+    for w in wanted:
+        hits = [b for b in available if b == w or b.split("/", 1)[0] == w]
+        if not hits:
+            raise ConfigError(f"fim.blocks names {w!r}, which this run does not have", path="config",
+                              hint=f"available blocks: {', '.join(available) or 'none'}")
+        out += [h for h in hits if h not in out]
+    return out
+
+
+def assemble(blocks: dict, names: list[str], drop_constant: bool):
+    """Stack blocks into (fim features × places, working features × queries, labels)."""
+    ref_parts, work_parts, sensor, ftype, fname, bnames = [], [], [], [], [], []
+    for name in names:
+        r, w, bits = blocks[name]
+        keep = np.ones(r.shape[1], dtype=bool)
+        if drop_constant and r.shape[0] > 0:
+            counts = np.asarray(r.sum(axis=0)).ravel()
+            # A row seen at no place, or at every place, carries no information about which
+            # place a view is (e.g. Table II row 6, MaxDim/MinDim >= 1, is always true).
+            keep = (counts > 0) & (counts < r.shape[0])
+        idx = np.flatnonzero(keep)
+        ref_parts.append(r[:, idx])
+        work_parts.append(w[:, idx])
+        s, t = (name.split("/", 1) + [""])[:2]
+        sensor += [s] * len(idx)
+        ftype += [t] * len(idx)
+        fname += [bits[i] for i in idx]
+        bnames += [name] * len(idx)
+    n_ref = next(iter(blocks.values()))[0].shape[0] if blocks else 0
+    n_work = next(iter(blocks.values()))[1].shape[0] if blocks else 0
+    ref = sp.hstack(ref_parts, format="csr") if ref_parts else sp.csr_matrix((n_ref, 0), dtype=bool)
+    work = sp.hstack(work_parts, format="csr") if work_parts else sp.csr_matrix((n_work, 0), dtype=bool)
+    return ref.T.tocsr().astype(bool), work.T.tocsr().astype(bool), sensor, ftype, fname, bnames
+
+
+def run(ctx, prov: schema.Provenance) -> None:
+    with schema.open_artifact(ctx.path("binarise"), "binary") as h:
+        ref_ids, work_ids, blocks = read_blocks(h)
+    names = select_blocks(list(blocks), ctx.cfg["fim"]["blocks"])
+    fim, work, sensor, ftype, fname, bnames = assemble(blocks, names, ctx.cfg["fim"]["drop_constant"])
+    if fim.shape[0] == 0:
+        from .errors import DataError
+        raise DataError("the FIM has no informative feature rows (every bit is constant over the reference)",
+                        path=ctx.path("binarise"), hint="check the input data, or set fim.drop_constant=false")
+
+    def fill(f):
+        schema.write_csr(f, "fim", fim)
+        schema.write_csr(f, "working", work)
+        schema.write_strings(f, "sensor", sensor)
+        schema.write_strings(f, "feature_type", ftype)
+        schema.write_strings(f, "feature_name", fname)
+        schema.write_strings(f, "feature_block", bnames)
+        schema.write_strings(f, "block_names", names)
+        schema.write_strings(f, "place_ids", ref_ids)
+        schema.write_strings(f, "query_ids", work_ids)
+
+    schema.write_artifact(ctx.path("build-fim"), "fim", prov, fill)
+    log.info("build-fim: %d features x %d places (%.2f%% ones), %d working views, blocks %s",
+             fim.shape[0], fim.shape[1], 100.0 * fim.nnz / max(1, fim.shape[0] * fim.shape[1]),
+             work.shape[1], ", ".join(names))
+
+
+def read_fim(f) -> dict:
+    return {"fim": schema.read_csr(f, "fim", bool), "working": schema.read_csr(f, "working", bool),
+            "sensor": schema.read_strings(f, "sensor"), "feature_type": schema.read_strings(f, "feature_type"),
+            "feature_block": schema.read_strings(f, "feature_block"),
+            "block_names": schema.read_strings(f, "block_names"),
+            "place_ids": schema.read_strings(f, "place_ids"), "query_ids": schema.read_strings(f, "query_ids")}

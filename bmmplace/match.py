@@ -1,0 +1,71 @@
+"""Stage ``match``: working views → posterior over reference places (``matches.h5``).
+
+For every working view, eq. 4: P(V=i | V_obs) ∝ Σ_j P(V=i) z_ij α_j P(V_obs | Θ_j), in
+log space, with the prior P(V=i) uniform, read from a file, or carried along the sequence
+(``posterior.match_views``).  Also stores the best place, its probability, and ``p_new``,
+the confidence that the view shows none of the reference places.
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from . import schema
+from .errors import DataError
+from .fim import read_fim
+from .train import read_model
+
+log = logging.getLogger(__name__)
+
+
+def _read_prior_file(path, n_places: int) -> np.ndarray:
+    try:
+        values = np.loadtxt(path, delimiter=",", ndmin=1, dtype=np.float64)
+    except (OSError, ValueError) as err:
+        raise DataError(f"cannot read the prior: {err}", path=path,
+                        hint="give one non-negative number per reference place, one per line") from err
+    values = values.ravel()
+    if values.shape[0] != n_places or not np.all(np.isfinite(values)) or np.any(values < 0) or values.sum() <= 0:
+        raise DataError(f"expected {n_places} non-negative weights (one per reference place), "
+                        f"found {values.shape[0]}", path=path, hint="one weight per reference place, in place order")
+    return values / values.sum()
+
+
+def run(ctx, prov: schema.Provenance) -> None:
+    from .posterior import match_views
+
+    with schema.open_artifact(ctx.path("build-fim"), "fim") as f:
+        d = read_fim(f)
+    with schema.open_artifact(ctx.path("train-em"), "model") as h:
+        model, Z, place_ids = read_model(h)
+    Xq = d["working"].T.tocsr()                  # queries × features
+    mcfg = dict(ctx.cfg["match"])
+    if mcfg.get("prior") == "file":
+        mcfg["prior_weights"] = _read_prior_file(mcfg["prior_file"], len(place_ids))
+    out = match_views(model, Z, Xq, mcfg)
+    logp = np.asarray(out["log_posterior"], dtype=np.float64)
+    best = np.argmax(logp, axis=1).astype(np.int64) if logp.shape[1] else np.zeros(len(logp), np.int64)
+    conf = np.exp(logp[np.arange(len(best)), best]) if logp.shape[1] else np.zeros(len(best))
+    p_new = np.asarray(out.get("p_new", np.zeros(len(best))), dtype=np.float64)
+
+    def fill(g):
+        schema.write_strings(g, "query_ids", d["query_ids"])
+        schema.write_strings(g, "place_ids", place_ids)
+        g.create_dataset("log_posterior", data=logp)
+        g.create_dataset("best_place", data=best)
+        g.create_dataset("confidence", data=conf)
+        g.create_dataset("p_new", data=p_new)
+        for key, value in out.items():
+            if key not in ("log_posterior", "p_new"):
+                g.create_dataset(f"extra/{key}", data=np.asarray(value))
+
+    schema.write_artifact(ctx.path("match"), "matches", prov, fill)
+    log.info("match: %d working views against %d places; median confidence %.3f",
+             len(best), len(place_ids), float(np.median(conf)) if len(conf) else float("nan"))
+
+
+def read_matches(g) -> dict:
+    return {"query_ids": schema.read_strings(g, "query_ids"), "place_ids": schema.read_strings(g, "place_ids"),
+            "log_posterior": g["log_posterior"][()], "best_place": g["best_place"][()],
+            "confidence": g["confidence"][()], "p_new": g["p_new"][()]}

@@ -1,0 +1,269 @@
+"""The staged pipeline: stage order, cache keys, skipping, the run-directory lock.
+
+Each stage module (``extract``, ``binarise``, ``fim``, ``train``, ``match``, ``evaluate``)
+exposes ``run(ctx, prov)`` that writes its one artifact.  This module decides *whether* a
+stage runs: it computes the cache key the stage would write — from the stage's config
+sections, the cache keys of its upstream artifacts and the content hashes of raw input
+files — and skips the stage exactly when the existing artifact carries the same key.
+Because keys chain, changing one value reruns that stage and everything downstream.
+"""
+from __future__ import annotations
+
+import errno
+import fcntl
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from . import schema
+from .config import canonical_json
+from .errors import ArtifactError, ConfigError, RunError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str                 # the CLI command
+    kind: str                 # artifact kind (``metrics`` for evaluate's JSON)
+    filename: str
+    sections: tuple[str, ...]  # config keys (dotted) that make up the stage's config
+    upstream: tuple[str, ...]  # stage names whose artifacts it reads
+
+
+STAGES: tuple[Stage, ...] = (
+    Stage("extract", "features", "features.h5", ("seed", "dataset", "extract"), ()),
+    Stage("binarise", "binary", "binary.h5", ("seed", "binarise"), ("extract",)),
+    Stage("build-fim", "fim", "fim.h5", ("fim",), ("binarise",)),
+    Stage("train-em", "model", "model.h5", ("seed", "model"), ("build-fim",)),
+    Stage("match", "matches", "matches.h5", ("match",), ("build-fim", "train-em")),
+    Stage("evaluate", "metrics", "metrics.json", ("evaluate", "dataset.ground_truth"), ("extract", "match")),
+)
+STAGE_BY_NAME = {s.name: s for s in STAGES}
+
+# Dataset keys that do not change what extract reads (only evaluate uses them).
+_EXTRACT_IGNORES = ("ground_truth",)
+
+
+@dataclass
+class Context:
+    cfg: dict
+    run_dir: Path
+    progress: bool = True
+    force: bool = False
+    timings: dict = field(default_factory=dict)
+
+    def path(self, stage_name: str) -> Path:
+        return self.run_dir / STAGE_BY_NAME[stage_name].filename
+
+
+def stage_config(cfg: dict, stage: Stage) -> dict:
+    out = {}
+    for dotted in stage.sections:
+        node = cfg
+        for part in dotted.split("."):
+            node = node[part]
+        if dotted == "dataset":
+            node = {k: v for k, v in node.items() if k not in _EXTRACT_IGNORES}
+        out[dotted] = node
+    return out
+
+
+def raw_inputs(cfg: dict, stage: Stage) -> dict:
+    """Content hashes of the raw files a stage reads, as ``{"file:<path>": sha256}``."""
+    from .datasets import file_sha256, list_input_files
+
+    files: list[Path] = []
+    if stage.name == "extract":
+        files = list_input_files(cfg["dataset"])
+    elif stage.name == "evaluate" and cfg["dataset"].get("ground_truth"):
+        p = Path(cfg["dataset"]["ground_truth"])
+        if not p.is_file():
+            raise ConfigError("dataset.ground_truth does not exist", path=p,
+                              hint="check the path given as dataset.ground_truth")
+        files = [p]
+    elif stage.name == "match" and cfg["match"].get("prior") == "file":
+        if not cfg["match"].get("prior_file"):
+            raise ConfigError("match.prior is file but match.prior_file is not set", path="config",
+                              hint="e.g. --set match.prior_file=prior.csv")
+        p = Path(cfg["match"]["prior_file"])
+        if not p.is_file():
+            raise ConfigError("match.prior_file does not exist", path=p, hint="check the path")
+        files = [p]
+    out = {}
+    for f in files:
+        try:
+            out[f"file:{f}"] = file_sha256(f)
+        except OSError as err:
+            raise ConfigError(f"cannot read input file: {err.strerror or err}", path=f,
+                              hint="check that the file exists and is readable") from err
+    return out
+
+
+def artifact_key(path: Path) -> str | None:
+    """The cache key recorded in an artifact (``.h5`` or ``metrics.json``), or None."""
+    if not path.exists():
+        return None
+    if path.suffix == ".json":
+        try:
+            return json.loads(path.read_text()).get("provenance", {}).get("cache_key")
+        except (OSError, ValueError, AttributeError):
+            return None
+    attrs = schema.read_attrs(path)
+    return None if attrs is None else attrs.get("cache_key")
+
+
+def artifact_inputs(path: Path) -> dict | None:
+    if not path.exists():
+        return None
+    if path.suffix == ".json":
+        try:
+            return json.loads(path.read_text()).get("provenance", {}).get("inputs")
+        except (OSError, ValueError, AttributeError):
+            return None
+    attrs = schema.read_attrs(path)
+    return None if attrs is None else json.loads(attrs.get("inputs_json", "{}"))
+
+
+def provenance(ctx: Context, stage: Stage, *, check_upstream: bool = True) -> schema.Provenance:
+    """What ``stage`` would record now; raises if an upstream artifact is missing or stale."""
+    inputs = {}
+    for up in stage.upstream:
+        up_stage = STAGE_BY_NAME[up]
+        p = ctx.path(up)
+        key = artifact_key(p)
+        if key is None:
+            raise ArtifactError(f"{up_stage.filename} not found or unreadable", path=p,
+                                hint=f"run `bmmplace {up}` (or `bmmplace run`) first")
+        inputs[up_stage.filename] = key
+        if check_upstream:
+            check_fresh(ctx, up_stage)
+    inputs.update(raw_inputs(ctx.cfg, stage))
+    return schema.Provenance(config=stage_config(ctx.cfg, stage), inputs=inputs)
+
+
+def check_fresh(ctx: Context, stage: Stage) -> None:
+    """Refuse an artifact whose own upstream artifacts changed after it was made."""
+    recorded = artifact_inputs(ctx.path(stage.name)) or {}
+    for up in stage.upstream:
+        up_stage = STAGE_BY_NAME[up]
+        now = artifact_key(ctx.path(up))
+        was = recorded.get(up_stage.filename)
+        if was is not None and now is not None and now != was:
+            raise ArtifactError(f"{stage.filename} is stale: {up_stage.filename} changed since it was made",
+                                path=ctx.path(stage.name),
+                                hint=f"rerun `bmmplace {stage.name}` (or `bmmplace run`)")
+        check_fresh(ctx, up_stage)
+
+
+def up_to_date(ctx: Context, stage: Stage, prov: schema.Provenance) -> bool:
+    kind = stage.kind
+    return artifact_key(ctx.path(stage.name)) == prov.key(kind)
+
+
+def _module(stage: Stage):
+    from . import binarise, evaluate, extract, fim, match, train
+    return {"extract": extract, "binarise": binarise, "build-fim": fim, "train-em": train,
+            "match": match, "evaluate": evaluate}[stage.name]
+
+
+def run_stage(ctx: Context, name: str, *, check_upstream: bool = True) -> bool:
+    """Run one stage unless up to date (or ``ctx.force``); returns True when it ran."""
+    stage = STAGE_BY_NAME[name]
+    prov = provenance(ctx, stage, check_upstream=check_upstream)
+    if not ctx.force and up_to_date(ctx, stage, prov):
+        log.info("%-9s up to date (%s)", name, stage.filename)
+        ctx.timings[name] = None
+        return False
+    log.info("%-9s running -> %s", name, ctx.path(name))
+    t0 = time.perf_counter()
+    _module(stage).run(ctx, prov)
+    ctx.timings[name] = time.perf_counter() - t0
+    log.info("%-9s done in %.2f s", name, ctx.timings[name])
+    return True
+
+
+def run_all(ctx: Context, until: str | None = None) -> list[str]:
+    """All stages in order, each skipped when up to date; returns the names that ran."""
+    ran = []
+    for stage in STAGES:
+        # Upstream artifacts were just checked or rebuilt in this loop.
+        if run_stage(ctx, stage.name, check_upstream=False):
+            ran.append(stage.name)
+        if stage.name == until:
+            break
+    return ran
+
+
+# --------------------------------------------------------------------------- locking
+
+class RunLock:
+    """An exclusive lock on a run directory, held for the whole command.
+
+    ``RUN_DIR/.lock`` is locked with ``flock`` and holds the owner's pid.  The kernel drops the
+    lock when its process dies, so a lock file left by a killed run is simply taken over.
+    A second run on the same directory fails at once (or waits up to ``wait`` seconds).
+    """
+
+    def __init__(self, run_dir: Path, wait: float = 0.0):
+        self.run_dir = Path(run_dir)
+        self.path = self.run_dir / ".lock"
+        self.wait = wait
+        self.fd = None
+
+    def __enter__(self):
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as err:
+            raise RunError(f"cannot create the run directory's lock: {err.strerror or err}", path=self.path,
+                           hint="check that the run directory is writable") from err
+        deadline = time.monotonic() + self.wait
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except OSError as err:
+                if err.errno not in (errno.EAGAIN, errno.EACCES):
+                    os.close(fd)
+                    raise RunError(f"cannot lock the run directory: {err.strerror}", path=self.path,
+                                   hint="check the file system supports locks") from err
+                if time.monotonic() >= deadline:
+                    owner = _read_pid(fd)
+                    os.close(fd)
+                    who = f"process {owner}" if owner else "another process"
+                    raise RunError(f"run directory is in use by {who}", path=self.run_dir,
+                                   hint="wait for it to finish, or use another -o/--out") from None
+                time.sleep(0.2)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        os.fsync(fd)
+        self.fd = fd
+        return self
+
+    def __exit__(self, *exc):
+        if self.fd is not None:
+            try:
+                os.ftruncate(self.fd, 0)
+            except OSError:
+                pass
+            fcntl.flock(self.fd, fcntl.LOCK_UN)
+            os.close(self.fd)
+            self.fd = None
+        return False
+
+
+def _read_pid(fd) -> int | None:
+    try:
+        os.lseek(fd, 0, os.SEEK_SET)
+        text = os.read(fd, 64).decode().strip()
+        return int(text) if text else None
+    except (OSError, ValueError):
+        return None
+
+
+def config_digest(cfg: dict) -> str:
+    return canonical_json({k: v for k, v in cfg.items() if not k.startswith("_")})

@@ -1,0 +1,347 @@
+"""The HDF5 artifact schema: what every stage writes, and how it is written and read.
+
+This module is the one place that knows the files' layout.  Stages call
+``write_artifact`` / ``open_artifact`` and the small helpers for strings, ragged arrays
+and sparse matrices; nothing else opens an ``.h5`` file directly.
+
+Root attributes of every artifact
+---------------------------------
+``bmmplace_kind``        one of ``KINDS`` (features, binary, fim, model, matches)
+``schema_version``       ``SCHEMA_VERSION``; readers refuse any other
+``bmmplace_version``     the package version that wrote it
+``config_json``          the stage's effective config section(s), canonical JSON
+``config_sha256``        sha256 of ``config_json``
+``inputs_json``          canonical JSON ``{name: key}``: upstream artifacts' ``cache_key`` and
+                         sha256 content hashes of raw input files
+``cache_key``            sha256 over kind, schema version, config and inputs; a stage is skipped
+                         exactly when the key it would write equals this one
+``created``              ISO-8601 UTC creation time
+``libraries_json``       versions of numpy, scipy, h5py, opencv
+
+Datasets per kind (``<seq>`` is ``reference`` or ``working``)
+-------------------------------------------------------------
+features.h5 (extract)
+    ``<seq>/ids`` str (n,) view ids — a laser scan's 0-based position in its log, or an image's
+    file name relative to its folder, or the ``view`` column of ``poses.csv``;
+    ``<seq>/poses`` float64 (n, 3) x, y, theta (NaN when unknown); ``<seq>/timestamps`` (n,);
+    ``<seq>/camera/<name>/files`` str (n,); ``…/keypoints`` and ``…/descriptors`` ragged
+    (see ``write_ragged``); ``…/ok`` bool (n,) false for a skipped frame;
+    ``<seq>/laser/ranges`` float32 (n, beams), ``<seq>/laser/max_range`` (n,),
+    ``laser/angles`` (beams,), and the laser feature arrays of ``laser.extract_laser_features``
+    under ``<seq>/laser/features/``;
+    ``truth/loop_edges`` str (e, 2) view-id pairs from g2o ``#LOOP EDGES``;
+    ``skipped`` str (s,) one line per skipped frame or log line.
+binary.h5 (binarise)
+    ``blocks/<sensor>/<type>/reference`` and ``…/working``: sparse bool (views × bits);
+    ``…/bit_names`` str (bits,); ``block_names`` str: the block labels in order;
+    ``databases/<sensor>/<type>/…`` the feature database of a database-binarised block
+    (Algorithm 1 entries, alias counts, build parameters); ``reference_ids``, ``working_ids``.
+fim.h5 (build-fim)
+    ``fim``: sparse bool, features × places (rows = features, columns = reference views), stored
+    as CSR (``data``, ``indices``, ``indptr``, ``shape``); ``working``: the working views in the
+    same feature rows (features × queries); ``sensor``, ``feature_type``, ``feature_name``
+    str per row; ``place_ids``, ``query_ids``; ``block_names`` str.
+model.h5 (train-em)
+    ``model/…`` the arrays of ``BernoulliMixture.to_arrays()``; ``responsibilities`` Z (places × M);
+    ``place_ids``; ``feature_blocks`` str per feature.
+matches.h5 (match)
+    ``query_ids``, ``place_ids`` str; ``log_posterior`` float64 (queries × places), eq. 4 in log
+    space; ``best_place`` int64 index into ``place_ids``; ``confidence`` float64 posterior of
+    ``best_place``; ``p_new`` float64 confidence that the view is a place not in the reference.
+
+Version history: 1 — first schema.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import scipy.sparse as sp
+
+from . import __version__
+from .config import canonical_json, sha256_text
+from .errors import ArtifactError, RunError
+
+SCHEMA_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Kind:
+    name: str
+    filename: str
+    stage: str  # the CLI command that writes it
+
+
+KINDS = {
+    "features": Kind("features", "features.h5", "extract"),
+    "binary": Kind("binary", "binary.h5", "binarise"),
+    "fim": Kind("fim", "fim.h5", "build-fim"),
+    "model": Kind("model", "model.h5", "train-em"),
+    "matches": Kind("matches", "matches.h5", "match"),
+}
+KIND_BY_FILE = {k.filename: k for k in KINDS.values()}
+
+STR = h5py.string_dtype("utf-8")
+
+
+def library_versions() -> dict:
+    import cv2
+    import scipy
+    return {"numpy": np.__version__, "scipy": scipy.__version__, "h5py": h5py.__version__,
+            "opencv": cv2.__version__, "python": ".".join(map(str, __import__("sys").version_info[:3]))}
+
+
+def cache_key(kind: str, config_json: str, inputs: dict) -> str:
+    """The key that decides whether a stage is up to date (see module docstring)."""
+    return sha256_text(canonical_json({"kind": kind, "schema_version": SCHEMA_VERSION,
+                                       "config": config_json, "inputs": inputs}))
+
+
+@dataclass
+class Provenance:
+    """What a stage records about how its artifact was made."""
+    config: dict
+    inputs: dict
+
+    @property
+    def config_json(self) -> str:
+        return canonical_json(self.config)
+
+    def key(self, kind: str) -> str:
+        return cache_key(kind, self.config_json, self.inputs)
+
+
+# --------------------------------------------------------------------------- writing
+
+def write_artifact(path, kind: str, prov: Provenance, fill) -> str:
+    """Write an artifact atomically: ``fill(h5file)`` into ``path.tmp``, then rename.
+
+    An exception inside ``fill`` (or a crash) leaves any previous artifact at ``path`` intact
+    and no file under the final name.  Returns the artifact's cache key.
+    """
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    key = prov.key(kind)
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["bmmplace_kind"] = kind
+            f.attrs["schema_version"] = SCHEMA_VERSION
+            f.attrs["bmmplace_version"] = __version__
+            f.attrs["config_json"] = prov.config_json
+            f.attrs["config_sha256"] = sha256_text(prov.config_json)
+            f.attrs["inputs_json"] = canonical_json(prov.inputs)
+            f.attrs["cache_key"] = key
+            f.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+            f.attrs["libraries_json"] = canonical_json(library_versions())
+            fill(f)
+            f.flush()
+        _fsync(tmp)
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+    except OSError as err:
+        _unlink(tmp)
+        raise RunError(f"cannot write artifact: {err.strerror or err}", path=path,
+                       hint="check free disk space and that the run directory is writable") from err
+    except BaseException:
+        _unlink(tmp)
+        raise
+    return key
+
+
+def write_json_atomic(path, obj) -> None:
+    """Write a JSON file by temporary file and rename (as ``write_artifact``)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "w") as fh:
+            json.dump(obj, fh, indent=2, sort_keys=False)
+            fh.write("\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        _unlink(tmp)
+        raise RunError(f"cannot write file: {err.strerror or err}", path=path,
+                       hint="check free disk space and that the run directory is writable") from err
+    except BaseException:
+        _unlink(tmp)
+        raise
+
+
+def _fsync(path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_dir(path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _unlink(path) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+    except OSError:
+        pass
+
+
+# --------------------------------------------------------------------------- reading
+
+def read_attrs(path) -> dict | None:
+    """Root attributes of an artifact, or None if the file is missing or unreadable."""
+    try:
+        with h5py.File(path, "r") as f:
+            return {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    except (OSError, KeyError):
+        return None
+
+
+def open_artifact(path, kind: str) -> h5py.File:
+    """Open an artifact for reading after checking its kind and schema version."""
+    path = Path(path)
+    info = KINDS[kind]
+    if not path.exists():
+        raise ArtifactError(f"{info.filename} not found",
+                            path=path, hint=f"run `bmmplace {info.stage}` (or `bmmplace run`) first")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise ArtifactError("not a readable HDF5 file", path=path,
+                            hint=f"delete it and rerun `bmmplace {info.stage}`") from err
+    try:
+        found = f.attrs.get("bmmplace_kind")
+        if isinstance(found, bytes):
+            found = found.decode()
+        if found is None:
+            raise ArtifactError("not a bmmplace artifact (no bmmplace_kind attribute)", path=path,
+                                hint=f"give the {info.filename} written by `bmmplace {info.stage}`")
+        if found != kind:
+            raise ArtifactError(f"is a {found} artifact, expected {kind}", path=path,
+                                hint=f"give the {info.filename} written by `bmmplace {info.stage}`")
+        version = int(f.attrs.get("schema_version", -1))
+        if version > SCHEMA_VERSION:
+            raise ArtifactError(f"schema version {version} is newer than this bmmplace knows "
+                                f"({SCHEMA_VERSION})", path=path,
+                                hint=f"upgrade bmmplace, or rerun `bmmplace {info.stage}` with --force")
+        if version != SCHEMA_VERSION:
+            raise ArtifactError(f"schema version {version} is stale (current {SCHEMA_VERSION})",
+                                path=path, hint=f"rerun `bmmplace {info.stage}` with --force")
+    except BaseException:
+        f.close()
+        raise
+    return f
+
+
+def inputs_of(f: h5py.File) -> dict:
+    return json.loads(f.attrs["inputs_json"])
+
+
+# --------------------------------------------------------------------------- helpers
+
+def write_strings(group: h5py.Group, name: str, values) -> None:
+    arr = np.asarray([str(v) for v in values], dtype=object)
+    group.create_dataset(name, data=arr, dtype=STR, shape=arr.shape)
+
+
+def read_strings(group: h5py.Group, name: str) -> list[str]:
+    ds = group[name]
+    if ds.shape == (0,) or ds.size == 0:
+        return []
+    return [s for s in ds.asstr()[()].tolist()]
+
+
+def write_ragged(group: h5py.Group, name: str, arrays, width: int, dtype) -> None:
+    """A list of (k_i, width) arrays as ``name/data`` (sum k_i, width) and ``name/offsets`` (n+1).
+
+    Row block i is ``data[offsets[i]:offsets[i+1]]`` (CSR-style).
+    """
+    g = group.create_group(name)
+    counts = np.array([len(a) for a in arrays], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    if counts.sum():
+        data = np.concatenate([np.asarray(a, dtype=dtype).reshape(-1, width) for a in arrays])
+    else:
+        data = np.zeros((0, width), dtype=dtype)
+    g.create_dataset("data", data=data, compression="gzip" if data.size > 4096 else None)
+    g.create_dataset("offsets", data=offsets)
+
+
+def read_ragged(group: h5py.Group, name: str) -> list[np.ndarray]:
+    g = group[name]
+    data = g["data"][()]
+    off = g["offsets"][()]
+    return [data[off[i]:off[i + 1]] for i in range(len(off) - 1)]
+
+
+def write_csr(group: h5py.Group, name: str, matrix) -> None:
+    """A sparse matrix as ``name/{data,indices,indptr,shape}`` (CSR)."""
+    m = sp.csr_matrix(matrix)
+    m.sort_indices()
+    g = group.create_group(name)
+    g.attrs["format"] = "csr"
+    g.create_dataset("data", data=m.data.astype(np.uint8) if m.dtype == bool else m.data)
+    g.create_dataset("indices", data=m.indices.astype(np.int32))
+    g.create_dataset("indptr", data=m.indptr.astype(np.int64))
+    g.create_dataset("shape", data=np.asarray(m.shape, dtype=np.int64))
+
+
+def read_csr(group: h5py.Group, name: str, dtype=None) -> sp.csr_matrix:
+    g = group[name]
+    shape = tuple(int(x) for x in g["shape"][()])
+    m = sp.csr_matrix((g["data"][()], g["indices"][()], g["indptr"][()]), shape=shape)
+    return m.astype(dtype) if dtype is not None else m
+
+
+def describe(path) -> str:
+    """A human-readable listing of an artifact: kind, version, provenance, datasets, shapes."""
+    path = Path(path)
+    if not path.exists():
+        raise ArtifactError("file not found", path=path, hint="give the path of a .h5 artifact")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise ArtifactError("not a readable HDF5 file", path=path,
+                            hint="give a .h5 artifact written by bmmplace") from err
+    lines = []
+    with f:
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+        if "bmmplace_kind" not in attrs:
+            raise ArtifactError("not a bmmplace artifact (no bmmplace_kind attribute)", path=path,
+                                hint="give a .h5 artifact written by bmmplace")
+        lines.append(f"{path}")
+        lines.append(f"  kind:            {attrs.get('bmmplace_kind')}")
+        lines.append(f"  schema_version:  {attrs.get('schema_version')}")
+        lines.append(f"  bmmplace:        {attrs.get('bmmplace_version')}")
+        lines.append(f"  created:         {attrs.get('created')}")
+        lines.append(f"  cache_key:       {attrs.get('cache_key')}")
+        lines.append(f"  config_sha256:   {attrs.get('config_sha256')}")
+        lines.append("  inputs:")
+        for name, key in json.loads(attrs.get("inputs_json", "{}")).items():
+            lines.append(f"    {name}: {key}")
+        lines.append(f"  libraries:       {attrs.get('libraries_json')}")
+        lines.append(f"  config:          {attrs.get('config_json')}")
+        lines.append("  datasets:")
+
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset):
+                lines.append(f"    {name}  {obj.shape}  {obj.dtype}")
+        f.visititems(visit)
+    return "\n".join(lines)
