@@ -25,7 +25,7 @@ STAGE_HELP = {
     "binarise": "Turn features into binary blocks: Algorithm 1 databases, Tables I and II (binary.h5).",
     "build-fim": "Stack the binary blocks into the Feature Incidence Matrix (fim.h5).",
     "train-em": "Fit the Bernoulli mixture to the FIM by EM or variational Bayes (model.h5).",
-    "match": "Match every working view by the eq. 4 posterior over reference places (matches.h5).",
+    "match": "Match every working view by its posterior over reference places, eq 4 (matches.h5).",
     "evaluate": "Score the matches against ground truth (metrics.json, pr_curve.csv).",
 }
 
@@ -142,7 +142,7 @@ def _make_stage_command(name: str):
         if code:
             sys.exit(code)
     command.__doc__ = STAGE_HELP[name]
-    return cli.command(name, help=STAGE_HELP[name])(command)
+    return cli.command(name, help=STAGE_HELP[name], short_help=STAGE_HELP[name].split(" (")[0])(command)
 
 
 for _name in STAGE_HELP:

@@ -1,0 +1,8 @@
+# The shipped multi-sensor sample (data_samples/floor): a simulated robot driving twice
+# through a textured indoor floor with two cameras and a 180-degree laser.  `make reproduce`.
+dataset:
+  kind: sequences
+  reference: data_samples/floor/reference
+  working: data_samples/floor/working
+evaluate:
+  radius_m: 3.0
