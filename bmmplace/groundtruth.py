@@ -204,7 +204,7 @@ def truth_from_csv(path, query_ids, place_ids, *, on_unknown: str = "error") -> 
                         hint="check dataset.ground_truth") from err
     skipped = 0
     with fh:
-        reader = csv.reader(fh)
+        reader = csv.reader(fh, strict=True)  # a stray quote is an error, not a silent merge
         try:
             header = next(reader, None)
             if header is None:
