@@ -13,5 +13,3 @@ dataset:
 extract:
   laser:
     enabled: false
-evaluate:
-  truth: csv
