@@ -138,6 +138,8 @@ def provenance(ctx: Context, stage: Stage, *, check_upstream: bool = True) -> sc
         if key is None:
             raise ArtifactError(f"{up_stage.filename} not found or unreadable", path=p,
                                 hint=f"run `bmmplace {up}` (or `bmmplace run`) first")
+        if up_stage.kind in schema.KINDS:
+            schema.open_artifact(p, up_stage.kind).close()   # refuses another kind or schema
         inputs[up_stage.filename] = key
         if check_upstream:
             check_fresh(ctx, up_stage)
