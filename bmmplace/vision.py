@@ -1,0 +1,257 @@
+"""Camera features: listing and reading image frames, SIFT extraction, and PCA of descriptors.
+
+This module owns the camera side of the ``extract`` stage (Section II of the paper): each
+camera is its own stream (a folder of frames, in file-name order) whose frames become SIFT
+keypoints and descriptors.  The feature database that turns descriptors into presence bits
+(Algorithm 1) lives in :mod:`bmmplace.featuredb`; the optional PCA projection (used before the
+database when ``binarise.vision.pca_dim`` is set) lives here because it is a property of the
+descriptors, not of the database.
+
+Bad input: an unreadable or truncated image is a ``DataError`` naming the file unless
+``on_bad_input="skip"``; then the frame is logged, listed in ``SiftResult.skipped`` and kept
+as an empty view (``ok`` False) so frame indices stay aligned with the folder listing.  An
+image in which SIFT finds no keypoint is a valid frame with no features.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from .errors import ConfigError, DataError
+
+log = logging.getLogger(__name__)
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
+
+# Columns of SiftResult.keypoints.
+KEYPOINT_COLUMNS = ("x", "y", "size", "angle", "response", "octave")
+DESCRIPTOR_DIM = 128
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_IEND = b"IEND"
+_JPEG_SOI = b"\xff\xd8"
+_JPEG_EOI = b"\xff\xd9"
+
+
+def list_images(folder) -> list[Path]:
+    """Image files directly inside ``folder`` (not in subfolders), sorted by file name.
+
+    Only names ending in one of ``IMAGE_EXTENSIONS`` (any case) count; hidden files are
+    ignored.  A missing folder, a file given instead of a folder, or a folder without any
+    image is a ``DataError`` naming the folder.
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        raise DataError("image folder does not exist", path=folder,
+                        hint="check dataset.reference / dataset.working")
+    if not folder.is_dir():
+        raise DataError("expected a folder of images, found a file", path=folder,
+                        hint="give the folder that holds the frames")
+    paths = sorted((p for p in folder.iterdir()
+                    if p.is_file() and not p.name.startswith(".")
+                    and p.suffix.lower() in IMAGE_EXTENSIONS), key=lambda p: p.name)
+    if not paths:
+        raise DataError("no images in folder", path=folder,
+                        hint=f"expected files ending in {', '.join(IMAGE_EXTENSIONS)}")
+    return paths
+
+
+@dataclass
+class SiftResult:
+    """SIFT features of one camera stream, one entry per input path (in input order)."""
+
+    keypoints: list[np.ndarray]    # per frame (k, 6) float32: x, y, size, angle, response, octave
+    descriptors: list[np.ndarray]  # per frame (k, 128) float32 (uint8 values)
+    skipped: list[tuple[str, str]] = field(default_factory=list)  # (path, reason) skipped frames
+    ok: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # False where skipped
+
+    @property
+    def n_features(self) -> np.ndarray:
+        """Number of keypoints per frame."""
+        return np.array([len(d) for d in self.descriptors], dtype=np.int64)
+
+
+def _truncation(data: bytes, suffix: str) -> str | None:
+    """Why an encoded PNG/JPEG is visibly incomplete, or None.
+
+    OpenCV decodes a truncated JPEG without an error (it pads the missing rows with grey and
+    prints a warning) and some truncated PNGs likewise, so completeness is checked here on the
+    bytes: a PNG must end with its IEND chunk and a JPEG with an EOI marker.
+    """
+    if data.startswith(_PNG_SIGNATURE):
+        # IEND is the last chunk: 4 length bytes, "IEND", 4 CRC bytes.
+        if _PNG_IEND not in data[-32:]:
+            return "truncated PNG (no IEND chunk at the end)"
+    elif data.startswith(_JPEG_SOI):
+        # Some writers append padding after EOI; accept EOI within the last few bytes.
+        if _JPEG_EOI not in data[-64:]:
+            return "truncated JPEG (no end-of-image marker)"
+    elif suffix in (".png", ".jpg", ".jpeg"):
+        return f"not a {suffix[1:].upper()} file (wrong signature)"
+    return None
+
+
+def read_gray(path, resize_max_side: int | None = None) -> tuple[np.ndarray, float]:
+    """Read one frame as an 8-bit grayscale image; returns (image, scale applied).
+
+    Raises ``DataError`` naming the file when it cannot be read or decoded, or is truncated.
+    ``resize_max_side`` shrinks (never enlarges) the image so its longer side is at most that
+    many pixels; the returned scale is new size / original size (1.0 when unchanged).
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise DataError(f"cannot read image: {err.strerror or err}", path=path,
+                        hint="check the file exists and is readable") from err
+    if not data:
+        raise DataError("empty image file", path=path, hint="remove it or re-export the frame")
+    reason = _truncation(data, path.suffix.lower())
+    if reason is not None:
+        raise DataError(reason, path=path,
+                        hint="re-export the frame, or set dataset.on_bad_input: skip")
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if image is None or image.size == 0:
+        raise DataError("cannot decode image", path=path,
+                        hint="re-export the frame, or set dataset.on_bad_input: skip")
+    scale = 1.0
+    if resize_max_side:
+        side = max(image.shape[:2])
+        if side > resize_max_side:
+            scale = resize_max_side / side
+            size = (max(1, round(image.shape[1] * scale)), max(1, round(image.shape[0] * scale)))
+            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return image, scale
+
+
+def make_sift(cfg: dict):
+    """An OpenCV SIFT detector from the ``extract.vision`` section."""
+    n = cfg.get("n_features", 200)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ConfigError(f"extract.vision.n_features must be a positive integer, not {n!r}",
+                          hint="e.g. --set extract.vision.n_features=200")
+    side = cfg.get("resize_max_side")
+    if side is not None and (isinstance(side, bool) or not isinstance(side, int) or side < 16):
+        raise ConfigError(f"extract.vision.resize_max_side must be null or an integer >= 16, not {side!r}",
+                          hint="e.g. --set extract.vision.resize_max_side=640")
+    return cv2.SIFT_create(nfeatures=n,
+                           contrastThreshold=float(cfg.get("contrast_threshold", 0.04)),
+                           edgeThreshold=float(cfg.get("edge_threshold", 10.0)),
+                           sigma=float(cfg.get("sigma", 1.6)))
+
+
+def _keypoint_array(kps, scale: float) -> np.ndarray:
+    out = np.empty((len(kps), 6), np.float32)
+    for i, kp in enumerate(kps):
+        out[i] = (kp.pt[0], kp.pt[1], kp.size, kp.angle, kp.response, kp.octave)
+    if scale != 1.0 and len(out):
+        # Back to the pixel coordinates of the original image.
+        out[:, :3] /= scale
+    return out
+
+
+def extract_sift(paths, cfg: dict, *, on_bad_input: str = "fail", progress: bool = False) -> SiftResult:
+    """SIFT keypoints and descriptors of each frame in ``paths``, in order.
+
+    ``cfg`` is the ``extract.vision`` section: ``n_features`` (keypoints kept per frame, the
+    strongest by response), ``resize_max_side``, ``contrast_threshold``, ``edge_threshold``,
+    ``sigma``.  Frames are read as grayscale.  Keypoint coordinates and sizes are in pixels of
+    the original image even when it was resized; ``octave`` is OpenCV's packed
+    ``KeyPoint.octave`` integer (octave | layer << 8 | sub-scale << 16; exact in float32).
+    Descriptors are OpenCV's 128-d SIFT vectors (values 0–255) as float32.
+
+    OpenCV may return a few more than ``nfeatures`` keypoints (ties in response, or one
+    keypoint with two orientations); the strongest ``n_features`` are kept so every frame is
+    bounded as configured.
+    """
+    if on_bad_input not in ("fail", "skip"):
+        raise ConfigError(f"on_bad_input must be fail or skip, not {on_bad_input!r}",
+                          hint="e.g. --set dataset.on_bad_input=skip")
+    paths = [Path(p) for p in paths]
+    sift = make_sift(cfg)
+    n_max = int(cfg.get("n_features", 200))
+    side = cfg.get("resize_max_side")
+    keypoints, descriptors, skipped = [], [], []
+    ok = np.ones(len(paths), bool)
+    empty_k = np.zeros((0, 6), np.float32)
+    empty_d = np.zeros((0, DESCRIPTOR_DIM), np.float32)
+    for i, path in enumerate(tqdm(paths, desc="sift", unit="img", disable=not progress)):
+        try:
+            image, scale = read_gray(path, side)
+        except DataError as err:
+            if on_bad_input == "fail":
+                raise
+            log.warning("skipping frame %d: %s", i, err)
+            skipped.append((str(path), err.message))
+            ok[i] = False
+            keypoints.append(empty_k)
+            descriptors.append(empty_d)
+            continue
+        kps, desc = sift.detectAndCompute(image, None)
+        if desc is None or not kps:
+            keypoints.append(empty_k)
+            descriptors.append(empty_d)
+            continue
+        if len(kps) > n_max:
+            keep = np.argsort([-kp.response for kp in kps], kind="stable")[:n_max]
+            keep.sort()
+            kps = [kps[j] for j in keep]
+            desc = desc[keep]
+        keypoints.append(_keypoint_array(kps, scale))
+        descriptors.append(np.ascontiguousarray(desc, dtype=np.float32))
+    if skipped:
+        log.warning("%d of %d frames skipped as unreadable", len(skipped), len(paths))
+    return SiftResult(keypoints=keypoints, descriptors=descriptors, skipped=skipped, ok=ok)
+
+
+@dataclass
+class PCA:
+    """A PCA projection fitted on reference descriptors: ``(x - mean) @ components.T``.
+
+    The projection is orthogonal, so projected L2 distances never exceed the original ones
+    and equal them up to the discarded variance; ``variance_kept`` says how much was kept.
+    """
+
+    mean: np.ndarray          # (d,)
+    components: np.ndarray    # (k, d), rows orthonormal, by decreasing variance
+    variance_kept: float      # share of the total variance the k components carry
+
+    def transform(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, np.float64)
+        if x.shape[0] == 0:
+            return np.zeros((0, self.components.shape[0]), np.float64)
+        return (x - self.mean) @ self.components.T
+
+    @classmethod
+    def fit(cls, x: np.ndarray, n_components: int, *, seed: int = 0,
+            max_samples: int = 200_000) -> "PCA":
+        """Fit on the rows of ``x``; more than ``max_samples`` rows are subsampled (seeded)."""
+        x = np.asarray(x, np.float64)
+        d = x.shape[1] if x.ndim == 2 else 0
+        if isinstance(n_components, bool) or not isinstance(n_components, int) \
+                or not 1 <= n_components <= d:
+            raise ConfigError(f"pca_dim must be an integer between 1 and the descriptor "
+                              f"dimension {d}, not {n_components!r}", hint="e.g. pca_dim: 32, or null")
+        if x.shape[0] < 2:
+            raise DataError("too few reference descriptors to fit PCA",
+                            hint="set pca_dim: null or give a longer reference sequence")
+        if x.shape[0] > max_samples:
+            rng = np.random.default_rng(seed)
+            x = x[np.sort(rng.choice(x.shape[0], max_samples, replace=False))]
+        mean = x.mean(axis=0)
+        cov = np.cov(x - mean, rowvar=False)
+        values, vectors = np.linalg.eigh(np.atleast_2d(cov))
+        order = np.argsort(values)[::-1]
+        values, vectors = values[order], vectors[:, order]
+        # Fix the sign of each axis so the same data always give the same components.
+        signs = np.sign(vectors[np.argmax(np.abs(vectors), axis=0), np.arange(vectors.shape[1])])
+        vectors = vectors * np.where(signs == 0, 1.0, signs)
+        total = float(values.clip(min=0).sum())
+        kept = float(values[:n_components].clip(min=0).sum() / total) if total > 0 else 1.0
+        return cls(mean=mean, components=np.ascontiguousarray(vectors[:, :n_components].T),
+                   variance_kept=kept)

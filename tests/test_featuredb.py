@@ -1,0 +1,181 @@
+"""Tests of the Algorithm 1 feature database, matching, presence bits and pruning."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bmmplace.errors import ConfigError, DataError
+from bmmplace.featuredb import FeatureDatabase, binarise_descriptors
+
+
+def literal_algorithm1(batches, match_distance, ratio):
+    """Algorithm 1 written plainly: per frame, exact search of the entries so far, then insert."""
+    entries, ids = [], []
+    for frame in batches:
+        e = np.asarray(entries, float).reshape(-1, frame.shape[1])
+        d = np.sqrt(((frame[:, None, :].astype(float) - e[None]) ** 2).sum(-1)) if len(e) else \
+            np.full((len(frame), 0), np.inf)
+        out = np.empty(len(frame), np.int64)
+        fresh = []
+        for j in range(len(frame)):
+            order = np.argsort(d[j], kind="stable")
+            d1 = d[j, order[0]] if len(order) else np.inf
+            d2 = d[j, order[1]] if len(order) > 1 else np.inf
+            if d1 < match_distance and d1 < ratio * d2:
+                out[j] = order[0]
+            else:
+                out[j] = len(entries) + len(fresh)
+                fresh.append(frame[j])
+        entries.extend(fresh)
+        ids.append(out)
+    return np.asarray(entries), ids
+
+
+def clustered_frames(seed, n_frames=30, per_frame=25, d=16, n_centres=60, spread=0.15):
+    """Frames drawn around shared centres, so descriptors recur across frames like SIFT keys."""
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(n_centres, d)) * 3
+    frames = []
+    for _ in range(n_frames):
+        c = rng.integers(0, n_centres, per_frame)
+        frames.append((centres[c] + rng.normal(size=(per_frame, d)) * spread).astype(np.float32))
+    return frames
+
+
+@pytest.mark.parametrize("block_size", [1, 40, 10_000])
+@pytest.mark.parametrize("ratio", [0.8, 1.0])
+def test_build_equals_literal_algorithm(block_size, ratio):
+    frames = clustered_frames(1)
+    entries, ids = literal_algorithm1(frames, 1.5, ratio)
+    db = FeatureDatabase(1.5, ratio, block_size=block_size)
+    got = db.build(frames)
+    assert len(db.entries_) == len(entries)
+    np.testing.assert_allclose(db.entries_, entries, rtol=0, atol=1e-6)
+    for a, b in zip(got, ids):
+        np.testing.assert_array_equal(a, b)
+    # Aliases are counted: every descriptor is its entry's creator or one of its aliases.
+    assert db.alias_counts_.sum() + len(db.entries_) == sum(len(f) for f in frames)
+    assert db.alias_counts_.max() > 0
+    np.testing.assert_array_equal(db.alias_counts_ + 1, np.bincount(np.concatenate(ids)))
+
+
+def test_same_frame_descriptors_never_alias_each_other():
+    x = np.array([[0.0, 0.0], [0.01, 0.0]], np.float32)
+    db = FeatureDatabase(1.0, 1.0)
+    ids = db.build([x, x[:1]])
+    assert ids[0].tolist() == [0, 1]          # two entries, although 0.01 apart
+    assert ids[1].tolist() == [0]             # the next frame's copy is an alias of entry 0
+
+
+def test_ratio_test_rejects_ambiguous_matches():
+    frame0 = np.array([[0.0, 0.0], [2.0, 0.0]])
+    db = FeatureDatabase(5.0, 0.8)
+    ids = db.build([frame0, np.array([[1.0, 0.0], [0.1, 0.0]])])
+    assert ids[1][0] == 2                     # equidistant from both entries: new entry
+    assert ids[1][1] == 0                     # clearly nearest entry 0: alias
+
+
+def test_match_uses_the_same_rule_and_never_adds_entries():
+    frames = clustered_frames(2)
+    db = FeatureDatabase(1.5, 0.8)
+    db.build(frames)
+    n = len(db.entries_)
+    work = clustered_frames(3, n_frames=3)
+    got = db.match(np.concatenate(work))
+    assert len(db.entries_) == n
+    # Reference: extend the literal algorithm by one frame, look at which queries alias.
+    entries = db.entries_.astype(float)
+    d = np.sqrt(((np.concatenate(work)[:, None].astype(float) - entries[None]) ** 2).sum(-1))
+    s = np.sort(d, axis=1)
+    want = np.where((s[:, 0] < 1.5) & (s[:, 0] < 0.8 * s[:, 1]), d.argmin(axis=1), -1)
+    np.testing.assert_array_equal(got, want)
+    far = db.match(np.full((2, 16), 1e3, np.float32))
+    assert far.tolist() == [-1, -1]
+
+
+def test_round_trip_through_arrays():
+    frames = clustered_frames(4)
+    db = FeatureDatabase(1.5, 0.8)
+    db.build(frames)
+    again = FeatureDatabase.from_arrays(db.to_arrays())
+    q = np.concatenate(clustered_frames(5, n_frames=2))
+    np.testing.assert_array_equal(again.match(q), db.match(q))
+
+
+def test_noise_is_seeded():
+    frames = clustered_frames(6)
+    runs = [FeatureDatabase(1.5, 0.8, seed=s, noise=0.004).build(frames) for s in (7, 7, 8)]
+    for a, b in zip(runs[0], runs[1]):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_bad_parameters_are_config_errors():
+    with pytest.raises(ConfigError, match="match_distance"):
+        FeatureDatabase(0.0)
+    with pytest.raises(ConfigError, match="ratio"):
+        FeatureDatabase(1.0, 1.5)
+    with pytest.raises(ConfigError, match="min_views"):
+        binarise_descriptors([], [], {"min_views": 0})
+    with pytest.raises(DataError, match="different dimensions"):
+        FeatureDatabase(1.0).build([np.zeros((2, 3)), np.zeros((2, 4))])
+
+
+def cfg(**kw):
+    c = {"match_distance": 1.5, "ratio": 0.8, "min_views": 1, "max_view_fraction": 1.0,
+         "pca_dim": None}
+    c.update(kw)
+    return c
+
+
+def test_binarise_bits_follow_the_build_and_working_views_add_nothing():
+    ref = clustered_frames(7)
+    work = clustered_frames(8, n_frames=5)
+    ref.insert(3, np.zeros((0, 16), np.float32))       # an image with no keypoints
+    bits = binarise_descriptors(ref, work, cfg())
+    db = FeatureDatabase(1.5, 0.8)
+    ids = db.build(ref)
+    assert bits.reference.shape == (len(ref), len(db.entries_))
+    assert bits.working.shape == (5, len(db.entries_))
+    assert bits.reference[3].nnz == 0
+    for v, i in enumerate(ids):
+        assert sorted(bits.reference[v].indices) == sorted(set(i.tolist()))
+    m = db.match(work[0])
+    assert sorted(bits.working[0].indices) == sorted(set(m[m >= 0].tolist()))
+    assert bits.info["n_entries"] == len(db.entries_) and bits.info["n_pruned"] == 0
+    # Same seed, same result.
+    again = binarise_descriptors(ref, work, cfg())
+    assert (again.reference != bits.reference).nnz == 0 and (again.working != bits.working).nnz == 0
+
+
+def test_pruning_drops_rare_and_stop_word_entries():
+    ref = clustered_frames(9)
+    full = binarise_descriptors(ref, ref[:2], cfg())
+    counts = full.database["view_counts"]
+    pruned = binarise_descriptors(ref, ref[:2], cfg(min_views=2, max_view_fraction=0.3))
+    keep = (counts >= 2) & (counts <= 0.3 * len(ref))
+    np.testing.assert_array_equal(pruned.database["kept"], np.flatnonzero(keep))
+    assert pruned.reference.shape[1] == keep.sum() and pruned.info["n_pruned"] == (~keep).sum()
+    assert 0 < keep.sum() < len(counts)
+    np.testing.assert_array_equal(pruned.reference.toarray(), full.reference.toarray()[:, keep])
+
+
+def test_pca_projection_is_stored_and_used():
+    ref = clustered_frames(10, d=32)
+    bits = binarise_descriptors(ref, ref[:3], cfg(pca_dim=8))
+    db = bits.database
+    assert db["pca_components"].shape == (8, 32) and db["entries"].shape[1] == 8
+    assert int(db["pca_dim"]) == 8 and bits.info["pca_variance_kept"] > 0.5
+    with pytest.raises(ConfigError, match="pca_dim"):
+        binarise_descriptors(ref, [], cfg(pca_dim=64))
+
+
+def test_hu_like_low_dimensional_float64_vectors():
+    rng = np.random.default_rng(0)
+    base = rng.normal(size=(20, 7))
+    frames = [base[rng.integers(0, 20, 4)] + rng.normal(size=(4, 7)) * 1e-3 for _ in range(40)]
+    entries, ids = literal_algorithm1(frames, 0.05, 0.8)
+    db = FeatureDatabase(0.05, 0.8)
+    got = db.build(frames)
+    assert db.entries_.dtype == np.float64 and len(db.entries_) == len(entries)
+    for a, b in zip(got, ids):
+        np.testing.assert_array_equal(a, b)
