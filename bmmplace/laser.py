@@ -1,0 +1,570 @@
+"""Laser features of Section III and their binary form.
+
+This module owns turning laser scans (ranges over fixed beam bearings) into feature arrays
+(:func:`extract_laser_features`, config section ``extract.laser``) and those arrays into labelled
+blocks of bits (:func:`laser_bits`, config section ``binarise.laser``):
+
+``laser/lines`` (Table I, 9 bits)
+    Long lines.  Each scan is cut into short segments of 2–6 points by the incremental method
+    (Nguyen et al. 2005): a segment grows point by point while every point lies within
+    ``segment_max_residual`` of its total-least-squares line, consecutive points are at most
+    ``segment_max_gap`` apart, and it holds at most ``segment_max_points`` points; a point that
+    fits no segment is left out.  Adjacent segments are fused greedily, in scan order, into a
+    line while the next segment starts within ``fuse_gap`` of the line's last point, its
+    direction differs by at most ``fuse_angle_deg`` (tested only when both have 3+ points: two
+    points a few cm apart give no reliable direction), both its end points lie within
+    ``fuse_offset`` of the line, and the fused fit's RMS residual stays within ``fuse_rms``.
+    Lines at least ``line_min_length`` long (extent of the end points along the line) are kept.
+    A line's *distance* is the perpendicular distance of its infinite TLS line from the scanner
+    origin.  Bits: ≥1/2/3 lines at 4+ m, at 2–4 m, at under 2 m (bounds and counts in
+    ``binarise.laser.lines``).
+``laser/boundary`` (Table II, 9 bits)
+    The scan boundary is the polygon of the scanner origin and the beam end points in bearing
+    order.  Every reading is clipped to ``boundary_cap`` metres and, with ``boundary_no_return:
+    cap`` (default), a no-return counts as a point at the cap: free space to at least the cap,
+    not a wall; with ``drop`` it is left out and the polygon joins its neighbours.  Invalid
+    readings are always left out.  Area by the shoelace formula; MaxDim / MinDim are the extents
+    of the boundary points (origin included) along their principal axes (PCA).  Bits: area ≥ 2,
+    4, 8 m²; MaxDim ≥ 4, 8, 16 m; MaxDim/MinDim ≥ 1, 4, 8.  Row 6 (ratio ≥ 1) is always true, as
+    in the paper; the FIM stage drops constant rows.
+``laser/hu`` (Section III-C, vectors, binarised elsewhere)
+    Contour pieces: maximal runs of consecutive valid returns whose ranges differ by at most
+    ``hu_jump`` from beam to beam, with at least ``hu_min_points`` points.  Each piece is treated
+    as a curve of uniform density (each point weighted by half the length of its two polyline
+    edges, so the beam density does not matter) and described by the 7 Hu invariants of its
+    central moments, normalised as Hu does for images, ``eta_pq = mu_pq / mu_00^(1+(p+q)/2)``,
+    and log-scaled with the sign kept, ``-sign(h)·log10|h|`` (|h| floored at 1e-30).  Departure:
+    with curve weights ``mu_00`` is a length, so these invariants keep the piece's size in metres
+    (in a metric scan, size is information); they are invariant to rotation and translation, and
+    to reflection up to the sign of h7.  The vectors are matched against a feature database by
+    :mod:`bmmplace.featuredb` with ``binarise.laser.hu``.
+``laser/ranges`` (beyond the paper)
+    Histogram of the valid returns' ranges in ``hist_bins`` bins over [0, ``hist_max_range``) m,
+    as a share of all valid returns of the scan (no-returns and invalid readings excluded);
+    each bin's share becomes thermometer bits (≥ 1 %, 3 %, 6 %: ``binarise.laser.ranges``) —
+    the paper's "discretising features with continuous values".
+``laser/polar`` (beyond the paper)
+    A coarse polar occupancy grid: ``polar_sectors`` bearing sectors × rings between
+    ``polar_ring_edges`` (the last ring is open and also takes the no-returns).  A cell's value is
+    the share of its sector's beams ending in that ring.  Its bit is set when the cell or one of
+    its ``dilate`` angular neighbours reaches ``min_share``, which tolerates small rotations of
+    the robot.
+
+All extraction is deterministic (no randomness) and vectorised over scans with numpy; only the
+greedy fusion of short segments into lines walks the segments in Python.
+"""
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+from tqdm import tqdm
+
+from .errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+_CHUNK = 512          # scans per vectorised block (bounds the memory of the window arrays)
+_HU_FLOOR = 1e-30     # |h| below this is taken as this before the log
+
+
+def _get(cfg: dict, key: str, kind=float, minimum=None):
+    """Fetch a config value, with a ConfigError naming the key when it is missing or wrong."""
+    if key not in cfg:
+        raise ConfigError(f"extract.laser.{key} is missing", hint="see bmmplace/default.yaml for its default")
+    value = cfg[key]
+    try:
+        value = kind(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"extract.laser.{key} must be a {kind.__name__}, not {value!r}",
+                          hint="see bmmplace/default.yaml") from None
+    if minimum is not None and value < minimum:
+        raise ConfigError(f"extract.laser.{key} must be at least {minimum}, not {value!r}",
+                          hint="see bmmplace/default.yaml")
+    return value
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers
+
+def _valid_masks(ranges: np.ndarray, max_range: np.ndarray):
+    """(returns, no_return): a valid return is finite, > 0 and below the maximum range."""
+    r = ranges.astype(np.float64)
+    finite = np.isfinite(r)
+    rf = np.where(finite, r, 0.0)
+    ok = finite & (rf > 0)
+    no_ret = ok & (rf >= max_range[:, None])
+    return ok & ~no_ret, no_ret, rf
+
+
+def _tls(n, sx, sy, sxx, sxy, syy):
+    """Total-least-squares line from point sums: centroid, direction angle, smallest eigenvalue."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cx, cy = sx / n, sy / n
+        a = sxx / n - cx * cx
+        b = sxy / n - cx * cy
+        c = syy / n - cy * cy
+    phi = 0.5 * np.arctan2(2 * b, a - c)
+    lam_min = 0.5 * (a + c) - np.sqrt(0.25 * (a - c) ** 2 + b * b)
+    return cx, cy, phi, np.maximum(lam_min, 0.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Table I: lines
+
+def _segments(x, y, ok, kmax, max_res, max_gap):
+    """Incremental short segments of 2..kmax points for a block of scans.
+
+    Returns (scan, start, length) arrays, in scan then bearing order.
+    """
+    S, n = x.shape
+    if n < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    # link[i]: points i and i+1 may share a segment (both returns, close enough)
+    link = ok[:, :-1] & ok[:, 1:] & (np.hypot(np.diff(x, axis=1), np.diff(y, axis=1)) <= max_gap)
+    # longest[s, i]: the incremental segment starting at i holds this many points (1 = none)
+    longest = np.ones((S, n), np.int64)
+    alive = np.zeros((S, n), bool)
+    alive[:, :-1] = link
+    longest[alive] = 2
+    linkc = np.concatenate([np.zeros((S, 1), np.int64), np.cumsum(link, axis=1)], axis=1)
+    for k in range(3, kmax + 1):
+        m = n - k + 1
+        if m <= 0:
+            break
+        # all k-1 links inside the window
+        chained = (linkc[:, k - 1:k - 1 + m] - linkc[:, :m]) == k - 1
+        wx = np.lib.stride_tricks.sliding_window_view(x, k, axis=1)
+        wy = np.lib.stride_tricks.sliding_window_view(y, k, axis=1)
+        cx, cy = wx.mean(axis=2), wy.mean(axis=2)
+        dx, dy = wx - cx[..., None], wy - cy[..., None]
+        phi = 0.5 * np.arctan2(2 * (dx * dy).sum(axis=2), (dx * dx).sum(axis=2) - (dy * dy).sum(axis=2))
+        res = np.abs(dx * -np.sin(phi)[..., None] + dy * np.cos(phi)[..., None]).max(axis=2)
+        grow = alive[:, :m] & chained & (res <= max_res)
+        longest[:, :m][grow] = k
+        alive = np.zeros((S, n), bool)
+        alive[:, :m] = grow
+    # walk the scans: a segment ends where it cannot grow, the next starts at the next point
+    pos = np.zeros(S, np.int64)
+    rows = np.arange(S)
+    out_s, out_i, out_k = [], [], []
+    while True:
+        act = pos < n
+        if not act.any():
+            break
+        r, p = rows[act], pos[act]
+        k = longest[r, p]
+        keep = k >= 2
+        out_s.append(r[keep]); out_i.append(p[keep]); out_k.append(k[keep])
+        pos[act] = p + k
+    s = np.concatenate(out_s); i = np.concatenate(out_i); k = np.concatenate(out_k)
+    order = np.lexsort((i, s))
+    return s[order], i[order], k[order]
+
+
+def _lines_block(x, y, ok, cfg):
+    """Long lines of a block of scans: (scan index, distance, length, normal angle) arrays."""
+    kmax = _get(cfg, "segment_max_points", int, 2)
+    seg_s, seg_i, seg_k = _segments(x, y, ok, kmax, _get(cfg, "segment_max_residual", float, 0.0),
+                                    _get(cfg, "segment_max_gap", float, 0.0))
+    fuse_gap = _get(cfg, "fuse_gap", float, 0.0)
+    fuse_ang = math.radians(_get(cfg, "fuse_angle_deg", float, 0.0))
+    fuse_off = _get(cfg, "fuse_offset", float, 0.0)
+    fuse_rms2 = _get(cfg, "fuse_rms", float, 0.0) ** 2
+    min_len = _get(cfg, "line_min_length", float, 0.0)
+    if len(seg_s) == 0:
+        return (np.zeros(0, np.int64),) + (np.zeros(0),) * 3
+    # per-segment point sums through prefix sums along each scan
+    S, n = x.shape
+    xs, ys = np.where(ok, x, 0.0), np.where(ok, y, 0.0)
+
+    def pref(a):
+        return np.concatenate([np.zeros((S, 1)), np.cumsum(a, axis=1)], axis=1)
+
+    sums = []
+    j = seg_i + seg_k
+    for a in (xs, ys, xs * xs, xs * ys, ys * ys):
+        P = pref(a)
+        sums.append(P[seg_s, j] - P[seg_s, seg_i])
+    kk = seg_k.astype(np.float64)
+    _, _, seg_phi, _ = _tls(kk, *sums)
+    fx, fy = x[seg_s, seg_i], y[seg_s, seg_i]             # first point
+    lx, ly = x[seg_s, j - 1], y[seg_s, j - 1]             # last point
+
+    # greedy fusion in scan order (sequential by nature: each test is against the fused line)
+    L = dict(scan=[], dist=[], length=[], angle=[])
+    cols = [seg_s.tolist(), seg_k.tolist(), seg_phi.tolist(), fx.tolist(), fy.tolist(),
+            lx.tolist(), ly.tolist()] + [s.tolist() for s in sums]
+    cos, sin, atan2, sqrt, hypot, pi = math.cos, math.sin, math.atan2, math.sqrt, math.hypot, math.pi
+
+    def close(st):
+        # st = [scan, n, sx, sy, sxx, sxy, syy, first x, first y, last x, last y, npts_max]
+        scan, m, sx, sy, sxx, sxy, syy, ax, ay, bx, by = st[:11]
+        cx, cy = sx / m, sy / m
+        phi = 0.5 * atan2(2 * (sxy / m - cx * cy), (sxx / m - cx * cx) - (syy / m - cy * cy))
+        ux, uy = cos(phi), sin(phi)
+        length = abs((bx - ax) * ux + (by - ay) * uy)
+        if length >= min_len:
+            L["scan"].append(scan)
+            L["dist"].append(abs(-cx * uy + cy * ux))
+            L["length"].append(length)
+            L["angle"].append(atan2(ux, -uy))          # bearing of the line's normal
+
+    st = None
+    for scan, k, phi, ax, ay, bx, by, sx, sy, sxx, sxy, syy in zip(*cols):
+        if st is not None and st[0] == scan and hypot(ax - st[9], ay - st[10]) <= fuse_gap:
+            m = st[1]
+            cx, cy = st[2] / m, st[3] / m
+            lphi = 0.5 * atan2(2 * (st[5] / m - cx * cy), (st[4] / m - cx * cx) - (st[6] / m - cy * cy))
+            d = abs(phi - lphi) % pi
+            d = min(d, pi - d)
+            nx, ny = -sin(lphi), cos(lphi)
+            if ((k < 3 or st[11] < 3 or d <= fuse_ang)
+                    and abs((ax - cx) * nx + (ay - cy) * ny) <= fuse_off
+                    and abs((bx - cx) * nx + (by - cy) * ny) <= fuse_off):
+                m2 = m + k
+                t = [st[2] + sx, st[3] + sy, st[4] + sxx, st[5] + sxy, st[6] + syy]
+                ccx, ccy = t[0] / m2, t[1] / m2
+                a = t[2] / m2 - ccx * ccx
+                b = t[3] / m2 - ccx * ccy
+                c = t[4] / m2 - ccy * ccy
+                lam = 0.5 * (a + c) - sqrt(max(0.25 * (a - c) ** 2 + b * b, 0.0))
+                if lam <= fuse_rms2:
+                    st = [scan, m2] + t + [st[7], st[8], bx, by, max(st[11], k)]
+                    continue
+        if st is not None:
+            close(st)
+        st = [scan, k, sx, sy, sxx, sxy, syy, ax, ay, bx, by, k]
+    close(st)
+    return (np.asarray(L["scan"], np.int64), np.asarray(L["dist"]), np.asarray(L["length"]),
+            np.asarray(L["angle"]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Table II: boundary
+
+def _boundary_block(r, angles, ret, no_ret, cfg):
+    """(S, 3) area, MaxDim, MinDim of the scan boundary polygon (see the module docstring)."""
+    cap = _get(cfg, "boundary_cap", float, 0.0)
+    mode = cfg.get("boundary_no_return", "cap")
+    if mode not in ("cap", "drop"):
+        raise ConfigError(f"extract.laser.boundary_no_return must be cap or drop, not {mode!r}",
+                          hint="e.g. --set extract.laser.boundary_no_return=cap")
+    use = ret | no_ret if mode == "cap" else ret
+    rr = np.where(no_ret, cap, np.minimum(r, cap))
+    x = np.where(use, rr * np.cos(angles), 0.0)
+    y = np.where(use, rr * np.sin(angles), 0.0)
+    # shoelace over the used points in bearing order plus the origin: an unused point is
+    # replaced by the last used one before it (or the origin), which adds zero-area terms only
+    S, n = r.shape
+    idx = np.where(use, np.arange(n), -1)
+    idx = np.maximum.accumulate(idx, axis=1)
+    has = idx >= 0
+    rows = np.arange(S)[:, None]
+    fx = np.where(has, x[rows, np.maximum(idx, 0)], 0.0)
+    fy = np.where(has, y[rows, np.maximum(idx, 0)], 0.0)
+    px = np.concatenate([np.zeros((S, 1)), fx, np.zeros((S, 1))], axis=1)
+    py = np.concatenate([np.zeros((S, 1)), fy, np.zeros((S, 1))], axis=1)
+    area = 0.5 * np.abs((px[:, :-1] * py[:, 1:] - px[:, 1:] * py[:, :-1]).sum(axis=1))
+    # PCA of the boundary points (used end points and the origin)
+    w = use.astype(np.float64)
+    m = w.sum(axis=1) + 1.0
+    cx, cy = (x * w).sum(axis=1) / m, (y * w).sum(axis=1) / m
+    dx, dy = (x - cx[:, None]) * w, (y - cy[:, None]) * w
+    a = (dx * dx).sum(axis=1) + cx * cx
+    b = (dx * dy).sum(axis=1) + cx * cy
+    c = (dy * dy).sum(axis=1) + cy * cy
+    phi = 0.5 * np.arctan2(2 * b, a - c)
+    ux, uy = np.cos(phi)[:, None], np.sin(phi)[:, None]
+    pu = x * ux + y * uy                       # origin projects to 0 on both axes
+    pv = -x * uy + y * ux
+    big = np.inf
+    d1 = np.maximum(np.where(use, pu, -big).max(axis=1), 0) - np.minimum(np.where(use, pu, big).min(axis=1), 0)
+    d2 = np.maximum(np.where(use, pv, -big).max(axis=1), 0) - np.minimum(np.where(use, pv, big).min(axis=1), 0)
+    d1, d2 = np.nan_to_num(d1, posinf=0, neginf=0), np.nan_to_num(d2, posinf=0, neginf=0)
+    return np.stack([area, np.maximum(d1, d2), np.minimum(d1, d2)], axis=1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Section III-C: Hu moments
+
+def hu_invariants(x, y, w, piece):
+    """The 7 log-scaled Hu invariants of weighted point sets.
+
+    ``x, y, w`` are 1-D arrays of points and their weights, ``piece`` a non-decreasing 0-based
+    piece id per point.  Returns (n_pieces, 7) float64: ``-sign(h) log10 |h|`` of Hu's
+    h1..h7 computed from ``eta_pq = mu_pq / mu_00^(1 + (p+q)/2)``.
+    """
+    npc = int(piece[-1]) + 1 if len(piece) else 0
+    if npc == 0:
+        return np.zeros((0, 7))
+
+    def bc(v):
+        return np.bincount(piece, weights=v, minlength=npc)
+
+    m00 = bc(w)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cx, cy = bc(w * x) / m00, bc(w * y) / m00
+    dx, dy = x - cx[piece], y - cy[piece]
+    wx, wy = w * dx, w * dy
+
+    def eta(v, order):
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return bc(v) / m00 ** (1 + order / 2)
+
+    n20, n02, n11 = eta(wx * dx, 2), eta(wy * dy, 2), eta(wx * dy, 2)
+    n30, n03 = eta(wx * dx * dx, 3), eta(wy * dy * dy, 3)
+    n21, n12 = eta(wx * dx * dy, 3), eta(wx * dy * dy, 3)
+    a, b = n30 + n12, n21 + n03
+    h = np.empty((npc, 7))
+    h[:, 0] = n20 + n02
+    h[:, 1] = (n20 - n02) ** 2 + 4 * n11 ** 2
+    h[:, 2] = (n30 - 3 * n12) ** 2 + (3 * n21 - n03) ** 2
+    h[:, 3] = a ** 2 + b ** 2
+    h[:, 4] = (n30 - 3 * n12) * a * (a ** 2 - 3 * b ** 2) + (3 * n21 - n03) * b * (3 * a ** 2 - b ** 2)
+    h[:, 5] = (n20 - n02) * (a ** 2 - b ** 2) + 4 * n11 * a * b
+    h[:, 6] = (3 * n21 - n03) * a * (a ** 2 - 3 * b ** 2) - (n30 - 3 * n12) * b * (3 * a ** 2 - b ** 2)
+    return -np.sign(h) * np.log10(np.maximum(np.abs(h), _HU_FLOOR))
+
+
+def _hu_block(x, y, ret, r, cfg):
+    """Hu vectors of the contour pieces of a block of scans: (scan index per piece, (P, 7))."""
+    jump = _get(cfg, "hu_jump", float, 0.0)
+    min_pts = _get(cfg, "hu_min_points", int, 2)
+    S, n = x.shape
+    brk = np.ones((S, n), bool)                 # a piece starts at beam i
+    brk[:, 1:] = ~(ret[:, 1:] & ret[:, :-1] & (np.abs(np.diff(r, axis=1)) <= jump))
+    flat_ret = ret.ravel()
+    start = (brk.ravel() & flat_ret)[flat_ret]
+    pid = np.cumsum(start) - 1                  # piece id of each return, in scan order
+    if len(pid) == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 7))
+    px, py = x.ravel()[flat_ret], y.ravel()[flat_ret]
+    scan_of = np.repeat(np.arange(S), n)[flat_ret]
+    counts = np.bincount(pid)
+    keep_piece = counts >= min_pts
+    keep = keep_piece[pid]
+    px, py, pid, scan_of = px[keep], py[keep], pid[keep], scan_of[keep]
+    if len(pid) == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 7))
+    pid = np.cumsum(np.r_[True, pid[1:] != pid[:-1]]) - 1
+    # curve weights: half of each adjacent edge inside the piece
+    seg = np.hypot(np.diff(px), np.diff(py))
+    seg[pid[1:] != pid[:-1]] = 0.0
+    w = np.zeros(len(px))
+    w[:-1] += 0.5 * seg
+    w[1:] += 0.5 * seg
+    piece_scan = scan_of[np.r_[True, pid[1:] != pid[:-1]]]
+    m00 = np.bincount(pid, weights=w)
+    hu = hu_invariants(px, py, w, pid)
+    good = m00 > 1e-9                           # a piece of coincident points has no shape
+    return piece_scan[good], hu[good]
+
+
+# ---------------------------------------------------------------------------------------------
+# beyond the paper: range histogram and polar grid
+
+def _hist_block(r, ret, cfg):
+    bins = _get(cfg, "hist_bins", int, 1)
+    top = _get(cfg, "hist_max_range", float, 1e-9)
+    S, n = r.shape
+    b = np.floor(r / (top / bins)).astype(np.int64)
+    inb = ret & (b < bins)
+    flat = (np.arange(S)[:, None] * bins + np.minimum(b, bins - 1))[inb]
+    h = np.bincount(flat, minlength=S * bins).reshape(S, bins).astype(np.float64)
+    tot = ret.sum(axis=1, keepdims=True)
+    return h / np.maximum(tot, 1)
+
+
+def _polar_block(r, angles, ret, no_ret, cfg):
+    edges = np.asarray(cfg.get("polar_ring_edges", []), np.float64)
+    if edges.ndim != 1 or len(edges) < 1 or np.any(np.diff(edges) <= 0):
+        raise ConfigError(f"extract.laser.polar_ring_edges must be increasing numbers, not {edges.tolist()}",
+                          hint="e.g. [0.0, 1.0, 2.0, 4.0, 8.0, 16.0]")
+    n_sec = _get(cfg, "polar_sectors", int, 1)
+    n_ring = len(edges)
+    S, n = r.shape
+    step = (angles[-1] - angles[0]) / max(n - 1, 1)
+    span = angles[-1] - angles[0] + step
+    sec = np.minimum(((angles - angles[0]) / span * n_sec).astype(np.int64), n_sec - 1)
+    ring = np.searchsorted(edges, r, side="right") - 1          # last ring is open-ended
+    ring = np.where(no_ret, n_ring - 1, np.clip(ring, 0, n_ring - 1))
+    use = (ret & (r >= edges[0])) | no_ret
+    cell = (np.arange(S)[:, None] * n_sec + sec[None, :]) * n_ring + ring
+    g = np.bincount(cell[use], minlength=S * n_sec * n_ring).reshape(S, n_sec, n_ring)
+    beams = np.bincount(sec, minlength=n_sec).astype(np.float64)
+    return (g / beams[None, :, None]).reshape(S, n_sec * n_ring)
+
+
+# ---------------------------------------------------------------------------------------------
+# public API
+
+def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=False) -> dict[str, np.ndarray]:
+    """Compute the laser features of every scan.
+
+    Args:
+        ranges: (n_scans, n_beams) ranges in metres, as read (invalid and no-return included).
+        angles: (n_beams,) beam bearings relative to the robot heading, radians, increasing.
+        max_range: (n_scans,) or a scalar; a reading at or beyond it is a no-return.
+        cfg: the ``extract.laser`` config section.
+        progress: show a tqdm bar over blocks of scans.
+
+    Returns flat arrays (ready for HDF5):
+        ``line_distance`` (L,), ``line_length`` (L,), ``line_angle`` (L,) normal bearing of each
+        long line, ``line_offsets`` (n+1,) int64 — scan i owns lines ``[off[i], off[i+1])``;
+        ``boundary`` (n, 3) area m², MaxDim m, MinDim m;
+        ``hu`` (H, 7) float32 and ``hu_offsets`` (n+1,) int64, the same CSR layout;
+        ``range_hist`` (n, hist_bins) share of valid returns per range bin;
+        ``polar`` (n, polar_sectors * rings) share of each sector's beams per ring, sector-major;
+        ``range_hist_edges`` (hist_bins+1,) and ``polar_ring_edges`` (rings,), the bin edges in
+        metres, so that :func:`laser_bits` can name the bits.
+    """
+    R = np.asarray(ranges, dtype=np.float64)
+    if R.ndim != 2:
+        raise ConfigError(f"ranges must be a 2-D array (scans × beams), not shape {R.shape}")
+    A = np.asarray(angles, dtype=np.float64)
+    if A.shape != (R.shape[1],):
+        raise ConfigError(f"angles has shape {A.shape}, expected ({R.shape[1]},) — one per beam")
+    S = R.shape[0]
+    MR = np.broadcast_to(np.asarray(max_range, dtype=np.float64), (S,))
+    cosA, sinA = np.cos(A), np.sin(A)
+    parts = {k: [] for k in ("ls", "ld", "ll", "la", "bd", "hs", "hu", "rh", "po")}
+    for lo in tqdm(range(0, max(S, 1), _CHUNK), disable=not progress, desc="laser", unit="block"):
+        hi = min(lo + _CHUNK, S)
+        if hi <= lo:
+            break
+        ret, no_ret, r = _valid_masks(R[lo:hi], MR[lo:hi])
+        x, y = r * cosA, r * sinA
+        ls, ld, ll, la = _lines_block(x, y, ret, cfg)
+        parts["ls"].append(ls + lo); parts["ld"].append(ld); parts["ll"].append(ll); parts["la"].append(la)
+        parts["bd"].append(_boundary_block(r, A, ret, no_ret, cfg))
+        hs, hu = _hu_block(x, y, ret, r, cfg)
+        parts["hs"].append(hs + lo); parts["hu"].append(hu)
+        parts["rh"].append(_hist_block(r, ret, cfg))
+        parts["po"].append(_polar_block(r, A, ret, no_ret, cfg))
+
+    def cat(key, shape):
+        return np.concatenate(parts[key]) if parts[key] else np.zeros(shape)
+
+    def offsets(scan_idx):
+        return np.concatenate([[0], np.cumsum(np.bincount(scan_idx, minlength=S))]).astype(np.int64)
+
+    ls = cat("ls", 0).astype(np.int64)
+    hs = cat("hs", 0).astype(np.int64)
+    out = {
+        "line_distance": cat("ld", 0).astype(np.float64),
+        "line_length": cat("ll", 0).astype(np.float64),
+        "line_angle": cat("la", 0).astype(np.float64),
+        "line_offsets": offsets(ls),
+        "boundary": cat("bd", (0, 3)).astype(np.float64),
+        "hu": cat("hu", (0, 7)).astype(np.float32),
+        "hu_offsets": offsets(hs),
+        "range_hist": cat("rh", (0, _get(cfg, "hist_bins", int, 1))).astype(np.float32),
+        "polar": cat("po", (0, 0)).astype(np.float32),
+        "range_hist_edges": np.linspace(0.0, _get(cfg, "hist_max_range", float, 1e-9), _get(cfg, "hist_bins", int, 1) + 1),
+        "polar_ring_edges": np.asarray(cfg.get("polar_ring_edges"), np.float64),
+    }
+    log.debug("laser features: %d scans, %d long lines, %d Hu pieces", S, len(ls), len(hs))
+    return out
+
+
+def hu_vectors(features) -> list[np.ndarray]:
+    """Per scan, its (k_i, 7) float32 Hu vectors, split from ``hu`` / ``hu_offsets``."""
+    hu = np.asarray(features["hu"], dtype=np.float32).reshape(-1, 7)
+    off = np.asarray(features["hu_offsets"], dtype=np.int64)
+    return [hu[off[i]:off[i + 1]] for i in range(len(off) - 1)]
+
+
+def _thresholds(cfg: dict, section: str, key: str) -> list[float]:
+    """``cfg[section][key]`` as a list of floats (a scalar becomes a one-element list)."""
+    try:
+        raw = cfg[section][key]
+        values = [float(v) for v in (raw if isinstance(raw, (list, tuple)) else [raw])]
+    except KeyError:
+        raise ConfigError(f"binarise.laser.{section}.{key} is missing",
+                          hint="see bmmplace/default.yaml for its default") from None
+    except (TypeError, ValueError):
+        raise ConfigError(f"binarise.laser.{section}.{key} must be a list of numbers, not {cfg[section][key]!r}",
+                          hint="see bmmplace/default.yaml") from None
+    return values
+
+
+def _fmt(v: float) -> str:
+    return f"{v:g}"
+
+
+def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np.ndarray, list[str]]]:
+    """Binary blocks from :func:`extract_laser_features` output (all but ``laser/hu``).
+
+    Args:
+        features: the arrays returned by :func:`extract_laser_features`.
+        cfg: the ``binarise.laser`` section.
+
+    Returns ``{block: (bool (n_scans, n_bits), bit names)}`` for ``laser/lines`` (Table I),
+    ``laser/boundary`` (Table II), ``laser/ranges`` and ``laser/polar``.
+    """
+    off = np.asarray(features["line_offsets"], np.int64)
+    n = len(off) - 1
+    out = {}
+
+    # Table I: counts of long lines per distance class
+    bounds = _thresholds(cfg, "lines", "distance_bounds")
+    if len(bounds) != 2 or not bounds[0] < bounds[1]:
+        raise ConfigError(f"binarise.laser.lines.distance_bounds must be two increasing distances, not {bounds}",
+                          hint="e.g. [2.0, 4.0]")
+    lo_b, hi_b = bounds
+    counts = [int(c) for c in _thresholds(cfg, "lines", "counts")]
+    d = np.asarray(features["line_distance"], np.float64)
+    scan = np.repeat(np.arange(n), np.diff(off))
+    classes = [(d >= hi_b, f"{_fmt(hi_b)}+ m"), ((d >= lo_b) & (d < hi_b), f"{_fmt(lo_b)}+ & {_fmt(hi_b)}- m"),
+               (d < lo_b, f"{_fmt(lo_b)}- m")]
+    bits, names = [], []
+    for mask, label in classes:
+        per = np.bincount(scan[mask], minlength=n)
+        for c in counts:
+            bits.append(per >= c)
+            names.append(f">={c} lines at {label}")
+    out["laser/lines"] = (np.stack(bits, axis=1).reshape(n, -1), names)
+
+    # Table II: area, MaxDim, MaxDim/MinDim
+    bd = np.asarray(features["boundary"], np.float64).reshape(-1, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(bd[:, 2] > 0, bd[:, 1] / np.where(bd[:, 2] > 0, bd[:, 2], 1), np.where(bd[:, 1] > 0, np.inf, 1.0))
+    bits, names = [], []
+    for values, key, label in ((bd[:, 0], "area", "area >= {} m2"), (bd[:, 1], "max_dim", "MaxDim >= {} m"),
+                               (ratio, "ratio", "MaxDim/MinDim >= {}")):
+        for t in _thresholds(cfg, "boundary", key):
+            bits.append(values >= t)
+            names.append(label.format(_fmt(t)))
+    out["laser/boundary"] = (np.stack(bits, axis=1).reshape(n, -1), names)
+
+    # range histogram: thermometer bits per bin
+    rh = np.asarray(features["range_hist"], np.float64).reshape(n, -1)
+    shares = _thresholds(cfg, "ranges", "shares")
+    edges = np.asarray(features.get("range_hist_edges", np.arange(rh.shape[1] + 1)), np.float64)
+    bits = rh[:, :, None] >= np.asarray(shares)[None, None, :]
+    names = [f"ranges {_fmt(edges[b])}-{_fmt(edges[b + 1])} m >= {_fmt(100 * t)} %"
+             for b in range(rh.shape[1]) for t in shares]
+    out["laser/ranges"] = (bits.reshape(n, -1), names)
+
+    # polar grid: share >= min_share in the cell or its angular neighbours
+    min_share = _thresholds(cfg, "polar", "min_share")
+    dil = [int(v) for v in _thresholds(cfg, "polar", "dilate")]
+    if len(min_share) != 1 or len(dil) != 1 or dil[0] < 0:
+        raise ConfigError("binarise.laser.polar.min_share and .dilate must be single numbers (dilate >= 0)",
+                          hint="e.g. min_share: 0.2, dilate: 1")
+    min_share, dil = min_share[0], dil[0]
+    po = np.asarray(features["polar"], np.float64).reshape(n, -1)
+    redges = np.asarray(features["polar_ring_edges"], np.float64)
+    n_ring = len(redges)
+    n_sec = po.shape[1] // max(n_ring, 1)
+    occ = (po >= min_share).reshape(n, n_sec, n_ring)
+    dz = occ.copy()
+    for k in range(1, dil + 1):                 # no wrap-around: the field of view is not a circle
+        dz[:, k:] |= occ[:, :-k]
+        dz[:, :-k] |= occ[:, k:]
+    ring_names = [f"{_fmt(redges[g])}-{_fmt(redges[g + 1])} m" for g in range(n_ring - 1)] + [f"{_fmt(redges[-1])}+ m"]
+    names = [f"polar sector {q} at {ring_names[g]}" for q in range(n_sec) for g in range(n_ring)]
+    out["laser/polar"] = (dz.reshape(n, -1), names)
+    return out

@@ -1,0 +1,227 @@
+"""Laser features (Section III): geometry with known answers on synthetic scans."""
+from __future__ import annotations
+
+import copy
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bmmplace import config
+from bmmplace.errors import ConfigError
+from bmmplace.laser import extract_laser_features, hu_invariants, hu_vectors, laser_bits
+
+ANGLES = -math.pi / 2 + math.pi / 180 * np.arange(180)      # 1 deg, -90..+89, as the real logs
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "laser"
+
+
+@pytest.fixture
+def cfg():
+    d = config.defaults()
+    return copy.deepcopy(d["extract"]["laser"]), copy.deepcopy(d["binarise"]["laser"])
+
+
+def cast(walls, angles=ANGLES, max_range=30.0):
+    """Ranges from the origin to axis-aligned walls ('x', c) / ('y', c); max_range where nothing."""
+    c, s = np.cos(angles), np.sin(angles)
+    r = np.full(len(angles), np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for axis, v in walls:
+            t = v / (c if axis == "x" else s)
+            r = np.where((t > 1e-9) & (t < r), t, r)
+    return np.minimum(r, max_range)
+
+
+def room(max_range=30.0):
+    # visible part: x in [0, 10], y in [-1.5, 1.5]
+    return cast([("x", 10.0), ("x", -2.0), ("y", 1.5), ("y", -1.5)], max_range=max_range)
+
+
+def feats(ranges, ext, max_range=30.0):
+    R = np.atleast_2d(np.asarray(ranges, np.float32))
+    return extract_laser_features(R, ANGLES, np.full(len(R), max_range, np.float32), ext)
+
+
+def scan_lines(F, i=0):
+    o = F["line_offsets"]
+    return np.sort(F["line_distance"][o[i]:o[i + 1]]), F["line_length"][o[i]:o[i + 1]]
+
+
+def test_room_boundary_area_and_principal_dimensions(cfg):
+    F = feats(room(), cfg[0])
+    area, max_dim, min_dim = F["boundary"][0]
+    assert area == pytest.approx(30.0, abs=0.3)        # 10 x 3 minus the chords cut at corners
+    assert max_dim == pytest.approx(10.0, abs=0.1)
+    assert min_dim == pytest.approx(3.0, abs=0.1)
+
+
+def test_room_lines_count_and_distances(cfg):
+    F = feats(room(), cfg[0])
+    dist, length = scan_lines(F)
+    assert len(dist) == 3
+    np.testing.assert_allclose(dist, [1.5, 1.5, 10.0], atol=0.02)
+    assert np.all(length >= 2.0)
+    bits, names = laser_bits(F, cfg[1])["laser/lines"]
+    assert names[0] == ">=1 lines at 4+ m" and len(names) == 9
+    # 1 line at 4+ m, none at 2-4 m, 2 under 2 m (Table I)
+    assert bits[0].tolist() == [True, False, False, False, False, False, True, True, False]
+
+
+def test_room_lines_survive_sensor_noise(cfg):
+    rng = np.random.default_rng(0)
+    r = room() + rng.normal(0, 0.01, 180)
+    dist, _ = scan_lines(feats(r, cfg[0]))
+    assert len(dist) == 3
+    np.testing.assert_allclose(dist, [1.5, 1.5, 10.0], atol=0.05)
+
+
+def test_boundary_bits_table_ii(cfg):
+    F = feats(room(), cfg[0])
+    bits, names = laser_bits(F, cfg[1])["laser/boundary"]
+    assert names == ["area >= 2 m2", "area >= 4 m2", "area >= 8 m2", "MaxDim >= 4 m", "MaxDim >= 8 m",
+                     "MaxDim >= 16 m", "MaxDim/MinDim >= 1", "MaxDim/MinDim >= 4", "MaxDim/MinDim >= 8"]
+    # area 30, MaxDim 10, ratio 3.3
+    assert bits[0].tolist() == [True, True, True, True, True, False, True, False, False]
+
+
+def test_corridor_with_open_ends(cfg):
+    r = cast([("y", 1.0), ("y", -1.0)], max_range=30.0)   # walls to the horizon: no-returns ahead
+    F = feats(r, cfg[0], max_range=30.0)
+    dist, length = scan_lines(F)
+    assert len(dist) == 2
+    np.testing.assert_allclose(dist, [1.0, 1.0], atol=0.02)
+    # beyond x ~ 7.5 m consecutive wall points lie more than segment_max_gap (1 m) apart
+    assert np.all((length > 6.5) & (length < 7.6))
+    area, max_dim, min_dim = F["boundary"][0]
+    assert max_dim == pytest.approx(20.0, abs=0.1)          # clipped at boundary_cap
+    assert min_dim == pytest.approx(2.0, abs=0.05)
+    bits, _ = laser_bits(F, cfg[1])["laser/boundary"]
+    assert bits[0, 7] and bits[0, 8]                        # MaxDim/MinDim >= 4 and >= 8
+
+
+def test_no_return_gap_cap_versus_drop(cfg):
+    ext = cfg[0]
+    r = cast([("x", 4.0), ("y", 2.0), ("y", -2.0)], max_range=30.0)
+    door = np.abs(np.tan(ANGLES) * 4.0) < 0.5               # an opening in the front wall
+    r[door] = 30.0                                          # ... seen as no-return
+    ext["boundary_no_return"] = "drop"
+    area_drop = feats(r, ext)["boundary"][0, 0]
+    ext["boundary_no_return"] = "cap"
+    area_cap = feats(r, ext)["boundary"][0, 0]
+    assert area_drop == pytest.approx(16.0, abs=0.2)       # the polygon closes along the wall
+    assert area_cap > area_drop + 5                         # the opening counts as free space
+    ext["boundary_no_return"] = "sideways"
+    with pytest.raises(ConfigError, match="boundary_no_return"):
+        feats(r, ext)
+
+
+def test_invalid_and_empty_scans_are_harmless(cfg):
+    r = room()
+    r[10:20] = np.nan
+    r[30:35] = 0.0
+    r[40:42] = -1.0
+    empty = np.full(180, 30.0)                               # all no-return
+    F = feats(np.stack([r, empty, np.full(180, np.nan)]), cfg[0])
+    assert np.all(np.isfinite(F["boundary"]))
+    assert len(F["line_offsets"]) == 4 and F["line_offsets"][-1] == F["line_offsets"][1]
+    assert F["range_hist"][1].sum() == 0 and F["range_hist"][2].sum() == 0
+    assert F["boundary"][2].tolist() == [0.0, 0.0, 0.0]
+    bits = laser_bits(F, cfg[1])
+    assert bits["laser/boundary"][0][:, 6].all()           # row 6 is always true
+    assert not bits["laser/ranges"][0][1:].any()
+
+
+def test_hu_invariant_to_rotating_the_scan(cfg):
+    r = room() + np.random.default_rng(1).normal(0, 0.01, 180)
+    R = np.atleast_2d(r).astype(np.float32)
+    F1 = extract_laser_features(R, ANGLES, [30.0], cfg[0])
+    F2 = extract_laser_features(R, ANGLES + 0.7, [30.0], cfg[0])
+    h1, h2 = hu_vectors(F1)[0], hu_vectors(F2)[0]
+    assert h1.shape[0] >= 1 and h1.shape[1] == 7
+    np.testing.assert_allclose(h1[:, :4], h2[:, :4], atol=1e-3)
+
+
+def test_hu_invariants_rigid_motion_and_known_line():
+    rng = np.random.default_rng(2)
+    pts = rng.normal(size=(40, 2)) * [3.0, 1.0]
+    w = rng.uniform(0.5, 1.5, 40)
+    th = 1.1
+    rot = pts @ np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]]).T + [5.0, -2.0]
+    pid = np.zeros(40, np.int64)
+    np.testing.assert_allclose(hu_invariants(pts[:, 0], pts[:, 1], w, pid),
+                               hu_invariants(rot[:, 0], rot[:, 1], w, pid), rtol=1e-6, atol=1e-6)
+    # a uniform straight piece of length L: h1 = eta20 = (L^3/12) / L^2 = L/12
+    x = np.linspace(0, 3.0, 301)
+    wl = np.full(301, 0.01); wl[[0, -1]] = 0.005
+    h = hu_invariants(x, 0 * x, wl, np.zeros(301, np.int64))
+    assert h[0, 0] == pytest.approx(-math.log10(3.0 / 12), abs=1e-3)
+
+
+def test_hu_pieces_split_at_range_jumps(cfg):
+    r = np.full(180, 3.0)
+    r[60:120] = 6.0                                          # a jump of 3 m each side
+    F = feats(r, cfg[0])
+    assert np.diff(F["hu_offsets"]).tolist() == [3]
+    cfg[0]["hu_min_points"] = 61
+    assert np.diff(feats(r, cfg[0])["hu_offsets"]).tolist() == [0]
+
+
+def test_range_histogram_and_thermometer_bits(cfg):
+    r = np.full(180, 30.0)
+    r[:90] = 1.2                                             # half the beams at 1.2 m
+    r[90:92] = 7.7                                           # 2 of 92 returns at 7.7 m
+    F = feats(r, cfg[0])
+    h = F["range_hist"][0]
+    assert h[2] == pytest.approx(90 / 92) and h[15] == pytest.approx(2 / 92) and h.sum() == pytest.approx(1)
+    bits, names = laser_bits(F, cfg[1])["laser/ranges"]
+    assert bits.shape == (1, 120)
+    assert bits[0, 6:9].tolist() == [True, True, True]      # bin 1.0-1.5 m
+    assert bits[0, 45:48].tolist() == [True, False, False]  # bin 7.5-8.0 m: 2.2 %
+    assert names[45] == "ranges 7.5-8 m >= 1 %"
+
+
+def test_polar_bits_tolerate_small_rotation(cfg):
+    r = room()
+    F1 = feats(r, cfg[0])
+    F2 = extract_laser_features(np.atleast_2d(np.roll(r, 3)).astype(np.float32), ANGLES, [30.0], cfg[0])
+    b1, names = laser_bits(F1, cfg[1])["laser/polar"]
+    b2, _ = laser_bits(F2, cfg[1])["laser/polar"]
+    assert b1.shape == (1, 72) and len(names) == 72
+    jac = (b1 & b2).sum() / (b1 | b2).sum()
+    assert jac > 0.8
+    cfg[1]["polar"]["dilate"] = 0
+    raw = laser_bits(F1, cfg[1])["laser/polar"][0]
+    assert raw.sum() < b1.sum()
+
+
+def test_deterministic_and_chunk_independent(cfg):
+    rng = np.random.default_rng(3)
+    R = np.stack([room() + rng.normal(0, 0.02, 180) for _ in range(700)]).astype(np.float32)
+    F = extract_laser_features(R, ANGLES, np.full(700, 30.0), cfg[0])
+    G = extract_laser_features(R, ANGLES, np.full(700, 30.0), cfg[0])
+    H = extract_laser_features(R[600:], ANGLES, np.full(100, 30.0), cfg[0])
+    for k in F:
+        np.testing.assert_array_equal(F[k], G[k])
+    o = F["line_offsets"]
+    np.testing.assert_array_equal(F["line_distance"][o[600]:], H["line_distance"])
+    np.testing.assert_array_equal(F["boundary"][600:], H["boundary"])
+
+
+def test_bad_binarise_config(cfg):
+    F = feats(room(), cfg[0])
+    cfg[1]["lines"]["distance_bounds"] = [4.0, 2.0]
+    with pytest.raises(ConfigError, match="distance_bounds"):
+        laser_bits(F, cfg[1])
+
+
+@pytest.mark.skipif(not (DATA / "intel-corrected.log.gz").exists(), reason="shared datasets absent")
+def test_real_log_features_shapes(cfg):
+    from bmmplace.laserlog import read_laser_log
+    L = read_laser_log(DATA / "intel-corrected.log.gz")
+    F = extract_laser_features(L.ranges, L.angles, L.max_range, cfg[0])
+    B = laser_bits(F, cfg[1])
+    assert set(B) == {"laser/lines", "laser/boundary", "laser/ranges", "laser/polar"}
+    assert all(b.shape[0] == 910 and b.dtype == bool and b.shape[1] == len(n) for b, n in B.values())
+    assert len(hu_vectors(F)) == 910
+    assert 0.5 < len(F["line_distance"]) / 910 < 5
