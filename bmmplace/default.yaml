@@ -27,6 +27,23 @@ extract:
     sigma: 1.6                # OpenCV SIFT sigma of the first octave's Gaussian
   laser:
     enabled: true             # extract laser features, when the dataset has a laser
+    flaser_max_range: 81.0    # reader: a FLASER reading at or beyond this (m) is a no-return (Intel writes 81.83)
+    segment_max_points: 6     # Sec. III-A: incremental short segments hold 2 to this many points
+    segment_max_residual: 0.05  # a segment stops growing when a point lies farther than this (m) from its TLS line
+    segment_max_gap: 1.0      # consecutive points farther apart than this (m) never share a segment
+    fuse_angle_deg: 10.0      # fuse a short segment into a line only if their directions differ by at most this
+    fuse_offset: 0.15         # ... and both its end points lie within this (m) of the line
+    fuse_gap: 1.0             # ... and it starts within this (m) of the line's last point
+    fuse_rms: 0.05            # ... and the fused line's RMS residual stays within this (m)
+    line_min_length: 2.0      # Table I: a long line is at least this long (m)
+    boundary_cap: 20.0        # Table II: readings are clipped to this range (m) before the boundary polygon
+    boundary_no_return: cap   # cap | drop: a no-return is a boundary point at boundary_cap, or is left out
+    hu_jump: 0.3              # Sec. III-C: a contour piece breaks where consecutive ranges differ by more (m)
+    hu_min_points: 5          # contour pieces with fewer returns are dropped
+    hist_bins: 40             # laser/ranges: bins of the range histogram
+    hist_max_range: 20.0      # laser/ranges: the bins cover [0, this) m; farther returns count in no bin
+    polar_sectors: 12         # laser/polar: bearing sectors over the field of view (15 deg for 180 deg)
+    polar_ring_edges: [0.0, 1.0, 2.0, 4.0, 8.0, 16.0]  # laser/polar: ring starts (m); the last ring is open and holds no-returns
 
 binarise:
   vision:
@@ -35,7 +52,24 @@ binarise:
     min_views: 1              # drop entries seen in fewer reference views than this
     max_view_fraction: 1.0    # drop entries seen in more than this fraction of reference views (stop words)
     pca_dim: null             # project descriptors to this many PCA dimensions fitted on the reference (null = off)
-  laser: {}
+  laser:
+    lines:
+      distance_bounds: [2.0, 4.0]   # Table I: line distance classes under 2 m, 2-4 m, 4+ m
+      counts: [1, 2, 3]             # Table I: one bit per class for at least this many lines
+    boundary:
+      area: [2.0, 4.0, 8.0]         # Table II rows 0-2: area at least this (m2)
+      max_dim: [4.0, 8.0, 16.0]     # Table II rows 3-5: MaxDim at least this (m)
+      ratio: [1.0, 4.0, 8.0]        # Table II rows 6-8: MaxDim/MinDim at least this (row 6 is always true)
+    ranges:
+      shares: [0.01, 0.03, 0.06]    # laser/ranges: thermometer bits, a bin holds at least this share of returns
+    polar:
+      min_share: 0.2                # laser/polar: a cell is occupied when this share of its sector's beams end in it
+      dilate: 1                     # laser/polar: a bit is set if the cell or one of this many angular neighbours is occupied
+    hu:
+      match_distance: 1.0           # Hu vectors (log10 scale) within this L2 distance match one database entry
+      ratio: 1.0                    # ratio test on nearest / second-nearest distance (1.0 = off)
+      min_views: 2                  # drop entries seen in fewer reference views than this
+      max_view_fraction: 0.5        # drop entries seen in more than this fraction of reference views
 
 fim:
   blocks: null                # FIM row blocks to use, e.g. [laser/lines, camera1/sift] (null = all)
