@@ -29,6 +29,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "model.init": ("auto", "views", "kmeans++", "random"),
     "match.prior": ("uniform", "sequence", "file"),
     "evaluate.truth": ("auto", "poses", "loops", "csv"),
+    "extract.laser.boundary_no_return": ("cap", "drop"),
 }
 
 # Word values allowed for keys of UNION_TYPES that also take a number.
