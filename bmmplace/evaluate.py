@@ -37,13 +37,20 @@ def run(ctx, prov: schema.Provenance) -> None:
     with schema.open_artifact(ctx.path("match"), "matches") as g:
         m = read_matches(g)
     truth, source = load_truth(ctx, m["query_ids"], m["place_ids"])
-    metrics = evaluate_matches(m["log_posterior"], truth, p_new=m["p_new"],
-                               radius_m=ctx.cfg["evaluate"]["radius_m"])
-    curve = metrics.pop("curve", None)
+    ecfg = ctx.cfg["evaluate"]
+    metrics, curve = evaluate_matches(
+        m["log_posterior"], truth, p_new=m["p_new"] if ecfg.get("use_p_new", True) else None,
+        radius_m=ecfg["radius_m"] if source.startswith("poses") else None,
+        ks=tuple(ecfg.get("recall_ks", (1, 5, 10))), return_curve=True)
     metrics["truth_source"] = source
     metrics["provenance"] = {"cache_key": prov.key("metrics"), "inputs": prov.inputs, "config": prov.config}
     if curve is not None:
         write_pr_csv(ctx.run_dir / "pr_curve.csv", curve)
     schema.write_json_atomic(ctx.path("evaluate"), metrics)
-    log.info("evaluate: recall@1 %.3f, AUC-PR %.3f over %d queries (%d with a true place)",
-             metrics["recall_at_1"], metrics["auc_pr"], metrics["n_queries"], metrics["n_queries_with_match"])
+    log.info("evaluate: recall@1 %s, AUC-PR %s over %d queries (%d with a true place)",
+             _fmt(metrics.get("recall_at_1")), _fmt(metrics.get("auc_pr")), metrics["n_queries"],
+             metrics["n_queries_with_match"])
+
+
+def _fmt(value) -> str:
+    return "n/a" if value is None else f"{value:.3f}"

@@ -9,6 +9,8 @@ re-tuned without re-extracting.
 from __future__ import annotations
 
 import logging
+import shutil
+from pathlib import Path
 
 import numpy as np
 
@@ -20,22 +22,63 @@ log = logging.getLogger(__name__)
 ROLES = ("reference", "working")
 
 
-def _extract_cameras(seq: Sequence, cfg: dict, on_bad: str, progress: bool) -> dict:
-    from .vision import extract_sift
-
+def _merge_chunks(chunks: list[dict]) -> dict:
+    """Concatenate per-chunk arrays; ``*_offsets`` (CSR-style, n+1) are shifted and joined."""
     out = {}
-    for name, paths in seq.cameras.items():
-        res = extract_sift(paths, cfg["extract"]["vision"], on_bad_input=on_bad, progress=progress)
-        out[name] = res
+    for key in chunks[0]:
+        parts = [c[key] for c in chunks]
+        if key.endswith("_offsets"):
+            merged, base = [np.zeros(1, np.int64)], 0
+            for part in parts:
+                merged.append(np.asarray(part[1:], np.int64) + base)
+                base += int(part[-1])
+            out[key] = np.concatenate(merged)
+        else:
+            out[key] = np.concatenate([np.asarray(p) for p in parts])
     return out
 
 
-def _extract_laser(seq: Sequence, cfg: dict, progress: bool) -> dict:
+def _chunked(ctx, checkpoint_dir: Path, name: str, n: int, compute) -> dict:
+    """``compute(start, stop) -> dict of arrays`` over views in chunks, each checkpointed.
+
+    A finished chunk is written atomically to ``checkpoint_dir``; a rerun of the same stage
+    (same cache key) after a crash loads it instead of recomputing, so a crash at 90 % of a
+    long log redoes only the unfinished chunk.
+    """
+    size = max(1, int(ctx.cfg["extract"]["chunk_size"]))
+    chunks = []
+    for start in range(0, max(n, 1), size):
+        stop = min(n, start + size)
+        path = checkpoint_dir / f"{name}-{start:08d}.h5"
+        arrays = schema.read_checkpoint(path)
+        if arrays is None:
+            arrays = compute(start, stop)
+            schema.write_checkpoint(path, arrays)
+        else:
+            log.info("extract: %s views %d-%d from checkpoint", name, start, stop)
+        chunks.append(arrays)
+    return _merge_chunks(chunks)
+
+
+def _camera_arrays(paths, cfg: dict, on_bad: str, progress: bool) -> dict:
+    from .vision import extract_sift
+
+    res = extract_sift(paths, cfg["extract"]["vision"], on_bad_input=on_bad, progress=progress)
+    counts = np.array([len(d) for d in res.descriptors], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    kp = np.concatenate(res.keypoints) if counts.sum() else np.zeros((0, 6), np.float32)
+    desc = np.concatenate(res.descriptors) if counts.sum() else np.zeros((0, 128), np.float32)
+    skipped = np.asarray([f"{p}: {r}" for p, r in res.skipped], dtype=object)
+    return {"keypoints": kp.astype(np.float32), "descriptors": desc.astype(np.float32),
+            "feature_offsets": offsets, "ok": np.asarray(res.ok, bool), "skipped": skipped}
+
+
+def _laser_arrays(seq: Sequence, cfg: dict, start: int, stop: int, progress: bool) -> dict:
     from .laser import extract_laser_features
 
     las = seq.laser
-    return extract_laser_features(las.ranges, las.angles, las.max_range, cfg["extract"]["laser"],
-                                  progress=progress)
+    return extract_laser_features(las.ranges[start:stop], las.angles, las.max_range[start:stop],
+                                  cfg["extract"]["laser"], progress=progress)
 
 
 def run(ctx, prov: schema.Provenance) -> None:
@@ -44,14 +87,22 @@ def run(ctx, prov: schema.Provenance) -> None:
     on_bad = cfg["dataset"]["on_bad_input"]
     use_vision = cfg["extract"]["vision"]["enabled"]
     use_laser = cfg["extract"]["laser"]["enabled"]
+    checkpoints = ctx.run_dir / ".partial" / f"extract-{prov.key('features')[:16]}"
+    checkpoints.mkdir(parents=True, exist_ok=True)
     results = {}
     skipped = list(data.skipped)
     for role in ROLES:
         seq: Sequence = getattr(data, role)
-        cams = _extract_cameras(seq, cfg, on_bad, ctx.progress) if use_vision and seq.cameras else {}
-        for res in cams.values():
-            skipped += [f"{path}: {reason}" for path, reason in res.skipped]
-        las = _extract_laser(seq, cfg, ctx.progress) if use_laser and seq.laser is not None else None
+        cams = {}
+        if use_vision:
+            for name, paths in seq.cameras.items():
+                cams[name] = _chunked(ctx, checkpoints, f"{role}-{name}", len(paths),
+                                      lambda a, b, p=paths: _camera_arrays(p[a:b], cfg, on_bad, ctx.progress))
+                skipped += [str(x) for x in cams[name]["skipped"]]
+        las = None
+        if use_laser and seq.laser is not None:
+            las = _chunked(ctx, checkpoints, f"{role}-laser", len(seq),
+                           lambda a, b, q=seq: _laser_arrays(q, cfg, a, b, ctx.progress))
         results[role] = (seq, cams, las)
     if not any(cams or las is not None for _, cams, las in results.values()):
         from .errors import ConfigError
@@ -66,12 +117,14 @@ def run(ctx, prov: schema.Provenance) -> None:
             schema.write_strings(g, "ids", seq.ids)
             g.create_dataset("poses", data=np.asarray(seq.poses, dtype=np.float64).reshape(-1, 3))
             g.create_dataset("timestamps", data=np.asarray(seq.timestamps, dtype=np.float64))
-            for name, res in cams.items():
+            for name, arr in cams.items():
                 c = g.create_group(f"camera/{name}")
                 schema.write_strings(c, "files", [str(p) for p in seq.cameras[name]])
-                schema.write_ragged(c, "keypoints", res.keypoints, 6, np.float32)
-                schema.write_ragged(c, "descriptors", res.descriptors, 128, np.float32)
-                c.create_dataset("ok", data=np.asarray(res.ok, dtype=bool))
+                for key in ("keypoints", "descriptors"):
+                    kg = c.create_group(key)
+                    kg.create_dataset("data", data=arr[key], compression="gzip" if arr[key].size > 4096 else None)
+                    kg.create_dataset("offsets", data=arr["feature_offsets"])
+                c.create_dataset("ok", data=arr["ok"])
             if las is not None:
                 lg = g.create_group("laser")
                 lg.create_dataset("ranges", data=seq.laser.ranges.astype(np.float32), compression="gzip")
@@ -90,6 +143,7 @@ def run(ctx, prov: schema.Provenance) -> None:
         f.attrs["dataset_kind"] = data.kind
 
     schema.write_artifact(ctx.path("extract"), "features", prov, fill)
+    shutil.rmtree(checkpoints, ignore_errors=True)
     n_ref, n_work = len(data.reference), len(data.working)
     log.info("extract: %d reference and %d working views; cameras %s; laser %s; %d skipped",
              n_ref, n_work, sorted(data.reference.cameras) or "none",

@@ -256,6 +256,38 @@ def inputs_of(f: h5py.File) -> dict:
 
 # --------------------------------------------------------------------------- helpers
 
+def write_checkpoint(path, arrays: dict) -> None:
+    """An internal checkpoint (no kind): a flat dict of arrays, written atomically."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with h5py.File(tmp, "w") as f:
+            for key, value in arrays.items():
+                value = np.asarray(value)
+                if value.dtype.kind in "OU":
+                    write_strings(f, key, value.ravel().tolist())
+                else:
+                    f.create_dataset(key, data=value)
+        os.replace(tmp, path)
+    except OSError as err:
+        _unlink(tmp)
+        raise RunError(f"cannot write checkpoint: {err.strerror or err}", path=path,
+                       hint="check free disk space and that the run directory is writable") from err
+    except BaseException:
+        _unlink(tmp)
+        raise
+
+
+def read_checkpoint(path) -> dict | None:
+    """The arrays of a checkpoint, or None when it is missing or unreadable (then recompute)."""
+    try:
+        with h5py.File(path, "r") as f:
+            return {k: (np.asarray(f[k].asstr()[()], dtype=object) if f[k].dtype.kind == "O" else f[k][()])
+                    for k in f}
+    except (OSError, KeyError):
+        return None
+
+
 def write_strings(group: h5py.Group, name: str, values) -> None:
     arr = np.asarray([str(v) for v in values], dtype=object)
     group.create_dataset(name, data=arr, dtype=STR, shape=arr.shape)
