@@ -1,0 +1,219 @@
+"""Matching a working view to the reference places: eq. 4, its priors, and new-place confidence.
+
+This module owns the place posterior
+
+    P(V = i | V_obs) ∝ Σ_j P(V = i) z_ij α_j P(V_obs | Θ_j)          (eq. 4)
+
+computed in log space from a fitted ``BernoulliMixture`` and the reference views'
+responsibilities Z (places × components), the priors P(V = i) the paper allows for
+("the prior probability of being at any state i"): uniform, given per place, or a sequence
+prior (a discrete Bayes filter along the reference sequence), and the confidence ``p_new``
+that a working view shows none of the reference places.
+
+``p_new`` (beyond the paper): a background hypothesis whose Bernoulli probabilities are the
+mean of all reference views, passed through the same detector channel and block weights;
+``p_new`` is its posterior against the reference places, with prior ``new_place_prior``.
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import scipy.sparse as sp
+from tqdm import tqdm
+
+from .errors import ConfigError, DataError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["match_views", "place_log_scores", "sequence_prior_step", "MATCH_DEFAULTS"]
+
+MATCH_DEFAULTS = {
+    "prior": "uniform",
+    "sequence_window": 5,
+    "sequence_floor": 0.01,
+    "new_place_prior": 0.1,
+    "z_floor": 1e-10,
+    "chunk_size": 256,
+}
+
+
+def _sparse_z(Z, z_floor: float) -> sp.csr_matrix:
+    """Z (places × M) as CSR without the negligible entries; every place keeps its largest."""
+    if sp.issparse(Z):
+        Zs = sp.csr_matrix(Z, dtype=np.float64)
+        Zd = None
+    else:
+        Zd = np.asarray(Z, dtype=np.float64)
+        if Zd.ndim != 2:
+            raise DataError(f"Z_ref must be 2-D (places × components), got shape {Zd.shape}",
+                            hint="pass the model's responsibilities of the reference views")
+        keep = Zd > z_floor
+        keep[np.arange(Zd.shape[0]), np.argmax(Zd, axis=1)] = True
+        Zs = sp.csr_matrix(np.where(keep, Zd, 0.0))
+    if Zs.nnz and (np.any(Zs.data < 0) or not np.all(np.isfinite(Zs.data))):
+        raise DataError("Z_ref holds negative or non-finite responsibilities",
+                        hint="pass predict_proba() of the reference views")
+    Zs.eliminate_zeros()
+    Zs.sort_indices()
+    if np.any(np.diff(Zs.indptr) == 0):
+        bad = int(np.flatnonzero(np.diff(Zs.indptr) == 0)[0])
+        raise DataError(f"Z_ref row {bad} is all zeros: that place belongs to no component",
+                        hint="pass predict_proba() of the reference views")
+    return Zs
+
+
+def place_log_scores(Lc: np.ndarray, Z, *, z_floor: float = 1e-10, chunk_size: int = 256) -> np.ndarray:
+    """log Σ_j z_ij exp(Lc[q, j]) for every query q and place i: eq. 4's numerator, no prior.
+
+    ``Lc`` is (n_q × M) log α_j + log P(x_q | Θ_j).  Z is made sparse (entries below
+    ``z_floor`` dropped), and each place's sum is a segment logsumexp over its few components,
+    so no term underflows however far it lies below the best place.
+    """
+    Zs = Z if sp.issparse(Z) and Z.format == "csr" else _sparse_z(Z, z_floor)
+    nq, M = Lc.shape
+    if Zs.shape[1] != M:
+        raise DataError(f"Z_ref has {Zs.shape[1]} components but the model has {M}",
+                        hint="use the responsibilities stored with this model")
+    K = Zs.shape[0]
+    counts = np.diff(Zs.indptr)
+    logz = np.log(Zs.data)
+    out = np.empty((nq, K))
+    one_each = bool(np.all(counts == 1))
+    starts = Zs.indptr[:-1]
+    for s in range(0, nq, chunk_size):
+        G = Lc[s:s + chunk_size][:, Zs.indices] + logz
+        if one_each:
+            out[s:s + chunk_size] = G
+            continue
+        mx = np.maximum.reduceat(G, starts, axis=1)
+        G -= np.repeat(mx, counts, axis=1)
+        np.exp(G, out=G)
+        out[s:s + chunk_size] = np.log(np.add.reduceat(G, starts, axis=1)) + mx
+    return out
+
+
+def _log_normalise(a: np.ndarray) -> np.ndarray:
+    mx = a.max(axis=1, keepdims=True)
+    with np.errstate(under="ignore"):
+        return a - (np.log(np.exp(a - mx).sum(axis=1, keepdims=True)) + mx)
+
+
+def sequence_prior_step(post: np.ndarray, window: int, floor: float) -> np.ndarray:
+    """The predict step of the discrete Bayes filter: log prior over places for the next view.
+
+    The previous posterior (linear, sums to 1) is spread uniformly over ±``window`` places
+    along the reference sequence (the robot moves on, at a speed we do not know), then mixed
+    with a uniform ``floor`` so the filter can recover when it is lost.
+    """
+    K = post.size
+    lo = np.clip(np.arange(K) - window, 0, K)
+    hi = np.clip(np.arange(K) + window + 1, 0, K)
+    # Mass reaching place i = Σ_{k: |k − i| ≤ w} post_k / (width of k's window).
+    width = hi - lo
+    spread = post / width
+    cs = np.concatenate([[0.0], np.cumsum(spread)])
+    pred = cs[hi] - cs[lo]
+    pred = (1.0 - floor) * pred / max(pred.sum(), 1e-300) + floor / K
+    with np.errstate(divide="ignore"):
+        return np.log(pred)
+
+
+def _cfg(match_cfg: dict) -> dict:
+    cfg = dict(MATCH_DEFAULTS)
+    cfg.update({k: v for k, v in (match_cfg or {}).items() if v is not None or k == "prior_weights"})
+    if cfg["prior"] not in ("uniform", "sequence", "file"):
+        raise ConfigError(f"match.prior must be uniform, sequence or file, not {cfg['prior']!r}",
+                          hint="--set match.prior=uniform")
+    if not (0.0 <= float(cfg["sequence_floor"]) <= 1.0):
+        raise ConfigError(f"match.sequence_floor must lie in [0, 1], not {cfg['sequence_floor']!r}",
+                          hint="--set match.sequence_floor=0.01")
+    if int(cfg["sequence_window"]) < 0:
+        raise ConfigError("match.sequence_window must be >= 0", hint="--set match.sequence_window=5")
+    if not (0.0 <= float(cfg["new_place_prior"]) < 1.0):
+        raise ConfigError(f"match.new_place_prior must lie in [0, 1), not {cfg['new_place_prior']!r}",
+                          hint="--set match.new_place_prior=0.1")
+    return cfg
+
+
+def _file_prior(weights, K: int) -> np.ndarray:
+    if weights is None:
+        raise ConfigError("match.prior is file but no prior weights were given",
+                          hint="set match.prior_file to a CSV of one weight per reference place")
+    w = np.asarray(weights, dtype=np.float64).ravel()
+    if w.size != K:
+        raise DataError(f"the prior gives {w.size} weights for {K} reference places",
+                        hint="give one weight per reference place, in place order")
+    if not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+        raise DataError("prior weights must be finite, >= 0 and not all zero",
+                        hint="check the prior file")
+    with np.errstate(divide="ignore"):
+        return np.log(w / w.sum())
+
+
+def background_log_likelihood(model, X) -> np.ndarray:
+    """log P(x | background): Bernoulli probabilities = the mean reference view, same channel."""
+    from .model import THETA_EPS, as_binary_csr, loglik_operands
+    X = as_binary_csr(X, n_features=model.n_features_in_)
+    mu = np.clip(model.feature_mean_, THETA_EPS, 1 - THETA_EPS).astype(np.float32)[:, None]
+    fp, fn = model._feature(model.block_fp_), model._feature(model.block_fn_)
+    D, c = loglik_operands(mu, fp, fn, model._feature(model.block_weights_), model._noisy)
+    return np.asarray(X @ D, dtype=np.float64).ravel() + c[0]
+
+
+def match_views(model, Z_ref, X_query, match_cfg: dict, *, query_order=None,
+                progress: bool = False) -> dict[str, np.ndarray]:
+    """Eq. 4 for every working view.
+
+    Returns ``log_posterior`` (n_q × K, each row's logsumexp = 0), ``p_new`` (n_q,),
+    ``log_likelihood`` (n_q × K, log Σ_j z_ij α_j P(x | Θ_j) before the prior),
+    ``best_place`` and ``confidence`` (posterior of the best place).
+
+    ``query_order``: the working views' indices in time order, for the sequence prior
+    (default: the given order).  ``match_cfg["prior_weights"]``: one weight per place when
+    ``prior`` is ``file``.
+    """
+    cfg = _cfg(match_cfg)
+    Lc = model.log_component_likelihood(X_query)
+    nq = Lc.shape[0]
+    S = place_log_scores(Lc, Z_ref, z_floor=float(cfg["z_floor"]), chunk_size=int(cfg["chunk_size"]))
+    K = S.shape[1]
+    if cfg["prior"] == "uniform":
+        log_post = _log_normalise(S)
+        log_prior_rows = np.full((nq, 1), -np.log(K))
+    elif cfg["prior"] == "file":
+        lp = _file_prior(cfg.get("prior_weights"), K)
+        log_post = _log_normalise(S + lp)
+        log_prior_rows = lp[None, :]
+    else:
+        order = np.arange(nq) if query_order is None else np.asarray(query_order, dtype=np.int64)
+        if order.shape != (nq,) or not np.array_equal(np.sort(order), np.arange(nq)):
+            raise DataError(f"query_order must be a permutation of the {nq} working views",
+                            hint="pass each working view's index once, in time order")
+        log_post = np.empty_like(S)
+        log_prior_rows = np.empty_like(S)
+        lp = np.full(K, -np.log(K))
+        w, fl = int(cfg["sequence_window"]), float(cfg["sequence_floor"])
+        for q in tqdm(order, disable=not progress, desc="sequence filter", unit="view"):
+            row = S[q] + lp
+            row -= row.max()
+            row -= np.log(np.exp(row).sum())
+            log_post[q] = row
+            log_prior_rows[q] = lp
+            lp = sequence_prior_step(np.exp(row), w, fl)
+    # New place: background hypothesis against the reference places under the same prior.
+    with np.errstate(divide="ignore", under="ignore"):
+        ref = S + log_prior_rows
+        mx = ref.max(axis=1)
+        log_ref = np.log(np.exp(ref - mx[:, None]).sum(axis=1)) + mx
+    bg = background_log_likelihood(model, X_query)
+    pn = float(cfg["new_place_prior"])
+    if pn <= 0:
+        p_new = np.zeros(nq)
+    else:
+        logit = (np.log(pn) + bg) - (np.log1p(-pn) + log_ref)
+        p_new = 0.5 * (1 + np.tanh(0.5 * np.clip(logit, -700, 700)))   # stable sigmoid
+    best = np.argmax(log_post, axis=1)
+    return {"log_posterior": log_post, "p_new": p_new, "log_likelihood": S,
+            "best_place": best.astype(np.int64),
+            "confidence": np.exp(log_post[np.arange(nq), best])}
