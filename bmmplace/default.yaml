@@ -66,10 +66,10 @@ binarise:
       min_share: 0.2                # laser/polar: a cell is occupied when this share of its sector's beams end in it
       dilate: 1                     # laser/polar: a bit is set if the cell or one of this many angular neighbours is occupied
     hu:
-      match_distance: 1.0           # Hu vectors (log10 scale) within this L2 distance match one database entry
-      ratio: 1.0                    # ratio test on nearest / second-nearest distance (1.0 = off)
-      min_views: 2                  # drop entries seen in fewer reference views than this
-      max_view_fraction: 0.5        # drop entries seen in more than this fraction of reference views
+      match_distance: 2.0           # log-Hu vectors within this L2 distance match one database entry (measured: neighbouring pieces of the same log lie 0.2-0.7 apart, the same place's 2-4)
+      ratio: 1.0                    # ratio test on nearest / second-nearest distance (1.0 = off: pieces repeat, e.g. straight walls)
+      min_views: 1                  # drop entries seen in fewer reference views than this
+      max_view_fraction: 0.25       # drop entries seen in more than this fraction of reference views (straight-wall stop words)
 
 fim:
   blocks: null                # FIM row blocks to use, e.g. [laser/lines, camera1/sift] (null = all)
@@ -84,10 +84,27 @@ model:
   n_init: 1                   # random starts; the best lower bound is kept
   init: auto                  # auto | views | kmeans++ | random (auto = views when M = number of views)
   beta_prior: [1.01, 1.01]    # Beta(a, b) smoothing of Theta in the M-step, keeps Theta off 0 and 1
+  mean_prior_strength: 0.0    # extra pseudo-views drawn from the mean view: prior Beta(a + s*mean, b + s*(1-mean))
+  noise: estimated            # estimated | fixed | none: detector channel per block, P(x=1|theta) = fp + theta*(1-fp-fn)
+  false_positive: 0.001       # channel p(seen | absent); estimated: an upper bound (also capped at 1/10 of the block density)
+  false_negative: 0.8         # fixed: channel p(missed | present); estimated: 1 - share of bits seen again in the next view
+  weighting: none             # none | per-bit | learnt: block weights on the log-likelihood (sensor weighting)
+  learn_window: 2             # learnt: a reference view's true places are those within this many views of it
+  learn_max_views: 400        # learnt: reference views sampled for the leave-one-out weight search
+  weight_concentration: null  # vb: Dirichlet prior on alpha (null = 1/M); small values prune components
+  prune_threshold: 0.01       # vb: drop components explaining fewer expected views than this
+  resp_truncate: 1.0e-07      # responsibilities below this are left out of the M-step sums (sparse X.T @ Z)
+  precision: auto             # auto | float32 | float64 (auto: float64 while features x components <= 4e6)
+  threads: 0                  # threads for the sparse products (0 = all cores)
 
 match:
   prior: uniform              # uniform | sequence | file: the prior P(V=i) of eq. 4
   prior_file: null            # prior: file -> CSV of one weight per reference place, in place order
+  sequence_window: 2          # prior: sequence -> the filter moves the belief up to this many places either way
+  sequence_floor: 0.01        # prior: sequence -> share of the prior spread uniformly, to recover when lost
+  new_place_prior: 0.1        # prior probability that a working view is a new place (background hypothesis of p_new)
+  z_floor: 1.0e-10            # responsibilities z_ij below this are dropped from eq. 4's sum over components
+  chunk_size: 256             # working views scored at a time (memory: chunk_size x nonzeros of Z)
 
 evaluate:
   radius_m: 3.0               # a reference view within this distance of a working view is a true place

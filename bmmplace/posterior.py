@@ -30,7 +30,7 @@ __all__ = ["match_views", "place_log_scores", "sequence_prior_step", "MATCH_DEFA
 
 MATCH_DEFAULTS = {
     "prior": "uniform",
-    "sequence_window": 5,
+    "sequence_window": 2,
     "sequence_floor": 0.01,
     "new_place_prior": 0.1,
     "z_floor": 1e-10,
