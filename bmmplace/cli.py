@@ -38,6 +38,11 @@ def _setup_logging(quiet: bool, verbose: bool) -> None:
     root.handlers[:] = [handler]
     root.setLevel(level)
     root.propagate = False
+    # Library warnings (e.g. ConvergenceWarning) go through the same handler, one line each.
+    logging.captureWarnings(True)
+    pyw = logging.getLogger("py.warnings")
+    pyw.handlers[:] = [handler]
+    pyw.propagate = False
 
 
 def _fail(err: BaseException, verbose: bool, code: int) -> None:
