@@ -66,7 +66,7 @@ binarise:
       min_share: 0.2                # laser/polar: a cell is occupied when this share of its sector's beams end in it
       dilate: 1                     # laser/polar: a bit is set if the cell or one of this many angular neighbours is occupied
     hu:
-      match_distance: 2.0           # log-Hu vectors within this L2 distance match one database entry (measured: neighbouring pieces of the same log lie 0.2-0.7 apart, the same place's 2-4)
+      match_distance: 2.0           # log-Hu vectors within this L2 distance match one entry (intel/aces: a piece's nearest piece lies 0.2-0.7 away)
       ratio: 1.0                    # ratio test on nearest / second-nearest distance (1.0 = off: pieces repeat, e.g. straight walls)
       min_views: 1                  # drop entries seen in fewer reference views than this
       max_view_fraction: 0.25       # drop entries seen in more than this fraction of reference views (straight-wall stop words)
