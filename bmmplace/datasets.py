@@ -107,7 +107,8 @@ def _select(n: int, cfg: dict) -> np.ndarray:
 
 def load_dataset(cfg: dict, *, need_images: bool = True) -> Dataset:
     """Read the dataset described by the config's ``dataset`` section."""
-    d = cfg["dataset"]
+    d = dict(cfg["dataset"])
+    d["_flaser_max_range"] = cfg["extract"]["laser"].get("flaser_max_range", 81.0)
     kind = d["kind"]
     if kind == "laser-log":
         return _load_laser_log(d)
@@ -125,7 +126,7 @@ def _load_laser_log(d: dict) -> Dataset:
     from .laserlog import read_laser_log
 
     path = _existing(_require(d, "path", "../shared/datasets/laser/intel-corrected.log.gz"), "path", False)
-    logdata = read_laser_log(path, on_bad_input=d["on_bad_input"])
+    logdata = read_laser_log(path, on_bad_input=d["on_bad_input"], flaser_max_range=d["_flaser_max_range"])
     n = len(logdata.ranges)
     keep = _select(n, d)
     split = d["split"]
@@ -253,7 +254,8 @@ def _load_one_sequence(folder: Path, d: dict) -> tuple[Sequence, list[Path], lis
     if not log_path.exists() and (folder / "laser.log.gz").exists():
         log_path = folder / "laser.log.gz"
     if log_path.exists():
-        logdata = read_laser_log(log_path, on_bad_input=d["on_bad_input"])
+        logdata = read_laser_log(log_path, on_bad_input=d["on_bad_input"],
+                                 flaser_max_range=d["_flaser_max_range"])
         skipped += [f"{log_path}:{line}: {reason}" for line, reason in logdata.skipped]
         t = logdata.timestamps
         if np.all(np.isfinite(t)) and np.all(np.isfinite(stamps)):
