@@ -78,6 +78,9 @@ def common_options(fn):
     fn = click.option("-v", "--verbose", is_flag=True, help="Debug logging; tracebacks on error.")(fn)
     fn = click.option("-q", "--quiet", is_flag=True, help="Warnings and errors only; no progress bars.")(fn)
     fn = click.option("--force", is_flag=True, help="Redo the stage(s) even if up to date.")(fn)
+    fn = click.option("--on-bad-input", "on_bad_input", type=click.Choice(["fail", "skip"]), default=None,
+                      help="Stop at bad input (fail) or skip, count and list it (skip; exit code 3). "
+                           "Same as --set dataset.on_bad_input=….")(fn)
     fn = click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
                       help="Override a config key (dotted), e.g. --set model.method=vb. Repeatable.")(fn)
     fn = click.option("-o", "--out", "out", type=click.Path(file_okay=False), default="runs/default",
@@ -87,10 +90,12 @@ def common_options(fn):
     return fn
 
 
-def _context(config_file, sets, out, force, quiet):
+def _context(config_file, sets, out, force, quiet, on_bad_input=None):
     from .config import load
     from .pipeline import Context
 
+    if on_bad_input is not None:
+        sets = (*sets, f"dataset.on_bad_input={on_bad_input}")
     cfg = load(config_file, sets)
     progress = not quiet and sys.stderr.isatty()
     return Context(cfg=cfg, run_dir=Path(out), progress=progress, force=force)
@@ -135,10 +140,10 @@ def cli():
 def _make_stage_command(name: str):
     @common_options
     @guarded
-    def command(config_file, out, sets, force, quiet, verbose):
+    def command(config_file, out, sets, force, on_bad_input, quiet, verbose):
         from .pipeline import RunLock, run_stage
         _setup_logging(quiet, verbose)
-        ctx = _context(config_file, sets, out, force, quiet)
+        ctx = _context(config_file, sets, out, force, quiet, on_bad_input)
         with RunLock(ctx.run_dir):
             ran = run_stage(ctx, name)
         if not ran and not quiet:
@@ -157,7 +162,7 @@ for _name in STAGE_HELP:
 @cli.command("run")
 @common_options
 @guarded
-def run_cmd(config_file, out, sets, force, quiet, verbose):
+def run_cmd(config_file, out, sets, force, on_bad_input, quiet, verbose):
     """Run every stage in order, skipping each one that is up to date.
 
     \b
@@ -166,7 +171,7 @@ def run_cmd(config_file, out, sets, force, quiet, verbose):
     """
     from .pipeline import STAGES, RunLock, run_all
     _setup_logging(quiet, verbose)
-    ctx = _context(config_file, sets, out, force, quiet)
+    ctx = _context(config_file, sets, out, force, quiet, on_bad_input)
     with RunLock(ctx.run_dir):
         run_all(ctx)
     if not quiet:
