@@ -45,10 +45,10 @@ def _setup_logging(quiet: bool, verbose: bool) -> None:
     pyw.propagate = False
 
 
-def _fail(err: BaseException, verbose: bool, code: int) -> None:
+def _fail(err: BaseException, verbose: bool, code: int, message: str | None = None) -> None:
     if verbose:
         traceback.print_exception(err, file=sys.stderr)
-    msg = err.format() if isinstance(err, BmmError) else str(err)
+    msg = message if message is not None else (err.format() if isinstance(err, BmmError) else str(err))
     click.echo(f"Error: {msg}", err=True)
     sys.exit(code)
 
@@ -66,11 +66,10 @@ def guarded(fn):
             click.echo("Error: interrupted (finished artifacts are kept; rerun to resume)", err=True)
             sys.exit(130)
         except MemoryError as err:
-            _fail(RuntimeError("out of memory (use a smaller dataset.max_views or a machine with more memory)"),
-                  verbose, 1)
+            _fail(err, verbose, 1, "out of memory (use a smaller dataset.max_views or a machine with more memory)")
         except Exception as err:  # noqa: BLE001 - the last line of defence against tracebacks
-            _fail(RuntimeError(f"internal error: {type(err).__name__}: {err} "
-                               f"(rerun with -v for the traceback and report it)"), verbose, 1)
+            _fail(err, verbose, 1, f"internal error: {type(err).__name__}: {err} "
+                                   f"(rerun with -v for the traceback and report it)")
     return wrapper
 
 
