@@ -30,6 +30,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 
@@ -565,18 +566,22 @@ class BernoulliMixture:
         stats = _add_stats(chunks.map(lambda T, r: stats_block(T, r, self.resp_truncate), chunks.T, Rs), (N, M))
         params = None
         lbs = []
+        times = []
         converged = False
         it = 0
         for it in range(1, self.max_iter + 1):
+            t0 = time.perf_counter()
             params = self._m_step(stats, params, n)
             lb, stats = self._e_stats(chunks, params, n)
+            times.append(time.perf_counter() - t0)
             lbs.append(lb)
             if self.verbose:
                 log.info("iteration %d: lower bound %.8f", it, lb)
             if len(lbs) > 1 and abs(lbs[-1] - lbs[-2]) < self.tol:
                 converged = True
                 break
-        return {"params": params, "lb": lbs[-1], "lbs": lbs, "n_iter": it, "converged": converged}
+        return {"params": params, "lb": lbs[-1], "lbs": lbs, "n_iter": it, "converged": converged,
+                "times": times}
 
     def _e_stats(self, chunks, params, n):
         D, offset, extra = self._operands(params)
@@ -693,6 +698,7 @@ class BernoulliMixture:
         self.lower_bound_ = float(res["lb"])
         self.lower_bounds_ = np.asarray(res["lbs"], float)
         self.n_iter_ = int(res["n_iter"])
+        self.iter_times_ = np.asarray(res["times"], float)     # seconds per M-step + E-step
         self.converged_ = bool(res["converged"])
         self.counts_ = np.asarray(p["Nk"], float)
         if self.method == "em":

@@ -1,0 +1,212 @@
+"""Benchmark of the Bernoulli mixture's EM and of eq. 4 matching on synthetic sparse FIMs.
+
+Every ratio is measured in this one run against a reference run in the same process:
+  * a plain reference EM written below (scipy.sparse products in float64, the same maths:
+    noise channel, Beta prior, same start), at the large size; the lower bounds must agree to
+    1e-6 relative;
+  * stepmix's Bernoulli mixture (if importable) at the small size;
+  * the sparse-gather bound: one ``X @ W`` (views × components) with the best kernel here;
+  * matching throughput: working views per second against the large model.
+
+    .venv/bin/python scripts/bench_em.py            # 10,000 × 50,000, M = 500 and 2,000 × 20,000, M = 200
+    .venv/bin/python scripts/bench_em.py --quick    # sizes divided by 5
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import tracemalloc
+import warnings
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.special import logsumexp
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from bmmplace.model import BernoulliMixture, ConvergenceWarning, _Chunks  # noqa: E402
+from bmmplace.posterior import match_views  # noqa: E402
+
+A, B = 1.01, 1.01          # Beta prior
+FP, FN = 0.001, 0.5        # detector channel used by both implementations
+
+
+def synthetic_fim(n, N, ones, M, rng):
+    """Views drawn from M planted places: 70 % of a view's bits from its place, 30 % at random."""
+    protos = [rng.choice(N, ones, replace=False) for _ in range(M)]
+    label = rng.integers(M, size=n)
+    rows, cols = [], []
+    k_own = int(0.7 * ones)
+    for i in range(n):
+        c = np.unique(np.concatenate([rng.choice(protos[label[i]], k_own, replace=False),
+                                      rng.integers(N, size=ones - k_own)]))
+        rows.append(np.full(c.size, i))
+        cols.append(c)
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    X = sp.csr_matrix((np.ones(r.size, np.uint8), (r, c)), shape=(n, N))
+    return X, label, protos
+
+
+def queries(protos, n, N, ones, rng):
+    label = rng.integers(len(protos), size=n)
+    dense = np.zeros((n, N), np.uint8)
+    for i in range(n):
+        dense[i, rng.choice(protos[label[i]], int(0.5 * ones), replace=False)] = 1
+        dense[i, rng.integers(N, size=int(0.2 * ones))] = 1
+    return sp.csr_matrix(dense)
+
+
+def reference_em(X, R0, iters):
+    """Plain EM (eqs. 1-3) with the channel and Beta prior: float64, Θ as M × N, no tricks."""
+    X = X.astype(np.float64)
+    n = X.shape[0]
+    R = R0.astype(np.float64)
+    Nk = R.sum(axis=0)
+    S = (X.T @ R).T                                           # M × N
+    theta = np.clip((S + A - 1) / (Nk[:, None] + A + B - 2), 1e-6, 1 - 1e-6)
+    lbs, times = [], []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        if lbs:                                              # M-step (nested channel E-step)
+            Nk = R.sum(axis=0)
+            S = (X.T @ R).T
+            p = FP + theta * (1 - FP - FN)
+            r1 = theta * (1 - FN) / p
+            r0 = theta * FN / (1 - p)
+            T = r0 * Nk[:, None] + (r1 - r0) * S
+            theta = np.clip((T + A - 1) / (Nk[:, None] + A + B - 2), 1e-6, 1 - 1e-6)
+        alpha = (Nk + 10 * np.finfo(float).eps) / (Nk + 10 * np.finfo(float).eps).sum()
+        p = FP + theta * (1 - FP - FN)
+        L = X @ (np.log(p) - np.log(1 - p)).T + np.log(1 - p).sum(axis=1) + np.log(alpha)
+        ln = logsumexp(L, axis=1)
+        R = np.exp(L - ln[:, None])
+        prior = ((A - 1) * np.log(theta) + (B - 1) * np.log(1 - theta)).sum()
+        lbs.append((ln.sum() + prior) / n)
+        times.append(time.perf_counter() - t0)
+    return np.array(lbs), np.array(times)
+
+
+def initial_resp(X, M, rng):
+    """One hard start shared by every implementation: k-means++ seeding on Hamming distance."""
+    m = BernoulliMixture(M, init="kmeans++")
+    m._dt = np.dtype(np.float32)
+    return m._initial_resp(X.astype(np.float32).tocsr(), M, np.random.default_rng(0), "kmeans++")
+
+
+def fit_ours(X, R0, iters, precision="float32"):
+    m = BernoulliMixture(R0.shape[1], noise="fixed", false_positive=FP, false_negative=FN, beta_prior=(A, B),
+                         max_iter=iters, tol=0.0, precision=precision)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        m.fit(X, initial_resp=R0)
+    return m
+
+
+def peak(fn):
+    tracemalloc.start()
+    out = fn()
+    _, pk = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return out, pk / 2**20
+
+
+def gather_bound(X, M, repeats=3):
+    """Best time of one X @ W (W: N × M float32): single-threaded scipy and our threaded chunks."""
+    W = np.random.default_rng(0).random((X.shape[1], M), dtype=np.float32)
+    X32 = X.astype(np.float32)
+    single = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        X32 @ W
+        single.append(time.perf_counter() - t0)
+    ch = _Chunks(X32, os.cpu_count() or 1, with_transpose=False)
+    thr = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        ch.map(lambda b: b @ W, ch.blocks)
+        thr.append(time.perf_counter() - t0)
+    ch.close()
+    return float(np.median(single)), float(np.median(thr))
+
+
+def stepmix_per_iter(X, M, seed):
+    try:
+        from stepmix.stepmix import StepMix
+    except ImportError as err:
+        print(f"  stepmix: not importable ({err}); ratio skipped (.venv/bin/pip install stepmix)")
+        return None
+    Xd = X.toarray().astype(np.float64)
+    times = {}
+    for iters in (1, 3):
+        model = StepMix(n_components=M, measurement="binary", max_iter=iters, n_init=1, abs_tol=0.0,
+                        rel_tol=0.0, verbose=0, random_state=seed, progress_bar=0)
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            model.fit(Xd)
+        times[iters] = time.perf_counter() - t0
+    return (times[3] - times[1]) / 2
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="sizes divided by 5")
+    ap.add_argument("--iters", type=int, default=4, help="EM iterations timed per implementation")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    rng = np.random.default_rng(args.seed)
+    div = 5 if args.quick else 1
+    large = (10_000 // div, 50_000 // div, 250, 500 // div)
+    small = (2_000 // div, 20_000 // div, 250, 200 // div)
+    print(f"threads: {os.cpu_count()}   iterations timed: {args.iters} (medians, first one excluded)")
+
+    # ---------------- large: ours vs the plain reference EM, gather bound, matching
+    n, N, ones, M = large
+    X, _, protos = synthetic_fim(n, N, ones, M, rng)
+    print(f"\nlarge FIM: {n} places × {N} features, {X.nnz / n:.0f} ones per place, M = {M}")
+    R0 = initial_resp(X, M, rng)
+    ours, mem_ours = peak(lambda: fit_ours(X, R0, args.iters))
+    (ref_lb, ref_t), mem_ref = peak(lambda: reference_em(X, R0, args.iters))
+    t_ours = float(np.median(ours.iter_times_[1:]))
+    t_ref = float(np.median(ref_t[1:]))
+    rel = np.max(np.abs(ours.lower_bounds_ - ref_lb) / np.abs(ref_lb))
+    print(f"  ours (float32, threaded, sparse Z): {t_ours:.3f} s/iteration, peak {mem_ours:.0f} MiB")
+    print(f"  reference EM (float64 scipy):       {t_ref:.3f} s/iteration, peak {mem_ref:.0f} MiB")
+    print(f"  speed-up per iteration: {t_ref / t_ours:.1f}x (target >= 5x)")
+    print(f"  lower bounds: ours {ours.lower_bounds_[-1]:.8f}, reference {ref_lb[-1]:.8f}, "
+          f"max relative difference {rel:.2e} (target <= 1e-6)")
+    g1, gt = gather_bound(X, M)
+    g = min(g1, gt)
+    print(f"  sparse-gather bound X @ W: {g1:.3f} s single-threaded, {gt:.3f} s threaded; "
+          f"an iteration costs {t_ours / g:.2f}x the best gather")
+
+    nq = 1000 // div
+    Q = queries(protos, nq, N, ones, rng)
+    Z = ours.predict_proba(X)
+    match_views(ours, Z, Q[:10], {"prior": "uniform"})       # warm the cached operands
+    ts = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        out = match_views(ours, Z, Q, {"prior": "uniform"})
+        ts.append(time.perf_counter() - t0)
+    tm = float(np.median(ts))
+    assert np.allclose(logsumexp(out["log_posterior"], axis=1), 0.0)
+    print(f"  matching {nq} working views against {n} places (M = {M}): {tm:.3f} s, "
+          f"{nq / tm:.0f} views/s (target >= 2000)")
+
+    # ---------------- small: ours vs stepmix
+    n, N, ones, M = small
+    X, _, _ = synthetic_fim(n, N, ones, M, rng)
+    print(f"\nsmall FIM: {n} places × {N} features, {X.nnz / n:.0f} ones per place, M = {M}")
+    R0 = initial_resp(X, M, rng)
+    ours = fit_ours(X, R0, args.iters)
+    t_small = float(np.median(ours.iter_times_[1:]))
+    print(f"  ours: {t_small:.4f} s/iteration")
+    ts = stepmix_per_iter(X, M, args.seed)
+    if ts is not None:
+        print(f"  stepmix: {ts:.3f} s/iteration; ours is {ts / t_small:.0f}x faster (target >= 10x)")
+
+
+if __name__ == "__main__":
+    main()
