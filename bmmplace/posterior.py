@@ -10,9 +10,10 @@ responsibilities Z (places × components), the priors P(V = i) the paper allows 
 prior (a discrete Bayes filter along the reference sequence), and the confidence ``p_new``
 that a working view shows none of the reference places.
 
-``p_new`` (beyond the paper): a background hypothesis whose Bernoulli probabilities are the
-mean of all reference views, passed through the same detector channel and block weights;
-``p_new`` is its posterior against the reference places, with prior ``new_place_prior``.
+``p_new`` (beyond the paper): a new-place hypothesis, a component fitted like the others to a
+view that shares no bits (see ``background_log_likelihood``), passed through the same
+detector channel and block weights; ``p_new`` is its posterior against the reference places,
+with prior ``new_place_prior``.
 """
 from __future__ import annotations
 
@@ -152,12 +153,27 @@ def _file_prior(weights, K: int) -> np.ndarray:
 
 
 def background_log_likelihood(model, X) -> np.ndarray:
-    """log P(x | background): Bernoulli probabilities = the mean reference view, same channel."""
+    """log P(x | a new place): a component fitted like the others to a view sharing no bits.
+
+    Its Θ is the MAP of one (expected-count) view with no bit set under the model's prior,
+    (a − 1 + s·μ_d) / (n_j + a + b − 2 + s), so the working view's bits are judged with the
+    same smoothing as under the reference places' components; a real place wins by the bits
+    it shares with the view, through the same detector channel and block weights.
+    """
     from .model import THETA_EPS, as_binary_csr, loglik_operands
     X = as_binary_csr(X, n_features=model.n_features_in_)
-    mu = np.clip(model.feature_mean_, THETA_EPS, 1 - THETA_EPS).astype(np.float32)[:, None]
+    a, b = model._prior_ab()
+    nj = float(np.median(model.counts_)) if getattr(model, "counts_", None) is not None else 1.0
     fp, fn = model._feature(model.block_fp_), model._feature(model.block_fn_)
-    D, c = loglik_operands(mu, fp, fn, model._feature(model.block_weights_), model._noisy)
+    den = nj + a + b - 2
+    th = (a - 1) / den                       # the first M-step: no bit observed
+    if model._noisy:
+        # The later M-steps, as in fit: an unseen bit may be a missed detection (open problem 1).
+        for _ in range(max(int(getattr(model, "n_iter_", 1)), 1) - 1):
+            p = fp + th * (1 - fp - fn)
+            th = np.clip((nj * th * fn / (1 - p) + a - 1) / den, THETA_EPS, 1 - THETA_EPS)
+    th = np.clip(th, THETA_EPS, 1 - THETA_EPS).astype(model._theta_t.dtype)[:, None]
+    D, c = loglik_operands(th, fp, fn, model._feature(model.block_weights_), model._noisy)
     return np.asarray(X @ D, dtype=np.float64).ravel() + c[0]
 
 
