@@ -629,6 +629,8 @@ def make_sample(out: Path, seed: int = 0, views: int = 120, image_size=(320, 240
         raise ConfigError(f"image size {image_size[0]}x{image_size[1]} is too small",
                           hint="use e.g. --image-size 320x240")
     out = Path(out)
+    for name in RUNS:                      # refuse before spending time on the textures
+        _check_replaceable(out / name)
     out.mkdir(parents=True, exist_ok=True)
     world = build_world(np.random.default_rng([seed, 0]))
     written, poses = [], {}
