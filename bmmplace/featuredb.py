@@ -212,9 +212,10 @@ class FeatureDatabase:
             qb, pb = q32[r0:r1], p32[r0:r1]
             # Against every entry made before this block, all at once.
             fi1, _, fi2, _ = _top2(qb, frozen, frozen_half)
-            # Against each other: block-local scores, read per frame below.
+            # Entries made by earlier frames of this block, filled in as frames are resolved.
             half_b = 0.5 * np.einsum("ij,ij->i", pb, pb)
-            local = half_b[None, :] - qb @ pb.T
+            buf = np.empty_like(pb)
+            buf_half = np.empty_like(half_b)
             new_local: list[int] = []            # block-local rows that became entries
             for f in range(f0, f1):
                 a, b = offsets[f] - r0, offsets[f + 1] - r0
@@ -230,7 +231,8 @@ class FeatureDatabase:
                                    if len(frozen_rows) else np.full(k, -1)], axis=1)
                 if new_local:
                     cols = np.asarray(new_local)
-                    li1, li2 = _top2_dense(local[a:b][:, cols])
+                    m = len(cols)
+                    li1, li2 = _top2_dense(buf_half[:m] - qb[a:b] @ buf[:m].T)
                     l_rows = np.stack([np.where(li1 >= 0, cols[np.maximum(li1, 0)] + r0, -1),
                                        np.where(li2 >= 0, cols[np.maximum(li2, 0)] + r0, -1)], axis=1)
                     c_rows = np.concatenate([c_rows, l_rows], axis=1)
@@ -251,6 +253,9 @@ class FeatureDatabase:
                 entry_of[fresh] = n_entries + np.arange(len(fresh))
                 n_entries += len(fresh)
                 creator.append(fresh)
+                m = len(new_local)
+                buf[m:m + len(fresh)] = pb[fresh - r0]
+                buf_half[m:m + len(fresh)] = half_b[fresh - r0]
                 new_local.extend((fresh - r0).tolist())
             bar.update(f1 - f0)
             if new_local:
@@ -331,8 +336,7 @@ def _top2_dense(s: np.ndarray):
     i1 = s.argmin(axis=1)
     if m < 2:
         return i1, np.full(n, -1, np.int64)
-    s = s.copy()
-    s[rows, i1] = np.inf
+    s[rows, i1] = np.inf                # s is a scratch matrix of the caller
     return i1, s.argmin(axis=1)
 
 
