@@ -52,6 +52,8 @@ binarise:
     min_views: 1              # drop entries seen in fewer reference views than this
     max_view_fraction: 1.0    # drop entries seen in more than this fraction of reference views (stop words)
     pca_dim: null             # project descriptors to this many PCA dimensions fitted on the reference (null = off)
+    block_size: 4096          # descriptors resolved together per block of the database build (speed and memory only)
+    noise: 0.0                # Algorithm 1's relative perturbation of indexed entries during the build (paper: < 0.005; 0 = off)
   laser:
     lines:
       distance_bounds: [2.0, 4.0]   # Table I: line distance classes under 2 m, 2-4 m, 4+ m
