@@ -5,4 +5,4 @@ dataset:
   reference: data_samples/floor/reference
   working: data_samples/floor/working
 evaluate:
-  radius_m: 3.0
+  radius_m: 1.0       # views are 0.65 m apart and the working run 0.4 m to the side: 3 m would make every query easy
