@@ -1,0 +1,54 @@
+"""End to end: the whole pipeline on a slice of the real Intel log and on the shipped sample."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from click.testing import CliRunner
+
+from bmmplace import schema
+from bmmplace.cli import cli
+
+from conftest import INTEL, SAMPLE, need
+
+METRIC_KEYS = ("recall_at_1", "auc_pr", "recall_at_100_precision", "n_queries", "n_queries_with_match",
+               "n_places", "radius_m")
+
+
+def _run(args):
+    res = CliRunner().invoke(cli, ["run", *args])
+    assert res.exit_code == 0, res.output
+    return res
+
+
+def test_intel_slice(tmp_path):
+    run = tmp_path / "intel"
+    _run(["-c", "configs/laser-log.yaml", "--set", f"dataset.path={need(INTEL)}",
+          "--set", "dataset.max_views=300", "-o", str(run)])
+    m = json.loads((run / "metrics.json").read_text())
+    for key in METRIC_KEYS:
+        assert key in m
+    assert m["n_queries"] == 150 and m["n_places"] == 150 and m["radius_m"] == 3.0
+    with schema.open_artifact(run / "matches.h5", "matches") as f:
+        logp = f["log_posterior"][()]
+        assert logp.shape == (150, 150)
+        np.testing.assert_allclose(np.exp(logp).sum(axis=1), 1.0, rtol=1e-6)
+        assert f["query_ids"].asstr()[0] == "150"
+        best = f["best_place"][()]
+        np.testing.assert_allclose(f["confidence"][()], np.exp(logp[np.arange(150), best]))
+    with schema.open_artifact(run / "fim.h5", "fim") as f:
+        assert set(f["sensor"].asstr()[()]) == {"laser"}
+        assert {"lines", "boundary", "hu", "ranges"} <= set(f["feature_type"].asstr()[()])
+    # Laser place recognition on real scans is far better than chance (1 / 150).
+    assert m["recall_at_1"] > 0.15
+
+
+def test_shipped_sample(tmp_path):
+    need(SAMPLE)
+    run = tmp_path / "sample"
+    _run(["-c", "configs/sample.yaml", "-o", str(run)])
+    m = json.loads((run / "metrics.json").read_text())
+    with schema.open_artifact(run / "fim.h5", "fim") as f:
+        assert set(f["sensor"].asstr()[()]) == {"camera1", "camera2", "laser"}
+    assert m["n_queries_with_match"] > 0
+    assert m["recall_at_1"] > 0.5
