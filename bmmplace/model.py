@@ -176,14 +176,15 @@ def loglik_operands(theta_t: np.ndarray, fp: np.ndarray, fn: np.ndarray, w: np.n
         p += fp[:, None].astype(theta_t.dtype)
     else:
         p = theta_t.copy()
-    q = np.log1p(-p)                      # log(1 − p)
+    q = np.negative(p)
+    np.log1p(q, out=q)                    # log(1 − p)
     np.log(p, out=p)                      # log p
     p -= q
-    wf = w.astype(theta_t.dtype)[:, None]
-    if not np.all(w == 1.0):
-        p *= wf
-        q *= wf
-    c = q.sum(axis=0, dtype=np.float64)
+    if np.all(w == 1.0):
+        c = q.sum(axis=0, dtype=np.float64)
+    else:
+        p *= w.astype(theta_t.dtype)[:, None]
+        c = w.astype(np.float64) @ q.astype(np.float64, copy=False)
     return p, c
 
 
@@ -252,7 +253,7 @@ class _Chunks:
     def __init__(self, X: sp.csr_matrix, n_threads: int, with_transpose: bool):
         n = X.shape[0]
         k = max(1, min(n_threads, n))
-        edges = np.linspace(0, n, k + 1).astype(int)
+        edges = np.concatenate([[0], np.cumsum([len(a) for a in np.array_split(np.arange(n), k)])])  # as np.array_split
         self.blocks = [X[a:b] for a, b in zip(edges[:-1], edges[1:])]
         self.T = [b.T.tocsr() for b in self.blocks] if with_transpose else None
         self.n_threads = k
@@ -602,11 +603,18 @@ class BernoulliMixture:
             th = params["theta_t"]
             D, c = loglik_operands(th, fp, fn, w, self._noisy)
             # MAP objective: log prior of Θ (tempered by w like the likelihood) and of α.
-            lt = np.log(th)
-            l1 = np.log1p(-th)
-            lt *= ((a - 1) * w)[:, None].astype(th.dtype)
-            l1 *= ((b - 1) * w)[:, None].astype(th.dtype)
-            extra = float(lt.sum(dtype=np.float64) + l1.sum(dtype=np.float64))
+            if np.array_equal(a, b):
+                # One logarithm: (a−1)·[log θ + log(1−θ)] = (a−1)·log(θ(1−θ)).
+                t = np.subtract(1, th)
+                t *= th
+                np.log(t, out=t)
+                extra = float(t.sum(axis=1, dtype=np.float64) @ ((a - 1) * w))
+            else:
+                lt = np.log(th)
+                extra = float(lt.sum(axis=1, dtype=np.float64) @ ((a - 1) * w))
+                np.negative(th, out=lt)
+                np.log1p(lt, out=lt)
+                extra += float(lt.sum(axis=1, dtype=np.float64) @ ((b - 1) * w))
             return D, c + params["log_weights"], extra
         # VB: expectations under q(Θ) = Beta(A, B), q(α) = Dirichlet(γ).
         A, B = params["A"], params["B"]
@@ -650,9 +658,13 @@ class BernoulliMixture:
         if self.method == "em":
             th = params["theta_t"]
             p1 = th * (1 - fpf - fnf)
-            p1 += fpf
-            r1 = th * (1 - fnf) / p1                  # P(t=1 | x=1)
-            r0 = th * fnf / (1 - p1)                  # P(t=1 | x=0)
+            p1 += fpf                                 # P(x=1 | θ)
+            r1 = th * (1 - fnf)
+            r1 /= p1                                  # P(t=1 | x=1)
+            np.subtract(1, p1, out=p1)
+            r0 = th * fnf
+            r0 /= p1                                  # P(t=1 | x=0)
+            del p1
         else:
             A, B = params["A"], params["B"]
             dab = digamma(A + B)
@@ -660,8 +672,9 @@ class BernoulliMixture:
             g0 = np.exp(digamma(B) - dab).astype(self._dt)
             r1 = g1 * (1 - fnf) / (g1 * (1 - fnf) + g0 * fpf)
             r0 = g1 * fnf / (g1 * fnf + g0 * (1 - fpf))
-        T = r0 * Nk.astype(self._dt)[None, :]
         r1 -= r0
+        T = r0
+        T *= Nk.astype(T.dtype)[None, :]
         if sp.issparse(S):
             S = S.tocoo()
             T[S.row, S.col] += S.data * r1[S.row, S.col]
@@ -674,7 +687,10 @@ class BernoulliMixture:
         """MAP of Θ (eq. 3's M-step with the Beta prior); T is overwritten."""
         a, b = self._prior_ab()
         T += (a - 1).astype(T.dtype)[:, None]
-        T /= np.maximum(Nk[None, :] + (a + b - 2)[:, None], 1e-12).astype(T.dtype)
+        # a_d + b_d = a + b + s is the same for every feature: the denominator is per component.
+        a0, b0 = self.beta_prior
+        den = np.maximum(Nk + a0 + b0 + self.mean_prior_strength - 2, 1e-12)
+        T *= (1.0 / den).astype(T.dtype)[None, :]
         np.clip(T, THETA_EPS, 1 - THETA_EPS, out=T)
         w = Nk + 10 * np.finfo(float).eps
         return {"theta_t": T, "log_weights": np.log(w / w.sum()), "Nk": Nk}
