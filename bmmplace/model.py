@@ -675,11 +675,12 @@ class BernoulliMixture:
         r1 -= r0
         T = r0
         T *= Nk.astype(T.dtype)[None, :]
-        if sp.issparse(S):
+        if sp.issparse(S) and S.nnz < 0.01 * S.shape[0] * S.shape[1]:
             S = S.tocoo()
             T[S.row, S.col] += S.data * r1[S.row, S.col]
         else:
-            r1 *= S
+            # Scattering many entries costs more than two dense passes.
+            r1 *= S.toarray() if sp.issparse(S) else S
             T += r1
         return T
 

@@ -94,10 +94,21 @@ def place_log_scores(Lc: np.ndarray, Z, *, z_floor: float = 1e-10, chunk_size: i
     return out
 
 
-def _log_normalise(a: np.ndarray) -> np.ndarray:
-    mx = a.max(axis=1, keepdims=True)
+def _log_normalise(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(a − logsumexp(a) per row, the logsumexp per row); one exp pass, chunked."""
+    out = np.empty_like(a)
+    lse = np.empty(a.shape[0])
+    step = 256
     with np.errstate(under="ignore"):
-        return a - (np.log(np.exp(a - mx).sum(axis=1, keepdims=True)) + mx)
+        for s in range(0, a.shape[0], step):
+            blk = a[s:s + step]
+            mx = blk.max(axis=1, keepdims=True)
+            e = np.subtract(blk, mx, out=out[s:s + step])
+            np.exp(e, out=e)
+            ls = np.log(e.sum(axis=1)) + mx[:, 0]
+            np.subtract(blk, ls[:, None], out=out[s:s + step])
+            lse[s:s + step] = ls
+    return out, lse
 
 
 def sequence_prior_step(post: np.ndarray, window: int, floor: float) -> np.ndarray:
@@ -194,34 +205,31 @@ def match_views(model, Z_ref, X_query, match_cfg: dict, *, query_order=None,
     nq = Lc.shape[0]
     S = place_log_scores(Lc, Z_ref, z_floor=float(cfg["z_floor"]), chunk_size=int(cfg["chunk_size"]))
     K = S.shape[1]
+    # log_ref: log Σ_i P(V=i) Σ_j z_ij α_j P(x | Θ_j), the normaliser of eq. 4.
     if cfg["prior"] == "uniform":
-        log_post = _log_normalise(S)
-        log_prior_rows = np.full((nq, 1), -np.log(K))
+        log_post, log_ref = _log_normalise(S)
+        log_ref -= np.log(K)
     elif cfg["prior"] == "file":
         lp = _file_prior(cfg.get("prior_weights"), K)
-        log_post = _log_normalise(S + lp)
-        log_prior_rows = lp[None, :]
+        log_post, log_ref = _log_normalise(S + lp)
     else:
         order = np.arange(nq) if query_order is None else np.asarray(query_order, dtype=np.int64)
         if order.shape != (nq,) or not np.array_equal(np.sort(order), np.arange(nq)):
             raise DataError(f"query_order must be a permutation of the {nq} working views",
                             hint="pass each working view's index once, in time order")
         log_post = np.empty_like(S)
-        log_prior_rows = np.empty_like(S)
+        log_ref = np.empty(nq)
         lp = np.full(K, -np.log(K))
         w, fl = int(cfg["sequence_window"]), float(cfg["sequence_floor"])
         for q in tqdm(order, disable=not progress, desc="sequence filter", unit="view"):
             row = S[q] + lp
-            row -= row.max()
-            row -= np.log(np.exp(row).sum())
+            mx = row.max()
+            norm = mx + np.log(np.exp(row - mx).sum())
+            row -= norm
             log_post[q] = row
-            log_prior_rows[q] = lp
+            log_ref[q] = norm
             lp = sequence_prior_step(np.exp(row), w, fl)
-    # New place: background hypothesis against the reference places under the same prior.
-    with np.errstate(divide="ignore", under="ignore"):
-        ref = S + log_prior_rows
-        mx = ref.max(axis=1)
-        log_ref = np.log(np.exp(ref - mx[:, None]).sum(axis=1)) + mx
+    # New place: a new-place hypothesis against the reference places under the same prior.
     bg = background_log_likelihood(model, X_query)
     pn = float(cfg["new_place_prior"])
     if pn <= 0:
