@@ -150,10 +150,41 @@ def _load_laser_log(d: dict) -> Dataset:
     work = seq(keep[n_ref:], ids[n_ref:])
     edges = [(str(a), str(b)) for a, b in np.asarray(logdata.loop_edges).reshape(-1, 2)]
     skipped = [f"{path}:{line}: {reason}" for line, reason in logdata.skipped]
+    skipped += _check_scans(logdata, path, d["on_bad_input"])
     stats = {"n_scans": n, "n_invalid_readings": int(logdata.n_invalid),
              "n_no_return_readings": int(getattr(logdata, "n_no_return", 0)),
              "n_unordered_timestamps": int(getattr(logdata, "n_unordered_timestamps", 0))}
     return Dataset("laser-log", ref, work, [path], edges, skipped, stats)
+
+
+def _check_scans(logdata, path: Path, on_bad: str) -> list[str]:
+    """Scans with NaN/inf readings, or without a single valid return, under ``on_bad_input``.
+
+    The reader counts such readings (they are invalid, not malformed lines).  A batch run must
+    not silently turn them into features, so ``fail`` raises at the scan's line; ``skip`` keeps
+    the scan with its invalid readings masked (the laser features use valid returns only) and
+    lists it, so the run ends with exit code 3.  Zero and negative readings alone are not an
+    error (some lasers write 0 for no return); they are counted as invalid.
+    """
+    R = np.asarray(logdata.ranges, dtype=np.float64)
+    if R.size == 0:
+        return []
+    mr = np.asarray(logdata.max_range, dtype=np.float64)[:, None]
+    finite = np.isfinite(R)
+    valid = finite & (np.where(finite, R, 0.0) > 0) & (np.where(finite, R, np.inf) < mr)
+    n_nonfinite = np.count_nonzero(~finite, axis=1)
+    out = []
+    for i in np.flatnonzero((n_nonfinite > 0) | ~valid.any(axis=1)):
+        line = int(logdata.line_numbers[i])
+        if not valid[i].any():
+            what = f"scan {i} has no valid return (every reading is no-return, zero, negative, NaN or inf)"
+        else:
+            what = f"scan {i} has {int(n_nonfinite[i])} NaN/inf readings"
+        if on_bad != "skip":
+            raise DataError(what, path=path, line=line,
+                            hint="fix the log, or use --on-bad-input skip to keep the scan with those readings masked")
+        out.append(f"{path}:{line}: {what} (kept, invalid readings masked)")
+    return out
 
 
 # --------------------------------------------------------------------------- image-folders
@@ -201,6 +232,12 @@ def _read_poses_csv(path: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
             except ValueError:
                 raise DataError("expected view,timestamp,x,y,theta with numbers", path=path, line=lineno,
                                 hint="fix or remove the line") from None
+            # Views are paired with images and scans by time, so time must not run backwards
+            # here (unlike a laser log, where file order is the truth and this is a warning).
+            if stamps and t < stamps[-1]:
+                raise DataError(f"timestamp {t:g} is earlier than the previous row's {stamps[-1]:g}",
+                                path=path, line=lineno,
+                                hint="sort the rows by time; views are paired with images and scans by time")
             ids.append(row[0].strip())
             stamps.append(t)
             poses.append((x, y, th))
@@ -257,6 +294,7 @@ def _load_one_sequence(folder: Path, d: dict) -> tuple[Sequence, list[Path], lis
         logdata = read_laser_log(log_path, on_bad_input=d["on_bad_input"],
                                  flaser_max_range=d["_flaser_max_range"])
         skipped += [f"{log_path}:{line}: {reason}" for line, reason in logdata.skipped]
+        skipped += _check_scans(logdata, log_path, d["on_bad_input"])
         t = logdata.timestamps
         if np.all(np.isfinite(t)) and np.all(np.isfinite(stamps)):
             pick = _nearest(t, stamps)

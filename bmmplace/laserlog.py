@@ -24,7 +24,8 @@ timestamp host logger_timestamp]``
     Vertices i and j were seen at the same place: kept, mapped to scan indices, as extra ground
     truth.  Edges in any other section (e.g. ``#SEQUENTIAL EDGES``) are odometry and skipped.
 
-Every other line (``ODOM``, ``NEFF``, ``PARAM``, ``SYNC``, ``#`` comments, …) is skipped.
+Every other record (``ODOM``, ``NEFF``, ``PARAM``, ``SYNC``, ``#`` comments, …) is skipped; a
+line that does not start with an upper-case message name is garbage, a malformed line.
 
 Readings: NaN, inf, negative or zero ranges are *invalid* (counted in ``n_invalid``); finite
 readings at or beyond the maximum range are *no-return* (counted in ``n_no_return``).  Both are
@@ -43,6 +44,7 @@ import gzip
 import io
 import logging
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -57,6 +59,9 @@ VERTEX_KEYWORDS = ("VERTEX_SE2", "VERTEX2")
 EDGE_KEYWORDS = ("EDGE_SE2", "EDGE2")
 _SNIFF_LINES = 5000          # is_laser_log looks this far for a laser line
 _GEOMETRY_TOL = 1e-6         # radians: ROBOTLASER1 beam geometry must match the first scan's
+# A record starts with an upper-case message name (FLASER, ODOM, VERTEX_SE2, ...); a line that
+# does not is garbage (a torn write, binary junk), a malformed line rather than a record to skip.
+_RECORD_NAME = re.compile(r"[A-Z][A-Z0-9_]*\Z")
 
 
 @dataclass
@@ -276,6 +281,8 @@ def read_laser_log(path, *, on_bad_input: str = "fail", flaser_max_range: float 
                         in_loop = text.startswith("LOOP")
                     continue
                 try:
+                    if not _RECORD_NAME.match(key):
+                        raise _Bad(f"not a log record: {key[:20]!r} is not a message name such as FLASER")
                     if key in LASER_KEYWORDS:
                         if key == "FLASER":
                             r, ang, mr, pose, ts = _parse_flaser(tok, flaser_max_range)
