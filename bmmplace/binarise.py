@@ -53,8 +53,11 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) 
                              "working": sp.csr_matrix(wb[block][0].astype(bool)), "bit_names": list(names)}
         hu_cfg = bcfg["laser"].get("hu")
         if hu_cfg is not None and hu_cfg.get("enabled", True):
-            res = _database_block(hu_vectors(ref["laser"]["features"]), hu_vectors(work["laser"]["features"]),
-                                  hu_cfg, seed, progress)
+            k = int(hu_cfg.get("invariants", 7))
+            db_cfg = {key: v for key, v in hu_cfg.items() if key not in ("invariants", "enabled")}
+            res = _database_block([h[:, :k] for h in hu_vectors(ref["laser"]["features"])],
+                                  [h[:, :k] for h in hu_vectors(work["laser"]["features"])],
+                                  db_cfg, seed, progress)
             n_bits = res.reference.shape[1]
             blocks["laser/hu"] = {"reference": res.reference, "working": res.working,
                                   "bit_names": [f"hu entry {i}" for i in range(n_bits)], "database": res.database}

@@ -72,6 +72,7 @@ binarise:
       ratio: 1.0                    # ratio test on nearest / second-nearest distance (1.0 = off: pieces repeat, e.g. straight walls)
       min_views: 1                  # drop entries seen in fewer reference views than this
       max_view_fraction: 0.25       # drop entries seen in more than this fraction of reference views (straight-wall stop words)
+      invariants: 7                 # use Hu's first k invariants (h5-h7 are near 0 and flip sign on near-symmetric pieces)
 
 fim:
   blocks: null                # FIM row blocks to use, e.g. [laser/lines, camera1/sift] (null = all)
@@ -115,3 +116,9 @@ evaluate:
   add_loops: false            # poses: also count reference views joined by a g2o loop edge as true places
   recall_ks: [1, 5, 10]       # recall@k is reported for these k (1, 5 and 10 always)
   use_p_new: true             # multiply each query's confidence by (1 - p_new) when the match gives p_new
+  combinations: false         # also fit, match and score every subset of FIM blocks (combinations.csv/.md/.h5; --combinations)
+  combination_blocks: null    # units whose non-empty subsets are scored, e.g. [camera1, laser/lines+laser/hu] (null = sensor subsets, each laser type, leave-one-out, the paper's lines+boundary+hu)
+  max_combinations: 64        # refuse to fit more subsets than this
+  baselines: [cosine, jaccard, tfidf, tfidf-l1]  # nearest-neighbour rows on the full FIM: cosine | jaccard | tfidf (L2, cosine) | tfidf-l1 (DBoW L1 score)
+  baselines_per_subset: false # also score the baselines on every subset of blocks
+  report_queries: null        # working views (positions or ids) with a posterior panel in the report (null = three spread over the views with a true place)
