@@ -43,6 +43,11 @@ def run(ctx, prov: schema.Provenance) -> None:
         radius_m=ecfg["radius_m"] if source.startswith("poses") else None,
         ks=tuple(ecfg.get("recall_ks", (1, 5, 10))), return_curve=True)
     metrics["truth_source"] = source
+    if ecfg.get("combinations", False):
+        # Before metrics.json: a failure here leaves the stage to rerun, not a stale table.
+        from .combinations import write_combinations
+        write_combinations(ctx, truth=truth, source=source, cache_key=prov.key("metrics"))
+        metrics["combinations"] = "combinations.csv"
     metrics["provenance"] = {"cache_key": prov.key("metrics"), "inputs": prov.inputs, "config": prov.config}
     if curve is not None:
         write_pr_csv(ctx.run_dir / "pr_curve.csv", curve)
