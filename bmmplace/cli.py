@@ -67,6 +67,12 @@ def guarded(fn):
             sys.exit(130)
         except MemoryError as err:
             _fail(err, verbose, 1, "out of memory (use a smaller dataset.max_views or a machine with more memory)")
+        except OSError as err:
+            # A file system error no stage turned into a RunError (e.g. a full disk while a
+            # helper writes its file): still one line naming the file.
+            where = f"{err.filename}: " if err.filename else ""
+            _fail(err, verbose, 1, f"{where}{err.strerror or err} "
+                                   f"(check free disk space and that the run directory is writable)")
         except Exception as err:  # noqa: BLE001 - the last line of defence against tracebacks
             _fail(err, verbose, 1, f"internal error: {type(err).__name__}: {err} "
                                    f"(rerun with -v for the traceback and report it)")

@@ -143,7 +143,10 @@ def run(ctx, prov: schema.Provenance) -> None:
         f.attrs["dataset_kind"] = data.kind
 
     schema.write_artifact(ctx.path("extract"), "features", prov, fill)
-    shutil.rmtree(checkpoints, ignore_errors=True)
+    # This run's checkpoints, and any that a crashed run with another config left behind
+    # (they would otherwise stay forever; only one process uses the run directory).
+    for stale in checkpoints.parent.glob("extract-*"):
+        shutil.rmtree(stale, ignore_errors=True)
     n_ref, n_work = len(data.reference), len(data.working)
     log.info("extract: %d reference and %d working views; cameras %s; laser %s; %d skipped",
              n_ref, n_work, sorted(data.reference.cameras) or "none",

@@ -123,24 +123,29 @@ def write_artifact(path, kind: str, prov: Provenance, fill) -> str:
 
     An exception inside ``fill`` (or a crash) leaves any previous artifact at ``path`` intact
     and no file under the final name.  Returns the artifact's cache key.
+
+    The file is built in memory (see ``_h5_image``) and then written with plain file I/O, so a
+    full disk is one clean ``OSError`` rather than a failure deep inside HDF5.
     """
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     key = prov.key(kind)
+
+    def fill_all(f):
+        f.attrs["bmmplace_kind"] = kind
+        f.attrs["schema_version"] = SCHEMA_VERSION
+        f.attrs["bmmplace_version"] = __version__
+        f.attrs["config_json"] = prov.config_json
+        f.attrs["config_sha256"] = sha256_text(prov.config_json)
+        f.attrs["inputs_json"] = canonical_json(prov.inputs)
+        f.attrs["cache_key"] = key
+        f.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        f.attrs["libraries_json"] = canonical_json(library_versions())
+        fill(f)
+
+    image = _h5_image(fill_all)
     try:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["bmmplace_kind"] = kind
-            f.attrs["schema_version"] = SCHEMA_VERSION
-            f.attrs["bmmplace_version"] = __version__
-            f.attrs["config_json"] = prov.config_json
-            f.attrs["config_sha256"] = sha256_text(prov.config_json)
-            f.attrs["inputs_json"] = canonical_json(prov.inputs)
-            f.attrs["cache_key"] = key
-            f.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-            f.attrs["libraries_json"] = canonical_json(library_versions())
-            fill(f)
-            f.flush()
-        _fsync(tmp)
+        _write_bytes(tmp, image)
         os.replace(tmp, path)
         _fsync_dir(path.parent)
     except OSError as err:
@@ -173,12 +178,27 @@ def write_json_atomic(path, obj) -> None:
         raise
 
 
-def _fsync(path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+def _h5_image(fill) -> bytes:
+    """The bytes of an HDF5 file made by ``fill(h5file)``, built entirely in memory.
+
+    HDF5 reports a failed write (disk full, file size limit) from wherever its caches happen to
+    flush — sometimes as a RuntimeError from a destructor, sometimes by crashing the process —
+    so artifacts are never written through it: the file image is made with the ``core`` driver
+    and no backing store, and written out by ``_write_bytes``.  Peak memory is the artifact's
+    (compressed) size on top of the arrays the stage already holds.
+    """
+    with h5py.File(f"bmmplace-{os.getpid()}-{id(fill)}.h5", "w", driver="core", backing_store=False) as f:
+        fill(f)
+        f.flush()
+        return f.id.get_file_image()
+
+
+def _write_bytes(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` and fsync it; raises OSError (e.g. EFBIG, ENOSPC, EROFS)."""
+    with open(path, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
 
 
 def _fsync_dir(path) -> None:
@@ -260,14 +280,18 @@ def write_checkpoint(path, arrays: dict) -> None:
     """An internal checkpoint (no kind): a flat dict of arrays, written atomically."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
+
+    def fill(f):
+        for key, value in arrays.items():
+            value = np.asarray(value)
+            if value.dtype.kind in "OU":
+                write_strings(f, key, value.ravel().tolist())
+            else:
+                f.create_dataset(key, data=value)
+
+    image = _h5_image(fill)
     try:
-        with h5py.File(tmp, "w") as f:
-            for key, value in arrays.items():
-                value = np.asarray(value)
-                if value.dtype.kind in "OU":
-                    write_strings(f, key, value.ravel().tolist())
-                else:
-                    f.create_dataset(key, data=value)
+        _write_bytes(tmp, image)
         os.replace(tmp, path)
     except OSError as err:
         _unlink(tmp)
