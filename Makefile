@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 reproduce: $(STAMP)
-	$(BIN)/bmmplace run -c configs/sample.yaml -o runs/sample
+	$(BIN)/bmmplace run -c configs/sample.yaml -o runs/sample --combinations
 	$(BIN)/bmmplace report runs/sample
 
 test: $(STAMP)

@@ -142,13 +142,23 @@ def cli():
     """
 
 
+def _combinations_option(fn):
+    return click.option("--combinations", is_flag=True,
+                        help="Also fit, match and score every subset of the FIM's blocks and the baselines "
+                             "(combinations.csv/.md). Same as --set evaluate.combinations=true.")(fn)
+
+
+def _with_combinations(sets, combinations: bool):
+    return (*sets, "evaluate.combinations=true") if combinations else sets
+
+
 def _make_stage_command(name: str):
     @common_options
     @guarded
-    def command(config_file, out, sets, force, on_bad_input, quiet, verbose):
+    def command(config_file, out, sets, force, on_bad_input, quiet, verbose, combinations=False):
         from .pipeline import RunLock, run_stage
         _setup_logging(quiet, verbose)
-        ctx = _context(config_file, sets, out, force, quiet, on_bad_input)
+        ctx = _context(config_file, _with_combinations(sets, combinations), out, force, quiet, on_bad_input)
         with RunLock(ctx.run_dir):
             ran = run_stage(ctx, name)
         if not ran and not quiet:
@@ -156,6 +166,8 @@ def _make_stage_command(name: str):
         code = _skipped_summary(ctx) if name == "extract" else 0
         if code:
             sys.exit(code)
+    if name == "evaluate":
+        command = _combinations_option(command)
     command.__doc__ = STAGE_HELP[name]
     return cli.command(name, help=STAGE_HELP[name], short_help=STAGE_HELP[name].split(" (")[0])(command)
 
@@ -166,8 +178,9 @@ for _name in STAGE_HELP:
 
 @cli.command("run")
 @common_options
+@_combinations_option
 @guarded
-def run_cmd(config_file, out, sets, force, on_bad_input, quiet, verbose):
+def run_cmd(config_file, out, sets, force, on_bad_input, quiet, verbose, combinations):
     """Run every stage in order, skipping each one that is up to date.
 
     \b
@@ -176,7 +189,7 @@ def run_cmd(config_file, out, sets, force, on_bad_input, quiet, verbose):
     """
     from .pipeline import STAGES, RunLock, run_all
     _setup_logging(quiet, verbose)
-    ctx = _context(config_file, sets, out, force, quiet, on_bad_input)
+    ctx = _context(config_file, _with_combinations(sets, combinations), out, force, quiet, on_bad_input)
     with RunLock(ctx.run_dir):
         run_all(ctx)
     if not quiet:
@@ -220,6 +233,39 @@ def inspect_cmd(artifact, verbose):
     """Show an artifact's kind, schema version, provenance, datasets and shapes."""
     from .schema import describe
     click.echo(describe(artifact))
+
+
+@cli.command("report")
+@click.argument("run_dir", type=click.Path(file_okay=False))
+@click.option("--queries", default=None, metavar="VIEWS",
+              help="Working views given a posterior panel, comma-separated positions or ids, e.g. 2,9,52 "
+                   "(default: evaluate.report_queries of the run, else three spread over the views).")
+@click.option("-q", "--quiet", is_flag=True, help="Warnings and errors only.")
+@click.option("-v", "--verbose", is_flag=True, help="Debug logging; tracebacks on error.")
+@guarded
+def report_cmd(run_dir, queries, quiet, verbose):
+    """Write RUN_DIR/report/: the FIM, posterior, PR and trajectory pictures and report.html.
+
+    \b
+    Example:
+      bmmplace run -c configs/sample.yaml -o runs/sample --combinations
+      bmmplace report runs/sample --queries 2,9,52
+    """
+    from .pipeline import RunLock
+    from .report import write_report
+    _setup_logging(quiet, verbose)
+    wanted = None if queries is None else [q for q in queries.split(",") if q.strip()]
+    if not Path(run_dir).is_dir():
+        raise ConfigError("run directory not found", path=run_dir,
+                          hint="give the -o/--out directory of a finished `bmmplace run`")
+    with RunLock(Path(run_dir)):
+        path = write_report(run_dir, queries=wanted, progress=not quiet and sys.stderr.isatty())
+    table = Path(run_dir) / "combinations.md"
+    if table.exists() and (Path(run_dir) / "report" / "combinations.md").exists():
+        click.echo(table.read_text(), nl=False)
+    elif not quiet:
+        click.echo("no combination table: run `bmmplace evaluate --combinations` for one", err=True)
+    click.echo(f"report: {path}")
 
 
 def main(argv=None) -> None:
