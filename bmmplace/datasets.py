@@ -215,7 +215,8 @@ def _read_poses_csv(path: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
         raise DataError("poses.csv not found", path=path,
                         hint="a sequences folder needs poses.csv with columns view,timestamp,x,y,theta")
     ids, stamps, poses = [], [], []
-    with open(path, newline="") as fh:
+    # Undecodable bytes become U+FFFD and then fail the header or number checks with a line.
+    with open(path, newline="", encoding="utf-8-sig", errors="replace") as fh:
         reader = csv.reader(fh)
         header = next(reader, None)
         want = ["view", "timestamp", "x", "y", "theta"]

@@ -45,6 +45,7 @@ import io
 import logging
 import math
 import re
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -141,7 +142,7 @@ def is_laser_log(path) -> bool:
                 head = line.split(None, 1)
                 if head and head[0] in LASER_KEYWORDS:
                     return True
-    except (OSError, EOFError, DataError, gzip.BadGzipFile):
+    except (OSError, EOFError, DataError, gzip.BadGzipFile, zlib.error):
         return False
     return False
 
@@ -320,7 +321,7 @@ def read_laser_log(path, *, on_bad_input: str = "fail", flaser_max_range: float 
                             raise _Bad(f"{key} vertex ids {tok[1]!r} {tok[2]!r} are not integers") from None
                 except _Bad as why:
                     bad(lineno, str(why))
-    except (OSError, EOFError, gzip.BadGzipFile) as err:
+    except (OSError, EOFError, gzip.BadGzipFile, zlib.error) as err:
         raise DataError(f"cannot read the laser log: {err}", path=p,
                         hint="the file may be truncated or not gzip; re-download it") from err
 
