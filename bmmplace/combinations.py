@@ -25,8 +25,8 @@ them joined by ``+`` (``laser/lines+laser/boundary+laser/hu``).
   3. the paper's three laser types together (``lines``, ``boundary``, ``hu``; Section III),
      alone and, when the run has cameras, with every camera.
 
-  That is at most 2^s − 1 + 2t + 2 rows (s sensors, t laser types): 18 for two cameras and
-  five laser types.  Subsets with the same blocks are listed once.
+  That is at most 2^s − 1 + 2t + 2 rows (s sensors, t laser types): 19 for two cameras and
+  five laser types, 12 for a laser alone.  Subsets with the same blocks are listed once.
 
 Either way at most ``evaluate.max_combinations`` subsets are fitted (a ``ConfigError``
 otherwise).  The subset with every block of the FIM is the run itself: its row is read from
@@ -151,8 +151,8 @@ def plan_subsets(available, spec=None, max_subsets: int = 64) -> list[Subset]:
     """The subsets of FIM blocks to evaluate (see the module docstring), in a stable order.
 
     ``available``: the FIM's block labels in row order; ``spec``: ``evaluate.combination_blocks``.
-    Blocks within a subset keep the FIM's order; subsets are listed by number of blocks, the
-    full set last.
+    Blocks within a subset keep the FIM's order; subsets keep the order of the module
+    docstring's scheme (or of the units, by number of units), the full set last.
     """
     available = list(available)
     if spec is None:
@@ -179,7 +179,7 @@ def plan_subsets(available, spec=None, max_subsets: int = 64) -> list[Subset]:
             seen.add(key)
             subsets.append(key)
     full = tuple(available)
-    subsets.sort(key=lambda s: (s == full, len(s), [order[b] for b in s]))
+    subsets.sort(key=lambda s: s == full)        # stable: the plan's order, the run's own set last
     if len(subsets) > max_subsets:
         raise ConfigError(f"{len(subsets)} subsets of blocks, more than evaluate.max_combinations ({max_subsets})",
                           path="config", hint="raise evaluate.max_combinations or list units in evaluate.combination_blocks")

@@ -8,7 +8,8 @@ was evaluated with ``--combinations``, ``combinations.h5``/``.csv``) and writes
   all together (Fig. 5): features × places, a black pixel is a one, rows grouped by block with
   the block's label and bit count.  Tall matrices are max-pooled over rows (within each block)
   to at most ``FIM_MAX_ROWS`` pixel rows, so a pixel is black when any of its bits is set;
-  the title says by how much;
+  the title says by how much; a block of a few bits is drawn with its rows repeated up to
+  ``FIM_MIN_BLOCK_SHARE`` of the height (noted in the title);
 * ``posterior_<view>.png`` — the posterior over the reference places of a chosen working view,
   one panel per sensor combination (Fig. 6), the true places shaded;
 * ``pr_curves.png`` — precision–recall curves of every combination and baseline;
@@ -44,6 +45,7 @@ __all__ = ["write_report", "plot_fim", "plot_posteriors", "plot_pr_curves", "plo
 REPORT_DIR = "report"
 FIM_MAX_ROWS = 900      # pixel rows of a FIM picture at most (rows are max-pooled above this)
 FIM_MAX_COLS = 1200     # pixel columns at most (places are max-pooled above this)
+FIM_MIN_BLOCK_SHARE = 0.06  # a block is drawn at least this share of the picture's height
 DPI = 110
 MAX_WRONG_LINES = 60    # trajectory: draw a line to the best place of at most this many wrong views
 
@@ -95,11 +97,22 @@ def plot_fim(path, fim, row_blocks, *, title: str) -> Path:
     order = list(dict.fromkeys(labels.tolist()))
     factor = max(1, math.ceil(n_rows / FIM_MAX_ROWS))
     cfactor = max(1, math.ceil(n_places / FIM_MAX_COLS))
-    parts, spans, start = [], [], 0
+    natural = {b: math.ceil(int((labels == b).sum()) / factor) for b in order}
+    # A block of a few bits beside thousands would be one invisible pixel row (Table I has 9):
+    # repeat its rows up to a minimum share of the picture, and say so in the title.
+    min_rows = math.ceil(FIM_MIN_BLOCK_SHARE * sum(natural.values())) if len(order) > 1 else 0
+    parts, spans, start, enlarged = [], [], 0, False
     for b in order:
         idx = np.flatnonzero(labels == b)
-        part = _pool(M[idx].toarray(), factor, axis=0)
+        f_b = factor
+        if 0 < natural[b] < min_rows:
+            # Pooled less (or not at all), then rows repeated: small blocks keep their detail.
+            f_b = max(1, len(idx) // min_rows)
+            enlarged = True
+        part = _pool(M[idx].toarray(), f_b, axis=0)
         part = _pool(part, cfactor, axis=1)
+        if 0 < part.shape[0] < min_rows:
+            part = np.repeat(part, math.ceil(min_rows / part.shape[0]), axis=0)
         parts.append(part)
         spans.append((b, start, start + part.shape[0], len(idx), float(M[idx].mean()) if len(idx) else 0.0))
         start += part.shape[0]
@@ -117,8 +130,12 @@ def plot_fim(path, fim, row_blocks, *, title: str) -> Path:
     ax.set_xlabel("reference place (view index)" + (f", {cfactor} per pixel" if cfactor > 1 else ""))
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_ylabel("binary features, grouped by block")
-    pooled = "" if factor == 1 and cfactor == 1 else (
-        f"\n(max-pooled: {factor} feature rows" + (f" × {cfactor} places" if cfactor > 1 else "") + " per pixel)")
+    notes = []
+    if factor > 1 or cfactor > 1:
+        notes.append(f"max-pooled: {factor} feature rows" + (f" × {cfactor} places" if cfactor > 1 else "") + " per pixel")
+    if enlarged:
+        notes.append(f"blocks under {FIM_MIN_BLOCK_SHARE:.0%} of the height drawn enlarged")
+    pooled = f"\n({'; '.join(notes)})" if notes else ""
     ax.set_title(f"{title}: {n_rows} features × {n_places} places{pooled}", fontsize=10)
     return _save(fig, Path(path))
 
@@ -134,9 +151,9 @@ def plot_posteriors(path, panels, truth_row, *, title: str) -> Path:
     n = max(1, len(panels))
     truth_row = np.asarray(truth_row, dtype=bool)
     n_places = len(truth_row)
-    height = max(3.2, 1.1 + 1.05 * n)
+    height = max(3.2, 1.2 + 1.05 * n)
     fig = _figure(10.0, height)
-    gs = fig.add_gridspec(n, 1, left=0.30, right=0.97, top=1 - 0.55 / height, bottom=0.6 / height, hspace=0.25)
+    gs = fig.add_gridspec(n, 1, left=0.33, right=0.97, top=1 - 0.65 / height, bottom=0.6 / height, hspace=0.25)
     true_idx = np.flatnonzero(truth_row)
     x = np.arange(n_places)
     ax0 = None
@@ -155,6 +172,7 @@ def plot_posteriors(path, panels, truth_row, *, title: str) -> Path:
         ax.set_yticks([0, 0.5, 1])
         ax.tick_params(labelsize=7)
         verdict = "right" if ok else ("wrong" if len(true_idx) else "no true place")
+        name = name.replace(" + ", " +\n") if len(name) > 30 else name
         ax.text(-0.06, 0.5, f"{name}\nbest {best} ({verdict}), P={p[best]:.2f}" if 0 <= best < n_places else name,
                 transform=ax.transAxes, ha="right", va="center", fontsize=8)
         if i < len(panels) - 1:
@@ -164,39 +182,60 @@ def plot_posteriors(path, panels, truth_row, *, title: str) -> Path:
         ax0.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_xlabel("reference place (view index); green: true places, ▼ best place")
         fig.text(0.02, 0.5, "posterior P(V = i | V_obs), eq. 4", rotation=90, va="center", fontsize=9)
-    fig.suptitle(title, fontsize=11)
+    fig.suptitle(title, fontsize=11, y=1 - 0.2 / height)
     return _save(fig, Path(path))
 
 
 # --------------------------------------------------------------------------- PR curves
 
 def plot_pr_curves(path, curves, *, title: str) -> Path:
-    """``curves``: list of ``(label, recall, precision, kind)``, kind ``mixture``/``run``/baseline."""
+    """``curves``: list of ``(label, recall, precision, kind)``, kind ``mixture``/``run``/baseline.
+
+    Two panels when the table has both: (a) whole sensors, their subsets and the baselines;
+    (b) single feature types and groups of them (labels holding ``/``); the run is drawn in both.
+    """
     from matplotlib import colormaps
 
-    fig = _figure(11.0, 6.5)
-    ax = fig.add_axes([0.08, 0.10, 0.50, 0.80])
-    mix = [c for c in curves if c[3] in ("mixture", "run")]
+    run = [c for c in curves if c[3] == "run"]
     base = [c for c in curves if c[3] not in ("mixture", "run")]
-    cmap = colormaps["tab20"]
-    for i, (label, r, p, kind) in enumerate(mix):
-        ax.plot(np.r_[0.0, r], np.r_[p[:1] if len(p) else [1.0], p], drawstyle="steps-post",
-                lw=2.6 if kind == "run" else 1.3, color="black" if kind == "run" else cmap(i % 20),
-                label=label + ("  (the run)" if kind == "run" else ""))
-    styles = ["--", ":", "-.", (0, (5, 1, 1, 1))]
-    for i, (label, r, p, kind) in enumerate(base):
-        ax.plot(np.r_[0.0, r], np.r_[p[:1] if len(p) else [1.0], p], drawstyle="steps-post", lw=1.4,
-                ls=styles[i % len(styles)], color="dimgray", label=label)
-    # Recall stops at recall@1 (every view accepted): zoom to it rather than leave [r, 1] empty.
+    sensors = [c for c in curves if c[3] == "mixture" and "/" not in c[0]]
+    types = [c for c in curves if c[3] == "mixture" and "/" in c[0]]
+    panels = [("(a) sensors and baselines", sensors + run + base)]
+    if types:
+        panels.append(("(b) feature types", types + run))
+    if not sensors and not base:
+        panels = [("", types + run)]
     top = max([float(np.nanmax(r)) for _, r, _, _ in curves if len(r) and not np.isnan(r).all()] or [1.0])
-    ax.set_xlim(0, min(1.0, 1.08 * top + 0.02))
-    ax.set_ylim(0, 1.02)
-    ax.set_xlabel("recall")
-    ax.set_ylabel("precision")
-    ax.grid(alpha=0.3)
-    ax.set_title(title, fontsize=11)
-    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=7.5, frameon=False,
-              title="combination / baseline", title_fontsize=8)
+    n_leg = max(math.ceil(len(items) / 2) for _, items in panels)
+    width, ax_h, leg_h = 6.2 * len(panels) + 0.6, 4.6, 0.5 + 0.19 * n_leg
+    height = 1.3 + ax_h + leg_h
+    fig = _figure(width, height)
+    cmap = colormaps["tab20"]
+    styles = ["--", ":", "-.", (0, (5, 1, 1, 1))]
+    for k, (name, items) in enumerate(panels):
+        ax = fig.add_axes([(0.7 + 6.2 * k) / width, (leg_h + 0.5) / height, 5.3 / width, ax_h / height])
+        n_mix = n_base = 0
+        for label, r, p, kind in items:
+            x, y = np.r_[0.0, r], np.r_[p[:1] if len(p) else [1.0], p]
+            if kind == "run":
+                ax.plot(x, y, drawstyle="steps-post", lw=2.6, color="black", label=label + "  (the run)")
+            elif kind == "mixture":
+                ax.plot(x, y, drawstyle="steps-post", lw=1.4, color=cmap(n_mix % 20), label=label)
+                n_mix += 1
+            else:
+                ax.plot(x, y, drawstyle="steps-post", lw=1.5, ls=styles[n_base % len(styles)], color="dimgray",
+                        label=f"baseline {label}")
+                n_base += 1
+        # Recall stops at recall@1 (every view accepted): zoom to it rather than leave [r, 1] empty.
+        ax.set_xlim(0, min(1.0, 1.08 * top + 0.02))
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel("recall")
+        ax.set_ylabel("precision")
+        ax.grid(alpha=0.3)
+        ax.set_title(name, fontsize=10, loc="left")
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.55 / ax_h), ncol=2, fontsize=7.5,
+                  frameon=False)
+    fig.suptitle(title, fontsize=11, y=1 - 0.15 / height)
     return _save(fig, Path(path))
 
 
@@ -214,8 +253,9 @@ def plot_trajectory(path, ref_poses, work_poses, best_place, truth, *, title: st
     ok[valid] = truth[np.flatnonzero(valid), best[valid]]
     span = np.ptp(np.vstack([ref[:, :2], work[:, :2]]), axis=0) + 1e-9
     aspect = float(np.clip(span[1] / span[0], 0.35, 1.6))
-    fig = _figure(9.0, 1.4 + 7.0 * aspect)
-    ax = fig.add_axes([0.09, 0.08, 0.62, 0.84])
+    height = 1.4 + 7.0 * aspect
+    fig = _figure(9.0, height)
+    ax = fig.add_axes([0.09, 0.6 / height, 0.62, 1 - 1.0 / height])
     ax.plot(ref[:, 0], ref[:, 1], "-", color="0.75", lw=1.0, zorder=1)
     ax.plot(ref[:, 0], ref[:, 1], ".", color="0.55", ms=2.5, zorder=1, label=f"reference views ({len(ref)})")
     wrong = has & ~ok
