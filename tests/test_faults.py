@@ -10,10 +10,8 @@ one (``matches.h5`` ``log_posterior``; ``features.h5`` dataset by dataset).
 from __future__ import annotations
 
 import math
-import os
 import re
 import resource
-import shutil
 import signal
 import subprocess
 import sys

@@ -149,12 +149,12 @@ def test_set_overrides(sets):
         pass
 
 
-def test_billion_laughs_is_refused_or_bounded():
-    # Aliases are expanded by reference in safe_load; the merge must not blow up on them.
-    text = "a: &a [1, 1, 1, 1, 1, 1, 1, 1]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a]\nc: [*b, *b, *b, *b]\n"
+def test_yaml_aliases_are_no_way_round_validation(tmp_path):
+    # safe_load expands aliases by reference; the merge still refuses what they build.
+    p = tmp_path / "c.yaml"
+    p.write_text("a: &a [1, 1, 1, 1, 1, 1, 1, 1]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a]\nc: [*b, *b, *b, *b]\n")
     with pytest.raises(BmmError, match="unknown key 'a'"):
-        _tmp = tempfile.TemporaryDirectory()
-        with _tmp:
-            p = Path(_tmp.name) / "c.yaml"
-            p.write_text(text)
-            config.load(p)
+        config.load(p)
+    p.write_text("model: &m {max_iter: 5}\nmatch: *m\n")
+    with pytest.raises(BmmError, match="unknown key 'match.max_iter'"):
+        config.load(p)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import gzip
 import math
 import re
-import shutil
 from pathlib import Path
 
 import cv2
