@@ -1,0 +1,213 @@
+"""Sensor combinations: the subset plan, and the table of a real (small) run."""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from bmmplace.cli import cli
+from bmmplace.combinations import choose_queries, plan_subsets, read_combinations, subset_name
+from bmmplace.errors import ConfigError
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
+INTEL = SHARED / "laser" / "intel-corrected.log.gz"
+CAMPUS = SHARED / "images" / "campus"
+
+LASER = ["laser/boundary", "laser/hu", "laser/lines", "laser/polar", "laser/ranges"]
+ALL = ["camera1/sift", "camera2/sift", *LASER]
+
+
+# --------------------------------------------------------------------------- the plan
+
+def test_auto_plan_for_two_cameras_and_a_laser():
+    subs = plan_subsets(ALL)
+    names = [s.name for s in subs]
+    assert len(subs) == 19 == len({s.blocks for s in subs})
+    # 1. every subset of the sensors (Fig. 6), the full set last
+    for n in ("camera1", "camera2", "laser", "camera1 + camera2", "camera1 + laser", "camera2 + laser"):
+        assert n in names
+    assert subs[-1].name == "camera1 + camera2 + laser" and subs[-1].blocks == tuple(ALL)
+    # 2. each laser type alone and all but one
+    for b in LASER:
+        assert (b,) in [s.blocks for s in subs]
+        assert tuple(x for x in LASER if x != b) in [s.blocks for s in subs]
+    # 3. the paper's laser, alone and with the cameras
+    assert "laser/boundary+hu+lines" in names
+    assert "camera1 + camera2 + laser/boundary+hu+lines" in names
+
+
+def test_auto_plan_for_a_laser_log_and_for_one_camera():
+    subs = plan_subsets(LASER)
+    assert len(subs) == 12 and subs[-1].name == "laser"
+    assert [s.name for s in plan_subsets(["camera1/sift"])] == ["camera1"]
+    # Two laser types: no leave-one-out (it would repeat the singles); no paper types: no paper row.
+    assert [s.name for s in plan_subsets(["laser/polar", "laser/ranges"])] == ["laser/polar", "laser/ranges", "laser"]
+
+
+def test_explicit_units_give_every_subset():
+    subs = plan_subsets(ALL, ["camera1", "laser/lines+laser/hu", "camera2/sift"])
+    assert len(subs) == 7
+    assert ("camera1/sift", "laser/hu", "laser/lines") in [s.blocks for s in subs]
+    assert subs[-1].blocks == ("camera1/sift", "camera2/sift", "laser/hu", "laser/lines")
+
+
+def test_explicit_units_refused():
+    with pytest.raises(ConfigError, match="'laser/sift', which this run's FIM does not have"):
+        plan_subsets(ALL, ["laser/sift"])
+    with pytest.raises(ConfigError, match="127 subsets, more than evaluate.max_combinations \\(64\\)"):
+        plan_subsets(ALL, ALL)
+    with pytest.raises(ConfigError, match="null or a non-empty list"):
+        plan_subsets(ALL, "laser")
+    with pytest.raises(ConfigError, match="more than evaluate.max_combinations \\(5\\)"):
+        plan_subsets(ALL, None, max_subsets=5)
+
+
+def test_subset_names():
+    assert subset_name(["camera1/sift", "laser/hu", "laser/lines"], ALL) == "camera1 + laser/hu+lines"
+    assert subset_name(LASER, ALL) == "laser"
+
+
+def test_choose_queries():
+    truth = np.zeros((12, 4), bool)
+    truth[6:, 0] = True                         # only views 6..11 have a true place
+    assert choose_queries(12, truth) == [7, 9, 11]
+    assert choose_queries(3, None) == [0, 1, 2]
+    assert choose_queries(5, None, ["b", "3", 0], query_ids=["a", "b", "c", "d", "e"]) == [1, 3, 0]
+    with pytest.raises(ConfigError, match="position 9 is out of range"):
+        choose_queries(5, None, [9])
+    with pytest.raises(ConfigError, match="'zz' is neither a view id nor a position"):
+        choose_queries(5, None, ["zz"], query_ids=["a"])
+
+
+# --------------------------------------------------------------------------- real runs
+
+def _run(args):
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 0, res.output
+    return res
+
+
+@pytest.fixture(scope="module")
+def intel_run(tmp_path_factory):
+    if not INTEL.exists():
+        pytest.skip(f"{INTEL} is not available")
+    out = tmp_path_factory.mktemp("intel") / "run"
+    _run(["run", "-q", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={INTEL}",
+          "--set", "dataset.max_views=200", "-o", str(out), "--combinations"])
+    return out
+
+
+def _csv(run):
+    with (run / "combinations.csv").open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_table_has_one_row_per_subset_and_baseline(intel_run):
+    rows = _csv(intel_run)
+    fim_blocks = sorted({r["blocks"] for r in rows if r["method"] == "mixture"})
+    plan = plan_subsets(LASER)
+    assert [r["name"] for r in rows if r["method"] == "mixture"] == [s.name for s in plan]
+    assert len(fim_blocks) == len(plan)
+    base = [r for r in rows if r["method"] != "mixture"]
+    assert [r["method"] for r in base] == ["cosine", "jaccard", "tfidf", "tfidf-l1"]
+    assert all(r["blocks"] == ";".join(LASER) for r in base)
+    for r in rows:
+        assert r["status"] in ("ok", "from run"), r
+        for k in ("recall_at_1", "recall_at_5", "recall_at_10", "auc_pr", "recall_at_100_precision"):
+            assert 0.0 <= float(r[k]) <= 1.0
+        assert float(r["recall_at_1"]) <= float(r["recall_at_5"]) <= float(r["recall_at_10"])
+        assert int(r["n_queries"]) == 100
+    # The Markdown table: one line per row (plus header and rule).
+    md = (intel_run / "combinations.md").read_text()
+    assert sum(1 for line in md.splitlines() if line.startswith("| ")) == len(rows) + 1
+
+
+def test_full_set_row_is_the_run(intel_run):
+    rows = _csv(intel_run)
+    metrics = json.loads((intel_run / "metrics.json").read_text())
+    run_row = [r for r in rows if r["status"] == "from run"]
+    assert len(run_row) == 1 and run_row[0]["name"] == "laser"
+    for k in ("recall_at_1", "recall_at_5", "recall_at_10", "auc_pr", "recall_at_100_precision"):
+        assert float(run_row[0][k]) == pytest.approx(metrics[k])
+    assert metrics["combinations"] == "combinations.csv"
+    # n_bits add up: the singles partition the FIM's rows.
+    singles = [r for r in rows if r["method"] == "mixture" and r["blocks"].count(";") == 0 and r["name"] != "laser"]
+    assert sum(int(r["n_bits"]) for r in singles) == int(run_row[0]["n_bits"])
+
+
+def test_subset_row_equals_a_run_on_those_blocks(intel_run, tmp_path):
+    """A combination row is what train-em, match and evaluate give with fim.blocks set to it."""
+    out = tmp_path / "ranges"
+    _run(["run", "-q", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={INTEL}",
+          "--set", "dataset.max_views=200", "--set", "fim.blocks=[laser/ranges]", "-o", str(out)])
+    metrics = json.loads((out / "metrics.json").read_text())
+    row = next(r for r in _csv(intel_run) if r["name"] == "laser/ranges" and r["method"] == "mixture")
+    for k in ("recall_at_1", "recall_at_5", "auc_pr", "recall_at_100_precision"):
+        assert float(row[k]) == pytest.approx(metrics[k], abs=1e-12), k
+
+
+def test_stored_arrays(intel_run):
+    c = read_combinations(intel_run)
+    n = len(c["rows"])
+    assert c["best_place"].shape == (n, 100) and c["confidence"].shape == (n, 100)
+    assert c["truth"].shape == (100, 100)
+    mix = [i for i, m in enumerate(c["methods"]) if m == "mixture"]
+    assert c["posterior_of"].tolist() == mix
+    assert c["posterior"].shape == (len(mix), 100, 100)
+    np.testing.assert_allclose(c["posterior"].sum(axis=2), 1.0, rtol=1e-4)
+    # The stored best place is the posterior's argmax, and 'correct' at 1 matches recall@1.
+    for slab, row in enumerate(c["posterior_of"]):
+        np.testing.assert_array_equal(np.argmax(c["posterior"][slab], axis=1), c["best_place"][row])
+        has = c["truth"].any(axis=1)
+        hits = c["truth"][np.arange(100), c["best_place"][row]][has].mean()
+        assert hits == pytest.approx(float(c["rows"][row]["recall_at_1"]))
+    assert c["cache_key"] == json.loads((intel_run / "metrics.json").read_text())["provenance"]["cache_key"]
+
+
+def test_explicit_units_and_per_subset_baselines_rerun_only_evaluate(intel_run, tmp_path):
+    import shutil
+    run = tmp_path / "copy"
+    shutil.copytree(intel_run, run)
+    res = CliRunner().invoke(cli, ["run", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={INTEL}",
+                                   "--set", "dataset.max_views=200", "-o", str(run), "--combinations",
+                                   "--set", "evaluate.combination_blocks=[laser/lines, laser/polar]",
+                                   "--set", "evaluate.baselines_per_subset=true",
+                                   "--set", "evaluate.baselines=[jaccard]"])
+    assert res.exit_code == 0, res.output
+    for stage in ("extract", "binarise", "build-fim", "train-em", "match"):
+        assert f"  {stage:<10} up to date" in res.stderr
+    assert "  evaluate   up to date" not in res.stderr
+    rows = _csv(run)
+    assert [(r["name"], r["method"]) for r in rows] == [
+        ("laser/lines", "mixture"), ("laser/polar", "mixture"), ("laser/lines+polar", "mixture"),
+        ("jaccard (laser/lines)", "jaccard"), ("jaccard (laser/polar)", "jaccard"),
+        ("jaccard (laser/lines+polar)", "jaccard"), ("jaccard (laser)", "jaccard")]
+
+
+def test_bad_baseline_name_is_a_usage_error(intel_run, tmp_path):
+    import shutil
+    run = tmp_path / "copy"
+    shutil.copytree(intel_run, run)
+    res = CliRunner().invoke(cli, ["evaluate", "-q", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={INTEL}",
+                                   "--set", "dataset.max_views=200", "-o", str(run), "--combinations",
+                                   "--set", "evaluate.baselines=[cosine, bm25]"])
+    assert res.exit_code == 2
+    assert res.stderr.strip() == ("Error: config: evaluate.baselines names 'bm25', which is not a baseline "
+                                  "(choose from cosine, jaccard, tfidf, tfidf-l1)")
+
+
+def test_campus_one_camera(tmp_path):
+    if not CAMPUS.exists():
+        pytest.skip(f"{CAMPUS} is not available")
+    out = tmp_path / "campus"
+    _run(["run", "-q", "-c", "configs/image-folders.yaml", "--set", f"dataset.reference={CAMPUS}",
+          "--set", f"dataset.working={CAMPUS / 'holdout'}", "--set", f"dataset.ground_truth={CAMPUS / 'ground_truth.csv'}",
+          "-o", str(out), "--combinations"])
+    rows = _csv(out)
+    assert [r["name"] for r in rows] == ["camera1", "cosine (camera1)", "jaccard (camera1)", "tfidf (camera1)",
+                                         "tfidf-l1 (camera1)"]
+    assert all(int(r["n_queries"]) == 5 for r in rows)
