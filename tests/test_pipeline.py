@@ -144,3 +144,19 @@ def test_second_process_on_the_same_run_dir_fails_at_once(tmp_path):
     # The lock of a killed process is taken over.
     with pipeline.RunLock(run):
         assert (run / ".lock").read_text().strip() == str(os.getpid())
+
+
+def test_same_config_gives_identical_artifacts(campus_run, tmp_path):
+    import h5py
+    import numpy as np
+
+    run = tmp_path / "again"
+    res = CliRunner().invoke(cli, ["run", *campus_args(run)])
+    assert res.exit_code == 0, res.output
+    assert keys(run) == keys(campus_run)
+    for name in ("binary.h5", "fim.h5", "model.h5", "matches.h5"):
+        with h5py.File(run / name) as a, h5py.File(campus_run / name) as b:
+            names = []
+            a.visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) else None)
+            for n in names:
+                np.testing.assert_array_equal(a[n][()], b[n][()], err_msg=f"{name}:{n}")
