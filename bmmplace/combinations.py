@@ -59,7 +59,7 @@ from .errors import BmmError, ConfigError
 log = logging.getLogger(__name__)
 
 __all__ = ["Subset", "plan_subsets", "subset_name", "write_combinations", "read_combinations",
-           "table_markdown", "choose_queries", "TABLE_COLUMNS", "PAPER_LASER_TYPES"]
+           "write_text_atomic", "table_markdown", "choose_queries", "TABLE_COLUMNS", "PAPER_LASER_TYPES"]
 
 CSV_NAME = "combinations.csv"
 MD_NAME = "combinations.md"
@@ -356,7 +356,7 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str) -> list[dict]
                              round(time.perf_counter() - t0, 3), "ok"), c, s, confidence, False)
 
     _write_csv(ctx.run_dir / CSV_NAME, rows)
-    _write_text(ctx.run_dir / MD_NAME, table_markdown(rows, source=source) + "\n")
+    write_text_atomic(ctx.run_dir / MD_NAME, table_markdown(rows, source=source) + "\n")
     arrays = {
         "cache_key": np.asarray([cache_key], dtype=object),
         "names": np.asarray([r["name"] for r in rows], dtype=object),
@@ -416,21 +416,33 @@ def _num(value):
         return None
 
 
-def _write_text(path: Path, text: str) -> None:
+def _atomic(path: Path, write) -> None:
+    """``write(file)`` into ``path.tmp``, then rename; a failed write is one ``RunError``."""
+    from .errors import RunError
+
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    try:
+        with tmp.open("w", newline="", encoding="utf-8") as fh:
+            write(fh)
+        os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise RunError(f"cannot write file: {err.strerror or err}", path=path,
+                       hint="check free disk space and that the run directory is writable") from err
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    _atomic(Path(path), lambda fh: fh.write(text))
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as fh:
+    def write(fh):
         w = csv.DictWriter(fh, fieldnames=list(TABLE_COLUMNS))
         w.writeheader()
         for r in rows:
             w.writerow({k: ("" if r.get(k) is None else (repr(r[k]) if isinstance(r[k], float) else r[k]))
                         for k in TABLE_COLUMNS})
-    os.replace(tmp, path)
+    _atomic(Path(path), write)
 
 
 def read_combinations(run_dir) -> dict | None:

@@ -4,9 +4,9 @@ This module owns ``RUN_DIR/report/``: ``bmmplace report RUN_DIR`` reads the arti
 finished run (``fim.h5``, ``matches.h5``, ``features.h5``, ``metrics.json`` and, when the run
 was evaluated with ``--combinations``, ``combinations.h5``/``.csv``) and writes
 
-* ``fim_<sensor>.png`` and ``fim_all.png`` — the Feature Incidence Matrix of each sensor and of
-  all together (Fig. 5): features × places, a black pixel is a one, rows grouped by block with
-  the block's label and bit count.  Tall matrices are max-pooled over rows (within each block)
+* ``fim_<sensor>.png`` and, with several sensors, ``fim_all.png`` — the Feature Incidence
+  Matrix of each sensor and of all together (Fig. 5): features × places, a black pixel is a
+  one, rows grouped by block with the block's label and bit count.  Tall matrices are max-pooled over rows (within each block)
   to at most ``FIM_MAX_ROWS`` pixel rows, so a pixel is black when any of its bits is set;
   the title says by how much; a block of a few bits is drawn with its rows repeated up to
   ``FIM_MIN_BLOCK_SHARE`` of the height (noted in the title);
@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.ticker import MaxNLocator
+from tqdm import tqdm
 
 from . import schema
 from .errors import ArtifactError
@@ -62,9 +63,16 @@ def _figure(width: float, height: float):
 
 
 def _save(fig, path: Path) -> Path:
+    from .errors import RunError
+
     tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=DPI, format="png")
-    os.replace(tmp, path)
+    try:
+        fig.savefig(tmp, dpi=DPI, format="png")
+        os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise RunError(f"cannot write picture: {err.strerror or err}", path=path,
+                       hint="check free disk space and that the run directory is writable") from err
     return path
 
 
@@ -346,7 +354,7 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
     ``queries``: working views (positions or ids) given a posterior panel; None takes
     ``evaluate.report_queries`` of the run, else three views (``combinations.choose_queries``).
     """
-    from .combinations import choose_queries, read_combinations, table_markdown
+    from .combinations import choose_queries, read_combinations
     from .fim import read_fim
     from .match import read_matches
 
@@ -402,7 +410,7 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
         wanted = metrics.get("provenance", {}).get("config", {}).get("evaluate", {}).get("report_queries")
     picks = choose_queries(n_q, truth, wanted, m["query_ids"])
     run_post = np.exp(m["log_posterior"] - m["log_posterior"].max(axis=1, keepdims=True)) if n_p else None
-    for q in picks:
+    for q in tqdm(picks, disable=not progress, desc="posterior pictures", unit="view"):
         panels = []
         stored = [] if combos is None else list(np.asarray(combos["posterior_rows"]).tolist())
         if combos is not None and q in stored:
@@ -454,16 +462,16 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
 
     if combos is not None:
         # Copies beside report.html, so the folder links only to its own files.
-        import shutil
+        from .combinations import write_text_atomic
         for name in ("combinations.csv", "combinations.md"):
-            shutil.copyfile(run_dir / name, out / name)
+            write_text_atomic(out / name, (run_dir / name).read_text(encoding="utf-8"))
     html_path = out / "report.html"
-    _write_html(html_path, run_dir, metrics, combos, figures, table_markdown)
+    _write_html(html_path, run_dir, metrics, combos, figures)
     log.info("report: %d pictures and %s", len(figures), html_path)
     return html_path
 
 
-def _write_html(path: Path, run_dir: Path, metrics: dict, combos, figures, table_markdown) -> None:
+def _write_html(path: Path, run_dir: Path, metrics: dict, combos, figures) -> None:
     keys = [k for k in metrics if k not in ("provenance",)]
     parts = ["<!DOCTYPE html>", "<html lang=\"en\"><head><meta charset=\"utf-8\">",
              f"<title>bmmplace report: {html.escape(str(run_dir))}</title>", f"<style>{_CSS}</style></head><body>",
@@ -497,6 +505,5 @@ def _write_html(path: Path, run_dir: Path, metrics: dict, combos, figures, table
     parts.append("<h2>Provenance</h2><details><summary>config and inputs of the evaluation</summary>"
                  f"<pre>{html.escape(json.dumps(prov, indent=2))}</pre></details>")
     parts.append("</body></html>")
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("\n".join(parts) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    from .combinations import write_text_atomic
+    write_text_atomic(path, "\n".join(parts) + "\n")
