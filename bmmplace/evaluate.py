@@ -26,9 +26,12 @@ def load_truth(ctx, query_ids, place_ids):
         edges = [tuple(e) for e in f["truth/loop_edges"].asstr()[()].tolist()] if f["truth/loop_edges"].size else []
     qp = np.asarray(work["poses"]) if np.isfinite(work["poses"]).all() else None
     pp = np.asarray(ref["poses"]) if np.isfinite(ref["poses"]).all() else None
+    csv_path = ctx.cfg["dataset"].get("ground_truth")
+    if ctx.cfg["evaluate"].get("truth", "auto") == "auto" and qp is None and not edges and not csv_path:
+        return None, "none"
     return build_truth(ctx.cfg["evaluate"], query_ids=query_ids, place_ids=place_ids,
                        query_poses=qp, place_poses=pp, loop_edges=edges or None,
-                       csv_path=ctx.cfg["dataset"].get("ground_truth"))
+                       csv_path=csv_path)
 
 
 def run(ctx, prov: schema.Provenance) -> None:
@@ -37,6 +40,18 @@ def run(ctx, prov: schema.Provenance) -> None:
     with schema.open_artifact(ctx.path("match"), "matches") as g:
         m = read_matches(g)
     truth, source = load_truth(ctx, m["query_ids"], m["place_ids"])
+    if truth is None:
+        # Unlabelled data (image folders without a CSV): the matches stand; nothing to score.
+        log.warning("evaluate: no ground truth (no poses, loop edges or dataset.ground_truth); "
+                    "metrics.json records the run without scores")
+        metrics = {"n_queries": len(m["query_ids"]), "n_queries_with_match": None,
+                   "n_places": len(m["place_ids"]), "radius_m": None, "recall_at_1": None,
+                   "recall_at_5": None, "recall_at_10": None, "auc_pr": None,
+                   "recall_at_100_precision": None, "truth_source": "none",
+                   "provenance": {"cache_key": prov.key("metrics"), "inputs": prov.inputs,
+                                  "config": prov.config}}
+        schema.write_json_atomic(ctx.path("evaluate"), metrics)
+        return
     ecfg = ctx.cfg["evaluate"]
     metrics, curve = evaluate_matches(
         m["log_posterior"], truth, p_new=m["p_new"] if ecfg.get("use_p_new", True) else None,

@@ -103,29 +103,30 @@ def raw_inputs(cfg: dict, stage: Stage) -> dict:
     return out
 
 
-def artifact_key(path: Path) -> str | None:
-    """The cache key recorded in an artifact (``.h5`` or ``metrics.json``), or None."""
+def _recorded(path: Path) -> tuple[str | None, dict | None]:
+    """(cache key, inputs) recorded in an artifact (``.h5`` or ``metrics.json``), or Nones."""
     if not path.exists():
-        return None
+        return None, None
     if path.suffix == ".json":
         try:
-            return json.loads(path.read_text()).get("provenance", {}).get("cache_key")
+            prov = json.loads(path.read_text()).get("provenance", {})
+            return prov.get("cache_key"), prov.get("inputs")
         except (OSError, ValueError, AttributeError):
-            return None
+            return None, None
     attrs = schema.read_attrs(path)
-    return None if attrs is None else attrs.get("cache_key")
+    if attrs is None:
+        return None, None
+    return attrs.get("cache_key"), json.loads(attrs.get("inputs_json", "{}"))
+
+
+def artifact_key(path: Path) -> str | None:
+    """The cache key recorded in an artifact, or None when missing or unreadable."""
+    return _recorded(path)[0]
 
 
 def artifact_inputs(path: Path) -> dict | None:
-    if not path.exists():
-        return None
-    if path.suffix == ".json":
-        try:
-            return json.loads(path.read_text()).get("provenance", {}).get("inputs")
-        except (OSError, ValueError, AttributeError):
-            return None
-    attrs = schema.read_attrs(path)
-    return None if attrs is None else json.loads(attrs.get("inputs_json", "{}"))
+    """The inputs (upstream keys, raw-file hashes) recorded in an artifact, or None."""
+    return _recorded(path)[1]
 
 
 def provenance(ctx: Context, stage: Stage, *, check_upstream: bool = True) -> schema.Provenance:

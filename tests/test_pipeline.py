@@ -160,3 +160,16 @@ def test_same_config_gives_identical_artifacts(campus_run, tmp_path):
             a.visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) else None)
             for n in names:
                 np.testing.assert_array_equal(a[n][()], b[n][()], err_msg=f"{name}:{n}")
+
+
+def test_unlabelled_image_folders_still_match(tmp_path):
+    import json
+    c = need(CAMPUS)
+    run = tmp_path / "run"
+    res = CliRunner().invoke(cli, ["run", "-c", "configs/image-folders.yaml", "--set", f"dataset.reference={c}",
+                                   "--set", f"dataset.working={c / 'holdout'}", "--set",
+                                   "extract.vision.n_features=50", "-o", str(run)])
+    assert res.exit_code == 0, res.output
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["truth_source"] == "none" and m["recall_at_1"] is None and m["n_queries"] == 5
+    assert (run / "matches.h5").exists()
