@@ -388,6 +388,9 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
         source = metrics.get("truth_source", "")
     else:
         truth, source = _truth_of_run(run_dir, metrics, m["query_ids"], m["place_ids"])
+        if truth is None:
+            # Unlabelled data: the pictures still show the FIM and the posteriors, without truth.
+            truth = np.zeros((len(m["query_ids"]), len(m["place_ids"])), dtype=bool)
     n_q, n_p = truth.shape
     figures: list[tuple[str, str, str]] = []          # (section, file name, caption)
 

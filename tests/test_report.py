@@ -207,3 +207,18 @@ def test_plot_functions_on_synthetic_data(tmp_path):
     best = np.arange(40)
     best[::5] = 49
     assert_real_picture(plot_trajectory(tmp_path / "t.png", ref, ref[:40] + [0, 1, 0], best, t, title="synthetic"))
+
+
+def test_unlabelled_image_folders(tmp_path):
+    """No ground truth at all: the report still draws the FIM and the posteriors."""
+    if not CAMPUS.exists():
+        pytest.skip(f"{CAMPUS} is not available")
+    out = tmp_path / "campus"
+    res = _invoke(["run", "-q", "-c", "configs/image-folders.yaml", "--set", f"dataset.reference={CAMPUS}",
+                   "--set", f"dataset.working={CAMPUS / 'holdout'}", "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    res = _invoke(["report", "-q", str(out)])
+    assert res.exit_code == 0, res.output
+    names = sorted(p.name for p in (out / "report").glob("*.png"))
+    assert "fim_camera1.png" in names and "pr_curves.png" not in names
+    assert len([n for n in names if n.startswith("posterior_")]) == 3
