@@ -193,6 +193,10 @@ def loglik_operands(theta_t: np.ndarray, fp: np.ndarray, fn: np.ndarray, w: np.n
 # and add up the results.
 # --------------------------------------------------------------------------------------------
 
+# Elements of Θ per block of the fused pass: a handful of temporaries stay within L2.
+_BLOCK_ELEMS = 131072
+
+
 def e_step_block(Xc: sp.csr_matrix, D: np.ndarray, offset: np.ndarray,
                  want_resp: bool = True):
     """E-step of eq. 3 on a block of views.
@@ -200,18 +204,35 @@ def e_step_block(Xc: sp.csr_matrix, D: np.ndarray, offset: np.ndarray,
     Returns ``(resp, log_norm)``: responsibilities Z (n_c × M, float32) and log Σ_j α_j P(x|Θ_j)
     per view (float64).  ``offset`` is c + log α (M,).  With ``want_resp=False`` returns
     ``(L, None)``, the log joint per component, instead.
+
+    The views are gathered and normalised a few hundred rows at a time, so each row block
+    of L is still in cache when it is exponentiated.
     """
-    L = Xc @ D                                     # sparse gather: the cost of an iteration
-    L += offset.astype(L.dtype)
+    n_c, M = Xc.shape[0], D.shape[1]
+    out = np.empty((n_c, M), dtype=np.result_type(D.dtype, np.float32))
+    off = offset.astype(out.dtype)
+    log_norm = None if not want_resp else np.empty(n_c)
+    step = max(16, _BLOCK_ELEMS * 4 // max(M, 1))
+    # exp of a double far below the row maximum takes a slow path (subnormal results);
+    # clipping there changes nothing (e^-700 is far below any responsibility kept).
+    lo = -700.0 if out.dtype == np.float64 else -103.0
+    for s in range(0, n_c, step):
+        e = min(s + step, n_c)
+        L = out[s:e]
+        L[...] = Xc[s:e] @ D                          # sparse gather: the cost of an iteration
+        L += off
+        if not want_resp:
+            continue
+        mx = L.max(axis=1, keepdims=True)
+        L -= mx
+        np.maximum(L, lo, out=L)
+        np.exp(L, out=L)
+        sm = L.sum(axis=1, keepdims=True, dtype=np.float64)
+        L *= (1.0 / sm).astype(L.dtype)
+        log_norm[s:e] = (np.log(sm) + mx).ravel()
     if not want_resp:
-        return L, None
-    mx = L.max(axis=1, keepdims=True)
-    L -= mx
-    np.exp(L, out=L)
-    s = L.sum(axis=1, keepdims=True, dtype=np.float64)
-    L /= s.astype(L.dtype)
-    log_norm = (np.log(s) + mx).ravel()
-    return L, log_norm
+        return out, None
+    return out, log_norm
 
 
 def stats_block(XTc: sp.csr_matrix, resp: np.ndarray, truncate: float):
@@ -245,6 +266,83 @@ def _add_stats(parts, shape):
     for s in sparse[1:]:
         S = S + s
     return Nk, S
+
+
+class _EMBuffers:
+    """Θ (two buffers, the previous and the next) and D, allocated once per EM start."""
+
+    def __init__(self, N, M, dt):
+        self.theta = [np.empty((N, M), dt), np.empty((N, M), dt)]
+        self.D = np.empty((N, M), dt)
+
+    def next_theta(self, prev):
+        return self.theta[1] if prev is self.theta[0] else self.theta[0]
+
+
+def _em_rows(lo, hi, S, th_prev, th_out, D_out, co):
+    """Rows lo:hi of the fused EM pass (see ``BernoulliMixture._em_fused_step``).
+
+    Writes the new Θ rows into ``th_out`` and their D rows into ``D_out``; returns this
+    range's share of c_j = Σ_d w_d log(1 − p_dj) (float64, M) and of the log prior.
+    """
+    M = th_out.shape[1]
+    step = max(1, _BLOCK_ELEMS // max(M, 1))
+    c = np.zeros(M)
+    extra = 0.0
+    noisy, sparse_S = co["noisy"], sp.issparse(S)
+    Nk, invden = co["Nk"][None, :], co["invden"][None, :]
+    for r in range(lo, hi, step):
+        e = min(r + step, hi)
+        Sb = S[r:e].toarray() if sparse_S else S[r:e]
+        th = th_out[r:e]
+        if noisy and th_prev is not None:
+            # Channel step (open problem 1): T = r0·N_j + (r1 − r0)·S, see _expected_true.
+            old = th_prev[r:e]
+            fpb, fnb = co["fp"][r:e, None], co["fn"][r:e, None]
+            p1 = old * co["keep"][r:e, None]
+            p1 += fpb
+            r1 = old * co["one_m_fn"][r:e, None]
+            r1 /= p1
+            np.subtract(1, p1, out=p1)
+            r0 = np.multiply(old, fnb, out=th)
+            r0 /= p1
+            r1 -= r0
+            r1 *= Sb
+            r0 *= Nk
+            r0 += r1
+        else:
+            th[...] = Sb
+        th += co["am1"][r:e, None]
+        th *= invden
+        np.clip(th, THETA_EPS, 1 - THETA_EPS, out=th)
+        # Operands of the next E-step (loglik_operands) and the MAP objective's log prior.
+        if noisy:
+            p = th * co["keep"][r:e, None]
+            p += co["fp"][r:e, None]
+        else:
+            p = th.copy()
+        q = np.negative(p)
+        np.log1p(q, out=q)
+        Db = D_out[r:e]
+        np.log(p, out=Db)
+        Db -= q
+        if co["unit_w"]:
+            c += q.sum(axis=0, dtype=np.float64)
+        else:
+            Db *= co["w"][r:e, None]
+            c += co["w64"][r:e] @ q.astype(np.float64)
+        if co["sym"]:
+            t = np.subtract(1, th, out=p)
+            t *= th
+            np.log(t, out=t)
+            extra += float(t.sum(axis=1, dtype=np.float64) @ co["pa"][r:e])
+        else:
+            lt = np.log(th, out=p)
+            extra += float(lt.sum(axis=1, dtype=np.float64) @ co["pa"][r:e])
+            np.negative(th, out=lt)
+            np.log1p(lt, out=lt)
+            extra += float(lt.sum(axis=1, dtype=np.float64) @ co["pb"][r:e])
+    return c, extra
 
 
 class _Chunks:
@@ -570,10 +668,14 @@ class BernoulliMixture:
         times = []
         converged = False
         it = 0
+        bufs = _EMBuffers(N, M, self._dt) if self.method == "em" else None
         for it in range(1, self.max_iter + 1):
             t0 = time.perf_counter()
-            params = self._m_step(stats, params, n)
-            lb, stats = self._e_stats(chunks, params, n)
+            if bufs is not None:
+                params, ops = self._em_fused_step(stats, params, bufs, chunks)
+            else:
+                params, ops = self._m_step(stats, params, n), None
+            lb, stats = self._e_stats(chunks, params, n, ops)
             times.append(time.perf_counter() - t0)
             lbs.append(lb)
             if self.verbose:
@@ -584,8 +686,8 @@ class BernoulliMixture:
         return {"params": params, "lb": lbs[-1], "lbs": lbs, "n_iter": it, "converged": converged,
                 "times": times}
 
-    def _e_stats(self, chunks, params, n):
-        D, offset, extra = self._operands(params)
+    def _e_stats(self, chunks, params, n, ops=None):
+        D, offset, extra = self._operands(params) if ops is None else ops
         def job(Xc, XTc):
             R, ln = e_step_block(Xc, D, offset)
             return ln.sum(), stats_block(XTc, R, self.resp_truncate)
@@ -640,6 +742,43 @@ class BernoulliMixture:
         kl_th = (betaln(aa, bb) - betaln(A, B) + (A - aa) * elt + (B - bb) * el1)
         kl_th = float((kl_th * w[:, None]).sum())
         return D, c + elog_pi, -(kl_pi + kl_th)
+
+    def _em_fused_step(self, stats, params, bufs, chunks):
+        """EM's M-step and the next E-step's operands in one cache-blocked pass over Θ.
+
+        The same arithmetic as ``_m_step`` followed by ``_operands`` (channel step, MAP with
+        the Beta prior, D, c and the log prior), done row block by row block so the
+        temporaries stay in cache, the results land in preallocated buffers (no fresh
+        N × M arrays, hence no page faults), and the row ranges run on the thread pool.
+        Returns (params, (D, c + log α, log prior)).
+        """
+        Nk, S = stats
+        N, M = bufs.D.shape
+        dt = self._dt
+        th_prev = None if params is None else params["theta_t"]
+        th_out = bufs.next_theta(th_prev)
+        a, b = self._prior_ab()
+        a0, b0 = self.beta_prior
+        den = np.maximum(Nk + a0 + b0 + self.mean_prior_strength - 2, 1e-12)
+        w = self._feature(self.block_weights_)
+        fp, fn = self._feature(self.block_fp_), self._feature(self.block_fn_)
+        co = {
+            "noisy": self._noisy, "unit_w": bool(np.all(w == 1.0)), "sym": bool(np.array_equal(a, b)),
+            "fp": fp.astype(dt), "fn": fn.astype(dt), "keep": (1.0 - fp - fn).astype(dt),
+            "one_m_fn": (1.0 - fn).astype(dt), "am1": (a - 1).astype(dt), "w": w.astype(dt), "w64": w,
+            "pa": (a - 1) * w, "pb": (b - 1) * w, "Nk": Nk.astype(dt), "invden": (1.0 / den).astype(dt),
+        }
+        if sp.issparse(S):
+            S = S.tocsr()
+        edges = np.linspace(0, N, chunks.n_threads + 1).astype(np.int64)
+        parts = chunks.map(lambda lo, hi: _em_rows(lo, hi, S, th_prev, th_out, bufs.D, co),
+                           edges[:-1], edges[1:])
+        c = sum(p[0] for p in parts)
+        extra = float(sum(p[1] for p in parts))
+        wk = Nk + 10 * np.finfo(float).eps
+        log_weights = np.log(wk / wk.sum())
+        params = {"theta_t": th_out, "log_weights": log_weights, "Nk": Nk}
+        return params, (bufs.D, c + log_weights, extra)
 
     def _alpha0(self, M):
         return self.weight_concentration if self.weight_concentration is not None else 1.0 / M

@@ -51,7 +51,8 @@ def _sparse_z(Z, z_floor: float) -> sp.csr_matrix:
                             hint="pass the model's responsibilities of the reference views")
         keep = Zd > z_floor
         keep[np.arange(Zd.shape[0]), np.argmax(Zd, axis=1)] = True
-        Zs = sp.csr_matrix(np.where(keep, Zd, 0.0))
+        r, c = np.nonzero(keep)
+        Zs = sp.csr_matrix((Zd[r, c], (r, c)), shape=Zd.shape)
     if Zs.nnz and (np.any(Zs.data < 0) or not np.all(np.isfinite(Zs.data))):
         raise DataError("Z_ref holds negative or non-finite responsibilities",
                         hint="pass predict_proba() of the reference views")
@@ -79,18 +80,32 @@ def place_log_scores(Lc: np.ndarray, Z, *, z_floor: float = 1e-10, chunk_size: i
     K = Zs.shape[0]
     counts = np.diff(Zs.indptr)
     logz = np.log(Zs.data)
-    out = np.empty((nq, K))
-    one_each = bool(np.all(counts == 1))
     starts = Zs.indptr[:-1]
+    out = np.empty((nq, K))
+    # Places with one kept component (Z near a hard assignment, always so for one component
+    # per view) need no sum: their score is one gathered column.  The rest take the
+    # segment logsumexp, on their own columns only.
+    one = np.flatnonzero(counts == 1)
+    cols1, lz1 = Zs.indices[starts[one]], logz[starts[one]]
+    multi = np.flatnonzero(counts > 1)
+    if multi.size:
+        sub = Zs[multi]
+        m_idx, m_lz, m_cnt = sub.indices, np.log(sub.data), np.diff(sub.indptr)
+        m_starts = sub.indptr[:-1]
+    all_one = one.size == K
     for s in range(0, nq, chunk_size):
-        G = Lc[s:s + chunk_size][:, Zs.indices] + logz
-        if one_each:
-            out[s:s + chunk_size] = G
-            continue
-        mx = np.maximum.reduceat(G, starts, axis=1)
-        G -= np.repeat(mx, counts, axis=1)
-        np.exp(G, out=G)
-        out[s:s + chunk_size] = np.log(np.add.reduceat(G, starts, axis=1)) + mx
+        blk = Lc[s:s + chunk_size]
+        if all_one:
+            np.take(blk, cols1, axis=1, out=out[s:s + chunk_size])
+            out[s:s + chunk_size] += lz1
+        elif one.size:
+            out[s:s + chunk_size, one] = blk[:, cols1] + lz1
+        if multi.size:
+            G = blk[:, m_idx] + m_lz
+            mx = np.maximum.reduceat(G, m_starts, axis=1)
+            G -= np.repeat(mx, m_cnt, axis=1)
+            np.exp(G, out=G)
+            out[s:s + chunk_size, multi] = np.log(np.add.reduceat(G, m_starts, axis=1)) + mx
     return out
 
 
@@ -104,6 +119,8 @@ def _log_normalise(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             blk = a[s:s + step]
             mx = blk.max(axis=1, keepdims=True)
             e = np.subtract(blk, mx, out=out[s:s + step])
+            # exp of a double below -708 takes a slow (subnormal) path: clip, nothing lost.
+            np.maximum(e, -700.0, out=e)
             np.exp(e, out=e)
             ls = np.log(e.sum(axis=1)) + mx[:, 0]
             np.subtract(blk, ls[:, None], out=out[s:s + step])
