@@ -534,6 +534,7 @@ class BernoulliMixture:
                 self._prune()
             if self.weighting == "learnt":
                 self._learn_weights(X)
+            self._calibrate_new_place(X)
         finally:
             chunks.close()
         return self
@@ -907,58 +908,132 @@ class BernoulliMixture:
 
         Leave-one-out on the reference sequence: view k is matched (eq. 4, uniform prior)
         against all places but itself, and the weights maximise the mean log posterior mass
-        on places within ``learn_window`` of k.  Coordinate search on a log grid.
+        on places within ``learn_window`` of k.  The place scores are linear in the weights,
+        P = Σ_b w_b P_b + const, so each block's (views × places) score matrix P_b is computed
+        once; the objective and its exact gradient are then a few passes over them, and
+        L-BFGS on log w (bounded to [2^-6, 2^4]) takes a fraction of a second.
         """
-        from .posterior import place_log_scores
+        from scipy.optimize import minimize
+
+        from .posterior import _sparse_z, place_log_scores
         nb = self.block_labels_.size
         n = X.shape[0]
         if n < 3:
             log.warning("learnt weighting needs at least 3 reference views; keeping equal weights")
             return
+        t0 = time.perf_counter()
         rng = np.random.default_rng(self.random_state)
         idx = np.arange(n) if n <= self.learn_max_views else np.sort(rng.choice(n, self.learn_max_views, replace=False))
         self.block_weights_ = np.ones(nb)
         self._ops = None
-        Z = self.predict_proba(X)
+        Zs = _sparse_z(self.predict_proba(X), 1e-10)
+        one = bool(np.all(np.diff(Zs.indptr) == 1))
+        logw = np.log(self.weights_)
         Lb = []
         for b in range(nb):
             w = np.zeros(nb)
             w[b] = 1.0
             Lb.append(self._log_lik_with(X[idx], w))
-        Xw = Lb
-        logw = np.log(self.weights_)
+        if one:
+            # One component per place: eq. 4's place score is that component's (α, z folded in).
+            cols = Zs.indices
+            const = logw[cols] + np.log(Zs.data)
+            Pb = [L[:, cols] for L in Lb]
         win = max(1, int(self.learn_window))
         dist = np.abs(idx[:, None] - np.arange(n)[None, :])
         target = (dist > 0) & (dist <= win)
-        selfmask = dist == 0
+        other = dist > 0
 
-        def objective(wv):
-            Lc = sum(wb * L for wb, L in zip(wv, Xw)) + logw
-            P = place_log_scores(Lc, Z)
-            P[selfmask] = -np.inf
-            P -= _lse(P, axis=1)[:, None]
+        def scores(wv):
+            if one:
+                P = const + sum(wb * L for wb, L in zip(wv, Pb))
+            else:
+                P = place_log_scores(sum(wb * L for wb, L in zip(wv, Lb)) + logw, Zs)
+            return P
+
+        def objective(u):
+            wv = np.exp(u)
+            P = scores(wv)
+            P[~other] = -np.inf
+            l_all = _lse(P, axis=1)
+            A = np.exp(P - l_all[:, None])
             Pt = np.where(target, P, -np.inf)
-            return float(np.mean(_lse(Pt, axis=1)))
+            l_t = _lse(Pt, axis=1)
+            T = np.exp(Pt - l_t[:, None])
+            val = float(np.mean(l_t - l_all))
+            if one:
+                g = np.array([np.mean(np.sum((T - A) * L, axis=1)) for L in Pb])
+            else:
+                # Non-hard Z: the gradient through eq. 4's sum is left to finite differences.
+                return -val
+            return -val, -g * wv
 
-        grid = 2.0 ** np.arange(-6, 4)
-        wv = np.ones(nb)
-        best = objective(wv)
-        for _ in range(2):
-            for b in range(nb if nb > 1 else 1):
-                for g in grid:
-                    trial = wv.copy()
-                    if nb == 1:
-                        trial[:] = g
-                    else:
-                        trial[b] = g
-                    val = objective(trial)
-                    if val > best + 1e-9:
-                        best, wv = val, trial
+        bounds = [(np.log(2.0 ** -6), np.log(2.0 ** 4))] * nb
+        u0 = np.zeros(nb)
+        base = -objective(u0)[0] if one else -objective(u0)
+        with np.errstate(under="ignore", invalid="ignore"):
+            res = minimize(objective, u0, jac=one, method="L-BFGS-B", bounds=bounds,
+                           options={"maxiter": 100})
+        wv = np.exp(res.x)
+        best = float(-res.fun)
+        if not np.isfinite(best) or best < base:
+            wv, best = np.ones(nb), base
         self.block_weights_ = wv
         self.learnt_objective_ = best
+        self.learnt_objective_equal_ = base
         self._ops = None
-        log.info("learnt block weights: %s (objective %.4f)",
-                 ", ".join(f"{l}={w:.3g}" for l, w in zip(self.block_labels_, wv)), best)
+        log.info("learnt block weights in %.2f s: %s (objective %.4f, equal weights %.4f)",
+                 time.perf_counter() - t0, ", ".join(f"{l}={w:.3g}" for l, w in zip(self.block_labels_, wv)),
+                 best, base)
+
+    def _calibrate_new_place(self, X):
+        """Scale and offset of p_new's log-likelihood ratio, fitted on the reference sequence.
+
+        The new-place hypothesis (``posterior.background_log_likelihood``) beats or loses to
+        the reference places by hundreds of nats, so a plain Bayes ratio saturates at 0 or 1
+        (departure: the paper has no p_new).  Leave-one-out on the reference: view k against
+        all places but itself stands for a seen place; against the places more than
+        ``10 × learn_window`` views away, for a new one.  A logistic fit of the label on the
+        log-ratio d = log P(x | new) − log mean_i P(x | i), with balanced classes, gives
+        p_new = σ(a·d + b + logit(new_place_prior)).  a > 0 keeps the ranking of d.
+        """
+        from scipy.optimize import minimize
+
+        from .posterior import _sparse_z, background_log_likelihood, place_log_scores
+        n = X.shape[0]
+        self.new_place_scale_, self.new_place_offset_ = 1.0, 0.0
+        gap = 10 * max(1, int(self.learn_window))
+        if n < 2 * gap + 3:
+            return
+        rng = np.random.default_rng(self.random_state)
+        idx = np.arange(n) if n <= self.learn_max_views else np.sort(rng.choice(n, self.learn_max_views, replace=False))
+        Xs = X[idx]
+        S = place_log_scores(self.log_component_likelihood(Xs), _sparse_z(self.predict_proba(X), 1e-10))
+        bg = background_log_likelihood(self, Xs)
+        dist = np.abs(idx[:, None] - np.arange(n)[None, :])
+        d = []
+        for mask in (dist > 0, dist > gap):
+            cnt = mask.sum(axis=1)
+            ok = cnt > 0
+            lref = _lse(np.where(mask, S, -np.inf), axis=1) - np.log(np.maximum(cnt, 1))
+            d.append((bg - lref)[ok])
+        x = np.concatenate(d)
+        y = np.concatenate([np.zeros(d[0].size), np.ones(d[1].size)])
+        wt = np.where(y == 1, 0.5 / max(d[1].size, 1), 0.5 / max(d[0].size, 1))
+        sd = float(np.std(x)) or 1.0
+        xs = (x - np.mean(x)) / sd
+
+        def nll(p):
+            z = p[0] * xs + p[1]
+            ll = y * z - np.logaddexp(0, z)
+            g = y - 1 / (1 + np.exp(-z))
+            return -float(np.sum(wt * ll)), -np.array([np.sum(wt * g * xs), np.sum(wt * g)])
+        res = minimize(nll, np.zeros(2), jac=True, method="L-BFGS-B", bounds=[(0.0, 50.0), (-50.0, 50.0)])
+        a = float(res.x[0]) / sd
+        self.new_place_scale_ = a
+        self.new_place_offset_ = float(res.x[1]) - a * float(np.mean(x))
+        log.info("p_new calibration: scale %.4g, offset %.4g (on %d seen and %d new pseudo-queries)",
+                 self.new_place_scale_, self.new_place_offset_, d[0].size, d[1].size)
 
     def _log_lik_with(self, X, wblock):
         fp, fn = self._feature(self.block_fp_), self._feature(self.block_fn_)
@@ -1096,6 +1171,8 @@ class BernoulliMixture:
             "mean_prior_strength": np.float64(self.mean_prior_strength),
             "max_iter": np.int64(self.max_iter), "tol": np.float64(self.tol),
             "resp_truncate": np.float64(self.resp_truncate),
+            "new_place_scale": np.float64(getattr(self, "new_place_scale_", 1.0)),
+            "new_place_offset": np.float64(getattr(self, "new_place_offset_", 0.0)),
         }
         return out
 
@@ -1139,6 +1216,8 @@ class BernoulliMixture:
         m.converged_ = bool(s("converged", True))
         m.n_views_ = int(s("n_views", m.weights_.size))
         m.per_view_ = bool(s("per_view", False))
+        m.new_place_scale_ = float(s("new_place_scale", 1.0))
+        m.new_place_offset_ = float(s("new_place_offset", 0.0))
         m.n_components = "views" if m.per_view_ else int(m.weights_.size)
         if m.block_of_feature_.size != m.n_features_in_:
             raise DataError("model arrays disagree: block_of_feature and theta have different feature counts",

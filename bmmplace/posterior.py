@@ -78,35 +78,60 @@ def place_log_scores(Lc: np.ndarray, Z, *, z_floor: float = 1e-10, chunk_size: i
         raise DataError(f"Z_ref has {Zs.shape[1]} components but the model has {M}",
                         hint="use the responsibilities stored with this model")
     K = Zs.shape[0]
+    out = np.empty((nq, K))
+    if Zs.nnz > 0.05 * K * M and K * M <= 50_000_000:
+        # Z far from a hard assignment (e.g. under tempered block weights): the sums are a
+        # matrix product in linear space with one shift per query; the few places that
+        # underflow there are summed again in log space.
+        ZT = np.ascontiguousarray(Zs.toarray().T)
+        for s in range(0, nq, chunk_size):
+            blk = Lc[s:s + chunk_size]
+            mx = blk.max(axis=1, keepdims=True)
+            E = np.maximum(blk - mx, -700.0)
+            np.exp(E, out=E)
+            V = E @ ZT
+            low = V < 1e-250
+            with np.errstate(divide="ignore"):
+                np.log(V, out=V)
+            V += mx
+            out[s:s + chunk_size] = V
+            cols = np.flatnonzero(low.any(axis=0))
+            if cols.size:
+                out[s:s + chunk_size, cols] = _segment_lse(blk, Zs[cols])
+        return out
     counts = np.diff(Zs.indptr)
     logz = np.log(Zs.data)
     starts = Zs.indptr[:-1]
-    out = np.empty((nq, K))
     # Places with one kept component (Z near a hard assignment, always so for one component
     # per view) need no sum: their score is one gathered column.  The rest take the
     # segment logsumexp, on their own columns only.
     one = np.flatnonzero(counts == 1)
     cols1, lz1 = Zs.indices[starts[one]], logz[starts[one]]
     multi = np.flatnonzero(counts > 1)
-    if multi.size:
-        sub = Zs[multi]
-        m_idx, m_lz, m_cnt = sub.indices, np.log(sub.data), np.diff(sub.indptr)
-        m_starts = sub.indptr[:-1]
+    sub = Zs[multi] if multi.size else None
+    # Memory: a chunk gathers (rows × kept entries) doubles; keep that near 2^24.
+    rows = max(1, min(chunk_size, (1 << 24) // max(1, sub.nnz if sub is not None else 1)))
     all_one = one.size == K
-    for s in range(0, nq, chunk_size):
-        blk = Lc[s:s + chunk_size]
+    for s in range(0, nq, rows):
+        blk = Lc[s:s + rows]
         if all_one:
-            np.take(blk, cols1, axis=1, out=out[s:s + chunk_size])
-            out[s:s + chunk_size] += lz1
+            np.take(blk, cols1, axis=1, out=out[s:s + rows])
+            out[s:s + rows] += lz1
         elif one.size:
-            out[s:s + chunk_size, one] = blk[:, cols1] + lz1
-        if multi.size:
-            G = blk[:, m_idx] + m_lz
-            mx = np.maximum.reduceat(G, m_starts, axis=1)
-            G -= np.repeat(mx, m_cnt, axis=1)
-            np.exp(G, out=G)
-            out[s:s + chunk_size, multi] = np.log(np.add.reduceat(G, m_starts, axis=1)) + mx
+            out[s:s + rows, one] = blk[:, cols1] + lz1
+        if sub is not None:
+            out[s:s + rows, multi] = _segment_lse(blk, sub)
     return out
+
+
+def _segment_lse(blk: np.ndarray, sub: sp.csr_matrix) -> np.ndarray:
+    """log Σ_j z_ij exp(blk[:, j]) for each row i of ``sub`` (every row has an entry)."""
+    G = blk[:, sub.indices] + np.log(sub.data)
+    starts, cnt = sub.indptr[:-1], np.diff(sub.indptr)
+    mx = np.maximum.reduceat(G, starts, axis=1)
+    G -= np.repeat(mx, cnt, axis=1)
+    np.exp(G, out=G)
+    return np.log(np.add.reduceat(G, starts, axis=1)) + mx
 
 
 def _log_normalise(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -252,7 +277,11 @@ def match_views(model, Z_ref, X_query, match_cfg: dict, *, query_order=None,
     if pn <= 0:
         p_new = np.zeros(nq)
     else:
-        logit = (np.log(pn) + bg) - (np.log1p(-pn) + log_ref)
+        # Calibrated on the reference sequence at fit time (model._calibrate_new_place);
+        # models without a calibration get the plain Bayes ratio (scale 1, offset 0).
+        a = float(getattr(model, "new_place_scale_", 1.0))
+        b = float(getattr(model, "new_place_offset_", 0.0))
+        logit = a * (bg - log_ref) + b + np.log(pn) - np.log1p(-pn)
         p_new = 0.5 * (1 + np.tanh(0.5 * np.clip(logit, -700, 700)))   # stable sigmoid
     best = np.argmax(log_post, axis=1)
     return {"log_posterior": log_post, "p_new": p_new, "log_likelihood": S,

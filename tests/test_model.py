@@ -220,3 +220,41 @@ def test_extend_adds_places_without_refitting():
     # Old components are kept (up to the shared weights and prior).
     assert np.abs(m.theta_[:40] - old_theta).max() < 0.02
     assert np.all(np.diff(m.extend_lower_bounds_) >= -1e-10 * np.abs(m.extend_lower_bounds_[1:]))
+
+
+def test_fused_em_pass_equals_the_plain_m_step_and_operands():
+    from bmmplace.model import _Chunks, _EMBuffers
+    X, _, _ = planted(300)
+    blocks = np.array(["a"] * 15 + ["b"] * 25)
+    for kw in (dict(noise="fixed", false_positive=0.01, false_negative=0.3, beta_prior=(1.5, 1.2),
+                    weighting="per-bit", mean_prior_strength=2.0),
+               dict(noise="none", beta_prior=(1.01, 1.01))):
+        m = BernoulliMixture(3, random_state=0, max_iter=3, tol=0.0, precision="float64", **kw)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            m.fit(X, blocks)
+        Xs = sp.csr_matrix(X, dtype=np.float64)
+        ch = _Chunks(Xs, 2, with_transpose=True)
+        params = {"theta_t": m._theta_t.copy(), "log_weights": np.log(m.weights_), "Nk": m.counts_}
+        _, stats = m._e_stats(ch, params, X.shape[0])
+        ref = m._m_step(stats, params, X.shape[0])
+        D, off, extra = m._operands(ref)
+        got, (D2, off2, extra2) = m._em_fused_step(stats, params, _EMBuffers(40, 3, np.float64), ch)
+        ch.close()
+        np.testing.assert_allclose(got["theta_t"], ref["theta_t"], rtol=1e-12)
+        np.testing.assert_allclose(D2, D, rtol=1e-12)
+        np.testing.assert_allclose(off2, off, rtol=1e-12)
+        assert extra2 == pytest.approx(extra, rel=1e-12)
+
+
+def test_learnt_weights_never_lose_to_equal_weights_and_p_new_is_calibrated():
+    rng = np.random.default_rng(2)
+    n, N = 120, 200
+    start = rng.uniform(-6, n, N)
+    pos = np.arange(n)[:, None]
+    X = sp.csr_matrix(((pos >= start) & (pos < start + 8) & (rng.random((n, N)) < 0.5)).astype(np.uint8))
+    m = BernoulliMixture("views", weighting="learnt", random_state=0).fit(X, np.array(["a"] * 80 + ["b"] * 120))
+    assert m.learnt_objective_ >= m.learnt_objective_equal_
+    assert m.new_place_scale_ > 0                         # p_new keeps the ranking of the ratio
+    r = BernoulliMixture.from_arrays(m.to_arrays())
+    assert r.new_place_scale_ == m.new_place_scale_ and r.new_place_offset_ == m.new_place_offset_

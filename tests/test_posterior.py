@@ -129,3 +129,20 @@ def test_match_errors(fitted):
         match_views(m, Z, work, {"prior": "sequence"}, query_order=np.zeros(work.shape[0], int))
     with pytest.raises(DataError, match="features but the model"):
         match_views(m, Z, work[:, :10], {})
+
+
+def test_dense_and_segment_paths_of_eq4_agree():
+    rng = np.random.default_rng(0)
+    Lc = rng.normal(0, 300, (7, 30))
+    Z = rng.random((50, 30)) ** 8                          # soft: the linear-space product path
+    Z /= Z.sum(axis=1, keepdims=True)
+    dense = place_log_scores(Lc, Z, z_floor=0.0)
+    brute = logsumexp(Lc[:, None, :] + np.log(Z)[None], axis=2)
+    np.testing.assert_allclose(dense, brute, rtol=1e-10)
+    # Hard-ish Z with a few shared places: the gather and segment path.
+    H = np.eye(30)[rng.integers(30, size=50)]
+    H[:5] = 0.5 * H[:5] + 0.5 * np.eye(30)[rng.integers(30, size=5)]
+    with np.errstate(divide="ignore"):
+        logH = np.log(H)
+    np.testing.assert_allclose(place_log_scores(Lc, H, z_floor=0.0),
+                               logsumexp(Lc[:, None, :] + logH[None], axis=2), rtol=1e-10)
