@@ -91,7 +91,7 @@ model:
   noise: estimated            # estimated | fixed | none: detector channel per block, P(x=1|theta) = fp + theta*(1-fp-fn)
   false_positive: 0.001       # channel p(seen | absent); estimated: an upper bound (also capped at 1/10 of the block density)
   false_negative: 0.8         # fixed: channel p(missed | present); estimated: 1 - share of bits seen again in the next view
-  weighting: none             # none | per-bit | learnt: block weights on the log-likelihood (sensor weighting)
+  weighting: learnt           # none | per-bit | learnt: block weights on the log-likelihood (learnt: best or tied on intel, aces, killian, campus, sample)
   learn_window: 2             # learnt: a reference view's true places are those within this many views of it
   learn_max_views: 400        # learnt: reference views sampled for the leave-one-out weight search
   weight_concentration: null  # vb: Dirichlet prior on alpha (null = 1/M); small values prune components

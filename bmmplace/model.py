@@ -14,7 +14,8 @@ Beyond the paper (each flagged where it is implemented):
 * **Sensor weighting** (open problem 2).  The per-feature log-likelihood of block b is
   multiplied by a weight w_b (a tempered likelihood, with the Beta prior tempered alike so
   the M-step of Θ is unchanged): ``none``, ``per-bit`` (w_b ∝ 1 / bits in b) or ``learnt``
-  on the reference sequence by leave-one-out matching.
+  on the reference sequence by leave-one-out matching (L-BFGS over cached per-block place
+  scores; the overall scale of w tempers the posterior, which calibrates the confidence).
 * **Smoothing toward the mean view**: besides the Beta(a, b) prior, ``mean_prior_strength``
   s adds s pseudo-views drawn from the mean of all reference views, i.e. a per-feature prior
   Beta(a + s·μ_d, b + s·(1 − μ_d)).  With one component per view this keeps a component from

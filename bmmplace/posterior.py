@@ -12,8 +12,10 @@ that a working view shows none of the reference places.
 
 ``p_new`` (beyond the paper): a new-place hypothesis, a component fitted like the others to a
 view that shares no bits (see ``background_log_likelihood``), passed through the same
-detector channel and block weights; ``p_new`` is its posterior against the reference places,
-with prior ``new_place_prior``.
+detector channel and block weights; ``p_new`` = σ(a·d + b + logit(new_place_prior)) with d
+its log-likelihood ratio against the reference places under the prior, and (a, b) fitted by
+the model on its own reference sequence (``BernoulliMixture._calibrate_new_place``): the
+plain ratio (a = 1, b = 0) is hundreds of nats wide on real logs and saturates at 0 or 1.
 """
 from __future__ import annotations
 

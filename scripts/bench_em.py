@@ -94,9 +94,9 @@ def initial_resp(X, M, rng):
     return m._initial_resp(X.astype(np.float32).tocsr(), M, np.random.default_rng(0), "kmeans++")
 
 
-def fit_ours(X, R0, iters, precision="float32"):
+def fit_ours(X, R0, iters, precision="float32", threads=0):
     m = BernoulliMixture(R0.shape[1], noise="fixed", false_positive=FP, false_negative=FN, beta_prior=(A, B),
-                         max_iter=iters, tol=0.0, precision=precision)
+                         max_iter=iters, tol=0.0, precision=precision, threads=threads)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         m.fit(X, initial_resp=R0)
@@ -168,12 +168,18 @@ def main():
     R0 = initial_resp(X, M, rng)
     ours, mem_ours = peak(lambda: fit_ours(X, R0, args.iters))
     (ref_lb, ref_t), mem_ref = peak(lambda: reference_em(X, R0, args.iters))
-    t_ours = float(np.median(ours.iter_times_[1:]))
+    ours1 = fit_ours(X, R0, args.iters, threads=1)
+    t_all = float(np.median(ours.iter_times_[1:]))
+    t_one = float(np.median(ours1.iter_times_[1:]))
+    t_ours = min(t_all, t_one)
     t_ref = float(np.median(ref_t[1:]))
     rel = np.max(np.abs(ours.lower_bounds_ - ref_lb) / np.abs(ref_lb))
-    print(f"  ours (float32, threaded, sparse Z): {t_ours:.3f} s/iteration, peak {mem_ours:.0f} MiB")
+    print(f"  ours (float32, fused Theta pass, sparse Z), {os.cpu_count()} threads: {t_all:.3f} s/iteration, "
+          f"peak {mem_ours:.0f} MiB")
+    print(f"  ours, 1 thread (model.threads=1):   {t_one:.3f} s/iteration")
     print(f"  reference EM (float64 scipy):       {t_ref:.3f} s/iteration, peak {mem_ref:.0f} MiB")
-    print(f"  speed-up per iteration: {t_ref / t_ours:.1f}x (target >= 5x)")
+    print(f"  speed-up per iteration: {t_ref / t_all:.1f}x with {os.cpu_count()} threads, {t_ref / t_one:.1f}x "
+          f"with 1 (target >= 5x)")
     print(f"  lower bounds: ours {ours.lower_bounds_[-1]:.8f}, reference {ref_lb[-1]:.8f}, "
           f"max relative difference {rel:.2e} (target <= 1e-6)")
     g1, gt = gather_bound(X, M)
@@ -200,9 +206,8 @@ def main():
     X, _, _ = synthetic_fim(n, N, ones, M, rng)
     print(f"\nsmall FIM: {n} places × {N} features, {X.nnz / n:.0f} ones per place, M = {M}")
     R0 = initial_resp(X, M, rng)
-    ours = fit_ours(X, R0, args.iters)
-    t_small = float(np.median(ours.iter_times_[1:]))
-    print(f"  ours: {t_small:.4f} s/iteration")
+    t_small = min(float(np.median(fit_ours(X, R0, args.iters, threads=t).iter_times_[1:])) for t in (0, 1))
+    print(f"  ours (best of all threads / 1 thread): {t_small:.4f} s/iteration")
     ts = stepmix_per_iter(X, M, args.seed)
     if ts is not None:
         print(f"  stepmix: {ts:.3f} s/iteration; ours is {ts / t_small:.0f}x faster (target >= 10x)")
