@@ -40,15 +40,21 @@ blocks of bits (:func:`laser_bits`, config section ``binarise.laser``):
     :mod:`bmmplace.featuredb` with ``binarise.laser.hu``.
 ``laser/ranges`` (beyond the paper)
     Histogram of the valid returns' ranges in ``hist_bins`` bins over [0, ``hist_max_range``) m,
-    as a share of all valid returns of the scan (no-returns and invalid readings excluded);
-    each bin's share becomes thermometer bits (≥ 1 %, 3 %, 6 %: ``binarise.laser.ranges``) —
-    the paper's "discretising features with continuous values".
+    as a share of all valid returns of the scan (no-returns and invalid readings excluded).
+    By default (``binarise.laser.ranges.soft``) each return is split linearly between the two
+    nearest bin centres, so a small move of the robot shifts weight between neighbouring bins
+    gradually instead of flipping whole bits at a bin edge.  Each bin's share becomes thermometer
+    bits on a geometric ladder of shares (0.5 % doubling to 16 %: ``binarise.laser.ranges.shares``):
+    a ladder of ratios resolves a sparse bin as finely as a crowded one, where equal steps would
+    spend all their bits on small shares — the paper's "discretising features with continuous
+    values".  The hard histogram is kept as ``range_hist`` (the nearest-neighbour baseline).
 ``laser/polar`` (beyond the paper)
     A coarse polar occupancy grid: ``polar_sectors`` bearing sectors × rings between
     ``polar_ring_edges`` (the last ring is open and also takes the no-returns).  A cell's value is
     the share of its sector's beams ending in that ring.  Its bit is set when the cell or one of
-    its ``dilate`` angular neighbours reaches ``min_share``, which tolerates small rotations of
-    the robot.
+    its ``dilate`` angular neighbours reaches a share; ``min_share`` is a ladder of shares, one
+    thermometer bit per share and cell (as for the ranges), and the dilation tolerates small
+    rotations of the robot.
 
 All extraction is deterministic (no randomness) and vectorised over scans with numpy; only the
 greedy fusion of short segments into lines walks the segments in Python.
@@ -366,15 +372,31 @@ def _hu_block(x, y, ret, r, cfg):
 # beyond the paper: range histogram and polar grid
 
 def _hist_block(r, ret, cfg):
+    """(hard, soft) range histograms of a block of scans, as shares of the valid returns.
+
+    hard: each return counts in the bin holding it.  soft: each return's unit weight is split
+    linearly between the two bins whose centres enclose it (a triangular kernel one bin wide),
+    so a wall moving a few cm across a bin edge moves a few % of its weight, not all of it.
+    Weight falling outside the outer bin centres' reach (below 0 or from ``hist_max_range``
+    on) is lost, as returns beyond the range are in the hard histogram.
+    """
     bins = _get(cfg, "hist_bins", int, 1)
     top = _get(cfg, "hist_max_range", float, 1e-9)
     S, n = r.shape
-    b = np.floor(r / (top / bins)).astype(np.int64)
+    width = top / bins
+    tot = np.maximum(ret.sum(axis=1, keepdims=True), 1)
+    rows = np.arange(S)[:, None] * bins
+    b = np.floor(r / width).astype(np.int64)
     inb = ret & (b < bins)
-    flat = (np.arange(S)[:, None] * bins + np.minimum(b, bins - 1))[inb]
-    h = np.bincount(flat, minlength=S * bins).reshape(S, bins).astype(np.float64)
-    tot = ret.sum(axis=1, keepdims=True)
-    return h / np.maximum(tot, 1)
+    h = np.bincount((rows + np.minimum(b, bins - 1))[inb], minlength=S * bins).reshape(S, bins)
+    u = r / width - 0.5                         # position in units of bins, 0 = first bin centre
+    lo = np.floor(u).astype(np.int64)
+    frac = u - lo
+    soft = np.zeros(S * bins)
+    for idx, wgt in ((lo, 1.0 - frac), (lo + 1, frac)):
+        ok = ret & (idx >= 0) & (idx < bins)
+        soft += np.bincount((rows + np.clip(idx, 0, bins - 1))[ok], weights=wgt[ok], minlength=S * bins)
+    return h / tot, soft.reshape(S, bins) / tot
 
 
 def _polar_block(r, angles, ret, no_ret, cfg):
@@ -416,6 +438,8 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
         ``boundary`` (n, 3) area m², MaxDim m, MinDim m;
         ``hu`` (H, 7) float32 and ``hu_offsets`` (n+1,) int64, the same CSR layout;
         ``range_hist`` (n, hist_bins) share of valid returns per range bin;
+        ``range_hist_soft`` (n, hist_bins) the same with each return split linearly between the
+        two nearest bin centres;
         ``polar`` (n, polar_sectors * rings) share of each sector's beams per ring, sector-major;
         ``range_hist_edges`` (hist_bins+1,) and ``polar_ring_edges`` (rings,), the bin edges in
         metres, so that :func:`laser_bits` can name the bits.
@@ -429,7 +453,7 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
     S = R.shape[0]
     MR = np.broadcast_to(np.asarray(max_range, dtype=np.float64), (S,))
     cosA, sinA = np.cos(A), np.sin(A)
-    parts = {k: [] for k in ("ls", "ld", "ll", "la", "bd", "hs", "hu", "rh", "po")}
+    parts = {k: [] for k in ("ls", "ld", "ll", "la", "bd", "hs", "hu", "rh", "rs", "po")}
     for lo in tqdm(range(0, max(S, 1), _CHUNK), disable=not progress, desc="laser", unit="block"):
         hi = min(lo + _CHUNK, S)
         if hi <= lo:
@@ -441,7 +465,8 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
         parts["bd"].append(_boundary_block(r, A, ret, no_ret, cfg))
         hs, hu = _hu_block(x, y, ret, r, cfg)
         parts["hs"].append(hs + lo); parts["hu"].append(hu)
-        parts["rh"].append(_hist_block(r, ret, cfg))
+        hard, soft = _hist_block(r, ret, cfg)
+        parts["rh"].append(hard); parts["rs"].append(soft)
         parts["po"].append(_polar_block(r, A, ret, no_ret, cfg))
 
     def cat(key, shape):
@@ -461,6 +486,7 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
         "hu": cat("hu", (0, 7)).astype(np.float32),
         "hu_offsets": offsets(hs),
         "range_hist": cat("rh", (0, _get(cfg, "hist_bins", int, 1))).astype(np.float32),
+        "range_hist_soft": cat("rs", (0, _get(cfg, "hist_bins", int, 1))).astype(np.float32),
         "polar": cat("po", (0, 0)).astype(np.float32),
         "range_hist_edges": np.linspace(0.0, _get(cfg, "hist_max_range", float, 1e-9), _get(cfg, "hist_bins", int, 1) + 1),
         "polar_ring_edges": np.asarray(cfg.get("polar_ring_edges"), np.float64),
@@ -539,8 +565,14 @@ def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np
             names.append(label.format(_fmt(t)))
     out["laser/boundary"] = (np.stack(bits, axis=1).reshape(n, -1), names)
 
-    # range histogram: thermometer bits per bin
-    rh = np.asarray(features["range_hist"], np.float64).reshape(n, -1)
+    # range histogram: thermometer bits per bin, on the soft histogram unless told otherwise
+    rcfg = cfg.get("ranges", {})
+    soft = rcfg.get("soft", True)
+    if not isinstance(soft, bool):
+        raise ConfigError(f"binarise.laser.ranges.soft must be true or false, not {soft!r}",
+                          hint="e.g. --set binarise.laser.ranges.soft=true")
+    key = "range_hist_soft" if soft and "range_hist_soft" in features else "range_hist"
+    rh = np.asarray(features[key], np.float64).reshape(n, -1)
     shares = _thresholds(cfg, "ranges", "shares")
     edges = np.asarray(features.get("range_hist_edges", np.arange(rh.shape[1] + 1)), np.float64)
     bits = rh[:, :, None] >= np.asarray(shares)[None, None, :]
@@ -548,23 +580,24 @@ def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np
              for b in range(rh.shape[1]) for t in shares]
     out["laser/ranges"] = (bits.reshape(n, -1), names)
 
-    # polar grid: share >= min_share in the cell or its angular neighbours
+    # polar grid: share >= each min_share in the cell or its angular neighbours
     min_share = _thresholds(cfg, "polar", "min_share")
     dil = [int(v) for v in _thresholds(cfg, "polar", "dilate")]
-    if len(min_share) != 1 or len(dil) != 1 or dil[0] < 0:
-        raise ConfigError("binarise.laser.polar.min_share and .dilate must be single numbers (dilate >= 0)",
-                          hint="e.g. min_share: 0.2, dilate: 1")
-    min_share, dil = min_share[0], dil[0]
+    if len(min_share) < 1 or len(dil) != 1 or dil[0] < 0:
+        raise ConfigError("binarise.laser.polar.min_share must be one or more shares and .dilate one number >= 0",
+                          hint="e.g. min_share: [0.05, 0.1, 0.2, 0.4], dilate: 1")
+    dil = dil[0]
     po = np.asarray(features["polar"], np.float64).reshape(n, -1)
     redges = np.asarray(features["polar_ring_edges"], np.float64)
     n_ring = len(redges)
     n_sec = po.shape[1] // max(n_ring, 1)
-    occ = (po >= min_share).reshape(n, n_sec, n_ring)
+    occ = (po[:, :, None] >= np.asarray(min_share)[None, None, :]).reshape(n, n_sec, n_ring, len(min_share))
     dz = occ.copy()
     for k in range(1, dil + 1):                 # no wrap-around: the field of view is not a circle
         dz[:, k:] |= occ[:, :-k]
         dz[:, :-k] |= occ[:, k:]
     ring_names = [f"{_fmt(redges[g])}-{_fmt(redges[g + 1])} m" for g in range(n_ring - 1)] + [f"{_fmt(redges[-1])}+ m"]
-    names = [f"polar sector {q} at {ring_names[g]}" for q in range(n_sec) for g in range(n_ring)]
+    names = [f"polar sector {q} at {ring_names[g]} >= {_fmt(100 * t)} %"
+             for q in range(n_sec) for g in range(n_ring) for t in min_share]
     out["laser/polar"] = (dz.reshape(n, -1), names)
     return out

@@ -174,6 +174,7 @@ def test_range_histogram_and_thermometer_bits(cfg):
     F = feats(r, cfg[0])
     h = F["range_hist"][0]
     assert h[2] == pytest.approx(90 / 92) and h[15] == pytest.approx(2 / 92) and h.sum() == pytest.approx(1)
+    cfg[1]["ranges"].update(soft=False, shares=[0.01, 0.03, 0.06])
     bits, names = laser_bits(F, cfg[1])["laser/ranges"]
     assert bits.shape == (1, 120)
     assert bits[0, 6:9].tolist() == [True, True, True]      # bin 1.0-1.5 m
@@ -185,6 +186,7 @@ def test_polar_bits_tolerate_small_rotation(cfg):
     r = room()
     F1 = feats(r, cfg[0])
     F2 = extract_laser_features(np.atleast_2d(np.roll(r, 3)).astype(np.float32), ANGLES, [30.0], cfg[0])
+    cfg[1]["polar"]["min_share"] = [0.2]
     b1, names = laser_bits(F1, cfg[1])["laser/polar"]
     b2, _ = laser_bits(F2, cfg[1])["laser/polar"]
     assert b1.shape == (1, 72) and len(names) == 72
@@ -193,6 +195,52 @@ def test_polar_bits_tolerate_small_rotation(cfg):
     cfg[1]["polar"]["dilate"] = 0
     raw = laser_bits(F1, cfg[1])["laser/polar"][0]
     assert raw.sum() < b1.sum()
+
+
+def test_soft_range_histogram_splits_a_return_between_bin_centres(cfg):
+    r = np.full(180, 30.0)
+    r[:100] = 1.25                                           # centre of bin 2 (1.0-1.5 m)
+    r[100:150] = 1.5                                         # edge of bins 2 and 3
+    F = feats(r, cfg[0])
+    soft, hard = F["range_hist_soft"][0], F["range_hist"][0]
+    assert hard[3] == pytest.approx(50 / 150) and hard[2] == pytest.approx(100 / 150)
+    assert soft[2] == pytest.approx(125 / 150) and soft[3] == pytest.approx(25 / 150)
+    assert soft.sum() == pytest.approx(1.0)
+
+
+def test_soft_range_bits_change_less_under_a_small_move(cfg):
+    # a corridor seen from two poses 10 cm apart: walls cross bin edges
+    rng = np.random.default_rng(4)
+    flips = {True: 0, False: 0}
+    for _ in range(20):
+        w = rng.uniform(0.8, 3.0)
+        a = cast([("y", w), ("y", -w - 0.4), ("x", rng.uniform(6, 15))])
+        b = cast([("y", w + 0.1), ("y", -w - 0.3), ("x", rng.uniform(6, 15))])
+        F = feats(np.stack([a, b]), cfg[0])
+        for soft in (True, False):
+            cfg[1]["ranges"]["soft"] = soft
+            bits = laser_bits(F, cfg[1])["laser/ranges"][0]
+            flips[soft] += int((bits[0] != bits[1]).sum())
+    assert flips[True] < flips[False]
+
+
+def test_threshold_ladders_are_thermometers(cfg):
+    rng = np.random.default_rng(5)
+    R = np.stack([room() + rng.normal(0, 0.05, 180) for _ in range(5)])
+    F = feats(R, cfg[0])
+    cfg[1]["ranges"]["shares"] = [0.005, 0.01, 0.02, 0.04]
+    cfg[1]["polar"]["min_share"] = [0.05, 0.1, 0.2, 0.4]
+    B = laser_bits(F, cfg[1])
+    for block, k in (("laser/ranges", 4), ("laser/polar", 4)):
+        bits, names = B[block]
+        assert bits.shape[1] == len(names) and bits.shape[1] % k == 0
+        t = bits.reshape(len(R), -1, k)
+        # a higher share implies every lower one
+        assert np.all(t[:, :, 1:] <= t[:, :, :-1]) and t[:, :, 0].any()
+    assert B["laser/polar"][1][1].endswith(">= 10 %")
+    cfg[1]["ranges"]["soft"] = "yes"
+    with pytest.raises(ConfigError, match="ranges.soft"):
+        laser_bits(F, cfg[1])
 
 
 def test_deterministic_and_chunk_independent(cfg):
