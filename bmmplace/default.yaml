@@ -63,16 +63,17 @@ binarise:
       max_dim: [4.0, 8.0, 16.0]     # Table II rows 3-5: MaxDim at least this (m)
       ratio: [1.0, 4.0, 8.0]        # Table II rows 6-8: MaxDim/MinDim at least this (row 6 is always true)
     ranges:
-      shares: [0.01, 0.03, 0.06]    # laser/ranges: thermometer bits, a bin holds at least this share of returns
+      soft: true                    # laser/ranges: bits from the soft histogram (each return split between the two nearest bin centres); false = hard bins
+      shares: [0.005, 0.01, 0.02, 0.04, 0.08, 0.16]  # laser/ranges: thermometer bits, a bin holds at least this share of returns (a geometric ladder)
     polar:
-      min_share: 0.2                # laser/polar: a cell is occupied when this share of its sector's beams end in it
+      min_share: [0.05, 0.1, 0.2, 0.4]  # laser/polar: one bit per share, set when this share of the sector's beams end in the cell
       dilate: 1                     # laser/polar: a bit is set if the cell or one of this many angular neighbours is occupied
     hu:
-      match_distance: 2.0           # log-Hu vectors within this L2 distance match one entry (intel/aces: a piece's nearest piece lies 0.2-0.7 away)
+      match_distance: 0.5           # log-Hu vectors (first `invariants` of them) within this L2 distance match one entry
       ratio: 1.0                    # ratio test on nearest / second-nearest distance (1.0 = off: pieces repeat, e.g. straight walls)
       min_views: 1                  # drop entries seen in fewer reference views than this
       max_view_fraction: 0.25       # drop entries seen in more than this fraction of reference views (straight-wall stop words)
-      invariants: 7                 # use Hu's first k invariants (h5-h7 are near 0 and flip sign on near-symmetric pieces)
+      invariants: 4                 # use Hu's first k invariants (h5-h7 are near 0 and flip sign on near-symmetric pieces)
 
 fim:
   blocks: null                # FIM row blocks to use, e.g. [laser/lines, camera1/sift] (null = all)
