@@ -159,9 +159,12 @@ def test_stored_arrays(intel_run):
     assert c["posterior_of"].tolist() == mix
     assert c["posterior"].shape == (len(mix), 100, 100)
     np.testing.assert_allclose(c["posterior"].sum(axis=2), 1.0, rtol=1e-4)
-    # The stored best place is the posterior's argmax, and 'correct' at 1 matches recall@1.
+    # The stored best place is the posterior's argmax (up to float32 rounding of near-ties, e.g.
+    # places with identical bits in a 6-bit block), and 'correct' at 1 matches recall@1.
     for slab, row in enumerate(c["posterior_of"]):
-        np.testing.assert_array_equal(np.argmax(c["posterior"][slab], axis=1), c["best_place"][row])
+        post = c["posterior"][slab]
+        at_best = post[np.arange(100), c["best_place"][row]]
+        np.testing.assert_allclose(at_best, post.max(axis=1), rtol=1e-5, atol=1e-7)
         has = c["truth"].any(axis=1)
         hits = c["truth"][np.arange(100), c["best_place"][row]][has].mean()
         assert hits == pytest.approx(float(c["rows"][row]["recall_at_1"]))
