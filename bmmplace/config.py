@@ -33,6 +33,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "match.prior": ("uniform", "sequence", "file"),
     "evaluate.truth": ("auto", "poses", "loops", "csv"),
     "extract.laser.boundary_no_return": ("cap", "drop"),
+    "binarise.vision.index": ("auto", "exact", "flann"),
 }
 
 # Word values allowed for keys of UNION_TYPES that also take a number.

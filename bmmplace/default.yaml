@@ -54,6 +54,11 @@ binarise:
     pca_dim: null             # project descriptors to this many PCA dimensions fitted on the reference (null = off)
     block_size: 4096          # descriptors resolved together per block of the database build (speed and memory only)
     noise: 0.0                # Algorithm 1's relative perturbation of indexed entries during the build (paper: < 0.005; 0 = off)
+    index: auto               # exact | flann | auto: search of earlier entries (auto = flann from auto_threshold descriptors of dim > 16)
+    auto_threshold: 200000    # auto uses flann from this many reference descriptors (below it exact is as fast; bench_vision.py)
+    flann_trees: 4            # flann: randomized KD-trees per index level (OpenCV FLANN)
+    flann_checks: 32          # flann: leaves visited per query and level (more = closer to exact, slower)
+    index_buffer: 16384       # flann: newest entries searched by brute force before they become an index level
   laser:
     lines:
       distance_bounds: [2.0, 4.0]   # Table I: line distance classes under 2 m, 2-4 m, 4+ m

@@ -27,14 +27,34 @@ Algorithm 1, as implemented here (the definition the fast build reproduces):
 Speed.  Rebuilding a tree after every frame costs O(N) per frame, and a KD-tree gives no
 pruning for 128-d SIFT (its exact queries visit almost every leaf), so the literal algorithm is
 quadratic with a large constant.  Here frames are grouped into blocks of about ``block_size``
-descriptors.  A block's descriptors are queried together against all entries created before the
-block with one dense matrix product per chunk (BLAS), and against each other with one more;
-then the block's frames are resolved in order, each seeing the frozen entries plus the entries
-created by earlier frames of the same block.  The result is the literal algorithm's, exactly up
-to ties and float rounding (scores are float32 on centred data; the two chosen distances are
-recomputed in float64 before the decision).  The work is still O(N · E · d) multiply-adds, but
-in large matrix products instead of per-frame tree rebuilds and per-point tree walks; see
-``scripts/bench_vision.py`` for the measured ratio.
+descriptors.  A block's descriptors are first searched together among the entries created
+before the block; then the block's frames are resolved in order, each also seeing (by one
+small dense product) the entries created by earlier frames of the same block.  Every
+decision uses the two candidates' distances recomputed in float64 from the stored
+descriptors.  How the entries before the block are searched is ``index``:
+
+* ``exact``: by dense float32 matrix products over all of them (BLAS, scores on centred data,
+  in chunks of 8 MiB), so the database is the literal algorithm's up to ties: O(N · E · d)
+  multiply-adds, quadratic but fast up to a few hundred thousand descriptors.  For vectors of
+  at most 16 dimensions (the 7-d Hu moments) the same exact search runs on the index levels
+  below with scipy cKDTrees, which are exact and prune well in low dimension.
+* ``flann``: a logarithmic family of static indexes (Bentley-Saxe): the newest entries sit in
+  a buffer of at most ``index_buffer`` searched by brute force; a full buffer becomes a level,
+  an OpenCV FLANN forest of ``flann_trees`` randomized KD-trees built once, and levels of
+  similar size merge into one rebuilt level, so there are O(log E) levels and each entry is
+  indexed O(log E) times.  A query asks every level for its two nearest (``flann_checks``
+  leaves each) and the buffer exactly, and keeps the best two by exact distance: O(N log E)
+  queries instead of O(N · E).  Departure: the search is approximate, so a descriptor can
+  miss its true nearest or second-nearest entry; the benchmark measures the database against
+  the literal algorithm's (entries within 1 %, the share of descriptors whose entry differs).
+  FLANN's forest is seeded from ``seed`` (OpenCV's RNG), so the result is reproducible.
+* ``auto`` (default): ``flann`` from ``auto_threshold`` descriptors of more than 16
+  dimensions, ``exact`` otherwise; below the threshold exact is about as fast (measured in
+  ``scripts/bench_vision.py``) and gives the literal database, and Hu vectors always stay
+  exact.
+
+Memory: descriptors are kept once, in their own float dtype (float32 for SIFT, no float64
+copy); entries are written into a reserved store that grows with the entries.
 
 Binarisation (``binarise_descriptors``): a reference view's bit for an entry is 1 when one of
 its descriptors created or matched that entry during the build; a working view's bit is 1 when
@@ -56,8 +76,8 @@ from .errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
-# Elements of one dense score matrix (block rows x entry columns): 2^23 float32 = 32 MiB.
-_CHUNK_ELEMENTS = 1 << 23
+# Elements of one dense score matrix (block rows x entry columns): 2^21 float32 = 8 MiB.
+_CHUNK_ELEMENTS = 1 << 21
 
 
 def _top2(q: np.ndarray, points: np.ndarray, half_sq: np.ndarray):
@@ -112,19 +132,81 @@ def _exact_sq(q: np.ndarray, points: np.ndarray, idx: np.ndarray) -> np.ndarray:
     return out
 
 
+# Descriptor dimension up to which ``exact`` indexes frozen entries in exact KD-trees (scipy
+# cKDTree; prunes well in 7-d Hu space) instead of scanning them all.  SIFT (128-d) is far
+# above it: there a KD-tree visits almost every leaf.
+_KDTREE_MAX_DIM = 16
+INDEXES = ("exact", "flann", "auto")
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
+class _Level:
+    """One static index over the contiguous entry positions [lo, hi) (Bentley-Saxe level).
+
+    ``kind`` "kdtree" is an exact scipy cKDTree over the float64 points; "flann" is OpenCV's
+    randomized KD-forest (FLANN) over the float32 points, an approximate search.  ``query``
+    returns the two nearest entry positions of each query row (-1 where there is none).
+    """
+
+    def __init__(self, kind: str, lo: int, hi: int, pts32: np.ndarray, pts64, *,
+                 trees: int, checks: int, seed: int):
+        self.kind, self.lo, self.hi, self.checks = kind, lo, hi, checks
+        if kind == "kdtree":
+            from scipy.spatial import cKDTree
+            self.index = cKDTree(pts64)
+        else:
+            import cv2
+            # FLANN draws its split dimensions from OpenCV's RNG: seed it for each build so
+            # the same seed and data give the same forest (and the same database).
+            cv2.setRNGSeed(int(seed) & 0x7FFFFFFF)
+            self.pts = np.ascontiguousarray(pts32, np.float32)   # the index refers to it
+            self.index = cv2.flann_Index(self.pts, {"algorithm": 1, "trees": int(trees)})
+
+    @property
+    def size(self) -> int:
+        return self.hi - self.lo
+
+    def query(self, q32: np.ndarray, q64) -> np.ndarray:
+        k = min(2, self.size)
+        if self.kind == "kdtree":
+            _, idx = self.index.query(q64, k=k)
+            idx = np.asarray(idx, np.int64).reshape(len(q64), k)
+            idx[idx >= self.size] = -1
+        else:
+            idx, _ = self.index.knnSearch(np.ascontiguousarray(q32, np.float32), k,
+                                          params={"checks": int(self.checks)})
+            idx = np.asarray(idx, np.int64).reshape(len(q32), k)
+            idx[(idx < 0) | (idx >= self.size)] = -1
+        out = np.where(idx >= 0, idx + self.lo, -1)
+        if k < 2:
+            out = np.concatenate([out, np.full((len(out), 1), -1, np.int64)], axis=1)
+        return out
+
+
 class FeatureDatabase:
     """Algorithm 1's database of descriptor entries (see the module docstring for the rule).
 
     ``match_distance``: a descriptor matches its nearest entry only within this L2 distance.
     ``ratio``: Lowe's ratio test, nearest / second-nearest distance must be below this
     (1.0 turns it off).  Options: ``block_size`` (descriptors resolved per block; speed only),
-    ``noise`` (relative size of Algorithm 1's perturbation of indexed entries; 0 = none).
+    ``noise`` (relative size of Algorithm 1's perturbation of indexed entries; 0 = none),
+    ``index`` (``exact``, ``flann`` or ``auto``: how entries made before a block are searched,
+    see the module docstring), ``auto_threshold`` (``auto`` is ``flann`` from this many
+    descriptors of dimension above 16, else ``exact``), ``flann_trees`` and ``flann_checks``
+    (FLANN randomized KD-trees per index, and leaves visited per query and index),
+    ``index_buffer`` (entries kept in the brute-force buffer before they become an index level).
 
-    Fitted attributes: ``entries_`` (E, d), ``alias_counts_`` (E,), ``center_`` (d,).
+    Fitted attributes: ``entries_`` (E, d), ``alias_counts_`` (E,), ``center_`` (d,),
+    ``index_used_`` (``exact`` or ``flann``, what ``auto`` resolved to).
     """
 
     def __init__(self, match_distance: float, ratio: float = 0.8, *, seed: int = 0,
-                 block_size: int = 4096, noise: float = 0.0):
+                 block_size: int = 4096, noise: float = 0.0, index: str = "auto",
+                 auto_threshold: int = 200_000, flann_trees: int = 4, flann_checks: int = 32,
+                 index_buffer: int = 16384):
         if isinstance(match_distance, bool) or not isinstance(match_distance, (int, float)) \
                 or not np.isfinite(match_distance) or match_distance <= 0:
             raise ConfigError(f"match_distance must be a positive number, not {match_distance!r}",
@@ -132,28 +214,59 @@ class FeatureDatabase:
         if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not 0 < ratio <= 1:
             raise ConfigError(f"ratio must be in (0, 1], not {ratio!r}",
                               hint="e.g. ratio: 0.8 (1.0 disables Lowe's ratio test)")
-        if isinstance(block_size, bool) or not isinstance(block_size, int) or block_size < 1:
-            raise ConfigError(f"block_size must be a positive integer, not {block_size!r}",
-                              hint="e.g. block_size: 4096")
         if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not 0 <= noise < 0.05:
             raise ConfigError(f"noise must be in [0, 0.05), not {noise!r}",
                               hint="Algorithm 1 uses less than 0.005; 0 turns it off")
+        if index not in INDEXES:
+            raise ConfigError(f"index must be one of {', '.join(INDEXES)}, not {index!r}",
+                              hint="e.g. index: auto")
+        for name, value, least, example in (("block_size", block_size, 1, 4096),
+                                             ("auto_threshold", auto_threshold, 0, 200000),
+                                             ("flann_trees", flann_trees, 1, 4),
+                                             ("flann_checks", flann_checks, 1, 32),
+                                             ("index_buffer", index_buffer, 2, 16384)):
+            if not _is_int(value) or value < least:
+                raise ConfigError(f"{name} must be an integer >= {least}, not {value!r}",
+                                  hint=f"e.g. {name}: {example}")
         self.match_distance = float(match_distance)
         self.ratio = float(ratio)
         self.seed = int(seed)
         self.block_size = int(block_size)
         self.noise = float(noise)
+        self.index = index
+        self.auto_threshold = int(auto_threshold)
+        self.flann_trees = int(flann_trees)
+        self.flann_checks = int(flann_checks)
+        self.index_buffer = int(index_buffer)
         self.entries_: np.ndarray | None = None
         self.alias_counts_: np.ndarray | None = None
         self.center_: np.ndarray | None = None
+        self.index_used_: str | None = None
 
     # -- the decision rule ---------------------------------------------------------------
     def _decide(self, d1sq: np.ndarray, d2sq: np.ndarray) -> np.ndarray:
         """Which queries match their nearest entry: d1 < match_distance and d1 < ratio * d2."""
         return (d1sq < self.match_distance ** 2) & (d1sq < (self.ratio ** 2) * d2sq)
 
+    def resolve_index(self, n: int, d: int) -> str:
+        """``exact`` or ``flann`` for ``n`` descriptors of dimension ``d`` (what ``auto`` means).
+
+        ``auto`` stays exact below ``auto_threshold`` descriptors, where the blocked exact
+        build is as fast as the FLANN levels (measured in scripts/bench_vision.py), and for
+        low-dimensional vectors (Hu moments), which exact KD-trees search fast.
+        """
+        if self.index != "auto":
+            return self.index
+        return "flann" if n >= self.auto_threshold and d > _KDTREE_MAX_DIM else "exact"
+
+    def _level_kind(self, index: str, d: int) -> str | None:
+        if index == "flann":
+            return "flann"
+        return "kdtree" if d <= _KDTREE_MAX_DIM else None
+
     @staticmethod
     def _stack(batches) -> tuple[np.ndarray, np.ndarray, np.dtype]:
+        """All descriptors in one array of the batches' floating dtype (no float64 copy of SIFT)."""
         arrays = [np.asarray(b) for b in batches]
         dims = {a.shape[1] for a in arrays if a.ndim == 2 and a.shape[0] > 0}
         for i, a in enumerate(arrays):
@@ -168,8 +281,8 @@ class FeatureDatabase:
         if not np.issubdtype(dtype, np.floating):
             dtype = np.dtype(np.float32)
         sizes = np.array([a.shape[0] if a.size else 0 for a in arrays], np.int64)
-        parts = [a.reshape(-1, d).astype(np.float64) for a in arrays if a.size]
-        x = np.concatenate(parts) if parts else np.zeros((0, d))
+        parts = [a.reshape(-1, d) for a in arrays if a.size]
+        x = np.concatenate(parts).astype(dtype, copy=False) if parts else np.zeros((0, d), dtype)
         if not np.all(np.isfinite(x)):
             raise DataError("descriptors contain NaN or infinite values",
                             hint="check the feature extraction")
@@ -180,27 +293,51 @@ class FeatureDatabase:
         """Run Algorithm 1 over ``batches`` (one (k, d) array per reference frame, in order).
 
         Returns, per frame, the entry id of each of its descriptors (the entry it created or
-        aliased).  Sets ``entries_``, ``alias_counts_`` and ``center_``.
+        aliased).  Sets ``entries_``, ``alias_counts_``, ``center_`` and ``index_used_``.
         """
         x, offsets, dtype = self._stack(batches)
         n, d = x.shape
-        self.center_ = x.mean(axis=0) if n else np.zeros(d)
-        xc = x - self.center_              # centring keeps float32 scores accurate
-        q32 = xc.astype(np.float32)
+        index = self.resolve_index(n, d)
+        kind = self._level_kind(index, d)
+        self.index_used_ = index
+        center = x.mean(axis=0, dtype=np.float64) if n else np.zeros(d)
+        self.center_ = center
+        c32 = center.astype(np.float32)
+        rng = np.random.default_rng(self.seed)
+        scale = 0.0
         if self.noise > 0 and n:
-            rng = np.random.default_rng(self.seed)
-            scale = self.noise * float(np.sqrt((x ** 2).sum(axis=1).mean() / max(d, 1)))
-            idx_pts = xc + rng.normal(0.0, scale, size=xc.shape)
-        else:
-            idx_pts = xc
-        p32 = idx_pts.astype(np.float32)
+            sq = sum(float(np.einsum("ij,ij->", x[i:i + 65536], x[i:i + 65536], dtype=np.float64))
+                     for i in range(0, n, 65536))
+            scale = self.noise * float(np.sqrt(sq / n / max(d, 1)))
+
+        # Entry store, in id order.  np.empty only reserves address space: pages are touched
+        # as entries are written, so memory grows with the entries, not with n.
+        ent32 = np.empty((n, d), np.float32)      # centred indexed point of each entry
+        half = np.empty(n, np.float32)            # |p|^2 / 2 of each, for the score
+        ent_rows = np.empty(n, np.int64)          # descriptor index of the creator
+        ent_noise = np.empty((n, d), np.float64) if scale > 0 else None
+        levels: list[_Level] = []
+
+        def exact_sq(qrows: np.ndarray, cand: np.ndarray) -> np.ndarray:
+            """Float64 squared distance of descriptors ``qrows`` to entries ``cand`` (k, c)."""
+            out = np.full(cand.shape, np.inf)
+            ok = cand >= 0
+            if ok.any():
+                qq = np.broadcast_to(qrows[:, None], cand.shape)[ok]
+                e = cand[ok]
+                diff = x[qq].astype(np.float64) - x[ent_rows[e]].astype(np.float64)
+                if ent_noise is not None:
+                    diff -= ent_noise[e]
+                out[ok] = np.einsum("ij,ij->i", diff, diff)
+            return out
+
+        def points64(lo: int, hi: int) -> np.ndarray:
+            p = x[ent_rows[lo:hi]].astype(np.float64) - center
+            return p + ent_noise[lo:hi] if ent_noise is not None else p
 
         entry_of = np.full(n, -1, np.int64)
-        creator: list[np.ndarray] = []       # descriptor index of each entry, in id order
-        frozen = np.zeros((0, d), np.float32)  # indexed points of entries before the block
-        frozen_half = np.zeros(0, np.float32)
-        frozen_rows = np.zeros(0, np.int64)    # descriptor index behind each frozen entry
-        n_entries = 0
+        n_ent = 0                  # entries so far
+        buf_lo = 0                 # entries [buf_lo, frozen) are scanned by brute force
         n_frames = len(offsets) - 1
         bar = tqdm(total=n_frames, desc="feature db", unit="frame", disable=not progress)
         f0 = 0
@@ -208,93 +345,138 @@ class FeatureDatabase:
             f1 = f0 + 1
             while f1 < n_frames and offsets[f1 + 1] - offsets[f0] <= self.block_size:
                 f1 += 1
-            r0, r1 = offsets[f0], offsets[f1]
-            qb, pb = q32[r0:r1], p32[r0:r1]
-            # Against every entry made before this block, all at once.
-            fi1, _, fi2, _ = _top2(qb, frozen, frozen_half)
-            # Entries made by earlier frames of this block, filled in as frames are resolved.
-            half_b = 0.5 * np.einsum("ij,ij->i", pb, pb)
-            buf = np.empty_like(pb)
-            buf_half = np.empty_like(half_b)
-            new_local: list[int] = []            # block-local rows that became entries
+            r0, r1 = int(offsets[f0]), int(offsets[f1])
+            frozen = n_ent
+            qb = x[r0:r1].astype(np.float32) - c32          # centring keeps float32 scores accurate
+            if scale > 0:
+                nb = rng.normal(0.0, scale, size=qb.shape)
+                pb = (qb + nb).astype(np.float32)
+            else:
+                nb, pb = None, qb
+            # Candidates among the entries made before this block: the two best of the
+            # brute-force buffer and of every index level (exact or approximate), then the
+            # best two of those by exact float64 distance.
+            cand = []
+            if frozen > buf_lo:
+                i1, _, i2, _ = _top2(qb, ent32[buf_lo:frozen], half[buf_lo:frozen])
+                cand.append(np.stack([np.where(i1 >= 0, i1 + buf_lo, -1),
+                                      np.where(i2 >= 0, i2 + buf_lo, -1)], axis=1))
+            if levels:
+                q64 = x[r0:r1].astype(np.float64) - center if kind == "kdtree" else None
+                cand.extend(lv.query(qb, q64) for lv in levels)
+            if cand:
+                fc = np.concatenate(cand, axis=1)
+                fd = exact_sq(np.arange(r0, r1), fc)
+                o = np.argsort(fd, axis=1, kind="stable")[:, :2]
+                rr = np.arange(r1 - r0)[:, None]
+                fc, fd = fc[rr, o], fd[rr, o]
+                if fc.shape[1] < 2:
+                    fc = np.concatenate([fc, np.full((len(fc), 1), -1, np.int64)], axis=1)
+                    fd = np.concatenate([fd, np.full((len(fd), 1), np.inf)], axis=1)
+            else:
+                fc = np.full((r1 - r0, 2), -1, np.int64)
+                fd = np.full((r1 - r0, 2), np.inf)
             for f in range(f0, f1):
-                a, b = offsets[f] - r0, offsets[f + 1] - r0
+                a, b = int(offsets[f]) - r0, int(offsets[f + 1]) - r0
                 if a == b:
                     continue
                 k = b - a
-                qrows = np.arange(offsets[f], offsets[f + 1])
-                # Candidates as descriptor rows: the two best frozen entries, then the two
-                # best entries made by earlier frames of this block.
-                c_rows = np.stack([np.where(fi1[a:b] >= 0, frozen_rows[np.maximum(fi1[a:b], 0)], -1)
-                                   if len(frozen_rows) else np.full(k, -1),
-                                   np.where(fi2[a:b] >= 0, frozen_rows[np.maximum(fi2[a:b], 0)], -1)
-                                   if len(frozen_rows) else np.full(k, -1)], axis=1)
-                if new_local:
-                    cols = np.asarray(new_local)
-                    m = len(cols)
-                    li1, li2 = _top2_dense(buf_half[:m] - qb[a:b] @ buf[:m].T)
-                    l_rows = np.stack([np.where(li1 >= 0, cols[np.maximum(li1, 0)] + r0, -1),
-                                       np.where(li2 >= 0, cols[np.maximum(li2, 0)] + r0, -1)], axis=1)
-                    c_rows = np.concatenate([c_rows, l_rows], axis=1)
-                # Exact float64 distances of the candidates decide (scores were float32).
-                c_d = np.full(c_rows.shape, np.inf)
-                okc = c_rows >= 0
-                if okc.any():
-                    diff = xc[np.broadcast_to(qrows[:, None], c_rows.shape)[okc]] - idx_pts[c_rows[okc]]
-                    c_d[okc] = np.einsum("ij,ij->i", diff, diff)
+                qrows = np.arange(r0 + a, r0 + b)
+                c_rows, c_d = fc[a:b], fd[a:b]
+                m = n_ent - frozen            # entries made by earlier frames of this block
+                if m:
+                    s = half[frozen:n_ent] - qb[a:b] @ ent32[frozen:n_ent].T
+                    li1, li2 = _top2_dense(s)
+                    l_c = np.stack([li1 + frozen, np.where(li2 >= 0, li2 + frozen, -1)], axis=1)
+                    c_rows = np.concatenate([c_rows, l_c], axis=1)
+                    c_d = np.concatenate([c_d, exact_sq(qrows, l_c)], axis=1)
                 order = np.argsort(c_d, axis=1, kind="stable")[:, :2]
                 rr = np.arange(k)
                 d1, d2 = c_d[rr, order[:, 0]], c_d[rr, order[:, 1]]
-                best_row = c_rows[rr, order[:, 0]]
-                hit = self._decide(d1, d2) & (best_row >= 0)
-                rows = qrows
-                entry_of[rows[hit]] = entry_of[best_row[hit]]
-                fresh = rows[~hit]
-                entry_of[fresh] = n_entries + np.arange(len(fresh))
-                n_entries += len(fresh)
-                creator.append(fresh)
-                m = len(new_local)
-                buf[m:m + len(fresh)] = pb[fresh - r0]
-                buf_half[m:m + len(fresh)] = half_b[fresh - r0]
-                new_local.extend((fresh - r0).tolist())
+                best = c_rows[rr, order[:, 0]]
+                hit = self._decide(d1, d2) & (best >= 0)
+                entry_of[qrows[hit]] = best[hit]
+                fresh = qrows[~hit]
+                nf = len(fresh)
+                entry_of[fresh] = n_ent + np.arange(nf)
+                p = pb[fresh - r0]
+                ent32[n_ent:n_ent + nf] = p
+                half[n_ent:n_ent + nf] = 0.5 * np.einsum("ij,ij->i", p, p)
+                ent_rows[n_ent:n_ent + nf] = fresh
+                if ent_noise is not None:
+                    ent_noise[n_ent:n_ent + nf] = nb[fresh - r0]
+                n_ent += nf
             bar.update(f1 - f0)
-            if new_local:
-                cols = np.asarray(new_local) + r0
-                frozen = np.concatenate([frozen, p32[cols]])
-                frozen_half = np.concatenate([frozen_half, 0.5 * np.einsum("ij,ij->i", p32[cols], p32[cols])])
-                frozen_rows = np.concatenate([frozen_rows, cols])
+            # Bentley-Saxe: a full buffer becomes a static index level; levels of similar
+            # size merge (one rebuild over both), so there are O(log E) levels and each entry
+            # is re-indexed O(log E) times.
+            if kind is not None and n_ent - buf_lo >= self.index_buffer:
+                levels.append(self._level(kind, buf_lo, n_ent, ent32, points64))
+                buf_lo = n_ent
+                while len(levels) >= 2 and levels[-2].size <= 1.5 * levels[-1].size:
+                    top = levels.pop()
+                    low = levels.pop()
+                    levels.append(self._level(kind, low.lo, top.hi, ent32, points64))
             f0 = f1
         bar.close()
-        creators = np.concatenate(creator) if creator else np.zeros(0, np.int64)
-        self.entries_ = x[creators].astype(dtype)
-        counts = np.bincount(entry_of, minlength=n_entries) if n else np.zeros(0, np.int64)
+        rows = ent_rows[:n_ent]
+        self.entries_ = x[rows].astype(dtype)
+        counts = np.bincount(entry_of, minlength=n_ent) if n else np.zeros(0, np.int64)
         self.alias_counts_ = (counts - 1).astype(np.int64)
-        log.info("feature database: %d descriptors in %d frames -> %d entries",
-                 n, n_frames, n_entries)
+        log.info("feature database (%s index): %d descriptors in %d frames -> %d entries",
+                 index, n, n_frames, n_ent)
         return [entry_of[offsets[i]:offsets[i + 1]] for i in range(n_frames)]
 
+    def _level(self, kind, lo, hi, ent32, points64) -> _Level:
+        return _Level(kind, lo, hi, ent32[lo:hi], points64(lo, hi) if kind == "kdtree" else None,
+                      trees=self.flann_trees, checks=self.flann_checks,
+                      seed=self.seed * 1_000_003 + lo)
+
     def match(self, descriptors: np.ndarray) -> np.ndarray:
-        """Entry id matched by each descriptor under the same rule, -1 where none matches."""
+        """Entry id matched by each descriptor under the same rule, -1 where none matches.
+
+        Searches the entries the way the build did (``index_used_``): brute force or an exact
+        KD-tree for ``exact``, one FLANN index over all entries for ``flann``; the two
+        candidates' distances are recomputed exactly before the decision.
+        """
         if self.entries_ is None:
             raise DataError("the feature database has not been built",
                             hint="call build() or load it with from_arrays()")
-        q = np.asarray(descriptors, np.float64)
+        q = np.asarray(descriptors)
         if q.size == 0:
             return np.zeros(0 if q.ndim < 2 else q.shape[0], np.int64)
         if q.ndim != 2 or q.shape[1] != self.entries_.shape[1]:
             raise DataError(f"descriptors of shape {q.shape} do not fit a database of "
                             f"{self.entries_.shape[1]}-d entries", hint="use the same extraction settings")
-        e = self.entries_.astype(np.float64) - self.center_
-        qc = q - self.center_
-        e32, q32 = e.astype(np.float32), qc.astype(np.float32)
-        half = 0.5 * np.einsum("ij,ij->i", e32, e32)
+        ne, d = self.entries_.shape
         out = np.full(len(q), -1, np.int64)
-        step = max(1, _CHUNK_ELEMENTS // max(len(e), 1))
-        for r0 in range(0, len(q), max(step, 256)):
-            r1 = min(len(q), r0 + max(step, 256))
-            i1, _, i2, _ = _top2(q32[r0:r1], e32, half)
-            d1 = _exact_sq(qc[r0:r1], e, i1)
-            d2 = _exact_sq(qc[r0:r1], e, i2)
+        if ne == 0:
+            return out
+        index = self.index_used_ or self.resolve_index(ne, d)
+        kind = self._level_kind(index, d)
+        c32 = self.center_.astype(np.float32)
+        e32 = (self.entries_.astype(np.float32) - c32).astype(np.float32)
+        e64 = None
+        if kind is not None:
+            e64 = self.entries_.astype(np.float64) - self.center_ if kind == "kdtree" else None
+            level = _Level(kind, 0, ne, e32, e64, trees=self.flann_trees,
+                           checks=self.flann_checks, seed=self.seed * 1_000_003 + 7)
+        else:
+            half = 0.5 * np.einsum("ij,ij->i", e32, e32)
+        step = max(256, _CHUNK_ELEMENTS // max(ne, 1))
+        ent = np.asarray(self.entries_)
+        for r0 in range(0, len(q), step):
+            r1 = min(len(q), r0 + step)
+            qr = q[r0:r1]
+            q32 = qr.astype(np.float32) - c32
+            if kind is not None:
+                q64 = qr.astype(np.float64) - self.center_ if kind == "kdtree" else None
+                ii = level.query(q32, q64)
+                i1, i2 = ii[:, 0], ii[:, 1]
+            else:
+                i1, _, i2, _ = _top2(q32, e32, half)
+            d1 = _exact_sq(qr, ent, i1)
+            d2 = _exact_sq(qr, ent, i2)
             lo = np.minimum(d1, d2)
             hi = np.maximum(d1, d2)
             first = np.where(d1 <= d2, i1, i2)
@@ -311,18 +493,38 @@ class FeatureDatabase:
                 "center": self.center_,
                 "match_distance": np.float64(self.match_distance),
                 "ratio": np.float64(self.ratio), "seed": np.int64(self.seed),
-                "block_size": np.int64(self.block_size), "noise": np.float64(self.noise)}
+                "block_size": np.int64(self.block_size), "noise": np.float64(self.noise),
+                "index": np.bytes_(self.index_used_ or self.index),
+                "flann_trees": np.int64(self.flann_trees),
+                "flann_checks": np.int64(self.flann_checks),
+                "index_buffer": np.int64(self.index_buffer)}
 
     @classmethod
     def from_arrays(cls, arrays) -> "FeatureDatabase":
-        """Rebuild a database stored with ``to_arrays``."""
+        """Rebuild a database stored with ``to_arrays`` (artifacts without ``index`` are exact)."""
+        def opt(key, default):
+            if key not in arrays:
+                return default
+            v = arrays[key]
+            if hasattr(v, "shape") and not isinstance(v, (np.generic, np.ndarray)):
+                v = v[()]                     # an HDF5 dataset
+            v = np.asarray(v).item()
+            return v.decode() if isinstance(v, bytes) else v
+        for key in ("entries", "alias_counts", "center", "match_distance", "ratio"):
+            if key not in arrays:
+                raise DataError(f"stored feature database lacks {key!r}",
+                                hint="re-run the binarise stage")
         try:
-            db = cls(float(arrays["match_distance"]), float(arrays["ratio"]),
-                     seed=int(arrays["seed"]), block_size=int(arrays["block_size"]),
-                     noise=float(arrays["noise"]))
+            index = str(opt("index", "exact"))
+            db = cls(float(opt("match_distance", None)), float(opt("ratio", None)),
+                     seed=int(opt("seed", 0)), block_size=int(opt("block_size", 4096)),
+                     noise=float(opt("noise", 0.0)), index=index,
+                     flann_trees=int(opt("flann_trees", 4)), flann_checks=int(opt("flann_checks", 32)),
+                     index_buffer=int(opt("index_buffer", 16384)))
             db.entries_ = np.asarray(arrays["entries"])
             db.alias_counts_ = np.asarray(arrays["alias_counts"], np.int64)
             db.center_ = np.asarray(arrays["center"], np.float64)
+            db.index_used_ = db.resolve_index(*db.entries_.shape)
         except KeyError as err:
             raise DataError(f"stored feature database lacks {err.args[0]!r}",
                             hint="re-run the binarise stage") from err
@@ -365,7 +567,10 @@ def _check_cfg(cfg: dict) -> dict:
     out = {"match_distance": cfg.get("match_distance", 250.0), "ratio": cfg.get("ratio", 0.8),
            "min_views": cfg.get("min_views", 1), "max_view_fraction": cfg.get("max_view_fraction", 1.0),
            "pca_dim": cfg.get("pca_dim"), "block_size": cfg.get("block_size", 4096),
-           "noise": cfg.get("noise", 0.0)}
+           "noise": cfg.get("noise", 0.0), "index": cfg.get("index", "auto"),
+           "auto_threshold": cfg.get("auto_threshold", 200_000),
+           "flann_trees": cfg.get("flann_trees", 4), "flann_checks": cfg.get("flann_checks", 32),
+           "index_buffer": cfg.get("index_buffer", 16384)}
     mv = out["min_views"]
     if isinstance(mv, bool) or not isinstance(mv, int) or mv < 1:
         raise ConfigError(f"min_views must be an integer >= 1, not {mv!r}", hint="e.g. min_views: 1")
@@ -382,7 +587,8 @@ def binarise_descriptors(ref_batches, work_batches, cfg: dict, *, seed: int = 0,
 
     ``cfg`` is the ``binarise.vision`` section (or ``binarise.laser.hu`` for Hu vectors):
     ``match_distance``, ``ratio``, ``min_views``, ``max_view_fraction``, ``pca_dim`` and the
-    optional ``block_size``, ``noise``.  With ``pca_dim`` set, every descriptor is first
+    optional ``block_size``, ``noise``, ``index``, ``auto_threshold``, ``flann_trees``,
+    ``flann_checks``, ``index_buffer`` (see ``FeatureDatabase``).  With ``pca_dim`` set, every descriptor is first
     projected on the PCA axes fitted on the reference descriptors; ``match_distance`` is then
     a distance in the projected space, where distances are at most the original ones (an
     orthogonal projection) and nearly equal when most variance is kept.
@@ -403,7 +609,9 @@ def binarise_descriptors(ref_batches, work_batches, cfg: dict, *, seed: int = 0,
         ref = [pca.transform(b) if b.size else np.zeros((0, c["pca_dim"])) for b in ref]
         work = [pca.transform(b) if b.size else np.zeros((0, c["pca_dim"])) for b in work]
     db = FeatureDatabase(c["match_distance"], c["ratio"], seed=seed,
-                         block_size=c["block_size"], noise=c["noise"])
+                         block_size=c["block_size"], noise=c["noise"], index=c["index"],
+                         auto_threshold=c["auto_threshold"], flann_trees=c["flann_trees"],
+                         flann_checks=c["flann_checks"], index_buffer=c["index_buffer"])
     ref_ids = db.build(ref, progress=progress)
     t_build = time.perf_counter() - t0
     n_entries = len(db.entries_)
@@ -428,7 +636,9 @@ def binarise_descriptors(ref_batches, work_batches, cfg: dict, *, seed: int = 0,
                 "min_views": np.int64(c["min_views"]),
                 "max_view_fraction": np.float64(c["max_view_fraction"]),
                 "pca_dim": np.int64(-1 if pca is None else c["pca_dim"]),
-                "block_size": arrays["block_size"], "noise": arrays["noise"], "seed": arrays["seed"]}
+                "block_size": arrays["block_size"], "noise": arrays["noise"], "seed": arrays["seed"],
+                "index": arrays["index"], "flann_trees": arrays["flann_trees"],
+                "flann_checks": arrays["flann_checks"], "index_buffer": arrays["index_buffer"]}
     if pca is not None:
         database["pca_mean"] = pca.mean
         database["pca_components"] = pca.components
@@ -436,7 +646,7 @@ def binarise_descriptors(ref_batches, work_batches, cfg: dict, *, seed: int = 0,
             "n_reference_descriptors": int(sum(len(b) for b in ref)),
             "mean_bits_reference": float(ref_bits.sum(axis=1).mean()) if n_ref else 0.0,
             "mean_bits_working": float(work_bits.sum(axis=1).mean()) if work else 0.0,
-            "build_seconds": round(t_build, 3),
+            "build_seconds": round(t_build, 3), "index": db.index_used_,
             "pca_variance_kept": None if pca is None else round(pca.variance_kept, 4)}
     log.info("binarised: %(n_entries)d entries, %(n_pruned)d pruned, %(mean_bits_reference).1f bits "
              "per reference view, %(mean_bits_working).1f per working view", info)

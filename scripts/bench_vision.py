@@ -46,6 +46,7 @@ CAMPUS = ROOT.parent / "shared" / "datasets" / "images" / "campus"
 CFG = {"n_features": 200, "resize_max_side": None, "contrast_threshold": 0.04,
        "edge_threshold": 10.0, "sigma": 1.6}
 MATCH_DISTANCE, RATIO = 250.0, 0.8
+FLANN = {"flann_trees": 4, "flann_checks": 32, "index_buffer": 16384}   # the binarise.vision defaults
 
 
 # -- 1. extraction ------------------------------------------------------------------------
@@ -67,104 +68,189 @@ def bench_extraction(name, paths, repeats):
 
 
 # -- 2. database build --------------------------------------------------------------------
-def augmented_frames(n_frames, seed=0):
-    """Frames of SIFT descriptors from the campus photos under crops, rotations and scalings."""
+SAMPLE = ROOT / "data_samples" / "floor"
+
+
+def pool_photos():
+    """Grey images to augment: the campus photos, then the sample's camera frames (if present)."""
+    paths = list_images(CAMPUS) + list_images(CAMPUS / "holdout")
+    if SAMPLE.is_dir():
+        for folder in sorted(SAMPLE.glob("*/camera*")):
+            paths += list_images(folder)
+    return paths
+
+
+def augmented_frames(n_descriptors, seed=0):
+    """Frames of real SIFT descriptors under random crops, rotations and scale changes.
+
+    Each photo yields several consecutive augmented frames (a robot seeing one place a few
+    times in a row), photos in order, until ``n_descriptors`` descriptors are pooled.
+    """
     rng = np.random.default_rng(seed)
-    photos = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-              for p in list_images(CAMPUS) + list_images(CAMPUS / "holdout")]
+    paths = pool_photos()
     sift = cv2.SIFT_create(nfeatures=CFG["n_features"])
-    frames = []
-    per_photo = int(np.ceil(n_frames / len(photos)))
-    for img in photos:
-        h, w = img.shape
-        for _ in range(per_photo):
-            s = rng.uniform(0.6, 1.2)
-            a = rng.uniform(-25, 25)
-            m = cv2.getRotationMatrix2D((w / 2, h / 2), a, s)
-            warped = cv2.warpAffine(img, m, (w, h), borderMode=cv2.BORDER_REFLECT)
-            cw, ch = int(w * rng.uniform(0.6, 1.0)), int(h * rng.uniform(0.6, 1.0))
-            x0, y0 = rng.integers(0, w - cw + 1), rng.integers(0, h - ch + 1)
-            _, d = sift.detectAndCompute(warped[y0:y0 + ch, x0:x0 + cw], None)
-            if d is not None and len(d):
-                frames.append(d.astype(np.float32))
+    frames, total, rep = [], 0, 0
+    per_photo = max(1, int(np.ceil(n_descriptors / 150 / len(paths))))
+    while total < n_descriptors:
+        for p in paths:
+            img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+            h, w = img.shape
+            for _ in range(per_photo):
+                s = rng.uniform(0.6, 1.2)
+                a = rng.uniform(-25, 25)
+                m = cv2.getRotationMatrix2D((w / 2, h / 2), a, s)
+                warped = cv2.warpAffine(img, m, (w, h), borderMode=cv2.BORDER_REFLECT)
+                cw, ch = int(w * rng.uniform(0.6, 1.0)), int(h * rng.uniform(0.6, 1.0))
+                x0, y0 = rng.integers(0, w - cw + 1), rng.integers(0, h - ch + 1)
+                _, d = sift.detectAndCompute(warped[y0:y0 + ch, x0:x0 + cw], None)
+                if d is not None and len(d):
+                    frames.append(d.astype(np.float32))
+                    total += len(d)
+            if total >= n_descriptors:
+                break
+        rep += 1
     return frames
 
 
 def literal_algorithm1(frames, match_distance, ratio):
-    """Algorithm 1 as the paper states it: query the tree per frame, then rebuild it."""
+    """Algorithm 1 as the paper states it: query the tree per frame, then rebuild it.
+
+    Returns, per descriptor, the index of the descriptor that created its entry.
+    """
     from scipy.spatial import cKDTree
     entries = np.zeros((0, frames[0].shape[1]))
+    creators = np.zeros(0, np.int64)
+    out = []
     tree = None
     bound = match_distance / ratio          # a farther second neighbour cannot fail the ratio test
+    row = 0
     for f in frames:
         f = f.astype(np.float64)
+        rows = np.arange(row, row + len(f))
+        row += len(f)
         if tree is None:
             hit = np.zeros(len(f), bool)
+            nn = np.zeros(len(f), np.int64)
         else:
-            d, _ = tree.query(f, k=2, distance_upper_bound=bound, workers=THREADS)
+            d, nn = tree.query(f, k=2, distance_upper_bound=bound, workers=THREADS)
             hit = (d[:, 0] < match_distance) & (d[:, 0] < ratio * d[:, 1])
+            nn = nn[:, 0]
+        who = rows.copy()
+        who[hit] = creators[nn[hit]]
+        out.append(who)
         entries = np.concatenate([entries, f[~hit]])
+        creators = np.concatenate([creators, rows[~hit]])
         tree = cKDTree(entries)              # destroy and rebuild with the unique points
-    return len(entries)
+    return np.concatenate(out)
 
 
-def _worker(kind, path, n, pca_dim, queue):
+def _worker(kind, path, n, pca_dim, out_path, queue):
     cv2.setNumThreads(THREADS)
-    frames_all = list(np.load(path, allow_pickle=False).values())
     frames, total = [], 0
-    for f in frames_all:
-        if total >= n:
-            break
-        frames.append(f); total += len(f)
+    with np.load(path, allow_pickle=False) as npz:   # lazily: only the frames needed
+        for key in sorted(npz.files):
+            if total >= n:
+                break
+            f = npz[key]
+            frames.append(f); total += len(f)
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     t = time.perf_counter()
+    creators = None
     if kind == "literal":
-        n_entries = literal_algorithm1(frames, MATCH_DISTANCE, RATIO)
-    else:
+        creators = literal_algorithm1(frames, MATCH_DISTANCE, RATIO)
+        n_entries = int((creators == np.arange(len(creators))).sum())
+    elif kind in ("exact", "flann"):
         if pca_dim:
             pca = PCA.fit(np.concatenate(frames), pca_dim)
             frames = [pca.transform(f) for f in frames]
-        db = FeatureDatabase(MATCH_DISTANCE, RATIO)
-        db.build(frames)
+        db = FeatureDatabase(MATCH_DISTANCE, RATIO, index=kind, **FLANN)
+        ids = np.concatenate(db.build(frames))
         n_entries = len(db.entries_)
+        first = np.full(n_entries, -1, np.int64)
+        first[ids[::-1]] = np.arange(len(ids))[::-1]    # creator = first descriptor of each entry
+        creators = first[ids]
+    else:
+        n_entries = 0
     secs = time.perf_counter() - t
-    queue.put((secs, n_entries, total, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+    if creators is not None and out_path:
+        np.save(out_path, creators)
+    queue.put((secs, n_entries, total, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, base))
 
 
-def run_isolated(kind, path, n, pca_dim=None):
+def run_isolated(kind, path, n, pca_dim=None, out_path=None):
+    """One build in a fresh spawned process: (seconds, entries, N, peak RSS MiB, RSS before)."""
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    p = ctx.Process(target=_worker, args=(kind, path, n, pca_dim, q))
+    p = ctx.Process(target=_worker, args=(kind, path, n, pca_dim, out_path, q))
     p.start()
     out = q.get()
     p.join()
     return out
 
 
-def bench_build(sizes, skip_literal_above):
-    n_frames = int(np.ceil(max(sizes) / 180)) + 10
+def median_run(kind, path, n, repeats, out_path=None):
+    runs = [run_isolated(kind, path, n, out_path=out_path if i == 0 else None) for i in range(repeats)]
+    return (statistics.median(r[0] for r in runs),) + runs[0][1:] + (len(runs),)
+
+
+def bench_build(sizes, big_sizes, repeats, skip_literal_100k, exact_max, pool_cache):
+    need = max(sizes + big_sizes)
     t = time.perf_counter()
-    frames = augmented_frames(n_frames)
-    print(f"  pooled {sum(map(len, frames))} descriptors in {len(frames)} frames "
-          f"({time.perf_counter() - t:.0f} s of extraction)")
+    cache = Path(pool_cache) if pool_cache else None
+    if cache is not None and cache.is_file():
+        with np.load(cache, allow_pickle=False) as z:
+            frames = [z[k] for k in sorted(z.files)]
+        print(f"  descriptor pool read from {cache} (delete it to re-extract)")
+    else:
+        frames = []
+    if sum(map(len, frames)) < need:
+        frames = augmented_frames(need)
+        if cache is not None:
+            np.savez(cache, **{f"f{i:06d}": f for i, f in enumerate(frames)})
+    print(f"  pool: {sum(map(len, frames))} descriptors in {len(frames)} frames from "
+          f"{len(pool_photos())} photos ({time.perf_counter() - t:.0f} s); FLANN {FLANN}")
+    times = {"exact": [], "flann": []}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "frames.npz"
-        np.savez(path, **{f"f{i:05d}": f for i, f in enumerate(frames)})
-        base = run_isolated("none", path, 0)   # an empty run: the interpreter's own RSS
-        print(f"  (a process that loads the pool and builds nothing peaks at {base[3]:.0f} MiB RSS)")
-        for n in sizes:
-            ours = run_isolated("ours", path, n)
-            line = (f"  N={ours[2]:6d}  ours {ours[0]:7.2f} s, {ours[1]:6d} entries, "
-                    f"peak {ours[3]:5.0f} MiB")
-            if n <= skip_literal_above:
-                lit = run_isolated("literal", path, n)
-                line += (f" | literal {lit[0]:7.2f} s, {lit[1]:6d} entries, peak {lit[3]:5.0f} MiB"
-                         f" | speed-up {lit[0] / ours[0]:5.1f}x, entries differ "
-                         f"{100 * abs(ours[1] - lit[1]) / lit[1]:.3f} %")
-            print(line, flush=True)
+        np.savez(path, **{f"f{i:06d}": f for i, f in enumerate(frames)})
+        hdr = (f"  {'N':>8s} {'build':7s} {'time s':>8s} {'entries':>8s} {'peak MiB':>9s} "
+               f"{'(+build)':>9s} {'speed-up':>9s} {'entries vs lit':>15s} {'other entry':>12s}")
+        print(hdr)
+        for n in sizes + big_sizes:
+            lit = None
+            if n in sizes and not (skip_literal_100k and n >= 100_000):
+                lit = median_run("literal", path, n, repeats if n <= 30_000 else 1,
+                                 Path(tmp) / "lit.npy")
+                print(f"  {lit[2]:8d} {'literal':7s} {lit[0]:8.2f} {lit[1]:8d} {lit[3]:9.0f} "
+                      f"{lit[3] - lit[4]:+9.0f}   (median of {lit[5]})", flush=True)
+            elif n in sizes:
+                print(f"  {n:8d} literal  skipped (--skip-literal-100k): no ratios at this size")
+            for kind in ("exact", "flann"):
+                if kind == "exact" and n > exact_max:
+                    print(f"  {n:8d} exact    skipped (above --exact-max {exact_max})")
+                    continue
+                r = median_run(kind, path, n, repeats if n <= 100_000 else 1, Path(tmp) / f"{kind}.npy")
+                times[kind].append((r[2], r[0]))
+                line = f"  {r[2]:8d} {kind:7s} {r[0]:8.2f} {r[1]:8d} {r[3]:9.0f} {r[3] - r[4]:+9.0f}"
+                if lit is not None:
+                    a = np.load(Path(tmp) / "lit.npy")
+                    b = np.load(Path(tmp) / f"{kind}.npy")
+                    line += (f" {lit[0] / r[0]:8.1f}x {100 * (r[1] - lit[1]) / lit[1]:+14.3f}% "
+                             f"{100 * np.mean(a != b):11.3f}%")
+                line += f"   (median of {r[5]}; peak {r[3] / lit[3]:.2f}x literal's)" if lit else \
+                    f"   (median of {r[5]})"
+                print(line, flush=True)
+        for kind, pts in times.items():
+            if len(pts) >= 3:
+                nn, tt = np.log([p[0] for p in pts]), np.log([max(p[1], 1e-3) for p in pts])
+                tail = slice(-3, None)
+                k_all = np.polyfit(nn, tt, 1)[0]
+                k_tail = np.polyfit(nn[tail], tt[tail], 1)[0]
+                print(f"  {kind}: time ~ N^{k_all:.2f} over all sizes, N^{k_tail:.2f} over the largest three")
         n = max(sizes)
         for dim in (64, 32):
-            r = run_isolated("ours", path, n, dim)
-            print(f"  N={r[2]:6d}  ours with pca_dim={dim}: {r[0]:7.2f} s, {r[1]:6d} entries, "
+            r = run_isolated("exact", path, n, dim)
+            print(f"  {r[2]:8d} exact with pca_dim={dim}: {r[0]:7.2f} s, {r[1]:6d} entries, "
                   f"peak {r[3]:5.0f} MiB")
 
 
@@ -197,10 +283,17 @@ def campus_recall():
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[10_000, 30_000, 100_000])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[10_000, 30_000, 100_000],
+                    help="sizes where the literal Algorithm 1 is run as the reference")
+    ap.add_argument("--big-sizes", type=int, nargs="*", default=[300_000, 1_000_000],
+                    help="larger sizes, our builds only (growth rate)")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--skip-literal-above", type=int, default=10 ** 9,
-                    help="do not run the literal algorithm above this many descriptors")
+    ap.add_argument("--skip-literal-100k", action="store_true",
+                    help="do not run the literal algorithm at 100k and above (printed as skipped)")
+    ap.add_argument("--exact-max", type=int, default=300_000,
+                    help="do not run the exact build above this many descriptors")
+    ap.add_argument("--pool-cache", default=None,
+                    help="npz file keeping the extracted descriptor pool between runs (inputs only)")
     ap.add_argument("--threads", type=int, default=1, help="threads for BLAS and cKDTree")
     ap.add_argument("--only", choices=["extract", "build", "recall"], nargs="*")
     args = ap.parse_args()
@@ -219,7 +312,8 @@ def main():
             bench_extraction(str(folder.relative_to(ROOT)), list_images(folder), args.repeats)
     if "build" in only:
         print(f"2. Feature database build (match_distance {MATCH_DISTANCE}, ratio {RATIO})")
-        bench_build(args.sizes, args.skip_literal_above)
+        bench_build(args.sizes, args.big_sizes, args.repeats, args.skip_literal_100k,
+                    args.exact_max, args.pool_cache)
     if "recall" in only:
         print("3. Campus recall@1, cosine nearest neighbour on the presence bits")
         campus_recall()

@@ -1,11 +1,15 @@
 """Tests of the Algorithm 1 feature database, matching, presence bits and pruning."""
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
+from scipy.spatial.distance import cdist
 
 from bmmplace.errors import ConfigError, DataError
 from bmmplace.featuredb import FeatureDatabase, binarise_descriptors
+
+CAMPUS = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "images" / "campus"
 
 
 def literal_algorithm1(batches, match_distance, ratio):
@@ -13,8 +17,7 @@ def literal_algorithm1(batches, match_distance, ratio):
     entries, ids = [], []
     for frame in batches:
         e = np.asarray(entries, float).reshape(-1, frame.shape[1])
-        d = np.sqrt(((frame[:, None, :].astype(float) - e[None]) ** 2).sum(-1)) if len(e) else \
-            np.full((len(frame), 0), np.inf)
+        d = cdist(frame.astype(float), e) if len(e) else np.full((len(frame), 0), np.inf)
         out = np.empty(len(frame), np.int64)
         fresh = []
         for j in range(len(frame)):
@@ -44,10 +47,12 @@ def clustered_frames(seed, n_frames=30, per_frame=25, d=16, n_centres=60, spread
 
 @pytest.mark.parametrize("block_size", [1, 40, 10_000])
 @pytest.mark.parametrize("ratio", [0.8, 1.0])
-def test_build_equals_literal_algorithm(block_size, ratio):
+@pytest.mark.parametrize("index", ["auto", "exact"])
+def test_build_equals_literal_algorithm(block_size, ratio, index):
     frames = clustered_frames(1)
     entries, ids = literal_algorithm1(frames, 1.5, ratio)
-    db = FeatureDatabase(1.5, ratio, block_size=block_size)
+    # index_buffer=50: in 16-d, exact search runs on several exact KD-tree levels.
+    db = FeatureDatabase(1.5, ratio, block_size=block_size, index=index, index_buffer=50)
     got = db.build(frames)
     assert len(db.entries_) == len(entries)
     np.testing.assert_allclose(db.entries_, entries, rtol=0, atol=1e-6)
@@ -116,6 +121,10 @@ def test_bad_parameters_are_config_errors():
         FeatureDatabase(1.0, 1.5)
     with pytest.raises(ConfigError, match="min_views"):
         binarise_descriptors([], [], {"min_views": 0})
+    with pytest.raises(ConfigError, match="index must be one of"):
+        FeatureDatabase(1.0, index="kdtree")
+    with pytest.raises(ConfigError, match="flann_checks"):
+        binarise_descriptors([], [], {"flann_checks": 0})
     with pytest.raises(DataError, match="different dimensions"):
         FeatureDatabase(1.0).build([np.zeros((2, 3)), np.zeros((2, 4))])
 
@@ -179,3 +188,100 @@ def test_hu_like_low_dimensional_float64_vectors():
     assert db.entries_.dtype == np.float64 and len(db.entries_) == len(entries)
     for a, b in zip(got, ids):
         np.testing.assert_array_equal(a, b)
+
+
+def test_hu_like_vectors_on_exact_kdtree_levels_and_auto_stays_exact():
+    rng = np.random.default_rng(1)
+    base = rng.normal(size=(60, 7))
+    frames = [base[rng.integers(0, 60, 6)] + rng.normal(size=(6, 7)) * 0.02 for _ in range(120)]
+    entries, ids = literal_algorithm1(frames, 0.1, 0.8)
+    # auto_threshold=0: any N is "large", yet 7-d vectors stay exact (KD-tree levels).
+    db = FeatureDatabase(0.1, 0.8, index="auto", auto_threshold=0, index_buffer=16, block_size=30)
+    got = db.build(frames)
+    assert db.index_used_ == "exact" and len(db.entries_) == len(entries) > 100
+    for a, b in zip(got, ids):
+        np.testing.assert_array_equal(a, b)
+    assert FeatureDatabase(1.0, auto_threshold=10).resolve_index(11, 128) == "flann"
+    assert FeatureDatabase(1.0, auto_threshold=10).resolve_index(9, 128) == "exact"
+
+
+def augmented_sift(n_photos=12, per_photo=4, seed=0):
+    """Real SIFT frames: campus photos, each seen several times rotated, scaled and cropped."""
+    from bmmplace.vision import list_images
+    if not CAMPUS.is_dir():
+        pytest.skip("campus photos absent (../shared/datasets)")
+    rng = np.random.default_rng(seed)
+    sift = cv2.SIFT_create(nfeatures=150)
+    frames = []
+    for p in list_images(CAMPUS)[:n_photos]:
+        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        img = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2))
+        h, w = img.shape
+        for _ in range(per_photo):
+            m = cv2.getRotationMatrix2D((w / 2, h / 2), rng.uniform(-20, 20), rng.uniform(0.7, 1.1))
+            warped = cv2.warpAffine(img, m, (w, h), borderMode=cv2.BORDER_REFLECT)
+            _, d = sift.detectAndCompute(warped[: int(h * 0.9), : int(w * 0.9)], None)
+            frames.append(d.astype(np.float32))
+    return frames
+
+
+def creators(ids):
+    """Per descriptor, the index of the descriptor that created its entry (numbering-free)."""
+    flat = np.concatenate(ids)
+    first = np.full(flat.max() + 1, -1, np.int64)
+    first[flat[::-1]] = np.arange(len(flat))[::-1]
+    return first[flat]
+
+
+@pytest.fixture(scope="module")
+def real_sift():
+    frames = augmented_sift()
+    entries, ids = literal_algorithm1(frames, 250.0, 0.8)
+    return frames, entries, ids
+
+
+def test_exact_equals_literal_on_real_sift(real_sift):
+    frames, entries, ids = real_sift
+    db = FeatureDatabase(250.0, 0.8, index="exact", block_size=1000)
+    got = db.build(frames)
+    assert len(db.entries_) == len(entries) and db.index_used_ == "exact"
+    for a, b in zip(got, ids):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_flann_agrees_with_literal_on_real_sift(real_sift):
+    frames, entries, ids = real_sift
+    n = sum(map(len, frames))
+    # A small buffer so that most entries are found through several FLANN levels.
+    db = FeatureDatabase(250.0, 0.8, index="flann", block_size=1000, index_buffer=400)
+    got = db.build(frames)
+    assert db.index_used_ == "flann" and n > 4000 and len(entries) < 0.8 * n
+    # Tolerances stated in bmmplace/default.yaml and scripts/bench_vision.py: entries within
+    # 1 % of the literal algorithm's, and few descriptors on a different entry.
+    assert abs(len(db.entries_) - len(entries)) <= 0.01 * len(entries)
+    assert np.mean(creators(got) != creators(ids)) < 0.03
+    # Working views never add entries, and flann matching agrees with exact matching.
+    work = augmented_sift(n_photos=3, per_photo=1, seed=5)
+    q = np.concatenate(work)
+    before = db.entries_.copy()
+    m = db.match(q)
+    np.testing.assert_array_equal(db.entries_, before)
+    exact = FeatureDatabase.from_arrays({**db.to_arrays(), "index": np.bytes_(b"exact")})
+    assert exact.index_used_ == "exact"
+    me = exact.match(q)
+    assert (m >= 0).sum() > 50 and np.mean(m != me) < 0.03
+    # Same seed, same database and ids; a stored flann database matches the same way.
+    again = FeatureDatabase(250.0, 0.8, index="flann", block_size=1000, index_buffer=400)
+    for a, b in zip(again.build(frames), got):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(FeatureDatabase.from_arrays(db.to_arrays()).match(q), m)
+
+
+def test_binarise_descriptors_with_flann_index_is_reproducible(real_sift):
+    frames = real_sift[0]
+    c = cfg(match_distance=250.0, index="flann", index_buffer=400, block_size=1000)
+    a = binarise_descriptors(frames, frames[:3], c, seed=3)
+    b = binarise_descriptors(frames, frames[:3], c, seed=3)
+    assert a.info["index"] == "flann" and a.database["index"] == b"flann"
+    assert (a.reference != b.reference).nnz == 0 and (a.working != b.working).nnz == 0
+    np.testing.assert_array_equal(a.database["entries"], b.database["entries"])
