@@ -92,7 +92,8 @@ model:
   tol: 0.0001                 # stop when the lower bound changes by less than this (per view)
   n_init: 1                   # random starts; the best lower bound is kept
   init: auto                  # auto | views | kmeans++ | random (auto = views when M = number of views)
-  beta_prior: [1.01, 1.01]    # Beta(a, b) smoothing of Theta in the M-step, keeps Theta off 0 and 1
+  beta_prior: [1.01, 1.01]    # em: Beta(a, b) smoothing of Theta in the M-step (MAP), keeps Theta off 0 and 1
+  vb_beta_prior: [0.01, 0.01] # vb: Beta(a, b) prior on Theta; sparse, or the ELBO merges all views into one component ([1, 1]: intel M 455 -> 1)
   mean_prior_strength: 0.0    # extra pseudo-views drawn from the mean view: prior Beta(a + s*mean, b + s*(1-mean))
   noise: estimated            # estimated | fixed | none: detector channel per block, P(x=1|theta) = fp + theta*(1-fp-fn)
   false_positive: 0.001       # channel p(seen | absent); estimated: an upper bound (also capped at 1/10 of the block density)

@@ -388,7 +388,12 @@ class BernoulliMixture:
         places whose bits look alike and cannot tell them apart except through Z.
         ``"bic"`` fits every M on a doubling grid in ``bic_range`` and keeps the lowest BIC.
     method : "em" or "vb"
-    beta_prior : (a, b) of the Beta prior on each θ (EM: MAP smoothing; VB: the prior).
+    beta_prior : (a, b) of the Beta prior on each θ for EM (MAP smoothing).
+    vb_beta_prior : (a, b) of the Beta prior on each θ for VB.  A sparse prior (a, b ≪ 1):
+        under a near-uniform one a component fitted to one view predicts its bits with
+        probability (1 + a)/(1 + a + b) ≈ 2/3, and the ELBO prefers to merge all views into
+        one component (on the intel log: M = 455 → 1, every place alike).  Beta(a − 1, b − 1)
+        of EM's prior gives posterior means equal to EM's MAP estimates.
     mean_prior_strength : s ≥ 0, pseudo-views drawn from the mean view (see module docs).
     noise : "estimated" (fn per block from consecutive reference views), "fixed", or "none".
     false_positive, false_negative : channel rates for ``fixed`` (scalars or {block: rate});
@@ -402,7 +407,8 @@ class BernoulliMixture:
     """
 
     def __init__(self, n_components="views", *, method="em", max_iter=100, tol=1e-4, n_init=1,
-                 init="auto", beta_prior=(1.01, 1.01), mean_prior_strength=0.0, random_state=None,
+                 init="auto", beta_prior=(1.01, 1.01), vb_beta_prior=(0.01, 0.01), mean_prior_strength=0.0,
+                 random_state=None,
                  noise="estimated", false_positive=0.001, false_negative=0.8,
                  weighting="none", bic_range=(2, 64), weight_concentration=None,
                  prune_threshold=0.01, resp_truncate=1e-7, learn_window=2, learn_max_views=400,
@@ -414,6 +420,7 @@ class BernoulliMixture:
         self.n_init = n_init
         self.init = init
         self.beta_prior = tuple(beta_prior)
+        self.vb_beta_prior = tuple(vb_beta_prior)
         self.mean_prior_strength = mean_prior_strength
         self.random_state = random_state
         self.noise = noise
@@ -437,15 +444,16 @@ class BernoulliMixture:
         """An unfitted model from the ``model`` section of the configuration."""
         c = dict(model_cfg)
         known = {"method", "n_components", "bic_range", "max_iter", "tol", "n_init", "init",
-                 "beta_prior", "mean_prior_strength", "noise", "false_positive", "false_negative",
+                 "beta_prior", "vb_beta_prior", "mean_prior_strength", "noise", "false_positive", "false_negative",
                  "weighting", "weight_concentration", "prune_threshold", "resp_truncate",
                  "learn_window", "learn_max_views", "threads", "precision"}
         unknown = sorted(set(c) - known)
         if unknown:
             raise ConfigError(f"unknown key(s) in the model section: {', '.join(unknown)}",
                               hint=f"known keys: {', '.join(sorted(known))}")
-        if "beta_prior" in c:
-            c["beta_prior"] = tuple(c["beta_prior"])
+        for key in ("beta_prior", "vb_beta_prior"):
+            if key in c:
+                c[key] = tuple(c[key])
         if "bic_range" in c:
             c["bic_range"] = tuple(c["bic_range"])
         n_comp = c.pop("n_components", "views")
@@ -463,6 +471,10 @@ class BernoulliMixture:
         if not (a > 0 and b > 0):
             raise ConfigError(f"model.beta_prior must be two positive numbers, not {self.beta_prior!r}",
                               hint="--set 'model.beta_prior=[1.01, 1.01]'")
+        va, vb = self.vb_beta_prior
+        if self.method == "vb" and not (va > 0 and vb > 0):
+            raise ConfigError(f"model.vb_beta_prior must be two positive numbers, not {self.vb_beta_prior!r}",
+                              hint="--set 'model.vb_beta_prior=[0.01, 0.01]'")
         if self.method == "em" and (a < 1 or b < 1):
             raise ConfigError("model.beta_prior below 1 has no MAP estimate for EM",
                               hint="use a, b >= 1 with method em, or method vb")
@@ -613,8 +625,8 @@ class BernoulliMixture:
         return np.asarray(per_block, float)[self.block_of_feature_]
 
     def _prior_ab(self):
-        """Per-feature Beta prior (a_d, b_d), mean smoothing included."""
-        a, b = self.beta_prior
+        """Per-feature Beta prior (a_d, b_d) of the fitting method, mean smoothing included."""
+        a, b = self.vb_beta_prior if self.method == "vb" else self.beta_prior
         s = self.mean_prior_strength
         mu = self.feature_mean_
         return a + s * mu, b + s * (1.0 - mu)
@@ -863,7 +875,10 @@ class BernoulliMixture:
             self._theta_t = np.ascontiguousarray(p["theta_t"], dtype=self._dt)
             self.weights_ = np.exp(p["log_weights"])
         else:
-            # Predictions use the posterior means (a departure from the full predictive).
+            # Predictions use the posterior means: for one new view this is the exact
+            # predictive under q (the features are independent under q(Θ_j), and the channel
+            # is linear in θ), P(x_d = 1 | j) = fp + E[θ_jd]·(1 − fp − fn); likewise E[α_j].
+            # The fit's q(z) uses exp E[log θ] instead (Bishop §10.2), as the ELBO requires.
             self._theta_t = np.clip(p["A"] / (p["A"] + p["B"]), THETA_EPS, 1 - THETA_EPS).astype(self._dt)
             self.weights_ = p["gamma"] / p["gamma"].sum()
             self._vb_params = p
@@ -1169,6 +1184,7 @@ class BernoulliMixture:
             "method": np.str_(self.method), "noise": np.str_(self.noise),
             "weighting": np.str_(self.weighting),
             "beta_prior": np.asarray(self.beta_prior, float),
+            "vb_beta_prior": np.asarray(self.vb_beta_prior, float),
             "mean_prior_strength": np.float64(self.mean_prior_strength),
             "max_iter": np.int64(self.max_iter), "tol": np.float64(self.tol),
             "resp_truncate": np.float64(self.resp_truncate),
@@ -1195,6 +1211,7 @@ class BernoulliMixture:
             return v.decode() if isinstance(v, bytes) else v
         m = cls(method=str(s("method", "em")), noise=str(s("noise", "estimated")),
                 weighting=str(s("weighting", "none")), beta_prior=tuple(np.asarray(g.get("beta_prior", (1.01, 1.01)), float)),
+                vb_beta_prior=tuple(np.asarray(g.get("vb_beta_prior", (0.01, 0.01)), float)),
                 mean_prior_strength=float(s("mean_prior_strength", 0.0)), max_iter=int(s("max_iter", 100)),
                 tol=float(s("tol", 1e-4)), resp_truncate=float(s("resp_truncate", 1e-7)))
         m._theta_t = np.ascontiguousarray(np.asarray(g["theta"]).T)

@@ -210,8 +210,8 @@ def _file_prior(weights, K: int) -> np.ndarray:
 def background_log_likelihood(model, X) -> np.ndarray:
     """log P(x | a new place): a component fitted like the others to a view sharing no bits.
 
-    Its Θ is the MAP of one (expected-count) view with no bit set under the model's prior,
-    (a − 1 + s·μ_d) / (n_j + a + b − 2 + s), so the working view's bits are judged with the
+    Its Θ is the MAP (EM) or posterior mean (VB) of one (expected-count) view with no bit set
+    under the model's prior, e.g. for EM (a − 1 + s·μ_d) / (n_j + a + b − 2 + s), so the working view's bits are judged with the
     same smoothing as under the reference places' components; a real place wins by the bits
     it shares with the view, through the same detector channel and block weights.
     """
@@ -220,13 +220,17 @@ def background_log_likelihood(model, X) -> np.ndarray:
     a, b = model._prior_ab()
     nj = float(np.median(model.counts_)) if getattr(model, "counts_", None) is not None else 1.0
     fp, fn = model._feature(model.block_fp_), model._feature(model.block_fn_)
-    den = nj + a + b - 2
-    th = (a - 1) / den                       # the first M-step: no bit observed
+    # EM: the MAP (T + a − 1)/(n_j + a + b − 2); VB: the posterior mean (T + a)/(n_j + a + b),
+    # as its components are predicted (BernoulliMixture._apply).
+    shift = 0.0 if getattr(model, "method", "em") == "vb" else 1.0
+    den = nj + a + b - 2 * shift
+    th = (a - shift) / den                   # the first M-step: no bit observed
     if model._noisy:
         # The later M-steps, as in fit: an unseen bit may be a missed detection (open problem 1).
+        # (VB's channel step uses the geometric means of q(θ); the mean stands in for them here.)
         for _ in range(max(int(getattr(model, "n_iter_", 1)), 1) - 1):
             p = fp + th * (1 - fp - fn)
-            th = np.clip((nj * th * fn / (1 - p) + a - 1) / den, THETA_EPS, 1 - THETA_EPS)
+            th = np.clip((nj * th * fn / (1 - p) + a - shift) / den, THETA_EPS, 1 - THETA_EPS)
     th = np.clip(th, THETA_EPS, 1 - THETA_EPS).astype(model._theta_t.dtype)[:, None]
     D, c = loglik_operands(th, fp, fn, model._feature(model.block_weights_), model._noisy)
     return np.asarray(X @ D, dtype=np.float64).ravel() + c[0]

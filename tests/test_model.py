@@ -77,8 +77,10 @@ def test_block_functions_match_the_estimator():
 
 def test_vb_elbo_never_decreases_and_prunes_unsupported_components():
     X, theta, _ = planted(1500)
+    # Dense planted bits: a flat Beta prior (the sparse default keeps small exact-fit components).
     m = BernoulliMixture(8, method="vb", noise="none", init="kmeans++", weight_concentration=1e-3,
-                         prune_threshold=1.0, max_iter=400, tol=1e-9, random_state=2)
+                         vb_beta_prior=(1.01, 1.01), prune_threshold=1.0, max_iter=400, tol=1e-9,
+                         random_state=2)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         m.fit(X)
@@ -258,3 +260,47 @@ def test_learnt_weights_never_lose_to_equal_weights_and_p_new_is_calibrated():
     assert m.new_place_scale_ > 0                         # p_new keeps the ranking of the ratio
     r = BernoulliMixture.from_arrays(m.to_arrays())
     assert r.new_place_scale_ == m.new_place_scale_ and r.new_place_offset_ == m.new_place_offset_
+
+
+def test_vb_lower_bound_is_the_bishop_elbo():
+    """The reported bound equals E[ln p(X, Z, π, Θ)] − E[ln q] written out (Bishop §10.2)."""
+    from scipy import stats
+    from scipy.special import digamma, gammaln
+    X, _, _ = planted(200, N=12)
+    m = BernoulliMixture(3, method="vb", noise="none", init="kmeans++", vb_beta_prior=(0.5, 2.0),
+                         weight_concentration=0.3, prune_threshold=0.0, max_iter=5, tol=0.0,
+                         precision="float64", random_state=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        m.fit(X)
+    p = m._vb_params
+    A, B, gam = p["A"], p["B"], p["gamma"]                 # N × M, N × M, M
+    elt, el1 = digamma(A) - digamma(A + B), digamma(B) - digamma(A + B)
+    elp = digamma(gam) - digamma(gam.sum())
+    L = elp + X @ elt + (1 - X) @ el1                      # q(z) ∝ exp(E ln π + Σ_d E ln p(x_d | θ))
+    R = np.exp(L - L.max(axis=1, keepdims=True))
+    R /= R.sum(axis=1, keepdims=True)
+    a, b, a0 = 0.5, 2.0, 0.3
+    e_lik = np.sum(R * (X @ elt + (1 - X) @ el1)) + np.sum(R * elp) - np.sum(R * np.log(R))
+    e_pi = gammaln(3 * a0) - 3 * gammaln(a0) + (a0 - 1) * elp.sum() + stats.dirichlet(gam).entropy()
+    e_th = np.sum((a - 1) * elt + (b - 1) * el1 - (gammaln(a) + gammaln(b) - gammaln(a + b))
+                  + stats.beta(A, B).entropy())
+    assert m.lower_bound_ * X.shape[0] == pytest.approx(e_lik + e_pi + e_th, rel=1e-9)
+
+
+def test_vb_keeps_one_component_per_view_with_the_sparse_prior():
+    rng = np.random.default_rng(0)
+    start = rng.uniform(-6, 60, 400)
+    pos = np.arange(60)[:, None]
+    X = sp.csr_matrix(((pos >= start) & (pos < start + 6) & (rng.random((60, 400)) < 0.5)).astype(np.uint8))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        vb = BernoulliMixture("views", method="vb", random_state=0).fit(X)
+        flat = BernoulliMixture("views", method="vb", vb_beta_prior=(1.01, 1.01), random_state=0).fit(X)
+    assert vb.weights_.size == 60 and np.array_equal(vb.predict(X), np.arange(60))
+    assert np.all(np.diff(vb.lower_bounds_) >= -1e-10 * np.abs(vb.lower_bounds_[1:]))
+    # A near-flat prior: the ELBO merges the views, and places can no longer be told apart.
+    assert flat.weights_.size < 10
+    r = BernoulliMixture.from_arrays(vb.to_arrays())
+    assert r.vb_beta_prior == vb.vb_beta_prior and r.method == "vb"
+    np.testing.assert_allclose(r.log_component_likelihood(X), vb.log_component_likelihood(X))
