@@ -205,7 +205,7 @@ class FeatureDatabase:
 
     def __init__(self, match_distance: float, ratio: float = 0.8, *, seed: int = 0,
                  block_size: int = 4096, noise: float = 0.0, index: str = "auto",
-                 auto_threshold: int = 200_000, flann_trees: int = 4, flann_checks: int = 32,
+                 auto_threshold: int = 200_000, flann_trees: int = 4, flann_checks: int = 64,
                  index_buffer: int = 16384):
         if isinstance(match_distance, bool) or not isinstance(match_distance, (int, float)) \
                 or not np.isfinite(match_distance) or match_distance <= 0:
@@ -223,7 +223,7 @@ class FeatureDatabase:
         for name, value, least, example in (("block_size", block_size, 1, 4096),
                                              ("auto_threshold", auto_threshold, 0, 200000),
                                              ("flann_trees", flann_trees, 1, 4),
-                                             ("flann_checks", flann_checks, 1, 32),
+                                             ("flann_checks", flann_checks, 1, 64),
                                              ("index_buffer", index_buffer, 2, 16384)):
             if not _is_int(value) or value < least:
                 raise ConfigError(f"{name} must be an integer >= {least}, not {value!r}",
@@ -436,7 +436,8 @@ class FeatureDatabase:
         """Entry id matched by each descriptor under the same rule, -1 where none matches.
 
         Searches the entries the way the build did (``index_used_``): brute force or an exact
-        KD-tree for ``exact``, one FLANN index over all entries for ``flann``; the two
+        KD-tree for ``exact``; for ``flann``, one FLANN index over all entries when there are
+        more than ``index_buffer`` (else brute force, as the build's buffer).  The two
         candidates' distances are recomputed exactly before the decision.
         """
         if self.entries_ is None:
@@ -454,6 +455,8 @@ class FeatureDatabase:
             return out
         index = self.index_used_ or self.resolve_index(ne, d)
         kind = self._level_kind(index, d)
+        if kind == "flann" and ne <= self.index_buffer:
+            kind = None                # as in the build, a buffer this small is scanned exactly
         c32 = self.center_.astype(np.float32)
         e32 = (self.entries_.astype(np.float32) - c32).astype(np.float32)
         e64 = None
@@ -519,7 +522,7 @@ class FeatureDatabase:
             db = cls(float(opt("match_distance", None)), float(opt("ratio", None)),
                      seed=int(opt("seed", 0)), block_size=int(opt("block_size", 4096)),
                      noise=float(opt("noise", 0.0)), index=index,
-                     flann_trees=int(opt("flann_trees", 4)), flann_checks=int(opt("flann_checks", 32)),
+                     flann_trees=int(opt("flann_trees", 4)), flann_checks=int(opt("flann_checks", 64)),
                      index_buffer=int(opt("index_buffer", 16384)))
             db.entries_ = np.asarray(arrays["entries"])
             db.alias_counts_ = np.asarray(arrays["alias_counts"], np.int64)
@@ -569,7 +572,7 @@ def _check_cfg(cfg: dict) -> dict:
            "pca_dim": cfg.get("pca_dim"), "block_size": cfg.get("block_size", 4096),
            "noise": cfg.get("noise", 0.0), "index": cfg.get("index", "auto"),
            "auto_threshold": cfg.get("auto_threshold", 200_000),
-           "flann_trees": cfg.get("flann_trees", 4), "flann_checks": cfg.get("flann_checks", 32),
+           "flann_trees": cfg.get("flann_trees", 4), "flann_checks": cfg.get("flann_checks", 64),
            "index_buffer": cfg.get("index_buffer", 16384)}
     mv = out["min_views"]
     if isinstance(mv, bool) or not isinstance(mv, int) or mv < 1:

@@ -4,14 +4,19 @@ Prints, each measured in this run against a reference measured in the same run:
   1. extraction time per image: ``extract_sift`` vs a bare loop of ``cv2.imread`` +
      ``SIFT.detectAndCompute`` (target <= 1.15x), on the campus photos and, when present, on
      the shipped sample's camera frames;
-  2. database build at 10k / 30k / 100k real SIFT descriptors (frames of ~200, pooled from
-     the campus photos augmented by crops, rotations and scale changes): our build vs the
-     literal Algorithm 1 (scipy cKDTree rebuilt after every frame), time, entries, peak RSS
-     (each run in a fresh process); the same build with ``pca_dim`` 32 and 64;
+  2. database build at 10k / 30k / 100k real SIFT descriptors (frames pooled from the campus
+     photos and the sample's camera frames, augmented by crops, rotations and scale changes):
+     our build with ``index: exact`` and ``index: flann`` vs the literal Algorithm 1 (scipy
+     cKDTree rebuilt after every frame): median time, speed-up, entries and their difference,
+     the share of descriptors assigned to a different entry (entries compared by the
+     descriptor that created them), peak RSS of each in a fresh process (and its growth over
+     the process's RSS after loading the frames); then 300k and 1M for our builds only, with
+     the fitted exponent of time vs N; the exact build with ``pca_dim`` 64 and 32;
   3. recall@1 on the campus set (20 database photos, 5 holdout queries) of a cosine nearest
      neighbour on the presence bits, over several ``match_distance`` values.
 
-Usage: .venv/bin/python scripts/bench_vision.py [--sizes 10000 30000 100000] [--repeats 3]
+Usage: .venv/bin/python scripts/bench_vision.py [--only build] [--repeats 3] [--skip-literal-100k]
+       [--big-sizes 300000 1000000] [--exact-max 300000] [--pool-cache /tmp/pool.npz]
 Data: ../shared/datasets/images/campus (Corke, Robotics, Vision and Control, mvtb-data).
 """
 from __future__ import annotations
@@ -46,7 +51,7 @@ CAMPUS = ROOT.parent / "shared" / "datasets" / "images" / "campus"
 CFG = {"n_features": 200, "resize_max_side": None, "contrast_threshold": 0.04,
        "edge_threshold": 10.0, "sigma": 1.6}
 MATCH_DISTANCE, RATIO = 250.0, 0.8
-FLANN = {"flann_trees": 4, "flann_checks": 32, "index_buffer": 16384}   # the binarise.vision defaults
+FLANN = {"flann_trees": 4, "flann_checks": 64, "index_buffer": 16384}   # the binarise.vision defaults
 
 
 # -- 1. extraction ------------------------------------------------------------------------
@@ -144,6 +149,16 @@ def literal_algorithm1(frames, match_distance, ratio):
     return np.concatenate(out)
 
 
+def peak_rss_mib() -> float:
+    """This process's peak RSS (VmHWM).  Not ru_maxrss: Linux carries that over from the parent
+    across the spawn's exec, so a child would report the parent's peak (the whole pool)."""
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def _worker(kind, path, n, pca_dim, out_path, queue):
     cv2.setNumThreads(THREADS)
     frames, total = [], 0
@@ -153,7 +168,7 @@ def _worker(kind, path, n, pca_dim, out_path, queue):
                 break
             f = npz[key]
             frames.append(f); total += len(f)
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    base = peak_rss_mib()
     t = time.perf_counter()
     creators = None
     if kind == "literal":
@@ -174,7 +189,7 @@ def _worker(kind, path, n, pca_dim, out_path, queue):
     secs = time.perf_counter() - t
     if creators is not None and out_path:
         np.save(out_path, creators)
-    queue.put((secs, n_entries, total, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, base))
+    queue.put((secs, n_entries, total, peak_rss_mib(), base))
 
 
 def run_isolated(kind, path, n, pca_dim=None, out_path=None):
