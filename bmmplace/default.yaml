@@ -57,7 +57,7 @@ binarise:
     index: auto               # exact | flann | auto: search of earlier entries (auto = flann from auto_threshold descriptors of dim > 16)
     auto_threshold: 200000    # auto uses flann from this many reference descriptors (below it exact is as fast; bench_vision.py)
     flann_trees: 4            # flann: randomized KD-trees per index level (OpenCV FLANN)
-    flann_checks: 32          # flann: leaves visited per query and level (more = closer to exact, slower)
+    flann_checks: 64          # flann: leaves visited per query and level (32: entries -1.1 % vs exact at 300k; 64: -0.5 %)
     index_buffer: 16384       # flann: newest entries searched by brute force before they become an index level
   laser:
     lines:
