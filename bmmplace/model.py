@@ -20,6 +20,11 @@ Beyond the paper (each flagged where it is implemented):
   s adds s pseudo-views drawn from the mean of all reference views, i.e. a per-feature prior
   Beta(a + s·μ_d, b + s·(1 − μ_d)).  With one component per view this keeps a component from
   claiming that a feature its view lacks can never be seen there.
+* **Variational Bayes** (the paper fits by EM only): q(z) q(α) q(Θ) as in Bishop §10.2, with
+  its own Beta prior ``vb_beta_prior`` (default Beta(0.01, 0.01): the posterior mean
+  (T + 0.01)/(N_j + 0.02) is EM's MAP under Beta(1.01, 1.01) for the same counts).  A flat prior lets the ELBO merge
+  all views into one component (a one-view component predicts a bit it has with 2/3 only),
+  which leaves eq. 4 nothing to tell places apart by.
 * **Sparse responsibilities**: responsibilities below ``resp_truncate`` are dropped in the
   M-step statistics (Neal & Hinton's sparse EM), so ``X.T @ Z`` becomes a sparse product.
 

@@ -4,7 +4,8 @@ Every ratio is measured in this one run against a reference run in the same proc
   * a plain reference EM written below (scipy.sparse products in float64, the same maths:
     noise channel, Beta prior, same start), at the large size; the lower bounds must agree to
     1e-6 relative;
-  * stepmix's Bernoulli mixture (if importable) at the small size;
+  * stepmix's Bernoulli mixture (if importable) at the small size, from the same start,
+    and the reference EM again there (same 1e-6 check);
   * the sparse-gather bound: one ``X @ W`` (views × components) with the best kernel here;
   * matching throughput: working views per second against the large model.
 
@@ -130,23 +131,49 @@ def gather_bound(X, M, repeats=3):
     return float(np.median(single)), float(np.median(thr))
 
 
-def stepmix_per_iter(X, M, seed):
+def stepmix_per_iter(X, R0, iters):
+    """stepmix's Bernoulli mixture from our start R0: (median E + M seconds, fit-based seconds).
+
+    Each ``_e_step`` / ``_m_step`` call is timed; iteration k costs E_k + M_k, and the median
+    over iterations 2..iters is quoted (the first pays page faults, as ours does).  The
+    fit-based figure is (fit time − start − final E-step) / iterations.  Its start is R0
+    (patched in for its k-means start, which is not part of an iteration), and it runs with
+    all BLAS threads.
+    """
     try:
         from stepmix.stepmix import StepMix
     except ImportError as err:
         print(f"  stepmix: not importable ({err}); ratio skipped (.venv/bin/pip install stepmix)")
         return None
     Xd = X.toarray().astype(np.float64)
-    times = {}
-    for iters in (1, 3):
-        model = StepMix(n_components=M, measurement="binary", max_iter=iters, n_init=1, abs_tol=0.0,
-                        rel_tol=0.0, verbose=0, random_state=seed, progress_bar=0)
-        t0 = time.perf_counter()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            model.fit(Xd)
-        times[iters] = time.perf_counter() - t0
-    return (times[3] - times[1]) / 2
+    model = StepMix(n_components=R0.shape[1], measurement="binary", max_iter=iters, n_init=1, abs_tol=0.0,
+                    rel_tol=0.0, verbose=0, random_state=0, progress_bar=0)
+    log = {"e": [], "m": [], "init": []}
+
+    def timed(key, fn):
+        def run(*a, **k):
+            t0 = time.perf_counter()
+            out = fn(*a, **k)
+            log[key].append(time.perf_counter() - t0)
+            return out
+        return run
+
+    def same_start(Xa, random_state):
+        model.log_resp_ = np.log(np.clip(R0.astype(np.float64), 1e-15, 1 - 1e-15))
+        model.weights_ = np.ones(R0.shape[1]) / R0.shape[1]
+        model._initialize_parameters_measurement(Xa, random_state)
+    model._initialize_parameters = timed("init", same_start)
+    model._e_step = timed("e", model._e_step)
+    model._m_step = timed("m", model._m_step)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model.fit(Xd)
+    t_fit = time.perf_counter() - t0
+    e, m = np.asarray(log["e"]), np.asarray(log["m"])
+    per = e[:iters] + m[:iters]               # the last E-step is stepmix's final bound
+    fit_based = (t_fit - sum(log["init"]) - e[iters:].sum()) / iters
+    return float(np.median(per[1:])), float(fit_based), float(np.median(e[1:iters])), float(np.median(m[1:]))
 
 
 def main():
@@ -201,17 +228,38 @@ def main():
     print(f"  matching {nq} working views against {n} places (M = {M}): {tm:.3f} s, "
           f"{nq / tm:.0f} views/s (target >= 2000)")
 
-    # ---------------- small: ours vs stepmix
+    # ---------------- small: ours vs stepmix and the reference EM
     n, N, ones, M = small
     X, _, _ = synthetic_fim(n, N, ones, M, rng)
     print(f"\nsmall FIM: {n} places × {N} features, {X.nnz / n:.0f} ones per place, M = {M}")
     R0 = initial_resp(X, M, rng)
-    t_small = min(float(np.median(fit_ours(X, R0, args.iters, threads=t).iter_times_[1:])) for t in (0, 1))
-    print(f"  ours (best of all threads / 1 thread): {t_small:.4f} s/iteration")
-    ts = stepmix_per_iter(X, M, args.seed)
-    if ts is not None:
-        print(f"  stepmix: {ts:.3f} s/iteration; ours is {ts / t_small:.0f}x faster (target >= 10x)")
-
+    ref_lb, ref_t = reference_em(X, R0, args.iters)
+    best = None
+    for prec in ("float32", "float64"):
+        for t in (0, 1):
+            m = fit_ours(X, R0, args.iters, precision=prec, threads=t)
+            ti = float(np.median(m.iter_times_[1:]))
+            rel = float(np.max(np.abs(m.lower_bounds_ - ref_lb) / np.abs(ref_lb)))
+            ok = rel <= 1e-6
+            print(f"  ours {prec}, {t or os.cpu_count()} thread(s): {ti:.4f} s/iteration, lower bound vs reference "
+                  f"EM: max relative difference {rel:.2e}{'' if ok else ' (fails 1e-6: not counted)'}")
+            if ok and (best is None or ti < best[0]):
+                best = (ti, prec, t or os.cpu_count())
+    t_ref = float(np.median(ref_t[1:]))
+    print(f"  reference EM (float64 scipy): {t_ref:.4f} s/iteration")
+    g1, gt = gather_bound(X, M)
+    print(f"  sparse-gather bound X @ W (float32): {g1:.4f} s single-threaded, {gt:.4f} s threaded")
+    t_small, prec, thr = best
+    print(f"  ours, fastest within 1e-6 of the reference: {t_small:.4f} s/iteration ({prec}, {thr} thread(s)), "
+          f"{t_small / min(g1, gt):.2f}x the best gather")
+    sm = stepmix_per_iter(X, R0, args.iters)
+    if sm is not None:
+        ts, tf, te, tm_ = sm
+        print(f"  stepmix (same start, {args.iters} iterations; median of its timed E-step + M-step over "
+              f"iterations 2..{args.iters}): {ts:.3f} s/iteration (E {te:.3f} s, M {tm_:.3f} s); "
+              f"from its fit time: {tf:.3f} s/iteration")
+        print(f"  speed-up per iteration vs stepmix: {ts / t_small:.1f}x (fit-time based {tf / t_small:.1f}x; "
+              f"target >= 10x)")
 
 if __name__ == "__main__":
     main()
