@@ -13,7 +13,7 @@ Root attributes of every artifact
 ``config_sha256``        sha256 of ``config_json``
 ``inputs_json``          canonical JSON ``{name: key}``: upstream artifacts' ``cache_key`` and
                          sha256 content hashes of raw input files
-``cache_key``            sha256 over kind, schema version, config and inputs; a stage is skipped
+``cache_key``            sha256 over kind, schema and package version, config and inputs; a stage is skipped
                          exactly when the key it would write equals this one
 ``created``              ISO-8601 UTC creation time
 ``libraries_json``       versions of numpy, scipy, h5py, opencv
@@ -98,7 +98,9 @@ def library_versions() -> dict:
 
 def cache_key(kind: str, config_json: str, inputs: dict) -> str:
     """The key that decides whether a stage is up to date (see module docstring)."""
+    # The package version is part of the key: artifacts made by another release are redone.
     return sha256_text(canonical_json({"kind": kind, "schema_version": SCHEMA_VERSION,
+                                       "bmmplace_version": __version__,
                                        "config": config_json, "inputs": inputs}))
 
 
