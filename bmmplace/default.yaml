@@ -70,7 +70,9 @@ binarise:
     ranges:
       soft: true                    # laser/ranges: bits from the soft histogram (each return split between the two nearest bin centres); false = hard bins
       shares: [0.005, 0.01, 0.02, 0.04, 0.08, 0.16]  # laser/ranges: thermometer bits, a bin holds at least this share of returns (a geometric ladder)
+      scales: [1, 4]                # laser/ranges: bits for bins of k merged neighbours, one entry per k ([1, 4]: 0.5 m and 2 m bins)
     polar:
+      enabled: false                # laser/polar: emit the block (heading-bound bits; lowered the fused recall@1 on intel, aces, killian)
       min_share: [0.05, 0.1, 0.2, 0.4]  # laser/polar: one bit per share, set when this share of the sector's beams end in the cell
       dilate: 1                     # laser/polar: a bit is set if the cell or one of this many angular neighbours is occupied
     hu:

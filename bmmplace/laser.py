@@ -46,7 +46,9 @@ blocks of bits (:func:`laser_bits`, config section ``binarise.laser``):
     gradually instead of flipping whole bits at a bin edge.  Each bin's share becomes thermometer
     bits on a geometric ladder of shares (0.5 % doubling to 16 %: ``binarise.laser.ranges.shares``):
     a ladder of ratios resolves a sparse bin as finely as a crowded one, where equal steps would
-    spend all their bits on small shares — the paper's "discretising features with continuous
+    spend all their bits on small shares.  ``scales`` adds the same ladder (times k) on bins of k
+    merged neighbours (default 0.5 m and 2 m), so a larger pose change still leaves coarse bits
+    unchanged — the paper's "discretising features with continuous
     values".  The hard histogram is kept as ``range_hist`` (the nearest-neighbour baseline).
 ``laser/polar`` (beyond the paper)
     A coarse polar occupancy grid: ``polar_sectors`` bearing sectors × rings between
@@ -54,7 +56,9 @@ blocks of bits (:func:`laser_bits`, config section ``binarise.laser``):
     the share of its sector's beams ending in that ring.  Its bit is set when the cell or one of
     its ``dilate`` angular neighbours reaches a share; ``min_share`` is a ladder of shares, one
     thermometer bit per share and cell (as for the ranges), and the dilation tolerates small
-    rotations of the robot.
+    rotations of the robot.  Off by default (``binarise.laser.polar.enabled``): the grid is tied
+    to the robot's heading, so a place revisited facing another way shares few of its bits, and
+    on intel, aces and killian adding it lowered the fused recall@1 (scripts/eval_laser.py).
 
 All extraction is deterministic (no randomness) and vectorised over scans with numpy; only the
 greedy fusion of short segments into lines walks the segments in Python.
@@ -67,7 +71,7 @@ import math
 import numpy as np
 from tqdm import tqdm
 
-from .errors import ConfigError
+from .errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
@@ -528,7 +532,7 @@ def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np
         cfg: the ``binarise.laser`` section.
 
     Returns ``{block: (bool (n_scans, n_bits), bit names)}`` for ``laser/lines`` (Table I),
-    ``laser/boundary`` (Table II), ``laser/ranges`` and ``laser/polar``.
+    ``laser/boundary`` (Table II), ``laser/ranges`` and, when ``polar.enabled``, ``laser/polar``.
     """
     off = np.asarray(features["line_offsets"], np.int64)
     n = len(off) - 1
@@ -571,16 +575,32 @@ def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np
     if not isinstance(soft, bool):
         raise ConfigError(f"binarise.laser.ranges.soft must be true or false, not {soft!r}",
                           hint="e.g. --set binarise.laser.ranges.soft=true")
-    key = "range_hist_soft" if soft and "range_hist_soft" in features else "range_hist"
+    key = "range_hist_soft" if soft else "range_hist"
+    if key not in features:
+        raise DataError("the laser features have no soft range histogram (range_hist_soft): "
+                        "they were extracted by an older version",
+                        hint="rerun the extract stage with --force, or set binarise.laser.ranges.soft=false")
     rh = np.asarray(features[key], np.float64).reshape(n, -1)
     shares = _thresholds(cfg, "ranges", "shares")
+    scales = [int(v) for v in _thresholds(cfg, "ranges", "scales")] if "scales" in rcfg else [1]
+    if not scales or min(scales) < 1:
+        raise ConfigError(f"binarise.laser.ranges.scales must be bin counts >= 1, not {scales}",
+                          hint="e.g. scales: [1, 4]")
     edges = np.asarray(features.get("range_hist_edges", np.arange(rh.shape[1] + 1)), np.float64)
-    bits = rh[:, :, None] >= np.asarray(shares)[None, None, :]
-    names = [f"ranges {_fmt(edges[b])}-{_fmt(edges[b + 1])} m >= {_fmt(100 * t)} %"
-             for b in range(rh.shape[1]) for t in shares]
-    out["laser/ranges"] = (bits.reshape(n, -1), names)
+    bits, names = [], []
+    for k in scales:
+        # Coarser scales: k adjacent bins merged, each share threshold k times as large, so a
+        # pose change that moves a wall across several fine bins still leaves a bit unchanged.
+        nb = rh.shape[1] // k
+        h = rh[:, :nb * k].reshape(n, nb, k).sum(axis=2)
+        bits.append((h[:, :, None] >= k * np.asarray(shares)[None, None, :]).reshape(n, -1))
+        names += [f"ranges {_fmt(edges[b * k])}-{_fmt(edges[(b + 1) * k])} m >= {_fmt(100 * k * t)} %"
+                  for b in range(nb) for t in shares]
+    out["laser/ranges"] = (np.concatenate(bits, axis=1), names)
 
     # polar grid: share >= each min_share in the cell or its angular neighbours
+    if not cfg.get("polar", {}).get("enabled", True):
+        return out
     min_share = _thresholds(cfg, "polar", "min_share")
     dil = [int(v) for v in _thresholds(cfg, "polar", "dilate")]
     if len(min_share) < 1 or len(dil) != 1 or dil[0] < 0:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from bmmplace import config
-from bmmplace.errors import ConfigError
+from bmmplace.errors import ConfigError, DataError
 from bmmplace.laser import extract_laser_features, hu_invariants, hu_vectors, laser_bits
 
 ANGLES = -math.pi / 2 + math.pi / 180 * np.arange(180)      # 1 deg, -90..+89, as the real logs
@@ -174,7 +174,7 @@ def test_range_histogram_and_thermometer_bits(cfg):
     F = feats(r, cfg[0])
     h = F["range_hist"][0]
     assert h[2] == pytest.approx(90 / 92) and h[15] == pytest.approx(2 / 92) and h.sum() == pytest.approx(1)
-    cfg[1]["ranges"].update(soft=False, shares=[0.01, 0.03, 0.06])
+    cfg[1]["ranges"].update(soft=False, shares=[0.01, 0.03, 0.06], scales=[1])
     bits, names = laser_bits(F, cfg[1])["laser/ranges"]
     assert bits.shape == (1, 120)
     assert bits[0, 6:9].tolist() == [True, True, True]      # bin 1.0-1.5 m
@@ -186,7 +186,7 @@ def test_polar_bits_tolerate_small_rotation(cfg):
     r = room()
     F1 = feats(r, cfg[0])
     F2 = extract_laser_features(np.atleast_2d(np.roll(r, 3)).astype(np.float32), ANGLES, [30.0], cfg[0])
-    cfg[1]["polar"]["min_share"] = [0.2]
+    cfg[1]["polar"].update(enabled=True, min_share=[0.2])
     b1, names = laser_bits(F1, cfg[1])["laser/polar"]
     b2, _ = laser_bits(F2, cfg[1])["laser/polar"]
     assert b1.shape == (1, 72) and len(names) == 72
@@ -224,12 +224,31 @@ def test_soft_range_bits_change_less_under_a_small_move(cfg):
     assert flips[True] < flips[False]
 
 
+def test_coarse_range_scale_merges_bins(cfg):
+    r = np.full(180, 30.0)
+    r[:90] = 1.25
+    r[90:180] = 1.75                                         # half in bin 2, half in bin 3
+    F = feats(r, cfg[0])
+    cfg[1]["ranges"].update(scales=[1, 4], shares=[0.05, 0.2, 0.3])
+    bits, names = laser_bits(F, cfg[1])["laser/ranges"]
+    assert bits.shape == (1, 40 * 3 + 10 * 3) and len(names) == bits.shape[1]
+    fine, coarse = bits[0, :120].reshape(40, 3), bits[0, 120:].reshape(10, 3)
+    assert fine[2].all() and fine[3].all() and fine.sum() == 6
+    # 0-2 m (fine bins 0-3) holds every return; its thresholds are 4 x (5, 20, 30 %)
+    assert coarse[0].tolist() == [True, True, False] and not coarse[1:].any()
+    assert names[120] == "ranges 0-2 m >= 20 %"
+    cfg[1]["ranges"]["scales"] = [0]
+    with pytest.raises(ConfigError, match="scales"):
+        laser_bits(F, cfg[1])
+
+
 def test_threshold_ladders_are_thermometers(cfg):
     rng = np.random.default_rng(5)
     R = np.stack([room() + rng.normal(0, 0.05, 180) for _ in range(5)])
     F = feats(R, cfg[0])
     cfg[1]["ranges"]["shares"] = [0.005, 0.01, 0.02, 0.04]
-    cfg[1]["polar"]["min_share"] = [0.05, 0.1, 0.2, 0.4]
+    cfg[1]["ranges"]["scales"] = [1]
+    cfg[1]["polar"].update(enabled=True, min_share=[0.05, 0.1, 0.2, 0.4])
     B = laser_bits(F, cfg[1])
     for block, k in (("laser/ranges", 4), ("laser/polar", 4)):
         bits, names = B[block]
@@ -241,6 +260,15 @@ def test_threshold_ladders_are_thermometers(cfg):
     cfg[1]["ranges"]["soft"] = "yes"
     with pytest.raises(ConfigError, match="ranges.soft"):
         laser_bits(F, cfg[1])
+
+
+def test_features_without_soft_histogram_are_a_clean_error(cfg):
+    F = feats(room(), cfg[0])
+    del F["range_hist_soft"]                                 # as extracted by an older version
+    with pytest.raises(DataError, match="range_hist_soft"):
+        laser_bits(F, cfg[1])
+    cfg[1]["ranges"]["soft"] = False
+    assert laser_bits(F, cfg[1])["laser/ranges"][0].any()
 
 
 def test_deterministic_and_chunk_independent(cfg):
@@ -268,6 +296,9 @@ def test_real_log_features_shapes(cfg):
     from bmmplace.laserlog import read_laser_log
     L = read_laser_log(DATA / "intel-corrected.log.gz")
     F = extract_laser_features(L.ranges, L.angles, L.max_range, cfg[0])
+    B = laser_bits(F, cfg[1])
+    assert set(B) == {"laser/lines", "laser/boundary", "laser/ranges"}      # polar is off by default
+    cfg[1]["polar"]["enabled"] = True
     B = laser_bits(F, cfg[1])
     assert set(B) == {"laser/lines", "laser/boundary", "laser/ranges", "laser/polar"}
     assert all(b.shape[0] == 910 and b.dtype == bool and b.shape[1] == len(n) for b, n in B.values())
