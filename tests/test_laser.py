@@ -304,3 +304,39 @@ def test_real_log_features_shapes(cfg):
     assert all(b.shape[0] == 910 and b.dtype == bool and b.shape[1] == len(n) for b, n in B.values())
     assert len(hu_vectors(F)) == 910
     assert 0.5 < len(F["line_distance"]) / 910 < 5
+
+
+def _eval_script():
+    import importlib.util
+    path = Path(__file__).resolve().parents[1] / "scripts" / "eval_laser.py"
+    spec = importlib.util.spec_from_file_location("eval_laser", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_identical_bits_give_uniform_posterior_and_chance_recall():
+    import scipy.sparse as sp
+
+    from bmmplace.model import BernoulliMixture
+    from bmmplace.posterior import match_views
+    ev = _eval_script()
+    d = config.defaults()
+    X = sp.csr_matrix(np.tile([1, 0, 1, 1, 0], (30, 1)).astype(bool))      # every view the same
+    model = BernoulliMixture.from_config(d["model"], seed=0)
+    model.fit(X)
+    lp = match_views(model, model.predict_proba(X), X[:10], d["match"])["log_posterior"]
+    assert np.ptp(lp, axis=1).max() == 0.0                                 # uniform posterior
+    truth = np.zeros((10, 30), bool)
+    truth[:, 0] = True                                                     # place 0 is the true place
+    fair, tied = ev.fair_recall_at_1(lp, truth)
+    assert fair == pytest.approx(1 / 30) and tied == 1.0                   # chance, not a lucky index 0
+
+
+def test_range_hist_l1_baseline_ranks_the_same_histogram_first():
+    ev = _eval_script()
+    rng = np.random.default_rng(6)
+    R = rng.random((20, 40))
+    s = ev.range_hist_l1_scores(R, 3.0 * R[[4, 7]])                        # normalised: scale is irrelevant
+    assert s.argmax(axis=1).tolist() == [4, 7]
+    assert s.max(axis=1) == pytest.approx([0.0, 0.0], abs=1e-12)
