@@ -37,7 +37,9 @@ blocks of bits (:func:`laser_bits`, config section ``binarise.laser``):
     with curve weights ``mu_00`` is a length, so these invariants keep the piece's size in metres
     (in a metric scan, size is information); they are invariant to rotation and translation, and
     to reflection up to the sign of h7.  The vectors are matched against a feature database by
-    :mod:`bmmplace.featuredb` with ``binarise.laser.hu``.
+    :mod:`bmmplace.featuredb` with ``binarise.laser.hu``, by default on h1-h4 only (departure:
+    h5-h7 of near-symmetric pieces such as straight walls are near 0 and flip sign from scan to
+    scan, and after the log scale they dominate the distance).
 ``laser/ranges`` (beyond the paper)
     Histogram of the valid returns' ranges in ``hist_bins`` bins over [0, ``hist_max_range``) m,
     as a share of all valid returns of the scan (no-returns and invalid readings excluded).
@@ -48,8 +50,8 @@ blocks of bits (:func:`laser_bits`, config section ``binarise.laser``):
     a ladder of ratios resolves a sparse bin as finely as a crowded one, where equal steps would
     spend all their bits on small shares.  ``scales`` adds the same ladder (times k) on bins of k
     merged neighbours (default 0.5 m and 2 m), so a larger pose change still leaves coarse bits
-    unchanged — the paper's "discretising features with continuous
-    values".  The hard histogram is kept as ``range_hist`` (the nearest-neighbour baseline).
+    unchanged.  This is the paper's "discretising features with continuous values"; the hard
+    histogram is kept as ``range_hist`` (for the nearest-neighbour baseline).
 ``laser/polar`` (beyond the paper)
     A coarse polar occupancy grid: ``polar_sectors`` bearing sectors × rings between
     ``polar_ring_edges`` (the last ring is open and also takes the no-returns).  A cell's value is
