@@ -7,7 +7,7 @@ The paper's three ways of making bits (Fig. 1a):
 * categorising — long lines by count and distance (Table I, ``laser/lines``);
 * discretising continuous values — scan area and principal dimensions (Table II,
   ``laser/boundary``), and the range distribution and polar occupancy (``laser/ranges``,
-  ``laser/polar``).
+  ``laser/polar``, the latter off by default: ``binarise.laser.polar.enabled``).
 Databases are built on the reference sequence only; working views are matched against them
 and never add entries.
 """
