@@ -162,7 +162,10 @@ def main(argv=None) -> int:
     cmd = "    .venv/bin/python scripts/eval_laser.py " + " ".join(
         [f"--logs {' '.join(args.logs)}"] + [f"--set {s}" for s in args.sets]
         + ([f"--only {' '.join(args.only)}"] if args.only else []))
-    text = (f"Laser blocks on the real logs (split 0.5, true place within 3 m); command:\n\n{cmd}\n\n"
+    from bmmplace import config
+    weighting = config.load(ROOT / "configs" / "laser-log.yaml", args.sets)["model"]["weighting"]
+    text = (f"Laser blocks on the real logs (split 0.5, true place within 3 m; model.weighting "
+            f"{weighting}); command:\n\n{cmd}\n\n"
             f"{table(rows)}\n")
     print()
     print(text)
