@@ -11,6 +11,10 @@ Conventions (the tests pin each of them):
   increasing place index (a stable sort).  So the best place of a query is the *first*
   place of highest score, and with ties across the top-k boundary the lower indices get in.
   NaN scores rank last (an empty view's cosine similarity is 0/0).
+* **Tie-fair recall@1** (``recall_at_1_tie_fair``) is the *expected* recall@1 when the places
+  tied at the top score (within 1e-9) are drawn at random, so a block whose bits are equal at
+  many places is not credited for the luck of the lowest index; ``share_tied_at_1`` is the
+  share of queries with such a tie.
 * **recall@k** is the share of queries *that have a true place* whose top-k contains one.
   Queries without a true place (new places) do not enter recall@k.
 * **Confidence.**  Default for a posterior: the posterior of the best place; with ``p_new``
@@ -179,6 +183,23 @@ def recall_at_k(ranking_or_scores, truth, k: int, *, ranked: bool = False) -> fl
     return float(np.mean(ranks[has] < k))
 
 
+def tie_fair_recall_at_1(scores, truth, *, atol: float = 1e-9) -> tuple[float, float]:
+    """(expected recall@1 under random tie-breaking at the top, share of queries tied there)."""
+    s = _scores(scores)
+    t = _truth(truth, s.shape)
+    has = t.any(axis=1)
+    if not has.any() or s.shape[1] == 0:
+        return math.nan, math.nan
+    filled = np.where(np.isnan(s), -np.inf, s)
+    top = filled.max(axis=1, keepdims=True)
+    at_top = np.isfinite(top) & (filled >= top - atol * np.maximum(1.0, np.abs(top)))
+    n_top = at_top.sum(axis=1)
+    n_true = (at_top & t).sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        hit = np.where(n_top > 0, n_true / np.maximum(n_top, 1), 0.0)
+    return float(hit[has].mean()), float(np.mean(n_top[has] > 1))
+
+
 def pr_curve(confidence, correct, has_truth) -> dict[str, np.ndarray]:
     """Precision and recall at each distinct confidence threshold, highest threshold first.
 
@@ -264,6 +285,9 @@ def _evaluate(scores: np.ndarray, truth, confidence: np.ndarray, *, radius_m, ks
         if k < 1:
             raise ValueError(f"recall@k needs k >= 1, not {k}")
         out[f"recall_at_{k}"] = _json_float(float(np.mean(ranks[has] < k)) if has.any() else math.nan)
+    fair, tied = tie_fair_recall_at_1(scores, t)
+    out["recall_at_1_tie_fair"] = _json_float(fair)
+    out["share_tied_at_1"] = _json_float(tied)
     out["auc_pr"] = _json_float(auc_pr(curve))
     out["recall_at_100_precision"] = _json_float(recall_at_full_precision(curve))
     out["n_correct_at_1"] = int(correct.sum())

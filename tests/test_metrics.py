@@ -262,3 +262,17 @@ def test_write_pr_csv_round_trips(tmp_path):
     assert [float(r["precision"]) for r in rows] == curve["precision"].tolist()
     assert [float(r["recall"]) for r in rows] == curve["recall"].tolist()
     assert [int(r["tp"]) for r in rows] == [1, 2, 2]
+
+
+def test_tie_fair_recall_counts_ties_at_the_top_as_chance():
+    from bmmplace.metrics import evaluate_scores, tie_fair_recall_at_1
+    truth = np.array([[1, 0, 0, 0], [0, 0, 0, 1], [0, 1, 0, 0]], dtype=bool)
+    scores = np.array([[5.0, 5.0, 5.0, 5.0],     # four tied: true place is 1 of 4 -> 0.25
+                       [0.0, 1.0, 2.0, 3.0],     # clear hit -> 1
+                       [2.0, 2.0, 0.0, 0.0]])    # two tied, one true -> 0.5
+    fair, tied = tie_fair_recall_at_1(scores, truth)
+    assert fair == pytest.approx((0.25 + 1 + 0.5) / 3)
+    assert tied == pytest.approx(2 / 3)
+    m = evaluate_scores(scores, truth)
+    assert m["recall_at_1"] == pytest.approx(2 / 3)     # the stable order's lucky hit on query 0
+    assert m["recall_at_1_tie_fair"] == pytest.approx(fair)
