@@ -248,8 +248,8 @@ def bench_build(sizes, big_sizes, repeats, skip_literal_100k, exact_max, pool_ca
                 times[kind].append((r[2], r[0]))
                 line = f"  {r[2]:8d} {kind:7s} {r[0]:8.2f} {r[1]:8d} {r[3]:9.0f} {r[3] - r[4]:+9.0f}"
                 if lit is not None:
-                    a = np.load(Path(tmp) / "lit.npy")
-                    b = np.load(Path(tmp) / f"{kind}.npy")
+                    a = np.load(Path(tmp) / "lit.npy", allow_pickle=False)
+                    b = np.load(Path(tmp) / f"{kind}.npy", allow_pickle=False)
                     line += (f" {lit[0] / r[0]:8.1f}x {100 * (r[1] - lit[1]) / lit[1]:+14.3f}% "
                              f"{100 * np.mean(a != b):11.3f}%")
                 line += f"   (median of {r[5]}; peak {r[3] / lit[3]:.2f}x literal's)" if lit else \

@@ -97,7 +97,7 @@ def intel_run(tmp_path_factory):
         pytest.skip(f"{INTEL} is not available")
     out = tmp_path_factory.mktemp("intel") / "run"
     _run(["run", "-q", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={INTEL}",
-          "--set", "dataset.max_views=200", "-o", str(out), "--combinations"])
+          "--set", "dataset.max_views=200", "--set", "binarise.laser.polar.enabled=true", "-o", str(out), "--combinations"])
     return out
 
 
@@ -143,7 +143,7 @@ def test_subset_row_equals_a_run_on_those_blocks(intel_run, tmp_path):
     """A combination row is what train-em, match and evaluate give with fim.blocks set to it."""
     out = tmp_path / "ranges"
     _run(["run", "-q", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={INTEL}",
-          "--set", "dataset.max_views=200", "--set", "fim.blocks=[laser/ranges]", "-o", str(out)])
+          "--set", "dataset.max_views=200", "--set", "binarise.laser.polar.enabled=true", "--set", "fim.blocks=[laser/ranges]", "-o", str(out)])
     metrics = json.loads((out / "metrics.json").read_text())
     row = next(r for r in _csv(intel_run) if r["name"] == "laser/ranges" and r["method"] == "mixture")
     for k in ("recall_at_1", "recall_at_5", "auc_pr", "recall_at_100_precision"):
@@ -176,7 +176,7 @@ def test_explicit_units_and_per_subset_baselines_rerun_only_evaluate(intel_run, 
     run = tmp_path / "copy"
     shutil.copytree(intel_run, run)
     res = CliRunner().invoke(cli, ["run", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={INTEL}",
-                                   "--set", "dataset.max_views=200", "-o", str(run), "--combinations",
+                                   "--set", "dataset.max_views=200", "--set", "binarise.laser.polar.enabled=true", "-o", str(run), "--combinations",
                                    "--set", "evaluate.combination_blocks=[laser/lines, laser/polar]",
                                    "--set", "evaluate.baselines_per_subset=true",
                                    "--set", "evaluate.baselines=[jaccard]"])
@@ -196,7 +196,7 @@ def test_bad_baseline_name_is_a_usage_error(intel_run, tmp_path):
     run = tmp_path / "copy"
     shutil.copytree(intel_run, run)
     res = CliRunner().invoke(cli, ["evaluate", "-q", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={INTEL}",
-                                   "--set", "dataset.max_views=200", "-o", str(run), "--combinations",
+                                   "--set", "dataset.max_views=200", "--set", "binarise.laser.polar.enabled=true", "-o", str(run), "--combinations",
                                    "--set", "evaluate.baselines=[cosine, bm25]"])
     assert res.exit_code == 2
     assert res.stderr.strip() == ("Error: config: evaluate.baselines names 'bm25', which is not a baseline "

@@ -78,7 +78,7 @@ def intel_run(tmp_path_factory):
         pytest.skip(f"{INTEL} is not available")
     out = tmp_path_factory.mktemp("intel") / "run"
     res = _invoke(["run", "-q", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={INTEL}",
-                   "--set", "dataset.max_views=200", "-o", str(out), "--combinations"])
+                   "--set", "dataset.max_views=200", "--set", "binarise.laser.polar.enabled=true", "-o", str(out), "--combinations"])
     assert res.exit_code == 0, res.output
     res = _invoke(["report", "-q", str(out)])
     assert res.exit_code == 0, res.output
@@ -139,7 +139,7 @@ def test_stale_table_is_left_out(intel_run, tmp_path):
     run = tmp_path / "copy"
     shutil.copytree(intel_run[0], run)
     res = _invoke(["evaluate", "-q", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={INTEL}",
-                   "--set", "dataset.max_views=200", "--set", "evaluate.radius_m=2.0", "-o", str(run)])
+                   "--set", "dataset.max_views=200", "--set", "binarise.laser.polar.enabled=true", "--set", "evaluate.radius_m=2.0", "-o", str(run)])
     assert res.exit_code == 0, res.output
     res = _invoke(["report", str(run)])
     assert res.exit_code == 0, res.output
