@@ -41,10 +41,10 @@ table with empty figures and the error in ``status``; the other rows are still c
 from __future__ import annotations
 
 import csv
+import io
 import itertools
 import logging
 import math
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -417,18 +417,10 @@ def _num(value):
 
 
 def _atomic(path: Path, write) -> None:
-    """``write(file)`` into ``path.tmp``, then rename; a failed write is one ``RunError``."""
-    from .errors import RunError
-
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with tmp.open("w", newline="", encoding="utf-8") as fh:
-            write(fh)
-        os.replace(tmp, path)
-    except OSError as err:
-        tmp.unlink(missing_ok=True)
-        raise RunError(f"cannot write file: {err.strerror or err}", path=path,
-                       hint="check free disk space and that the run directory is writable") from err
+    """``write(file)`` into memory, then ``schema.replace_atomically``: one ``RunError`` on failure."""
+    buf = io.StringIO(newline="")
+    write(buf)
+    schema.replace_atomically(path, buf.getvalue().encode("utf-8"), "file")
 
 
 def write_text_atomic(path: Path, text: str) -> None:

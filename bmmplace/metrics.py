@@ -38,9 +38,9 @@ Shape mismatches between the arrays are programming errors and raise ``ValueErro
 from __future__ import annotations
 
 import csv
+import io
 import logging
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -356,10 +356,11 @@ def write_pr_csv(path, curve: dict) -> None:
     n = len(arrays[0])
     if any(len(a) != n for a in arrays):
         raise ValueError("the curve's arrays differ in length")
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(cols)
-        for i in range(n):
-            w.writerow([repr(float(a[i])) if a.dtype.kind == "f" else int(a[i]) for a in arrays])
-    os.replace(tmp, path)
+    from .schema import replace_atomically
+
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf)
+    w.writerow(cols)
+    for i in range(n):
+        w.writerow([repr(float(a[i])) if a.dtype.kind == "f" else int(a[i]) for a in arrays])
+    replace_atomically(path, buf.getvalue().encode(), "file")

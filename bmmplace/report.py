@@ -24,10 +24,10 @@ pyplot's global state.
 from __future__ import annotations
 
 import html
+import io
 import json
 import logging
 import math
-import os
 import re
 from pathlib import Path
 
@@ -63,16 +63,9 @@ def _figure(width: float, height: float):
 
 
 def _save(fig, path: Path) -> Path:
-    from .errors import RunError
-
-    tmp = path.with_name(path.name + ".tmp.png")
-    try:
-        fig.savefig(tmp, dpi=DPI, format="png")
-        os.replace(tmp, path)
-    except OSError as err:
-        tmp.unlink(missing_ok=True)
-        raise RunError(f"cannot write picture: {err.strerror or err}", path=path,
-                       hint="check free disk space and that the run directory is writable") from err
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=DPI, format="png")
+    schema.replace_atomically(path, buf.getvalue(), "picture")
     return path
 
 

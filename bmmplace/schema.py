@@ -130,7 +130,6 @@ def write_artifact(path, kind: str, prov: Provenance, fill) -> str:
     full disk is one clean ``OSError`` rather than a failure deep inside HDF5.
     """
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
     key = prov.key(kind)
 
     def fill_all(f):
@@ -145,35 +144,29 @@ def write_artifact(path, kind: str, prov: Provenance, fill) -> str:
         f.attrs["libraries_json"] = canonical_json(library_versions())
         fill(f)
 
-    image = _h5_image(fill_all)
-    try:
-        _write_bytes(tmp, image)
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
-    except OSError as err:
-        _unlink(tmp)
-        raise RunError(f"cannot write artifact: {err.strerror or err}", path=path,
-                       hint="check free disk space and that the run directory is writable") from err
-    except BaseException:
-        _unlink(tmp)
-        raise
+    replace_atomically(path, _h5_image(fill_all), "artifact")
     return key
 
 
 def write_json_atomic(path, obj) -> None:
     """Write a JSON file by temporary file and rename (as ``write_artifact``)."""
+    replace_atomically(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode(), "file")
+
+
+def replace_atomically(path, data: bytes, what: str) -> None:
+    """``data`` into ``path.tmp``, fsync, rename over ``path``; a failure leaves ``path`` as it was.
+
+    Any OSError (disk full, file too large, read-only folder) becomes one ``RunError``.
+    """
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     try:
-        with open(tmp, "w") as fh:
-            json.dump(obj, fh, indent=2, sort_keys=False)
-            fh.write("\n")
-            fh.flush()
-            os.fsync(fh.fileno())
+        _write_bytes(tmp, data)
         os.replace(tmp, path)
+        _fsync_dir(path.parent)
     except OSError as err:
         _unlink(tmp)
-        raise RunError(f"cannot write file: {err.strerror or err}", path=path,
+        raise RunError(f"cannot write {what}: {err.strerror or err}", path=path,
                        hint="check free disk space and that the run directory is writable") from err
     except BaseException:
         _unlink(tmp)
@@ -280,8 +273,6 @@ def inputs_of(f: h5py.File) -> dict:
 
 def write_checkpoint(path, arrays: dict) -> None:
     """An internal checkpoint (no kind): a flat dict of arrays, written atomically."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
 
     def fill(f):
         for key, value in arrays.items():
@@ -291,17 +282,7 @@ def write_checkpoint(path, arrays: dict) -> None:
             else:
                 f.create_dataset(key, data=value)
 
-    image = _h5_image(fill)
-    try:
-        _write_bytes(tmp, image)
-        os.replace(tmp, path)
-    except OSError as err:
-        _unlink(tmp)
-        raise RunError(f"cannot write checkpoint: {err.strerror or err}", path=path,
-                       hint="check free disk space and that the run directory is writable") from err
-    except BaseException:
-        _unlink(tmp)
-        raise
+    replace_atomically(path, _h5_image(fill), "checkpoint")
 
 
 def read_checkpoint(path) -> dict | None:
