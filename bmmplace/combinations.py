@@ -197,25 +197,15 @@ def _metrics_row(name: str, method: str, blocks, n_bits: int, metrics: dict | No
 
 
 def _fit_and_match(X, Xq, blocks, cfg: dict, mcfg: dict) -> tuple[np.ndarray, np.ndarray]:
-    """train-em and match for one subset of rows: (log posterior, p_new)."""
-    from .model import BernoulliMixture
+    """train-em and match for one subset of rows, as the stages do: (log posterior, p_new)."""
     from .posterior import match_views
+    from .train import fit_model
 
-    model = BernoulliMixture.from_config(cfg["model"], seed=cfg["seed"])
-    model.fit(X, blocks=blocks)
-    Z = model.predict_proba(X)
+    model, Z = fit_model(X, blocks, cfg)
     out = match_views(model, Z, Xq, mcfg)
     logp = np.asarray(out["log_posterior"], dtype=np.float64)
     p_new = np.asarray(out.get("p_new", np.zeros(len(logp))), dtype=np.float64)
     return logp, p_new
-
-
-def _match_config(cfg: dict, n_places: int) -> dict:
-    mcfg = dict(cfg["match"])
-    if mcfg.get("prior") == "file":
-        from .match import _read_prior_file
-        mcfg["prior_weights"] = _read_prior_file(mcfg["prior_file"], n_places)
-    return mcfg
 
 
 def choose_queries(n_queries: int, truth=None, wanted=None, query_ids=None) -> list[int]:
@@ -282,7 +272,8 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str) -> list[dict]
     radius = ecfg["radius_m"] if source.startswith("poses") else None
     ks = tuple(ecfg.get("recall_ks", (1, 5, 10)))
     use_p_new = ecfg.get("use_p_new", True)
-    mcfg = _match_config(cfg, n_p)
+    from .match import match_config
+    mcfg = match_config(cfg, n_p)
 
     keep_all = n_q * n_p <= FULL_POSTERIOR_LIMIT
     post_rows = (np.arange(n_q) if keep_all else

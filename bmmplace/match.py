@@ -19,6 +19,14 @@ from .train import read_model
 log = logging.getLogger(__name__)
 
 
+def match_config(cfg: dict, n_places: int) -> dict:
+    """The ``match`` section as ``posterior.match_views`` takes it (a file prior read in)."""
+    mcfg = dict(cfg["match"])
+    if mcfg.get("prior") == "file":
+        mcfg["prior_weights"] = _read_prior_file(mcfg["prior_file"], n_places)
+    return mcfg
+
+
 def _read_prior_file(path, n_places: int) -> np.ndarray:
     try:
         values = np.loadtxt(path, delimiter=",", ndmin=1, dtype=np.float64)
@@ -40,10 +48,7 @@ def run(ctx, prov: schema.Provenance) -> None:
     with schema.open_artifact(ctx.path("train-em"), "model") as h:
         model, Z, place_ids = read_model(h)
     Xq = d["working"].T.tocsr()                  # queries × features
-    mcfg = dict(ctx.cfg["match"])
-    if mcfg.get("prior") == "file":
-        mcfg["prior_weights"] = _read_prior_file(mcfg["prior_file"], len(place_ids))
-    out = match_views(model, Z, Xq, mcfg)
+    out = match_views(model, Z, Xq, match_config(ctx.cfg, len(place_ids)))
     logp = np.asarray(out["log_posterior"], dtype=np.float64)
     best = np.argmax(logp, axis=1).astype(np.int64) if logp.shape[1] else np.zeros(len(logp), np.int64)
     conf = np.exp(logp[np.arange(len(best)), best]) if logp.shape[1] else np.zeros(len(best))

@@ -16,16 +16,23 @@ from .fim import read_fim
 log = logging.getLogger(__name__)
 
 
-def run(ctx, prov: schema.Provenance) -> None:
+def fit_model(X, blocks, cfg: dict):
+    """The mixture of the ``model`` config fitted to places × features ``X``: (model, Z).
+
+    The one place a model is made from a config; ``combinations`` fits its subsets with it too.
+    """
     from .model import BernoulliMixture
 
+    model = BernoulliMixture.from_config(cfg["model"], seed=cfg["seed"])
+    model.fit(X, blocks=blocks)
+    return model, model.predict_proba(X)
+
+
+def run(ctx, prov: schema.Provenance) -> None:
     with schema.open_artifact(ctx.path("build-fim"), "fim") as f:
         d = read_fim(f)
     X = d["fim"].T.tocsr()                       # places × features
-    blocks = np.asarray(d["feature_block"], dtype=object)
-    model = BernoulliMixture.from_config(ctx.cfg["model"], seed=ctx.cfg["seed"])
-    model.fit(X, blocks=blocks)
-    Z = model.predict_proba(X)
+    model, Z = fit_model(X, np.asarray(d["feature_block"], dtype=object), ctx.cfg)
     arrays = model.to_arrays()
 
     def fill(h):
