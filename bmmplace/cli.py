@@ -15,8 +15,8 @@ from pathlib import Path
 
 import click
 
-from . import __version__
-from .errors import EXIT_SKIPPED, EXIT_USAGE, BmmError, ConfigError
+from bmmplace import __version__
+from bmmplace.errors import EXIT_SKIPPED, EXIT_USAGE, BmmError, ConfigError
 
 log = logging.getLogger("bmmplace")
 
@@ -96,8 +96,8 @@ def common_options(fn):
 
 
 def _context(config_file, sets, out, force, quiet, on_bad_input=None):
-    from .config import load
-    from .pipeline import Context
+    from bmmplace.config import load
+    from bmmplace.pipeline import Context
 
     if on_bad_input is not None:
         sets = (*sets, f"dataset.on_bad_input={on_bad_input}")
@@ -108,7 +108,7 @@ def _context(config_file, sets, out, force, quiet, on_bad_input=None):
 
 def _skipped_summary(ctx) -> int:
     """Exit code 3 (and a summary) when the run's features.h5 lists skipped input."""
-    from . import schema
+    from bmmplace import schema
     p = ctx.path("extract")
     if not p.exists():
         return 0
@@ -156,7 +156,7 @@ def _make_stage_command(name: str):
     @common_options
     @guarded
     def command(config_file, out, sets, force, on_bad_input, quiet, verbose, combinations=False):
-        from .pipeline import RunLock, run_stage
+        from bmmplace.pipeline import RunLock, run_stage
         _setup_logging(quiet, verbose)
         ctx = _context(config_file, _with_combinations(sets, combinations), out, force, quiet, on_bad_input)
         with RunLock(ctx.run_dir):
@@ -187,7 +187,7 @@ def run_cmd(config_file, out, sets, force, on_bad_input, quiet, verbose, combina
     Example:
       bmmplace run -c configs/sample.yaml -o runs/sample
     """
-    from .pipeline import STAGES, RunLock, run_all
+    from bmmplace.pipeline import STAGES, RunLock, run_all
     _setup_logging(quiet, verbose)
     ctx = _context(config_file, _with_combinations(sets, combinations), out, force, quiet, on_bad_input)
     with RunLock(ctx.run_dir):
@@ -221,7 +221,7 @@ def config_group():
 @guarded
 def config_show(config_file, sets, verbose):
     """Print the effective, fully defaulted configuration as YAML."""
-    from .config import dump, load
+    from bmmplace.config import dump, load
     click.echo(dump(load(config_file, sets)), nl=False)
 
 
@@ -231,7 +231,7 @@ def config_show(config_file, sets, verbose):
 @guarded
 def inspect_cmd(artifact, verbose):
     """Show an artifact's kind, schema version, provenance, datasets and shapes."""
-    from .schema import describe
+    from bmmplace.schema import describe
     click.echo(describe(artifact))
 
 
@@ -251,8 +251,8 @@ def report_cmd(run_dir, queries, quiet, verbose):
       bmmplace run -c configs/sample.yaml -o runs/sample --combinations
       bmmplace report runs/sample --queries 2,9,52
     """
-    from .pipeline import RunLock
-    from .report import write_report
+    from bmmplace.pipeline import RunLock
+    from bmmplace.evaluation.report import write_report
     _setup_logging(quiet, verbose)
     wanted = None if queries is None else [q for q in queries.split(",") if q.strip()]
     if not Path(run_dir).is_dir():

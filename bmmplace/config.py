@@ -14,7 +14,7 @@ from typing import Any
 
 import yaml
 
-from .errors import ConfigError
+from bmmplace.errors import ConfigError
 
 # Keys whose value may take more than the default's type.
 UNION_TYPES: dict[str, tuple[type, ...]] = {

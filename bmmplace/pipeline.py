@@ -18,9 +18,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import schema
-from .config import canonical_json
-from .errors import ArtifactError, ConfigError, RunError
+from bmmplace import schema
+from bmmplace.config import canonical_json
+from bmmplace.errors import ArtifactError, ConfigError, RunError
 
 log = logging.getLogger(__name__)
 
@@ -74,7 +74,7 @@ def stage_config(cfg: dict, stage: Stage) -> dict:
 
 def raw_inputs(cfg: dict, stage: Stage) -> dict:
     """Content hashes of the raw files a stage reads, as ``{"file:<path>": sha256}``."""
-    from .datasets import file_sha256, list_input_files
+    from bmmplace.io.datasets import file_sha256, list_input_files
 
     files: list[Path] = []
     if stage.name == "extract":
@@ -168,9 +168,8 @@ def up_to_date(ctx: Context, stage: Stage, prov: schema.Provenance) -> bool:
 
 
 def _module(stage: Stage):
-    from . import binarise, evaluate, extract, fim, match, train
-    return {"extract": extract, "binarise": binarise, "build-fim": fim, "train-em": train,
-            "match": match, "evaluate": evaluate}[stage.name]
+    from importlib import import_module
+    return import_module(f"bmmplace.stages.{stage.name.replace('-', '_')}")
 
 
 def run_stage(ctx: Context, name: str, *, check_upstream: bool = True) -> bool:

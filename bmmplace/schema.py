@@ -63,9 +63,9 @@ import h5py
 import numpy as np
 import scipy.sparse as sp
 
-from . import __version__
-from .config import canonical_json, sha256_text
-from .errors import ArtifactError, RunError
+from bmmplace import __version__
+from bmmplace.config import canonical_json, sha256_text
+from bmmplace.errors import ArtifactError, RunError
 
 SCHEMA_VERSION = 1
 

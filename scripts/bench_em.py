@@ -26,8 +26,8 @@ import scipy.sparse as sp
 from scipy.special import logsumexp
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from bmmplace.model import BernoulliMixture, ConvergenceWarning, _Chunks  # noqa: E402
-from bmmplace.posterior import match_views  # noqa: E402
+from bmmplace.model.mixture import BernoulliMixture, ConvergenceWarning, _Chunks  # noqa: E402
+from bmmplace.model.posterior import match_views  # noqa: E402
 
 A, B = 1.01, 1.01          # Beta prior
 FP, FN = 0.001, 0.5        # detector channel used by both implementations

@@ -26,8 +26,8 @@ def main() -> int:
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")            # one core
     from bmmplace import config
-    from bmmplace.laser import extract_laser_features, laser_bits
-    from bmmplace.laserlog import read_laser_log
+    from bmmplace.features.laser import extract_laser_features, laser_bits
+    from bmmplace.io.laserlog import read_laser_log
 
     if not args.log.exists():
         print(f"{args.log}: not found (give --log)", file=sys.stderr)

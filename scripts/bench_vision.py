@@ -44,8 +44,8 @@ import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from bmmplace.featuredb import FeatureDatabase, binarise_descriptors  # noqa: E402
-from bmmplace.vision import PCA, extract_sift, list_images  # noqa: E402
+from bmmplace.features.featuredb import FeatureDatabase, binarise_descriptors  # noqa: E402
+from bmmplace.features.vision import PCA, extract_sift, list_images  # noqa: E402
 
 CAMPUS = ROOT.parent / "shared" / "datasets" / "images" / "campus"
 CFG = {"n_features": 200, "resize_max_side": None, "contrast_threshold": 0.04,

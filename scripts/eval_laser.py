@@ -8,7 +8,7 @@ histogram (``range_hist``, stored by the extract stage: 40 bins of 0.5 m over 0-
 the valid returns) under the L1 distance, computed in the same run from ``features.h5``.
 
 Ties: a posterior or score row whose best value is shared by several places is ranked by place
-index in ``bmmplace.metrics`` (the first place wins).  Beside that figure the table gives
+index in ``bmmplace.evaluation.metrics`` (the first place wins).  Beside that figure the table gives
 ``R@1 fair``, the expected recall@1 when the tied best places are drawn at random (a hit counts
 the share of true places among the tied best), and ``tied``, the share of queries with a tie at
 the top, so a block whose bits cannot tell places apart shows as chance, not as a lucky index 0.
@@ -70,14 +70,14 @@ def subsets(blocks: list[str]) -> list[tuple[str, tuple[str, ...]]]:
 def evaluate_log(name: str, run_root: Path, sets: list[str], progress: bool = False,
                  only: list[str] | None = None) -> list[dict]:
     from bmmplace import config, schema
-    from bmmplace.binarise import read_blocks
-    from bmmplace.evaluate import load_truth
-    from bmmplace.extract import read_sequence
-    from bmmplace.fim import assemble
-    from bmmplace.metrics import evaluate_matches, evaluate_scores
-    from bmmplace.model import BernoulliMixture
+    from bmmplace.stages.binarise import read_blocks
+    from bmmplace.stages.evaluate import load_truth
+    from bmmplace.stages.extract import read_sequence
+    from bmmplace.stages.build_fim import assemble
+    from bmmplace.evaluation.metrics import evaluate_matches, evaluate_scores
+    from bmmplace.model.mixture import BernoulliMixture
     from bmmplace.pipeline import Context, run_all
-    from bmmplace.posterior import match_views
+    from bmmplace.model.posterior import match_views
 
     cfg = config.load(ROOT / "configs" / "laser-log.yaml", [f"dataset.path={DATA / LOGS[name]}", *sets])
     ctx = Context(cfg=cfg, run_dir=run_root / name, progress=progress)

@@ -29,12 +29,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from bmmplace import config, schema  # noqa: E402
-from bmmplace.evaluate import load_truth  # noqa: E402
-from bmmplace.fim import read_fim  # noqa: E402
-from bmmplace.metrics import evaluate_matches  # noqa: E402
-from bmmplace.model import BernoulliMixture  # noqa: E402
+from bmmplace.stages.evaluate import load_truth  # noqa: E402
+from bmmplace.stages.build_fim import read_fim  # noqa: E402
+from bmmplace.evaluation.metrics import evaluate_matches  # noqa: E402
+from bmmplace.model.mixture import BernoulliMixture  # noqa: E402
 from bmmplace.pipeline import Context, run_all  # noqa: E402
-from bmmplace.posterior import match_views  # noqa: E402
+from bmmplace.model.posterior import match_views  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "datasets"
 DATASETS = {

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from bmmplace.baselines import (BASELINES, baseline_scores, check_names, cosine_scores, idf_weights,
+from bmmplace.evaluation.baselines import (BASELINES, baseline_scores, check_names, cosine_scores, idf_weights,
                                 jaccard_scores, tfidf_l1_scores, tfidf_scores)
 from bmmplace.errors import ConfigError, DataError
-from bmmplace.metrics import evaluate_scores, rank_places
+from bmmplace.evaluation.metrics import evaluate_scores, rank_places
 
 # Three places over seven bits, one query; the four scores rank the places three different ways.
 #   r0 = {2, 4, 5}   r1 = {0, 1, 2, 4, 6}   r2 = {5}   q = {2, 3, 5, 6}

@@ -10,7 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from bmmplace.cli import cli
-from bmmplace.combinations import choose_queries, plan_subsets, read_combinations, subset_name
+from bmmplace.evaluation.combinations import choose_queries, plan_subsets, read_combinations, subset_name
 from bmmplace.errors import ConfigError
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"

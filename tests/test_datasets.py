@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bmmplace import config
-from bmmplace.datasets import list_input_files, load_dataset
+from bmmplace.io.datasets import list_input_files, load_dataset
 from bmmplace.errors import ConfigError, DataError
 
 from conftest import INTEL, need

@@ -23,7 +23,6 @@ import numpy as np
 import pytest
 
 from bmmplace import pipeline, schema
-
 from conftest import CAMPUS, KILLIAN, need
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.distance import cdist
 
 from bmmplace.errors import ConfigError, DataError
-from bmmplace.featuredb import FeatureDatabase, binarise_descriptors
+from bmmplace.features.featuredb import FeatureDatabase, binarise_descriptors
 
 CAMPUS = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "images" / "campus"
 
@@ -207,7 +207,7 @@ def test_hu_like_vectors_on_exact_kdtree_levels_and_auto_stays_exact():
 
 def augmented_sift(n_photos=12, per_photo=4, seed=0):
     """Real SIFT frames: campus photos, each seen several times rotated, scaled and cropped."""
-    from bmmplace.vision import list_images
+    from bmmplace.features.vision import list_images
     if not CAMPUS.is_dir():
         pytest.skip("campus photos absent (../shared/datasets)")
     rng = np.random.default_rng(seed)

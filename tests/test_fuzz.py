@@ -16,9 +16,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from bmmplace import config
-from bmmplace.datasets import _read_poses_csv, load_dataset
+from bmmplace.io.datasets import _read_poses_csv, load_dataset
 from bmmplace.errors import BmmError
-from bmmplace.laserlog import read_laser_log
+from bmmplace.io.laserlog import read_laser_log
 
 FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from bmmplace.errors import ConfigError, DataError
-from bmmplace.groundtruth import (build_truth, match_view_id, truth_from_csv, truth_from_edges,
+from bmmplace.evaluation.groundtruth import (build_truth, match_view_id, truth_from_csv, truth_from_edges,
                                   truth_from_poses)
 
 DATASETS = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"

@@ -10,7 +10,7 @@ import pytest
 
 from bmmplace import config
 from bmmplace.errors import ConfigError, DataError
-from bmmplace.laser import extract_laser_features, hu_invariants, hu_vectors, laser_bits
+from bmmplace.features.laser import extract_laser_features, hu_invariants, hu_vectors, laser_bits
 
 ANGLES = -math.pi / 2 + math.pi / 180 * np.arange(180)      # 1 deg, -90..+89, as the real logs
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "laser"
@@ -293,7 +293,7 @@ def test_bad_binarise_config(cfg):
 
 @pytest.mark.skipif(not (DATA / "intel-corrected.log.gz").exists(), reason="shared datasets absent")
 def test_real_log_features_shapes(cfg):
-    from bmmplace.laserlog import read_laser_log
+    from bmmplace.io.laserlog import read_laser_log
     L = read_laser_log(DATA / "intel-corrected.log.gz")
     F = extract_laser_features(L.ranges, L.angles, L.max_range, cfg[0])
     B = laser_bits(F, cfg[1])
@@ -318,8 +318,8 @@ def _eval_script():
 def test_identical_bits_give_uniform_posterior_and_chance_recall():
     import scipy.sparse as sp
 
-    from bmmplace.model import BernoulliMixture
-    from bmmplace.posterior import match_views
+    from bmmplace.model.mixture import BernoulliMixture
+    from bmmplace.model.posterior import match_views
     ev = _eval_script()
     d = config.defaults()
     X = sp.csr_matrix(np.tile([1, 0, 1, 1, 0], (30, 1)).astype(bool))      # every view the same

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from bmmplace.errors import ConfigError, DataError
-from bmmplace.laserlog import is_laser_log, read_laser_log
+from bmmplace.io.laserlog import is_laser_log, read_laser_log
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "laser"
 

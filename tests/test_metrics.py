@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from bmmplace.metrics import (auc_pr, best_places, evaluate_matches, evaluate_scores,
+from bmmplace.evaluation.metrics import (auc_pr, best_places, evaluate_matches, evaluate_scores,
                               first_true_rank, posterior_confidence, pr_curve, rank_places,
                               recall_at_full_precision, recall_at_k, scores_to_log_posterior,
                               write_pr_csv)
@@ -265,7 +265,7 @@ def test_write_pr_csv_round_trips(tmp_path):
 
 
 def test_tie_fair_recall_counts_ties_at_the_top_as_chance():
-    from bmmplace.metrics import evaluate_scores, tie_fair_recall_at_1
+    from bmmplace.evaluation.metrics import evaluate_scores, tie_fair_recall_at_1
     truth = np.array([[1, 0, 0, 0], [0, 0, 0, 1], [0, 1, 0, 0]], dtype=bool)
     scores = np.array([[5.0, 5.0, 5.0, 5.0],     # four tied: true place is 1 of 4 -> 0.25
                        [0.0, 1.0, 2.0, 3.0],     # clear hit -> 1

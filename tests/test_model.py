@@ -1,4 +1,4 @@
-"""Tests of bmmplace.model: EM / VB fitting, the noise channel, weighting, persistence."""
+"""Tests of bmmplace.model.mixture: EM / VB fitting, the noise channel, weighting, persistence."""
 import warnings
 
 import numpy as np
@@ -7,7 +7,7 @@ import scipy.sparse as sp
 
 from bmmplace import BernoulliMixture
 from bmmplace.errors import ConfigError, DataError
-from bmmplace.model import ConvergenceWarning, e_step_block, estimate_noise, loglik_operands, stats_block
+from bmmplace.model.mixture import ConvergenceWarning, e_step_block, estimate_noise, loglik_operands, stats_block
 
 
 def planted(n=1500, N=40, seed=0):
@@ -225,7 +225,7 @@ def test_extend_adds_places_without_refitting():
 
 
 def test_fused_em_pass_equals_the_plain_m_step_and_operands():
-    from bmmplace.model import _Chunks, _EMBuffers
+    from bmmplace.model.mixture import _Chunks, _EMBuffers
     X, _, _ = planted(300)
     blocks = np.array(["a"] * 15 + ["b"] * 25)
     for kw in (dict(noise="fixed", false_positive=0.01, false_negative=0.3, beta_prior=(1.5, 1.2),

@@ -1,4 +1,4 @@
-"""Tests of bmmplace.posterior: eq. 4, its priors, the sequence filter and p_new."""
+"""Tests of bmmplace.model.posterior: eq. 4, its priors, the sequence filter and p_new."""
 import warnings
 
 import numpy as np
@@ -8,7 +8,7 @@ from scipy.special import logsumexp
 
 from bmmplace import BernoulliMixture
 from bmmplace.errors import ConfigError, DataError
-from bmmplace.posterior import match_views, place_log_scores, sequence_prior_step
+from bmmplace.model.posterior import match_views, place_log_scores, sequence_prior_step
 
 
 def route(n_views=120, n_land=2500, q=0.15, fp=0.002, n_new=0, seed=0):

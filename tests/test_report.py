@@ -11,7 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 from bmmplace.cli import cli
-from bmmplace.report import plot_fim, plot_posteriors, plot_pr_curves, plot_trajectory
+from bmmplace.evaluation.report import plot_fim, plot_posteriors, plot_pr_curves, plot_trajectory
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
 INTEL = SHARED / "laser" / "intel-corrected.log.gz"

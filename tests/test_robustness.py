@@ -22,7 +22,7 @@ from click.testing import CliRunner
 from bmmplace import schema
 from bmmplace.cli import cli
 from bmmplace.config import load
-from bmmplace.datasets import load_dataset
+from bmmplace.io.datasets import load_dataset
 
 from conftest import CAMPUS, INTEL, need
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bmmplace.errors import ConfigError, DataError
-from bmmplace.vision import PCA, extract_sift, list_images, read_gray
+from bmmplace.features.vision import PCA, extract_sift, list_images, read_gray
 
 CAMPUS = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "images" / "campus"
 CFG = {"n_features": 50, "resize_max_side": None, "contrast_threshold": 0.04,

@@ -5,7 +5,7 @@ directory.  For each subset of the FIM's row blocks it fits the mixture on those
 (the run's ``model`` section and seed), matches the working views by eq. 4 (the run's
 ``match`` section) and scores them against the run's ground truth (the run's ``evaluate``
 section), as the ``train-em``/``match``/``evaluate`` stages do for the whole FIM.  The
-baselines of ``bmmplace.baselines`` are scored on the same rows and added to the table.
+baselines of ``bmmplace.evaluation.baselines`` are scored on the same rows and added to the table.
 The ``evaluate`` stage calls ``write_combinations`` when ``evaluate.combinations`` is true,
 so the table is cached and invalidated with ``metrics.json``.
 
@@ -52,9 +52,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from . import schema
-from .baselines import baseline_scores, check_names
-from .errors import BmmError, ConfigError
+from bmmplace import schema
+from bmmplace.evaluation.baselines import baseline_scores, check_names
+from bmmplace.errors import BmmError, ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -198,8 +198,8 @@ def _metrics_row(name: str, method: str, blocks, n_bits: int, metrics: dict | No
 
 def _fit_and_match(X, Xq, blocks, cfg: dict, mcfg: dict) -> tuple[np.ndarray, np.ndarray]:
     """train-em and match for one subset of rows, as the stages do: (log posterior, p_new)."""
-    from .posterior import match_views
-    from .train import fit_model
+    from bmmplace.model.posterior import match_views
+    from bmmplace.stages.train_em import fit_model
 
     model, Z = fit_model(X, blocks, cfg)
     out = match_views(model, Z, Xq, mcfg)
@@ -254,9 +254,9 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str) -> list[dict]
     ``cache_key`` is the key of the ``metrics.json`` written alongside, stored in
     ``combinations.h5`` so the report can tell a stale table from a current one.
     """
-    from .fim import read_fim
-    from .match import read_matches
-    from .metrics import evaluate_matches, evaluate_scores
+    from bmmplace.stages.build_fim import read_fim
+    from bmmplace.stages.match import read_matches
+    from bmmplace.evaluation.metrics import evaluate_matches, evaluate_scores
 
     cfg, ecfg = ctx.cfg, ctx.cfg["evaluate"]
     baselines = check_names(ecfg.get("baselines"))
@@ -272,7 +272,7 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str) -> list[dict]
     radius = ecfg["radius_m"] if source.startswith("poses") else None
     ks = tuple(ecfg.get("recall_ks", (1, 5, 10)))
     use_p_new = ecfg.get("use_p_new", True)
-    from .match import match_config
+    from bmmplace.stages.match import match_config
     mcfg = match_config(cfg, n_p)
 
     keep_all = n_q * n_p <= FULL_POSTERIOR_LIMIT
@@ -300,7 +300,7 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str) -> list[dict]
             post_of.append(len(rows) - 1)
 
     def score_mixture(logp, p_new):
-        from .metrics import posterior_confidence
+        from bmmplace.evaluation.metrics import posterior_confidence
         pn = p_new if use_p_new else None
         m, c = evaluate_matches(logp, truth, p_new=pn, radius_m=radius, ks=ks, return_curve=True)
         return m, c, posterior_confidence(logp, pn)

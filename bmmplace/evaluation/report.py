@@ -35,8 +35,8 @@ import numpy as np
 from matplotlib.ticker import MaxNLocator
 from tqdm import tqdm
 
-from . import schema
-from .errors import ArtifactError
+from bmmplace import schema
+from bmmplace.errors import ArtifactError
 
 log = logging.getLogger(__name__)
 
@@ -296,8 +296,8 @@ def _read_metrics(run_dir: Path) -> dict:
 
 def _truth_of_run(run_dir: Path, metrics: dict, query_ids, place_ids):
     """The run's ground truth, rebuilt from the config recorded in ``metrics.json``."""
-    from .evaluate import load_truth
-    from .pipeline import Context
+    from bmmplace.stages.evaluate import load_truth
+    from bmmplace.pipeline import Context
 
     cfg = metrics.get("provenance", {}).get("config", {})
     ctx = Context(cfg={"evaluate": cfg.get("evaluate", {}),
@@ -307,7 +307,7 @@ def _truth_of_run(run_dir: Path, metrics: dict, query_ids, place_ids):
 
 
 def _poses(run_dir: Path):
-    from .extract import read_sequence
+    from bmmplace.stages.extract import read_sequence
 
     with schema.open_artifact(run_dir / "features.h5", "features") as f:
         ref, work = read_sequence(f, "reference"), read_sequence(f, "working")
@@ -347,9 +347,9 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
     ``queries``: working views (positions or ids) given a posterior panel; None takes
     ``evaluate.report_queries`` of the run, else three views (``combinations.choose_queries``).
     """
-    from .combinations import choose_queries, read_combinations
-    from .fim import read_fim
-    from .match import read_matches
+    from bmmplace.evaluation.combinations import choose_queries, read_combinations
+    from bmmplace.stages.build_fim import read_fim
+    from bmmplace.stages.match import read_matches
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -364,7 +364,7 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
     try:
         out.mkdir(exist_ok=True)
     except OSError as err:
-        from .errors import RunError
+        from bmmplace.errors import RunError
         raise RunError(f"cannot create the report folder: {err.strerror or err}", path=out,
                        hint="check that the run directory is writable") from err
     for old in [*out.glob("fim_*.png"), *out.glob("posterior_*.png"), out / "pr_curves.png",
@@ -427,7 +427,7 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
                                            f"sensor combination (Fig. 6); shaded: its true places."))
 
     # PR curves of every combination and baseline (the run's own curve when there is no table).
-    from .metrics import evaluate_matches
+    from bmmplace.evaluation.metrics import evaluate_matches
     curves = []
     if combos is not None:
         for i, c in enumerate(combos["curves"]):
@@ -458,7 +458,7 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
 
     if combos is not None:
         # Copies beside report.html, so the folder links only to its own files.
-        from .combinations import write_text_atomic
+        from bmmplace.evaluation.combinations import write_text_atomic
         for name in ("combinations.csv", "combinations.md"):
             write_text_atomic(out / name, (run_dir / name).read_text(encoding="utf-8"))
     html_path = out / "report.html"
@@ -501,5 +501,5 @@ def _write_html(path: Path, run_dir: Path, metrics: dict, combos, figures) -> No
     parts.append("<h2>Provenance</h2><details><summary>config and inputs of the evaluation</summary>"
                  f"<pre>{html.escape(json.dumps(prov, indent=2))}</pre></details>")
     parts.append("</body></html>")
-    from .combinations import write_text_atomic
+    from bmmplace.evaluation.combinations import write_text_atomic
     write_text_atomic(path, "\n".join(parts) + "\n")

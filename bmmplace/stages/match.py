@@ -11,10 +11,10 @@ import logging
 
 import numpy as np
 
-from . import schema
-from .errors import DataError
-from .fim import read_fim
-from .train import read_model
+from bmmplace import schema
+from bmmplace.errors import DataError
+from bmmplace.stages.build_fim import read_fim
+from bmmplace.stages.train_em import read_model
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +41,7 @@ def _read_prior_file(path, n_places: int) -> np.ndarray:
 
 
 def run(ctx, prov: schema.Provenance) -> None:
-    from .posterior import match_views
+    from bmmplace.model.posterior import match_views
 
     with schema.open_artifact(ctx.path("build-fim"), "fim") as f:
         d = read_fim(f)

@@ -10,8 +10,8 @@ import logging
 
 import numpy as np
 
-from . import schema
-from .fim import read_fim
+from bmmplace import schema
+from bmmplace.stages.build_fim import read_fim
 
 log = logging.getLogger(__name__)
 
@@ -21,7 +21,7 @@ def fit_model(X, blocks, cfg: dict):
 
     The one place a model is made from a config; ``combinations`` fits its subsets with it too.
     """
-    from .model import BernoulliMixture
+    from bmmplace.model.mixture import BernoulliMixture
 
     model = BernoulliMixture.from_config(cfg["model"], seed=cfg["seed"])
     model.fit(X, blocks=blocks)
@@ -53,7 +53,7 @@ def run(ctx, prov: schema.Provenance) -> None:
 
 
 def read_model(h):
-    from .model import BernoulliMixture
+    from bmmplace.model.mixture import BernoulliMixture
 
     g = h["model"]
     arrays = {}

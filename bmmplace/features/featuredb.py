@@ -72,7 +72,7 @@ import numpy as np
 import scipy.sparse as sp
 from tqdm import tqdm
 
-from .errors import ConfigError, DataError
+from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
@@ -596,7 +596,7 @@ def binarise_descriptors(ref_batches, work_batches, cfg: dict, *, seed: int = 0,
     a distance in the projected space, where distances are at most the original ones (an
     orthogonal projection) and nearly equal when most variance is kept.
     """
-    from .vision import PCA
+    from bmmplace.features.vision import PCA
 
     c = _check_cfg(cfg)
     t0 = time.perf_counter()

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import schema
-from .datasets import Dataset, Sequence, load_dataset
+from bmmplace import schema
+from bmmplace.io.datasets import Dataset, Sequence, load_dataset
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +61,7 @@ def _chunked(ctx, checkpoint_dir: Path, name: str, n: int, compute) -> dict:
 
 
 def _camera_arrays(paths, cfg: dict, on_bad: str, progress: bool) -> dict:
-    from .vision import extract_sift
+    from bmmplace.features.vision import extract_sift
 
     res = extract_sift(paths, cfg["extract"]["vision"], on_bad_input=on_bad, progress=progress)
     counts = np.array([len(d) for d in res.descriptors], dtype=np.int64)
@@ -74,7 +74,7 @@ def _camera_arrays(paths, cfg: dict, on_bad: str, progress: bool) -> dict:
 
 
 def _laser_arrays(seq: Sequence, cfg: dict, start: int, stop: int, progress: bool) -> dict:
-    from .laser import extract_laser_features
+    from bmmplace.features.laser import extract_laser_features
 
     las = seq.laser
     return extract_laser_features(las.ranges[start:stop], las.angles, las.max_range[start:stop],
@@ -105,7 +105,7 @@ def run(ctx, prov: schema.Provenance) -> None:
                            lambda a, b, q=seq: _laser_arrays(q, cfg, a, b, ctx.progress))
         results[role] = (seq, cams, las)
     if not any(cams or las is not None for _, cams, las in results.values()):
-        from .errors import ConfigError
+        from bmmplace.errors import ConfigError
         raise ConfigError("no sensor to extract: the dataset has no enabled camera or laser", path="config",
                           hint="enable extract.vision or extract.laser for this dataset")
     for line in skipped:

@@ -37,7 +37,7 @@ blocks of bits (:func:`laser_bits`, config section ``binarise.laser``):
     with curve weights ``mu_00`` is a length, so these invariants keep the piece's size in metres
     (in a metric scan, size is information); they are invariant to rotation and translation, and
     to reflection up to the sign of h7.  The vectors are matched against a feature database by
-    :mod:`bmmplace.featuredb` with ``binarise.laser.hu``, by default on h1-h4 only (departure:
+    :mod:`bmmplace.features.featuredb` with ``binarise.laser.hu``, by default on h1-h4 only (departure:
     h5-h7 of near-symmetric pieces such as straight walls are near 0 and flip sign from scan to
     scan, and after the log scale they dominate the distance).
 ``laser/ranges`` (beyond the paper)
@@ -73,7 +73,7 @@ import math
 import numpy as np
 from tqdm import tqdm
 
-from .errors import ConfigError, DataError
+from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 

@@ -44,7 +44,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.special import betaln, digamma, gammaln
 
-from .errors import ConfigError, DataError
+from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
@@ -936,7 +936,7 @@ class BernoulliMixture:
         """
         from scipy.optimize import minimize
 
-        from .posterior import _sparse_z, place_log_scores
+        from bmmplace.model.posterior import _sparse_z, place_log_scores
         nb = self.block_labels_.size
         n = X.shape[0]
         if n < 3:
@@ -1020,7 +1020,7 @@ class BernoulliMixture:
         """
         from scipy.optimize import minimize
 
-        from .posterior import _sparse_z, background_log_likelihood, place_log_scores
+        from bmmplace.model.posterior import _sparse_z, background_log_likelihood, place_log_scores
         n = X.shape[0]
         self.new_place_scale_, self.new_place_offset_ = 1.0, 0.0
         gap = 10 * max(1, int(self.learn_window))

@@ -18,20 +18,20 @@ import logging
 import numpy as np
 import scipy.sparse as sp
 
-from . import schema
-from .extract import read_sequence
+from bmmplace import schema
+from bmmplace.stages.extract import read_sequence
 
 log = logging.getLogger(__name__)
 
 
 def _database_block(ref_batches, work_batches, cfg, seed, progress):
-    from .featuredb import binarise_descriptors
+    from bmmplace.features.featuredb import binarise_descriptors
     return binarise_descriptors(ref_batches, work_batches, cfg, seed=seed, progress=progress)
 
 
 def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) -> dict:
     """``{block: {"reference": csr, "working": csr, "bit_names": [...], "database": {...}}}``."""
-    from .laser import hu_vectors, laser_bits
+    from bmmplace.features.laser import hu_vectors, laser_bits
 
     seed = cfg["seed"]
     bcfg = cfg["binarise"]

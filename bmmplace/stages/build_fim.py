@@ -13,9 +13,9 @@ import logging
 import numpy as np
 import scipy.sparse as sp
 
-from . import schema
-from .binarise import read_blocks
-from .errors import ConfigError
+from bmmplace import schema
+from bmmplace.stages.binarise import read_blocks
+from bmmplace.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +68,7 @@ def run(ctx, prov: schema.Provenance) -> None:
     names = select_blocks(list(blocks), ctx.cfg["fim"]["blocks"])
     fim, work, sensor, ftype, fname, bnames = assemble(blocks, names, ctx.cfg["fim"]["drop_constant"])
     if fim.shape[0] == 0:
-        from .errors import DataError
+        from bmmplace.errors import DataError
         raise DataError("the FIM has no informative feature rows (every bit is constant over the reference)",
                         path=ctx.path("binarise"), hint="check the input data, or set fim.drop_constant=false")
 

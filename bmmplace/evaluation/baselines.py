@@ -28,7 +28,7 @@ import logging
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import ConfigError, DataError
+from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 

@@ -2,7 +2,7 @@
 with a g2o pose graph (``VERTEX_SE2`` / ``VERTEX2`` poses, ``EDGE_SE2`` / ``EDGE2`` loop edges).
 
 This module owns turning one log file into a :class:`LaserLog` of arrays; the laser features of
-Section III are computed from it by :mod:`bmmplace.laser`.
+Section III are computed from it by :mod:`bmmplace.features.laser`.
 
 Formats (one record a line, whitespace separated; the format is detected from the content, never
 from the file name, and gzip is recognised by its magic bytes):
@@ -51,7 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError, DataError
+from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 

@@ -3,7 +3,7 @@
 This module owns the camera side of the ``extract`` stage (Section II of the paper): each
 camera is its own stream (a folder of frames, in file-name order) whose frames become SIFT
 keypoints and descriptors.  The feature database that turns descriptors into presence bits
-(Algorithm 1) lives in :mod:`bmmplace.featuredb`; the optional PCA projection (used before the
+(Algorithm 1) lives in :mod:`bmmplace.features.featuredb`; the optional PCA projection (used before the
 database when ``binarise.vision.pca_dim`` is set) lives here because it is a property of the
 descriptors, not of the database.
 
@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .errors import ConfigError, DataError
+from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError, DataError
+from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
@@ -123,7 +123,7 @@ def load_dataset(cfg: dict, *, need_images: bool = True) -> Dataset:
 # --------------------------------------------------------------------------- laser-log
 
 def _load_laser_log(d: dict) -> Dataset:
-    from .laserlog import read_laser_log
+    from bmmplace.io.laserlog import read_laser_log
 
     path = _existing(_require(d, "path", "../shared/datasets/laser/intel-corrected.log.gz"), "path", False)
     logdata = read_laser_log(path, on_bad_input=d["on_bad_input"], flaser_max_range=d["_flaser_max_range"])
@@ -190,7 +190,7 @@ def _check_scans(logdata, path: Path, on_bad: str) -> list[str]:
 # --------------------------------------------------------------------------- image-folders
 
 def _load_image_folders(d: dict) -> Dataset:
-    from .vision import list_images
+    from bmmplace.features.vision import list_images
 
     ref_dir = _existing(_require(d, "reference", "DIR"), "reference", True)
     work_dir = _existing(_require(d, "working", "DIR"), "working", True)
@@ -269,8 +269,8 @@ def _nearest(times: np.ndarray, query: np.ndarray) -> np.ndarray:
 
 
 def _load_one_sequence(folder: Path, d: dict) -> tuple[Sequence, list[Path], list[str]]:
-    from .laserlog import read_laser_log
-    from .vision import IMAGE_EXTENSIONS
+    from bmmplace.io.laserlog import read_laser_log
+    from bmmplace.features.vision import IMAGE_EXTENSIONS
 
     ids, poses, stamps = _read_poses_csv(folder / "poses.csv")
     keep = _select(len(ids), d)
@@ -337,11 +337,11 @@ def list_input_files(d: dict) -> list[Path]:
     if kind == "laser-log":
         files.append(_existing(_require(d, "path", "../shared/datasets/laser/intel-corrected.log.gz"), "path", False))
     elif kind == "image-folders":
-        from .vision import list_images
+        from bmmplace.features.vision import list_images
         for key in ("reference", "working"):
             files.extend(list_images(_existing(_require(d, key, "DIR"), key, True)))
     elif kind == "sequences":
-        from .vision import IMAGE_EXTENSIONS
+        from bmmplace.features.vision import IMAGE_EXTENSIONS
         for key in ("reference", "working"):
             folder = _existing(_require(d, key, "DIR"), key, True)
             files.append(folder / "poses.csv")

@@ -10,15 +10,15 @@ import logging
 
 import numpy as np
 
-from . import schema
-from .extract import read_sequence
-from .match import read_matches
+from bmmplace import schema
+from bmmplace.stages.extract import read_sequence
+from bmmplace.stages.match import read_matches
 
 log = logging.getLogger(__name__)
 
 
 def load_truth(ctx, query_ids, place_ids):
-    from .groundtruth import build_truth
+    from bmmplace.evaluation.groundtruth import build_truth
 
     with schema.open_artifact(ctx.path("extract"), "features") as f:
         ref = read_sequence(f, "reference")
@@ -35,7 +35,7 @@ def load_truth(ctx, query_ids, place_ids):
 
 
 def run(ctx, prov: schema.Provenance) -> None:
-    from .metrics import evaluate_matches, write_pr_csv
+    from bmmplace.evaluation.metrics import evaluate_matches, write_pr_csv
 
     with schema.open_artifact(ctx.path("match"), "matches") as g:
         m = read_matches(g)
@@ -60,7 +60,7 @@ def run(ctx, prov: schema.Provenance) -> None:
     metrics["truth_source"] = source
     if ecfg.get("combinations", False):
         # Before metrics.json: a failure here leaves the stage to rerun, not a stale table.
-        from .combinations import write_combinations
+        from bmmplace.evaluation.combinations import write_combinations
         write_combinations(ctx, truth=truth, source=source, cache_key=prov.key("metrics"))
         metrics["combinations"] = "combinations.csv"
     metrics["provenance"] = {"cache_key": prov.key("metrics"), "inputs": prov.inputs, "config": prov.config}

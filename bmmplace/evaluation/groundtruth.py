@@ -30,7 +30,7 @@ from typing import Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .errors import ConfigError, DataError
+from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 

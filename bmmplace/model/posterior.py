@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 from tqdm import tqdm
 
-from .errors import ConfigError, DataError
+from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
@@ -215,7 +215,7 @@ def background_log_likelihood(model, X) -> np.ndarray:
     same smoothing as under the reference places' components; a real place wins by the bits
     it shares with the view, through the same detector channel and block weights.
     """
-    from .model import THETA_EPS, as_binary_csr, loglik_operands
+    from bmmplace.model.mixture import THETA_EPS, as_binary_csr, loglik_operands
     X = as_binary_csr(X, n_features=model.n_features_in_)
     a, b = model._prior_ab()
     nj = float(np.median(model.counts_)) if getattr(model, "counts_", None) is not None else 1.0

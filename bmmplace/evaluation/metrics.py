@@ -1,6 +1,6 @@
 """Place-recognition metrics: recall@k, the precision–recall curve, AUC-PR, recall at 100 % precision.
 
-Owns the pure functions that score a match against ground truth (``bmmplace.groundtruth``).
+Owns the pure functions that score a match against ground truth (``bmmplace.evaluation.groundtruth``).
 Input is either the log posterior of eq. 4 (n_queries × n_places, rows normalised or not:
 they are normalised here, as eq. 4's denominator does) or any similarity score matrix
 (higher = more similar; negate distances), plus an optional confidence per query.
@@ -356,7 +356,7 @@ def write_pr_csv(path, curve: dict) -> None:
     n = len(arrays[0])
     if any(len(a) != n for a in arrays):
         raise ValueError("the curve's arrays differ in length")
-    from .schema import replace_atomically
+    from bmmplace.schema import replace_atomically
 
     buf = io.StringIO(newline="")
     w = csv.writer(buf)
