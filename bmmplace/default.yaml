@@ -25,6 +25,11 @@ extract:
     contrast_threshold: 0.04  # OpenCV SIFT contrastThreshold: lower finds more, weaker keypoints
     edge_threshold: 10.0      # OpenCV SIFT edgeThreshold: larger keeps more edge-like keypoints
     sigma: 1.6                # OpenCV SIFT sigma of the first octave's Gaussian
+    whole_image:
+      enabled: true           # also describe each whole frame (HOG of a thumbnail): the camera speaks where keypoints fail
+      width: 64               # thumbnail width (pixels) the frame is shrunk to, whatever its size
+      height: 48              # thumbnail height (pixels)
+      cell: 8                 # HOG cell side (pixels): 8 gives 8 x 6 cells, 7 x 5 blocks of 36 values
   laser:
     enabled: true             # extract laser features, when the dataset has a laser
     flaser_max_range: 81.0    # reader: a FLASER reading at or beyond this (m) is a no-return (Intel writes 81.83)
@@ -44,6 +49,12 @@ extract:
     hist_max_range: 20.0      # laser/ranges: the bins cover [0, this) m; farther returns count in no bin
     polar_sectors: 12         # laser/polar: bearing sectors over the field of view (15 deg for 180 deg)
     polar_ring_edges: [0.0, 1.0, 2.0, 4.0, 8.0, 16.0]  # laser/polar: ring starts (m); the last ring is open and holds no-returns
+    d2_bins: 40               # laser/d2: bins of the D2 shape distribution (distances between pairs of end points)
+    d2_max_range: 20.0        # laser/d2: returns within this range (m) take part; the bins cover [0, this) m
+    d2_step: 2                # laser/d2: every n-th valid return is an end point (pairs grow as n^2)
+    d2_bins: 40               # laser/d2: bins of the D2 shape distribution (distances between pairs of end points)
+    d2_max_range: 20.0        # laser/d2: returns within this range (m) take part; the bins cover [0, this) m
+    d2_step: 2                # laser/d2: every n-th valid return is an end point (pairs grow as n^2)
 
 binarise:
   vision:
@@ -59,6 +70,10 @@ binarise:
     flann_trees: 4            # flann: randomized KD-trees per index level (OpenCV FLANN)
     flann_checks: 64          # flann: leaves visited per query and level (32: entries -1.1 % vs exact at 300k; 64: -0.5 %)
     index_buffer: 16384       # flann: newest entries searched by brute force before they become an index level
+    whole_image:
+      enabled: true           # emit the <camera>/whole block from the extracted HOG descriptors
+      levels: 6               # uniform thermometer bits per HOG value (Hamming = L1 distance in steps)
+      z_max: 1.5              # the thresholds span [-z_max, z_max] reference standard deviations
   laser:
     lines:
       distance_bounds: [2.0, 4.0]   # Table I: line distance classes under 2 m, 2-4 m, 4+ m
@@ -71,6 +86,16 @@ binarise:
       soft: true                    # laser/ranges: bits from the soft histogram (each return split between the two nearest bin centres); false = hard bins
       shares: [0.005, 0.01, 0.02, 0.04, 0.08, 0.16]  # laser/ranges: thermometer bits, a bin holds at least this share of returns (a geometric ladder)
       scales: [1, 4]                # laser/ranges: bits for bins of k merged neighbours, one entry per k ([1, 4]: 0.5 m and 2 m bins)
+    d2:
+      enabled: true                 # laser/d2: emit the block (heading-invariant shape of the room)
+      levels: 32                    # laser/d2: uniform thermometer bits per bin (Hamming = L1 distance in steps of top/levels)
+      top: 0.2                      # laser/d2: the highest threshold, a share of the end-point pairs (above the 99th percentile on the shared logs)
+      scales: [1]                   # laser/d2: bits for bins of k merged neighbours (thresholds times k)
+    d2:
+      enabled: true                 # laser/d2: emit the block (heading-invariant shape of the room)
+      levels: 32                    # laser/d2: uniform thermometer bits per bin (Hamming = L1 distance in steps of top/levels)
+      top: 0.2                      # laser/d2: the highest threshold, a share of the end-point pairs (above the 99th percentile on the shared logs)
+      scales: [1]                   # laser/d2: bits for bins of k merged neighbours (thresholds times k)
     polar:
       enabled: false                # laser/polar: emit the block (heading-bound bits; lowered the fused recall@1 on intel, aces, killian)
       min_share: [0.05, 0.1, 0.2, 0.4]  # laser/polar: one bit per share, set when this share of the sector's beams end in the cell

@@ -425,6 +425,40 @@ def _polar_block(r, angles, ret, no_ret, cfg):
     return (g / beams[None, :, None]).reshape(S, n_sec * n_ring)
 
 
+def _d2_block(x, y, ret, r, cfg):
+    """D2 shape distribution (Osada et al. 2002) of a block of scans, soft-binned, as shares.
+
+    The distances between every pair of the scan's end points (every ``d2_step``-th valid return
+    within ``d2_max_range``) are histogrammed in ``d2_bins`` bins over [0, ``d2_max_range``).
+    A pair distance depends only on where the walls are, not on where the robot stands or which
+    way it faces, so a room revisited from the other direction gives the same histogram (the
+    range histogram and the polar grid change with the robot's position and heading).  Each
+    distance is split linearly between its two nearest bin centres, as the soft range histogram.
+    """
+    bins = _get(cfg, "d2_bins", int, 1)
+    top = _get(cfg, "d2_max_range", float, 1e-9)
+    step = _get(cfg, "d2_step", int, 1)
+    S = r.shape[0]
+    width = top / bins
+    out = np.zeros((S, bins))
+    for s in range(S):
+        keep = np.flatnonzero(ret[s] & (r[s] < top))[::step]
+        if len(keep) < 2:
+            continue
+        px, py = x[s, keep], y[s, keep]
+        iu, ju = np.triu_indices(len(keep), k=1)
+        d = np.hypot(px[iu] - px[ju], py[iu] - py[ju])
+        u = d / width - 0.5
+        lo = np.floor(u).astype(np.int64)
+        frac = u - lo
+        h = np.zeros(bins)
+        for idx, wgt in ((lo, 1.0 - frac), (lo + 1, frac)):
+            ok = (idx >= 0) & (idx < bins)
+            h += np.bincount(idx[ok], weights=wgt[ok], minlength=bins)
+        out[s] = h / len(d)
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 # public API
 
@@ -447,7 +481,8 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
         ``range_hist_soft`` (n, hist_bins) the same with each return split linearly between the
         two nearest bin centres;
         ``polar`` (n, polar_sectors * rings) share of each sector's beams per ring, sector-major;
-        ``range_hist_edges`` (hist_bins+1,) and ``polar_ring_edges`` (rings,), the bin edges in
+        ``d2`` (n, d2_bins) the soft D2 shape distribution, share of end-point pairs per distance bin;
+        ``range_hist_edges`` (hist_bins+1,), ``d2_edges`` and ``polar_ring_edges`` (rings,), the bin edges in
         metres, so that :func:`laser_bits` can name the bits.
     """
     R = np.asarray(ranges, dtype=np.float64)
@@ -459,7 +494,7 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
     S = R.shape[0]
     MR = np.broadcast_to(np.asarray(max_range, dtype=np.float64), (S,))
     cosA, sinA = np.cos(A), np.sin(A)
-    parts = {k: [] for k in ("ls", "ld", "ll", "la", "bd", "hs", "hu", "rh", "rs", "po")}
+    parts = {k: [] for k in ("ls", "ld", "ll", "la", "bd", "hs", "hu", "rh", "rs", "po", "d2")}
     for lo in tqdm(range(0, max(S, 1), _CHUNK), disable=not progress, desc="laser", unit="block"):
         hi = min(lo + _CHUNK, S)
         if hi <= lo:
@@ -474,6 +509,7 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
         hard, soft = _hist_block(r, ret, cfg)
         parts["rh"].append(hard); parts["rs"].append(soft)
         parts["po"].append(_polar_block(r, A, ret, no_ret, cfg))
+        parts["d2"].append(_d2_block(x, y, ret, r, cfg))
 
     def cat(key, shape):
         return np.concatenate(parts[key]) if parts[key] else np.zeros(shape)
@@ -494,6 +530,8 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
         "range_hist": cat("rh", (0, _get(cfg, "hist_bins", int, 1))).astype(np.float32),
         "range_hist_soft": cat("rs", (0, _get(cfg, "hist_bins", int, 1))).astype(np.float32),
         "polar": cat("po", (0, 0)).astype(np.float32),
+        "d2": cat("d2", (0, _get(cfg, "d2_bins", int, 1))).astype(np.float32),
+        "d2_edges": np.linspace(0.0, _get(cfg, "d2_max_range", float, 1e-9), _get(cfg, "d2_bins", int, 1) + 1),
         "range_hist_edges": np.linspace(0.0, _get(cfg, "hist_max_range", float, 1e-9), _get(cfg, "hist_bins", int, 1) + 1),
         "polar_ring_edges": np.asarray(cfg.get("polar_ring_edges"), np.float64),
     }
@@ -524,6 +562,42 @@ def _thresholds(cfg: dict, section: str, key: str) -> list[float]:
 
 def _fmt(v: float) -> str:
     return f"{v:g}"
+
+
+def uniform_ladder(cfg: dict, where: str) -> list[float]:
+    """``levels`` equal steps up to ``top``: the thresholds of a uniform thermometer code.
+
+    Why uniform: the Hamming distance between two thermometer codes counts the thresholds lying
+    between the two values, i.e. it is their L1 distance in steps.  With one mixture component
+    per reference view and a channel as likely to flip a bit one way as the other, the
+    log-likelihood of eq. 1 falls linearly with that Hamming distance, so the mixture ranks
+    places as an L1 nearest neighbour on the histogram would (findings §5: the D2 histogram's L1
+    is the strong laser peer), and fuses that ranking with the other blocks.
+    """
+    try:
+        levels, top = int(cfg["levels"]), float(cfg["top"])
+    except (KeyError, TypeError, ValueError):
+        raise ConfigError(f"{where}.levels and {where}.top must be a count and a share",
+                          hint="e.g. levels: 32, top: 0.2") from None
+    if levels < 1 or not top > 0:
+        raise ConfigError(f"{where}.levels must be >= 1 and {where}.top > 0, not {levels}, {top}",
+                          hint="e.g. levels: 32, top: 0.2")
+    return [top * (i + 1) / levels for i in range(levels)]
+
+
+def _ladder_bits(hist: np.ndarray, edges: np.ndarray, shares, scales, label: str):
+    """Thermometer bits of a histogram of shares: bin b at scale k holds at least k·share."""
+    n = hist.shape[0]
+    bits, names = [], []
+    for k in scales:
+        # Coarser scales: k adjacent bins merged, each share threshold k times as large, so a
+        # pose change that moves a wall across several fine bins still leaves a bit unchanged.
+        nb = hist.shape[1] // k
+        h = hist[:, :nb * k].reshape(n, nb, k).sum(axis=2)
+        bits.append((h[:, :, None] >= k * np.asarray(shares)[None, None, :]).reshape(n, -1))
+        names += [f"{label} {_fmt(edges[b * k])}-{_fmt(edges[(b + 1) * k])} m >= {_fmt(100 * k * t)} %"
+                  for b in range(nb) for t in shares]
+    return np.concatenate(bits, axis=1), names
 
 
 def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np.ndarray, list[str]]]:
@@ -589,16 +663,15 @@ def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np
         raise ConfigError(f"binarise.laser.ranges.scales must be bin counts >= 1, not {scales}",
                           hint="e.g. scales: [1, 4]")
     edges = np.asarray(features.get("range_hist_edges", np.arange(rh.shape[1] + 1)), np.float64)
-    bits, names = [], []
-    for k in scales:
-        # Coarser scales: k adjacent bins merged, each share threshold k times as large, so a
-        # pose change that moves a wall across several fine bins still leaves a bit unchanged.
-        nb = rh.shape[1] // k
-        h = rh[:, :nb * k].reshape(n, nb, k).sum(axis=2)
-        bits.append((h[:, :, None] >= k * np.asarray(shares)[None, None, :]).reshape(n, -1))
-        names += [f"ranges {_fmt(edges[b * k])}-{_fmt(edges[(b + 1) * k])} m >= {_fmt(100 * k * t)} %"
-                  for b in range(nb) for t in shares]
-    out["laser/ranges"] = (np.concatenate(bits, axis=1), names)
+    out["laser/ranges"] = _ladder_bits(rh, edges, shares, scales, "ranges")
+
+    # D2 shape distribution: the same ladder of shares, heading-invariant
+    dcfg = cfg.get("d2", {})
+    if dcfg.get("enabled", True) and "d2" in features:
+        d2 = np.asarray(features["d2"], np.float64).reshape(n, -1)
+        d2_edges = np.asarray(features.get("d2_edges", np.arange(d2.shape[1] + 1)), np.float64)
+        scales = [int(v) for v in _thresholds(cfg, "d2", "scales")]
+        out["laser/d2"] = _ladder_bits(d2, d2_edges, uniform_ladder(dcfg, "binarise.laser.d2"), scales, "d2")
 
     # polar grid: share >= each min_share in the cell or its angular neighbours
     if not cfg.get("polar", {}).get("enabled", True):

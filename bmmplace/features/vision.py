@@ -31,6 +31,7 @@ IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".
 # Columns of SiftResult.keypoints.
 KEYPOINT_COLUMNS = ("x", "y", "size", "angle", "response", "octave")
 DESCRIPTOR_DIM = 128
+_HOG_BINS = 9          # unsigned orientation bins of a HOG cell (Dalal & Triggs)
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"IEND"
@@ -69,6 +70,7 @@ class SiftResult:
     descriptors: list[np.ndarray]  # per frame (k, 128) float32 (uint8 values)
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (path, reason) skipped frames
     ok: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # False where skipped
+    whole: np.ndarray | None = None  # (n_frames, d) float32 whole-image descriptors (zeros where skipped), or None
 
     @property
     def n_features(self) -> np.ndarray:
@@ -129,6 +131,57 @@ def read_gray(path, resize_max_side: int | None = None) -> tuple[np.ndarray, flo
     return image, scale
 
 
+def whole_image_descriptor(image: np.ndarray, width: int, height: int, cell: int) -> np.ndarray:
+    """HOG of the whole frame shrunk to ``width`` × ``height`` (Dalal & Triggs 2005), float32.
+
+    Why a whole-image descriptor at all: SIFT needs keypoints, and a 64×32 frame has almost
+    none (findings §3: 0.7 bits per working view on ``nordland-a``), so the camera would say
+    nothing there.  Gradient orientations pooled over a coarse grid are what a downsampled
+    image still holds, and they survive the lighting and season changes that defeat raw
+    intensities (the SAD peer).  Cells of ``cell`` pixels hold 9 unsigned orientation bins
+    (magnitude-weighted, split linearly between the two nearest bins); every 2 × 2 cells form a
+    block, L2-normalised, clipped at 0.2 and normalised again (L2-Hys), blocks overlapping by
+    one cell.  The thumbnail is made with area averaging, so any frame size gives the same grid.
+    """
+    t = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32)
+    gx = cv2.Sobel(t, cv2.CV_32F, 1, 0, ksize=1)
+    gy = cv2.Sobel(t, cv2.CV_32F, 0, 1, ksize=1)
+    cy, cx = height // cell, width // cell
+    h, w = cy * cell, cx * cell
+    mag = np.hypot(gx, gy)[:h, :w].ravel()
+    ang = ((np.arctan2(gy, gx) % np.pi) / np.pi * _HOG_BINS)[:h, :w].ravel()
+    b0 = np.floor(ang).astype(np.int64)
+    frac = ang - b0
+    b0 %= _HOG_BINS
+    b1 = (b0 + 1) % _HOG_BINS
+    yy, xx = np.mgrid[0:h, 0:w]
+    cell_id = ((yy // cell) * cx + (xx // cell)).ravel() * _HOG_BINS
+    hist = (np.bincount(cell_id + b0, weights=mag * (1 - frac), minlength=cy * cx * _HOG_BINS)
+            + np.bincount(cell_id + b1, weights=mag * frac, minlength=cy * cx * _HOG_BINS)).reshape(cy, cx, _HOG_BINS)
+    blocks = np.concatenate([hist[:-1, :-1], hist[:-1, 1:], hist[1:, :-1], hist[1:, 1:]], axis=2)
+    blocks = blocks.reshape(-1, 4 * _HOG_BINS)
+    blocks /= np.sqrt((blocks ** 2).sum(axis=1, keepdims=True) + 1e-6)
+    np.minimum(blocks, 0.2, out=blocks)
+    blocks /= np.sqrt((blocks ** 2).sum(axis=1, keepdims=True) + 1e-6)
+    return blocks.ravel().astype(np.float32)
+
+
+def whole_image_dim(width: int, height: int, cell: int) -> int:
+    """Length of :func:`whole_image_descriptor`'s vector for these settings."""
+    return max(height // cell - 1, 0) * max(width // cell - 1, 0) * 4 * _HOG_BINS
+
+
+def _whole_settings(cfg: dict) -> tuple[int, int, int] | None:
+    w = cfg.get("whole_image")
+    if not w or not w.get("enabled", False):
+        return None
+    width, height, cell = int(w["width"]), int(w["height"]), int(w["cell"])
+    if cell < 2 or width < 2 * cell or height < 2 * cell:
+        raise ConfigError(f"extract.vision.whole_image needs width and height of at least two cells, "
+                          f"not {width}x{height} with cell {cell}", hint="e.g. width 64, height 48, cell 8")
+    return width, height, cell
+
+
 def make_sift(cfg: dict):
     """An OpenCV SIFT detector from the ``extract.vision`` section."""
     n = cfg.get("n_features", 200)
@@ -180,6 +233,8 @@ def extract_sift(paths, cfg: dict, *, on_bad_input: str = "fail", progress: bool
     ok = np.ones(len(paths), bool)
     empty_k = np.zeros((0, 6), np.float32)
     empty_d = np.zeros((0, DESCRIPTOR_DIM), np.float32)
+    whole_cfg = _whole_settings(cfg)
+    whole = None if whole_cfg is None else np.zeros((len(paths), whole_image_dim(*whole_cfg)), np.float32)
     for i, path in enumerate(tqdm(paths, desc="sift", unit="img", disable=not progress)):
         try:
             image, scale = read_gray(path, side)
@@ -192,6 +247,8 @@ def extract_sift(paths, cfg: dict, *, on_bad_input: str = "fail", progress: bool
             keypoints.append(empty_k)
             descriptors.append(empty_d)
             continue
+        if whole is not None:
+            whole[i] = whole_image_descriptor(image, *whole_cfg)
         kps, desc = sift.detectAndCompute(image, None)
         if desc is None or not kps:
             keypoints.append(empty_k)
@@ -206,7 +263,7 @@ def extract_sift(paths, cfg: dict, *, on_bad_input: str = "fail", progress: bool
         descriptors.append(np.ascontiguousarray(desc, dtype=np.float32))
     if skipped:
         log.warning("%d of %d frames skipped as unreadable", len(skipped), len(paths))
-    return SiftResult(keypoints=keypoints, descriptors=descriptors, skipped=skipped, ok=ok)
+    return SiftResult(keypoints=keypoints, descriptors=descriptors, skipped=skipped, ok=ok, whole=whole)
 
 
 @dataclass
@@ -255,3 +312,36 @@ class PCA:
         kept = float(values[:n_components].clip(min=0).sum() / total) if total > 0 else 1.0
         return cls(mean=mean, components=np.ascontiguousarray(vectors[:, :n_components].T),
                    variance_kept=kept)
+
+
+def whole_image_bits(ref: np.ndarray, work: np.ndarray, ref_ok: np.ndarray, work_ok: np.ndarray,
+                     cfg: dict) -> tuple[np.ndarray, np.ndarray, list[str], dict]:
+    """The ``<camera>/whole`` block: uniform thermometer bits of z-scored HOG values.
+
+    Each descriptor dimension is z-scored with the mean and spread of the reference frames
+    (stored as the block's database, so working frames are coded on the same scale), and gets
+    one bit per threshold of ``levels`` equal steps over [−``z_max``, ``z_max``].  Uniform steps
+    make the Hamming distance between two frames' bits their L1 distance in steps (as for the
+    laser histograms, ``features.laser.uniform_ladder``), so the mixture's likelihood ranks
+    places as a whole-image L1 match would.  Unreadable frames get no bits.
+    """
+    levels, z_max = int(cfg["levels"]), float(cfg["z_max"])
+    if levels < 1 or not z_max > 0:
+        raise ConfigError(f"binarise.vision.whole_image needs levels >= 1 and z_max > 0, not {levels}, {z_max}",
+                          hint="e.g. levels: 6, z_max: 1.5")
+    ref = np.asarray(ref, np.float64)
+    work = np.asarray(work, np.float64)
+    good = ref[np.asarray(ref_ok, bool)]
+    mean = good.mean(axis=0) if len(good) else np.zeros(ref.shape[1])
+    std = good.std(axis=0) if len(good) else np.ones(ref.shape[1])
+    std = np.where(std > 1e-9, std, 1.0)
+    thr = np.linspace(-z_max, z_max, levels) if levels > 1 else np.zeros(1)
+
+    def code(x, ok):
+        z = (x - mean) / std
+        bits = (z[:, :, None] >= thr[None, None, :]).reshape(len(x), -1)
+        bits[~np.asarray(ok, bool)] = False
+        return bits
+
+    names = [f"hog {d} z >= {t:g}" for d in range(ref.shape[1]) for t in thr]
+    return code(ref, ref_ok), code(work, work_ok), names, {"mean": mean, "std": std, "thresholds": thr}

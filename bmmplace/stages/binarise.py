@@ -45,6 +45,13 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) 
                                   "bit_names": [f"{name} entry {i}" for i in range(n_bits)],
                                   "database": res.database}
         log.info("binarise: %s/sift %s", name, res.info)
+        rw, ww = ref["cameras"][name].get("whole"), work["cameras"][name].get("whole")
+        if rw is not None and ww is not None and bcfg["vision"]["whole_image"]["enabled"]:
+            from bmmplace.features.vision import whole_image_bits
+            rb, wb, names, db = whole_image_bits(rw, ww, ref["cameras"][name]["ok"], work["cameras"][name]["ok"],
+                                                 bcfg["vision"]["whole_image"])
+            blocks[f"{name}/whole"] = {"reference": sp.csr_matrix(rb), "working": sp.csr_matrix(wb),
+                                       "bit_names": names, "database": db}
     if ref["laser"] is not None:
         rb = laser_bits(ref["laser"]["features"], bcfg["laser"])
         wb = laser_bits(work["laser"]["features"], bcfg["laser"])

@@ -69,8 +69,11 @@ def _camera_arrays(paths, cfg: dict, on_bad: str, progress: bool) -> dict:
     kp = np.concatenate(res.keypoints) if counts.sum() else np.zeros((0, 6), np.float32)
     desc = np.concatenate(res.descriptors) if counts.sum() else np.zeros((0, 128), np.float32)
     skipped = np.asarray([f"{p}: {r}" for p, r in res.skipped], dtype=object)
-    return {"keypoints": kp.astype(np.float32), "descriptors": desc.astype(np.float32),
-            "feature_offsets": offsets, "ok": np.asarray(res.ok, bool), "skipped": skipped}
+    out = {"keypoints": kp.astype(np.float32), "descriptors": desc.astype(np.float32),
+           "feature_offsets": offsets, "ok": np.asarray(res.ok, bool), "skipped": skipped}
+    if res.whole is not None:
+        out["whole"] = res.whole
+    return out
 
 
 def _laser_arrays(seq: Sequence, cfg: dict, start: int, stop: int, progress: bool) -> dict:
@@ -125,6 +128,8 @@ def run(ctx, prov: schema.Provenance) -> None:
                     kg.create_dataset("data", data=arr[key], compression="gzip" if arr[key].size > 4096 else None)
                     kg.create_dataset("offsets", data=arr["feature_offsets"])
                 c.create_dataset("ok", data=arr["ok"])
+                if "whole" in arr:
+                    c.create_dataset("whole", data=arr["whole"], compression="gzip" if arr["whole"].size > 4096 else None)
             if las is not None:
                 lg = g.create_group("laser")
                 lg.create_dataset("ranges", data=seq.laser.ranges.astype(np.float32), compression="gzip")
@@ -163,7 +168,8 @@ def read_sequence(f, role: str) -> dict:
     if "camera" in g:
         for name in g["camera"]:
             c = g["camera"][name]
-            out["cameras"][name] = {"descriptors": schema.read_ragged(c, "descriptors"), "ok": c["ok"][()]}
+            out["cameras"][name] = {"descriptors": schema.read_ragged(c, "descriptors"), "ok": c["ok"][()],
+                                    "whole": c["whole"][()] if "whole" in c else None}
     if "laser" in g:
         lg = g["laser"]
         out["laser"] = {"features": {k: lg["features"][k][()] for k in lg["features"]},
