@@ -30,6 +30,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "model.noise": ("estimated", "fixed", "none"),
     "model.weighting": ("none", "per-bit", "learnt"),
     "model.precision": ("auto", "float32", "float64"),
+    "model.temperature": ("learnt", "none"),
     "match.prior": ("uniform", "sequence", "file"),
     "evaluate.truth": ("auto", "poses", "loops", "csv"),
     "extract.laser.boundary_no_return": ("cap", "drop"),

@@ -101,8 +101,9 @@ model:
   false_positive: 0.001       # channel p(seen | absent); estimated: an upper bound (also capped at 1/10 of the block density)
   false_negative: 0.8         # fixed: channel p(missed | present); estimated: 1 - share of bits seen again in the next view
   weighting: learnt           # none | per-bit | learnt: block weights on the log-likelihood (learnt: best or tied on intel, aces, killian, campus, sample)
-  learn_window: 2             # learnt: a reference view's true places are those within this many views of it
+  learn_window: 2             # learnt: a reference view's true places are those within this many views of it (when the reference has no poses; else evaluate.radius_m)
   learn_max_views: 400        # learnt: reference views sampled for the leave-one-out weight search
+  temperature: none           # learnt | none: divide eq. 4's place scores by a temperature fitted on the reference (leave-one-out log loss of the best match)
   weight_concentration: null  # vb: Dirichlet prior on alpha (null = 1/M); small values prune components
   prune_threshold: 0.01       # vb: drop components explaining fewer expected views than this
   resp_truncate: 1.0e-07      # responsibilities below this are left out of the M-step sums (sparse X.T @ Z)

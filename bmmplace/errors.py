@@ -7,7 +7,7 @@ code.  Every message names the file it is about, what is wrong, and how to fix i
 Exit codes (documented in the README):
     0  success
     1  a problem with the data, an artifact or the run (``DataError``, ``ArtifactError``,
-       ``RunError``)
+       ``RunError``), or a model used before it was fitted (``NotFittedError``)
     2  a usage or configuration error (``ConfigError``)
     3  the run finished, but bad input was skipped (``on_bad_input: skip``); see the summary
 """
@@ -51,6 +51,10 @@ class ArtifactError(BmmError):
 
 class RunError(BmmError):
     """The run itself failed: a locked run directory, a full disk, a read-only folder."""
+
+
+class NotFittedError(BmmError):
+    """An estimator was asked to predict, score or save before ``fit`` (or ``from_arrays``)."""
 
 
 class ConfigError(BmmError):

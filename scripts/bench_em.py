@@ -26,7 +26,8 @@ import scipy.sparse as sp
 from scipy.special import logsumexp
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from bmmplace.model.mixture import BernoulliMixture, ConvergenceWarning, _Chunks  # noqa: E402
+from bmmplace.model.base import Chunks, ConvergenceWarning, start_responsibilities as start_resp  # noqa: E402
+from bmmplace.model.mixture import BernoulliMixture  # noqa: E402
 from bmmplace.model.posterior import match_views  # noqa: E402
 
 A, B = 1.01, 1.01          # Beta prior
@@ -90,9 +91,7 @@ def reference_em(X, R0, iters):
 
 def initial_resp(X, M, rng):
     """One hard start shared by every implementation: k-means++ seeding on Hamming distance."""
-    m = BernoulliMixture(M, init="kmeans++")
-    m._dt = np.dtype(np.float32)
-    return m._initial_resp(X.astype(np.float32).tocsr(), M, np.random.default_rng(0), "kmeans++")
+    return start_resp(X.astype(np.float32).tocsr(), M, np.random.default_rng(0), "kmeans++", np.float32)
 
 
 def fit_ours(X, R0, iters, precision="float32", threads=0):
@@ -121,7 +120,7 @@ def gather_bound(X, M, repeats=3):
         t0 = time.perf_counter()
         X32 @ W
         single.append(time.perf_counter() - t0)
-    ch = _Chunks(X32, os.cpu_count() or 1, with_transpose=False)
+    ch = Chunks(X32, os.cpu_count() or 1, with_transpose=False)
     thr = []
     for _ in range(repeats):
         t0 = time.perf_counter()

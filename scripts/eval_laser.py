@@ -75,9 +75,8 @@ def evaluate_log(name: str, run_root: Path, sets: list[str], progress: bool = Fa
     from bmmplace.stages.extract import read_sequence
     from bmmplace.stages.build_fim import assemble
     from bmmplace.evaluation.metrics import evaluate_matches, evaluate_scores
-    from bmmplace.model.mixture import BernoulliMixture
     from bmmplace.pipeline import Context, run_all
-    from bmmplace.model.posterior import match_views
+    from bmmplace.stages.train_em import fit_model
 
     cfg = config.load(ROOT / "configs" / "laser-log.yaml", [f"dataset.path={DATA / LOGS[name]}", *sets])
     ctx = Context(cfg=cfg, run_dir=run_root / name, progress=progress)
@@ -86,7 +85,9 @@ def evaluate_log(name: str, run_root: Path, sets: list[str], progress: bool = Fa
     with schema.open_artifact(ctx.path("binarise"), "binary") as h:
         ref_ids, work_ids, blocks = read_blocks(h)
     with schema.open_artifact(ctx.path("extract"), "features") as f:
-        ref_hist = read_sequence(f, "reference")["laser"]["features"]["range_hist"]
+        ref_seq = read_sequence(f, "reference")
+        ref_hist = ref_seq["laser"]["features"]["range_hist"]
+        ref_poses = ref_seq["poses"] if np.isfinite(ref_seq["poses"]).all() else None
         work_hist = read_sequence(f, "working")["laser"]["features"]["range_hist"]
     truth, _source = load_truth(ctx, work_ids, ref_ids)
     radius = cfg["evaluate"]["radius_m"]
@@ -112,9 +113,8 @@ def evaluate_log(name: str, run_root: Path, sets: list[str], progress: bool = Fa
             rows.append({"log": name, "method": label, "bits": 0, "recall_at_1": None, "fair_recall_at_1": None,
                          "tied": None, "auc_pr": None, "seconds": 0.0})
             continue
-        model = BernoulliMixture.from_config(cfg["model"], seed=cfg["seed"])
-        model.fit(X, blocks=fblock)
-        out = match_views(model, model.predict_proba(X), Xq, dict(cfg["match"]))
+        model, cal, Z = fit_model(X, fblock, cfg, ref_poses)
+        out = cal.match(model, Z, Xq, dict(cfg["match"]))
         lp = np.asarray(out["log_posterior"], np.float64)
         m = evaluate_matches(lp, truth, p_new=out["p_new"] if use_p_new else None, radius_m=radius)
         row(label, X.shape[1], m, *fair_recall_at_1(lp, truth), time.perf_counter() - t0)

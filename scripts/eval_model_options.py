@@ -32,9 +32,8 @@ from bmmplace import config, schema  # noqa: E402
 from bmmplace.stages.evaluate import load_truth  # noqa: E402
 from bmmplace.stages.build_fim import read_fim  # noqa: E402
 from bmmplace.evaluation.metrics import evaluate_matches  # noqa: E402
-from bmmplace.model.mixture import BernoulliMixture  # noqa: E402
 from bmmplace.pipeline import Context, run_all  # noqa: E402
-from bmmplace.model.posterior import match_views  # noqa: E402
+from bmmplace.stages.train_em import fit_model  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "datasets"
 DATASETS = {
@@ -84,18 +83,17 @@ def load(name: str, runs: Path):
     truth, source = load_truth(ctx, d["query_ids"], d["place_ids"])
     X = d["fim"].T.tocsr()
     Q = d["working"].T.tocsr()
-    return cfg, X, Q, np.asarray(d["feature_block"], dtype=object), np.asarray(truth, bool), source
+    return cfg, X, Q, np.asarray(d["feature_block"], dtype=object), np.asarray(truth, bool), source, d["place_poses"]
 
 
-def fit_match(cfg, X, Q, blocks, model_over, match_over):
-    mc = {**cfg["model"], **model_over}
-    m = BernoulliMixture.from_config(mc, seed=cfg["seed"])
+def fit_match(cfg, X, Q, blocks, model_over, match_over, place_poses=None):
+    run_cfg = {**cfg, "model": {**cfg["model"], **model_over}}
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        m.fit(X, blocks=blocks)
+        m, cal, Z = fit_model(X, blocks, run_cfg, place_poses)
     t_fit = time.perf_counter() - t0
-    out = match_views(m, m.predict_proba(X), Q, {**cfg["match"], **match_over})
+    out = cal.match(m, Z, Q, {**cfg["match"], **match_over})
     return out, t_fit
 
 
@@ -120,11 +118,11 @@ def main():
     os.chdir(ROOT)
     res, times, pnew, scarce = {}, {}, {}, {}
     for name in args.datasets:
-        cfg, X, Q, blocks, truth, source = load(name, args.runs)
+        cfg, X, Q, blocks, truth, source, poses = load(name, args.runs)
         print(f"{name}: {X.shape[0]} places, {Q.shape[0]} working views, {X.shape[1]} bits, "
               f"truth {source}", flush=True)
         for row, mo, mm in OPTIONS:
-            out, t_fit = fit_match(cfg, X, Q, blocks, mo, mm)
+            out, t_fit = fit_match(cfg, X, Q, blocks, mo, mm, poses)
             res[row, name] = score(out, truth, cfg, source)
             times[row, name] = t_fit
             if row == "defaults" and source.startswith("poses"):
@@ -136,7 +134,8 @@ def main():
             if keep.size < 3:
                 continue
             for method in ("em", "vb"):
-                out, _ = fit_match(cfg, X[keep], Q, blocks, {"method": method}, {})
+                out, _ = fit_match(cfg, X[keep], Q, blocks, {"method": method}, {},
+                                   None if poses is None else poses[keep])
                 scarce[name, s, method] = score(out, truth[:, keep], cfg, source) + (keep.size,)
     names = args.datasets
     lines = ["## Model options (one change from the defaults per row): recall@1 / AUC-PR", "",

@@ -196,13 +196,12 @@ def _metrics_row(name: str, method: str, blocks, n_bits: int, metrics: dict | No
     return row
 
 
-def _fit_and_match(X, Xq, blocks, cfg: dict, mcfg: dict) -> tuple[np.ndarray, np.ndarray]:
+def _fit_and_match(X, Xq, blocks, cfg: dict, mcfg: dict, place_poses=None) -> tuple[np.ndarray, np.ndarray]:
     """train-em and match for one subset of rows, as the stages do: (log posterior, p_new)."""
-    from bmmplace.model.posterior import match_views
     from bmmplace.stages.train_em import fit_model
 
-    model, Z = fit_model(X, blocks, cfg)
-    out = match_views(model, Z, Xq, mcfg)
+    model, cal, Z = fit_model(X, blocks, cfg, place_poses)
+    out = cal.match(model, Z, Xq, mcfg)
     logp = np.asarray(out["log_posterior"], dtype=np.float64)
     p_new = np.asarray(out.get("p_new", np.zeros(len(logp))), dtype=np.float64)
     return logp, p_new
@@ -321,7 +320,7 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str) -> list[dict]
         else:
             try:
                 logp, p_new = _fit_and_match(fim[mask].T.tocsr(), work[mask].T.tocsr(), fblock[mask],
-                                             cfg, mcfg)
+                                             cfg, mcfg, d["place_poses"])
                 status = "ok"
             except (BmmError, ValueError, FloatingPointError, np.linalg.LinAlgError) as err:
                 msg = err.format() if isinstance(err, BmmError) else f"{type(err).__name__}: {err}"

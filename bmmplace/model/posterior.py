@@ -1,21 +1,18 @@
-"""Matching a working view to the reference places: eq. 4, its priors, and new-place confidence.
+"""Matching a working view to the reference places: eq. 4 and its priors.
 
 This module owns the place posterior
 
     P(V = i | V_obs) ∝ Σ_j P(V = i) z_ij α_j P(V_obs | Θ_j)          (eq. 4)
 
-computed in log space from a fitted ``BernoulliMixture`` and the reference views'
-responsibilities Z (places × components), the priors P(V = i) the paper allows for
-("the prior probability of being at any state i"): uniform, given per place, or a sequence
-prior (a discrete Bayes filter along the reference sequence), and the confidence ``p_new``
-that a working view shows none of the reference places.
+computed in log space from a fitted mixture (through its public ``log_likelihood``) and the
+reference views' responsibilities Z (places × components), with the priors P(V = i) the paper
+allows for ("the prior probability of being at any state i"): uniform, given per place, or a
+sequence prior (a discrete Bayes filter along the reference sequence).
 
-``p_new`` (beyond the paper): a new-place hypothesis, a component fitted like the others to a
-view that shares no bits (see ``background_log_likelihood``), passed through the same
-detector channel and block weights; ``p_new`` = σ(a·d + b + logit(new_place_prior)) with d
-its log-likelihood ratio against the reference places under the prior, and (a, b) fitted by
-the model on its own reference sequence (``BernoulliMixture._calibrate_new_place``): the
-plain ratio (a = 1, b = 0) is hundreds of nats wide on real logs and saturates at 0 or 1.
+What is fitted on top of the model — learnt block weights, a temperature, the new-place
+confidence ``p_new`` — lives in ``calibration``, which calls ``match_views`` with its block
+weights and temperature; ``match_views`` returns the evidence log Σ_i P(V=i) Σ_j z_ij α_j P(x|Θ_j)
+that the new-place model compares against.
 """
 from __future__ import annotations
 
@@ -29,7 +26,7 @@ from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["match_views", "place_log_scores", "sequence_prior_step", "MATCH_DEFAULTS"]
+__all__ = ["match_views", "place_log_scores", "sequence_prior_step", "sparse_z", "match_settings", "MATCH_DEFAULTS"]
 
 MATCH_DEFAULTS = {
     "prior": "uniform",
@@ -41,7 +38,7 @@ MATCH_DEFAULTS = {
 }
 
 
-def _sparse_z(Z, z_floor: float) -> sp.csr_matrix:
+def sparse_z(Z, z_floor: float) -> sp.csr_matrix:
     """Z (places × M) as CSR without the negligible entries; every place keeps its largest."""
     if sp.issparse(Z):
         Zs = sp.csr_matrix(Z, dtype=np.float64)
@@ -74,7 +71,7 @@ def place_log_scores(Lc: np.ndarray, Z, *, z_floor: float = 1e-10, chunk_size: i
     ``z_floor`` dropped), and each place's sum is a segment logsumexp over its few components,
     so no term underflows however far it lies below the best place.
     """
-    Zs = Z if sp.issparse(Z) and Z.format == "csr" else _sparse_z(Z, z_floor)
+    Zs = Z if sp.issparse(Z) and Z.format == "csr" else sparse_z(Z, z_floor)
     nq, M = Lc.shape
     if Zs.shape[1] != M:
         raise DataError(f"Z_ref has {Zs.shape[1]} components but the model has {M}",
@@ -175,20 +172,21 @@ def sequence_prior_step(post: np.ndarray, window: int, floor: float) -> np.ndarr
         return np.log(pred)
 
 
-def _cfg(match_cfg: dict) -> dict:
+def match_settings(match_cfg: dict) -> dict:
+    """The ``match`` section with its defaults filled in, checked."""
     cfg = dict(MATCH_DEFAULTS)
     cfg.update({k: v for k, v in (match_cfg or {}).items() if v is not None or k == "prior_weights"})
     if cfg["prior"] not in ("uniform", "sequence", "file"):
         raise ConfigError(f"match.prior must be uniform, sequence or file, not {cfg['prior']!r}",
-                          hint="--set match.prior=uniform")
+                          hint="set match.prior to uniform")
     if not (0.0 <= float(cfg["sequence_floor"]) <= 1.0):
         raise ConfigError(f"match.sequence_floor must lie in [0, 1], not {cfg['sequence_floor']!r}",
-                          hint="--set match.sequence_floor=0.01")
+                          hint="e.g. match.sequence_floor 0.01")
     if int(cfg["sequence_window"]) < 0:
-        raise ConfigError("match.sequence_window must be >= 0", hint="--set match.sequence_window=5")
+        raise ConfigError("match.sequence_window must be >= 0", hint="e.g. match.sequence_window 5")
     if not (0.0 <= float(cfg["new_place_prior"]) < 1.0):
         raise ConfigError(f"match.new_place_prior must lie in [0, 1), not {cfg['new_place_prior']!r}",
-                          hint="--set match.new_place_prior=0.1")
+                          hint="e.g. match.new_place_prior 0.1")
     return cfg
 
 
@@ -207,59 +205,39 @@ def _file_prior(weights, K: int) -> np.ndarray:
         return np.log(w / w.sum())
 
 
-def background_log_likelihood(model, X) -> np.ndarray:
-    """log P(x | a new place): a component fitted like the others to a view sharing no bits.
-
-    Its Θ is the MAP (EM) or posterior mean (VB) of one (expected-count) view with no bit set
-    under the model's prior, e.g. for EM (a − 1 + s·μ_d) / (n_j + a + b − 2 + s), so the working view's bits are judged with the
-    same smoothing as under the reference places' components; a real place wins by the bits
-    it shares with the view, through the same detector channel and block weights.
-    """
-    from bmmplace.model.mixture import THETA_EPS, as_binary_csr, loglik_operands
-    X = as_binary_csr(X, n_features=model.n_features_in_)
-    a, b = model._prior_ab()
-    nj = float(np.median(model.counts_)) if getattr(model, "counts_", None) is not None else 1.0
-    fp, fn = model._feature(model.block_fp_), model._feature(model.block_fn_)
-    # EM: the MAP (T + a − 1)/(n_j + a + b − 2); VB: the posterior mean (T + a)/(n_j + a + b),
-    # as its components are predicted (BernoulliMixture._apply).
-    shift = 0.0 if getattr(model, "method", "em") == "vb" else 1.0
-    den = nj + a + b - 2 * shift
-    th = (a - shift) / den                   # the first M-step: no bit observed
-    if model._noisy:
-        # The later M-steps, as in fit: an unseen bit may be a missed detection (open problem 1).
-        # (VB's channel step uses the geometric means of q(θ); the mean stands in for them here.)
-        for _ in range(max(int(getattr(model, "n_iter_", 1)), 1) - 1):
-            p = fp + th * (1 - fp - fn)
-            th = np.clip((nj * th * fn / (1 - p) + a - shift) / den, THETA_EPS, 1 - THETA_EPS)
-    th = np.clip(th, THETA_EPS, 1 - THETA_EPS).astype(model._theta_t.dtype)[:, None]
-    D, c = loglik_operands(th, fp, fn, model._feature(model.block_weights_), model._noisy)
-    return np.asarray(X @ D, dtype=np.float64).ravel() + c[0]
-
-
-def match_views(model, Z_ref, X_query, match_cfg: dict, *, query_order=None,
-                progress: bool = False) -> dict[str, np.ndarray]:
+def match_views(model, Z_ref, X_query, match_cfg: dict, *, block_weights=None, temperature: float = 1.0,
+                query_order=None, progress: bool = False) -> dict[str, np.ndarray]:
     """Eq. 4 for every working view.
 
-    Returns ``log_posterior`` (n_q × K, each row's logsumexp = 0), ``p_new`` (n_q,),
-    ``log_likelihood`` (n_q × K, log Σ_j z_ij α_j P(x | Θ_j) before the prior),
-    ``best_place`` and ``confidence`` (posterior of the best place).
+    Returns ``log_posterior`` (n_q × K, each row's logsumexp = 0), ``log_likelihood`` (n_q × K,
+    log Σ_j z_ij α_j P(x | Θ_j) before the prior), ``log_evidence`` (n_q,: log Σ_i P(V=i) of that,
+    untempered), ``best_place`` and ``confidence`` (posterior of the best place).
 
+    ``block_weights``: per-block weights of the model's log-likelihood (None = the fit's).
+    ``temperature`` τ: the place scores enter as exp(log-likelihood / τ) (τ = 1: eq. 4 as is).
     ``query_order``: the working views' indices in time order, for the sequence prior
     (default: the given order).  ``match_cfg["prior_weights"]``: one weight per place when
     ``prior`` is ``file``.
     """
-    cfg = _cfg(match_cfg)
-    Lc = model.log_component_likelihood(X_query)
+    cfg = match_settings(match_cfg)
+    tau = float(temperature)
+    if not (np.isfinite(tau) and tau > 0):
+        raise DataError(f"the temperature must be a positive number, not {temperature!r}",
+                        hint="the calibration is corrupt; rerun train-em")
+    Lc = model.log_likelihood(X_query, block_weights)
     nq = Lc.shape[0]
     S = place_log_scores(Lc, Z_ref, z_floor=float(cfg["z_floor"]), chunk_size=int(cfg["chunk_size"]))
     K = S.shape[1]
-    # log_ref: log Σ_i P(V=i) Σ_j z_ij α_j P(x | Θ_j), the normaliser of eq. 4.
+    St = S if tau == 1.0 else S / tau
+    # log_ref: log Σ_i P(V=i) exp(St_i), the normaliser of eq. 4.
     if cfg["prior"] == "uniform":
-        log_post, log_ref = _log_normalise(S)
+        log_post, log_ref = _log_normalise(St)
         log_ref -= np.log(K)
+        log_prior = None
     elif cfg["prior"] == "file":
         lp = _file_prior(cfg.get("prior_weights"), K)
-        log_post, log_ref = _log_normalise(S + lp)
+        log_post, log_ref = _log_normalise(St + lp)
+        log_prior = lp[None, :]
     else:
         order = np.arange(nq) if query_order is None else np.asarray(query_order, dtype=np.int64)
         if order.shape != (nq,) or not np.array_equal(np.sort(order), np.arange(nq)):
@@ -267,29 +245,26 @@ def match_views(model, Z_ref, X_query, match_cfg: dict, *, query_order=None,
                             hint="pass each working view's index once, in time order")
         log_post = np.empty_like(S)
         log_ref = np.empty(nq)
+        log_prior = np.empty_like(S) if tau != 1.0 else None
         lp = np.full(K, -np.log(K))
         w, fl = int(cfg["sequence_window"]), float(cfg["sequence_floor"])
         for q in tqdm(order, disable=not progress, desc="sequence filter", unit="view"):
-            row = S[q] + lp
+            if log_prior is not None:
+                log_prior[q] = lp
+            row = St[q] + lp
             mx = row.max()
             norm = mx + np.log(np.exp(row - mx).sum())
             row -= norm
             log_post[q] = row
             log_ref[q] = norm
             lp = sequence_prior_step(np.exp(row), w, fl)
-    # New place: a new-place hypothesis against the reference places under the same prior.
-    bg = background_log_likelihood(model, X_query)
-    pn = float(cfg["new_place_prior"])
-    if pn <= 0:
-        p_new = np.zeros(nq)
-    else:
-        # Calibrated on the reference sequence at fit time (model._calibrate_new_place);
-        # models without a calibration get the plain Bayes ratio (scale 1, offset 0).
-        a = float(getattr(model, "new_place_scale_", 1.0))
-        b = float(getattr(model, "new_place_offset_", 0.0))
-        logit = a * (bg - log_ref) + b + np.log(pn) - np.log1p(-pn)
-        p_new = 0.5 * (1 + np.tanh(0.5 * np.clip(logit, -700, 700)))   # stable sigmoid
+    if tau != 1.0:
+        # The evidence in the model's own units (the new-place model compares against it).
+        if log_prior is None:
+            log_ref = _log_normalise(S)[1] - np.log(K)
+        else:
+            log_ref = _log_normalise(S + log_prior)[1]
     best = np.argmax(log_post, axis=1)
-    return {"log_posterior": log_post, "p_new": p_new, "log_likelihood": S,
+    return {"log_posterior": log_post, "log_likelihood": S, "log_evidence": log_ref,
             "best_place": best.astype(np.int64),
             "confidence": np.exp(log_post[np.arange(nq), best])}

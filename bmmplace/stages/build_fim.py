@@ -94,4 +94,5 @@ def read_fim(f) -> dict:
             "sensor": schema.read_strings(f, "sensor"), "feature_type": schema.read_strings(f, "feature_type"),
             "feature_block": schema.read_strings(f, "feature_block"),
             "block_names": schema.read_strings(f, "block_names"),
-            "place_ids": schema.read_strings(f, "place_ids"), "query_ids": schema.read_strings(f, "query_ids")}
+            "place_ids": schema.read_strings(f, "place_ids"), "query_ids": schema.read_strings(f, "query_ids"),
+            "place_poses": f["place_poses"][()] if "place_poses" in f else None}

@@ -2,7 +2,7 @@
 
 For every working view, eq. 4: P(V=i | V_obs) ∝ Σ_j P(V=i) z_ij α_j P(V_obs | Θ_j), in
 log space, with the prior P(V=i) uniform, read from a file, or carried along the sequence
-(``posterior.match_views``).  Also stores the best place, its probability, and ``p_new``,
+(``posterior.match_views`` under the model's calibration).  Also stores the best place, its probability, and ``p_new``,
 the confidence that the view shows none of the reference places.
 """
 from __future__ import annotations
@@ -20,7 +20,7 @@ log = logging.getLogger(__name__)
 
 
 def match_config(cfg: dict, n_places: int) -> dict:
-    """The ``match`` section as ``posterior.match_views`` takes it (a file prior read in)."""
+    """The ``match`` section as ``Calibration.match`` takes it (a file prior read in)."""
     mcfg = dict(cfg["match"])
     if mcfg.get("prior") == "file":
         mcfg["prior_weights"] = _read_prior_file(mcfg["prior_file"], n_places)
@@ -41,14 +41,12 @@ def _read_prior_file(path, n_places: int) -> np.ndarray:
 
 
 def run(ctx, prov: schema.Provenance) -> None:
-    from bmmplace.model.posterior import match_views
-
     with schema.open_artifact(ctx.path("build-fim"), "fim") as f:
         d = read_fim(f)
     with schema.open_artifact(ctx.path("train-em"), "model") as h:
-        model, Z, place_ids = read_model(h)
+        model, cal, Z, place_ids = read_model(h)
     Xq = d["working"].T.tocsr()                  # queries × features
-    out = match_views(model, Z, Xq, match_config(ctx.cfg, len(place_ids)))
+    out = cal.match(model, Z, Xq, match_config(ctx.cfg, len(place_ids)))
     logp = np.asarray(out["log_posterior"], dtype=np.float64)
     best = np.argmax(logp, axis=1).astype(np.int64) if logp.shape[1] else np.zeros(len(logp), np.int64)
     conf = np.exp(logp[np.arange(len(best)), best]) if logp.shape[1] else np.zeros(len(best))

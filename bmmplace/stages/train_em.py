@@ -1,8 +1,10 @@
-"""Stage ``train-em``: the FIM → a fitted Bernoulli mixture (``model.h5``).
+"""Stage ``train-em``: the FIM → a fitted, calibrated Bernoulli mixture (``model.h5``).
 
 The mixture of eqs. 1–3 is fitted to the reference views (the FIM's columns, i.e. the
-places × features matrix ``FIM.T``) by ``BernoulliMixture`` (EM or variational Bayes).
-The responsibilities Z of the reference views are stored with it: eq. 4 needs them.
+places × features matrix ``FIM.T``) by ``BernoulliMixture`` (EM or variational Bayes), then
+calibrated on them (``calibration.Calibration``: learnt block weights, new-place model,
+temperature; true places by the reference poses within ``evaluate.radius_m`` when the FIM has
+them).  The responsibilities Z of the reference views are stored with it: eq. 4 needs them.
 """
 from __future__ import annotations
 
@@ -16,48 +18,61 @@ from bmmplace.stages.build_fim import read_fim
 log = logging.getLogger(__name__)
 
 
-def fit_model(X, blocks, cfg: dict):
-    """The mixture of the ``model`` config fitted to places × features ``X``: (model, Z).
+def fit_model(X, blocks, cfg: dict, place_poses=None):
+    """The mixture of the ``model`` config fitted to places × features ``X`` and calibrated:
+    (model, calibration, Z).  ``place_poses``: the reference poses (places × 3), or None.
 
     The one place a model is made from a config; ``combinations`` fits its subsets with it too.
     """
+    from bmmplace.model.calibration import Calibration, split_config
     from bmmplace.model.mixture import BernoulliMixture
 
-    model = BernoulliMixture.from_config(cfg["model"], seed=cfg["seed"])
+    est_cfg, cal_cfg = split_config(cfg["model"])
+    model = BernoulliMixture.from_config(est_cfg, seed=cfg["seed"])
     model.fit(X, blocks=blocks)
-    return model, model.predict_proba(X)
+    cal = Calibration.fit(model, X, **cal_cfg, place_poses=place_poses, radius_m=cfg["evaluate"]["radius_m"],
+                          seed=cfg["seed"])
+    return model, cal, cal.responsibilities(model, X)
 
 
 def run(ctx, prov: schema.Provenance) -> None:
     with schema.open_artifact(ctx.path("build-fim"), "fim") as f:
         d = read_fim(f)
     X = d["fim"].T.tocsr()                       # places × features
-    model, Z = fit_model(X, np.asarray(d["feature_block"], dtype=object), ctx.cfg)
-    arrays = model.to_arrays()
+    model, cal, Z = fit_model(X, np.asarray(d["feature_block"], dtype=object), ctx.cfg, d["place_poses"])
 
     def fill(h):
-        g = h.create_group("model")
-        for key, value in arrays.items():
-            value = np.asarray(value)
-            if value.dtype.kind in "OU":
-                schema.write_strings(g, key, value.ravel().tolist())
-            else:
-                g.create_dataset(key, data=value)
+        for name, arrays in (("model", model.to_arrays()), ("calibration", cal.to_arrays())):
+            g = h.create_group(name)
+            for key, value in arrays.items():
+                value = np.asarray(value)
+                if value.dtype.kind in "OU":
+                    schema.write_strings(g, key, value.ravel().tolist())
+                else:
+                    g.create_dataset(key, data=value)
         h.create_dataset("responsibilities", data=np.asarray(Z, dtype=np.float64))
         schema.write_strings(h, "place_ids", d["place_ids"])
         schema.write_strings(h, "feature_blocks", d["feature_block"])
 
     schema.write_artifact(ctx.path("train-em"), "model", prov, fill)
-    log.info("train-em: %d components, %d iterations, converged %s, lower bound %.4g",
-             len(model.weights_), model.n_iter_, model.converged_, model.lower_bound_)
+    log.info("train-em: %d components, %d iterations, converged %s, lower bound %.4g, temperature %.3g",
+             len(model.weights_), model.n_iter_, model.converged_, model.lower_bound_, cal.temperature)
 
 
 def read_model(h):
+    """(model, calibration, Z, place ids) from an open ``model.h5``."""
+    from bmmplace.errors import ArtifactError
+    from bmmplace.model.calibration import Calibration
     from bmmplace.model.mixture import BernoulliMixture
 
-    g = h["model"]
-    arrays = {}
-    for key in g:
-        ds = g[key]
-        arrays[key] = np.asarray(ds.asstr()[()], dtype=object) if ds.dtype.kind == "O" else ds[()]
-    return BernoulliMixture.from_arrays(arrays), h["responsibilities"][()], schema.read_strings(h, "place_ids")
+    def arrays(name):
+        if name not in h:
+            raise ArtifactError(f"model.h5 has no {name} group", path=h.filename,
+                                hint="it was written by an older version; rerun train-em")
+        out = {}
+        for key in h[name]:
+            ds = h[name][key]
+            out[key] = np.asarray(ds.asstr()[()], dtype=object) if ds.dtype.kind == "O" else ds[()]
+        return out
+    return (BernoulliMixture.from_arrays(arrays("model")), Calibration.from_arrays(arrays("calibration")),
+            h["responsibilities"][()], schema.read_strings(h, "place_ids"))

@@ -1,0 +1,354 @@
+"""What is fitted on top of the mixture and eq. 4, on the reference sequence: ``Calibration``.
+
+Three things, each by leave-one-out on the reference views (view k is matched against the
+other reference places, as a working view is matched against all of them), all beyond the paper:
+
+* **Learnt block weights** (open problem 2, ``model.weighting: learnt``): per-block weights w_b
+  on the model's log-likelihood that maximise the mean log posterior mass on view k's true
+  places.  The place scores are linear in the weights, P = Σ_b w_b P_b + const, so each block's
+  (views × places) score matrix P_b is computed once; the objective and its exact gradient are
+  a few passes over them, and L-BFGS on log w (bounded to [2^-6, 2^4]) takes a fraction of a second.
+* **The new-place model** ``p_new``: a new-place hypothesis, a component fitted like the others
+  to a view that shares no bits (``MixtureBase.empty_view_theta``), through the same channel and
+  block weights.  Its log-likelihood ratio d against the places under the prior is hundreds of
+  nats wide on real logs, so a plain Bayes ratio saturates at 0 or 1; a logistic fit of
+  seen-vs-new on d (balanced classes) gives p_new = σ(a·d + b + logit(new_place_prior)), a > 0.
+  A seen pseudo-query is view k against all places but itself; a new one, against the places
+  that do not show its place.
+* **A temperature** τ (``model.temperature: learnt``): eq. 4 with the place scores divided by τ,
+  τ chosen so that the best place's posterior is a calibrated probability that the best place is
+  a true one (the log loss of that event over the seen pseudo-queries, minimised over log τ).
+  Without it, a wrong match decided by thousands of bits comes out at P ≈ 1.
+
+True places of reference view k: the other reference views within ``radius_m`` (the
+evaluation's ``evaluate.radius_m``) when the reference poses are known — so a loop closed inside
+the reference counts as true — else the views within ``learn_window`` of k in the sequence.
+
+This module sits above both the model and ``posterior`` and uses only their public names.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize, minimize_scalar
+
+from bmmplace.errors import ConfigError, DataError
+from bmmplace.model.base import logsumexp_rows
+from bmmplace.model.posterior import match_settings, match_views, place_log_scores, sparse_z
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Calibration", "ReferenceTruth", "split_config", "KEYS"]
+
+# Keys of the ``model`` config section that belong to the calibration, not to the estimator.
+KEYS = ("learn_window", "learn_max_views", "temperature")
+TEMPERATURES = ("learnt", "none")
+
+
+def split_config(model_cfg: dict) -> tuple[dict, dict]:
+    """The ``model`` section as (estimator keys, calibration settings for ``Calibration.fit``).
+
+    ``weighting: learnt`` fits the estimator with equal weights and learns the weights here.
+    """
+    est = {k: v for k, v in model_cfg.items() if k not in KEYS}
+    learn = est.get("weighting") == "learnt"
+    if learn:
+        est["weighting"] = "none"
+    cal = {k: model_cfg[k] for k in KEYS if k in model_cfg}
+    cal["learn_weights"] = learn
+    return est, cal
+
+
+class ReferenceTruth:
+    """Which reference places show the place of reference view k (k itself excluded).
+
+    ``place_poses`` (n × 2 or more, x and y in metres, all finite) with ``radius_m``: the places
+    within the radius; otherwise the places within ``window`` views in the sequence.
+    """
+
+    def __init__(self, n: int, *, window: int, place_poses=None, radius_m=None):
+        self.n = n
+        self.window = max(1, int(window))
+        self.xy = None
+        if place_poses is not None:
+            P = np.asarray(place_poses, dtype=np.float64)
+            if P.ndim != 2 or P.shape[0] != n or P.shape[1] < 2:
+                raise DataError(f"place_poses must be (places × 3) for the {n} reference places, got {P.shape}",
+                                hint="give one x, y, theta row per reference view")
+            if np.isfinite(P[:, :2]).all():
+                if radius_m is None or not radius_m > 0:
+                    raise ConfigError(f"true places by pose need a positive radius, not {radius_m!r}",
+                                      hint="set evaluate.radius_m")
+                self.xy = P[:, :2]
+                self.radius = float(radius_m)
+        self.source = "poses" if self.xy is not None else "window"
+
+    def _dist(self, idx):
+        return np.abs(idx[:, None] - np.arange(self.n)[None, :])
+
+    def true_places(self, idx) -> np.ndarray:
+        """(len(idx) × n) bool: place i shows the place of view idx[r]."""
+        d = self._dist(idx)
+        if self.xy is None:
+            return (d > 0) & (d <= self.window)
+        geo = np.linalg.norm(self.xy[idx][:, None, :] - self.xy[None, :, :], axis=2)
+        return (geo <= self.radius) & (d > 0)
+
+    def unrelated_places(self, idx) -> np.ndarray | None:
+        """(len(idx) × n) bool: the places a *new* pseudo-query for view idx[r] is matched against.
+
+        By pose: the places outside the radius.  By sequence: the places more than
+        10 × window views away (None when the sequence is too short for any).
+        """
+        if self.xy is None:
+            gap = 10 * self.window
+            if self.n < 2 * gap + 3:
+                return None
+            return self._dist(idx) > gap
+        geo = np.linalg.norm(self.xy[idx][:, None, :] - self.xy[None, :, :], axis=2)
+        return geo > self.radius
+
+
+@dataclass
+class Calibration:
+    """Block weights, temperature and new-place model of a fitted mixture (see module docs)."""
+    block_weights: np.ndarray
+    temperature: float = 1.0
+    new_place_scale: float = 1.0
+    new_place_offset: float = 0.0
+    truth: str = "none"                       # how true places were decided: poses | window | none
+    learnt_objective: float = float("nan")    # learnt weights: mean log mass on true places
+    learnt_objective_equal: float = float("nan")   # the same with equal weights
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def identity(cls, model) -> "Calibration":
+        """No calibration: the fit's block weights, τ = 1 and the plain Bayes ratio for p_new."""
+        return cls(block_weights=np.asarray(model.block_weights_, float).copy())
+
+    @classmethod
+    def fit(cls, model, X, *, learn_weights: bool = False, learn_window: int = 2, learn_max_views: int = 400,
+            temperature: str = "none", place_poses=None, radius_m=None, seed=None) -> "Calibration":
+        """Calibrate ``model`` on its reference views ``X`` (places × features, sequence order).
+
+        ``place_poses`` (places × 3) with ``radius_m`` decide the true places when given and
+        finite, else ``learn_window``.  ``seed`` draws the ``learn_max_views`` pseudo-queries.
+        """
+        if temperature not in TEMPERATURES:
+            raise ConfigError(f"model.temperature must be one of {', '.join(TEMPERATURES)}, not {temperature!r}",
+                              hint="set model.temperature to none")
+        n = X.shape[0]
+        truth = ReferenceTruth(n, window=learn_window, place_poses=place_poses, radius_m=radius_m)
+        cal = cls.identity(model)
+        cal.truth = truth.source
+        rng = np.random.default_rng(seed)
+        idx = np.arange(n) if n <= learn_max_views else np.sort(rng.choice(n, learn_max_views, replace=False))
+        if learn_weights:
+            cal._learn_weights(model, X, idx, truth)
+        S = cal._fit_new_place(model, X, idx, truth)
+        if temperature == "learnt":
+            cal._fit_temperature(S, idx, truth)
+        return cal
+
+    def _learn_weights(self, model, X, idx, truth: ReferenceTruth) -> None:
+        """Block weights that best match each reference view to its true places (module docs)."""
+        nb = model.block_labels_.size
+        n = X.shape[0]
+        if n < 3:
+            log.warning("learnt weighting needs at least 3 reference views; keeping equal weights")
+            return
+        t0 = time.perf_counter()
+        ones = np.ones(nb)
+        self.block_weights = ones
+        Zs = sparse_z(model.predict_proba(X, ones), 1e-10)
+        one = bool(np.all(np.diff(Zs.indptr) == 1))
+        logw = np.log(model.weights_)
+        Lb = []
+        for b in range(nb):
+            w = np.zeros(nb)
+            w[b] = 1.0
+            Lb.append(model.log_likelihood(X[idx], w, mixing=False))
+        if one:
+            # One component per place: eq. 4's place score is that component's (α, z folded in).
+            cols = Zs.indices
+            const = logw[cols] + np.log(Zs.data)
+            Pb = [L[:, cols] for L in Lb]
+        target = truth.true_places(idx)
+        other = np.arange(n)[None, :] != idx[:, None]
+        has = target.any(axis=1)
+        if not has.any():
+            log.warning("learnt weighting: no reference view has a true place among the others; keeping equal weights")
+            return
+        if not has.all():
+            # Views with no other view of their place (by pose) cannot rank anything.
+            idx, target, other = idx[has], target[has], other[has]
+            Lb = [L[has] for L in Lb]
+            if one:
+                Pb = [P[has] for P in Pb]
+
+        def scores(wv):
+            if one:
+                return const + sum(wb * L for wb, L in zip(wv, Pb))
+            return place_log_scores(sum(wb * L for wb, L in zip(wv, Lb)) + logw, Zs)
+
+        def objective(u):
+            wv = np.exp(u)
+            P = scores(wv)
+            P[~other] = -np.inf
+            l_all = logsumexp_rows(P, axis=1)
+            A = np.exp(P - l_all[:, None])
+            Pt = np.where(target, P, -np.inf)
+            l_t = logsumexp_rows(Pt, axis=1)
+            T = np.exp(Pt - l_t[:, None])
+            val = float(np.mean(l_t - l_all))
+            if one:
+                g = np.array([np.mean(np.sum((T - A) * L, axis=1)) for L in Pb])
+            else:
+                # Non-hard Z: the gradient through eq. 4's sum is left to finite differences.
+                return -val
+            return -val, -g * wv
+
+        bounds = [(np.log(2.0 ** -6), np.log(2.0 ** 4))] * nb
+        u0 = np.zeros(nb)
+        base = -objective(u0)[0] if one else -objective(u0)
+        with np.errstate(under="ignore", invalid="ignore"):
+            res = minimize(objective, u0, jac=one, method="L-BFGS-B", bounds=bounds,
+                           options={"maxiter": 100})
+        wv = np.exp(res.x)
+        best = float(-res.fun)
+        if not np.isfinite(best) or best < base:
+            wv, best = np.ones(nb), base
+        self.block_weights = wv
+        self.learnt_objective = best
+        self.learnt_objective_equal = base
+        log.info("learnt block weights in %.2f s (true places by %s): %s (objective %.4f, equal weights %.4f)",
+                 time.perf_counter() - t0, truth.source,
+                 ", ".join(f"{lab}={w:.3g}" for lab, w in zip(model.block_labels_, wv)), best, base)
+
+    def _fit_new_place(self, model, X, idx, truth: ReferenceTruth):
+        """Scale and offset of p_new's log-likelihood ratio (module docs); returns the
+        pseudo-queries' place scores (len(idx) × n) for the temperature."""
+        n = X.shape[0]
+        Xs = X[idx]
+        S = place_log_scores(model.log_likelihood(Xs, self.block_weights),
+                             sparse_z(model.predict_proba(X, self.block_weights), 1e-10))
+        far = truth.unrelated_places(idx)
+        if far is None:
+            return S
+        bg = self.new_place_log_likelihood(model, Xs)
+        seen_rows = truth.true_places(idx).any(axis=1)
+        other = np.arange(n)[None, :] != idx[:, None]
+        d = []
+        for rows, mask in ((seen_rows, other), (np.ones(len(idx), bool), far)):
+            cnt = mask.sum(axis=1)
+            ok = (cnt > 0) & rows
+            lref = logsumexp_rows(np.where(mask, S, -np.inf), axis=1) - np.log(np.maximum(cnt, 1))
+            d.append((bg - lref)[ok])
+        if d[0].size == 0 or d[1].size == 0:
+            log.warning("p_new calibration: no %s pseudo-queries; p_new keeps the plain Bayes ratio",
+                        "seen" if d[0].size == 0 else "new")
+            return S
+        x = np.concatenate(d)
+        y = np.concatenate([np.zeros(d[0].size), np.ones(d[1].size)])
+        wt = np.where(y == 1, 0.5 / max(d[1].size, 1), 0.5 / max(d[0].size, 1))
+        sd = float(np.std(x)) or 1.0
+        xs = (x - np.mean(x)) / sd
+
+        def nll(p):
+            z = p[0] * xs + p[1]
+            ll = y * z - np.logaddexp(0, z)
+            g = y - 1 / (1 + np.exp(-z))
+            return -float(np.sum(wt * ll)), -np.array([np.sum(wt * g * xs), np.sum(wt * g)])
+        res = minimize(nll, np.zeros(2), jac=True, method="L-BFGS-B", bounds=[(0.0, 50.0), (-50.0, 50.0)])
+        a = float(res.x[0]) / sd
+        self.new_place_scale = a
+        self.new_place_offset = float(res.x[1]) - a * float(np.mean(x))
+        log.info("p_new calibration: scale %.4g, offset %.4g (on %d seen and %d new pseudo-queries)",
+                 self.new_place_scale, self.new_place_offset, d[0].size, d[1].size)
+        return S
+
+    def _fit_temperature(self, S, idx, truth: ReferenceTruth) -> None:
+        """τ minimising the log loss of "the best place is a true place" under P_best(τ)."""
+        n = S.shape[1]
+        target = truth.true_places(idx)
+        rows = target.any(axis=1)
+        other = np.arange(n)[None, :] != idx[:, None]
+        P = np.where(other, S, -np.inf)[rows]
+        best = np.argmax(P, axis=1)
+        y = target[rows][np.arange(best.size), best]
+        if y.size == 0 or y.all() or not y.any():
+            log.info("temperature: the %d leave-one-out matches are all %s; τ stays 1", y.size,
+                     "right" if y.size and y.all() else "wrong")
+            return
+        gap = P - P[np.arange(best.size), best][:, None]          # ≤ 0, -inf for k itself
+
+        def loss(u):
+            g = gap / np.exp(u)
+            log_conf = -logsumexp_rows(g, axis=1)                   # log P_best
+            log_wrong = np.log(-np.expm1(np.minimum(log_conf, -1e-300)))
+            return -float(np.mean(np.where(y, log_conf, log_wrong)))
+        with np.errstate(under="ignore", divide="ignore"):
+            res = minimize_scalar(loss, bounds=(np.log(1e-3), np.log(1e4)), method="bounded")
+            before = loss(0.0)
+        if res.fun < before:
+            self.temperature = float(np.exp(res.x))
+        log.info("temperature %.4g (log loss of the best match %.4f, %.4f at τ = 1; %d of %d right)",
+                 self.temperature, min(res.fun, before), before, int(y.sum()), y.size)
+
+    # ------------------------------------------------------------------ use
+    def responsibilities(self, model, X) -> np.ndarray:
+        """Z of the reference views under the calibrated block weights (eq. 4 needs them)."""
+        return model.predict_proba(X, self.block_weights)
+
+    def new_place_log_likelihood(self, model, X) -> np.ndarray:
+        """log P(x | a new place): the empty-view component, through the channel and weights."""
+        theta = model.empty_view_theta()[:, None]
+        return model.theta_log_likelihood(X, theta, self.block_weights).ravel()
+
+    def match(self, model, Z_ref, X_query, match_cfg: dict, *, query_order=None, progress: bool = False) -> dict:
+        """Eq. 4 under this calibration (``posterior.match_views``) plus ``p_new`` (n_q,)."""
+        cfg = match_settings(match_cfg)
+        out = match_views(model, Z_ref, X_query, cfg, block_weights=self.block_weights,
+                          temperature=self.temperature, query_order=query_order, progress=progress)
+        nq = out["log_posterior"].shape[0]
+        pn = float(cfg["new_place_prior"])
+        if pn <= 0:
+            out["p_new"] = np.zeros(nq)
+            return out
+        bg = self.new_place_log_likelihood(model, X_query)
+        logit = self.new_place_scale * (bg - out["log_evidence"]) + self.new_place_offset + np.log(pn) - np.log1p(-pn)
+        out["p_new"] = 0.5 * (1 + np.tanh(0.5 * np.clip(logit, -700, 700)))   # stable sigmoid
+        return out
+
+    # ------------------------------------------------------------------ persistence
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return {"block_weights": np.asarray(self.block_weights, float),
+                "temperature": np.float64(self.temperature),
+                "new_place_scale": np.float64(self.new_place_scale),
+                "new_place_offset": np.float64(self.new_place_offset),
+                "truth": np.str_(self.truth),
+                "learnt_objective": np.float64(self.learnt_objective),
+                "learnt_objective_equal": np.float64(self.learnt_objective_equal)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict) -> "Calibration":
+        need = ("block_weights", "temperature", "new_place_scale", "new_place_offset")
+        missing = [k for k in need if k not in arrays]
+        if missing:
+            raise DataError(f"calibration arrays lack {', '.join(missing)}",
+                            hint="the model file is incomplete or from an older version; rerun train-em")
+        g = {k: np.asarray(v) for k, v in arrays.items()}
+
+        def scalar(k, default):
+            if k not in g:
+                return default
+            v = g[k].item() if g[k].size == 1 else g[k]
+            return v.decode() if isinstance(v, bytes) else v
+        return cls(block_weights=np.asarray(g["block_weights"], float), temperature=float(scalar("temperature", 1.0)),
+                   new_place_scale=float(scalar("new_place_scale", 1.0)),
+                   new_place_offset=float(scalar("new_place_offset", 0.0)), truth=str(scalar("truth", "none")),
+                   learnt_objective=float(scalar("learnt_objective", np.nan)),
+                   learnt_objective_equal=float(scalar("learnt_objective_equal", np.nan)))

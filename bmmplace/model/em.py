@@ -1,0 +1,228 @@
+"""MAP-EM for the Bernoulli mixture (eqs. 1-3 of Section IV) with a Beta prior and the channel.
+
+``EMMixture`` supplies ``MixtureBase`` with its M-step and bound:
+
+* M-step: α_j = N_j / n and the MAP of Θ under the per-feature Beta(a_d, b_d) prior,
+  θ_dj = (T_dj + a_d − 1) / (N_j + a + b + s − 2), where T are the expected *true*-bit counts:
+  without the channel T = S = Σ_k x_k z_kj; with it (open problem 1) the nested E-step gives
+  T = r0·N_j + (r1 − r0)·S with r1 = θ(1−fn)/p = P(t=1 | x=1) and r0 = θ·fn/(1−p) = P(t=1 | x=0),
+  p = fp + θ(1 − fp − fn), from the previous Θ.
+* Bound: the log-likelihood of eq. 1 plus the log prior of Θ (tempered by the block weights
+  like the likelihood), per view.  It never decreases.
+
+The M-step and the next E-step's operands (D, c, the log prior) are one cache-blocked pass over
+Θ (``em_rows``), the only implementation of this arithmetic in the package; the test suite
+holds a plain float64 reference to check it against.  ``n_components="bic"`` fits every M on
+a grid and keeps the lowest BIC.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from bmmplace.errors import ConfigError
+from bmmplace.model.base import BLOCK_ELEMS, THETA_EPS, FitSetup, MixtureBase
+
+log = logging.getLogger(__name__)
+
+__all__ = ["EMMixture", "EMRowConstants", "em_rows"]
+
+
+@dataclass(frozen=True)
+class EMRowConstants:
+    """The per-feature (N,) and per-component (M,) constants of one fused EM pass, in Θ's dtype
+    unless noted."""
+    noisy: bool               # the channel is not the identity
+    unit_w: bool              # every block weight is 1
+    symmetric: bool           # a_d = b_d: the log prior takes one logarithm
+    fp: np.ndarray            # channel false-positive rate
+    fn: np.ndarray            # channel false-negative rate
+    keep: np.ndarray          # 1 − fp − fn
+    one_m_fn: np.ndarray      # 1 − fn
+    am1: np.ndarray           # a_d − 1
+    w: np.ndarray             # block weight per feature
+    w64: np.ndarray           # the same in float64
+    pa: np.ndarray            # (a_d − 1)·w_d, float64: the log prior's weight on log θ
+    pb: np.ndarray            # (b_d − 1)·w_d, float64: on log(1 − θ)
+    Nk: np.ndarray            # N_j, expected views per component (M,)
+    invden: np.ndarray        # 1 / (N_j + a + b + s − 2) (M,)
+
+
+def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
+    """Rows lo:hi of the fused EM pass (see ``EMMixture._step``).
+
+    Writes the new Θ rows into ``th_out`` and their D rows into ``D_out``; returns this
+    range's share of c_j = Σ_d w_d log(1 − p_dj) (float64, M) and of the log prior.
+    """
+    M = th_out.shape[1]
+    step = max(1, BLOCK_ELEMS // max(M, 1))
+    c = np.zeros(M)
+    extra = 0.0
+    sparse_S = sp.issparse(S)
+    Nk, invden = co.Nk[None, :], co.invden[None, :]
+    for r in range(lo, hi, step):
+        e = min(r + step, hi)
+        Sb = S[r:e].toarray() if sparse_S else S[r:e]
+        th = th_out[r:e]
+        if co.noisy and th_prev is not None:
+            # Channel step (open problem 1): T = r0·N_j + (r1 − r0)·S.
+            old = th_prev[r:e]
+            fnb = co.fn[r:e, None]
+            p1 = old * co.keep[r:e, None]
+            p1 += co.fp[r:e, None]                    # p = P(x=1 | θ)
+            r1 = old * co.one_m_fn[r:e, None]
+            r1 /= p1                                  # r1 = P(t=1 | x=1)
+            np.subtract(1, p1, out=p1)
+            r0 = np.multiply(old, fnb, out=th)
+            r0 /= p1                                  # r0 = P(t=1 | x=0)
+            r1 -= r0
+            r1 *= Sb
+            r0 *= Nk
+            r0 += r1
+        else:
+            th[...] = Sb
+        th += co.am1[r:e, None]
+        th *= invden
+        np.clip(th, THETA_EPS, 1 - THETA_EPS, out=th)
+        # Operands of the next E-step (base.loglik_operands) and the MAP objective's log prior.
+        if co.noisy:
+            p = th * co.keep[r:e, None]
+            p += co.fp[r:e, None]
+        else:
+            p = th.copy()
+        q = np.negative(p)
+        np.log1p(q, out=q)
+        Db = D_out[r:e]
+        np.log(p, out=Db)
+        Db -= q
+        if co.unit_w:
+            c += q.sum(axis=0, dtype=np.float64)
+        else:
+            Db *= co.w[r:e, None]
+            c += co.w64[r:e] @ q.astype(np.float64)
+        if co.symmetric:
+            # One logarithm: (a−1)·[log θ + log(1−θ)] = (a−1)·log(θ(1−θ)).
+            t = np.subtract(1, th, out=p)
+            t *= th
+            np.log(t, out=t)
+            extra += float(t.sum(axis=1, dtype=np.float64) @ co.pa[r:e])
+        else:
+            lt = np.log(th, out=p)
+            extra += float(lt.sum(axis=1, dtype=np.float64) @ co.pa[r:e])
+            np.negative(th, out=lt)
+            np.log1p(lt, out=lt)
+            extra += float(lt.sum(axis=1, dtype=np.float64) @ co.pb[r:e])
+    return c, extra
+
+
+class _Buffers:
+    """Θ (two buffers, the previous and the next) and D, allocated once per EM start."""
+
+    def __init__(self, N, M, dt):
+        self.theta = [np.empty((N, M), dt), np.empty((N, M), dt)]
+        self.D = np.empty((N, M), dt)
+
+    def next_theta(self, prev):
+        return self.theta[1] if prev is self.theta[0] else self.theta[0]
+
+
+class EMMixture(MixtureBase):
+    """Bernoulli mixture fitted by MAP-EM (eqs. 1-3).
+
+    Parameters beyond ``MixtureBase``'s
+    -----------------------------------
+    beta_prior : (a, b) of the Beta prior on each θ (MAP smoothing, keeps Θ off 0 and 1); a, b ≥ 1.
+    bic_range : (low, high) of the doubling grid of M tried for ``n_components="bic"``.
+    """
+
+    method = "em"
+    _own_arrays = ("beta_prior",)
+
+    def __init__(self, n_components="views", *, beta_prior=(1.01, 1.01), bic_range=(2, 64), **params):
+        super().__init__(n_components, **params)
+        self.beta_prior = tuple(beta_prior)
+        self.bic_range = tuple(bic_range)
+
+    def _check_own_params(self):
+        a, b = self.beta_prior
+        if not (a > 0 and b > 0):
+            raise ConfigError(f"model.beta_prior must be two positive numbers, not {self.beta_prior!r}",
+                              hint="e.g. model.beta_prior [1.01, 1.01]")
+        if a < 1 or b < 1:
+            raise ConfigError("model.beta_prior below 1 has no MAP estimate for EM",
+                              hint="use a, b >= 1 with method em, or method vb")
+
+    def _check_bic(self):
+        lo, hi = self.bic_range
+        if not (1 <= lo <= hi):
+            raise ConfigError(f"model.bic_range must be [low, high] with 1 <= low <= high, not {self.bic_range}",
+                              hint="e.g. model.bic_range [2, 64]")
+
+    def _beta_prior(self):
+        return self.beta_prior
+
+    def _point_estimate(self, T, n_j, a, b):
+        return (T + a - 1) / (n_j + a + b - 2)          # the MAP
+
+    def _new_state(self, N, M, setup):
+        return _Buffers(N, M, setup.dtype)
+
+    def _step(self, stats, params, state, chunks, setup: FitSetup):
+        """EM's M-step and the next E-step's operands in one cache-blocked pass over Θ.
+
+        Row block by row block (so the temporaries stay in cache, on the thread pool): the
+        channel step, the MAP with the Beta prior, D, c and the log prior; the results land in
+        preallocated buffers (no fresh N × M arrays, hence no page faults).
+        Returns (params, (D, c + log α, log prior)).
+        """
+        Nk, S = stats
+        N, M = state.D.shape
+        dt = setup.dtype
+        th_prev = None if params is None else params["theta_t"]
+        th_out = state.next_theta(th_prev)
+        a, b, w, fp, fn = setup.a, setup.b, setup.w, setup.fp, setup.fn
+        a0, b0 = self.beta_prior
+        # a_d + b_d = a + b + s for every feature: the denominator is per component.
+        den = np.maximum(Nk + a0 + b0 + self.mean_prior_strength - 2, 1e-12)
+        co = EMRowConstants(
+            noisy=setup.noisy, unit_w=bool(np.all(w == 1.0)), symmetric=bool(np.array_equal(a, b)),
+            fp=fp.astype(dt), fn=fn.astype(dt), keep=(1.0 - fp - fn).astype(dt), one_m_fn=(1.0 - fn).astype(dt),
+            am1=(a - 1).astype(dt), w=w.astype(dt), w64=w, pa=(a - 1) * w, pb=(b - 1) * w,
+            Nk=Nk.astype(dt), invden=(1.0 / den).astype(dt))
+        if sp.issparse(S):
+            S = S.tocsr()
+        edges = np.linspace(0, N, chunks.n_threads + 1).astype(np.int64)
+        parts = chunks.map(lambda lo, hi: em_rows(lo, hi, S, th_prev, th_out, state.D, co),
+                           edges[:-1], edges[1:])
+        c = sum(p[0] for p in parts)
+        extra = float(sum(p[1] for p in parts))
+        wk = Nk + 10 * np.finfo(float).eps
+        log_weights = np.log(wk / wk.sum())
+        params = {"theta_t": th_out, "log_weights": log_weights, "Nk": Nk}
+        return params, (state.D, c + log_weights, extra)
+
+    def _set_components(self, params, dt):
+        self._theta_t = np.ascontiguousarray(params["theta_t"], dtype=dt)
+        self.weights_ = np.exp(params["log_weights"])
+
+    def _select_n_components(self, X, chunks, rng, setup):
+        """M on a doubling grid in ``bic_range`` with the lowest BIC: (M, (grid, BIC values)).
+
+        Each candidate is a full fit whose result stays local (nothing on ``self`` changes).
+        """
+        n, N = X.shape
+        lo, hi = self.bic_range
+        hi = min(hi, n)
+        lo = min(lo, hi)
+        grid = sorted({int(round(m)) for m in np.geomspace(lo, hi, max(2, int(np.log2(hi / lo)) + 2))})
+        vals = []
+        for m in grid:
+            res = self._fit_one(X, chunks, m, rng, None, setup)
+            ll = res["lb"] * n     # the MAP bound ≈ log-likelihood for a weak prior
+            vals.append(-2 * ll + (m * N + m - 1) * math.log(n))
+            log.info("BIC M=%d: %.1f", m, vals[-1])
+        return int(grid[int(np.argmin(vals))]), (np.asarray(grid), np.asarray(vals))
