@@ -37,7 +37,7 @@ class Stage:
 STAGES: tuple[Stage, ...] = (
     Stage("extract", "features", "features.h5", ("seed", "dataset", "extract"), ()),
     Stage("binarise", "binary", "binary.h5", ("seed", "binarise"), ("extract",)),
-    Stage("build-fim", "fim", "fim.h5", ("fim",), ("binarise",)),
+    Stage("build-fim", "fim", "fim.h5", ("fim",), ("binarise", "extract")),   # extract: the reference poses
     # evaluate.radius_m: the calibration's true places by pose (calibration.ReferenceTruth).
     Stage("train-em", "model", "model.h5", ("seed", "model", "evaluate.radius_m"), ("build-fim",)),
     Stage("match", "matches", "matches.h5", ("match",), ("build-fim", "train-em")),

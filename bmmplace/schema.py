@@ -40,9 +40,12 @@ fim.h5 (build-fim)
     ``fim``: sparse bool, features × places (rows = features, columns = reference views), stored
     as CSR (``data``, ``indices``, ``indptr``, ``shape``); ``working``: the working views in the
     same feature rows (features × queries); ``sensor``, ``feature_type``, ``feature_name``
-    str per row; ``place_ids``, ``query_ids``; ``block_names`` str.
+    str per row; ``place_ids``, ``query_ids``; ``block_names`` str; ``place_poses`` float64
+    (places × 3) x, y, theta of the reference views from features.h5 (NaN when unknown).
 model.h5 (train-em)
-    ``model/…`` the arrays of ``BernoulliMixture.to_arrays()``; ``responsibilities`` Z (places × M);
+    ``model/…`` the arrays of ``MixtureBase.to_arrays()`` (``method`` names the estimator);
+    ``calibration/…`` those of ``Calibration.to_arrays()`` (block weights, temperature, p_new's
+    scale and offset); ``responsibilities`` Z (places × M) under the calibrated block weights;
     ``place_ids``; ``feature_blocks`` str per feature.
 matches.h5 (match)
     ``query_ids``, ``place_ids`` str; ``log_posterior`` float64 (queries × places), eq. 4 in log

@@ -4,7 +4,9 @@ The FIM (Fig. 1b) has one row per binary feature and one column per reference vi
 a one means the feature was observed at that place.  Rows of every selected block are
 stacked, each labelled with its sensor (``camera1``, ``laser``) and feature type (``sift``,
 ``lines``, …), so any combination of sensors can be fitted and compared.  The working views
-are stored in the same rows, as the observations matched later by eq. 4.
+are stored in the same rows, as the observations matched later by eq. 4.  The reference
+views' poses (from ``features.h5``, NaN where unknown) go along as ``place_poses``: the
+calibration of train-em decides true places by them.
 """
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ import scipy.sparse as sp
 
 from bmmplace import schema
 from bmmplace.stages.binarise import read_blocks
+from bmmplace.stages.extract import read_poses
 from bmmplace.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -65,6 +68,8 @@ def assemble(blocks: dict, names: list[str], drop_constant: bool):
 def run(ctx, prov: schema.Provenance) -> None:
     with schema.open_artifact(ctx.path("binarise"), "binary") as h:
         ref_ids, work_ids, blocks = read_blocks(h)
+    with schema.open_artifact(ctx.path("extract"), "features") as f:
+        place_poses = _poses_of(ref_ids, *read_poses(f, "reference"))
     names = select_blocks(list(blocks), ctx.cfg["fim"]["blocks"])
     fim, work, sensor, ftype, fname, bnames = assemble(blocks, names, ctx.cfg["fim"]["drop_constant"])
     if fim.shape[0] == 0:
@@ -82,11 +87,23 @@ def run(ctx, prov: schema.Provenance) -> None:
         schema.write_strings(f, "block_names", names)
         schema.write_strings(f, "place_ids", ref_ids)
         schema.write_strings(f, "query_ids", work_ids)
+        f.create_dataset("place_poses", data=place_poses)
 
     schema.write_artifact(ctx.path("build-fim"), "fim", prov, fill)
     log.info("build-fim: %d features x %d places (%.2f%% ones), %d working views, blocks %s",
              fim.shape[0], fim.shape[1], 100.0 * fim.nnz / max(1, fim.shape[0] * fim.shape[1]),
              work.shape[1], ", ".join(names))
+
+
+def _poses_of(ids, seq_ids, seq_poses) -> np.ndarray:
+    """The poses (n × 3) of views ``ids`` given a sequence's ids and poses; NaN for an unknown id."""
+    at = {str(v): i for i, v in enumerate(seq_ids)}
+    out = np.full((len(ids), 3), np.nan)
+    for k, v in enumerate(ids):
+        i = at.get(str(v))
+        if i is not None:
+            out[k] = seq_poses[i]
+    return out
 
 
 def read_fim(f) -> dict:

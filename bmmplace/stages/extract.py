@@ -155,6 +155,11 @@ def run(ctx, prov: schema.Provenance) -> None:
 
 # --------------------------------------------------------------------------- readers
 
+def read_poses(f, role: str) -> tuple[list[str], np.ndarray]:
+    """(view ids, poses (n × 3), NaN where unknown) of one sequence, without the features."""
+    return schema.read_strings(f[role], "ids"), f[role]["poses"][()]
+
+
 def read_sequence(f, role: str) -> dict:
     """The parts of ``features.h5`` a later stage needs, for one sequence."""
     g = f[role]
