@@ -39,6 +39,11 @@ def test_intel_slice(tmp_path):
     with schema.open_artifact(run / "fim.h5", "fim") as f:
         assert set(f["sensor"].asstr()[()]) == {"laser"}
         assert {"lines", "boundary", "hu", "ranges"} <= set(f["feature_type"].asstr()[()])
+        place_poses = f["place_poses"][()]
+    with schema.open_artifact(run / "features.h5", "features") as f:
+        np.testing.assert_array_equal(place_poses, f["reference/poses"][()])     # the reference poses
+    with schema.open_artifact(run / "model.h5", "model") as f:
+        assert f["calibration/truth"].asstr()[0] == "poses"          # train-em calibrated by them
     # Laser place recognition on real scans is far better than chance (1 / 150).
     assert m["recall_at_1"] > 0.15
 

@@ -1,13 +1,24 @@
-"""Tests of bmmplace.model.mixture: EM / VB fitting, the noise channel, weighting, persistence."""
+"""Tests of bmmplace.model (base, em, vb, mixture): EM / VB fitting against independent
+computations, the noise channel, weighting, persistence, and the package's module structure."""
+import ast
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from scipy.special import logsumexp
 
 from bmmplace import BernoulliMixture
-from bmmplace.errors import ConfigError, DataError
-from bmmplace.model.mixture import ConvergenceWarning, e_step_block, estimate_noise, loglik_operands, stats_block
+from bmmplace.errors import ConfigError, DataError, NotFittedError
+from bmmplace.model.base import (ConvergenceWarning, MixtureBase, e_step_block, estimate_noise, loglik_operands,
+                                 stats_block)
+from bmmplace.model.em import EMMixture
+from bmmplace.model.vb import VBMixture
+
+MODEL_DIR = Path(__file__).resolve().parents[1] / "bmmplace" / "model"
 
 
 def planted(n=1500, N=40, seed=0):
@@ -59,20 +70,104 @@ def test_sparse_and_dense_give_the_same_numbers():
     np.testing.assert_allclose(a.score_samples(X), b.score_samples(sp.csr_matrix(X)))
 
 
-def test_block_functions_match_the_estimator():
+def channel_loglik(X, theta, fp, fn, w=None):
+    """log P(x | θ_j) written out: Σ_d w_d [x_d log(fp + θ(1−fp−fn)) + (1−x_d) log(1 − fp − θ(1−fp−fn))]."""
+    X = np.asarray(X, dtype=np.float64)
+    w = np.ones(X.shape[1]) if w is None else w
+    p = fp[None, :] + theta * (1 - fp - fn)[None, :]            # M × N
+    return (X * w) @ np.log(p).T + ((1 - X) * w) @ np.log(1 - fp[None, :] - theta * (1 - fp - fn)[None, :]).T
+
+
+def test_noise_channel_likelihood_is_the_written_out_formula():
     X, _, _ = planted(300)
-    m = BernoulliMixture(3, noise="fixed", false_positive=0.01, false_negative=0.3, random_state=0).fit(X)
+    blocks = np.array(["a"] * 15 + ["b"] * 25)
+    m = BernoulliMixture(3, noise="fixed", false_positive={"a": 0.01, "b": 0.05},
+                         false_negative={"a": 0.3, "b": 0.6}, random_state=0, precision="float64").fit(X, blocks)
+    fp = np.where(blocks == "a", 0.01, 0.05)
+    fn = np.where(blocks == "a", 0.3, 0.6)
+    ref = channel_loglik(X, m.theta_, fp, fn)
+    np.testing.assert_allclose(m.log_likelihood(X, mixing=False), ref, rtol=1e-10)
+    np.testing.assert_allclose(m.log_likelihood(X), ref + np.log(m.weights_), rtol=1e-10)
+    np.testing.assert_allclose(m.score_samples(X), logsumexp(ref + np.log(m.weights_), axis=1), rtol=1e-10)
+    # Block weights multiply each block's per-feature terms.
+    wb = np.array([2.0, 0.25])
+    np.testing.assert_allclose(m.log_likelihood(X, wb, mixing=False),
+                               channel_loglik(X, m.theta_, fp, fn, np.where(blocks == "a", 2.0, 0.25)), rtol=1e-10)
+    # The E-step building block gives the same.
     Xs = sp.csr_matrix(X, dtype=np.float64)
-    D, c = loglik_operands(m._theta_t, np.full(40, 0.01), np.full(40, 0.3), np.ones(40), True)
+    D, c = loglik_operands(np.ascontiguousarray(m.theta_.T), fp, fn, np.ones(40), True)
     R, ln = e_step_block(Xs, D, c + np.log(m.weights_))
-    np.testing.assert_allclose(ln, m.score_samples(X), rtol=1e-10)
-    np.testing.assert_allclose(R, m.predict_proba(X), atol=1e-10)
+    np.testing.assert_allclose(ln, logsumexp(ref + np.log(m.weights_), axis=1), rtol=1e-10)
     # Two halves' statistics add up to the whole.
     Nk, S = stats_block(Xs.T.tocsr(), R, 0.0)
     Nk1, S1 = stats_block(Xs[:100].T.tocsr(), R[:100], 0.0)
     Nk2, S2 = stats_block(Xs[100:].T.tocsr(), R[100:], 0.0)
     np.testing.assert_allclose(Nk, Nk1 + Nk2)
     np.testing.assert_allclose(S, S1 + S2)
+    np.testing.assert_allclose(S, X.T @ R)
+
+
+def reference_em(X, R0, iters, *, a, b, fp, fn, w):
+    """Plain MAP-EM (eqs. 1-3) in float64, Θ as M × N, no tricks (after scripts/bench_em.py).
+
+    Per feature: Beta(a_d, b_d) prior, detector channel P(x=1 | θ) = fp + θ(1 − fp − fn) with the
+    true bit as a hidden variable in the M-step, block weight w_d on the log-likelihood and on
+    the log prior.  Returns (lower bound per iteration, Θ after the last M-step, α).
+    """
+    X = np.asarray(X, dtype=np.float64)
+    n = X.shape[0]
+    R = np.asarray(R0, dtype=np.float64)
+    theta = None
+    lbs = []
+    for _ in range(iters):
+        Nk = R.sum(axis=0)
+        S = R.T @ X                                           # M × N observed counts
+        if theta is None:
+            T = S
+        else:                                                 # nested E-step of the channel
+            p = fp + theta * (1 - fp - fn)
+            r1 = theta * (1 - fn) / p                         # P(true 1 | x = 1)
+            r0 = theta * fn / (1 - p)                         # P(true 1 | x = 0)
+            T = r1 * S + r0 * (Nk[:, None] - S)
+        theta = np.clip((T + a - 1) / (Nk[:, None] + a + b - 2), 1e-6, 1 - 1e-6)
+        alpha = (Nk + 10 * np.finfo(float).eps) / (Nk + 10 * np.finfo(float).eps).sum()
+        L = channel_loglik(X, theta, fp, fn, w) + np.log(alpha)
+        ln = logsumexp(L, axis=1)
+        R = np.exp(L - ln[:, None])
+        prior = np.sum(w * ((a - 1) * np.log(theta) + (b - 1) * np.log(1 - theta)))
+        lbs.append((ln.sum() + prior) / n)
+    return np.array(lbs), theta, alpha
+
+
+@pytest.mark.parametrize("case", ["channel, asymmetric prior, per-bit weights, mean smoothing",
+                                  "no channel, symmetric prior"])
+def test_em_matches_an_independent_reference_em(case):
+    X, _, _ = planted(300)
+    blocks = np.array(["a"] * 15 + ["b"] * 25)
+    n, N = X.shape
+    R0 = np.random.default_rng(3).dirichlet(np.ones(3), size=n)
+    if case.startswith("channel"):
+        kw = dict(noise="fixed", false_positive={"a": 0.01, "b": 0.03}, false_negative={"a": 0.3, "b": 0.5},
+                  beta_prior=(1.5, 1.2), weighting="per-bit", mean_prior_strength=2.0)
+        fp, fn = np.where(blocks == "a", 0.01, 0.03), np.where(blocks == "a", 0.3, 0.5)
+        w = np.where(blocks == "a", 40 / (2 * 15), 40 / (2 * 25))
+        mu = X.mean(axis=0)
+        a, b = 1.5 + 2.0 * mu, 1.2 + 2.0 * (1 - mu)
+    else:
+        kw = dict(noise="none", beta_prior=(1.01, 1.01))
+        fp, fn, w = np.zeros(N), np.zeros(N), np.ones(N)
+        a, b = np.full(N, 1.01), np.full(N, 1.01)
+    iters = 6
+    m = BernoulliMixture(3, max_iter=iters, tol=0.0, precision="float64", resp_truncate=0.0, random_state=0, **kw)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        m.fit(X, blocks, initial_resp=R0)
+    lbs, theta, alpha = reference_em(X, R0, iters, a=a, b=b, fp=fp, fn=fn, w=w)
+    np.testing.assert_allclose(m.lower_bounds_, lbs, rtol=1e-6)
+    np.testing.assert_allclose(m.theta_, theta, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(m.weights_, alpha, rtol=1e-6)
+    assert np.all(np.diff(lbs) >= -1e-12)                     # the reference's bound climbs too
+    assert lbs[-1] - lbs[0] > 1e-3
 
 
 def test_vb_elbo_never_decreases_and_prunes_unsupported_components():
@@ -178,22 +273,6 @@ def test_per_bit_weighting_balances_blocks():
     assert (w[0] * 10 + w[1] * 30) == pytest.approx(40)
 
 
-def test_learnt_weighting_downweights_a_noise_block():
-    rng = np.random.default_rng(1)
-    n, N = 80, 300
-    # Informative block: each landmark visible over 6 consecutive views; noise block: random.
-    start = rng.uniform(-6, n, N)
-    pos = np.arange(n)[:, None]
-    good = ((pos >= start) & (pos < start + 6) & (rng.random((n, N)) < 0.25))
-    bad = rng.random((n, 2000)) < 0.05
-    X = sp.csr_matrix(np.hstack([good, bad]).astype(np.uint8))
-    blocks = np.array(["good"] * N + ["bad"] * 2000)
-    m = BernoulliMixture("views", weighting="learnt", random_state=0).fit(X, blocks)
-    w = dict(zip(m.block_labels_, m.block_weights_))
-    assert w["good"] > 2 * w["bad"]
-    assert m.learnt_objective_ > -1.5
-
-
 def test_round_trip_through_arrays_and_config():
     X, _, _ = planted(200)
     blocks = np.array(["a"] * 15 + ["b"] * 25)
@@ -202,64 +281,72 @@ def test_round_trip_through_arrays_and_config():
     for v in arrays.values():
         assert isinstance(v, (np.ndarray, np.generic)) and v.dtype != object
     r = BernoulliMixture.from_arrays(arrays)
-    np.testing.assert_allclose(r.log_component_likelihood(X), m.log_component_likelihood(X))
+    np.testing.assert_allclose(r.log_likelihood(X), m.log_likelihood(X))
     from bmmplace import config
-    cfg = config.defaults()["model"]
+    from bmmplace.model.calibration import split_config
+    cfg, cal = split_config(config.defaults()["model"])
     mc = BernoulliMixture.from_config(cfg, seed=7)
-    assert mc.random_state == 7 and mc.n_components == "views" and mc.noise == "estimated"
+    assert isinstance(mc, EMMixture) and mc.random_state == 7 and mc.n_components == "views"
+    assert mc.noise == "estimated" and mc.weighting == "none" and cal["learn_weights"]
+    assert isinstance(BernoulliMixture.from_config({**cfg, "method": "vb"}, seed=0), VBMixture)
     with pytest.raises(ConfigError, match="unknown key"):
         BernoulliMixture.from_config({**cfg, "colour": 1}, seed=0)
 
 
-def test_extend_adds_places_without_refitting():
-    rng = np.random.default_rng(0)
-    X = (rng.random((60, 300)) < 0.05).astype(np.uint8)
-    m = BernoulliMixture("views", random_state=0).fit(X[:40])
-    old_theta = m.theta_.copy()
-    m.extend(X[40:])
-    assert m.weights_.size == 60 and m.n_views_ == 60
-    assert np.array_equal(m.predict(X), np.arange(60))
-    # Old components are kept (up to the shared weights and prior).
-    assert np.abs(m.theta_[:40] - old_theta).max() < 0.02
-    assert np.all(np.diff(m.extend_lower_bounds_) >= -1e-10 * np.abs(m.extend_lower_bounds_[1:]))
+def test_from_arrays_refuses_arrays_without_counts():
+    """counts_ (expected views per component) feed p_new; weights (fractions) must not stand in."""
+    X, _, _ = planted(100)
+    arrays = BernoulliMixture(2, random_state=0).fit(X).to_arrays()
+    del arrays["counts"]
+    with pytest.raises(DataError, match="lack counts"):
+        BernoulliMixture.from_arrays(arrays)
+    r = BernoulliMixture.from_arrays(BernoulliMixture(2, random_state=0).fit(X).to_arrays())
+    assert r.counts_.sum() == pytest.approx(100)           # view counts, not fractions
 
 
-def test_fused_em_pass_equals_the_plain_m_step_and_operands():
-    from bmmplace.model.mixture import _Chunks, _EMBuffers
+def test_not_fitted_is_its_own_error():
+    m = BernoulliMixture(2)
+    for call in (lambda: m.predict(np.ones((1, 3))), lambda: m.to_arrays(), lambda: m.theta_, lambda: m.prior()):
+        with pytest.raises(NotFittedError, match="not fitted"):
+            call()
+    assert not issubclass(NotFittedError, ConfigError)
+
+
+def test_library_errors_do_not_name_cli_flags():
+    X, _, _ = planted(50)
+    bad = [dict(noise="loud"), dict(beta_prior=(0.5, 1.0)), dict(n_init=0), dict(max_iter=0),
+           dict(mean_prior_strength=-1), dict(precision="half"), dict(init="views"),
+           dict(noise="fixed", false_positive=0.6, false_negative=0.6), dict(weighting="learnt")]
+    for kw in bad:
+        with pytest.raises(ConfigError) as err:
+            BernoulliMixture(3, **kw).fit(X)
+        assert "--set" not in str(err.value), str(err.value)
+    with pytest.raises(ConfigError) as err:
+        BernoulliMixture("bic", method="vb").fit(X)
+    assert "--set" not in str(err.value)
+
+
+def test_extend_is_gone():
+    """extend had no caller and left the calibration stale: a map-growing stage re-adds it."""
+    for cls in (EMMixture, VBMixture, MixtureBase):
+        assert not hasattr(cls, "extend")
+
+
+def test_bic_search_leaves_the_estimator_alone_while_it_runs(monkeypatch):
     X, _, _ = planted(300)
-    blocks = np.array(["a"] * 15 + ["b"] * 25)
-    for kw in (dict(noise="fixed", false_positive=0.01, false_negative=0.3, beta_prior=(1.5, 1.2),
-                    weighting="per-bit", mean_prior_strength=2.0),
-               dict(noise="none", beta_prior=(1.01, 1.01))):
-        m = BernoulliMixture(3, random_state=0, max_iter=3, tol=0.0, precision="float64", **kw)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", ConvergenceWarning)
-            m.fit(X, blocks)
-        Xs = sp.csr_matrix(X, dtype=np.float64)
-        ch = _Chunks(Xs, 2, with_transpose=True)
-        params = {"theta_t": m._theta_t.copy(), "log_weights": np.log(m.weights_), "Nk": m.counts_}
-        _, stats = m._e_stats(ch, params, X.shape[0])
-        ref = m._m_step(stats, params, X.shape[0])
-        D, off, extra = m._operands(ref)
-        got, (D2, off2, extra2) = m._em_fused_step(stats, params, _EMBuffers(40, 3, np.float64), ch)
-        ch.close()
-        np.testing.assert_allclose(got["theta_t"], ref["theta_t"], rtol=1e-12)
-        np.testing.assert_allclose(D2, D, rtol=1e-12)
-        np.testing.assert_allclose(off2, off, rtol=1e-12)
-        assert extra2 == pytest.approx(extra, rel=1e-12)
+    m = BernoulliMixture("bic", noise="none", bic_range=(1, 4), random_state=0)
+    before = dict(vars(m))
+    seen = []
+    real = EMMixture._fit_one
 
-
-def test_learnt_weights_never_lose_to_equal_weights_and_p_new_is_calibrated():
-    rng = np.random.default_rng(2)
-    n, N = 120, 200
-    start = rng.uniform(-6, n, N)
-    pos = np.arange(n)[:, None]
-    X = sp.csr_matrix(((pos >= start) & (pos < start + 8) & (rng.random((n, N)) < 0.5)).astype(np.uint8))
-    m = BernoulliMixture("views", weighting="learnt", random_state=0).fit(X, np.array(["a"] * 80 + ["b"] * 120))
-    assert m.learnt_objective_ >= m.learnt_objective_equal_
-    assert m.new_place_scale_ > 0                         # p_new keeps the ranking of the ratio
-    r = BernoulliMixture.from_arrays(m.to_arrays())
-    assert r.new_place_scale_ == m.new_place_scale_ and r.new_place_offset_ == m.new_place_offset_
+    def spy(self, *a, **k):
+        seen.append({k2: v for k2, v in vars(self).items() if k2 != "_ops"} == {k2: v for k2, v in before.items()
+                                                                                if k2 != "_ops"})
+        return real(self, *a, **k)
+    monkeypatch.setattr(EMMixture, "_fit_one", spy)
+    m.fit(X)
+    assert len(seen) >= 3 and all(seen)
+    assert m.n_components == "bic" and isinstance(m, EMMixture)
 
 
 def test_vb_lower_bound_is_the_bishop_elbo():
@@ -273,8 +360,7 @@ def test_vb_lower_bound_is_the_bishop_elbo():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         m.fit(X)
-    p = m._vb_params
-    A, B, gam = p["A"], p["B"], p["gamma"]                 # N × M, N × M, M
+    A, B, gam = m.beta_a_, m.beta_b_, m.weight_concentration_   # N × M, N × M, M
     elt, el1 = digamma(A) - digamma(A + B), digamma(B) - digamma(A + B)
     elp = digamma(gam) - digamma(gam.sum())
     L = elp + X @ elt + (1 - X) @ el1                      # q(z) ∝ exp(E ln π + Σ_d E ln p(x_d | θ))
@@ -302,5 +388,63 @@ def test_vb_keeps_one_component_per_view_with_the_sparse_prior():
     # A near-flat prior: the ELBO merges the views, and places can no longer be told apart.
     assert flat.weights_.size < 10
     r = BernoulliMixture.from_arrays(vb.to_arrays())
-    assert r.vb_beta_prior == vb.vb_beta_prior and r.method == "vb"
-    np.testing.assert_allclose(r.log_component_likelihood(X), vb.log_component_likelihood(X))
+    assert r.vb_beta_prior == vb.vb_beta_prior and r.method == "vb" and isinstance(r, VBMixture)
+    np.testing.assert_allclose(r.log_likelihood(X), vb.log_likelihood(X))
+
+
+# --------------------------------------------------------------------------------------------
+# Module structure of bmmplace.model: each module imports alone, no cycles, no private names
+# --------------------------------------------------------------------------------------------
+
+MODULES = sorted(p.stem for p in MODEL_DIR.glob("*.py") if p.stem != "__init__")
+
+
+@pytest.mark.parametrize("name", MODULES)
+def test_each_model_module_imports_alone(name):
+    res = subprocess.run([sys.executable, "-c", f"import bmmplace.model.{name}"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+
+
+def _model_imports(path: Path):
+    """(module names imported from bmmplace.model, names imported from them) of one file."""
+    mods, names = set(), []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("bmmplace.model."):
+            mods.add(node.module.rsplit(".", 1)[1])
+            names += [a.name for a in node.names]
+        elif isinstance(node, ast.Import):
+            mods |= {a.name.rsplit(".", 1)[1] for a in node.names if a.name.startswith("bmmplace.model.")}
+    return mods, names
+
+
+def test_model_modules_have_no_import_cycle_and_read_no_private_names():
+    graph = {}
+    for name in MODULES:
+        mods, names = _model_imports(MODEL_DIR / f"{name}.py")
+        graph[name] = mods
+        assert not [n for n in names if n.startswith("_")], (name, names)
+    # Topological order exists (no cycle).
+    done, order = set(), []
+    while len(done) < len(graph):
+        ready = [m for m in graph if m not in done and graph[m] <= done]
+        assert ready, f"import cycle among {sorted(set(graph) - done)}"
+        done |= set(ready)
+        order += ready
+    # The layering the package documents: base below em / vb, mixture above them, posterior
+    # below calibration, calibration on top.
+    assert graph["base"] == set() and graph["posterior"] <= {"base"}
+    assert {"em", "vb"} <= graph["mixture"] and "posterior" in graph["calibration"]
+    # Above the estimators, nothing reaches into another object's private attributes.
+    for name in ("posterior", "calibration"):
+        tree = ast.parse((MODEL_DIR / f"{name}.py").read_text())
+        own = {n.name for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
+        private = [n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute) and n.attr.startswith("_")
+                   and not n.attr.startswith("__") and n.attr not in own]
+        assert not private, (name, private)
+
+
+def test_one_em_arithmetic_path_in_the_package():
+    """The plain M-step / operands copies are gone: the fused em_rows pass is the only one."""
+    src = "".join((MODEL_DIR / f"{m}.py").read_text() for m in MODULES)
+    for gone in ("_theta_from_T", "_em_fused_step", "def _m_step", "def extend", 'co["'):
+        assert gone not in src, gone
