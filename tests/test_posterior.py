@@ -1,4 +1,5 @@
-"""Tests of bmmplace.model.posterior: eq. 4, its priors, the sequence filter and p_new."""
+"""Tests of bmmplace.model.posterior (eq. 4, its priors, the sequence filter, the temperature)
+and of p_new through the calibration's match."""
 import warnings
 
 import numpy as np
@@ -8,6 +9,7 @@ from scipy.special import logsumexp
 
 from bmmplace import BernoulliMixture
 from bmmplace.errors import ConfigError, DataError
+from bmmplace.model.calibration import Calibration
 from bmmplace.model.posterior import match_views, place_log_scores, sequence_prior_step
 
 
@@ -40,9 +42,10 @@ def fitted():
 
 
 def test_posteriors_are_normalised(fitted):
-    m, Z, _, work, _ = fitted
+    m, Z, ref, work, _ = fitted
+    cal = Calibration.fit(m, ref, seed=0)
     for prior in ("uniform", "sequence"):
-        out = match_views(m, Z, work, {"prior": prior})
+        out = cal.match(m, Z, work, {"prior": prior})
         assert out["log_posterior"].shape == (work.shape[0], Z.shape[0])
         np.testing.assert_allclose(logsumexp(out["log_posterior"], axis=1), 0.0, atol=1e-9)
         assert np.all((out["p_new"] >= 0) & (out["p_new"] <= 1))
@@ -58,7 +61,7 @@ def test_eq4_equals_brute_force_with_soft_responsibilities():
     out = match_views(m, Z, Q, {"prior": "file", "prior_weights": np.arange(1, 41, dtype=float),
                                  "z_floor": 0.0})
     # eq. 4 written out: P(i|x) ∝ Σ_j P(i) z_ij α_j P(x|Θ_j)
-    lik = np.exp(m.log_component_likelihood(Q))           # α_j P(x|Θ_j)
+    lik = np.exp(m.log_likelihood(Q))           # α_j P(x|Θ_j)
     prior = np.arange(1, 41) / np.arange(1, 41).sum()
     num = prior[None, :] * (lik @ Z.T)
     np.testing.assert_allclose(np.exp(out["log_posterior"]), num / num.sum(axis=1, keepdims=True), rtol=1e-8)
@@ -109,7 +112,7 @@ def test_p_new_is_higher_for_unseen_places():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         m = BernoulliMixture("views", random_state=0).fit(ref)
-    out = match_views(m, m.predict_proba(ref), work, {})
+    out = Calibration.fit(m, ref, seed=0).match(m, m.predict_proba(ref), work, {})
     seen = truth < 95
     unseen = truth > 105
     assert np.median(out["p_new"][unseen]) > 0.5 > np.median(out["p_new"][seen])
@@ -146,3 +149,24 @@ def test_dense_and_segment_paths_of_eq4_agree():
         logH = np.log(H)
     np.testing.assert_allclose(place_log_scores(Lc, H, z_floor=0.0),
                                logsumexp(Lc[:, None, :] + logH[None], axis=2), rtol=1e-10)
+
+
+def test_temperature_divides_the_place_scores_and_keeps_the_evidence():
+    rng = np.random.default_rng(0)
+    X = (rng.random((30, 80)) < 0.2).astype(np.uint8)
+    m = BernoulliMixture("views", noise="fixed", false_positive=0.01, false_negative=0.3, random_state=0).fit(X)
+    Z = m.predict_proba(X)
+    Q = X[:6]
+    base = match_views(m, Z, Q, {})
+    hot = match_views(m, Z, Q, {}, temperature=4.0)
+    S = base["log_likelihood"]
+    # eq. 4 with exp(S / τ), written out.
+    P = np.exp(S / 4.0 - S.max(axis=1, keepdims=True) / 4.0)
+    np.testing.assert_allclose(np.exp(hot["log_posterior"]), P / P.sum(axis=1, keepdims=True), rtol=1e-9)
+    np.testing.assert_allclose(hot["log_evidence"], logsumexp(S, axis=1) - np.log(30), rtol=1e-12)
+    np.testing.assert_allclose(base["log_evidence"], hot["log_evidence"], rtol=1e-12)
+    assert np.all(hot["confidence"] < base["confidence"] + 1e-12)
+    seq = match_views(m, Z, Q, {"prior": "sequence"}, temperature=4.0)
+    np.testing.assert_allclose(logsumexp(seq["log_posterior"], axis=1), 0.0, atol=1e-9)
+    with pytest.raises(DataError, match="temperature"):
+        match_views(m, Z, Q, {}, temperature=0.0)

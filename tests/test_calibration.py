@@ -1,0 +1,143 @@
+"""Tests of bmmplace.model.calibration: learnt block weights, the new-place model, the
+temperature, and true places by the reference poses."""
+import warnings
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from bmmplace import BernoulliMixture
+from bmmplace.errors import ConfigError
+from bmmplace.model.calibration import Calibration, ReferenceTruth, split_config
+
+
+def fit(X, blocks=None, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return BernoulliMixture("views", random_state=0, **kw).fit(X, blocks)
+
+
+def landmarks(pos, n_land, length, q, rng, span):
+    """Bits of landmarks each visible over ``length`` consecutive positions, detected with q."""
+    start = rng.uniform(-length, span, n_land)
+    vis = (pos[:, None] >= start) & (pos[:, None] < start + length)
+    return vis & (rng.random(vis.shape) < q)
+
+
+def test_learnt_weighting_downweights_a_noise_block():
+    rng = np.random.default_rng(1)
+    n, N = 80, 300
+    # Informative block: each landmark visible over 6 consecutive views; noise block: random.
+    good = landmarks(np.arange(n), N, 6, 0.25, rng, n)
+    bad = rng.random((n, 2000)) < 0.05
+    X = sp.csr_matrix(np.hstack([good, bad]).astype(np.uint8))
+    blocks = np.array(["good"] * N + ["bad"] * 2000)
+    m = fit(X, blocks)
+    cal = Calibration.fit(m, X, learn_weights=True, seed=0)
+    w = dict(zip(m.block_labels_, cal.block_weights))
+    assert w["good"] > 2 * w["bad"]
+    assert cal.learnt_objective > -1.5
+    assert np.all(m.block_weights_ == 1.0)                      # the estimator itself is untouched
+
+
+def test_learnt_weights_never_lose_to_equal_weights_and_p_new_is_calibrated():
+    rng = np.random.default_rng(2)
+    n = 120
+    X = sp.csr_matrix(landmarks(np.arange(n), 200, 8, 0.5, rng, n).astype(np.uint8))
+    m = fit(X)
+    cal = Calibration.fit(m, X, learn_weights=True, seed=0)
+    assert cal.learnt_objective >= cal.learnt_objective_equal
+    assert cal.new_place_scale > 0                             # p_new keeps the ranking of the ratio
+    r = Calibration.from_arrays(cal.to_arrays())
+    assert np.array_equal(r.block_weights, cal.block_weights) and r.truth == "window"
+    assert (r.new_place_scale, r.new_place_offset, r.temperature) == (cal.new_place_scale, cal.new_place_offset, 1.0)
+
+
+def loop_reference(seed=0):
+    """A reference that drives a loop of 40 places twice (views 0-39, then 40-79 at the same
+    places), with a ``place`` block (landmarks fixed in the world) and a ``time`` block (bits
+    that drift with time whatever the place, e.g. lighting)."""
+    rng = np.random.default_rng(seed)
+    n = 80
+    place = np.arange(n) % 40
+    world = landmarks(np.arange(40), 600, 4, 1.0, rng, 40)[place] & (rng.random((n, 600)) < 0.6)
+    drift = landmarks(np.arange(n), 600, 4, 0.6, rng, n)
+    X = sp.csr_matrix(np.hstack([world, drift]).astype(np.uint8))
+    blocks = np.array(["place"] * 600 + ["time"] * 600)
+    poses = np.column_stack([place * 1.0, np.zeros(n), np.zeros(n)])
+    return X, blocks, poses
+
+
+def test_reference_poses_decide_true_places_so_loops_inside_the_reference_count():
+    X, blocks, poses = loop_reference()
+    by_pose = ReferenceTruth(80, window=2, place_poses=poses, radius_m=1.5)
+    by_index = ReferenceTruth(80, window=2)
+    t_pose, t_idx = by_pose.true_places(np.array([45])), by_index.true_places(np.array([45]))
+    assert t_pose[0, 5] and t_pose[0, 44] and t_pose[0, 46] and not t_pose[0, 45]   # the revisit is true
+    assert not t_idx[0, 5] and t_idx[0, 43] and t_idx[0, 47]
+    assert by_pose.unrelated_places(np.array([45]))[0, 20] and not by_pose.unrelated_places(np.array([45]))[0, 5]
+    # Learnt weights: by index the revisit is a wrong match, so the place block (which finds it)
+    # loses to the drifting one; by pose it is a true one, and the place block wins.
+    m = fit(X, blocks)
+    w_idx = Calibration.fit(m, X, learn_weights=True, seed=0).block_weights
+    cal = Calibration.fit(m, X, learn_weights=True, place_poses=poses, radius_m=1.5, seed=0)
+    assert cal.truth == "poses"
+    ratio_idx, ratio_pose = w_idx[0] / w_idx[1], cal.block_weights[0] / cal.block_weights[1]
+    assert ratio_pose > 2 * ratio_idx, (w_idx, cal.block_weights)
+    # Unknown poses fall back to the sequence window.
+    nan = poses.copy()
+    nan[3] = np.nan
+    assert Calibration.fit(m, X, place_poses=nan, radius_m=1.5, seed=0).truth == "window"
+
+
+def route(n_views=120, n_land=300, q=0.3, dup=20, seed=0):
+    """A route seen twice in which every landmark fires ``dup`` identical bits (correlated
+    features, as SIFT words of one object): the mixture counts each as independent evidence,
+    so its posterior is far too sure of itself, right or wrong."""
+    rng = np.random.default_rng(seed)
+    start = rng.uniform(-10, n_views, n_land)
+    length = rng.integers(3, 12, n_land)
+
+    def views(pos):
+        vis = (pos[:, None] >= start) & (pos[:, None] < start + length)
+        bits = (vis & (rng.random(vis.shape) < q)) | (rng.random(vis.shape) < 0.002)
+        return sp.csr_matrix(np.repeat(bits, dup, axis=1).astype(np.uint8))
+    work_pos = np.arange(n_views) + rng.uniform(-0.5, 0.5, n_views)
+    return views(np.arange(n_views, dtype=float)), views(work_pos), np.rint(work_pos).astype(int)
+
+
+def log_loss(out, truth):
+    """Held-out log loss of "the best place is right" under the reported confidence."""
+    right = np.abs(out["best_place"] - truth) <= 1
+    c = np.clip(out["confidence"], 1e-12, 1 - 1e-12)
+    return -float(np.mean(np.where(right, np.log(c), np.log(1 - c)))), right
+
+
+def test_temperature_makes_held_out_confidence_calibrated():
+    ref, work, truth = route()
+    m = fit(ref, noise="estimated")
+    plain = Calibration.fit(m, ref, seed=0)
+    hot = Calibration.fit(m, ref, temperature="learnt", seed=0)
+    assert plain.temperature == 1.0 and hot.temperature > 5          # near the 20 copies per landmark
+    Z = m.predict_proba(ref)
+    before, right = log_loss(plain.match(m, Z, work, {}), truth)
+    after, right2 = log_loss(hot.match(m, Z, work, {}), truth)
+    assert np.array_equal(right, right2)                              # uniform prior: same best places
+    assert 0.2 < right.mean() < 0.9
+    assert after < 0.5 * before, (before, after)
+    r = Calibration.from_arrays(hot.to_arrays())
+    assert r.temperature == hot.temperature
+
+
+def test_split_config_and_bad_settings():
+    from bmmplace import config
+    est, cal = split_config(config.defaults()["model"])
+    assert est["weighting"] == "none" and cal["learn_weights"] is True
+    assert set(cal) == {"learn_window", "learn_max_views", "temperature", "learn_weights"}
+    assert not set(cal) - {"learn_weights"} & set(est)
+    X, _, poses = loop_reference()
+    m = fit(X)
+    with pytest.raises(ConfigError, match="model.temperature"):
+        Calibration.fit(m, X, temperature="hot")
+    with pytest.raises(ConfigError, match="radius"):
+        Calibration.fit(m, X, place_poses=poses, radius_m=None)
