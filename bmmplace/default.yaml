@@ -103,7 +103,7 @@ model:
   weighting: learnt           # none | per-bit | learnt: block weights on the log-likelihood (learnt: best or tied on intel, aces, killian, campus, sample)
   learn_window: 2             # learnt: a reference view's true places are those within this many views of it (when the reference has no poses; else evaluate.radius_m)
   learn_max_views: 400        # learnt: reference views sampled for the leave-one-out weight search
-  temperature: none           # learnt | none: divide eq. 4's place scores by a temperature fitted on the reference (leave-one-out log loss of the best match)
+  temperature: none           # learnt | none: divide eq. 4's place scores by a temperature fitted on the reference (leave-one-out log loss of the best match); with weighting learnt it comes out near 1 (intel 0.94, killian 1.02, campus 1.06), with weighting none 3-4 and far better calibrated
   weight_concentration: null  # vb: Dirichlet prior on alpha (null = 1/M); small values prune components
   prune_threshold: 0.01       # vb: drop components explaining fewer expected views than this
   resp_truncate: 1.0e-07      # responsibilities below this are left out of the M-step sums (sparse X.T @ Z)
