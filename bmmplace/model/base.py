@@ -164,24 +164,31 @@ def estimate_noise(X: sp.csr_matrix, ids: np.ndarray, n_blocks: int, *, false_po
     """Per-block (fp, fn) from consecutive reference views.
 
     A bit set in view k and seen again in view k+1 was detected twice; the share of set bits
-    *not* seen again estimates the false-negative rate (an upper bound: the robot also moves).
-    The false-positive rate is ``false_positive`` capped at a tenth of the block's density
-    (consecutive views cannot tell a spurious bit from a new landmark).
+    *not* seen again estimates the false-negative rate, and the share of unset bits that are
+    set in view k+1 the false-positive rate (both upper bounds: the robot also moves).  The
+    two are estimated alike because a block of dense bits (thermometer codes of a histogram or
+    a whole image) flips as readily one way as the other: there an fp held near 0 would make a
+    bit the working view has and the place lacks cost log(1/fp) nats, far more than the
+    reverse, and the likelihood would stop ranking places by Hamming (L1) distance.  For sparse
+    blocks (SIFT entries) the estimate stays small by itself.  ``false_positive`` caps fp.
     """
     n = X.shape[0]
-    dens = np.bincount(ids, weights=np.asarray(X.sum(axis=0)).ravel(), minlength=n_blocks)
     width = np.bincount(ids, minlength=n_blocks).astype(float)
-    dens = dens / np.maximum(width * n, 1)
-    fp = np.minimum(false_positive, 0.1 * dens)
-    fp = np.maximum(fp, 1e-6)
     if n < 2:
+        dens = np.bincount(ids, weights=np.asarray(X.sum(axis=0)).ravel(), minlength=n_blocks)
+        fp = np.clip(0.1 * dens / np.maximum(width * n, 1), 1e-6, false_positive)
         return fp, np.full(n_blocks, 0.5)
     A, B = X[:-1], X[1:]
     seen = np.bincount(ids, weights=np.asarray(A.sum(axis=0)).ravel(), minlength=n_blocks)
-    again = np.bincount(ids, weights=np.asarray(A.multiply(B).sum(axis=0)).ravel(), minlength=n_blocks)
+    both = np.bincount(ids, weights=np.asarray(A.multiply(B).sum(axis=0)).ravel(), minlength=n_blocks)
+    later = np.bincount(ids, weights=np.asarray(B.sum(axis=0)).ravel(), minlength=n_blocks)
+    zeros = width * (n - 1) - seen
     with np.errstate(invalid="ignore", divide="ignore"):
-        fn = 1.0 - again / seen
+        fn = 1.0 - both / seen
+        fp = (later - both) / zeros
     fn = np.where(seen > 0, fn, 0.5)
+    fp = np.where(zeros > 0, fp, 1e-6)
+    fp = np.clip(fp, 1e-6, min(false_positive, fn_max))
     return fp, np.clip(fn, 0.01, fn_max)
 
 
@@ -549,6 +556,7 @@ class MixtureBase:
             fp0 = self._per_block(self.false_positive, "false_positive", labels)
             fp, fn = estimate_noise(X, ids, nb, false_positive=1.0)
             fp = np.minimum(fp, fp0)
+            fp = np.minimum(fp, np.maximum(1.0 - fn - 1e-3, 1e-6))   # keep fp + fn < 1
         if np.any(fp < 0) or np.any(fn < 0) or np.any(fp + fn >= 1):
             raise ConfigError(f"noise rates must be >= 0 with false_positive + false_negative < 1 "
                               f"(got fp={fp.tolist()}, fn={fn.tolist()})",
