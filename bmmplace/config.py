@@ -1,134 +1,455 @@
-"""Configuration: defaults, YAML loading, ``--set`` overrides, validation, canonical form.
+"""Configuration: the one schema of every key (type, default, valid values, meaning), YAML
+loading, ``--set`` overrides, path resolution, canonical form.
 
-Every key and its default live in ``bmmplace/default.yaml`` (also ``configs/default.yaml``).
-A user config is deep-merged over the defaults; an unknown key or a value of the wrong type
-is a ``ConfigError`` (exit code 2).  YAML is only ever safe-loaded.
+:class:`Config` (pydantic, ``extra="forbid"``) is the single source of the defaults: ``bmmplace/default.yaml``
+and ``configs/default.yaml`` are generated from it (``scripts/gen_default_config.py``, checked by
+the tests).  A user config is validated against it and names only what it changes; an unknown
+key or a value of the wrong type is a ``ConfigError`` (exit code 2).  YAML is only ever
+safe-loaded.  The library receives the validated configuration as plain, fully defaulted
+dicts (:func:`load`); a function called on a partial section takes the schema's defaults with
+:func:`section_defaults` and never restates one.
+
+Relative paths in a config file (the keys typed :data:`PathStr`) are taken relative to that
+file's folder, so a config naming ``data/x.log`` works from any directory; ``--set`` paths are
+taken as given (relative to the working directory).
 """
 from __future__ import annotations
 
 import copy
 import hashlib
 import json
+import types
+import typing
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal, Union
 
 import yaml
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
 from bmmplace.errors import ConfigError
 
-# Keys whose value may take more than the default's type.
-UNION_TYPES: dict[str, tuple[type, ...]] = {
-    "model.n_components": (int, str),
-}
 
-# Keys whose value must be one of a fixed set of words.
-CHOICES: dict[str, tuple[str, ...]] = {
-    "dataset.kind": ("laser-log", "image-folders", "sequences"),
-    "dataset.on_bad_input": ("fail", "skip"),
-    "model.method": ("em", "vb"),
-    "model.init": ("auto", "views", "kmeans++", "random"),
-    "model.noise": ("estimated", "fixed", "none"),
-    "model.weighting": ("none", "per-bit", "learnt"),
-    "model.precision": ("auto", "float32", "float64"),
-    "match.prior": ("uniform", "sequence", "file"),
-    "evaluate.truth": ("auto", "poses", "loops", "csv"),
-    "extract.laser.boundary_no_return": ("cap", "drop"),
-    "binarise.vision.index": ("auto", "exact", "flann"),
-}
+def _integral(value):
+    # YAML `1.0` for an integer key is taken as 1 (as before the schema); 1.5 stays an error.
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
 
-# Word values allowed for keys of UNION_TYPES that also take a number.
-WORDS: dict[str, tuple[str, ...]] = {
-    "model.n_components": ("views", "bic"),
-}
 
-# Keys under these sections take free-form sub-mappings (nothing to check against).
-OPEN_SECTIONS: tuple[str, ...] = ()
+Int = Annotated[int, BeforeValidator(_integral)]
 
+
+class _IsPath:
+    """Marks a string key as a file system path (resolved against the config file's folder)."""
+
+
+PathStr = Annotated[str, _IsPath()]
+
+
+class Section(BaseModel):
+    # strict: no "true" -> True or 1 -> True; ints are taken for float keys (as 1.0).
+    model_config = ConfigDict(extra="forbid", strict=True, validate_default=True)
+
+
+def F(default, description: str):  # noqa: N802 - reads as a column of the table below
+    """A key: its default and its one-line comment in ``default.yaml``."""
+    return Field(default=default, description=description)
+
+
+# --------------------------------------------------------------------------- the schema
+class Dataset(Section):
+    kind: Literal["laser-log", "image-folders", "sequences"] = F(
+        "laser-log", "laser-log | image-folders | sequences (see the README's layouts)")
+    path: PathStr | None = F(None, "laser-log: the CARMEN FLASER / ROBOTLASER1 / g2o log, plain or .gz")
+    split: float = F(0.5, "laser-log: fraction of scans, in file order, forming the reference")
+    stride: Int = F(1, "keep every n-th view of the input (1 = all)")
+    max_views: Int | None = F(None, "keep only the first n views of the input, before the split (null = all)")
+    reference: PathStr | None = F(None, "image-folders / sequences: folder of the reference sequence")
+    working: PathStr | None = F(None, "image-folders / sequences: folder of the working sequence")
+    ground_truth: PathStr | None = F(None, "optional CSV with columns query,matches (matches separated by ';')")
+    on_bad_input: Literal["fail", "skip"] = F(
+        "fail", "fail | skip: stop at an unreadable frame / malformed line, or skip and count it")
+    sync_tolerance_s: float | None = F(
+        0.1, "a view takes the image / scan nearest to it in time only within this many seconds, else "
+             "none from that sensor (null = no limit)")
+
+
+class ExtractVision(Section):
+    enabled: bool = F(True, "extract SIFT from the cameras, when the dataset has any")
+    n_features: Int = F(200, "SIFT keypoints kept per image (the paper uses 50-200)")
+    resize_max_side: Int | None = F(
+        None, "shrink images so the longer side is at most this (pixels; null = as is)")
+    contrast_threshold: float = F(0.04, "OpenCV SIFT contrastThreshold: lower finds more, weaker keypoints")
+    edge_threshold: float = F(10.0, "OpenCV SIFT edgeThreshold: larger keeps more edge-like keypoints")
+    sigma: float = F(1.6, "OpenCV SIFT sigma of the first octave's Gaussian")
+
+
+class ExtractLaser(Section):
+    enabled: bool = F(True, "extract laser features, when the dataset has a laser")
+    flaser_max_range: float = F(
+        81.0, "reader: a FLASER reading at or beyond this (m) is a no-return (Intel writes 81.83)")
+    segment_max_points: Int = F(6, "Sec. III-A: incremental short segments hold 2 to this many points")
+    segment_max_residual: float = F(
+        0.05, "a segment stops growing when a point lies farther than this (m) from its TLS line")
+    segment_max_gap: float = F(1.0, "consecutive points farther apart than this (m) never share a segment")
+    fuse_angle_deg: float = F(
+        10.0, "fuse a short segment into a line only if their directions differ by at most this")
+    fuse_offset: float = F(0.15, "... and both its end points lie within this (m) of the line")
+    fuse_gap: float = F(1.0, "... and it starts within this (m) of the line's last point")
+    fuse_rms: float = F(0.05, "... and the fused line's RMS residual stays within this (m)")
+    line_min_length: float = F(2.0, "Table I: a long line is at least this long (m)")
+    boundary_cap: float = F(20.0, "Table II: readings are clipped to this range (m) before the boundary polygon")
+    boundary_no_return: Literal["cap", "drop"] = F(
+        "cap", "cap | drop: a no-return is a boundary point at boundary_cap, or is left out")
+    hu_jump: float = F(
+        0.3, "Sec. III-C: a contour piece breaks where consecutive ranges differ by more (m)")
+    hu_min_points: Int = F(5, "contour pieces with fewer returns are dropped")
+    hist_bins: Int = F(40, "laser/ranges: bins of the range histogram")
+    hist_max_range: float = F(20.0, "laser/ranges: the bins cover [0, this) m; farther returns count in no bin")
+    polar_sectors: Int = F(12, "laser/polar: bearing sectors over the field of view (15 deg for 180 deg)")
+    polar_ring_edges: list[float] = F(
+        [0.0, 1.0, 2.0, 4.0, 8.0, 16.0],
+        "laser/polar: ring starts (m); the last ring is open and holds no-returns")
+
+
+class Extract(Section):
+    chunk_size: Int = F(500, "views per checkpointed chunk of a long extraction")
+    vision: ExtractVision = ExtractVision()
+    laser: ExtractLaser = ExtractLaser()
+
+
+class BinariseVision(Section):
+    enabled: bool = F(True, "emit the <camera>/sift blocks (Algorithm 1 on the SIFT descriptors)")
+    match_distance: float = F(250.0, "Algorithm 1: a descriptor matches an entry within this L2 distance")
+    ratio: float = F(0.8, "Lowe's ratio test: nearest / second-nearest distance must be below this")
+    min_views: Int = F(1, "drop entries seen in fewer reference views than this")
+    max_view_fraction: float = F(
+        1.0, "drop entries seen in more than this fraction of reference views (stop words)")
+    pca_dim: Int | None = F(
+        None, "project descriptors to this many PCA dimensions fitted on the reference (null = off)")
+    block_size: Int = F(
+        4096, "descriptors resolved together per block of the database build (speed and memory only)")
+    noise: float = F(
+        0.0, "Algorithm 1's relative perturbation of indexed entries during the build (paper: < 0.005; 0 = off)")
+    index: Literal["auto", "exact", "flann"] = F(
+        "auto", "exact | flann | auto: search of earlier entries (auto = flann from auto_threshold "
+                "descriptors of dim > 16)")
+    auto_threshold: Int = F(
+        200000, "auto uses flann from this many reference descriptors (below it exact is as fast; bench_vision.py)")
+    flann_trees: Int = F(4, "flann: randomized KD-trees per index level (OpenCV FLANN)")
+    flann_checks: Int = F(
+        64, "flann: leaves visited per query and level (32: entries -1.1 % vs exact at 300k; 64: -0.5 %)")
+    index_buffer: Int = F(16384, "flann: newest entries searched by brute force before they become an index level")
+
+
+class LaserLines(Section):
+    enabled: bool = F(True, "laser/lines: emit the block (Table I)")
+    distance_bounds: list[float] = F([2.0, 4.0], "Table I: line distance classes under 2 m, 2-4 m, 4+ m")
+    counts: list[Int] = F([1, 2, 3], "Table I: one bit per class for at least this many lines")
+
+
+class LaserBoundary(Section):
+    enabled: bool = F(True, "laser/boundary: emit the block (Table II)")
+    area: list[float] = F([2.0, 4.0, 8.0], "Table II rows 0-2: area at least this (m2)")
+    max_dim: list[float] = F([4.0, 8.0, 16.0], "Table II rows 3-5: MaxDim at least this (m)")
+    ratio: list[float] = F([1.0, 4.0, 8.0], "Table II rows 6-8: MaxDim/MinDim at least this (row 6 is always true)")
+
+
+class LaserRanges(Section):
+    enabled: bool = F(True, "laser/ranges: emit the block (range histogram bits)")
+    soft: bool = F(True, "laser/ranges: bits from the soft histogram (each return split between the two "
+                         "nearest bin centres); false = hard bins")
+    shares: list[float] = F([0.005, 0.01, 0.02, 0.04, 0.08, 0.16],
+                            "laser/ranges: thermometer bits, a bin holds at least this share of returns "
+                            "(a geometric ladder)")
+    scales: list[Int] = F([1, 4], "laser/ranges: bits for bins of k merged neighbours, one entry per k "
+                                  "([1, 4]: 0.5 m and 2 m bins)")
+
+
+class LaserPolar(Section):
+    enabled: bool = F(False, "laser/polar: emit the block (heading-bound bits; lowered the fused recall@1 "
+                             "on intel, aces, killian)")
+    min_share: list[float] = F([0.05, 0.1, 0.2, 0.4], "laser/polar: one bit per share, set when this share "
+                                                      "of the sector's beams end in the cell")
+    dilate: Int = F(1, "laser/polar: a bit is set if the cell or one of this many angular neighbours is occupied")
+
+
+class LaserHu(Section):
+    enabled: bool = F(True, "laser/hu: emit the block (Algorithm 1 on the contour pieces' Hu vectors)")
+    match_distance: float = F(
+        0.5, "log-Hu vectors (first `invariants` of them) within this L2 distance match one entry")
+    ratio: float = F(1.0, "ratio test on nearest / second-nearest distance (1.0 = off: pieces repeat, "
+                          "e.g. straight walls)")
+    min_views: Int = F(1, "drop entries seen in fewer reference views than this")
+    max_view_fraction: float = F(0.25, "drop entries seen in more than this fraction of reference views "
+                                       "(straight-wall stop words)")
+    invariants: Int = F(4, "use Hu's first k invariants (h5-h7 are near 0 and flip sign on near-symmetric pieces)")
+
+
+class BinariseLaser(Section):
+    lines: LaserLines = LaserLines()
+    boundary: LaserBoundary = LaserBoundary()
+    ranges: LaserRanges = LaserRanges()
+    polar: LaserPolar = LaserPolar()
+    hu: LaserHu = LaserHu()
+
+
+class Binarise(Section):
+    vision: BinariseVision = BinariseVision()
+    laser: BinariseLaser = BinariseLaser()
+
+
+class Fim(Section):
+    blocks: str | list[str] | None = F(
+        None, "FIM row blocks to use, e.g. [laser/lines, camera1/sift] (null = all)")
+    drop_constant: bool = F(True, "drop feature rows constant over the reference views (e.g. Table II row 6)")
+
+
+class Model(Section):
+    method: Literal["em", "vb"] = F("em", "em (eqs. 1-3, MAP with a Beta prior) | vb (variational Bayes)")
+    n_components: Int | Literal["views", "bic"] = F(
+        "views", "an integer, views (one component per reference view) or bic (search bic_range)")
+    bic_range: list[Int] = F([2, 64], "bic: smallest and largest number of components tried")
+    max_iter: Int = F(100, "EM / VB iterations at most")
+    tol: float = F(0.0001, "stop when the lower bound changes by less than this (per view)")
+    n_init: Int = F(1, "random starts; the best lower bound is kept")
+    init: Literal["auto", "views", "kmeans++", "random"] = F(
+        "auto", "auto | views | kmeans++ | random (auto = views when M = number of views)")
+    beta_prior: list[float] = F(
+        [1.01, 1.01], "em: Beta(a, b) smoothing of Theta in the M-step (MAP), keeps Theta off 0 and 1")
+    vb_beta_prior: list[float] = F(
+        [0.01, 0.01], "vb: Beta(a, b) prior on Theta; sparse, or the ELBO merges all views into one "
+                      "component ([1, 1]: intel M 455 -> 1)")
+    mean_prior_strength: float = F(
+        0.0, "extra pseudo-views drawn from the mean view: prior Beta(a + s*mean, b + s*(1-mean))")
+    noise: Literal["estimated", "fixed", "none"] = F(
+        "estimated", "estimated | fixed | none: detector channel per block, P(x=1|theta) = fp + theta*(1-fp-fn)")
+    false_positive: float = F(
+        0.001, "channel p(seen | absent); estimated: an upper bound (also capped at 1/10 of the block density)")
+    false_negative: float = F(
+        0.8, "fixed: channel p(missed | present); estimated: 1 - share of bits seen again in the next view")
+    weighting: Literal["none", "per-bit", "learnt"] = F(
+        "learnt", "none | per-bit | learnt: block weights on the log-likelihood (learnt: best or tied on "
+                  "intel, aces, killian, campus, sample)")
+    learn_window: Int = F(2, "learnt: a reference view's true places are those within this many views of it")
+    learn_max_views: Int = F(400, "learnt: reference views sampled for the leave-one-out weight search")
+    weight_concentration: float | None = F(
+        None, "vb: Dirichlet prior on alpha (null = 1/M); small values prune components")
+    prune_threshold: float = F(0.01, "vb: drop components explaining fewer expected views than this")
+    resp_truncate: float = F(
+        1.0e-07, "responsibilities below this are left out of the M-step sums (sparse X.T @ Z)")
+    precision: Literal["auto", "float32", "float64"] = F(
+        "auto", "auto | float32 | float64 (auto: float64 while features x components <= 4e6)")
+    threads: Int = F(0, "threads for the sparse products (0 = all cores)")
+
+
+class Match(Section):
+    prior: Literal["uniform", "sequence", "file"] = F(
+        "uniform", "uniform | sequence | file: the prior P(V=i) of eq. 4")
+    prior_file: PathStr | None = F(
+        None, "prior: file -> CSV of one weight per reference place, in place order")
+    sequence_window: Int = F(
+        2, "prior: sequence -> the filter moves the belief up to this many places either way")
+    sequence_floor: float = F(
+        0.01, "prior: sequence -> share of the prior spread uniformly, to recover when lost")
+    new_place_prior: float = F(
+        0.1, "prior probability that a working view is a new place (background hypothesis of p_new)")
+    z_floor: float = F(1.0e-10, "responsibilities z_ij below this are dropped from eq. 4's sum over components")
+    chunk_size: Int = F(256, "working views scored at a time (memory: chunk_size x nonzeros of Z)")
+
+
+class Evaluate(Section):
+    radius_m: float = F(3.0, "a reference view within this distance of a working view is a true place")
+    heading_deg: float | None = F(None, "also require headings within this many degrees (cameras; null = ignore)")
+    truth: Literal["auto", "poses", "loops", "csv"] = F(
+        "auto", "auto | poses | loops | csv: where ground truth comes from (auto = csv, else poses, else loops)")
+    add_loops: bool = F(False, "poses: also count reference views joined by a g2o loop edge as true places")
+    recall_ks: list[Int] = F([1, 5, 10], "recall@k is reported for these k (1, 5 and 10 always)")
+    use_p_new: bool = F(True, "multiply each query's confidence by (1 - p_new) when the match gives p_new")
+    combinations: bool = F(
+        False, "also fit, match and score every subset of FIM blocks (combinations.csv/.md/.h5; --combinations)")
+    combination_blocks: list[str] | None = F(
+        None, "units whose non-empty subsets are scored, e.g. [camera1, laser/lines+laser/hu] (null = sensor "
+              "subsets, each laser type, leave-one-out, the paper's lines+boundary+hu)")
+    max_combinations: Int = F(64, "refuse to fit more subsets than this")
+    baselines: list[str] = F(
+        ["cosine", "jaccard", "tfidf", "tfidf-l1"],
+        "nearest-neighbour rows on the full FIM: cosine | jaccard | tfidf (L2, cosine) | tfidf-l1 (DBoW L1 score)")
+    baselines_per_subset: bool = F(False, "also score the baselines on every subset of blocks")
+    report_queries: list[Int | str] | None = F(
+        None, "working views (positions or ids) with a posterior panel in the report (null = three spread "
+              "over the views with a true place)")
+
+
+class Config(Section):
+    """bmmplace configuration: every key with its default.  A config file names only what it
+    changes; an unknown key is an error.  Any key can be overridden on the command line with
+    --set DOTTED.KEY=VALUE (the value is read as a YAML scalar or list).
+    `bmmplace config show -c FILE` prints the effective configuration."""
+
+    seed: Int = F(0, "seeds every random choice (Algorithm 1 noise, PCA, EM starts)")
+    dataset: Dataset = Dataset()
+    extract: Extract = Extract()
+    binarise: Binarise = Binarise()
+    fim: Fim = Fim()
+    model: Model = Model()
+    match: Match = Match()
+    evaluate: Evaluate = Evaluate()
+
+
+# --------------------------------------------------------------------------- defaults
 
 def defaults() -> dict:
-    """The default configuration, freshly parsed."""
-    text = (Path(__file__).parent / "default.yaml").read_text()
-    return yaml.safe_load(text)
+    """The default configuration as plain dicts (a fresh copy)."""
+    return Config().model_dump()
 
+
+def section_defaults(dotted: str, partial: dict | None = None) -> dict:
+    """The defaults of one section (e.g. ``"binarise.laser"``), with ``partial`` deep-merged over them.
+
+    For a library function called on a partial section (tests, scripts): it fills in what the
+    caller left out from the schema instead of restating defaults.
+    """
+    node = defaults()
+    for part in dotted.split("."):
+        node = node[part]
+    return _deep_merge(node, partial or {})
+
+
+def _deep_merge(base: dict, override: dict) -> dict:
+    out = copy.deepcopy(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+# --------------------------------------------------------------------------- error messages
 
 def _type_name(value) -> str:
     return "null" if value is None else type(value).__name__
 
 
-def _check(key: str, value: Any, default: Any, path) -> Any:
-    """Check one leaf value against its default; returns the (possibly coerced) value."""
-    if key in UNION_TYPES:
-        if value is None or isinstance(value, bool) or not isinstance(value, UNION_TYPES[key]):
-            raise ConfigError(f"{key} must be one of {', '.join(t.__name__ for t in UNION_TYPES[key])}, "
-                              f"not {_type_name(value)} {value!r}", path=path,
-                              hint=f"e.g. --set {key}={default}")
-        if isinstance(value, str) and value not in WORDS.get(key, ()):
-            raise ConfigError(f"{key} must be a number or one of {', '.join(WORDS[key])}, not {value!r}",
-                              path=path, hint=f"e.g. --set {key}={default}")
-        return value
-    if default is None or value is None:
-        pass
-    elif isinstance(default, bool):
-        if not isinstance(value, bool):
-            raise ConfigError(f"{key} must be true or false, not {value!r}", path=path,
-                              hint=f"e.g. --set {key}={'true' if default else 'false'}")
-    elif isinstance(default, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key} must be a number, not {_type_name(value)} {value!r}", path=path,
-                              hint=f"e.g. --set {key}={default}")
-        value = float(value)
-    elif isinstance(default, int):
-        if isinstance(value, bool) or not isinstance(value, int):
-            if isinstance(value, float) and value.is_integer():
-                value = int(value)
-            else:
-                raise ConfigError(f"{key} must be an integer, not {_type_name(value)} {value!r}",
-                                  path=path, hint=f"e.g. --set {key}={default}")
-    elif isinstance(default, str):
-        if not isinstance(value, str):
-            raise ConfigError(f"{key} must be a string, not {_type_name(value)} {value!r}", path=path,
-                              hint=f"e.g. --set {key}={default}")
-    elif isinstance(default, list):
-        if not isinstance(value, list):
-            raise ConfigError(f"{key} must be a list, not {_type_name(value)} {value!r}", path=path,
-                              hint=f"e.g. --set '{key}={json.dumps(default)}'")
-    if key in CHOICES and value is not None and value not in CHOICES[key]:
-        raise ConfigError(f"{key} must be one of {', '.join(CHOICES[key])}, not {value!r}", path=path,
-                          hint=f"e.g. --set {key}={CHOICES[key][0]}")
-    return value
+def _strip(ann):
+    """``Annotated[X, ...]`` -> X."""
+    while typing.get_origin(ann) is Annotated:
+        ann = typing.get_args(ann)[0]
+    return ann
 
 
-def merge(base: dict, override: dict, path=None, prefix: str = "") -> dict:
-    """Deep-merge ``override`` into a copy of ``base``, refusing unknown keys."""
-    out = copy.deepcopy(base)
-    if not isinstance(override, dict):
+def _members(ann) -> tuple[list, bool]:
+    """The non-null members of a union (or ``[ann]``) and whether null is allowed."""
+    ann = _strip(ann)
+    if typing.get_origin(ann) in (Union, types.UnionType):
+        args = [_strip(a) for a in typing.get_args(ann)]
+        return [a for a in args if a is not type(None)], type(None) in args
+    return [ann], False
+
+
+def _is_section(ann) -> bool:
+    return isinstance(ann, type) and issubclass(ann, Section)
+
+
+_NOUN = {bool: ("true or false", "booleans"), int: ("an integer", "integers"), float: ("a number", "numbers"),
+         str: ("a string", "strings")}
+
+
+def _expected(ann) -> str:
+    """What a key takes, in words: 'an integer', 'a list of numbers', 'a string or a list of strings'."""
+    members, nullable = _members(ann)
+    words = []
+    for m in members:
+        if typing.get_origin(m) is list:
+            inner, _ = _members(typing.get_args(m)[0])
+            words.append("a list of " + " or ".join(_NOUN[i][1] for i in inner if i in _NOUN))
+        elif typing.get_origin(m) is Literal:
+            words.append("one of " + ", ".join(typing.get_args(m)))
+        else:
+            words.append(_NOUN.get(m, (getattr(m, "__name__", str(m)),))[0])
+    return " or ".join(words) + (" or null" if nullable else "")
+
+
+def _set_example(key: str, default) -> str:
+    if isinstance(default, bool):
+        return f"e.g. --set {key}={'true' if default else 'false'}"
+    if isinstance(default, list):
+        return f"e.g. --set '{key}={json.dumps(default)}'"
+    if default is None:
+        return f"e.g. --set {key}=null (see configs/default.yaml)"
+    return f"e.g. --set {key}={default}"
+
+
+def _lookup(data, parts):
+    node = data
+    for part in parts:
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def _config_error(err: ValidationError, data: dict, path) -> ConfigError:
+    """The first problem pydantic found, as one ConfigError in bmmplace's words."""
+    first = err.errors()[0]
+    model, parts, field = Config, [], None
+    loc = list(first["loc"])
+    while loc and model is not None and isinstance(loc[0], str) and loc[0] in model.model_fields:
+        name = loc.pop(0)
+        parts.append(name)
+        field = model.model_fields[name]
+        model = _strip(field.annotation) if _is_section(_strip(field.annotation)) else None
+    dotted = ".".join(parts)
+    if first["type"] == "extra_forbidden" and loc:
+        under = f" under {dotted}" if dotted else ""
+        known = ", ".join(sorted(model.model_fields)) if model is not None else "none"
+        return ConfigError(f"unknown key {'.'.join([*parts, str(loc[0])])!r}", path=path,
+                           hint=f"known keys{under}: {known}")
+    value = _lookup(data, parts)
+    if field is None or _is_section(_strip(field.annotation)):
+        what = dotted or "the configuration"
+        return ConfigError(f"{what} must be a mapping, not {_type_name(value)} {value!r}", path=path,
+                           hint="see configs/default.yaml for its keys")
+    members, _ = _members(field.annotation)
+    default = field.default
+    if members == [bool]:
+        return ConfigError(f"{dotted} must be true or false, not {value!r}", path=path,
+                           hint=_set_example(dotted, default))
+    if all(typing.get_origin(m) is Literal for m in members):
+        choices = [c for m in members for c in typing.get_args(m)]
+        return ConfigError(f"{dotted} must be one of {', '.join(choices)}, not {value!r}", path=path,
+                           hint=f"e.g. --set {dotted}={choices[0]}")
+    words = [c for m in members if typing.get_origin(m) is Literal for c in typing.get_args(m)]
+    if words:
+        # e.g. model.n_components: an integer or a word
+        return ConfigError(f"{dotted} must be a number or one of {', '.join(words)}, not {value!r}",
+                           path=path, hint=_set_example(dotted, default))
+    return ConfigError(f"{dotted} must be {_expected(field.annotation)}, not {_type_name(value)} {value!r}",
+                       path=path, hint=_set_example(dotted, default))
+
+
+def _check_keys(data, path, prefix: str = "") -> None:
+    for key, value in data.items():
+        if not isinstance(key, str):
+            raise ConfigError(f"key {prefix}{key!r} is not a string", path=path, hint="use plain words as keys")
+        if isinstance(value, dict):
+            _check_keys(value, path, f"{prefix}{key}.")
+
+
+def validate(data: dict, path=None) -> Config:
+    """``data`` (a partial configuration) checked against the schema, defaults filled in."""
+    if not isinstance(data, dict):
         raise ConfigError("the configuration must be a mapping of keys to values", path=path,
                           hint="see configs/default.yaml for the layout")
-    for key, value in override.items():
-        dotted = f"{prefix}{key}"
-        if not isinstance(key, str):
-            raise ConfigError(f"key {key!r} is not a string", path=path, hint="use plain words as keys")
-        if key not in out:
-            if prefix.rstrip(".") in OPEN_SECTIONS:
-                out[key] = copy.deepcopy(value)
-                continue
-            known = ", ".join(sorted(out)) or "none"
-            raise ConfigError(f"unknown key {dotted!r}", path=path,
-                              hint=f"known keys{' under ' + prefix.rstrip('.') if prefix else ''}: {known}")
-        if isinstance(out[key], dict) and out[key]:
-            if not isinstance(value, dict):
-                raise ConfigError(f"{dotted} must be a mapping, not {_type_name(value)} {value!r}",
-                                  path=path, hint="see configs/default.yaml for its keys")
-            out[key] = merge(out[key], value, path, dotted + ".")
-        elif isinstance(out[key], dict):
-            if not isinstance(value, dict):
-                raise ConfigError(f"{dotted} must be a mapping, not {_type_name(value)} {value!r}",
-                                  path=path, hint="see configs/default.yaml for its keys")
-            out[key] = copy.deepcopy(value)
-        else:
-            out[key] = _check(dotted, value, out[key], path)
-    return out
+    _check_keys(data, path)
+    try:
+        return Config.model_validate(data)
+    except ValidationError as err:
+        raise _config_error(err, data, path) from None
 
+
+# --------------------------------------------------------------------------- loading
 
 def parse_set(item: str) -> tuple[list[str], Any]:
     """``a.b.c=VALUE`` -> (["a", "b", "c"], parsed YAML scalar or list)."""
@@ -181,17 +502,51 @@ def load_file(path) -> dict:
     return data
 
 
+def _path_keys(model: type[Section] = Config, prefix: tuple[str, ...] = ()):
+    """Dotted key tuples of every path-typed key in the schema."""
+    for name, field in model.model_fields.items():
+        ann = _strip(field.annotation)
+        if _is_section(ann):
+            yield from _path_keys(ann, (*prefix, name))
+            continue
+        metadata = list(field.metadata)
+        for m in typing.get_args(field.annotation):
+            metadata += list(getattr(m, "__metadata__", ()))
+        if any(isinstance(m, _IsPath) for m in metadata):
+            yield (*prefix, name)
+
+
+def _resolve_paths(data: dict, folder: Path) -> dict:
+    """Relative paths given in a config file, made relative to the file's folder."""
+    out = copy.deepcopy(data)
+    for keys in _path_keys():
+        node = out
+        for part in keys[:-1]:
+            node = node.get(part) if isinstance(node, dict) else None
+        value = node.get(keys[-1]) if isinstance(node, dict) else None
+        if isinstance(value, str) and value and not value.startswith("~") and not Path(value).is_absolute():
+            node[keys[-1]] = str((folder / value).resolve())
+    return out
+
+
 def load(path=None, sets: tuple[str, ...] | list[str] = ()) -> dict:
-    """The effective configuration: defaults, then the file, then each ``--set`` in order."""
-    cfg = defaults()
+    """The effective configuration: defaults, then the file, then each ``--set`` in order.
+
+    Returns plain, fully defaulted dicts.  Relative paths in the file are resolved against the
+    file's folder; ``--set`` values are taken as given.
+    """
+    data: dict = {}
+    cfg = validate(data)
     if path is not None:
-        cfg = merge(cfg, load_file(path), path=path)
+        data = load_file(path)
+        validate(data, path)
+        data = _resolve_paths(data, Path(path).resolve().parent)
+        cfg = validate(data, path)
     for item in sets:
         keys, value = parse_set(item)
-        cfg = merge(cfg, _nest(keys, value), path="--set")
-    if path is not None:
-        cfg["_config_dir"] = str(Path(path).resolve().parent)
-    return cfg
+        data = _deep_merge(data, _nest(keys, value))
+        cfg = validate(data, "--set")
+    return cfg.model_dump()
 
 
 def canonical_json(obj) -> str:
@@ -209,8 +564,38 @@ def dump(cfg: dict) -> str:
     return yaml.safe_dump(clean, sort_keys=False, default_flow_style=None)
 
 
-def get(cfg: dict, dotted: str):
-    node = cfg
-    for part in dotted.split("."):
-        node = node[part]
-    return node
+# --------------------------------------------------------------------------- default.yaml
+
+def _yaml_value(value) -> str:
+    text = yaml.safe_dump(value, default_flow_style=True, width=10_000).strip()
+    return text[:-3].strip() if text.endswith("...") else text
+
+
+def _comment_column(depth: int) -> int:
+    return 36 if depth >= 3 else 30
+
+
+def _yaml_lines(model: Section, depth: int) -> list[str]:
+    lines = []
+    indent = "  " * depth
+    for name, field in type(model).model_fields.items():
+        value = getattr(model, name)
+        if isinstance(value, Section):
+            if depth == 0:
+                lines.append("")
+            lines.append(f"{indent}{name}:")
+            lines += _yaml_lines(value, depth + 1)
+            continue
+        text = f"{indent}{name}: {_yaml_value(field.default)}"
+        col = _comment_column(depth)
+        text = text.ljust(col) if len(text) < col else text + "  "
+        lines.append(f"{text}# {field.description}")
+    return lines
+
+
+def default_yaml() -> str:
+    """The text of ``default.yaml``: every key, its default and its one-line comment, from :class:`Config`."""
+    header = [f"# {line.strip()}" for line in (Config.__doc__ or "").strip().splitlines()]
+    body = _yaml_lines(Config(), 0)
+    # The top-level scalars (seed) come first, then a blank line before each section.
+    return "\n".join([*header, "", *body]) + "\n"

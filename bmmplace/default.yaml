@@ -15,6 +15,7 @@ dataset:
   working: null               # image-folders / sequences: folder of the working sequence
   ground_truth: null          # optional CSV with columns query,matches (matches separated by ';')
   on_bad_input: fail          # fail | skip: stop at an unreadable frame / malformed line, or skip and count it
+  sync_tolerance_s: 0.1       # a view takes the image / scan nearest to it in time only within this many seconds, else none from that sensor (null = no limit)
 
 extract:
   chunk_size: 500             # views per checkpointed chunk of a long extraction
@@ -47,6 +48,7 @@ extract:
 
 binarise:
   vision:
+    enabled: true             # emit the <camera>/sift blocks (Algorithm 1 on the SIFT descriptors)
     match_distance: 250.0     # Algorithm 1: a descriptor matches an entry within this L2 distance
     ratio: 0.8                # Lowe's ratio test: nearest / second-nearest distance must be below this
     min_views: 1              # drop entries seen in fewer reference views than this
@@ -61,13 +63,16 @@ binarise:
     index_buffer: 16384       # flann: newest entries searched by brute force before they become an index level
   laser:
     lines:
+      enabled: true                 # laser/lines: emit the block (Table I)
       distance_bounds: [2.0, 4.0]   # Table I: line distance classes under 2 m, 2-4 m, 4+ m
       counts: [1, 2, 3]             # Table I: one bit per class for at least this many lines
     boundary:
+      enabled: true                 # laser/boundary: emit the block (Table II)
       area: [2.0, 4.0, 8.0]         # Table II rows 0-2: area at least this (m2)
       max_dim: [4.0, 8.0, 16.0]     # Table II rows 3-5: MaxDim at least this (m)
       ratio: [1.0, 4.0, 8.0]        # Table II rows 6-8: MaxDim/MinDim at least this (row 6 is always true)
     ranges:
+      enabled: true                 # laser/ranges: emit the block (range histogram bits)
       soft: true                    # laser/ranges: bits from the soft histogram (each return split between the two nearest bin centres); false = hard bins
       shares: [0.005, 0.01, 0.02, 0.04, 0.08, 0.16]  # laser/ranges: thermometer bits, a bin holds at least this share of returns (a geometric ladder)
       scales: [1, 4]                # laser/ranges: bits for bins of k merged neighbours, one entry per k ([1, 4]: 0.5 m and 2 m bins)
@@ -76,6 +81,7 @@ binarise:
       min_share: [0.05, 0.1, 0.2, 0.4]  # laser/polar: one bit per share, set when this share of the sector's beams end in the cell
       dilate: 1                     # laser/polar: a bit is set if the cell or one of this many angular neighbours is occupied
     hu:
+      enabled: true                 # laser/hu: emit the block (Algorithm 1 on the contour pieces' Hu vectors)
       match_distance: 0.5           # log-Hu vectors (first `invariants` of them) within this L2 distance match one entry
       ratio: 1.0                    # ratio test on nearest / second-nearest distance (1.0 = off: pieces repeat, e.g. straight walls)
       min_views: 1                  # drop entries seen in fewer reference views than this

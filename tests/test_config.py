@@ -78,3 +78,56 @@ def test_shipped_configs_load():
 
 def test_canonical_json_is_order_independent():
     assert config.canonical_json({"b": 1, "a": [1, 2]}) == config.canonical_json({"a": [1, 2], "b": 1})
+
+
+def test_committed_default_yaml_is_the_schema_printed():
+    # The schema is the one source: both shipped default files are its generated text.
+    text = config.default_yaml()
+    for path in (ROOT / "bmmplace" / "default.yaml", ROOT / "configs" / "default.yaml"):
+        assert path.read_text() == text, f"{path} is stale: run scripts/gen_default_config.py"
+    assert yaml_load(text) == config.defaults()
+
+
+def yaml_load(text):
+    import yaml
+    return yaml.safe_load(text)
+
+
+def test_section_defaults_fill_a_partial_section_from_the_schema():
+    laser = config.section_defaults("binarise.laser", {"polar": {"enabled": True}})
+    assert laser["polar"]["enabled"] is True
+    assert laser["polar"]["dilate"] == config.Config().binarise.laser.polar.dilate
+    assert laser["hu"]["invariants"] == 4 and laser["lines"]["counts"] == [1, 2, 3]
+
+
+@pytest.mark.parametrize("item, message", [
+    ("binarise.laser.hu.enabled=maybe", "binarise.laser.hu.enabled must be true or false, not 'maybe'"),
+    ("evaluate.recall_ks=[1, x]", "evaluate.recall_ks must be a list of integers, not list"),
+    ("model.max_iter=", "model.max_iter must be an integer, not null None"),
+    ("dataset.max_views=lots", "dataset.max_views must be an integer or null, not str 'lots'"),
+])
+def test_schema_types_every_key(item, message):
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[")):
+        config.load(None, [item])
+
+
+def test_every_block_can_be_switched_off_from_the_config():
+    sets = [f"binarise.laser.{b}.enabled=false" for b in ("lines", "boundary", "ranges", "polar", "hu")]
+    cfg = config.load(None, [*sets, "binarise.vision.enabled=false"])
+    assert not any(cfg["binarise"]["laser"][b]["enabled"] for b in ("lines", "boundary", "ranges", "polar", "hu"))
+    assert cfg["binarise"]["vision"]["enabled"] is False
+
+
+def test_relative_paths_in_a_config_file_resolve_against_its_folder(tmp_path, monkeypatch):
+    (tmp_path / "cfgs").mkdir()
+    (tmp_path / "elsewhere").mkdir()
+    c = tmp_path / "cfgs" / "c.yaml"
+    c.write_text("dataset:\n  path: data/x.log\n  reference: /abs/ref\n  ground_truth: ../gt.csv\n"
+                 "match:\n  prior_file: prior.csv\n")
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    cfg = config.load(c, ["dataset.working=work"])
+    assert cfg["dataset"]["path"] == str(tmp_path / "cfgs" / "data" / "x.log")
+    assert cfg["dataset"]["reference"] == "/abs/ref"
+    assert cfg["dataset"]["ground_truth"] == str(tmp_path / "gt.csv")
+    assert cfg["match"]["prior_file"] == str(tmp_path / "cfgs" / "prior.csv")
+    assert cfg["dataset"]["working"] == "work"            # --set: as given, against the working directory
