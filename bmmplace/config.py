@@ -51,9 +51,9 @@ class Section(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, validate_default=True)
 
 
-def F(default, description: str):  # noqa: N802 - reads as a column of the table below
-    """A key: its default and its one-line comment in ``default.yaml``."""
-    return Field(default=default, description=description)
+def F(default, description: str, **bounds):  # noqa: N802 - reads as a column of the table below
+    """A key: its default, its one-line comment in ``default.yaml`` and any bounds (``ge=``, ``gt=``, ...)."""
+    return Field(default=default, description=description, **bounds)
 
 
 # --------------------------------------------------------------------------- the schema
@@ -88,25 +88,25 @@ class ExtractLaser(Section):
     enabled: bool = F(True, "extract laser features, when the dataset has a laser")
     flaser_max_range: float = F(
         81.0, "reader: a FLASER reading at or beyond this (m) is a no-return (Intel writes 81.83)")
-    segment_max_points: Int = F(6, "Sec. III-A: incremental short segments hold 2 to this many points")
+    segment_max_points: Int = F(6, "Sec. III-A: incremental short segments hold 2 to this many points", ge=2)
     segment_max_residual: float = F(
-        0.05, "a segment stops growing when a point lies farther than this (m) from its TLS line")
-    segment_max_gap: float = F(1.0, "consecutive points farther apart than this (m) never share a segment")
+        0.05, "a segment stops growing when a point lies farther than this (m) from its TLS line", ge=0)
+    segment_max_gap: float = F(1.0, "consecutive points farther apart than this (m) never share a segment", ge=0)
     fuse_angle_deg: float = F(
-        10.0, "fuse a short segment into a line only if their directions differ by at most this")
-    fuse_offset: float = F(0.15, "... and both its end points lie within this (m) of the line")
-    fuse_gap: float = F(1.0, "... and it starts within this (m) of the line's last point")
-    fuse_rms: float = F(0.05, "... and the fused line's RMS residual stays within this (m)")
-    line_min_length: float = F(2.0, "Table I: a long line is at least this long (m)")
-    boundary_cap: float = F(20.0, "Table II: readings are clipped to this range (m) before the boundary polygon")
+        10.0, "fuse a short segment into a line only if their directions differ by at most this", ge=0)
+    fuse_offset: float = F(0.15, "... and both its end points lie within this (m) of the line", ge=0)
+    fuse_gap: float = F(1.0, "... and it starts within this (m) of the line's last point", ge=0)
+    fuse_rms: float = F(0.05, "... and the fused line's RMS residual stays within this (m)", ge=0)
+    line_min_length: float = F(2.0, "Table I: a long line is at least this long (m)", ge=0)
+    boundary_cap: float = F(20.0, "Table II: readings are clipped to this range (m) before the boundary polygon", ge=0)
     boundary_no_return: Literal["cap", "drop"] = F(
         "cap", "cap | drop: a no-return is a boundary point at boundary_cap, or is left out")
     hu_jump: float = F(
-        0.3, "Sec. III-C: a contour piece breaks where consecutive ranges differ by more (m)")
-    hu_min_points: Int = F(5, "contour pieces with fewer returns are dropped")
-    hist_bins: Int = F(40, "laser/ranges: bins of the range histogram")
-    hist_max_range: float = F(20.0, "laser/ranges: the bins cover [0, this) m; farther returns count in no bin")
-    polar_sectors: Int = F(12, "laser/polar: bearing sectors over the field of view (15 deg for 180 deg)")
+        0.3, "Sec. III-C: a contour piece breaks where consecutive ranges differ by more (m)", ge=0)
+    hu_min_points: Int = F(5, "contour pieces with fewer returns are dropped", ge=2)
+    hist_bins: Int = F(40, "laser/ranges: bins of the range histogram", ge=1)
+    hist_max_range: float = F(20.0, "laser/ranges: the bins cover [0, this) m; farther returns count in no bin", gt=0)
+    polar_sectors: Int = F(12, "laser/polar: bearing sectors over the field of view (15 deg for 180 deg)", ge=1)
     polar_ring_edges: list[float] = F(
         [0.0, 1.0, 2.0, 4.0, 8.0, 16.0],
         "laser/polar: ring starts (m); the last ring is open and holds no-returns")
@@ -316,6 +316,15 @@ def section_defaults(dotted: str, partial: dict | None = None) -> dict:
     return _deep_merge(node, partial or {})
 
 
+def choices(dotted: str) -> tuple[str, ...]:
+    """The valid words of a key typed by a ``Literal`` (e.g. ``"evaluate.truth"``), in schema order."""
+    model, parts = Config, dotted.split(".")
+    for part in parts[:-1]:
+        model = _strip(model.model_fields[part].annotation)
+    members, _ = _members(model.model_fields[parts[-1]].annotation)
+    return tuple(c for m in members if typing.get_origin(m) is Literal for c in typing.get_args(m))
+
+
 def _deep_merge(base: dict, override: dict) -> dict:
     out = copy.deepcopy(base)
     for key, value in override.items():
@@ -407,6 +416,10 @@ def _config_error(err: ValidationError, data: dict, path) -> ConfigError:
         return ConfigError(f"unknown key {'.'.join([*parts, str(loc[0])])!r}", path=path,
                            hint=f"known keys{under}: {known}")
     value = _lookup(data, parts)
+    limit = next(((word, first["ctx"][k]) for k, word in _BOUNDS.items() if k in first.get("ctx", {})), None)
+    if limit is not None and field is not None:
+        return ConfigError(f"{dotted} must be {limit[0]} {limit[1]}, not {value!r}", path=path,
+                           hint=_set_example(dotted, field.default))
     if field is None or _is_section(_strip(field.annotation)):
         what = dotted or "the configuration"
         return ConfigError(f"{what} must be a mapping, not {_type_name(value)} {value!r}", path=path,
@@ -427,6 +440,9 @@ def _config_error(err: ValidationError, data: dict, path) -> ConfigError:
                            path=path, hint=_set_example(dotted, default))
     return ConfigError(f"{dotted} must be {_expected(field.annotation)}, not {_type_name(value)} {value!r}",
                        path=path, hint=_set_example(dotted, default))
+
+
+_BOUNDS = {"ge": "at least", "gt": "more than", "le": "at most", "lt": "less than"}
 
 
 def _check_keys(data, path, prefix: str = "") -> None:

@@ -1,7 +1,7 @@
 """The staged pipeline: stage order, cache keys, skipping, the run-directory lock.
 
-Each stage module (``extract``, ``binarise``, ``fim``, ``train``, ``match``, ``evaluate``)
-exposes ``run(ctx, prov)`` that writes its one artifact.  This module decides *whether* a
+Each stage module (``stages/extract``, ``binarise``, ``build_fim``, ``train_em``, ``match``,
+``evaluate``) exposes ``run(ctx, prov)`` that writes its one artifact.  This module decides *whether* a
 stage runs: it computes the cache key the stage would write — from the stage's config
 sections, the cache keys of its upstream artifacts and the content hashes of raw input
 files — and skips the stage exactly when the existing artifact carries the same key.
@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bmmplace import schema
-from bmmplace.config import canonical_json
 from bmmplace.errors import ArtifactError, ConfigError, RunError
 
 log = logging.getLogger(__name__)
@@ -27,20 +26,27 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class Stage:
-    name: str                 # the CLI command
-    kind: str                 # artifact kind (``metrics`` for evaluate's JSON)
-    filename: str
+    kind: str                  # what it writes: a key of ``schema.OUTPUTS``, which names its command and file
     sections: tuple[str, ...]  # config keys (dotted) that make up the stage's config
     upstream: tuple[str, ...]  # stage names whose artifacts it reads
 
+    @property
+    def name(self) -> str:
+        """The CLI command."""
+        return schema.OUTPUTS[self.kind].stage
+
+    @property
+    def filename(self) -> str:
+        return schema.OUTPUTS[self.kind].filename
+
 
 STAGES: tuple[Stage, ...] = (
-    Stage("extract", "features", "features.h5", ("seed", "dataset", "extract"), ()),
-    Stage("binarise", "binary", "binary.h5", ("seed", "binarise"), ("extract",)),
-    Stage("build-fim", "fim", "fim.h5", ("fim",), ("binarise",)),
-    Stage("train-em", "model", "model.h5", ("seed", "model"), ("build-fim",)),
-    Stage("match", "matches", "matches.h5", ("match",), ("build-fim", "train-em")),
-    Stage("evaluate", "metrics", "metrics.json", ("evaluate", "dataset.ground_truth"), ("extract", "match")),
+    Stage("features", ("seed", "dataset", "extract"), ()),
+    Stage("binary", ("seed", "binarise"), ("extract",)),
+    Stage("fim", ("fim",), ("binarise",)),
+    Stage("model", ("seed", "model"), ("build-fim",)),
+    Stage("matches", ("match",), ("build-fim", "train-em")),
+    Stage("metrics", ("evaluate", "dataset.ground_truth"), ("extract", "match")),
 )
 STAGE_BY_NAME = {s.name: s for s in STAGES}
 
@@ -79,14 +85,14 @@ def raw_inputs(cfg: dict, stage: Stage) -> dict:
     files: list[Path] = []
     if stage.name == "extract":
         files = list_input_files(cfg["dataset"])
-    elif stage.name == "evaluate" and cfg["dataset"].get("ground_truth"):
+    elif stage.name == "evaluate" and cfg["dataset"]["ground_truth"]:
         p = Path(cfg["dataset"]["ground_truth"])
         if not p.is_file():
             raise ConfigError("dataset.ground_truth does not exist", path=p,
                               hint="check the path given as dataset.ground_truth")
         files = [p]
-    elif stage.name == "match" and cfg["match"].get("prior") == "file":
-        if not cfg["match"].get("prior_file"):
+    elif stage.name == "match" and cfg["match"]["prior"] == "file":
+        if not cfg["match"]["prior_file"]:
             raise ConfigError("match.prior is file but match.prior_file is not set", path="config",
                               hint="e.g. --set match.prior_file=prior.csv")
         p = Path(cfg["match"]["prior_file"])
@@ -266,6 +272,3 @@ def _read_pid(fd) -> int | None:
     except (OSError, ValueError):
         return None
 
-
-def config_digest(cfg: dict) -> str:
-    return canonical_json({k: v for k, v in cfg.items() if not k.startswith("_")})

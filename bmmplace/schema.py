@@ -25,12 +25,15 @@ features.h5 (extract)
     file name relative to its folder, or the ``view`` column of ``poses.csv``;
     ``<seq>/poses`` float64 (n, 3) x, y, theta (NaN when unknown); ``<seq>/timestamps`` (n,);
     ``<seq>/camera/<name>/files`` str (n,); ``…/keypoints`` and ``…/descriptors`` ragged
-    (see ``write_ragged``); ``…/ok`` bool (n,) false for a skipped frame;
+    (see ``write_ragged``); ``…/ok`` bool (n,) false for a skipped frame or a view with no frame
+    within ``dataset.sync_tolerance_s`` (its ``files`` entry is empty);
     ``<seq>/laser/ranges`` float32 (n, beams), ``<seq>/laser/max_range`` (n,),
     ``laser/angles`` (beams,), and the laser feature arrays of ``laser.extract_laser_features``
     under ``<seq>/laser/features/``;
     ``truth/loop_edges`` str (e, 2) view-id pairs from g2o ``#LOOP EDGES``;
-    ``skipped`` str (s,) one line per skipped frame or log line.
+    ``skipped`` str (s,) one line per skipped frame or log line; root attributes ``stat_<name>``
+    the dataset's counts, e.g. ``stat_unsynced_working_camera1``: views with no frame of that
+    sensor within ``dataset.sync_tolerance_s``.
 binary.h5 (binarise)
     ``blocks/<sensor>/<type>/reference`` and ``…/working``: sparse bool (views × bits);
     ``…/bit_names`` str (bits,); ``block_names`` str: the block labels in order;
@@ -85,6 +88,10 @@ KINDS = {
     "matches": Kind("matches", "matches.h5", "match"),
 }
 KIND_BY_FILE = {k.filename: k for k in KINDS.values()}
+# What the evaluate stage writes: JSON, not an HDF5 artifact (``write_json_atomic``).
+METRICS = Kind("metrics", "metrics.json", "evaluate")
+# Every stage's output, the table ``pipeline.STAGES`` takes its command names and file names from.
+OUTPUTS = {**KINDS, "metrics": METRICS}
 
 STR = h5py.string_dtype("utf-8")
 
@@ -263,10 +270,6 @@ def open_artifact(path, kind: str) -> h5py.File:
         f.close()
         raise
     return f
-
-
-def inputs_of(f: h5py.File) -> dict:
-    return json.loads(f.attrs["inputs_json"])
 
 
 # --------------------------------------------------------------------------- helpers

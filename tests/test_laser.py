@@ -111,9 +111,9 @@ def test_no_return_gap_cap_versus_drop(cfg):
     area_cap = feats(r, ext)["boundary"][0, 0]
     assert area_drop == pytest.approx(16.0, abs=0.2)       # the polygon closes along the wall
     assert area_cap > area_drop + 5                         # the opening counts as free space
-    ext["boundary_no_return"] = "sideways"
-    with pytest.raises(ConfigError, match="boundary_no_return"):
-        feats(r, ext)
+    # The schema owns the valid words: a bad one never reaches the feature code.
+    with pytest.raises(ConfigError, match="extract.laser.boundary_no_return must be one of cap, drop"):
+        config.load(None, ["extract.laser.boundary_no_return=sideways"])
 
 
 def test_invalid_and_empty_scans_are_harmless(cfg):
@@ -257,9 +257,8 @@ def test_threshold_ladders_are_thermometers(cfg):
         # a higher share implies every lower one
         assert np.all(t[:, :, 1:] <= t[:, :, :-1]) and t[:, :, 0].any()
     assert B["laser/polar"][1][1].endswith(">= 10 %")
-    cfg[1]["ranges"]["soft"] = "yes"
-    with pytest.raises(ConfigError, match="ranges.soft"):
-        laser_bits(F, cfg[1])
+    with pytest.raises(ConfigError, match="binarise.laser.ranges.soft must be true or false"):
+        config.load(None, ["binarise.laser.ranges.soft=yes"])
 
 
 def test_features_without_soft_histogram_are_a_clean_error(cfg):
@@ -340,3 +339,15 @@ def test_range_hist_l1_baseline_ranks_the_same_histogram_first():
     s = ev.range_hist_l1_scores(R, 3.0 * R[[4, 7]])                        # normalised: scale is irrelevant
     assert s.argmax(axis=1).tolist() == [4, 7]
     assert s.max(axis=1) == pytest.approx([0.0, 0.0], abs=1e-12)
+
+
+def test_polar_is_off_and_every_block_can_be_switched_off(cfg):
+    # The schema's defaults (default.yaml: polar off) are the library's: no block is on by a
+    # default of its own.
+    F = feats(room(), cfg[0])
+    assert set(laser_bits(F, cfg[1])) == {"laser/lines", "laser/boundary", "laser/ranges"}
+    for block in ("lines", "boundary", "ranges"):
+        off = config.section_defaults("binarise.laser", {block: {"enabled": False}})
+        assert f"laser/{block}" not in laser_bits(F, off)
+    on = config.section_defaults("binarise.laser", {"polar": {"enabled": True}})
+    assert "laser/polar" in laser_bits(F, on)

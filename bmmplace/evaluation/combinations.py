@@ -35,8 +35,10 @@ otherwise).  The subset with every block of the FIM is the run itself: its row i
 Baselines (``evaluate.baselines``) are rows on all of the FIM's rows; with
 ``evaluate.baselines_per_subset`` also on every subset.
 
-A subset whose fit or match fails (e.g. the model refuses its rows) keeps its row in the
-table with empty figures and the error in ``status``; the other rows are still computed.
+A subset that cannot be fitted for a reason known from its data alone (no bits, or no bit
+set in any reference view: ``unfittable``) keeps its row with empty figures and the reason in
+``status``.  Any other error while fitting or matching a subset propagates and the stage
+fails: a table must not hide a broken fit behind an exit code of 0.
 """
 from __future__ import annotations
 
@@ -54,7 +56,7 @@ from tqdm import tqdm
 
 from bmmplace import schema
 from bmmplace.evaluation.baselines import baseline_scores, check_names
-from bmmplace.errors import BmmError, ConfigError
+from bmmplace.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -196,6 +198,20 @@ def _metrics_row(name: str, method: str, blocks, n_bits: int, metrics: dict | No
     return row
 
 
+def unfittable(X) -> str | None:
+    """Why a subset of rows cannot be fitted at all, or None: the only failures that become a row.
+
+    These are properties of the data, known before fitting: a subset with no bits, or one in
+    which no reference view has any bit set.  Any other error in fitting or matching a subset
+    is a real failure and propagates (the run stops, nothing is hidden in the table).
+    """
+    if X.shape[1] == 0:
+        return "no bits in these blocks"
+    if X.nnz == 0:
+        return "no reference view has a bit set in these blocks"
+    return None
+
+
 def _fit_and_match(X, Xq, blocks, cfg: dict, mcfg: dict) -> tuple[np.ndarray, np.ndarray]:
     """train-em and match for one subset of rows, as the stages do: (log posterior, p_new)."""
     from bmmplace.model.posterior import match_views
@@ -259,7 +275,7 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str) -> list[dict]
     from bmmplace.evaluation.metrics import evaluate_matches, evaluate_scores
 
     cfg, ecfg = ctx.cfg, ctx.cfg["evaluate"]
-    baselines = check_names(ecfg.get("baselines"))
+    baselines = check_names(ecfg["baselines"])
     with schema.open_artifact(ctx.path("build-fim"), "fim") as f:
         d = read_fim(f)
     with schema.open_artifact(ctx.path("match"), "matches") as g:
@@ -267,17 +283,17 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str) -> list[dict]
     fim, work = d["fim"], d["working"]
     fblock = np.asarray(d["feature_block"], dtype=object)
     available = list(dict.fromkeys(d["feature_block"]))
-    subsets = plan_subsets(available, ecfg.get("combination_blocks"), int(ecfg.get("max_combinations", 64)))
+    subsets = plan_subsets(available, ecfg["combination_blocks"], ecfg["max_combinations"])
     n_q, n_p = work.shape[1], fim.shape[1]
     radius = ecfg["radius_m"] if source.startswith("poses") else None
-    ks = tuple(ecfg.get("recall_ks", (1, 5, 10)))
-    use_p_new = ecfg.get("use_p_new", True)
+    ks = tuple(ecfg["recall_ks"])
+    use_p_new = ecfg["use_p_new"]
     from bmmplace.stages.match import match_config
     mcfg = match_config(cfg, n_p)
 
     keep_all = n_q * n_p <= FULL_POSTERIOR_LIMIT
     post_rows = (np.arange(n_q) if keep_all else
-                 np.asarray(choose_queries(n_q, truth, ecfg.get("report_queries"), d["query_ids"]), dtype=np.int64))
+                 np.asarray(choose_queries(n_q, truth, ecfg["report_queries"], d["query_ids"]), dtype=np.int64))
 
     rows, curves, best, conf, posts, post_of = [], [], [], [], [], []
 
@@ -319,23 +335,22 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str) -> list[dict]
             logp, p_new = run_match["log_posterior"], run_match["p_new"]
             status = "from run"
         else:
-            try:
-                logp, p_new = _fit_and_match(fim[mask].T.tocsr(), work[mask].T.tocsr(), fblock[mask],
-                                             cfg, mcfg)
-                status = "ok"
-            except (BmmError, ValueError, FloatingPointError, np.linalg.LinAlgError) as err:
-                msg = err.format() if isinstance(err, BmmError) else f"{type(err).__name__}: {err}"
-                log.warning("combination %s: fit or match failed: %s", sub.name, msg)
-                add(_metrics_row(sub.name, "mixture", sub.blocks, n_bits, None, None, f"failed: {msg}"),
+            X = fim[mask].T.tocsr()
+            why = unfittable(X)
+            if why is not None:
+                log.warning("combination %s: not fitted: %s", sub.name, why)
+                add(_metrics_row(sub.name, "mixture", sub.blocks, n_bits, None, None, f"failed: {why}"),
                     None, None, None, False)
                 continue
+            logp, p_new = _fit_and_match(X, work[mask].T.tocsr(), fblock[mask], cfg, mcfg)
+            status = "ok"
         m, c, confidence = score_mixture(logp, p_new)
         seconds = None if status == "from run" else round(time.perf_counter() - t0, 3)
         add(_metrics_row(sub.name, "mixture", sub.blocks, n_bits, m, seconds, status), c, logp, confidence, True)
         log.info("combination %-40s %5d bits  recall@1 %s", sub.name, n_bits, _fmt(m.get("recall_at_1")))
 
     targets = [Subset(subset_name(full, available), full)]
-    if ecfg.get("baselines_per_subset", False):
+    if ecfg["baselines_per_subset"]:
         targets = [s for s in subsets if s.blocks != full] + targets
     for sub in targets:
         mask = np.isin(fblock, sub.blocks)

@@ -30,11 +30,12 @@ from typing import Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
+from bmmplace.config import choices
 from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
-SOURCES = ("auto", "poses", "loops", "csv")
+SOURCES = choices("evaluate.truth")
 
 
 # --------------------------------------------------------------------------- poses
@@ -281,7 +282,7 @@ def build_truth(eval_cfg: dict, *, query_ids, place_ids, query_poses=None, place
     ``"poses+loops"``.  An explicit source that the dataset cannot provide is a
     ``ConfigError``.
     """
-    source = eval_cfg.get("truth", "auto")
+    source = eval_cfg["truth"]
     if source not in SOURCES:
         raise ConfigError(f"evaluate.truth must be one of {', '.join(SOURCES)}, not {source!r}",
                           hint="e.g. --set evaluate.truth=auto")
@@ -308,9 +309,8 @@ def build_truth(eval_cfg: dict, *, query_ids, place_ids, query_poses=None, place
             raise DataError(f"{len(query_poses)} query poses for {n_q} working views and "
                             f"{len(place_poses)} place poses for {n_p} reference views",
                             hint="give one pose per view")
-        truth = truth_from_poses(query_poses, place_poses, eval_cfg.get("radius_m", 3.0),
-                                 eval_cfg.get("heading_deg"))
-        if eval_cfg.get("add_loops", False) and loop_edges is not None:
+        truth = truth_from_poses(query_poses, place_poses, eval_cfg["radius_m"], eval_cfg["heading_deg"])
+        if eval_cfg["add_loops"] and loop_edges is not None:
             truth |= truth_from_edges(loop_edges, query_ids, place_ids)
             source = "poses+loops"
     log.info("ground truth from %s: %d of %d working views have a true place",

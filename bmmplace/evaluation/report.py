@@ -294,13 +294,19 @@ def _read_metrics(run_dir: Path) -> dict:
                             hint=f"rerun `bmmplace evaluate -o {run_dir} --force`") from err
 
 
+def _recorded_evaluate(metrics: dict) -> dict:
+    """The run's ``evaluate`` section as recorded in metrics.json, keys it lacks from the schema."""
+    from bmmplace.config import section_defaults
+    return section_defaults("evaluate", metrics.get("provenance", {}).get("config", {}).get("evaluate", {}))
+
+
 def _truth_of_run(run_dir: Path, metrics: dict, query_ids, place_ids):
     """The run's ground truth, rebuilt from the config recorded in ``metrics.json``."""
     from bmmplace.stages.evaluate import load_truth
     from bmmplace.pipeline import Context
 
     cfg = metrics.get("provenance", {}).get("config", {})
-    ctx = Context(cfg={"evaluate": cfg.get("evaluate", {}),
+    ctx = Context(cfg={"evaluate": _recorded_evaluate(metrics),
                        "dataset": {"ground_truth": cfg.get("dataset.ground_truth")}},
                   run_dir=run_dir, progress=False)
     return load_truth(ctx, query_ids, place_ids)
@@ -403,7 +409,7 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
     # Fig. 6: posterior over the places for chosen working views, one panel per combination.
     wanted = queries
     if wanted is None:
-        wanted = metrics.get("provenance", {}).get("config", {}).get("evaluate", {}).get("report_queries")
+        wanted = _recorded_evaluate(metrics)["report_queries"]
     picks = choose_queries(n_q, truth, wanted, m["query_ids"])
     run_post = np.exp(m["log_posterior"] - m["log_posterior"].max(axis=1, keepdims=True)) if n_p else None
     for q in tqdm(picks, disable=not progress, desc="posterior pictures", unit="view"):
@@ -436,9 +442,9 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
             kind = "run" if combos["status"][i] == "from run" else str(combos["methods"][i])
             curves.append((str(combos["names"][i]), np.asarray(c["recall"]), np.asarray(c["precision"]), kind))
     else:
-        ecfg = metrics.get("provenance", {}).get("config", {}).get("evaluate", {})
         _, c = evaluate_matches(m["log_posterior"], truth,
-                                p_new=m["p_new"] if ecfg.get("use_p_new", True) else None, return_curve=True)
+                                p_new=m["p_new"] if _recorded_evaluate(metrics)["use_p_new"] else None,
+                                return_curve=True)
         curves.append(("all blocks", np.asarray(c["recall"]), np.asarray(c["precision"]), "run"))
     if curves and not all(np.isnan(r).all() for _, r, _, _ in curves):
         plot_pr_curves(out / "pr_curves.png", curves,

@@ -72,6 +72,7 @@ import numpy as np
 import scipy.sparse as sp
 from tqdm import tqdm
 
+from bmmplace.config import choices
 from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
@@ -136,7 +137,7 @@ def _exact_sq(q: np.ndarray, points: np.ndarray, idx: np.ndarray) -> np.ndarray:
 # cKDTree; prunes well in 7-d Hu space) instead of scanning them all.  SIFT (128-d) is far
 # above it: there a KD-tree visits almost every leaf.
 _KDTREE_MAX_DIM = 16
-INDEXES = ("exact", "flann", "auto")
+INDEXES = choices("binarise.vision.index")
 
 
 def _is_int(v) -> bool:
@@ -567,13 +568,12 @@ def _bits(ids_per_view: list[np.ndarray], n_cols: int) -> sp.csr_matrix:
 
 
 def _check_cfg(cfg: dict) -> dict:
-    out = {"match_distance": cfg.get("match_distance", 250.0), "ratio": cfg.get("ratio", 0.8),
-           "min_views": cfg.get("min_views", 1), "max_view_fraction": cfg.get("max_view_fraction", 1.0),
-           "pca_dim": cfg.get("pca_dim"), "block_size": cfg.get("block_size", 4096),
-           "noise": cfg.get("noise", 0.0), "index": cfg.get("index", "auto"),
-           "auto_threshold": cfg.get("auto_threshold", 200_000),
-           "flann_trees": cfg.get("flann_trees", 4), "flann_checks": cfg.get("flann_checks", 64),
-           "index_buffer": cfg.get("index_buffer", 16384)}
+    # The database options a section leaves out (``binarise.laser.hu`` has only the matching
+    # ones) take the schema's defaults of ``binarise.vision``, the full set.
+    from bmmplace.config import section_defaults
+
+    out = section_defaults("binarise.vision", cfg)
+    out.pop("enabled", None)
     mv = out["min_views"]
     if isinstance(mv, bool) or not isinstance(mv, int) or mv < 1:
         raise ConfigError(f"min_views must be an integer >= 1, not {mv!r}", hint="e.g. min_views: 1")

@@ -81,22 +81,6 @@ _CHUNK = 512          # scans per vectorised block (bounds the memory of the win
 _HU_FLOOR = 1e-30     # |h| below this is taken as this before the log
 
 
-def _get(cfg: dict, key: str, kind=float, minimum=None):
-    """Fetch a config value, with a ConfigError naming the key when it is missing or wrong."""
-    if key not in cfg:
-        raise ConfigError(f"extract.laser.{key} is missing", hint="see bmmplace/default.yaml for its default")
-    value = cfg[key]
-    try:
-        value = kind(value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"extract.laser.{key} must be a {kind.__name__}, not {value!r}",
-                          hint="see bmmplace/default.yaml") from None
-    if minimum is not None and value < minimum:
-        raise ConfigError(f"extract.laser.{key} must be at least {minimum}, not {value!r}",
-                          hint="see bmmplace/default.yaml")
-    return value
-
-
 # ---------------------------------------------------------------------------------------------
 # helpers
 
@@ -177,14 +161,14 @@ def _segments(x, y, ok, kmax, max_res, max_gap):
 
 def _lines_block(x, y, ok, cfg):
     """Long lines of a block of scans: (scan index, distance, length, normal angle) arrays."""
-    kmax = _get(cfg, "segment_max_points", int, 2)
-    seg_s, seg_i, seg_k = _segments(x, y, ok, kmax, _get(cfg, "segment_max_residual", float, 0.0),
-                                    _get(cfg, "segment_max_gap", float, 0.0))
-    fuse_gap = _get(cfg, "fuse_gap", float, 0.0)
-    fuse_ang = math.radians(_get(cfg, "fuse_angle_deg", float, 0.0))
-    fuse_off = _get(cfg, "fuse_offset", float, 0.0)
-    fuse_rms2 = _get(cfg, "fuse_rms", float, 0.0) ** 2
-    min_len = _get(cfg, "line_min_length", float, 0.0)
+    kmax = cfg["segment_max_points"]
+    seg_s, seg_i, seg_k = _segments(x, y, ok, kmax, cfg["segment_max_residual"],
+                                    cfg["segment_max_gap"])
+    fuse_gap = cfg["fuse_gap"]
+    fuse_ang = math.radians(cfg["fuse_angle_deg"])
+    fuse_off = cfg["fuse_offset"]
+    fuse_rms2 = cfg["fuse_rms"] ** 2
+    min_len = cfg["line_min_length"]
     if len(seg_s) == 0:
         return (np.zeros(0, np.int64),) + (np.zeros(0),) * 3
     # per-segment point sums through prefix sums along each scan
@@ -258,11 +242,8 @@ def _lines_block(x, y, ok, cfg):
 
 def _boundary_block(r, angles, ret, no_ret, cfg):
     """(S, 3) area, MaxDim, MinDim of the scan boundary polygon (see the module docstring)."""
-    cap = _get(cfg, "boundary_cap", float, 0.0)
-    mode = cfg.get("boundary_no_return", "cap")
-    if mode not in ("cap", "drop"):
-        raise ConfigError(f"extract.laser.boundary_no_return must be cap or drop, not {mode!r}",
-                          hint="e.g. --set extract.laser.boundary_no_return=cap")
+    cap = cfg["boundary_cap"]
+    mode = cfg["boundary_no_return"]
     use = ret | no_ret if mode == "cap" else ret
     rr = np.where(no_ret, cap, np.minimum(r, cap))
     x = np.where(use, rr * np.cos(angles), 0.0)
@@ -342,8 +323,8 @@ def hu_invariants(x, y, w, piece):
 
 def _hu_block(x, y, ret, r, cfg):
     """Hu vectors of the contour pieces of a block of scans: (scan index per piece, (P, 7))."""
-    jump = _get(cfg, "hu_jump", float, 0.0)
-    min_pts = _get(cfg, "hu_min_points", int, 2)
+    jump = cfg["hu_jump"]
+    min_pts = cfg["hu_min_points"]
     S, n = x.shape
     brk = np.ones((S, n), bool)                 # a piece starts at beam i
     brk[:, 1:] = ~(ret[:, 1:] & ret[:, :-1] & (np.abs(np.diff(r, axis=1)) <= jump))
@@ -386,8 +367,8 @@ def _hist_block(r, ret, cfg):
     Weight falling outside the outer bin centres' reach (below 0 or from ``hist_max_range``
     on) is lost, as returns beyond the range are in the hard histogram.
     """
-    bins = _get(cfg, "hist_bins", int, 1)
-    top = _get(cfg, "hist_max_range", float, 1e-9)
+    bins = cfg["hist_bins"]
+    top = cfg["hist_max_range"]
     S, n = r.shape
     width = top / bins
     tot = np.maximum(ret.sum(axis=1, keepdims=True), 1)
@@ -406,11 +387,11 @@ def _hist_block(r, ret, cfg):
 
 
 def _polar_block(r, angles, ret, no_ret, cfg):
-    edges = np.asarray(cfg.get("polar_ring_edges", []), np.float64)
+    edges = np.asarray(cfg["polar_ring_edges"], np.float64)
     if edges.ndim != 1 or len(edges) < 1 or np.any(np.diff(edges) <= 0):
         raise ConfigError(f"extract.laser.polar_ring_edges must be increasing numbers, not {edges.tolist()}",
                           hint="e.g. [0.0, 1.0, 2.0, 4.0, 8.0, 16.0]")
-    n_sec = _get(cfg, "polar_sectors", int, 1)
+    n_sec = cfg["polar_sectors"]
     n_ring = len(edges)
     S, n = r.shape
     step = (angles[-1] - angles[0]) / max(n - 1, 1)
@@ -491,11 +472,11 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
         "boundary": cat("bd", (0, 3)).astype(np.float64),
         "hu": cat("hu", (0, 7)).astype(np.float32),
         "hu_offsets": offsets(hs),
-        "range_hist": cat("rh", (0, _get(cfg, "hist_bins", int, 1))).astype(np.float32),
-        "range_hist_soft": cat("rs", (0, _get(cfg, "hist_bins", int, 1))).astype(np.float32),
+        "range_hist": cat("rh", (0, cfg["hist_bins"])).astype(np.float32),
+        "range_hist_soft": cat("rs", (0, cfg["hist_bins"])).astype(np.float32),
         "polar": cat("po", (0, 0)).astype(np.float32),
-        "range_hist_edges": np.linspace(0.0, _get(cfg, "hist_max_range", float, 1e-9), _get(cfg, "hist_bins", int, 1) + 1),
-        "polar_ring_edges": np.asarray(cfg.get("polar_ring_edges"), np.float64),
+        "range_hist_edges": np.linspace(0.0, cfg["hist_max_range"], cfg["hist_bins"] + 1),
+        "polar_ring_edges": np.asarray(cfg["polar_ring_edges"], np.float64),
     }
     log.debug("laser features: %d scans, %d long lines, %d Hu pieces", S, len(ls), len(hs))
     return out
@@ -509,17 +490,8 @@ def hu_vectors(features) -> list[np.ndarray]:
 
 
 def _thresholds(cfg: dict, section: str, key: str) -> list[float]:
-    """``cfg[section][key]`` as a list of floats (a scalar becomes a one-element list)."""
-    try:
-        raw = cfg[section][key]
-        values = [float(v) for v in (raw if isinstance(raw, (list, tuple)) else [raw])]
-    except KeyError:
-        raise ConfigError(f"binarise.laser.{section}.{key} is missing",
-                          hint="see bmmplace/default.yaml for its default") from None
-    except (TypeError, ValueError):
-        raise ConfigError(f"binarise.laser.{section}.{key} must be a list of numbers, not {cfg[section][key]!r}",
-                          hint="see bmmplace/default.yaml") from None
-    return values
+    """``cfg[section][key]`` (a list, typed by the config schema) as floats."""
+    return [float(v) for v in cfg[section][key]]
 
 
 def _fmt(v: float) -> str:
@@ -533,13 +505,25 @@ def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np
         features: the arrays returned by :func:`extract_laser_features`.
         cfg: the ``binarise.laser`` section.
 
-    Returns ``{block: (bool (n_scans, n_bits), bit names)}`` for ``laser/lines`` (Table I),
-    ``laser/boundary`` (Table II), ``laser/ranges`` and, when ``polar.enabled``, ``laser/polar``.
+    Returns ``{block: (bool (n_scans, n_bits), bit names)}`` for each block whose
+    ``binarise.laser.<block>.enabled`` is true: ``laser/lines`` (Table I), ``laser/boundary``
+    (Table II), ``laser/ranges`` and ``laser/polar`` (off by default).
     """
     off = np.asarray(features["line_offsets"], np.int64)
     n = len(off) - 1
     out = {}
+    if cfg["lines"]["enabled"]:
+        out["laser/lines"] = _lines_bits(features, cfg, off, n)
+    if cfg["boundary"]["enabled"]:
+        out["laser/boundary"] = _boundary_bits(features, cfg, n)
+    if cfg["ranges"]["enabled"]:
+        out["laser/ranges"] = _ranges_bits(features, cfg, n)
+    if cfg["polar"]["enabled"]:
+        out["laser/polar"] = _polar_bits(features, cfg, n)
+    return out
 
+
+def _lines_bits(features, cfg: dict, off: np.ndarray, n: int):
     # Table I: counts of long lines per distance class
     bounds = _thresholds(cfg, "lines", "distance_bounds")
     if len(bounds) != 2 or not bounds[0] < bounds[1]:
@@ -557,8 +541,10 @@ def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np
         for c in counts:
             bits.append(per >= c)
             names.append(f">={c} lines at {label}")
-    out["laser/lines"] = (np.stack(bits, axis=1).reshape(n, -1), names)
+    return np.stack(bits, axis=1).reshape(n, -1), names
 
+
+def _boundary_bits(features, cfg: dict, n: int):
     # Table II: area, MaxDim, MaxDim/MinDim
     bd = np.asarray(features["boundary"], np.float64).reshape(-1, 3)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -569,22 +555,19 @@ def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np
         for t in _thresholds(cfg, "boundary", key):
             bits.append(values >= t)
             names.append(label.format(_fmt(t)))
-    out["laser/boundary"] = (np.stack(bits, axis=1).reshape(n, -1), names)
+    return np.stack(bits, axis=1).reshape(n, -1), names
 
+
+def _ranges_bits(features, cfg: dict, n: int):
     # range histogram: thermometer bits per bin, on the soft histogram unless told otherwise
-    rcfg = cfg.get("ranges", {})
-    soft = rcfg.get("soft", True)
-    if not isinstance(soft, bool):
-        raise ConfigError(f"binarise.laser.ranges.soft must be true or false, not {soft!r}",
-                          hint="e.g. --set binarise.laser.ranges.soft=true")
-    key = "range_hist_soft" if soft else "range_hist"
+    key = "range_hist_soft" if cfg["ranges"]["soft"] else "range_hist"
     if key not in features:
         raise DataError("the laser features have no soft range histogram (range_hist_soft): "
                         "they were extracted by an older version",
                         hint="rerun the extract stage with --force, or set binarise.laser.ranges.soft=false")
     rh = np.asarray(features[key], np.float64).reshape(n, -1)
     shares = _thresholds(cfg, "ranges", "shares")
-    scales = [int(v) for v in _thresholds(cfg, "ranges", "scales")] if "scales" in rcfg else [1]
+    scales = [int(v) for v in _thresholds(cfg, "ranges", "scales")]
     if not scales or min(scales) < 1:
         raise ConfigError(f"binarise.laser.ranges.scales must be bin counts >= 1, not {scales}",
                           hint="e.g. scales: [1, 4]")
@@ -598,17 +581,16 @@ def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np
         bits.append((h[:, :, None] >= k * np.asarray(shares)[None, None, :]).reshape(n, -1))
         names += [f"ranges {_fmt(edges[b * k])}-{_fmt(edges[(b + 1) * k])} m >= {_fmt(100 * k * t)} %"
                   for b in range(nb) for t in shares]
-    out["laser/ranges"] = (np.concatenate(bits, axis=1), names)
+    return np.concatenate(bits, axis=1), names
 
+
+def _polar_bits(features, cfg: dict, n: int):
     # polar grid: share >= each min_share in the cell or its angular neighbours
-    if not cfg.get("polar", {}).get("enabled", True):
-        return out
     min_share = _thresholds(cfg, "polar", "min_share")
-    dil = [int(v) for v in _thresholds(cfg, "polar", "dilate")]
-    if len(min_share) < 1 or len(dil) != 1 or dil[0] < 0:
-        raise ConfigError("binarise.laser.polar.min_share must be one or more shares and .dilate one number >= 0",
+    dil = cfg["polar"]["dilate"]
+    if len(min_share) < 1 or dil < 0:
+        raise ConfigError("binarise.laser.polar.min_share must be one or more shares and .dilate a number >= 0",
                           hint="e.g. min_share: [0.05, 0.1, 0.2, 0.4], dilate: 1")
-    dil = dil[0]
     po = np.asarray(features["polar"], np.float64).reshape(n, -1)
     redges = np.asarray(features["polar_ring_edges"], np.float64)
     n_ring = len(redges)
@@ -621,5 +603,4 @@ def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np
     ring_names = [f"{_fmt(redges[g])}-{_fmt(redges[g + 1])} m" for g in range(n_ring - 1)] + [f"{_fmt(redges[-1])}+ m"]
     names = [f"polar sector {q} at {ring_names[g]} >= {_fmt(100 * t)} %"
              for q in range(n_sec) for g in range(n_ring) for t in min_share]
-    out["laser/polar"] = (dz.reshape(n, -1), names)
-    return out
+    return dz.reshape(n, -1), names

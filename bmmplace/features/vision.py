@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from bmmplace.config import choices
 from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
@@ -131,18 +132,17 @@ def read_gray(path, resize_max_side: int | None = None) -> tuple[np.ndarray, flo
 
 def make_sift(cfg: dict):
     """An OpenCV SIFT detector from the ``extract.vision`` section."""
-    n = cfg.get("n_features", 200)
+    n = cfg["n_features"]
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ConfigError(f"extract.vision.n_features must be a positive integer, not {n!r}",
                           hint="e.g. --set extract.vision.n_features=200")
-    side = cfg.get("resize_max_side")
+    side = cfg["resize_max_side"]
     if side is not None and (isinstance(side, bool) or not isinstance(side, int) or side < 16):
         raise ConfigError(f"extract.vision.resize_max_side must be null or an integer >= 16, not {side!r}",
                           hint="e.g. --set extract.vision.resize_max_side=640")
     return cv2.SIFT_create(nfeatures=n,
-                           contrastThreshold=float(cfg.get("contrast_threshold", 0.04)),
-                           edgeThreshold=float(cfg.get("edge_threshold", 10.0)),
-                           sigma=float(cfg.get("sigma", 1.6)))
+                           contrastThreshold=float(cfg["contrast_threshold"]),
+                           edgeThreshold=float(cfg["edge_threshold"]), sigma=float(cfg["sigma"]))
 
 
 def _keypoint_array(kps, scale: float) -> np.ndarray:
@@ -169,13 +169,13 @@ def extract_sift(paths, cfg: dict, *, on_bad_input: str = "fail", progress: bool
     keypoint with two orientations); the strongest ``n_features`` are kept so every frame is
     bounded as configured.
     """
-    if on_bad_input not in ("fail", "skip"):
+    if on_bad_input not in choices("dataset.on_bad_input"):
         raise ConfigError(f"on_bad_input must be fail or skip, not {on_bad_input!r}",
                           hint="e.g. --set dataset.on_bad_input=skip")
     paths = [Path(p) for p in paths]
     sift = make_sift(cfg)
-    n_max = int(cfg.get("n_features", 200))
-    side = cfg.get("resize_max_side")
+    n_max = cfg["n_features"]
+    side = cfg["resize_max_side"]
     keypoints, descriptors, skipped = [], [], []
     ok = np.ones(len(paths), bool)
     empty_k = np.zeros((0, 6), np.float32)

@@ -10,9 +10,15 @@ Three layouts (see the README):
 ``sequences``      a reference and a working folder, each holding ``poses.csv``
                    (``view,timestamp,x,y,theta``), optionally ``laser.log`` and one subfolder of
                    images per camera (the folder name is the camera's name).  Each pose row is a
-                   view; it takes the image and the scan nearest to it in time.
+                   view; it takes the image and the scan nearest to it in time, if that is
+                   within ``dataset.sync_tolerance_s`` (null: any distance).  A view with no frame
+                   that close gets nothing from that sensor (no image: no SIFT; no scan: a scan of
+                   invalid readings), is counted in the dataset's stats (``unsynced_<role>_<sensor>``,
+                   stored in features.h5) and logged as a warning — rather than silently reusing
+                   one frame for every view across a gap in a stream.
 
-Paths in the config are taken relative to the current directory.  Nothing here writes files.
+Relative paths in a config file were resolved against its folder by ``config.load``; any
+other relative path is taken relative to the current directory.  Nothing here writes files.
 """
 from __future__ import annotations
 
@@ -42,7 +48,7 @@ class Sequence:
     ids: list[str]
     poses: np.ndarray                       # (n, 3), NaN when unknown
     timestamps: np.ndarray                  # (n,), NaN when unknown
-    cameras: dict[str, list[Path]] = field(default_factory=dict)
+    cameras: dict[str, list[Path | None]] = field(default_factory=dict)   # None: no frame in sync
     laser: LaserData | None = None
 
     def __len__(self) -> int:
@@ -72,7 +78,7 @@ def file_sha256(path, chunk: int = 1 << 20) -> str:
 
 
 def _require(cfg: dict, key: str, example: str):
-    value = cfg.get(key)
+    value = cfg[key]
     if value in (None, ""):
         raise ConfigError(f"dataset.{key} is not set", path="config",
                           hint=f"give it, e.g. --set dataset.{key}={example}")
@@ -94,21 +100,21 @@ def _existing(path_value, key: str, want_dir: bool) -> Path:
 def _select(n: int, cfg: dict) -> np.ndarray:
     """Indices kept by ``max_views`` (first n) then ``stride``."""
     idx = np.arange(n)
-    if cfg.get("max_views") is not None:
+    if cfg["max_views"] is not None:
         if cfg["max_views"] < 1:
             raise ConfigError("dataset.max_views must be at least 1", path="config",
                               hint="e.g. --set dataset.max_views=200, or null for all")
         idx = idx[: cfg["max_views"]]
-    stride = cfg.get("stride", 1)
+    stride = cfg["stride"]
     if stride < 1:
         raise ConfigError("dataset.stride must be at least 1", path="config", hint="e.g. --set dataset.stride=2")
     return idx[::stride]
 
 
-def load_dataset(cfg: dict, *, need_images: bool = True) -> Dataset:
+def load_dataset(cfg: dict) -> Dataset:
     """Read the dataset described by the config's ``dataset`` section."""
     d = dict(cfg["dataset"])
-    d["_flaser_max_range"] = cfg["extract"]["laser"].get("flaser_max_range", 81.0)
+    d["_flaser_max_range"] = cfg["extract"]["laser"]["flaser_max_range"]
     kind = d["kind"]
     if kind == "laser-log":
         return _load_laser_log(d)
@@ -203,7 +209,7 @@ def _load_image_folders(d: dict) -> Dataset:
         seqs.append(Sequence(ids=[p.name for p in images], poses=np.full((n, 3), np.nan),
                              timestamps=np.full(n, np.nan), cameras={"camera1": images}))
         files.extend(images)
-    if d.get("ground_truth"):
+    if d["ground_truth"]:
         files.append(_existing(d["ground_truth"], "ground_truth", False))
     return Dataset("image-folders", seqs[0], seqs[1], files)
 
@@ -268,7 +274,14 @@ def _nearest(times: np.ndarray, query: np.ndarray) -> np.ndarray:
     return order[pos]
 
 
-def _load_one_sequence(folder: Path, d: dict) -> tuple[Sequence, list[Path], list[str]]:
+def _in_sync(times: np.ndarray, pick: np.ndarray, stamps: np.ndarray, tolerance) -> np.ndarray:
+    """Views whose picked frame lies within ``tolerance`` seconds of the view (all when None)."""
+    if tolerance is None:
+        return np.ones(len(stamps), bool)
+    return np.abs(times[pick] - stamps) <= tolerance
+
+
+def _load_one_sequence(folder: Path, d: dict) -> tuple[Sequence, list[Path], list[str], dict]:
     from bmmplace.io.laserlog import read_laser_log
     from bmmplace.features.vision import IMAGE_EXTENSIONS
 
@@ -278,15 +291,19 @@ def _load_one_sequence(folder: Path, d: dict) -> tuple[Sequence, list[Path], lis
     poses, stamps = poses[keep], stamps[keep]
     files = [folder / "poses.csv"]
     skipped: list[str] = []
-    cameras: dict[str, list[Path]] = {}
+    unsynced: dict[str, int] = {}
+    tol = d["sync_tolerance_s"]
+    cameras: dict[str, list[Path | None]] = {}
     for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
         images = sorted(p for p in sub.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
         if not images:
             continue
         times = np.array([_image_time(p) for p in images])
         pick = _nearest(times, stamps)
-        cameras[sub.name] = [images[i] for i in pick]
-        files.extend(sorted(set(cameras[sub.name])))
+        ok = _in_sync(times, pick, stamps, tol)
+        cameras[sub.name] = [images[i] if o else None for i, o in zip(pick, ok)]
+        unsynced[sub.name] = int((~ok).sum())
+        files.extend(sorted({p for p in cameras[sub.name] if p is not None}))
     laser = None
     log_path = folder / "laser.log"
     if not log_path.exists() and (folder / "laser.log.gz").exists():
@@ -297,34 +314,45 @@ def _load_one_sequence(folder: Path, d: dict) -> tuple[Sequence, list[Path], lis
         skipped += [f"{log_path}:{line}: {reason}" for line, reason in logdata.skipped]
         skipped += _check_scans(logdata, log_path, d["on_bad_input"])
         t = logdata.timestamps
+        in_sync = np.ones(len(ids), bool)
         if np.all(np.isfinite(t)) and np.all(np.isfinite(stamps)):
             pick = _nearest(t, stamps)
+            in_sync = _in_sync(t, pick, stamps, tol)
         elif len(logdata.ranges) >= len(ids):
             pick = keep  # no usable times: scans pair with poses by order
         else:
             raise DataError(f"{len(logdata.ranges)} scans for {len(ids)} views and no timestamps to pair them",
                             path=log_path, hint="give each scan the timestamp of its view")
-        laser = LaserData(ranges=logdata.ranges[pick], angles=logdata.angles, max_range=logdata.max_range[pick])
+        ranges = logdata.ranges[pick].copy()
+        ranges[~in_sync] = np.nan               # no scan near this view: every reading invalid, no features
+        laser = LaserData(ranges=ranges, angles=logdata.angles, max_range=logdata.max_range[pick])
+        unsynced["laser"] = int((~in_sync).sum())
         files.append(log_path)
     if not cameras and laser is None:
         raise DataError("no camera folders and no laser.log", path=folder,
                         hint="a sequences folder holds camera subfolders of images and/or laser.log")
-    return Sequence(ids=ids, poses=poses, timestamps=stamps, cameras=cameras, laser=laser), files, skipped
+    for sensor, n in unsynced.items():
+        if n:
+            log.warning("%s: %d of %d views have no %s frame within %s s of their time; they get no %s features",
+                        folder, n, len(ids), sensor, tol, sensor)
+    return Sequence(ids=ids, poses=poses, timestamps=stamps, cameras=cameras, laser=laser), files, skipped, unsynced
 
 
 def _load_sequences(d: dict) -> Dataset:
     ref_dir = _existing(_require(d, "reference", "data_samples/floor/reference"), "reference", True)
     work_dir = _existing(_require(d, "working", "data_samples/floor/working"), "working", True)
-    ref, f1, s1 = _load_one_sequence(ref_dir, d)
-    work, f2, s2 = _load_one_sequence(work_dir, d)
+    ref, f1, s1, u1 = _load_one_sequence(ref_dir, d)
+    work, f2, s2, u2 = _load_one_sequence(work_dir, d)
     if set(ref.cameras) != set(work.cameras) or (ref.laser is None) != (work.laser is None):
         raise DataError(f"the working sequence has sensors {sorted(work.cameras) + (['laser'] if work.laser else [])}"
                         f" but the reference has {sorted(ref.cameras) + (['laser'] if ref.laser else [])}",
                         path=work_dir, hint="both sequences need the same cameras and laser")
     files = f1 + f2
-    if d.get("ground_truth"):
+    if d["ground_truth"]:
         files.append(_existing(d["ground_truth"], "ground_truth", False))
-    return Dataset("sequences", ref, work, files, [], s1 + s2)
+    stats = {f"unsynced_{role}_{sensor}": n for role, u in (("reference", u1), ("working", u2))
+             for sensor, n in u.items()}
+    return Dataset("sequences", ref, work, files, [], s1 + s2, stats)
 
 
 def list_input_files(d: dict) -> list[Path]:

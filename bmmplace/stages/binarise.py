@@ -7,7 +7,9 @@ The paper's three ways of making bits (Fig. 1a):
 * categorising — long lines by count and distance (Table I, ``laser/lines``);
 * discretising continuous values — scan area and principal dimensions (Table II,
   ``laser/boundary``), and the range distribution and polar occupancy (``laser/ranges``,
-  ``laser/polar``, the latter off by default: ``binarise.laser.polar.enabled``).
+  ``laser/polar``, the latter off by default).
+Every block can be switched off: ``binarise.vision.enabled`` (the camera SIFT blocks) and
+``binarise.laser.<lines|boundary|ranges|polar|hu>.enabled``.
 Databases are built on the reference sequence only; working views are matched against them
 and never add entries.
 """
@@ -36,7 +38,8 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) 
     seed = cfg["seed"]
     bcfg = cfg["binarise"]
     blocks: dict = {}
-    for name in sorted(ref["cameras"]):
+    cameras = sorted(ref["cameras"]) if bcfg["vision"]["enabled"] else []
+    for name in cameras:
         r = ref["cameras"][name]["descriptors"]
         w = work["cameras"][name]["descriptors"]
         res = _database_block(r, w, bcfg["vision"], seed, progress)
@@ -51,9 +54,10 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) 
         for block, (bits, names) in rb.items():
             blocks[block] = {"reference": sp.csr_matrix(bits.astype(bool)),
                              "working": sp.csr_matrix(wb[block][0].astype(bool)), "bit_names": list(names)}
-        hu_cfg = bcfg["laser"].get("hu")
-        if hu_cfg is not None and hu_cfg.get("enabled", True):
-            k = int(hu_cfg.get("invariants", 7))
+        hu_cfg = bcfg["laser"]["hu"]
+        if hu_cfg["enabled"]:
+            # Hu's first `invariants` (default.yaml: 4; h5-h7 flip sign on near-symmetric pieces).
+            k = hu_cfg["invariants"]
             db_cfg = {key: v for key, v in hu_cfg.items() if key not in ("invariants", "enabled")}
             res = _database_block([h[:, :k] for h in hu_vectors(ref["laser"]["features"])],
                                   [h[:, :k] for h in hu_vectors(work["laser"]["features"])],

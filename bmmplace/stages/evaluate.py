@@ -1,7 +1,9 @@
 """Stage ``evaluate``: matches + ground truth → ``metrics.json`` (and ``pr_curve.csv``).
 
 Ground truth comes from the views' poses (within ``evaluate.radius_m``), the log's loop
-edges, or a CSV (``groundtruth.build_truth``); the metrics — recall@k, the precision–recall
+edges, or a CSV (``groundtruth.build_truth``).  Pose truth needs every view's pose: a
+sequence whose poses are partly unknown (NaN) is a ``DataError`` naming the first such view
+when poses would be used, never a silent fall-back to no truth.  The metrics — recall@k, the precision–recall
 curve over the confidence, its area, recall at 100 % precision — from ``metrics``.
 """
 from __future__ import annotations
@@ -11,6 +13,7 @@ import logging
 import numpy as np
 
 from bmmplace import schema
+from bmmplace.errors import DataError
 from bmmplace.stages.extract import read_sequence
 from bmmplace.stages.match import read_matches
 
@@ -24,14 +27,32 @@ def load_truth(ctx, query_ids, place_ids):
         ref = read_sequence(f, "reference")
         work = read_sequence(f, "working")
         edges = [tuple(e) for e in f["truth/loop_edges"].asstr()[()].tolist()] if f["truth/loop_edges"].size else []
-    qp = np.asarray(work["poses"]) if np.isfinite(work["poses"]).all() else None
-    pp = np.asarray(ref["poses"]) if np.isfinite(ref["poses"]).all() else None
-    csv_path = ctx.cfg["dataset"].get("ground_truth")
-    if ctx.cfg["evaluate"].get("truth", "auto") == "auto" and qp is None and not edges and not csv_path:
+    csv_path = ctx.cfg["dataset"]["ground_truth"]
+    truth = ctx.cfg["evaluate"]["truth"]
+    uses_poses = truth == "poses" or (truth == "auto" and not csv_path)
+    qp = _known_poses(ctx, work, "working", uses_poses)
+    pp = _known_poses(ctx, ref, "reference", uses_poses)
+    if truth == "auto" and qp is None and not edges and not csv_path:
         return None, "none"
     return build_truth(ctx.cfg["evaluate"], query_ids=query_ids, place_ids=place_ids,
                        query_poses=qp, place_poses=pp, loop_edges=edges or None,
                        csv_path=csv_path)
+
+
+def _known_poses(ctx, seq: dict, role: str, needed: bool):
+    """The sequence's (n, 3) poses, or None when it has none; partly unknown poses are an error when needed."""
+    poses = np.asarray(seq["poses"], dtype=np.float64).reshape(-1, 3)
+    known = np.isfinite(poses).all(axis=1)
+    if known.all():
+        return poses
+    if not known.any() or not needed:
+        return None
+    first = int(np.flatnonzero(~known)[0])
+    raise DataError(f"{role} view {seq['ids'][first]!r} has no pose (NaN), and {int((~known).sum()) - 1} more of "
+                    f"{len(known)} {role} views: pose ground truth needs every view's pose",
+                    path=ctx.path("extract"),
+                    hint="give every view a pose in the dataset, or take ground truth from a CSV "
+                         "(dataset.ground_truth) or the loop edges (evaluate.truth: loops)")
 
 
 def run(ctx, prov: schema.Provenance) -> None:
@@ -54,11 +75,11 @@ def run(ctx, prov: schema.Provenance) -> None:
         return
     ecfg = ctx.cfg["evaluate"]
     metrics, curve = evaluate_matches(
-        m["log_posterior"], truth, p_new=m["p_new"] if ecfg.get("use_p_new", True) else None,
+        m["log_posterior"], truth, p_new=m["p_new"] if ecfg["use_p_new"] else None,
         radius_m=ecfg["radius_m"] if source.startswith("poses") else None,
-        ks=tuple(ecfg.get("recall_ks", (1, 5, 10))), return_curve=True)
+        ks=tuple(ecfg["recall_ks"]), return_curve=True)
     metrics["truth_source"] = source
-    if ecfg.get("combinations", False):
+    if ecfg["combinations"]:
         # Before metrics.json: a failure here leaves the stage to rerun, not a stale table.
         from bmmplace.evaluation.combinations import write_combinations
         write_combinations(ctx, truth=truth, source=source, cache_key=prov.key("metrics"))

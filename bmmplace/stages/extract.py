@@ -61,16 +61,23 @@ def _chunked(ctx, checkpoint_dir: Path, name: str, n: int, compute) -> dict:
 
 
 def _camera_arrays(paths, cfg: dict, on_bad: str, progress: bool) -> dict:
+    """SIFT of each view's frame; a view without a frame in sync (``None``) gets none and ok=False."""
     from bmmplace.features.vision import extract_sift
 
-    res = extract_sift(paths, cfg["extract"]["vision"], on_bad_input=on_bad, progress=progress)
-    counts = np.array([len(d) for d in res.descriptors], dtype=np.int64)
+    have = [i for i, p in enumerate(paths) if p is not None]
+    res = extract_sift([paths[i] for i in have], cfg["extract"]["vision"], on_bad_input=on_bad, progress=progress)
+    keypoints = [np.zeros((0, 6), np.float32)] * len(paths)
+    descriptors = [np.zeros((0, 128), np.float32)] * len(paths)
+    ok = np.zeros(len(paths), bool)
+    for j, i in enumerate(have):
+        keypoints[i], descriptors[i], ok[i] = res.keypoints[j], res.descriptors[j], res.ok[j]
+    counts = np.array([len(d) for d in descriptors], dtype=np.int64)
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    kp = np.concatenate(res.keypoints) if counts.sum() else np.zeros((0, 6), np.float32)
-    desc = np.concatenate(res.descriptors) if counts.sum() else np.zeros((0, 128), np.float32)
+    kp = np.concatenate(keypoints) if counts.sum() else np.zeros((0, 6), np.float32)
+    desc = np.concatenate(descriptors) if counts.sum() else np.zeros((0, 128), np.float32)
     skipped = np.asarray([f"{p}: {r}" for p, r in res.skipped], dtype=object)
     return {"keypoints": kp.astype(np.float32), "descriptors": desc.astype(np.float32),
-            "feature_offsets": offsets, "ok": np.asarray(res.ok, bool), "skipped": skipped}
+            "feature_offsets": offsets, "ok": ok, "skipped": skipped}
 
 
 def _laser_arrays(seq: Sequence, cfg: dict, start: int, stop: int, progress: bool) -> dict:
@@ -119,7 +126,7 @@ def run(ctx, prov: schema.Provenance) -> None:
             g.create_dataset("timestamps", data=np.asarray(seq.timestamps, dtype=np.float64))
             for name, arr in cams.items():
                 c = g.create_group(f"camera/{name}")
-                schema.write_strings(c, "files", [str(p) for p in seq.cameras[name]])
+                schema.write_strings(c, "files", ["" if p is None else str(p) for p in seq.cameras[name]])
                 for key in ("keypoints", "descriptors"):
                     kg = c.create_group(key)
                     kg.create_dataset("data", data=arr[key], compression="gzip" if arr[key].size > 4096 else None)

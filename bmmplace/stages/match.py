@@ -22,7 +22,7 @@ log = logging.getLogger(__name__)
 def match_config(cfg: dict, n_places: int) -> dict:
     """The ``match`` section as ``posterior.match_views`` takes it (a file prior read in)."""
     mcfg = dict(cfg["match"])
-    if mcfg.get("prior") == "file":
+    if mcfg["prior"] == "file":
         mcfg["prior_weights"] = _read_prior_file(mcfg["prior_file"], n_places)
     return mcfg
 
