@@ -258,7 +258,7 @@ def test_threshold_ladders_are_thermometers(cfg):
         assert np.all(t[:, :, 1:] <= t[:, :, :-1]) and t[:, :, 0].any()
     assert B["laser/polar"][1][1].endswith(">= 10 %")
     with pytest.raises(ConfigError, match="binarise.laser.ranges.soft must be true or false"):
-        config.load(None, ["binarise.laser.ranges.soft=yes"])
+        config.load(None, ["binarise.laser.ranges.soft=sometimes"])
 
 
 def test_features_without_soft_histogram_are_a_clean_error(cfg):
