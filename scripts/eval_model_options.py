@@ -2,8 +2,10 @@
 
 Each row changes one option from the defaults (``bmmplace/default.yaml``): method em / vb,
 prior uniform / sequence, noise estimated / none, weighting none / per-bit / learnt.  The
-FIM of each data set is read from its run directory (built there by the pipeline up to
-build-fim when missing); train-em, match and evaluate run in this process.
+FIM of each data set is read from its run directory, after the pipeline has brought it up to
+date there (the stages' own cache check: missing or stale artifacts are rebuilt); train-em,
+match and evaluate run in this process through the stages' own code (``train_em.fit_model``,
+``match.match_config``), and p_new enters the scores only when ``evaluate.use_p_new`` says so.
 
 Also printed:
   * p_new: the AUC of p_new separating working views with no true place from those with one
@@ -32,9 +34,10 @@ from bmmplace import config, schema  # noqa: E402
 from bmmplace.stages.evaluate import load_truth  # noqa: E402
 from bmmplace.stages.build_fim import read_fim  # noqa: E402
 from bmmplace.evaluation.metrics import evaluate_matches  # noqa: E402
-from bmmplace.model.mixture import BernoulliMixture  # noqa: E402
 from bmmplace.pipeline import Context, run_all  # noqa: E402
 from bmmplace.model.posterior import match_views  # noqa: E402
+from bmmplace.stages.match import match_config  # noqa: E402
+from bmmplace.stages.train_em import fit_model  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "datasets"
 DATASETS = {
@@ -76,9 +79,8 @@ def load(name: str, runs: Path):
     cfg_file, sets = DATASETS[name]
     cfg = config.load(ROOT / cfg_file, sets)
     ctx = Context(cfg=cfg, run_dir=runs / name, progress=False)
-    if not ctx.path("build-fim").exists():
-        ctx.run_dir.mkdir(parents=True, exist_ok=True)
-        run_all(ctx, until="build-fim")
+    ctx.run_dir.mkdir(parents=True, exist_ok=True)
+    run_all(ctx, until="build-fim")             # skips what is up to date, rebuilds what is stale
     with schema.open_artifact(ctx.path("build-fim"), "fim") as f:
         d = read_fim(f)
     truth, source = load_truth(ctx, d["query_ids"], d["place_ids"])
@@ -88,20 +90,20 @@ def load(name: str, runs: Path):
 
 
 def fit_match(cfg, X, Q, blocks, model_over, match_over):
-    mc = {**cfg["model"], **model_over}
-    m = BernoulliMixture.from_config(mc, seed=cfg["seed"])
+    run_cfg = {**cfg, "model": {**cfg["model"], **model_over}, "match": {**cfg["match"], **match_over}}
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        m.fit(X, blocks=blocks)
+        m, Z = fit_model(X, blocks, run_cfg)
     t_fit = time.perf_counter() - t0
-    out = match_views(m, m.predict_proba(X), Q, {**cfg["match"], **match_over})
+    out = match_views(m, Z, Q, match_config(run_cfg, X.shape[0]))
     return out, t_fit
 
 
 def score(out, truth, cfg, source):
     radius = cfg["evaluate"]["radius_m"] if source.startswith("poses") else None
-    met = evaluate_matches(out["log_posterior"], truth, p_new=out["p_new"], radius_m=radius)
+    p_new = out["p_new"] if cfg["evaluate"]["use_p_new"] else None
+    met = evaluate_matches(out["log_posterior"], truth, p_new=p_new, radius_m=radius)
     return met["recall_at_1"], met["auc_pr"]
 
 

@@ -214,3 +214,65 @@ def test_campus_one_camera(tmp_path):
     assert [r["name"] for r in rows] == ["camera1", "cosine (camera1)", "jaccard (camera1)", "tfidf (camera1)",
                                          "tfidf-l1 (camera1)"]
     assert all(int(r["n_queries"]) == 5 for r in rows)
+
+
+# --------------------------------------------------------------------------- failures
+
+def _tiny_run(run):
+    import scipy.sparse as sp
+
+    from bmmplace import schema
+
+    rng = np.random.default_rng(0)
+    fim = sp.csr_matrix(rng.random((12, 6)) < 0.4)          # 12 bits x 6 places
+    work = sp.csr_matrix(rng.random((12, 4)) < 0.4)         # the same rows x 4 queries
+    blocks = ["laser/lines"] * 6 + ["laser/boundary"] * 6
+
+    def fill_fim(f):
+        schema.write_csr(f, "fim", fim)
+        schema.write_csr(f, "working", work)
+        for key, values in (("sensor", ["laser"] * 12), ("feature_type", [b.split("/")[1] for b in blocks]),
+                            ("feature_name", [f"bit {i}" for i in range(12)]), ("feature_block", blocks),
+                            ("block_names", ["laser/boundary", "laser/lines"]),
+                            ("place_ids", [str(i) for i in range(6)]), ("query_ids", [str(i) for i in range(4)])):
+            schema.write_strings(f, key, values)
+
+    def fill_matches(g):
+        schema.write_strings(g, "query_ids", [str(i) for i in range(4)])
+        schema.write_strings(g, "place_ids", [str(i) for i in range(6)])
+        g.create_dataset("log_posterior", data=np.log(np.full((4, 6), 1 / 6)))
+        g.create_dataset("best_place", data=np.zeros(4, np.int64))
+        g.create_dataset("confidence", data=np.full(4, 1 / 6))
+        g.create_dataset("p_new", data=np.zeros(4))
+
+    run.mkdir()
+    schema.write_artifact(run / "fim.h5", "fim", schema.Provenance({}, {}), fill_fim)
+    schema.write_artifact(run / "matches.h5", "matches", schema.Provenance({}, {}), fill_matches)
+
+
+def test_an_unexpected_error_in_a_subset_fit_propagates(tmp_path, monkeypatch):
+    from bmmplace import config
+    from bmmplace.evaluation import combinations
+    from bmmplace.pipeline import Context
+
+    _tiny_run(tmp_path / "run")
+    ctx = Context(cfg=config.load(None, ["evaluate.baselines=[]"]), run_dir=tmp_path / "run", progress=False)
+
+    def broken(*args, **kwargs):
+        raise FloatingPointError("overflow in the E-step")
+
+    monkeypatch.setattr(combinations, "_fit_and_match", broken)
+    truth = np.eye(4, 6, dtype=bool)
+    with pytest.raises(FloatingPointError, match="overflow"):
+        combinations.write_combinations(ctx, truth=truth, source="poses", cache_key="k")
+    assert not (tmp_path / "run" / "combinations.csv").exists()
+
+
+def test_only_a_subset_that_cannot_be_fitted_becomes_a_failed_row():
+    import scipy.sparse as sp
+
+    from bmmplace.evaluation.combinations import unfittable
+
+    assert unfittable(sp.csr_matrix((5, 0), dtype=bool)) == "no bits in these blocks"
+    assert unfittable(sp.csr_matrix((5, 3), dtype=bool)) == "no reference view has a bit set in these blocks"
+    assert unfittable(sp.csr_matrix(np.eye(5, 3, dtype=bool))) is None

@@ -85,3 +85,50 @@ def test_image_folders_ignore_subfolders(tmp_path, campus):
     d = load_dataset(_cfg(kind="image-folders", reference=campus, working=campus / "holdout"))
     assert len(d.reference) == 20 and len(d.working) == 5
     assert d.working.ids[0] == "P1070492.png"
+
+
+def _sequence(folder, view_times, image_times):
+    folder.mkdir(parents=True)
+    rows = [f"{i},{t},{float(i)},0.0,0.0" for i, t in enumerate(view_times)]
+    (folder / "poses.csv").write_text("view,timestamp,x,y,theta\n" + "\n".join(rows) + "\n")
+    cam = folder / "camera1"
+    cam.mkdir()
+    for t in image_times:
+        (cam / f"{t:012.6f}.png").write_bytes(b"")      # pairing looks at names only
+
+
+def test_a_gap_in_a_camera_stream_leaves_those_views_without_an_image(tmp_path, caplog):
+    # Views every 0.5 s; the working camera stops after 1.0 s.  Nearest-in-time alone would
+    # give views 3-5 the 1.0 s frame; within sync_tolerance_s they get none, and are counted.
+    times = [0.0, 0.5, 1.0, 1.5, 2.0, 2.5]
+    _sequence(tmp_path / "ref", times, times)
+    _sequence(tmp_path / "work", times, [0.02, 0.5, 1.0])
+    d = load_dataset(_cfg(kind="sequences", reference=tmp_path / "ref", working=tmp_path / "work"))
+    work = d.working.cameras["camera1"]
+    assert [p.name if p else None for p in work] == ["00000.020000.png", "00000.500000.png", "00001.000000.png",
+                                                     None, None, None]
+    assert all(p is not None for p in d.reference.cameras["camera1"])
+    assert d.stats["unsynced_working_camera1"] == 3 and d.stats["unsynced_reference_camera1"] == 0
+    assert "3 of 6 views have no camera1 frame" in caplog.text
+    # null: no limit (the old nearest-in-time pairing)
+    d = load_dataset(_cfg(kind="sequences", reference=tmp_path / "ref", working=tmp_path / "work",
+                          sync_tolerance_s="null"))
+    assert [p.name for p in d.working.cameras["camera1"]][3:] == ["00001.000000.png"] * 3
+    assert d.stats["unsynced_working_camera1"] == 0
+    # a tighter tolerance also drops the 0.02 s frame of view 0
+    d = load_dataset(_cfg(kind="sequences", reference=tmp_path / "ref", working=tmp_path / "work",
+                          sync_tolerance_s=0.01))
+    assert d.working.cameras["camera1"][0] is None and d.stats["unsynced_working_camera1"] == 4
+
+
+def test_a_view_without_a_frame_in_sync_gets_no_sift_and_is_not_ok(tmp_path):
+    from bmmplace.stages.extract import _camera_arrays
+
+    img = tmp_path / "a.png"
+    rng = np.random.default_rng(0)
+    cv2.imwrite(str(img), cv2.GaussianBlur(rng.integers(0, 255, (120, 160), dtype=np.uint8), (5, 5), 0))
+    arrays = _camera_arrays([img, None, img], config.defaults(), "fail", False)
+    counts = np.diff(arrays["feature_offsets"])
+    assert arrays["ok"].tolist() == [True, False, True]
+    assert counts[1] == 0 and counts[0] == counts[2] > 0
+    assert len(arrays["descriptors"]) == counts.sum()

@@ -292,3 +292,42 @@ def test_split_laser_logs_have_revisits_within_3m(name, n_scans, n_with_place):
                  poses[half:, None, 1] - poses[None, :half, 1])
     np.testing.assert_array_equal(truth, d <= 3.0)
     assert int(truth.any(axis=1).sum()) == n_with_place
+
+
+# --------------------------------------------------------------------------- the evaluate stage
+
+def _features_h5(run, ref_poses, work_poses):
+    from bmmplace import schema
+
+    def fill(f):
+        for role, poses in (("reference", ref_poses), ("working", work_poses)):
+            g = f.create_group(role)
+            schema.write_strings(g, "ids", [f"{role[0]}{i}" for i in range(len(poses))])
+            g.create_dataset("poses", data=np.asarray(poses, dtype=np.float64))
+            g.create_dataset("timestamps", data=np.arange(len(poses), dtype=np.float64))
+        t = f.create_group("truth")
+        t.create_dataset("loop_edges", data=np.zeros((0, 2), dtype=object), dtype=schema.STR, shape=(0, 2))
+        schema.write_strings(f, "skipped", [])
+
+    run.mkdir(exist_ok=True)
+    schema.write_artifact(run / "features.h5", "features", schema.Provenance({}, {}), fill)
+
+
+def test_a_nan_pose_is_an_error_naming_the_view_not_a_silent_loss_of_truth(tmp_path):
+    from bmmplace import config
+    from bmmplace.pipeline import Context
+    from bmmplace.stages.evaluate import load_truth
+
+    nan = float("nan")
+    ctx = Context(cfg=config.defaults(), run_dir=tmp_path)
+    ref = [[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]]
+    _features_h5(tmp_path, ref, [[0.5, 0.0, 0.0], [nan, nan, nan], [9.0, 0.0, 0.0]])
+    with pytest.raises(DataError, match=r"working view 'w1' has no pose \(NaN\), and 0 more of 3"):
+        load_truth(ctx, ["w0", "w1", "w2"], ["r0", "r1"])
+    # Every pose known: pose truth.
+    _features_h5(tmp_path, ref, [[0.5, 0.0, 0.0], [9.0, 0.0, 0.0]])
+    truth, source = load_truth(ctx, ["w0", "w1"], ["r0", "r1"])
+    assert source == "poses" and truth.tolist() == [[True, False], [False, True]]
+    # No pose at all (an image folder): no pose truth, and no error.
+    _features_h5(tmp_path, [[nan] * 3] * 2, [[nan] * 3] * 2)
+    assert load_truth(ctx, ["w0", "w1"], ["r0", "r1"]) == (None, "none")

@@ -351,3 +351,16 @@ def test_polar_is_off_and_every_block_can_be_switched_off(cfg):
         assert f"laser/{block}" not in laser_bits(F, off)
     on = config.section_defaults("binarise.laser", {"polar": {"enabled": True}})
     assert "laser/polar" in laser_bits(F, on)
+
+
+def test_hu_and_the_camera_blocks_switch_off_from_the_config(cfg):
+    from bmmplace.stages.binarise import compute_blocks
+
+    seq = {"cameras": {}, "laser": {"features": feats(np.stack([room(), room()]), cfg[0])}}
+    blocks = compute_blocks(seq, seq, config.load(None, []))
+    assert set(blocks) == {"laser/boundary", "laser/hu", "laser/lines", "laser/ranges"}
+    off = config.load(None, ["binarise.laser.hu.enabled=false", "binarise.laser.lines.enabled=false"])
+    assert set(compute_blocks(seq, seq, off)) == {"laser/boundary", "laser/ranges"}
+    # Hu's first `invariants` (the schema's 4) are what the database matches on.
+    db = compute_blocks(seq, seq, config.load(None, []))["laser/hu"]["database"]
+    assert np.asarray(db["entries"]).shape[1] == config.Config().binarise.laser.hu.invariants == 4
