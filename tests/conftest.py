@@ -1,9 +1,17 @@
-"""Shared fixtures: where the real data lives, and small run helpers."""
+"""Shared fixtures: where the real data lives, and small run helpers; the Hypothesis profiles."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# CI (CI=true): the same examples on every run, so a red build is reproducible and never flaky;
+# locally Hypothesis keeps exploring new examples.
+settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
+if os.environ.get("CI") == "true":
+    settings.load_profile("ci")
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "datasets"

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import csv
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,9 +12,8 @@ from bmmplace.cli import cli
 from bmmplace.evaluation.combinations import choose_queries, plan_subsets, read_combinations, subset_name
 from bmmplace.errors import ConfigError
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
-INTEL = SHARED / "laser" / "intel-corrected.log.gz"
-CAMPUS = SHARED / "images" / "campus"
+from conftest import CAMPUS, INTEL
+
 
 LASER = ["laser/boundary", "laser/hu", "laser/lines", "laser/polar", "laser/ranges"]
 ALL = ["camera1/sift", "camera2/sift", *LASER]

@@ -176,19 +176,25 @@ def test_sigkill_during_extract_resumes_from_checkpoints(tmp_path):
 # --------------------------------------------------------------------------- concurrency
 
 def test_two_runs_on_one_run_dir_never_both_write(killian_reference, tmp_path):
+    # The second run starts once the first has taken the lock and is running a stage, so the
+    # two overlap for certain: RunLock (no wait) must refuse the second, and the first finishes
+    # as if alone.
     run = tmp_path / "run"
-    procs = [subprocess.Popen(bmm(*killian_args(run), "-q"), cwd=ROOT, stderr=subprocess.PIPE,
-                              stdout=subprocess.DEVNULL, text=True) for _ in range(2)]
-    results = [(p.wait(timeout=300), p.stderr.read()) for p in procs]
-    for p in procs:
-        p.stderr.close()
-    codes = sorted(code for code, _ in results)
-    assert codes in ([0, 1], [0, 0]), results
-    if codes == [0, 1]:
-        loser = next(err for code, err in results if code == 1)
-        winner = next(p for p, (code, _) in zip(procs, results) if code == 0)
-        assert loser.strip() == (f"Error: {run}: run directory is in use by process {winner.pid} "
-                                 "(wait for it to finish, or use another -o/--out)")
+    first = subprocess.Popen(bmm(*killian_args(run)), cwd=ROOT, stderr=subprocess.PIPE,
+                             stdout=subprocess.DEVNULL, text=True)
+    seen = []
+    for line in first.stderr:
+        seen.append(line)
+        if RUNNING.search(line):
+            break
+    assert first.poll() is None, "".join(seen)
+    second = subprocess.run(bmm(*killian_args(run), "-q"), cwd=ROOT, capture_output=True, text=True, timeout=300)
+    seen += first.stderr.read()
+    first.stderr.close()
+    assert first.wait(timeout=300) == 0, "".join(seen)
+    assert second.returncode == 1, second.stderr
+    assert second.stderr.strip() == (f"Error: {run}: run directory is in use by process {first.pid} "
+                                     "(wait for it to finish, or use another -o/--out)")
     assert check_run_dir(run) == sorted(FILES)
     np.testing.assert_array_equal(log_posterior(run), log_posterior(killian_reference))
 

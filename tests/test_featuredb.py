@@ -1,5 +1,4 @@
 """Tests of the Algorithm 1 feature database, matching, presence bits and pruning."""
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -9,7 +8,7 @@ from scipy.spatial.distance import cdist
 from bmmplace.errors import ConfigError, DataError
 from bmmplace.features.featuredb import FeatureDatabase, binarise_descriptors
 
-CAMPUS = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "images" / "campus"
+from conftest import CAMPUS
 
 
 def literal_algorithm1(batches, match_distance, ratio):

@@ -158,3 +158,13 @@ def test_yaml_aliases_are_no_way_round_validation(tmp_path):
     p.write_text("model: &m {max_iter: 5}\nmatch: *m\n")
     with pytest.raises(BmmError, match="unknown key 'match.max_iter'"):
         config.load(p)
+
+
+def test_ci_profile_derandomizes_hypothesis():
+    import os
+
+    from hypothesis import settings as current
+    profile = current.get_profile("ci")
+    assert profile.derandomize and profile.database is None
+    if os.environ.get("CI") == "true":
+        assert current.default.derandomize and FUZZ.derandomize

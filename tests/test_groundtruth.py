@@ -11,8 +11,7 @@ from bmmplace.errors import ConfigError, DataError
 from bmmplace.evaluation.groundtruth import (build_truth, match_view_id, truth_from_csv, truth_from_edges,
                                   truth_from_poses)
 
-DATASETS = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
-CAMPUS = DATASETS / "images" / "campus"
+from conftest import CAMPUS, SHARED
 
 
 # --------------------------------------------------------------------------- poses
@@ -281,7 +280,7 @@ def _flaser_poses(path: Path) -> np.ndarray:
 
 @pytest.mark.parametrize("name, n_scans, n_with_place", [("intel", 910, 355), ("aces", 440, 75)])
 def test_split_laser_logs_have_revisits_within_3m(name, n_scans, n_with_place):
-    path = DATASETS / "laser" / f"{name}-corrected.log.gz"
+    path = SHARED / "laser" / f"{name}-corrected.log.gz"
     if not path.exists():
         pytest.skip("shared datasets absent")
     poses = _flaser_poses(path)

@@ -12,8 +12,10 @@ from bmmplace import config
 from bmmplace.errors import ConfigError, DataError
 from bmmplace.features.laser import extract_laser_features, hu_invariants, hu_vectors, laser_bits
 
+from conftest import SHARED
+
 ANGLES = -math.pi / 2 + math.pi / 180 * np.arange(180)      # 1 deg, -90..+89, as the real logs
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "laser"
+DATA = SHARED / "laser"
 
 
 @pytest.fixture

@@ -4,7 +4,6 @@ from __future__ import annotations
 import gzip
 import math
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +11,9 @@ import pytest
 from bmmplace.errors import ConfigError, DataError
 from bmmplace.io.laserlog import is_laser_log, read_laser_log
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "laser"
+from conftest import SHARED
+
+DATA = SHARED / "laser"
 
 
 def flaser(ranges, pose=(1.0, 2.0, 0.5), ts=10.0):

@@ -13,9 +13,8 @@ from click.testing import CliRunner
 from bmmplace.cli import cli
 from bmmplace.evaluation.report import plot_fim, plot_posteriors, plot_pr_curves, plot_trajectory
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
-INTEL = SHARED / "laser" / "intel-corrected.log.gz"
-CAMPUS = SHARED / "images" / "campus"
+from conftest import CAMPUS, INTEL
+
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 

@@ -208,9 +208,23 @@ def test_sift_matches_the_same_place_not_a_far_one():
         assert n_ratio(w, desc("reference", ref[near, 1])) > 2 * n_ratio(w, desc("reference", ref[far, 1]))
 
 
+_PICTURES = (".jpg", ".png")
+
+
 @needs_sample
 @pytest.mark.slow
-def test_committed_sample_regenerates_byte_identically(tmp_path):
-    # JPEG bytes depend on the libjpeg build of OpenCV: this holds with the pinned environment.
+def test_committed_sample_regenerates(tmp_path):
+    # Text files (poses, laser logs) byte for byte.  Encoded pictures depend on the libjpeg /
+    # libpng build of the installed OpenCV (not pinned), so they are compared decoded: the
+    # simulator draws the same pixels, and the encoders may differ by rounding only.
     ms.make_sample(tmp_path, seed=0, views=120, progress=False)
-    assert _digest(tmp_path) == _digest(SAMPLE)
+    new, old = _digest(tmp_path), _digest(SAMPLE)
+    assert new.keys() == old.keys()
+    text = [k for k in old if not k.endswith(_PICTURES)]
+    assert text and all(new[k] == old[k] for k in text)
+    for k in old:
+        if k.endswith(_PICTURES):
+            a = cv2.imread(str(tmp_path / k), cv2.IMREAD_UNCHANGED).astype(np.int16)
+            b = cv2.imread(str(SAMPLE / k), cv2.IMREAD_UNCHANGED).astype(np.int16)
+            assert a.shape == b.shape, k
+            assert np.abs(a - b).mean() < 1.0 and np.abs(a - b).max() <= 32, k

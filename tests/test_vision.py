@@ -8,7 +8,8 @@ import pytest
 from bmmplace.errors import ConfigError, DataError
 from bmmplace.features.vision import PCA, extract_sift, list_images, read_gray
 
-CAMPUS = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "images" / "campus"
+from conftest import CAMPUS
+
 CFG = {"n_features": 50, "resize_max_side": None, "contrast_threshold": 0.04,
        "edge_threshold": 10.0, "sigma": 1.6}
 

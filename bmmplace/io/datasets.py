@@ -301,7 +301,7 @@ def _load_one_sequence(folder: Path, d: dict) -> tuple[Sequence, list[Path], lis
         times = np.array([_image_time(p) for p in images])
         pick = _nearest(times, stamps)
         ok = _in_sync(times, pick, stamps, tol)
-        cameras[sub.name] = [images[i] if o else None for i, o in zip(pick, ok)]
+        cameras[sub.name] = [images[i] if o else None for i, o in zip(pick, ok, strict=True)]
         unsynced[sub.name] = int((~ok).sum())
         files.extend(sorted({p for p in cameras[sub.name] if p is not None}))
     laser = None
