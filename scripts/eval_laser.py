@@ -90,7 +90,7 @@ def evaluate_log(name: str, run_root: Path, sets: list[str], progress: bool = Fa
         work_hist = read_sequence(f, "working")["laser"]["features"]["range_hist"]
     truth, _source = load_truth(ctx, work_ids, ref_ids)
     radius = cfg["evaluate"]["radius_m"]
-    use_p_new = cfg["evaluate"].get("use_p_new", True)
+    use_p_new = cfg["evaluate"]["use_p_new"]
     laser = [b for b in blocks if b.startswith("laser/")]
     rows = []
 

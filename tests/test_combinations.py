@@ -104,6 +104,7 @@ def _csv(run):
         return list(csv.DictReader(fh))
 
 
+@pytest.mark.slow
 def test_table_has_one_row_per_subset_and_baseline(intel_run):
     rows = _csv(intel_run)
     fim_blocks = sorted({r["blocks"] for r in rows if r["method"] == "mixture"})
@@ -124,6 +125,7 @@ def test_table_has_one_row_per_subset_and_baseline(intel_run):
     assert sum(1 for line in md.splitlines() if line.startswith("| ")) == len(rows) + 1
 
 
+@pytest.mark.slow
 def test_full_set_row_is_the_run(intel_run):
     rows = _csv(intel_run)
     metrics = json.loads((intel_run / "metrics.json").read_text())
@@ -137,6 +139,7 @@ def test_full_set_row_is_the_run(intel_run):
     assert sum(int(r["n_bits"]) for r in singles) == int(run_row[0]["n_bits"])
 
 
+@pytest.mark.slow
 def test_subset_row_equals_a_run_on_those_blocks(intel_run, tmp_path):
     """A combination row is what train-em, match and evaluate give with fim.blocks set to it."""
     out = tmp_path / "ranges"
@@ -148,6 +151,7 @@ def test_subset_row_equals_a_run_on_those_blocks(intel_run, tmp_path):
         assert float(row[k]) == pytest.approx(metrics[k], abs=1e-12), k
 
 
+@pytest.mark.slow
 def test_stored_arrays(intel_run):
     c = read_combinations(intel_run)
     n = len(c["rows"])
@@ -169,6 +173,7 @@ def test_stored_arrays(intel_run):
     assert c["cache_key"] == json.loads((intel_run / "metrics.json").read_text())["provenance"]["cache_key"]
 
 
+@pytest.mark.slow
 def test_explicit_units_and_per_subset_baselines_rerun_only_evaluate(intel_run, tmp_path):
     import shutil
     run = tmp_path / "copy"
@@ -189,6 +194,7 @@ def test_explicit_units_and_per_subset_baselines_rerun_only_evaluate(intel_run, 
         ("jaccard (laser/lines+polar)", "jaccard"), ("jaccard (laser)", "jaccard")]
 
 
+@pytest.mark.slow
 def test_bad_baseline_name_is_a_usage_error(intel_run, tmp_path):
     import shutil
     run = tmp_path / "copy"
@@ -201,6 +207,7 @@ def test_bad_baseline_name_is_a_usage_error(intel_run, tmp_path):
                                   "(choose from cosine, jaccard, tfidf, tfidf-l1)")
 
 
+@pytest.mark.slow
 def test_campus_one_camera(tmp_path):
     if not CAMPUS.exists():
         pytest.skip(f"{CAMPUS} is not available")

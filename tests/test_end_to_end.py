@@ -4,12 +4,16 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from click.testing import CliRunner
 
 from bmmplace import schema
 from bmmplace.cli import cli
 
 from conftest import INTEL, SAMPLE, need
+
+# Whole runs on a real log and on the 2 x 120-view sample: minutes, not seconds (`make test-fast` skips them).
+pytestmark = pytest.mark.slow
 
 METRIC_KEYS = ("recall_at_1", "auc_pr", "recall_at_100_precision", "n_queries", "n_queries_with_match",
                "n_places", "radius_m")

@@ -123,6 +123,7 @@ def killian_reference(tmp_path_factory):
 
 # --------------------------------------------------------------------------- SIGKILL
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stage, after", [("binarise", 0.0), ("train-em", 0.1), ("match", 0.0), ("evaluate", 0.0)])
 def test_sigkill_during_a_stage_then_resume(killian_reference, tmp_path, stage, after):
     run = tmp_path / "run"
@@ -142,6 +143,7 @@ def test_sigkill_during_a_stage_then_resume(killian_reference, tmp_path, stage, 
     np.testing.assert_array_equal(log_posterior(run), log_posterior(killian_reference))
 
 
+@pytest.mark.slow
 def test_sigkill_during_extract_resumes_from_checkpoints(tmp_path):
     campus = need(CAMPUS)
     args = ["extract", "-c", "configs/image-folders.yaml", "--set", f"dataset.reference={campus}",
@@ -175,6 +177,7 @@ def test_sigkill_during_extract_resumes_from_checkpoints(tmp_path):
 
 # --------------------------------------------------------------------------- concurrency
 
+@pytest.mark.slow
 def test_two_runs_on_one_run_dir_never_both_write(killian_reference, tmp_path):
     # The second run starts once the first has taken the lock and is running a stage, so the
     # two overlap for certain: RunLock (no wait) must refuse the second, and the first finishes
@@ -217,6 +220,7 @@ def _small_run(tmp_path: Path) -> tuple[list[str], Path]:
     return args, run
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("limit", ["tiny", "below-largest"])
 def test_disk_full_is_one_clean_error_and_keeps_previous_artifacts(tmp_path, limit):
     args, run = _small_run(tmp_path)
@@ -241,6 +245,7 @@ def test_disk_full_is_one_clean_error_and_keeps_previous_artifacts(tmp_path, lim
         assert after[name] is not None, name
 
 
+@pytest.mark.slow
 def test_read_only_run_dir(tmp_path):
     args, run = _small_run(tmp_path)
     before = {name: (run / name).read_bytes() for name in FILES}

@@ -37,6 +37,7 @@ def campus_run(tmp_path_factory):
     return run
 
 
+@pytest.mark.slow
 def test_run_writes_every_artifact_with_provenance(campus_run):
     for name in FILES:
         assert (campus_run / name).exists(), name
@@ -49,6 +50,7 @@ def test_run_writes_every_artifact_with_provenance(campus_run):
         assert f["fim"]["shape"][1] == 20
 
 
+@pytest.mark.slow
 def test_second_run_skips_every_stage(campus_run, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(campus_run, run)
@@ -59,6 +61,7 @@ def test_second_run_skips_every_stage(campus_run, tmp_path):
     assert {n: (run / n).stat().st_mtime_ns for n in FILES} == before
 
 
+@pytest.mark.slow
 def test_changing_a_binarise_value_reruns_binarise_and_after_only(campus_run, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(campus_run, run)
@@ -71,6 +74,7 @@ def test_changing_a_binarise_value_reruns_binarise_and_after_only(campus_run, tm
         assert new[name] != old[name], name
 
 
+@pytest.mark.slow
 def test_changing_a_model_value_leaves_upstream_alone(campus_run, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(campus_run, run)
@@ -81,6 +85,7 @@ def test_changing_a_model_value_leaves_upstream_alone(campus_run, tmp_path):
     assert [new[n] == old[n] for n in FILES] == [True, True, True, False, False, False]
 
 
+@pytest.mark.slow
 def test_force_reruns(campus_run, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(campus_run, run)
@@ -92,6 +97,7 @@ def test_force_reruns(campus_run, tmp_path):
     assert pipeline.artifact_key(run / "fim.h5") == pipeline.artifact_key(campus_run / "fim.h5")
 
 
+@pytest.mark.slow
 def test_stale_upstream_is_refused_with_the_stage_to_rerun(campus_run, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(campus_run, run)
@@ -103,6 +109,7 @@ def test_stale_upstream_is_refused_with_the_stage_to_rerun(campus_run, tmp_path)
     assert "fim.h5 is stale: binary.h5 changed since it was made (rerun `bmmplace build-fim`" in res.stderr
 
 
+@pytest.mark.slow
 def test_changing_an_input_file_reruns_extract(tmp_path):
     c = need(CAMPUS)
     ref = tmp_path / "ref"
@@ -146,6 +153,7 @@ def test_second_process_on_the_same_run_dir_fails_at_once(tmp_path):
         assert (run / ".lock").read_text().strip() == str(os.getpid())
 
 
+@pytest.mark.slow
 def test_same_config_gives_identical_artifacts(campus_run, tmp_path):
     import h5py
     import numpy as np
@@ -162,6 +170,7 @@ def test_same_config_gives_identical_artifacts(campus_run, tmp_path):
                 np.testing.assert_array_equal(a[n][()], b[n][()], err_msg=f"{name}:{n}")
 
 
+@pytest.mark.slow
 def test_unlabelled_image_folders_still_match(tmp_path):
     import json
     c = need(CAMPUS)

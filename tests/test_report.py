@@ -84,6 +84,7 @@ def intel_run(tmp_path_factory):
     return out, res
 
 
+@pytest.mark.slow
 def test_report_files_are_real_pictures(intel_run):
     run, _ = intel_run
     rep = run / "report"
@@ -97,6 +98,7 @@ def test_report_files_are_real_pictures(intel_run):
     assert png_size(rep / posts[0])[1] > 1500
 
 
+@pytest.mark.slow
 def test_html_links_only_files_that_exist(intel_run):
     run, _ = intel_run
     page = parse(run / "report" / "report.html")
@@ -114,6 +116,7 @@ def test_html_links_only_files_that_exist(intel_run):
     assert "laser/boundary+hu+lines" in text and "tfidf-l1 (laser)" in text
 
 
+@pytest.mark.slow
 def test_report_command_prints_the_table_and_the_path(intel_run):
     run, res = intel_run
     lines = res.output.strip().splitlines()
@@ -122,6 +125,7 @@ def test_report_command_prints_the_table_and_the_path(intel_run):
     assert sum(1 for line in lines if line.startswith("| laser")) == 12
 
 
+@pytest.mark.slow
 def test_queries_by_id_and_position(intel_run, tmp_path):
     run = tmp_path / "copy"
     shutil.copytree(intel_run[0], run)
@@ -134,6 +138,7 @@ def test_queries_by_id_and_position(intel_run, tmp_path):
     assert res.stderr.strip() == "Error: config: working view position 500 is out of range (give positions 0..99)"
 
 
+@pytest.mark.slow
 def test_stale_table_is_left_out(intel_run, tmp_path):
     run = tmp_path / "copy"
     shutil.copytree(intel_run[0], run)
@@ -162,6 +167,7 @@ def test_report_errors(tmp_path):
                                   f"(run `bmmplace run -o {tmp_path / 'empty'}` (or `bmmplace evaluate`) first)")
 
 
+@pytest.mark.slow
 def test_campus_without_poses_or_combinations(tmp_path):
     if not CAMPUS.exists():
         pytest.skip(f"{CAMPUS} is not available")
@@ -208,6 +214,7 @@ def test_plot_functions_on_synthetic_data(tmp_path):
     assert_real_picture(plot_trajectory(tmp_path / "t.png", ref, ref[:40] + [0, 1, 0], best, t, title="synthetic"))
 
 
+@pytest.mark.slow
 def test_unlabelled_image_folders(tmp_path):
     """No ground truth at all: the report still draws the FIM and the posteriors."""
     if not CAMPUS.exists():

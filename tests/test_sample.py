@@ -57,6 +57,7 @@ def small(tmp_path_factory):
     return a, b
 
 
+@pytest.mark.slow
 def test_same_seed_writes_byte_identical_files(small):
     a, b = small
     da, db = _digest(a), _digest(b)
@@ -64,6 +65,7 @@ def test_same_seed_writes_byte_identical_files(small):
     assert da == db
 
 
+@pytest.mark.slow
 def test_other_seed_writes_other_files(small, tmp_path):
     ms.make_sample(tmp_path, seed=1, views=6, progress=False)
     other, first = _digest(tmp_path), _digest(small[0])
@@ -73,6 +75,7 @@ def test_other_seed_writes_other_files(small, tmp_path):
     assert "reference/laser.log" in changed
 
 
+@pytest.mark.slow
 def test_rerun_replaces_a_previous_sample_with_fewer_views(tmp_path):
     ms.make_sample(tmp_path, seed=0, views=6, progress=False)
     ms.make_sample(tmp_path, seed=0, views=3, progress=False)
@@ -90,6 +93,7 @@ def test_refuses_to_replace_a_foreign_folder(tmp_path, capsys):
     assert (tmp_path / "reference" / "mine.txt").read_text() == "keep me"
 
 
+@pytest.mark.slow
 def test_cli_prints_what_it_wrote_and_checks_options(tmp_path, capsys):
     assert ms.main(["--out", str(tmp_path), "--views", "2", "--image-size", "64x48",
                     "--format", "png", "-q"]) == 0
