@@ -13,6 +13,7 @@ Relative paths in a config file (the keys typed :data:`PathStr`) are taken relat
 file's folder, so a config naming ``data/x.log`` works from any directory; ``--set`` paths are
 taken as given (relative to the working directory).
 """
+
 from __future__ import annotations
 
 import copy
@@ -59,7 +60,8 @@ def F(default, description: str, **bounds):  # noqa: N802 - reads as a column of
 # --------------------------------------------------------------------------- the schema
 class Dataset(Section):
     kind: Literal["laser-log", "image-folders", "sequences"] = F(
-        "laser-log", "laser-log | image-folders | sequences (see the README's layouts)")
+        "laser-log", "laser-log | image-folders | sequences (see the README's layouts)"
+    )
     path: PathStr | None = F(None, "laser-log: the CARMEN FLASER / ROBOTLASER1 / g2o log, plain or .gz")
     split: float = F(0.5, "laser-log: fraction of scans, in file order, forming the reference")
     stride: Int = F(1, "keep every n-th view of the input (1 = all)")
@@ -68,17 +70,19 @@ class Dataset(Section):
     working: PathStr | None = F(None, "image-folders / sequences: folder of the working sequence")
     ground_truth: PathStr | None = F(None, "optional CSV with columns query,matches (matches separated by ';')")
     on_bad_input: Literal["fail", "skip"] = F(
-        "fail", "fail | skip: stop at an unreadable frame / malformed line, or skip and count it")
+        "fail", "fail | skip: stop at an unreadable frame / malformed line, or skip and count it"
+    )
     sync_tolerance_s: float | None = F(
-        0.1, "a view takes the image / scan nearest to it in time only within this many seconds, else "
-             "none from that sensor (null = no limit)")
+        0.1,
+        "a view takes the image / scan nearest to it in time only within this many seconds, else "
+        "none from that sensor (null = no limit)",
+    )
 
 
 class ExtractVision(Section):
     enabled: bool = F(True, "extract SIFT from the cameras, when the dataset has any")
     n_features: Int = F(200, "SIFT keypoints kept per image (the paper uses 50-200)")
-    resize_max_side: Int | None = F(
-        None, "shrink images so the longer side is at most this (pixels; null = as is)")
+    resize_max_side: Int | None = F(None, "shrink images so the longer side is at most this (pixels; null = as is)")
     contrast_threshold: float = F(0.04, "OpenCV SIFT contrastThreshold: lower finds more, weaker keypoints")
     edge_threshold: float = F(10.0, "OpenCV SIFT edgeThreshold: larger keeps more edge-like keypoints")
     sigma: float = F(1.6, "OpenCV SIFT sigma of the first octave's Gaussian")
@@ -87,29 +91,32 @@ class ExtractVision(Section):
 class ExtractLaser(Section):
     enabled: bool = F(True, "extract laser features, when the dataset has a laser")
     flaser_max_range: float = F(
-        81.0, "reader: a FLASER reading at or beyond this (m) is a no-return (Intel writes 81.83)")
+        81.0, "reader: a FLASER reading at or beyond this (m) is a no-return (Intel writes 81.83)"
+    )
     segment_max_points: Int = F(6, "Sec. III-A: incremental short segments hold 2 to this many points", ge=2)
     segment_max_residual: float = F(
-        0.05, "a segment stops growing when a point lies farther than this (m) from its TLS line", ge=0)
+        0.05, "a segment stops growing when a point lies farther than this (m) from its TLS line", ge=0
+    )
     segment_max_gap: float = F(1.0, "consecutive points farther apart than this (m) never share a segment", ge=0)
     fuse_angle_deg: float = F(
-        10.0, "fuse a short segment into a line only if their directions differ by at most this", ge=0)
+        10.0, "fuse a short segment into a line only if their directions differ by at most this", ge=0
+    )
     fuse_offset: float = F(0.15, "... and both its end points lie within this (m) of the line", ge=0)
     fuse_gap: float = F(1.0, "... and it starts within this (m) of the line's last point", ge=0)
     fuse_rms: float = F(0.05, "... and the fused line's RMS residual stays within this (m)", ge=0)
     line_min_length: float = F(2.0, "Table I: a long line is at least this long (m)", ge=0)
     boundary_cap: float = F(20.0, "Table II: readings are clipped to this range (m) before the boundary polygon", ge=0)
     boundary_no_return: Literal["cap", "drop"] = F(
-        "cap", "cap | drop: a no-return is a boundary point at boundary_cap, or is left out")
-    hu_jump: float = F(
-        0.3, "Sec. III-C: a contour piece breaks where consecutive ranges differ by more (m)", ge=0)
+        "cap", "cap | drop: a no-return is a boundary point at boundary_cap, or is left out"
+    )
+    hu_jump: float = F(0.3, "Sec. III-C: a contour piece breaks where consecutive ranges differ by more (m)", ge=0)
     hu_min_points: Int = F(5, "contour pieces with fewer returns are dropped", ge=2)
     hist_bins: Int = F(40, "laser/ranges: bins of the range histogram", ge=1)
     hist_max_range: float = F(20.0, "laser/ranges: the bins cover [0, this) m; farther returns count in no bin", gt=0)
     polar_sectors: Int = F(12, "laser/polar: bearing sectors over the field of view (15 deg for 180 deg)", ge=1)
     polar_ring_edges: list[float] = F(
-        [0.0, 1.0, 2.0, 4.0, 8.0, 16.0],
-        "laser/polar: ring starts (m); the last ring is open and holds no-returns")
+        [0.0, 1.0, 2.0, 4.0, 8.0, 16.0], "laser/polar: ring starts (m); the last ring is open and holds no-returns"
+    )
 
 
 class Extract(Section):
@@ -123,22 +130,25 @@ class BinariseVision(Section):
     match_distance: float = F(250.0, "Algorithm 1: a descriptor matches an entry within this L2 distance")
     ratio: float = F(0.8, "Lowe's ratio test: nearest / second-nearest distance must be below this")
     min_views: Int = F(1, "drop entries seen in fewer reference views than this")
-    max_view_fraction: float = F(
-        1.0, "drop entries seen in more than this fraction of reference views (stop words)")
+    max_view_fraction: float = F(1.0, "drop entries seen in more than this fraction of reference views (stop words)")
     pca_dim: Int | None = F(
-        None, "project descriptors to this many PCA dimensions fitted on the reference (null = off)")
-    block_size: Int = F(
-        4096, "descriptors resolved together per block of the database build (speed and memory only)")
+        None, "project descriptors to this many PCA dimensions fitted on the reference (null = off)"
+    )
+    block_size: Int = F(4096, "descriptors resolved together per block of the database build (speed and memory only)")
     noise: float = F(
-        0.0, "Algorithm 1's relative perturbation of indexed entries during the build (paper: < 0.005; 0 = off)")
+        0.0, "Algorithm 1's relative perturbation of indexed entries during the build (paper: < 0.005; 0 = off)"
+    )
     index: Literal["auto", "exact", "flann"] = F(
-        "auto", "exact | flann | auto: search of earlier entries (auto = flann from auto_threshold "
-                "descriptors of dim > 16)")
+        "auto",
+        "exact | flann | auto: search of earlier entries (auto = flann from auto_threshold descriptors of dim > 16)",
+    )
     auto_threshold: Int = F(
-        200000, "auto uses flann from this many reference descriptors (below it exact is as fast; bench_vision.py)")
+        200000, "auto uses flann from this many reference descriptors (below it exact is as fast; bench_vision.py)"
+    )
     flann_trees: Int = F(4, "flann: randomized KD-trees per index level (OpenCV FLANN)")
     flann_checks: Int = F(
-        64, "flann: leaves visited per query and level (32: entries -1.1 % vs exact at 300k; 64: -0.5 %)")
+        64, "flann: leaves visited per query and level (32: entries -1.1 % vs exact at 300k; 64: -0.5 %)"
+    )
     index_buffer: Int = F(16384, "flann: newest entries searched by brute force before they become an index level")
 
 
@@ -157,32 +167,43 @@ class LaserBoundary(Section):
 
 class LaserRanges(Section):
     enabled: bool = F(True, "laser/ranges: emit the block (range histogram bits)")
-    soft: bool = F(True, "laser/ranges: bits from the soft histogram (each return split between the two "
-                         "nearest bin centres); false = hard bins")
-    shares: list[float] = F([0.005, 0.01, 0.02, 0.04, 0.08, 0.16],
-                            "laser/ranges: thermometer bits, a bin holds at least this share of returns "
-                            "(a geometric ladder)")
-    scales: list[Int] = F([1, 4], "laser/ranges: bits for bins of k merged neighbours, one entry per k "
-                                  "([1, 4]: 0.5 m and 2 m bins)")
+    soft: bool = F(
+        True,
+        "laser/ranges: bits from the soft histogram (each return split between the two "
+        "nearest bin centres); false = hard bins",
+    )
+    shares: list[float] = F(
+        [0.005, 0.01, 0.02, 0.04, 0.08, 0.16],
+        "laser/ranges: thermometer bits, a bin holds at least this share of returns (a geometric ladder)",
+    )
+    scales: list[Int] = F(
+        [1, 4], "laser/ranges: bits for bins of k merged neighbours, one entry per k ([1, 4]: 0.5 m and 2 m bins)"
+    )
 
 
 class LaserPolar(Section):
-    enabled: bool = F(False, "laser/polar: emit the block (heading-bound bits; lowered the fused recall@1 "
-                             "on intel, aces, killian)")
-    min_share: list[float] = F([0.05, 0.1, 0.2, 0.4], "laser/polar: one bit per share, set when this share "
-                                                      "of the sector's beams end in the cell")
+    enabled: bool = F(
+        False, "laser/polar: emit the block (heading-bound bits; lowered the fused recall@1 on intel, aces, killian)"
+    )
+    min_share: list[float] = F(
+        [0.05, 0.1, 0.2, 0.4],
+        "laser/polar: one bit per share, set when this share of the sector's beams end in the cell",
+    )
     dilate: Int = F(1, "laser/polar: a bit is set if the cell or one of this many angular neighbours is occupied")
 
 
 class LaserHu(Section):
     enabled: bool = F(True, "laser/hu: emit the block (Algorithm 1 on the contour pieces' Hu vectors)")
     match_distance: float = F(
-        0.5, "log-Hu vectors (first `invariants` of them) within this L2 distance match one entry")
-    ratio: float = F(1.0, "ratio test on nearest / second-nearest distance (1.0 = off: pieces repeat, "
-                          "e.g. straight walls)")
+        0.5, "log-Hu vectors (first `invariants` of them) within this L2 distance match one entry"
+    )
+    ratio: float = F(
+        1.0, "ratio test on nearest / second-nearest distance (1.0 = off: pieces repeat, e.g. straight walls)"
+    )
     min_views: Int = F(1, "drop entries seen in fewer reference views than this")
-    max_view_fraction: float = F(0.25, "drop entries seen in more than this fraction of reference views "
-                                       "(straight-wall stop words)")
+    max_view_fraction: float = F(
+        0.25, "drop entries seen in more than this fraction of reference views (straight-wall stop words)"
+    )
     invariants: Int = F(4, "use Hu's first k invariants (h5-h7 are near 0 and flip sign on near-symmetric pieces)")
 
 
@@ -200,60 +221,68 @@ class Binarise(Section):
 
 
 class Fim(Section):
-    blocks: str | list[str] | None = F(
-        None, "FIM row blocks to use, e.g. [laser/lines, camera1/sift] (null = all)")
+    blocks: str | list[str] | None = F(None, "FIM row blocks to use, e.g. [laser/lines, camera1/sift] (null = all)")
     drop_constant: bool = F(True, "drop feature rows constant over the reference views (e.g. Table II row 6)")
 
 
 class Model(Section):
     method: Literal["em", "vb"] = F("em", "em (eqs. 1-3, MAP with a Beta prior) | vb (variational Bayes)")
     n_components: Int | Literal["views", "bic"] = F(
-        "views", "an integer, views (one component per reference view) or bic (search bic_range)")
+        "views", "an integer, views (one component per reference view) or bic (search bic_range)"
+    )
     bic_range: list[Int] = F([2, 64], "bic: smallest and largest number of components tried")
     max_iter: Int = F(100, "EM / VB iterations at most")
     tol: float = F(0.0001, "stop when the lower bound changes by less than this (per view)")
     n_init: Int = F(1, "random starts; the best lower bound is kept")
     init: Literal["auto", "views", "kmeans++", "random"] = F(
-        "auto", "auto | views | kmeans++ | random (auto = views when M = number of views)")
+        "auto", "auto | views | kmeans++ | random (auto = views when M = number of views)"
+    )
     beta_prior: list[float] = F(
-        [1.01, 1.01], "em: Beta(a, b) smoothing of Theta in the M-step (MAP), keeps Theta off 0 and 1")
+        [1.01, 1.01], "em: Beta(a, b) smoothing of Theta in the M-step (MAP), keeps Theta off 0 and 1"
+    )
     vb_beta_prior: list[float] = F(
-        [0.01, 0.01], "vb: Beta(a, b) prior on Theta; sparse, or the ELBO merges all views into one "
-                      "component ([1, 1]: intel M 455 -> 1)")
+        [0.01, 0.01],
+        "vb: Beta(a, b) prior on Theta; sparse, or the ELBO merges all views into one "
+        "component ([1, 1]: intel M 455 -> 1)",
+    )
     mean_prior_strength: float = F(
-        0.0, "extra pseudo-views drawn from the mean view: prior Beta(a + s*mean, b + s*(1-mean))")
+        0.0, "extra pseudo-views drawn from the mean view: prior Beta(a + s*mean, b + s*(1-mean))"
+    )
     noise: Literal["estimated", "fixed", "none"] = F(
-        "estimated", "estimated | fixed | none: detector channel per block, P(x=1|theta) = fp + theta*(1-fp-fn)")
+        "estimated", "estimated | fixed | none: detector channel per block, P(x=1|theta) = fp + theta*(1-fp-fn)"
+    )
     false_positive: float = F(
-        0.001, "channel p(seen | absent); estimated: an upper bound (also capped at 1/10 of the block density)")
+        0.001, "channel p(seen | absent); estimated: an upper bound (also capped at 1/10 of the block density)"
+    )
     false_negative: float = F(
-        0.8, "fixed: channel p(missed | present); estimated: 1 - share of bits seen again in the next view")
+        0.8, "fixed: channel p(missed | present); estimated: 1 - share of bits seen again in the next view"
+    )
     weighting: Literal["none", "per-bit", "learnt"] = F(
-        "learnt", "none | per-bit | learnt: block weights on the log-likelihood (learnt: best or tied on "
-                  "intel, aces, killian, campus, sample)")
+        "learnt",
+        "none | per-bit | learnt: block weights on the log-likelihood (learnt: best or tied on "
+        "intel, aces, killian, campus, sample)",
+    )
     learn_window: Int = F(2, "learnt: a reference view's true places are those within this many views of it")
     learn_max_views: Int = F(400, "learnt: reference views sampled for the leave-one-out weight search")
     weight_concentration: float | None = F(
-        None, "vb: Dirichlet prior on alpha (null = 1/M); small values prune components")
+        None, "vb: Dirichlet prior on alpha (null = 1/M); small values prune components"
+    )
     prune_threshold: float = F(0.01, "vb: drop components explaining fewer expected views than this")
-    resp_truncate: float = F(
-        1.0e-07, "responsibilities below this are left out of the M-step sums (sparse X.T @ Z)")
+    resp_truncate: float = F(1.0e-07, "responsibilities below this are left out of the M-step sums (sparse X.T @ Z)")
     precision: Literal["auto", "float32", "float64"] = F(
-        "auto", "auto | float32 | float64 (auto: float64 while features x components <= 4e6)")
+        "auto", "auto | float32 | float64 (auto: float64 while features x components <= 4e6)"
+    )
     threads: Int = F(0, "threads for the sparse products (0 = all cores)")
 
 
 class Match(Section):
-    prior: Literal["uniform", "sequence", "file"] = F(
-        "uniform", "uniform | sequence | file: the prior P(V=i) of eq. 4")
-    prior_file: PathStr | None = F(
-        None, "prior: file -> CSV of one weight per reference place, in place order")
-    sequence_window: Int = F(
-        2, "prior: sequence -> the filter moves the belief up to this many places either way")
-    sequence_floor: float = F(
-        0.01, "prior: sequence -> share of the prior spread uniformly, to recover when lost")
+    prior: Literal["uniform", "sequence", "file"] = F("uniform", "uniform | sequence | file: the prior P(V=i) of eq. 4")
+    prior_file: PathStr | None = F(None, "prior: file -> CSV of one weight per reference place, in place order")
+    sequence_window: Int = F(2, "prior: sequence -> the filter moves the belief up to this many places either way")
+    sequence_floor: float = F(0.01, "prior: sequence -> share of the prior spread uniformly, to recover when lost")
     new_place_prior: float = F(
-        0.1, "prior probability that a working view is a new place (background hypothesis of p_new)")
+        0.1, "prior probability that a working view is a new place (background hypothesis of p_new)"
+    )
     z_floor: float = F(1.0e-10, "responsibilities z_ij below this are dropped from eq. 4's sum over components")
     chunk_size: Int = F(256, "working views scored at a time (memory: chunk_size x nonzeros of Z)")
 
@@ -262,23 +291,30 @@ class Evaluate(Section):
     radius_m: float = F(3.0, "a reference view within this distance of a working view is a true place")
     heading_deg: float | None = F(None, "also require headings within this many degrees (cameras; null = ignore)")
     truth: Literal["auto", "poses", "loops", "csv"] = F(
-        "auto", "auto | poses | loops | csv: where ground truth comes from (auto = csv, else poses, else loops)")
+        "auto", "auto | poses | loops | csv: where ground truth comes from (auto = csv, else poses, else loops)"
+    )
     add_loops: bool = F(False, "poses: also count reference views joined by a g2o loop edge as true places")
     recall_ks: list[Int] = F([1, 5, 10], "recall@k is reported for these k (1, 5 and 10 always)")
     use_p_new: bool = F(True, "multiply each query's confidence by (1 - p_new) when the match gives p_new")
     combinations: bool = F(
-        False, "also fit, match and score every subset of FIM blocks (combinations.csv/.md/.h5; --combinations)")
+        False, "also fit, match and score every subset of FIM blocks (combinations.csv/.md/.h5; --combinations)"
+    )
     combination_blocks: list[str] | None = F(
-        None, "units whose non-empty subsets are scored, e.g. [camera1, laser/lines+laser/hu] (null = sensor "
-              "subsets, each laser type, leave-one-out, the paper's lines+boundary+hu)")
+        None,
+        "units whose non-empty subsets are scored, e.g. [camera1, laser/lines+laser/hu] (null = sensor "
+        "subsets, each laser type, leave-one-out, the paper's lines+boundary+hu)",
+    )
     max_combinations: Int = F(64, "refuse to fit more subsets than this")
     baselines: list[str] = F(
         ["cosine", "jaccard", "tfidf", "tfidf-l1"],
-        "nearest-neighbour rows on the full FIM: cosine | jaccard | tfidf (L2, cosine) | tfidf-l1 (DBoW L1 score)")
+        "nearest-neighbour rows on the full FIM: cosine | jaccard | tfidf (L2, cosine) | tfidf-l1 (DBoW L1 score)",
+    )
     baselines_per_subset: bool = F(False, "also score the baselines on every subset of blocks")
     report_queries: list[Int | str] | None = F(
-        None, "working views (positions or ids) with a posterior panel in the report (null = three spread "
-              "over the views with a true place)")
+        None,
+        "working views (positions or ids) with a posterior panel in the report (null = three spread "
+        "over the views with a true place)",
+    )
 
 
 class Config(Section):
@@ -298,6 +334,7 @@ class Config(Section):
 
 
 # --------------------------------------------------------------------------- defaults
+
 
 def defaults() -> dict:
     """The default configuration as plain dicts (a fresh copy)."""
@@ -337,6 +374,7 @@ def _deep_merge(base: dict, override: dict) -> dict:
 
 # --------------------------------------------------------------------------- error messages
 
+
 def _type_name(value) -> str:
     return "null" if value is None else type(value).__name__
 
@@ -361,8 +399,12 @@ def _is_section(ann) -> bool:
     return isinstance(ann, type) and issubclass(ann, Section)
 
 
-_NOUN = {bool: ("true or false", "booleans"), int: ("an integer", "integers"), float: ("a number", "numbers"),
-         str: ("a string", "strings")}
+_NOUN = {
+    bool: ("true or false", "booleans"),
+    int: ("an integer", "integers"),
+    float: ("a number", "numbers"),
+    str: ("a string", "strings"),
+}
 
 
 def _expected(ann) -> str:
@@ -413,33 +455,50 @@ def _config_error(err: ValidationError, data: dict, path) -> ConfigError:
     if first["type"] == "extra_forbidden" and loc:
         under = f" under {dotted}" if dotted else ""
         known = ", ".join(sorted(model.model_fields)) if model is not None else "none"
-        return ConfigError(f"unknown key {'.'.join([*parts, str(loc[0])])!r}", path=path,
-                           hint=f"known keys{under}: {known}")
+        return ConfigError(
+            f"unknown key {'.'.join([*parts, str(loc[0])])!r}", path=path, hint=f"known keys{under}: {known}"
+        )
     value = _lookup(data, parts)
     limit = next(((word, first["ctx"][k]) for k, word in _BOUNDS.items() if k in first.get("ctx", {})), None)
     if limit is not None and field is not None:
-        return ConfigError(f"{dotted} must be {limit[0]} {limit[1]}, not {value!r}", path=path,
-                           hint=_set_example(dotted, field.default))
+        return ConfigError(
+            f"{dotted} must be {limit[0]} {limit[1]}, not {value!r}",
+            path=path,
+            hint=_set_example(dotted, field.default),
+        )
     if field is None or _is_section(_strip(field.annotation)):
         what = dotted or "the configuration"
-        return ConfigError(f"{what} must be a mapping, not {_type_name(value)} {value!r}", path=path,
-                           hint="see configs/default.yaml for its keys")
+        return ConfigError(
+            f"{what} must be a mapping, not {_type_name(value)} {value!r}",
+            path=path,
+            hint="see configs/default.yaml for its keys",
+        )
     members, _ = _members(field.annotation)
     default = field.default
     if members == [bool]:
-        return ConfigError(f"{dotted} must be true or false, not {value!r}", path=path,
-                           hint=_set_example(dotted, default))
+        return ConfigError(
+            f"{dotted} must be true or false, not {value!r}", path=path, hint=_set_example(dotted, default)
+        )
     if all(typing.get_origin(m) is Literal for m in members):
-        choices = [c for m in members for c in typing.get_args(m)]
-        return ConfigError(f"{dotted} must be one of {', '.join(choices)}, not {value!r}", path=path,
-                           hint=f"e.g. --set {dotted}={choices[0]}")
+        options = [c for m in members for c in typing.get_args(m)]
+        return ConfigError(
+            f"{dotted} must be one of {', '.join(options)}, not {value!r}",
+            path=path,
+            hint=f"e.g. --set {dotted}={options[0]}",
+        )
     words = [c for m in members if typing.get_origin(m) is Literal for c in typing.get_args(m)]
     if words:
         # e.g. model.n_components: an integer or a word
-        return ConfigError(f"{dotted} must be a number or one of {', '.join(words)}, not {value!r}",
-                           path=path, hint=_set_example(dotted, default))
-    return ConfigError(f"{dotted} must be {_expected(field.annotation)}, not {_type_name(value)} {value!r}",
-                       path=path, hint=_set_example(dotted, default))
+        return ConfigError(
+            f"{dotted} must be a number or one of {', '.join(words)}, not {value!r}",
+            path=path,
+            hint=_set_example(dotted, default),
+        )
+    return ConfigError(
+        f"{dotted} must be {_expected(field.annotation)}, not {_type_name(value)} {value!r}",
+        path=path,
+        hint=_set_example(dotted, default),
+    )
 
 
 _BOUNDS = {"ge": "at least", "gt": "more than", "le": "at most", "lt": "less than"}
@@ -456,8 +515,11 @@ def _check_keys(data, path, prefix: str = "") -> None:
 def validate(data: dict, path=None) -> Config:
     """``data`` (a partial configuration) checked against the schema, defaults filled in."""
     if not isinstance(data, dict):
-        raise ConfigError("the configuration must be a mapping of keys to values", path=path,
-                          hint="see configs/default.yaml for the layout")
+        raise ConfigError(
+            "the configuration must be a mapping of keys to values",
+            path=path,
+            hint="see configs/default.yaml for the layout",
+        )
     _check_keys(data, path)
     try:
         return Config.model_validate(data)
@@ -466,6 +528,7 @@ def validate(data: dict, path=None) -> Config:
 
 
 # --------------------------------------------------------------------------- loading
+
 
 def parse_set(item: str) -> tuple[list[str], Any]:
     """``a.b.c=VALUE`` -> (["a", "b", "c"], parsed YAML scalar or list)."""
@@ -478,11 +541,11 @@ def parse_set(item: str) -> tuple[list[str], Any]:
     try:
         value = yaml.safe_load(raw) if raw.strip() else None
     except yaml.YAMLError as err:
-        raise ConfigError(f"--set {key}: value {raw!r} is not valid YAML",
-                          hint="quote strings with special characters") from err
+        raise ConfigError(
+            f"--set {key}: value {raw!r} is not valid YAML", hint="quote strings with special characters"
+        ) from err
     if isinstance(value, dict):
-        raise ConfigError(f"--set {key}: give one key at a time, not a mapping",
-                          hint=f"e.g. --set {key}.SUBKEY=VALUE")
+        raise ConfigError(f"--set {key}: give one key at a time, not a mapping", hint=f"e.g. --set {key}.SUBKEY=VALUE")
     return key.split("."), value
 
 
@@ -501,20 +564,25 @@ def load_file(path) -> dict:
     except FileNotFoundError as err:
         raise ConfigError("config file not found", path=p, hint="check the path given to -c/--config") from err
     except (OSError, UnicodeDecodeError) as err:
-        raise ConfigError(f"cannot read config file: {getattr(err, 'strerror', None) or err}", path=p,
-                          hint="give a readable UTF-8 YAML file") from err
+        raise ConfigError(
+            f"cannot read config file: {getattr(err, 'strerror', None) or err}",
+            path=p,
+            hint="give a readable UTF-8 YAML file",
+        ) from err
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         line = None if mark is None else mark.line + 1
-        raise ConfigError("not valid YAML", path=p, line=line,
-                          hint="fix the syntax; see configs/default.yaml") from err
+        raise ConfigError("not valid YAML", path=p, line=line, hint="fix the syntax; see configs/default.yaml") from err
     if data is None:
         return {}
     if not isinstance(data, dict):
-        raise ConfigError(f"the config must be a mapping of keys to values, not a {_type_name(data)}",
-                          path=p, hint="see configs/default.yaml for the layout")
+        raise ConfigError(
+            f"the config must be a mapping of keys to values, not a {_type_name(data)}",
+            path=p,
+            hint="see configs/default.yaml for the layout",
+        )
     return data
 
 
@@ -581,6 +649,7 @@ def dump(cfg: dict) -> str:
 
 
 # --------------------------------------------------------------------------- default.yaml
+
 
 def _yaml_value(value) -> str:
     text = yaml.safe_dump(value, default_flow_style=True, width=10_000).strip()

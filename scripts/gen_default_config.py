@@ -6,6 +6,7 @@ printed form.  ``tests/test_config.py`` fails when a committed file differs from
     python scripts/gen_default_config.py          # rewrite both files
     python scripts/gen_default_config.py --check  # exit 1 if either file is out of date
 """
+
 from __future__ import annotations
 
 import argparse

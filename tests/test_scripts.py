@@ -1,4 +1,5 @@
 """The evaluation scripts use the pipeline's cache check and the configuration's switches."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -23,7 +24,7 @@ def _script(name: str):
 def test_eval_model_options_brings_an_existing_fim_up_to_date(tmp_path, monkeypatch):
     ev = _script("eval_model_options")
     (tmp_path / "sample").mkdir()
-    (tmp_path / "sample" / "fim.h5").write_bytes(b"made by another config")   # present, but stale
+    (tmp_path / "sample" / "fim.h5").write_bytes(b"made by another config")  # present, but stale
     calls = []
 
     def run_all(ctx, until=None):
