@@ -232,6 +232,8 @@ def creators(ids):
     return first[flat]
 
 
+# Real SIFT from the campus photos (seconds of feature extraction): `make test` only; the literal
+# comparisons above run on synthetic descriptors in the fast suite too.
 @pytest.fixture(scope="module")
 def real_sift():
     frames = augmented_sift()
@@ -239,6 +241,7 @@ def real_sift():
     return frames, entries, ids
 
 
+@pytest.mark.slow
 def test_exact_equals_literal_on_real_sift(real_sift):
     frames, entries, ids = real_sift
     db = FeatureDatabase(250.0, 0.8, index="exact", block_size=1000)
@@ -248,6 +251,7 @@ def test_exact_equals_literal_on_real_sift(real_sift):
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_flann_agrees_with_literal_on_real_sift(real_sift):
     frames, entries, ids = real_sift
     n = sum(map(len, frames))
@@ -276,6 +280,7 @@ def test_flann_agrees_with_literal_on_real_sift(real_sift):
     np.testing.assert_array_equal(FeatureDatabase.from_arrays(db.to_arrays()).match(q), m)
 
 
+@pytest.mark.slow
 def test_binarise_descriptors_with_flann_index_is_reproducible(real_sift):
     frames = real_sift[0]
     c = cfg(match_distance=250.0, index="flann", index_buffer=400, block_size=1000)
