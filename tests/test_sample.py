@@ -57,6 +57,7 @@ def small(tmp_path_factory):
     return a, b
 
 
+@pytest.mark.slow
 def test_same_seed_writes_byte_identical_files(small):
     a, b = small
     da, db = _digest(a), _digest(b)
@@ -64,6 +65,7 @@ def test_same_seed_writes_byte_identical_files(small):
     assert da == db
 
 
+@pytest.mark.slow
 def test_other_seed_writes_other_files(small, tmp_path):
     ms.make_sample(tmp_path, seed=1, views=6, progress=False)
     other, first = _digest(tmp_path), _digest(small[0])
@@ -73,6 +75,7 @@ def test_other_seed_writes_other_files(small, tmp_path):
     assert "reference/laser.log" in changed
 
 
+@pytest.mark.slow
 def test_rerun_replaces_a_previous_sample_with_fewer_views(tmp_path):
     ms.make_sample(tmp_path, seed=0, views=6, progress=False)
     ms.make_sample(tmp_path, seed=0, views=3, progress=False)
@@ -90,6 +93,7 @@ def test_refuses_to_replace_a_foreign_folder(tmp_path, capsys):
     assert (tmp_path / "reference" / "mine.txt").read_text() == "keep me"
 
 
+@pytest.mark.slow
 def test_cli_prints_what_it_wrote_and_checks_options(tmp_path, capsys):
     assert ms.main(["--out", str(tmp_path), "--views", "2", "--image-size", "64x48",
                     "--format", "png", "-q"]) == 0
@@ -208,9 +212,23 @@ def test_sift_matches_the_same_place_not_a_far_one():
         assert n_ratio(w, desc("reference", ref[near, 1])) > 2 * n_ratio(w, desc("reference", ref[far, 1]))
 
 
+_PICTURES = (".jpg", ".png")
+
+
 @needs_sample
 @pytest.mark.slow
-def test_committed_sample_regenerates_byte_identically(tmp_path):
-    # JPEG bytes depend on the libjpeg build of OpenCV: this holds with the pinned environment.
+def test_committed_sample_regenerates(tmp_path):
+    # Text files (poses, laser logs) byte for byte.  Encoded pictures depend on the libjpeg /
+    # libpng build of the installed OpenCV (not pinned), so they are compared decoded: the
+    # simulator draws the same pixels, and the encoders may differ by rounding only.
     ms.make_sample(tmp_path, seed=0, views=120, progress=False)
-    assert _digest(tmp_path) == _digest(SAMPLE)
+    new, old = _digest(tmp_path), _digest(SAMPLE)
+    assert new.keys() == old.keys()
+    text = [k for k in old if not k.endswith(_PICTURES)]
+    assert text and all(new[k] == old[k] for k in text)
+    for k in old:
+        if k.endswith(_PICTURES):
+            a = cv2.imread(str(tmp_path / k), cv2.IMREAD_UNCHANGED).astype(np.int16)
+            b = cv2.imread(str(SAMPLE / k), cv2.IMREAD_UNCHANGED).astype(np.int16)
+            assert a.shape == b.shape, k
+            assert np.abs(a - b).mean() < 1.0 and np.abs(a - b).max() <= 32, k
