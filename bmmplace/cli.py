@@ -268,6 +268,49 @@ def report_cmd(run_dir, queries, quiet, verbose):
     click.echo(f"report: {path}")
 
 
+@cli.command("convert")
+@click.argument("bag", type=click.Path())
+@click.option("-o", "--out", "out", type=click.Path(file_okay=False), required=True,
+              help="Folder to write (the sequences layout); refused if not empty, unless --force.")
+@click.option("-c", "--config", "config_file", type=click.Path(dir_okay=False), default=None,
+              help="YAML config: its dataset.rosbag topics, dataset.sync_tolerance_s, max_views, stride.")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+              help="Override a config key (dotted), e.g. --set dataset.rosbag.laser_topic=/scan. Repeatable.")
+@click.option("--force", is_flag=True, help="Write into a non-empty OUT, replacing what an earlier convert wrote.")
+@click.option("--on-bad-input", "on_bad_input", type=click.Choice(["fail", "skip"]), default=None,
+              help="Stop at a bad message (fail) or skip, count and list it (skip; exit code 3).")
+@click.option("-q", "--quiet", is_flag=True, help="Warnings and errors only; no progress bars.")
+@click.option("-v", "--verbose", is_flag=True, help="Debug logging; tracebacks on error.")
+@guarded
+def convert_cmd(bag, out, config_file, sets, force, on_bad_input, quiet, verbose):
+    """Write a ROS bag (ROS1 .bag file or ROS2 bag folder) as one traversal of the sequences layout.
+
+    OUT gets poses.csv (one row per view), laser.log (one CARMEN line per scan paired with a view)
+    and one folder of images per camera, named by their timestamps: what a run on the bag reads.
+
+    \b
+    Example:
+      bmmplace convert run1.bag -o run1 --set dataset.rosbag.view_every_m=0.5
+      bmmplace run -c configs/sample.yaml --set dataset.reference=run1 ...
+    """
+    from bmmplace.config import load
+    from bmmplace.io.rosbag import convert_bag
+    _setup_logging(quiet, verbose)
+    if on_bad_input is not None:
+        sets = (*sets, f"dataset.on_bad_input={on_bad_input}")
+    cfg = load(config_file, sets)
+    counts, skipped = convert_bag(bag, out, cfg, force=force)
+    if not quiet:
+        click.echo(", ".join(f"{v} {k}" for k, v in counts.items()) + f" -> {out}/", err=True)
+    if skipped:
+        click.echo(f"Warning: {len(skipped)} bad input(s) skipped:", err=True)
+        for line in skipped[:10]:
+            click.echo(f"  {line}", err=True)
+        if len(skipped) > 10:
+            click.echo(f"  … and {len(skipped) - 10} more", err=True)
+        sys.exit(EXIT_SKIPPED)
+
+
 def main(argv=None) -> None:
     """Console entry point: usage errors also end as one ``Error:`` line (exit code 2)."""
     try:

@@ -23,7 +23,7 @@ UNION_TYPES: dict[str, tuple[type, ...]] = {
 
 # Keys whose value must be one of a fixed set of words.
 CHOICES: dict[str, tuple[str, ...]] = {
-    "dataset.kind": ("laser-log", "image-folders", "sequences"),
+    "dataset.kind": ("laser-log", "image-folders", "sequences", "rosbag"),
     "dataset.on_bad_input": ("fail", "skip"),
     "model.method": ("em", "vb"),
     "model.init": ("auto", "views", "kmeans++", "random"),

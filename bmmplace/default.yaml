@@ -6,15 +6,23 @@
 seed: 0                       # seeds every random choice (Algorithm 1 noise, PCA, EM starts)
 
 dataset:
-  kind: laser-log             # laser-log | image-folders | sequences (see the README's layouts)
-  path: null                  # laser-log: the CARMEN FLASER / ROBOTLASER1 / g2o log, plain or .gz
-  split: 0.5                  # laser-log: fraction of scans, in file order, forming the reference
+  kind: laser-log             # laser-log | image-folders | sequences | rosbag (see the README's layouts)
+  path: null                  # laser-log: the CARMEN FLASER / ROBOTLASER1 / g2o log, plain or .gz; rosbag: one bag to split
+  split: 0.5                  # laser-log / rosbag path: fraction of scans (views), in time order, forming the reference
   stride: 1                   # keep every n-th view of the input (1 = all)
   max_views: null             # keep only the first n views of the input, before the split (null = all)
-  reference: null             # image-folders / sequences: folder of the reference sequence
-  working: null               # image-folders / sequences: folder of the working sequence
+  reference: null             # image-folders / sequences: folder of the reference sequence; rosbag: its bag
+  working: null               # image-folders / sequences: folder of the working sequence; rosbag: its bag
   ground_truth: null          # optional CSV with columns query,matches (matches separated by ';')
   on_bad_input: fail          # fail | skip: stop at an unreadable frame / malformed line, or skip and count it
+  sync_tolerance_s: 0.1       # sequences / rosbag: a scan or image farther than this (s) from a view's time is not paired with it
+  rosbag:                     # rosbag: a ROS1 .bag file or a ROS2 bag folder; topics left null are found by message type
+    laser_topic: null         # sensor_msgs/LaserScan topic (null = the bag's only one; none is fine)
+    camera_topics: null       # list of sensor_msgs/Image or CompressedImage topics, each its own camera (null = every image topic)
+    pose_topic: null          # nav_msgs/Odometry, geometry_msgs/PoseStamped or PoseWithCovarianceStamped topic, or tf (null = the only one, else tf)
+    tf_frames: [map, base_link]  # pose_topic tf: the pose is that of the second frame in the first
+    view_every_m: null        # one view every this many metres travelled (null = one per pose message)
+    view_every_s: null        # one view every this many seconds (null = one per pose message)
 
 extract:
   chunk_size: 500             # views per checkpointed chunk of a long extraction

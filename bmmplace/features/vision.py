@@ -7,6 +7,12 @@ keypoints and descriptors.  The feature database that turns descriptors into pre
 database when ``binarise.vision.pca_dim`` is set) lives here because it is a property of the
 descriptors, not of the database.
 
+Frames are image files, or :class:`EncodedFrame` objects holding the bytes of an encoded image
+in memory (frames read from a ROS bag): both are decoded by the same ``read_gray``, so a frame
+gives the same features whether it comes from a file or from memory.  ``None`` in a camera
+stream stands for a view without a frame (no message within the sync tolerance): it gets no
+features and ``ok`` False, and is not listed as skipped.
+
 Bad input: an unreadable or truncated image is a ``DataError`` naming the file unless
 ``on_bad_input="skip"``; then the frame is logged, listed in ``SiftResult.skipped`` and kept
 as an empty view (``ok`` False) so frame indices stay aligned with the folder listing.  An
@@ -36,6 +42,23 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"IEND"
 _JPEG_SOI = b"\xff\xd8"
 _JPEG_EOI = b"\xff\xd9"
+
+
+@dataclass(frozen=True)
+class EncodedFrame:
+    """One frame held in memory as the bytes of an image file (JPEG, PNG, …).
+
+    ``name`` says where it came from (e.g. ``run.bag:/camera1/image_raw@12.500000``) and is what
+    messages and ``features.h5`` show in place of a file path; ``suffix`` is the file type the
+    bytes would have on disk (``.jpg``, ``.png``), used like a file's for the truncation check.
+    """
+
+    name: str
+    data: bytes
+    suffix: str = ".png"
+
+    def __str__(self) -> str:
+        return self.name
 
 
 def list_images(folder) -> list[Path]:
@@ -97,18 +120,22 @@ def _truncation(data: bytes, suffix: str) -> str | None:
 
 
 def read_gray(path, resize_max_side: int | None = None) -> tuple[np.ndarray, float]:
-    """Read one frame as an 8-bit grayscale image; returns (image, scale applied).
+    """Read one frame (a file path or an :class:`EncodedFrame`) as an 8-bit grayscale image;
+    returns (image, scale applied).
 
     Raises ``DataError`` naming the file when it cannot be read or decoded, or is truncated.
     ``resize_max_side`` shrinks (never enlarges) the image so its longer side is at most that
     many pixels; the returned scale is new size / original size (1.0 when unchanged).
     """
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as err:
-        raise DataError(f"cannot read image: {err.strerror or err}", path=path,
-                        hint="check the file exists and is readable") from err
+    if isinstance(path, EncodedFrame):
+        data = path.data
+    else:
+        path = Path(path)
+        try:
+            data = path.read_bytes()
+        except OSError as err:
+            raise DataError(f"cannot read image: {err.strerror or err}", path=path,
+                            hint="check the file exists and is readable") from err
     if not data:
         raise DataError("empty image file", path=path, hint="remove it or re-export the frame")
     reason = _truncation(data, path.suffix.lower())
@@ -172,7 +199,7 @@ def extract_sift(paths, cfg: dict, *, on_bad_input: str = "fail", progress: bool
     if on_bad_input not in ("fail", "skip"):
         raise ConfigError(f"on_bad_input must be fail or skip, not {on_bad_input!r}",
                           hint="e.g. --set dataset.on_bad_input=skip")
-    paths = [Path(p) for p in paths]
+    paths = [p if p is None or isinstance(p, EncodedFrame) else Path(p) for p in paths]
     sift = make_sift(cfg)
     n_max = int(cfg.get("n_features", 200))
     side = cfg.get("resize_max_side")
@@ -181,6 +208,11 @@ def extract_sift(paths, cfg: dict, *, on_bad_input: str = "fail", progress: bool
     empty_k = np.zeros((0, 6), np.float32)
     empty_d = np.zeros((0, DESCRIPTOR_DIM), np.float32)
     for i, path in enumerate(tqdm(paths, desc="sift", unit="img", disable=not progress)):
+        if path is None:            # no frame for this view: no features, not a bad input
+            ok[i] = False
+            keypoints.append(empty_k)
+            descriptors.append(empty_d)
+            continue
         try:
             image, scale = read_gray(path, side)
         except DataError as err:

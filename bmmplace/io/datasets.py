@@ -1,6 +1,6 @@
 """Datasets: turn the ``dataset`` config section into a reference and a working sequence.
 
-Three layouts (see the README):
+Four layouts (see the README):
 
 ``laser-log``      one CARMEN / g2o laser log, split in time: the first ``split`` fraction of
                    its scans is the reference, the rest the working sequence.  A view's id is the
@@ -11,6 +11,8 @@ Three layouts (see the README):
                    (``view,timestamp,x,y,theta``), optionally ``laser.log`` and one subfolder of
                    images per camera (the folder name is the camera's name).  Each pose row is a
                    view; it takes the image and the scan nearest to it in time.
+``rosbag``         a ROS1 ``.bag`` or ROS2 bag folder as reference and another as working, or
+                   one bag split in time (``path`` and ``split``); read by ``io.rosbag``.
 
 Paths in the config are taken relative to the current directory.  Nothing here writes files.
 """
@@ -42,7 +44,7 @@ class Sequence:
     ids: list[str]
     poses: np.ndarray                       # (n, 3), NaN when unknown
     timestamps: np.ndarray                  # (n,), NaN when unknown
-    cameras: dict[str, list[Path]] = field(default_factory=dict)
+    cameras: dict[str, list[Path]] = field(default_factory=dict)  # frames: paths, EncodedFrames or None
     laser: LaserData | None = None
 
     def __len__(self) -> int:
@@ -116,8 +118,11 @@ def load_dataset(cfg: dict, *, need_images: bool = True) -> Dataset:
         return _load_image_folders(d)
     if kind == "sequences":
         return _load_sequences(d)
+    if kind == "rosbag":
+        from bmmplace.io.rosbag import load_rosbag
+        return load_rosbag(d)
     raise ConfigError(f"unknown dataset.kind {kind!r}", path="config",
-                      hint="use laser-log, image-folders or sequences")
+                      hint="use laser-log, image-folders, sequences or rosbag")
 
 
 # --------------------------------------------------------------------------- laser-log
@@ -351,4 +356,8 @@ def list_input_files(d: dict) -> list[Path]:
             for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
                 files.extend(sorted(p for p in sub.iterdir()
                                     if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS))
+    elif kind == "rosbag":
+        from bmmplace.io.rosbag import bag_files, bag_paths
+        for bag in bag_paths(d)[0]:
+            files.extend(bag_files(bag))
     return files

@@ -119,7 +119,7 @@ def run(ctx, prov: schema.Provenance) -> None:
             g.create_dataset("timestamps", data=np.asarray(seq.timestamps, dtype=np.float64))
             for name, arr in cams.items():
                 c = g.create_group(f"camera/{name}")
-                schema.write_strings(c, "files", [str(p) for p in seq.cameras[name]])
+                schema.write_strings(c, "files", ["" if p is None else str(p) for p in seq.cameras[name]])
                 for key in ("keypoints", "descriptors"):
                     kg = c.create_group(key)
                     kg.create_dataset("data", data=arr[key], compression="gzip" if arr[key].size > 4096 else None)
