@@ -823,6 +823,17 @@ def _replaceable(out: Path, names: list[str]) -> list[Path]:
     return victims
 
 
+def _check_out(out: Path, force: bool) -> bool:
+    """Whether ``out`` is a non-empty folder; refused unless ``force``."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError("the output is a file, not a folder", path=out, hint="give a folder with -o")
+    non_empty = out.is_dir() and any(out.iterdir())
+    if non_empty and not force:
+        raise ConfigError("the output folder is not empty", path=out,
+                          hint="give a new folder, or --force to replace what an earlier convert wrote")
+    return non_empty
+
+
 def write_sequence(tr: Traversal, out, *, flaser_max_range: float = 81.0, force: bool = False) -> dict:
     """Write one traversal in the ``sequences`` layout: ``poses.csv``, ``laser.log`` (when the bag
     has a laser) and one folder of images per camera, named by their timestamps.
@@ -831,12 +842,7 @@ def write_sequence(tr: Traversal, out, *, flaser_max_range: float = 81.0, force:
     unless ``force``; then only what a conversion writes is replaced.  Returns counts.
     """
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ConfigError("the output is a file, not a folder", path=out, hint="give a folder with -o")
-    non_empty = out.is_dir() and any(out.iterdir())
-    if non_empty and not force:
-        raise ConfigError("the output folder is not empty", path=out,
-                          hint="give a new folder, or --force to replace what an earlier convert wrote")
+    non_empty = _check_out(out, force)
     victims = _replaceable(out, list(tr.cameras)) if non_empty else []
     stage = out.parent / f".{out.name}.partial-{os.getpid()}"
     counts = {"views": len(tr.times), "scans": 0}
@@ -880,6 +886,7 @@ def convert_bag(bag, out, cfg: dict, *, force: bool = False) -> tuple[dict, list
     """``bmmplace convert``: read ``bag`` as one traversal (all its views, after
     ``view_every_*``, ``max_views`` and ``stride``) and write it to ``out``."""
     d = dict(cfg["dataset"])
+    _check_out(Path(out), force)            # before reading a long bag
     tr = read_traversal(bag, d)
     tr = tr.subset(_select(len(tr.times), d))
     counts = write_sequence(tr, out, flaser_max_range=cfg["extract"]["laser"].get("flaser_max_range", 81.0),
