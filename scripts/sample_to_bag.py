@@ -81,10 +81,10 @@ def _inverse(a):
 
 
 def write_bag(folder, bag, *, ros: int = 1, views: int | None = None, images: str = "compressed",
-              poses_as: str = "odom", max_range: float | None = None) -> Path:
+              poses_as: str = "odom", max_range: float | None = None, storage: str = "sqlite3") -> Path:
     """Write ``folder`` (a sequences traversal) as a bag at ``bag``; returns its path."""
     from rosbags.rosbag1 import Writer as Writer1
-    from rosbags.rosbag2 import Writer as Writer2
+    from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
 
     folder, bag = Path(folder), Path(bag)
     if images != "compressed" and images not in ENCODINGS:
@@ -165,7 +165,8 @@ def write_bag(folder, bag, *, ros: int = 1, views: int | None = None, images: st
             messages.append((t, f"/{cam}/image_raw", msg))
     messages.sort(key=lambda m: m[0])
 
-    writer = Writer1(bag) if ros == 1 else Writer2(bag, version=9)
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    writer = Writer1(bag) if ros == 1 else Writer2(bag, version=9, storage_plugin=plugin)
     with writer as w:
         conns = {}
         for _, topic, msg in messages:
@@ -185,6 +186,7 @@ def main(argv=None) -> int:
     ap.add_argument("--views", type=int, default=None, help="write only the first N views")
     ap.add_argument("--images", default="compressed", choices=("compressed",) + ENCODINGS,
                     help="CompressedImage with the files' bytes, or a raw Image encoding")
+    ap.add_argument("--storage", default="sqlite3", choices=("sqlite3", "mcap"), help="ROS2 bag storage")
     ap.add_argument("--poses", dest="poses_as", default="odom", choices=("odom", "tf"),
                     help="poses as nav_msgs/Odometry on /odom, or as /tf + /tf_static")
     a = ap.parse_args(argv)
@@ -193,7 +195,7 @@ def main(argv=None) -> int:
         print(f"Error: {a.bag}: exists already (delete it or choose another name)", file=sys.stderr)
         return 1
     a.bag.parent.mkdir(parents=True, exist_ok=True)
-    write_bag(a.folder, a.bag, ros=ros, views=a.views, images=a.images, poses_as=a.poses_as)
+    write_bag(a.folder, a.bag, ros=ros, views=a.views, images=a.images, poses_as=a.poses_as, storage=a.storage)
     print(f"wrote {a.bag} (ROS{ros})")
     return 0
 

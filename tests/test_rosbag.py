@@ -129,6 +129,17 @@ def test_one_bag_split_in_time(bags):
     assert d.working.timestamps[0] == 2.5
 
 
+def test_a_ros2_mcap_bag_reads_as_the_sqlite3_one(bags, tmp_path):
+    bag = s2b.write_bag(SAMPLE / "reference", tmp_path / "mcap", ros=2, views=N, storage="mcap")
+    assert list_input_files(_cfg(f"dataset.path={bag}")["dataset"]) == [bag / "metadata.yaml", bag / "mcap.mcap"]
+    a, b = load_dataset(_cfg(f"dataset.path={bag}")), load_dataset(_cfg(f"dataset.path={bags[2][0]}"))
+    for role in ("reference", "working"):
+        x, y = getattr(a, role), getattr(b, role)
+        np.testing.assert_array_equal(x.poses, y.poses)
+        np.testing.assert_array_equal(x.laser.ranges, y.laser.ranges)
+        assert [f.data for f in x.cameras["camera2"]] == [f.data for f in y.cameras["camera2"]]
+
+
 def test_tf_poses_equal_the_odometry_poses(tmp_path):
     for ros in (1, 2):
         bag = s2b.write_bag(SAMPLE / "reference", _bag_name(tmp_path, "ref", ros, "tf"), ros=ros, views=6,
@@ -275,6 +286,26 @@ def test_sensors_farther_than_the_tolerance_are_counted_and_give_no_features(tmp
     # A wider tolerance pairs them.
     d = load_dataset(_cfg(f"dataset.path={bag}", "dataset.sync_tolerance_s=0.5"))
     assert d.stats["n_unpaired_cam"] == 0
+
+
+def test_an_image_in_an_unknown_encoding_fails_or_is_skipped(tmp_path):
+    T = _typestore(1).types
+    depth = np.zeros((4, 6), np.float32)
+    img = T["sensor_msgs/msg/Image"](header=_header(T, 1, 1.0), height=4, width=6, encoding="32FC1", is_bigendian=0,
+                                     step=24, data=np.frombuffer(depth.tobytes(), np.uint8))
+    msgs = [("/pose", t, _pose_stamped(T, 1, t, t)) for t in (0.0, 1.0)]
+    gray = cv2.imread(str(SAMPLE / "reference" / "camera1" / "00000.000000.jpg"), cv2.IMREAD_GRAYSCALE)
+    ok = T["sensor_msgs/msg/Image"](header=_header(T, 1, 0.0), height=240, width=320, encoding="mono8",
+                                    is_bigendian=0, step=320, data=np.frombuffer(gray.tobytes(), np.uint8))
+    msgs += [("/cam/image_raw", 0.0, ok), ("/cam/image_raw", 1.0, img)]
+    bag = _write(tmp_path / "depth.bag", 1, msgs)
+    with pytest.raises(DataError, match=r"image /cam/image_raw@1.000000: unsupported image encoding '32FC1'"):
+        load_dataset(_cfg(f"dataset.path={bag}"))
+    d = load_dataset(_cfg(f"dataset.path={bag}", "dataset.on_bad_input=skip"))
+    assert d.skipped == [f"{bag}: image /cam/image_raw@1.000000: unsupported image encoding '32FC1' "
+                         f"(supported: {', '.join(__import__('bmmplace.io.rosbag').io.rosbag._ENCODINGS)})"]
+    assert d.reference.cameras["cam"][0] is not None and d.working.cameras["cam"] == [None]
+    assert d.stats["n_unpaired_cam"] == 1
 
 
 def test_scan_readings_follow_rep_117_and_convert_keeps_them(tmp_path):

@@ -576,7 +576,14 @@ def read_traversal(path, d: dict) -> Traversal:
         wanted = list(topics.cameras.values()) + ([topics.laser] if topics.laser else [])
         wanted += topics.tf if topics.pose == "tf" else [topics.pose]
         for topic, msgtype, recv, raw in bag.messages(wanted, "reading bag"):
-            msg = bag.decode(raw, msgtype, topic)
+            try:
+                msg = bag.decode(raw, msgtype, topic)
+            except DataError as err:
+                if on_bad != "skip":
+                    raise
+                log.warning("skipping %s", err)
+                skipped.append(f"{path}: {err.message} (message at {recv / 1e9:.6f})")
+                continue
             if topic == topics.pose:
                 x, y, th = _pose_of(msg, msgtype)
                 pose_t.append(_stamp(msg, recv))
