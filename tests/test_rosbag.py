@@ -330,6 +330,27 @@ def test_scan_readings_follow_rep_117_and_convert_keeps_them(tmp_path):
     np.testing.assert_array_equal(back.angles, d.reference.laser.angles)
 
 
+def test_convert_writes_robotlaser1_for_a_laser_flaser_cannot_describe(tmp_path):
+    T = _typestore(2).types
+    n = 541                                          # 270 degrees in 0.5 degree steps
+    r = np.linspace(1.0, 25.0, n).astype(np.float32)
+    r[7] = np.inf
+    scan = T["sensor_msgs/msg/LaserScan"](
+        header=_header(T, 2, 0.5), angle_min=-3 * math.pi / 4, angle_max=3 * math.pi / 4,
+        angle_increment=math.radians(0.5), time_increment=0.0, scan_time=0.0, range_min=0.02, range_max=30.0,
+        ranges=r, intensities=np.zeros(0, np.float32))
+    bag = _write(tmp_path / "wide", 2, [("/odom", 0.5, _pose_stamped(T, 2, 0.5, 1.0)), ("/scan", 0.5, scan)])
+    tr = load_dataset(_cfg(f"dataset.reference={bag}", f"dataset.working={bag}")).reference
+    np.testing.assert_allclose(tr.laser.angles[[0, -1]], [-3 * math.pi / 4, 3 * math.pi / 4], atol=1e-6)
+    main_exit(["convert", str(bag), "-o", str(tmp_path / "out"), "-q"])
+    back = read_laser_log(tmp_path / "out" / "laser.log")
+    assert back.format == "ROBOTLASER1"
+    np.testing.assert_array_equal(back.angles, tr.laser.angles)
+    np.testing.assert_array_equal(back.ranges, tr.laser.ranges)
+    np.testing.assert_array_equal(back.max_range, [30.0])
+    np.testing.assert_allclose(back.poses, [[1.0, 0.0, 0.0]])
+
+
 # --------------------------------------------------------------------------- convert
 
 def main_exit(argv) -> int:

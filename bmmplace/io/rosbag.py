@@ -487,6 +487,7 @@ class Traversal:
     unpaired: dict[str, int]
     skipped: list[str]
     n_pose_messages: int
+    beams: tuple[float, float] | None = None    # the scans' angle_min and angle_increment
 
     def subset(self, sel: np.ndarray) -> "Traversal":
         las = None
@@ -498,7 +499,7 @@ class Traversal:
         return Traversal(self.path, self.topics, self.times[sel], self.poses[sel], las, self.laser_times[sel],
                          {n: [f[i] for i in sel] for n, f in self.cameras.items()},
                          {n: t[sel] for n, t in self.camera_times.items()}, unpaired, self.skipped,
-                         self.n_pose_messages)
+                         self.n_pose_messages, self.beams)
 
 
 def _rcfg(d: dict) -> dict:
@@ -693,7 +694,7 @@ def read_traversal(path, d: dict) -> Traversal:
             unpaired[name] = sum(f is None for f in cameras[name])
 
     tr = Traversal(path, topics, times, poses, laser, laser_times, cameras, camera_times, unpaired,
-                   skipped, n_pose)
+                   skipped, n_pose, None if geometry is None else geometry[1:])
     log.info("%s: %d views from %d pose messages (%s); laser %s; cameras %s", path, len(times), n_pose,
              topics.pose, topics.laser or "none",
              ", ".join(f"{n} ({t})" for n, t in topics.cameras.items()) or "none")
@@ -807,7 +808,8 @@ def _laser_lines(tr: Traversal, flaser_max_range: float) -> list[str]:
             r = np.where(r >= m, np.maximum(r, np.float32(flaser_max_range)), r)
             out.append(f"FLASER {n} {' '.join(_fmt_range(v) for v in r)} {pose} {pose} {stamp}")
         else:
-            a0, step = float(las.angles[0]), float(las.angles[1] - las.angles[0]) if n > 1 else 0.0
+            # The message's own start and step, so the reader's start + i * step gives the bag's bearings.
+            a0, step = tr.beams
             out.append(f"ROBOTLASER1 0 {a0!r} {step * n!r} {step!r} {_fmt_range(m)} 0.01 0 {n} "
                        f"{' '.join(_fmt_range(v) for v in r)} 0 {pose} {pose} 0 0 0 0 0 {stamp}")
     return out
