@@ -468,3 +468,24 @@ def test_a_bag_path_that_is_not_a_bag(tmp_path):
         load_dataset(_cfg(f"dataset.path={tmp_path}"))
     with pytest.raises(ConfigError, match="the bag does not exist"):
         list_input_files(_cfg(f"dataset.path={tmp_path / 'nope.bag'}")["dataset"])
+
+
+def test_a_message_that_does_not_decode_fails_or_is_skipped(tmp_path):
+    from rosbags.rosbag2 import Writer as W2
+    ts = _typestore(2)
+    T = ts.types
+    bag = tmp_path / "garbage"
+    with W2(bag, version=9) as w:
+        pose = w.add_connection("/pose", "geometry_msgs/msg/PoseStamped", typestore=ts)
+        cam = w.add_connection("/cam/image_raw/compressed", "sensor_msgs/msg/CompressedImage", typestore=ts)
+        for i in range(3):
+            w.write(pose, i * 10**9, ts.serialize_cdr(_pose_stamped(T, 2, float(i), float(i)), "geometry_msgs/msg/PoseStamped"))
+            raw = b"\x00\x01\x00\x00\xff" if i == 1 else ts.serialize_cdr(_jpeg(T, 2, float(i), i), "sensor_msgs/msg/CompressedImage")
+            w.write(cam, i * 10**9, raw)
+    with pytest.raises(DataError, match="cannot decode a sensor_msgs/CompressedImage message on /cam/image_raw/compressed"):
+        load_dataset(_cfg(f"dataset.path={bag}"))
+    d = load_dataset(_cfg(f"dataset.path={bag}", "dataset.on_bad_input=skip", "dataset.split=0.34"))
+    assert len(d.skipped) == 1 and "(message at 1.000000)" in d.skipped[0]
+    frames = d.reference.cameras["cam"] + d.working.cameras["cam"]
+    assert frames[1] is None and frames[2].name.endswith("@2.000000")      # later frames keep their views
+    assert frames[2].data == (SAMPLE / "reference" / "camera1" / "00001.000000.jpg").read_bytes()

@@ -549,6 +549,100 @@ def _pair(sensor_times: np.ndarray, view_times: np.ndarray, tol: float) -> np.nd
     return np.where(np.abs(sensor_times[pick] - view_times) <= tol, pick, -1).astype(np.int64)
 
 
+@dataclass
+class _Streams:
+    """What the first pass over a bag keeps: poses, tf, every scan, and image times only."""
+    pose_t: list = field(default_factory=list)
+    pose_xyt: list = field(default_factory=list)
+    tf_edges: dict = field(default_factory=dict)     # (parent, child) -> [(t, xyz, quaternion)]
+    tf_static: set = field(default_factory=set)
+    scans: list = field(default_factory=list)        # (ranges, max range)
+    scan_t: list = field(default_factory=list)
+    geometry: tuple | None = None                    # (beams, angle_min, angle_increment)
+    frames: dict = field(default_factory=dict)       # camera -> [(position in its topic, t)]
+
+
+def _first_pass(bag: _Bag, topics: Topics, bad, skip_message) -> _Streams:
+    s = _Streams(frames={n: [] for n in topics.cameras})
+    cam_topic = {t: n for n, t in topics.cameras.items()}
+    position = {t: -1 for t in cam_topic}
+    wanted = list(cam_topic) + ([topics.laser] if topics.laser else [])
+    wanted += topics.tf if topics.pose == "tf" else [topics.pose]
+    for topic, msgtype, recv, raw in bag.messages(wanted, "reading bag"):
+        if topic in position:
+            position[topic] += 1
+        try:
+            msg = bag.decode(raw, msgtype, topic)
+        except DataError as err:
+            skip_message(err, recv)
+            continue
+        if topic == topics.pose:
+            s.pose_t.append(_stamp(msg, recv))
+            s.pose_xyt.append(_pose_of(msg, msgtype))
+        elif topic in cam_topic:
+            s.frames[cam_topic[topic]].append((position[topic], _stamp(msg, recv)))
+        elif topic == topics.laser:
+            t = _stamp(msg, recv)
+            n = len(msg.ranges)
+            geo = (n, float(msg.angle_min), float(msg.angle_increment))
+            rmax = float(msg.range_max)
+            if not (math.isfinite(rmax) and rmax > 0):
+                bad(f"scan at {t:.6f} on {topic} has range_max {rmax}", "fix the laser driver's range_max")
+                continue
+            g = s.geometry
+            if g is None:
+                s.geometry = geo
+            elif n != g[0] or abs(geo[1] - g[1]) > _GEOMETRY_TOL or abs(geo[2] - g[2]) * max(n, 1) > _GEOMETRY_TOL:
+                bad(f"scan at {t:.6f} on {topic} has {n} beams from {geo[1]:.6f} rad, the first scan "
+                    f"{g[0]} from {g[1]:.6f} rad", "give one laser's scans on the topic")
+                continue
+            s.scans.append(_scan_ranges(msg))
+            s.scan_t.append(t)
+        else:                                               # tf
+            for tr in msg.transforms:
+                key = (tr.header.frame_id.strip("/"), tr.child_frame_id.strip("/"))
+                v, q = tr.transform.translation, tr.transform.rotation
+                s.tf_edges.setdefault(key, []).append((_stamp(tr, recv), (v.x, v.y, v.z), (q.x, q.y, q.z, q.w)))
+                if topic.endswith("tf_static"):
+                    s.tf_static.add(key)
+    return s
+
+
+def _frame_of(msg, msgtype: str, label: str, bad) -> EncodedFrame | None:
+    """A camera message as encoded bytes: a CompressedImage as it is, a raw Image as PNG."""
+    if msgtype == "sensor_msgs/msg/CompressedImage":
+        data = bytes(np.asarray(msg.data, dtype=np.uint8))
+        suffix = _compressed_suffix(str(msg.format), data)
+        if suffix is None:
+            bad(f"image {label}: unsupported CompressedImage format {msg.format!r}", "give JPEG or PNG images")
+            return None
+        return EncodedFrame(label, data, suffix)
+    try:
+        return EncodedFrame(label, raw_image_png(msg), ".png")
+    except ValueError as err:
+        bad(f"image {label}: {err}", "give images in one of the supported encodings")
+        return None
+
+
+def _read_frames(bag: _Bag, topics: Topics, chosen: dict, cameras: dict, bad) -> None:
+    """Second pass: the frames paired with views (``chosen``: camera -> {position: views})."""
+    cam_topic = {t: n for n, t in topics.cameras.items()}
+    position = {t: -1 for t in cam_topic}
+    for topic, msgtype, recv, raw in bag.messages(list(cam_topic), "reading images"):
+        position[topic] += 1
+        name = cam_topic[topic]
+        views_of = chosen[name].get(position[topic])
+        if not views_of:
+            continue
+        msg = bag.decode(raw, msgtype, topic)
+        where = f"{topic}@{_stamp(msg, recv):.6f}"
+        frame = _frame_of(msg, msgtype, where, bad)
+        if frame is not None:
+            frame = EncodedFrame(f"{bag.path}:{where}", frame.data, frame.suffix)
+        for i in views_of:
+            cameras[name][i] = frame
+
+
 def read_traversal(path, d: dict) -> Traversal:
     """Read one bag as a sequence of views (``d`` is the ``dataset`` config section)."""
     rcfg = _rcfg(d)
@@ -562,71 +656,29 @@ def read_traversal(path, d: dict) -> Traversal:
         log.warning("skipping %s: %s", path, what)
         skipped.append(f"{path}: {what}")
 
+    def skip_message(err: DataError, recv: int) -> None:
+        if on_bad != "skip":
+            raise err
+        log.warning("skipping %s", err)
+        skipped.append(f"{path}: {err.message} (message at {recv / 1e9:.6f})")
+
     with _Bag(path) as bag:
         path = bag.path
         topics = resolve_topics(bag, rcfg)
         if topics.laser is None and not topics.cameras:
             raise DataError("the bag has no LaserScan and no image topic", path=path,
                             hint=f"name them in dataset.rosbag; the bag has: {bag.listing()}")
-        cam_topic = {t: n for n, t in topics.cameras.items()}
-        pose_t, pose_xyt = [], []
-        tf_edges: dict[tuple[str, str], list] = {}
-        tf_static: set = set()
-        scans, scan_t, geometry = [], [], None
-        frame_t: dict[str, list[float]] = {n: [] for n in topics.cameras}
-        wanted = list(topics.cameras.values()) + ([topics.laser] if topics.laser else [])
-        wanted += topics.tf if topics.pose == "tf" else [topics.pose]
-        for topic, msgtype, recv, raw in bag.messages(wanted, "reading bag"):
-            try:
-                msg = bag.decode(raw, msgtype, topic)
-            except DataError as err:
-                if on_bad != "skip":
-                    raise
-                log.warning("skipping %s", err)
-                skipped.append(f"{path}: {err.message} (message at {recv / 1e9:.6f})")
-                continue
-            if topic == topics.pose:
-                x, y, th = _pose_of(msg, msgtype)
-                pose_t.append(_stamp(msg, recv))
-                pose_xyt.append((x, y, th))
-            elif topic in cam_topic:
-                frame_t[cam_topic[topic]].append(_stamp(msg, recv))
-            elif topic == topics.laser:
-                t = _stamp(msg, recv)
-                n = len(msg.ranges)
-                geo = (n, float(msg.angle_min), float(msg.angle_increment))
-                rmax = float(msg.range_max)
-                if not (math.isfinite(rmax) and rmax > 0):
-                    bad(f"scan at {t:.6f} on {topic} has range_max {rmax}", "fix the laser driver's range_max")
-                    continue
-                if geometry is None:
-                    geometry = geo
-                elif n != geometry[0] or abs(geo[1] - geometry[1]) > _GEOMETRY_TOL \
-                        or abs(geo[2] - geometry[2]) * max(n, 1) > _GEOMETRY_TOL:
-                    bad(f"scan at {t:.6f} on {topic} has {n} beams from {geo[1]:.6f} rad, the first scan "
-                        f"{geometry[0]} from {geometry[1]:.6f} rad", "give one laser's scans on the topic")
-                    continue
-                scans.append(_scan_ranges(msg))
-                scan_t.append(t)
-            else:                                               # tf
-                for tr in msg.transforms:
-                    key = (tr.header.frame_id.strip("/"), tr.child_frame_id.strip("/"))
-                    v, q = tr.transform.translation, tr.transform.rotation
-                    tf_edges.setdefault(key, []).append((_stamp(tr, recv), (v.x, v.y, v.z), (q.x, q.y, q.z, q.w)))
-                    if topic.endswith("tf_static"):
-                        tf_static.add(key)
-
+        s = _first_pass(bag, topics, bad, skip_message)
         if topics.pose == "tf":
-            times, poses = _tf_poses(tf_edges, tf_static, rcfg.get("tf_frames", ["map", "base_link"]), path)
-            n_pose = len(times)
+            times, poses = _tf_poses(s.tf_edges, s.tf_static, rcfg.get("tf_frames", ["map", "base_link"]), path)
         else:
-            if not pose_t:
+            if not s.pose_t:
                 raise DataError(f"no pose source: the pose topic {topics.pose} has no messages", path=path,
                                 hint="name another with --set dataset.rosbag.pose_topic=TOPIC, or tf")
-            order = np.argsort(np.asarray(pose_t), kind="stable")
-            times = np.asarray(pose_t, dtype=np.float64)[order]
-            poses = np.asarray(pose_xyt, dtype=np.float64).reshape(-1, 3)[order]
-            n_pose = len(times)
+            order = np.argsort(np.asarray(s.pose_t), kind="stable")
+            times = np.asarray(s.pose_t, dtype=np.float64)[order]
+            poses = np.asarray(s.pose_xyt, dtype=np.float64).reshape(-1, 3)[order]
+        n_pose = len(times)
         views = _view_indices(times, poses, rcfg)
         times, poses = times[views], poses[views]
 
@@ -634,67 +686,43 @@ def read_traversal(path, d: dict) -> Traversal:
         laser_times = np.full(len(times), np.nan)
         unpaired: dict[str, int] = {}
         if topics.laser is not None:
-            if not scans:
+            if not s.scans:
                 raise DataError(f"the laser topic {topics.laser} has no usable scans", path=path,
                                 hint="name another with --set dataset.rosbag.laser_topic=TOPIC")
-            st = np.asarray(scan_t)
+            st = np.asarray(s.scan_t)
             pick = _pair(st, times, tol)
             have = pick >= 0
-            n_beams = geometry[0]
+            n_beams = s.geometry[0]
             R = np.full((len(times), n_beams), np.nan, dtype=np.float32)   # NaN: no scan, no laser features
-            MR = np.full(len(times), scans[0][1], dtype=np.float32)
+            MR = np.full(len(times), s.scans[0][1], dtype=np.float32)
             for i in np.flatnonzero(have):
-                R[i], MR[i] = scans[pick[i]]
-            laser = LaserData(ranges=R, angles=_beam_angles(geometry[1], geometry[2], n_beams), max_range=MR)
+                R[i], MR[i] = s.scans[pick[i]]
+            laser = LaserData(ranges=R, angles=_beam_angles(s.geometry[1], s.geometry[2], n_beams), max_range=MR)
             laser_times[have] = st[pick[have]]
-            unpaired["laser"] = int(np.count_nonzero(~have))
 
         cameras: dict[str, list] = {}
         camera_times: dict[str, np.ndarray] = {}
         chosen: dict[str, dict[int, list[int]]] = {}
         for name in topics.cameras:
-            ft = np.asarray(frame_t[name], dtype=np.float64)
+            where = np.array([p for p, _ in s.frames[name]], dtype=np.int64)
+            ft = np.array([t for _, t in s.frames[name]], dtype=np.float64)
             pick = _pair(ft, times, tol)
             cameras[name] = [None] * len(times)
-            camera_times[name] = np.where(pick >= 0, ft[np.maximum(pick, 0)] if len(ft) else np.nan, np.nan)
+            camera_times[name] = np.full(len(times), np.nan)
+            camera_times[name][pick >= 0] = ft[pick[pick >= 0]]
             chosen[name] = {}
-            for i, j in enumerate(pick):
-                if j >= 0:
-                    chosen[name].setdefault(int(j), []).append(i)
-            unpaired[name] = int(np.count_nonzero(pick < 0))
+            for i in np.flatnonzero(pick >= 0):
+                chosen[name].setdefault(int(where[pick[i]]), []).append(int(i))
         if any(chosen.values()):
-            # Second pass: keep the bytes of only the frames paired with a view.
-            count = {name: -1 for name in topics.cameras}
-            for topic, msgtype, recv, raw in bag.messages(list(topics.cameras.values()), "reading images"):
-                name = cam_topic[topic]
-                count[name] += 1
-                views_of = chosen[name].get(count[name])
-                if not views_of:
-                    continue
-                msg = bag.decode(raw, msgtype, topic)
-                t = _stamp(msg, recv)
-                where = f"{topic}@{t:.6f}"
-                if msgtype == "sensor_msgs/msg/CompressedImage":
-                    data = bytes(np.asarray(msg.data, dtype=np.uint8))
-                    suffix = _compressed_suffix(str(msg.format), data)
-                    if suffix is None:
-                        bad(f"image {where}: unsupported CompressedImage format {msg.format!r}",
-                            "give JPEG or PNG images")
-                        continue
-                else:
-                    try:
-                        data, suffix = raw_image_png(msg), ".png"
-                    except ValueError as err:
-                        bad(f"image {where}: {err}", "give images in one of the supported encodings")
-                        continue
-                frame = EncodedFrame(f"{path}:{where}", data, suffix)
-                for i in views_of:
-                    cameras[name][i] = frame
-        for name in cameras:                # frames dropped as bad input are unpaired views too
-            unpaired[name] = sum(f is None for f in cameras[name])
+            # Keep the bytes of only the frames paired with a view.
+            _read_frames(bag, topics, chosen, cameras, bad)
 
+    if laser is not None:
+        unpaired["laser"] = int(np.count_nonzero(np.isnan(laser_times)))
+    for name in cameras:                # frames dropped as bad input count as unpaired too
+        unpaired[name] = sum(f is None for f in cameras[name])
     tr = Traversal(path, topics, times, poses, laser, laser_times, cameras, camera_times, unpaired,
-                   skipped, n_pose, None if geometry is None else geometry[1:])
+                   skipped, n_pose, None if s.geometry is None else s.geometry[1:])
     log.info("%s: %d views from %d pose messages (%s); laser %s; cameras %s", path, len(times), n_pose,
              topics.pose, topics.laser or "none",
              ", ".join(f"{n} ({t})" for n, t in topics.cameras.items()) or "none")
