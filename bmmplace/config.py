@@ -58,25 +58,44 @@ def F(default, description: str, **bounds):  # noqa: N802 - reads as a column of
 
 
 # --------------------------------------------------------------------------- the schema
-class Dataset(Section):
-    kind: Literal["laser-log", "image-folders", "sequences"] = F(
-        "laser-log", "laser-log | image-folders | sequences (see the README's layouts)"
+class Rosbag(Section):
+    laser_topic: str | None = F(None, "sensor_msgs/LaserScan topic (null = the bag's only one; none is fine)")
+    camera_topics: list[str] | None = F(
+        None, "list of sensor_msgs/Image or CompressedImage topics, each its own camera (null = every image topic)"
     )
-    path: PathStr | None = F(None, "laser-log: the CARMEN FLASER / ROBOTLASER1 / g2o log, plain or .gz")
-    split: float = F(0.5, "laser-log: fraction of scans, in file order, forming the reference")
+    pose_topic: str | None = F(
+        None,
+        "nav_msgs/Odometry, geometry_msgs/PoseStamped or PoseWithCovarianceStamped topic, or tf "
+        "(null = the only one, else tf)",
+    )
+    tf_frames: list[str] = F(["map", "base_link"], "pose_topic tf: the pose is that of the second frame in the first")
+    view_every_m: float | None = F(None, "one view every this many metres travelled (null = one per pose message)")
+    view_every_s: float | None = F(None, "one view every this many seconds (null = one per pose message)")
+
+
+class Dataset(Section):
+    kind: Literal["laser-log", "image-folders", "sequences", "rosbag"] = F(
+        "laser-log", "laser-log | image-folders | sequences | rosbag (see the README's layouts)"
+    )
+    path: PathStr | None = F(
+        None, "laser-log: the CARMEN FLASER / ROBOTLASER1 / g2o log, plain or .gz; rosbag: one bag to split"
+    )
+    split: float = F(0.5, "laser-log / rosbag path: fraction of scans (views), in time order, forming the reference")
     stride: Int = F(1, "keep every n-th view of the input (1 = all)")
     max_views: Int | None = F(None, "keep only the first n views of the input, before the split (null = all)")
-    reference: PathStr | None = F(None, "image-folders / sequences: folder of the reference sequence")
-    working: PathStr | None = F(None, "image-folders / sequences: folder of the working sequence")
+    reference: PathStr | None = F(None, "image-folders / sequences: folder of the reference sequence; rosbag: its bag")
+    working: PathStr | None = F(None, "image-folders / sequences: folder of the working sequence; rosbag: its bag")
     ground_truth: PathStr | None = F(None, "optional CSV with columns query,matches (matches separated by ';')")
     on_bad_input: Literal["fail", "skip"] = F(
         "fail", "fail | skip: stop at an unreadable frame / malformed line, or skip and count it"
     )
     sync_tolerance_s: float | None = F(
         0.1,
-        "a view takes the image / scan nearest to it in time only within this many seconds, else "
-        "none from that sensor (null = no limit)",
+        "sequences / rosbag: a view takes the image / scan nearest to it in time only within this many "
+        "seconds, else none from that sensor (null = no limit)",
     )
+    # rosbag: a ROS1 .bag file or a ROS2 bag folder; topics left null are found by message type
+    rosbag: Rosbag = Rosbag()
 
 
 class ExtractVision(Section):
