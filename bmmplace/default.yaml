@@ -6,15 +6,23 @@
 seed: 0                       # seeds every random choice (Algorithm 1 noise, PCA, EM starts)
 
 dataset:
-  kind: laser-log             # laser-log | image-folders | sequences (see the README's layouts)
-  path: null                  # laser-log: the CARMEN FLASER / ROBOTLASER1 / g2o log, plain or .gz
-  split: 0.5                  # laser-log: fraction of scans, in file order, forming the reference
+  kind: laser-log             # laser-log | image-folders | sequences | rosbag (see the README's layouts)
+  path: null                  # laser-log: the CARMEN FLASER / ROBOTLASER1 / g2o log, plain or .gz; rosbag: one bag to split
+  split: 0.5                  # laser-log / rosbag path: fraction of scans (views), in time order, forming the reference
   stride: 1                   # keep every n-th view of the input (1 = all)
   max_views: null             # keep only the first n views of the input, before the split (null = all)
-  reference: null             # image-folders / sequences: folder of the reference sequence
-  working: null               # image-folders / sequences: folder of the working sequence
+  reference: null             # image-folders / sequences: folder of the reference sequence; rosbag: its bag
+  working: null               # image-folders / sequences: folder of the working sequence; rosbag: its bag
   ground_truth: null          # optional CSV with columns query,matches (matches separated by ';')
   on_bad_input: fail          # fail | skip: stop at an unreadable frame / malformed line, or skip and count it
+  sync_tolerance_s: 0.1       # sequences / rosbag: a view takes the image / scan nearest to it in time only within this many seconds, else none from that sensor (null = no limit)
+  rosbag:
+    laser_topic: null         # sensor_msgs/LaserScan topic (null = the bag's only one; none is fine)
+    camera_topics: null       # list of sensor_msgs/Image or CompressedImage topics, each its own camera (null = every image topic)
+    pose_topic: null          # nav_msgs/Odometry, geometry_msgs/PoseStamped or PoseWithCovarianceStamped topic, or tf (null = the only one, else tf)
+    tf_frames: [map, base_link]  # pose_topic tf: the pose is that of the second frame in the first
+    view_every_m: null        # one view every this many metres travelled (null = one per pose message)
+    view_every_s: null        # one view every this many seconds (null = one per pose message)
 
 extract:
   chunk_size: 500             # views per checkpointed chunk of a long extraction
@@ -26,10 +34,10 @@ extract:
     edge_threshold: 10.0      # OpenCV SIFT edgeThreshold: larger keeps more edge-like keypoints
     sigma: 1.6                # OpenCV SIFT sigma of the first octave's Gaussian
     whole_image:
-      enabled: true           # also describe each whole frame (HOG of a thumbnail): the camera speaks where keypoints fail
-      width: 64               # thumbnail width (pixels) the frame is shrunk to, whatever its size
-      height: 48              # thumbnail height (pixels)
-      cell: 8                 # HOG cell side (pixels): 8 gives 8 x 6 cells, 7 x 5 blocks of 36 values
+      enabled: true                 # also describe each whole frame (HOG of a thumbnail): the camera speaks where keypoints fail
+      width: 64                     # thumbnail width (pixels) every frame is shrunk (or stretched) to, whatever its size
+      height: 48                    # thumbnail height (pixels)
+      cell: 8                       # HOG cell side (pixels): 8 gives 8 x 6 cells, 7 x 5 blocks of 36 values
   laser:
     enabled: true             # extract laser features, when the dataset has a laser
     flaser_max_range: 81.0    # reader: a FLASER reading at or beyond this (m) is a no-return (Intel writes 81.83)
@@ -51,13 +59,11 @@ extract:
     polar_ring_edges: [0.0, 1.0, 2.0, 4.0, 8.0, 16.0]  # laser/polar: ring starts (m); the last ring is open and holds no-returns
     d2_bins: 40               # laser/d2: bins of the D2 shape distribution (distances between pairs of end points)
     d2_max_range: 20.0        # laser/d2: returns within this range (m) take part; the bins cover [0, this) m
-    d2_step: 2                # laser/d2: every n-th valid return is an end point (pairs grow as n^2)
-    d2_bins: 40               # laser/d2: bins of the D2 shape distribution (distances between pairs of end points)
-    d2_max_range: 20.0        # laser/d2: returns within this range (m) take part; the bins cover [0, this) m
-    d2_step: 2                # laser/d2: every n-th valid return is an end point (pairs grow as n^2)
+    d2_step: 2                # laser/d2: every n-th valid return is an end point (pairs grow as 1/n^2)
 
 binarise:
   vision:
+    enabled: true             # emit the <camera>/sift blocks (Algorithm 1 on the SIFT descriptors)
     match_distance: 250.0     # Algorithm 1: a descriptor matches an entry within this L2 distance
     ratio: 0.8                # Lowe's ratio test: nearest / second-nearest distance must be below this
     min_views: 1              # drop entries seen in fewer reference views than this
@@ -71,26 +77,24 @@ binarise:
     flann_checks: 64          # flann: leaves visited per query and level (32: entries -1.1 % vs exact at 300k; 64: -0.5 %)
     index_buffer: 16384       # flann: newest entries searched by brute force before they become an index level
     whole_image:
-      enabled: true           # emit the <camera>/whole block from the extracted HOG descriptors
-      levels: 6               # uniform thermometer bits per HOG value (Hamming = L1 distance in steps)
-      z_max: 1.5              # the thresholds span [-z_max, z_max] reference standard deviations
+      enabled: true                 # emit the <camera>/whole block from the extracted HOG descriptors
+      levels: 6                     # uniform thermometer bits per HOG value (Hamming = L1 distance in steps)
+      z_max: 1.5                    # the thresholds span [-z_max, z_max] reference standard deviations
   laser:
     lines:
+      enabled: true                 # laser/lines: emit the block (Table I)
       distance_bounds: [2.0, 4.0]   # Table I: line distance classes under 2 m, 2-4 m, 4+ m
       counts: [1, 2, 3]             # Table I: one bit per class for at least this many lines
     boundary:
+      enabled: true                 # laser/boundary: emit the block (Table II)
       area: [2.0, 4.0, 8.0]         # Table II rows 0-2: area at least this (m2)
       max_dim: [4.0, 8.0, 16.0]     # Table II rows 3-5: MaxDim at least this (m)
       ratio: [1.0, 4.0, 8.0]        # Table II rows 6-8: MaxDim/MinDim at least this (row 6 is always true)
     ranges:
+      enabled: true                 # laser/ranges: emit the block (range histogram bits)
       soft: true                    # laser/ranges: bits from the soft histogram (each return split between the two nearest bin centres); false = hard bins
       shares: [0.005, 0.01, 0.02, 0.04, 0.08, 0.16]  # laser/ranges: thermometer bits, a bin holds at least this share of returns (a geometric ladder)
       scales: [1, 4]                # laser/ranges: bits for bins of k merged neighbours, one entry per k ([1, 4]: 0.5 m and 2 m bins)
-    d2:
-      enabled: true                 # laser/d2: emit the block (heading-invariant shape of the room)
-      levels: 32                    # laser/d2: uniform thermometer bits per bin (Hamming = L1 distance in steps of top/levels)
-      top: 0.2                      # laser/d2: the highest threshold, a share of the end-point pairs (above the 99th percentile on the shared logs)
-      scales: [1]                   # laser/d2: bits for bins of k merged neighbours (thresholds times k)
     d2:
       enabled: true                 # laser/d2: emit the block (heading-invariant shape of the room)
       levels: 32                    # laser/d2: uniform thermometer bits per bin (Hamming = L1 distance in steps of top/levels)
@@ -101,6 +105,7 @@ binarise:
       min_share: [0.05, 0.1, 0.2, 0.4]  # laser/polar: one bit per share, set when this share of the sector's beams end in the cell
       dilate: 1                     # laser/polar: a bit is set if the cell or one of this many angular neighbours is occupied
     hu:
+      enabled: true                 # laser/hu: emit the block (Algorithm 1 on the contour pieces' Hu vectors)
       match_distance: 0.5           # log-Hu vectors (first `invariants` of them) within this L2 distance match one entry
       ratio: 1.0                    # ratio test on nearest / second-nearest distance (1.0 = off: pieces repeat, e.g. straight walls)
       min_views: 1                  # drop entries seen in fewer reference views than this
@@ -123,7 +128,7 @@ model:
   vb_beta_prior: [0.01, 0.01] # vb: Beta(a, b) prior on Theta; sparse, or the ELBO merges all views into one component ([1, 1]: intel M 455 -> 1)
   mean_prior_strength: 0.0    # extra pseudo-views drawn from the mean view: prior Beta(a + s*mean, b + s*(1-mean))
   noise: estimated            # estimated | fixed | none: detector channel per block, P(x=1|theta) = fp + theta*(1-fp-fn)
-  false_positive: 0.001       # channel p(seen | absent); estimated: an upper bound (also capped at 1/10 of the block density)
+  false_positive: 0.5         # channel p(seen | absent); estimated: an upper bound on the share of unset bits set in the next view
   false_negative: 0.8         # fixed: channel p(missed | present); estimated: 1 - share of bits seen again in the next view
   weighting: learnt           # none | per-bit | learnt: block weights on the log-likelihood (learnt: best or tied on intel, aces, killian, campus, sample)
   learn_window: 2             # learnt: a reference view's true places are those within this many views of it (when the reference has no poses; else evaluate.radius_m)

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import csv
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,9 +12,8 @@ from bmmplace.cli import cli
 from bmmplace.evaluation.combinations import choose_queries, plan_subsets, read_combinations, subset_name
 from bmmplace.errors import ConfigError
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
-INTEL = SHARED / "laser" / "intel-corrected.log.gz"
-CAMPUS = SHARED / "images" / "campus"
+from conftest import CAMPUS, INTEL
+
 
 LASER = ["laser/boundary", "laser/hu", "laser/lines", "laser/polar", "laser/ranges"]
 ALL = ["camera1/sift", "camera2/sift", *LASER]
@@ -106,6 +104,7 @@ def _csv(run):
         return list(csv.DictReader(fh))
 
 
+@pytest.mark.slow
 def test_table_has_one_row_per_subset_and_baseline(intel_run):
     rows = _csv(intel_run)
     fim_blocks = sorted({r["blocks"] for r in rows if r["method"] == "mixture"})
@@ -126,6 +125,7 @@ def test_table_has_one_row_per_subset_and_baseline(intel_run):
     assert sum(1 for line in md.splitlines() if line.startswith("| ")) == len(rows) + 1
 
 
+@pytest.mark.slow
 def test_full_set_row_is_the_run(intel_run):
     rows = _csv(intel_run)
     metrics = json.loads((intel_run / "metrics.json").read_text())
@@ -139,6 +139,7 @@ def test_full_set_row_is_the_run(intel_run):
     assert sum(int(r["n_bits"]) for r in singles) == int(run_row[0]["n_bits"])
 
 
+@pytest.mark.slow
 def test_subset_row_equals_a_run_on_those_blocks(intel_run, tmp_path):
     """A combination row is what train-em, match and evaluate give with fim.blocks set to it."""
     out = tmp_path / "ranges"
@@ -150,6 +151,7 @@ def test_subset_row_equals_a_run_on_those_blocks(intel_run, tmp_path):
         assert float(row[k]) == pytest.approx(metrics[k], abs=1e-12), k
 
 
+@pytest.mark.slow
 def test_stored_arrays(intel_run):
     c = read_combinations(intel_run)
     n = len(c["rows"])
@@ -171,6 +173,7 @@ def test_stored_arrays(intel_run):
     assert c["cache_key"] == json.loads((intel_run / "metrics.json").read_text())["provenance"]["cache_key"]
 
 
+@pytest.mark.slow
 def test_explicit_units_and_per_subset_baselines_rerun_only_evaluate(intel_run, tmp_path):
     import shutil
     run = tmp_path / "copy"
@@ -191,6 +194,7 @@ def test_explicit_units_and_per_subset_baselines_rerun_only_evaluate(intel_run, 
         ("jaccard (laser/lines+polar)", "jaccard"), ("jaccard (laser)", "jaccard")]
 
 
+@pytest.mark.slow
 def test_bad_baseline_name_is_a_usage_error(intel_run, tmp_path):
     import shutil
     run = tmp_path / "copy"
@@ -203,6 +207,7 @@ def test_bad_baseline_name_is_a_usage_error(intel_run, tmp_path):
                                   "(choose from cosine, jaccard, tfidf, tfidf-l1)")
 
 
+@pytest.mark.slow
 def test_campus_one_camera(tmp_path):
     if not CAMPUS.exists():
         pytest.skip(f"{CAMPUS} is not available")
@@ -214,3 +219,65 @@ def test_campus_one_camera(tmp_path):
     assert [r["name"] for r in rows] == ["camera1", "cosine (camera1)", "jaccard (camera1)", "tfidf (camera1)",
                                          "tfidf-l1 (camera1)"]
     assert all(int(r["n_queries"]) == 5 for r in rows)
+
+
+# --------------------------------------------------------------------------- failures
+
+def _tiny_run(run):
+    import scipy.sparse as sp
+
+    from bmmplace import schema
+
+    rng = np.random.default_rng(0)
+    fim = sp.csr_matrix(rng.random((12, 6)) < 0.4)          # 12 bits x 6 places
+    work = sp.csr_matrix(rng.random((12, 4)) < 0.4)         # the same rows x 4 queries
+    blocks = ["laser/lines"] * 6 + ["laser/boundary"] * 6
+
+    def fill_fim(f):
+        schema.write_csr(f, "fim", fim)
+        schema.write_csr(f, "working", work)
+        for key, values in (("sensor", ["laser"] * 12), ("feature_type", [b.split("/")[1] for b in blocks]),
+                            ("feature_name", [f"bit {i}" for i in range(12)]), ("feature_block", blocks),
+                            ("block_names", ["laser/boundary", "laser/lines"]),
+                            ("place_ids", [str(i) for i in range(6)]), ("query_ids", [str(i) for i in range(4)])):
+            schema.write_strings(f, key, values)
+
+    def fill_matches(g):
+        schema.write_strings(g, "query_ids", [str(i) for i in range(4)])
+        schema.write_strings(g, "place_ids", [str(i) for i in range(6)])
+        g.create_dataset("log_posterior", data=np.log(np.full((4, 6), 1 / 6)))
+        g.create_dataset("best_place", data=np.zeros(4, np.int64))
+        g.create_dataset("confidence", data=np.full(4, 1 / 6))
+        g.create_dataset("p_new", data=np.zeros(4))
+
+    run.mkdir()
+    schema.write_artifact(run / "fim.h5", "fim", schema.Provenance({}, {}), fill_fim)
+    schema.write_artifact(run / "matches.h5", "matches", schema.Provenance({}, {}), fill_matches)
+
+
+def test_an_unexpected_error_in_a_subset_fit_propagates(tmp_path, monkeypatch):
+    from bmmplace import config
+    from bmmplace.evaluation import combinations
+    from bmmplace.pipeline import Context
+
+    _tiny_run(tmp_path / "run")
+    ctx = Context(cfg=config.load(None, ["evaluate.baselines=[]"]), run_dir=tmp_path / "run", progress=False)
+
+    def broken(*args, **kwargs):
+        raise FloatingPointError("overflow in the E-step")
+
+    monkeypatch.setattr(combinations, "_fit_and_match", broken)
+    truth = np.eye(4, 6, dtype=bool)
+    with pytest.raises(FloatingPointError, match="overflow"):
+        combinations.write_combinations(ctx, truth=truth, source="poses", cache_key="k")
+    assert not (tmp_path / "run" / "combinations.csv").exists()
+
+
+def test_only_a_subset_that_cannot_be_fitted_becomes_a_failed_row():
+    import scipy.sparse as sp
+
+    from bmmplace.evaluation.combinations import unfittable
+
+    assert unfittable(sp.csr_matrix((5, 0), dtype=bool)) == "no bits in these blocks"
+    assert unfittable(sp.csr_matrix((5, 3), dtype=bool)) == "no reference view has a bit set in these blocks"
+    assert unfittable(sp.csr_matrix(np.eye(5, 3, dtype=bool))) is None

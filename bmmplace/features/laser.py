@@ -52,6 +52,13 @@ blocks of bits (:func:`laser_bits`, config section ``binarise.laser``):
     merged neighbours (default 0.5 m and 2 m), so a larger pose change still leaves coarse bits
     unchanged.  This is the paper's "discretising features with continuous values"; the hard
     histogram is kept as ``range_hist`` (for the nearest-neighbour baseline).
+``laser/d2`` (beyond the paper)
+    The D2 shape distribution (Osada et al. 2002): the histogram of the distances between pairs
+    of the scan's end points (every ``d2_step``-th valid return within ``d2_max_range``), soft
+    binned in ``d2_bins`` bins.  It is invariant to the robot's heading and, within a room, to
+    where it stands, so a place revisited from the other direction keeps its bits.  Each bin
+    becomes a *uniform* thermometer code (``levels`` equal steps up to ``top``), whose Hamming
+    distance is the histograms' L1 distance: the mixture then ranks places by it.
 ``laser/polar`` (beyond the paper)
     A coarse polar occupancy grid: ``polar_sectors`` bearing sectors × rings between
     ``polar_ring_edges`` (the last ring is open and also takes the no-returns).  A cell's value is
@@ -79,22 +86,6 @@ log = logging.getLogger(__name__)
 
 _CHUNK = 512          # scans per vectorised block (bounds the memory of the window arrays)
 _HU_FLOOR = 1e-30     # |h| below this is taken as this before the log
-
-
-def _get(cfg: dict, key: str, kind=float, minimum=None):
-    """Fetch a config value, with a ConfigError naming the key when it is missing or wrong."""
-    if key not in cfg:
-        raise ConfigError(f"extract.laser.{key} is missing", hint="see bmmplace/default.yaml for its default")
-    value = cfg[key]
-    try:
-        value = kind(value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"extract.laser.{key} must be a {kind.__name__}, not {value!r}",
-                          hint="see bmmplace/default.yaml") from None
-    if minimum is not None and value < minimum:
-        raise ConfigError(f"extract.laser.{key} must be at least {minimum}, not {value!r}",
-                          hint="see bmmplace/default.yaml")
-    return value
 
 
 # ---------------------------------------------------------------------------------------------
@@ -177,14 +168,14 @@ def _segments(x, y, ok, kmax, max_res, max_gap):
 
 def _lines_block(x, y, ok, cfg):
     """Long lines of a block of scans: (scan index, distance, length, normal angle) arrays."""
-    kmax = _get(cfg, "segment_max_points", int, 2)
-    seg_s, seg_i, seg_k = _segments(x, y, ok, kmax, _get(cfg, "segment_max_residual", float, 0.0),
-                                    _get(cfg, "segment_max_gap", float, 0.0))
-    fuse_gap = _get(cfg, "fuse_gap", float, 0.0)
-    fuse_ang = math.radians(_get(cfg, "fuse_angle_deg", float, 0.0))
-    fuse_off = _get(cfg, "fuse_offset", float, 0.0)
-    fuse_rms2 = _get(cfg, "fuse_rms", float, 0.0) ** 2
-    min_len = _get(cfg, "line_min_length", float, 0.0)
+    kmax = cfg["segment_max_points"]
+    seg_s, seg_i, seg_k = _segments(x, y, ok, kmax, cfg["segment_max_residual"],
+                                    cfg["segment_max_gap"])
+    fuse_gap = cfg["fuse_gap"]
+    fuse_ang = math.radians(cfg["fuse_angle_deg"])
+    fuse_off = cfg["fuse_offset"]
+    fuse_rms2 = cfg["fuse_rms"] ** 2
+    min_len = cfg["line_min_length"]
     if len(seg_s) == 0:
         return (np.zeros(0, np.int64),) + (np.zeros(0),) * 3
     # per-segment point sums through prefix sums along each scan
@@ -258,11 +249,8 @@ def _lines_block(x, y, ok, cfg):
 
 def _boundary_block(r, angles, ret, no_ret, cfg):
     """(S, 3) area, MaxDim, MinDim of the scan boundary polygon (see the module docstring)."""
-    cap = _get(cfg, "boundary_cap", float, 0.0)
-    mode = cfg.get("boundary_no_return", "cap")
-    if mode not in ("cap", "drop"):
-        raise ConfigError(f"extract.laser.boundary_no_return must be cap or drop, not {mode!r}",
-                          hint="e.g. --set extract.laser.boundary_no_return=cap")
+    cap = cfg["boundary_cap"]
+    mode = cfg["boundary_no_return"]
     use = ret | no_ret if mode == "cap" else ret
     rr = np.where(no_ret, cap, np.minimum(r, cap))
     x = np.where(use, rr * np.cos(angles), 0.0)
@@ -342,8 +330,8 @@ def hu_invariants(x, y, w, piece):
 
 def _hu_block(x, y, ret, r, cfg):
     """Hu vectors of the contour pieces of a block of scans: (scan index per piece, (P, 7))."""
-    jump = _get(cfg, "hu_jump", float, 0.0)
-    min_pts = _get(cfg, "hu_min_points", int, 2)
+    jump = cfg["hu_jump"]
+    min_pts = cfg["hu_min_points"]
     S, n = x.shape
     brk = np.ones((S, n), bool)                 # a piece starts at beam i
     brk[:, 1:] = ~(ret[:, 1:] & ret[:, :-1] & (np.abs(np.diff(r, axis=1)) <= jump))
@@ -386,8 +374,8 @@ def _hist_block(r, ret, cfg):
     Weight falling outside the outer bin centres' reach (below 0 or from ``hist_max_range``
     on) is lost, as returns beyond the range are in the hard histogram.
     """
-    bins = _get(cfg, "hist_bins", int, 1)
-    top = _get(cfg, "hist_max_range", float, 1e-9)
+    bins = cfg["hist_bins"]
+    top = cfg["hist_max_range"]
     S, n = r.shape
     width = top / bins
     tot = np.maximum(ret.sum(axis=1, keepdims=True), 1)
@@ -406,11 +394,11 @@ def _hist_block(r, ret, cfg):
 
 
 def _polar_block(r, angles, ret, no_ret, cfg):
-    edges = np.asarray(cfg.get("polar_ring_edges", []), np.float64)
+    edges = np.asarray(cfg["polar_ring_edges"], np.float64)
     if edges.ndim != 1 or len(edges) < 1 or np.any(np.diff(edges) <= 0):
         raise ConfigError(f"extract.laser.polar_ring_edges must be increasing numbers, not {edges.tolist()}",
                           hint="e.g. [0.0, 1.0, 2.0, 4.0, 8.0, 16.0]")
-    n_sec = _get(cfg, "polar_sectors", int, 1)
+    n_sec = cfg["polar_sectors"]
     n_ring = len(edges)
     S, n = r.shape
     step = (angles[-1] - angles[0]) / max(n - 1, 1)
@@ -435,9 +423,7 @@ def _d2_block(x, y, ret, r, cfg):
     range histogram and the polar grid change with the robot's position and heading).  Each
     distance is split linearly between its two nearest bin centres, as the soft range histogram.
     """
-    bins = _get(cfg, "d2_bins", int, 1)
-    top = _get(cfg, "d2_max_range", float, 1e-9)
-    step = _get(cfg, "d2_step", int, 1)
+    bins, top, step = cfg["d2_bins"], cfg["d2_max_range"], cfg["d2_step"]
     S = r.shape[0]
     width = top / bins
     out = np.zeros((S, bins))
@@ -447,15 +433,14 @@ def _d2_block(x, y, ret, r, cfg):
             continue
         px, py = x[s, keep], y[s, keep]
         iu, ju = np.triu_indices(len(keep), k=1)
-        d = np.hypot(px[iu] - px[ju], py[iu] - py[ju])
-        u = d / width - 0.5
+        u = np.hypot(px[iu] - px[ju], py[iu] - py[ju]) / width - 0.5
         lo = np.floor(u).astype(np.int64)
         frac = u - lo
         h = np.zeros(bins)
         for idx, wgt in ((lo, 1.0 - frac), (lo + 1, frac)):
             ok = (idx >= 0) & (idx < bins)
             h += np.bincount(idx[ok], weights=wgt[ok], minlength=bins)
-        out[s] = h / len(d)
+        out[s] = h / len(iu)
     return out
 
 
@@ -482,7 +467,7 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
         two nearest bin centres;
         ``polar`` (n, polar_sectors * rings) share of each sector's beams per ring, sector-major;
         ``d2`` (n, d2_bins) the soft D2 shape distribution, share of end-point pairs per distance bin;
-        ``range_hist_edges`` (hist_bins+1,), ``d2_edges`` and ``polar_ring_edges`` (rings,), the bin edges in
+        ``range_hist_edges`` (hist_bins+1,), ``d2_edges`` (d2_bins+1,) and ``polar_ring_edges`` (rings,), the bin edges in
         metres, so that :func:`laser_bits` can name the bits.
     """
     R = np.asarray(ranges, dtype=np.float64)
@@ -527,13 +512,13 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
         "boundary": cat("bd", (0, 3)).astype(np.float64),
         "hu": cat("hu", (0, 7)).astype(np.float32),
         "hu_offsets": offsets(hs),
-        "range_hist": cat("rh", (0, _get(cfg, "hist_bins", int, 1))).astype(np.float32),
-        "range_hist_soft": cat("rs", (0, _get(cfg, "hist_bins", int, 1))).astype(np.float32),
+        "range_hist": cat("rh", (0, cfg["hist_bins"])).astype(np.float32),
+        "range_hist_soft": cat("rs", (0, cfg["hist_bins"])).astype(np.float32),
         "polar": cat("po", (0, 0)).astype(np.float32),
-        "d2": cat("d2", (0, _get(cfg, "d2_bins", int, 1))).astype(np.float32),
-        "d2_edges": np.linspace(0.0, _get(cfg, "d2_max_range", float, 1e-9), _get(cfg, "d2_bins", int, 1) + 1),
-        "range_hist_edges": np.linspace(0.0, _get(cfg, "hist_max_range", float, 1e-9), _get(cfg, "hist_bins", int, 1) + 1),
-        "polar_ring_edges": np.asarray(cfg.get("polar_ring_edges"), np.float64),
+        "d2": cat("d2", (0, cfg["d2_bins"])).astype(np.float32),
+        "range_hist_edges": np.linspace(0.0, cfg["hist_max_range"], cfg["hist_bins"] + 1),
+        "d2_edges": np.linspace(0.0, cfg["d2_max_range"], cfg["d2_bins"] + 1),
+        "polar_ring_edges": np.asarray(cfg["polar_ring_edges"], np.float64),
     }
     log.debug("laser features: %d scans, %d long lines, %d Hu pieces", S, len(ls), len(hs))
     return out
@@ -547,41 +532,104 @@ def hu_vectors(features) -> list[np.ndarray]:
 
 
 def _thresholds(cfg: dict, section: str, key: str) -> list[float]:
-    """``cfg[section][key]`` as a list of floats (a scalar becomes a one-element list)."""
-    try:
-        raw = cfg[section][key]
-        values = [float(v) for v in (raw if isinstance(raw, (list, tuple)) else [raw])]
-    except KeyError:
-        raise ConfigError(f"binarise.laser.{section}.{key} is missing",
-                          hint="see bmmplace/default.yaml for its default") from None
-    except (TypeError, ValueError):
-        raise ConfigError(f"binarise.laser.{section}.{key} must be a list of numbers, not {cfg[section][key]!r}",
-                          hint="see bmmplace/default.yaml") from None
-    return values
+    """``cfg[section][key]`` (a list, typed by the config schema) as floats."""
+    return [float(v) for v in cfg[section][key]]
 
 
 def _fmt(v: float) -> str:
     return f"{v:g}"
 
 
-def uniform_ladder(cfg: dict, where: str) -> list[float]:
+def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np.ndarray, list[str]]]:
+    """Binary blocks from :func:`extract_laser_features` output (all but ``laser/hu``).
+
+    Args:
+        features: the arrays returned by :func:`extract_laser_features`.
+        cfg: the ``binarise.laser`` section.
+
+    Returns ``{block: (bool (n_scans, n_bits), bit names)}`` for each block whose
+    ``binarise.laser.<block>.enabled`` is true: ``laser/lines`` (Table I), ``laser/boundary``
+    (Table II), ``laser/ranges``, ``laser/d2`` and ``laser/polar`` (off by default).
+    """
+    off = np.asarray(features["line_offsets"], np.int64)
+    n = len(off) - 1
+    out = {}
+    if cfg["lines"]["enabled"]:
+        out["laser/lines"] = _lines_bits(features, cfg, off, n)
+    if cfg["boundary"]["enabled"]:
+        out["laser/boundary"] = _boundary_bits(features, cfg, n)
+    if cfg["ranges"]["enabled"]:
+        out["laser/ranges"] = _ranges_bits(features, cfg, n)
+    if cfg["d2"]["enabled"] and "d2" in features:
+        out["laser/d2"] = _d2_bits(features, cfg, n)
+    if cfg["polar"]["enabled"]:
+        out["laser/polar"] = _polar_bits(features, cfg, n)
+    return out
+
+
+def _lines_bits(features, cfg: dict, off: np.ndarray, n: int):
+    # Table I: counts of long lines per distance class
+    bounds = _thresholds(cfg, "lines", "distance_bounds")
+    if len(bounds) != 2 or not bounds[0] < bounds[1]:
+        raise ConfigError(f"binarise.laser.lines.distance_bounds must be two increasing distances, not {bounds}",
+                          hint="e.g. [2.0, 4.0]")
+    lo_b, hi_b = bounds
+    counts = [int(c) for c in _thresholds(cfg, "lines", "counts")]
+    d = np.asarray(features["line_distance"], np.float64)
+    scan = np.repeat(np.arange(n), np.diff(off))
+    classes = [(d >= hi_b, f"{_fmt(hi_b)}+ m"), ((d >= lo_b) & (d < hi_b), f"{_fmt(lo_b)}+ & {_fmt(hi_b)}- m"),
+               (d < lo_b, f"{_fmt(lo_b)}- m")]
+    bits, names = [], []
+    for mask, label in classes:
+        per = np.bincount(scan[mask], minlength=n)
+        for c in counts:
+            bits.append(per >= c)
+            names.append(f">={c} lines at {label}")
+    return np.stack(bits, axis=1).reshape(n, -1), names
+
+
+def _boundary_bits(features, cfg: dict, n: int):
+    # Table II: area, MaxDim, MaxDim/MinDim
+    bd = np.asarray(features["boundary"], np.float64).reshape(-1, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(bd[:, 2] > 0, bd[:, 1] / np.where(bd[:, 2] > 0, bd[:, 2], 1), np.where(bd[:, 1] > 0, np.inf, 1.0))
+    bits, names = [], []
+    for values, key, label in ((bd[:, 0], "area", "area >= {} m2"), (bd[:, 1], "max_dim", "MaxDim >= {} m"),
+                               (ratio, "ratio", "MaxDim/MinDim >= {}")):
+        for t in _thresholds(cfg, "boundary", key):
+            bits.append(values >= t)
+            names.append(label.format(_fmt(t)))
+    return np.stack(bits, axis=1).reshape(n, -1), names
+
+
+def _ranges_bits(features, cfg: dict, n: int):
+    # range histogram: thermometer bits per bin, on the soft histogram unless told otherwise
+    key = "range_hist_soft" if cfg["ranges"]["soft"] else "range_hist"
+    if key not in features:
+        raise DataError("the laser features have no soft range histogram (range_hist_soft): "
+                        "they were extracted by an older version",
+                        hint="rerun the extract stage with --force, or set binarise.laser.ranges.soft=false")
+    rh = np.asarray(features[key], np.float64).reshape(n, -1)
+    shares = _thresholds(cfg, "ranges", "shares")
+    scales = [int(v) for v in _thresholds(cfg, "ranges", "scales")]
+    if not scales or min(scales) < 1:
+        raise ConfigError(f"binarise.laser.ranges.scales must be bin counts >= 1, not {scales}",
+                          hint="e.g. scales: [1, 4]")
+    edges = np.asarray(features.get("range_hist_edges", np.arange(rh.shape[1] + 1)), np.float64)
+    return _ladder_bits(rh, edges, shares, scales, "ranges")
+
+
+def uniform_ladder(levels: int, top: float) -> list[float]:
     """``levels`` equal steps up to ``top``: the thresholds of a uniform thermometer code.
 
     Why uniform: the Hamming distance between two thermometer codes counts the thresholds lying
-    between the two values, i.e. it is their L1 distance in steps.  With one mixture component
-    per reference view and a channel as likely to flip a bit one way as the other, the
-    log-likelihood of eq. 1 falls linearly with that Hamming distance, so the mixture ranks
-    places as an L1 nearest neighbour on the histogram would (findings §5: the D2 histogram's L1
-    is the strong laser peer), and fuses that ranking with the other blocks.
+    between the two values, i.e. it is their L1 distance in steps of ``top / levels``.  With one
+    mixture component per reference view and a channel as likely to flip a bit one way as the
+    other (``model.base.estimate_noise``), the log-likelihood of eq. 1 falls linearly with that
+    Hamming distance, so the mixture ranks places as an L1 nearest neighbour on the histogram
+    would (findings §5: L1 on the D2 histogram is the strong laser peer) and fuses that ranking
+    with the other blocks.
     """
-    try:
-        levels, top = int(cfg["levels"]), float(cfg["top"])
-    except (KeyError, TypeError, ValueError):
-        raise ConfigError(f"{where}.levels and {where}.top must be a count and a share",
-                          hint="e.g. levels: 32, top: 0.2") from None
-    if levels < 1 or not top > 0:
-        raise ConfigError(f"{where}.levels must be >= 1 and {where}.top > 0, not {levels}, {top}",
-                          hint="e.g. levels: 32, top: 0.2")
     return [top * (i + 1) / levels for i in range(levels)]
 
 
@@ -600,88 +648,21 @@ def _ladder_bits(hist: np.ndarray, edges: np.ndarray, shares, scales, label: str
     return np.concatenate(bits, axis=1), names
 
 
-def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np.ndarray, list[str]]]:
-    """Binary blocks from :func:`extract_laser_features` output (all but ``laser/hu``).
+def _d2_bits(features, cfg: dict, n: int):
+    # D2 shape distribution: a uniform thermometer code per bin (Hamming = L1), heading-invariant
+    d2 = np.asarray(features["d2"], np.float64).reshape(n, -1)
+    edges = np.asarray(features.get("d2_edges", np.arange(d2.shape[1] + 1)), np.float64)
+    dcfg = cfg["d2"]
+    return _ladder_bits(d2, edges, uniform_ladder(dcfg["levels"], dcfg["top"]), dcfg["scales"], "d2")
 
-    Args:
-        features: the arrays returned by :func:`extract_laser_features`.
-        cfg: the ``binarise.laser`` section.
 
-    Returns ``{block: (bool (n_scans, n_bits), bit names)}`` for ``laser/lines`` (Table I),
-    ``laser/boundary`` (Table II), ``laser/ranges`` and, when ``polar.enabled``, ``laser/polar``.
-    """
-    off = np.asarray(features["line_offsets"], np.int64)
-    n = len(off) - 1
-    out = {}
-
-    # Table I: counts of long lines per distance class
-    bounds = _thresholds(cfg, "lines", "distance_bounds")
-    if len(bounds) != 2 or not bounds[0] < bounds[1]:
-        raise ConfigError(f"binarise.laser.lines.distance_bounds must be two increasing distances, not {bounds}",
-                          hint="e.g. [2.0, 4.0]")
-    lo_b, hi_b = bounds
-    counts = [int(c) for c in _thresholds(cfg, "lines", "counts")]
-    d = np.asarray(features["line_distance"], np.float64)
-    scan = np.repeat(np.arange(n), np.diff(off))
-    classes = [(d >= hi_b, f"{_fmt(hi_b)}+ m"), ((d >= lo_b) & (d < hi_b), f"{_fmt(lo_b)}+ & {_fmt(hi_b)}- m"),
-               (d < lo_b, f"{_fmt(lo_b)}- m")]
-    bits, names = [], []
-    for mask, label in classes:
-        per = np.bincount(scan[mask], minlength=n)
-        for c in counts:
-            bits.append(per >= c)
-            names.append(f">={c} lines at {label}")
-    out["laser/lines"] = (np.stack(bits, axis=1).reshape(n, -1), names)
-
-    # Table II: area, MaxDim, MaxDim/MinDim
-    bd = np.asarray(features["boundary"], np.float64).reshape(-1, 3)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(bd[:, 2] > 0, bd[:, 1] / np.where(bd[:, 2] > 0, bd[:, 2], 1), np.where(bd[:, 1] > 0, np.inf, 1.0))
-    bits, names = [], []
-    for values, key, label in ((bd[:, 0], "area", "area >= {} m2"), (bd[:, 1], "max_dim", "MaxDim >= {} m"),
-                               (ratio, "ratio", "MaxDim/MinDim >= {}")):
-        for t in _thresholds(cfg, "boundary", key):
-            bits.append(values >= t)
-            names.append(label.format(_fmt(t)))
-    out["laser/boundary"] = (np.stack(bits, axis=1).reshape(n, -1), names)
-
-    # range histogram: thermometer bits per bin, on the soft histogram unless told otherwise
-    rcfg = cfg.get("ranges", {})
-    soft = rcfg.get("soft", True)
-    if not isinstance(soft, bool):
-        raise ConfigError(f"binarise.laser.ranges.soft must be true or false, not {soft!r}",
-                          hint="e.g. --set binarise.laser.ranges.soft=true")
-    key = "range_hist_soft" if soft else "range_hist"
-    if key not in features:
-        raise DataError("the laser features have no soft range histogram (range_hist_soft): "
-                        "they were extracted by an older version",
-                        hint="rerun the extract stage with --force, or set binarise.laser.ranges.soft=false")
-    rh = np.asarray(features[key], np.float64).reshape(n, -1)
-    shares = _thresholds(cfg, "ranges", "shares")
-    scales = [int(v) for v in _thresholds(cfg, "ranges", "scales")] if "scales" in rcfg else [1]
-    if not scales or min(scales) < 1:
-        raise ConfigError(f"binarise.laser.ranges.scales must be bin counts >= 1, not {scales}",
-                          hint="e.g. scales: [1, 4]")
-    edges = np.asarray(features.get("range_hist_edges", np.arange(rh.shape[1] + 1)), np.float64)
-    out["laser/ranges"] = _ladder_bits(rh, edges, shares, scales, "ranges")
-
-    # D2 shape distribution: the same ladder of shares, heading-invariant
-    dcfg = cfg.get("d2", {})
-    if dcfg.get("enabled", True) and "d2" in features:
-        d2 = np.asarray(features["d2"], np.float64).reshape(n, -1)
-        d2_edges = np.asarray(features.get("d2_edges", np.arange(d2.shape[1] + 1)), np.float64)
-        scales = [int(v) for v in _thresholds(cfg, "d2", "scales")]
-        out["laser/d2"] = _ladder_bits(d2, d2_edges, uniform_ladder(dcfg, "binarise.laser.d2"), scales, "d2")
-
+def _polar_bits(features, cfg: dict, n: int):
     # polar grid: share >= each min_share in the cell or its angular neighbours
-    if not cfg.get("polar", {}).get("enabled", True):
-        return out
     min_share = _thresholds(cfg, "polar", "min_share")
-    dil = [int(v) for v in _thresholds(cfg, "polar", "dilate")]
-    if len(min_share) < 1 or len(dil) != 1 or dil[0] < 0:
-        raise ConfigError("binarise.laser.polar.min_share must be one or more shares and .dilate one number >= 0",
+    dil = cfg["polar"]["dilate"]
+    if len(min_share) < 1 or dil < 0:
+        raise ConfigError("binarise.laser.polar.min_share must be one or more shares and .dilate a number >= 0",
                           hint="e.g. min_share: [0.05, 0.1, 0.2, 0.4], dilate: 1")
-    dil = dil[0]
     po = np.asarray(features["polar"], np.float64).reshape(n, -1)
     redges = np.asarray(features["polar_ring_edges"], np.float64)
     n_ring = len(redges)
@@ -694,5 +675,4 @@ def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np
     ring_names = [f"{_fmt(redges[g])}-{_fmt(redges[g + 1])} m" for g in range(n_ring - 1)] + [f"{_fmt(redges[-1])}+ m"]
     names = [f"polar sector {q} at {ring_names[g]} >= {_fmt(100 * t)} %"
              for q in range(n_sec) for g in range(n_ring) for t in min_share]
-    out["laser/polar"] = (dz.reshape(n, -1), names)
-    return out
+    return dz.reshape(n, -1), names

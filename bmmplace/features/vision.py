@@ -7,6 +7,12 @@ keypoints and descriptors.  The feature database that turns descriptors into pre
 database when ``binarise.vision.pca_dim`` is set) lives here because it is a property of the
 descriptors, not of the database.
 
+Frames are image files, or :class:`EncodedFrame` objects holding the bytes of an encoded image
+in memory (frames read from a ROS bag): both are decoded by the same ``read_gray``, so a frame
+gives the same features whether it comes from a file or from memory.  ``None`` in a camera
+stream stands for a view without a frame (no message within the sync tolerance): it gets no
+features and ``ok`` False, and is not listed as skipped.
+
 Bad input: an unreadable or truncated image is a ``DataError`` naming the file unless
 ``on_bad_input="skip"``; then the frame is logged, listed in ``SiftResult.skipped`` and kept
 as an empty view (``ok`` False) so frame indices stay aligned with the folder listing.  An
@@ -22,6 +28,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from bmmplace.config import choices
 from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
@@ -37,6 +44,23 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"IEND"
 _JPEG_SOI = b"\xff\xd8"
 _JPEG_EOI = b"\xff\xd9"
+
+
+@dataclass(frozen=True)
+class EncodedFrame:
+    """One frame held in memory as the bytes of an image file (JPEG, PNG, …).
+
+    ``name`` says where it came from (e.g. ``run.bag:/camera1/image_raw@12.500000``) and is what
+    messages and ``features.h5`` show in place of a file path; ``suffix`` is the file type the
+    bytes would have on disk (``.jpg``, ``.png``), used like a file's for the truncation check.
+    """
+
+    name: str
+    data: bytes
+    suffix: str = ".png"
+
+    def __str__(self) -> str:
+        return self.name
 
 
 def list_images(folder) -> list[Path]:
@@ -99,18 +123,22 @@ def _truncation(data: bytes, suffix: str) -> str | None:
 
 
 def read_gray(path, resize_max_side: int | None = None) -> tuple[np.ndarray, float]:
-    """Read one frame as an 8-bit grayscale image; returns (image, scale applied).
+    """Read one frame (a file path or an :class:`EncodedFrame`) as an 8-bit grayscale image;
+    returns (image, scale applied).
 
     Raises ``DataError`` naming the file when it cannot be read or decoded, or is truncated.
     ``resize_max_side`` shrinks (never enlarges) the image so its longer side is at most that
     many pixels; the returned scale is new size / original size (1.0 when unchanged).
     """
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as err:
-        raise DataError(f"cannot read image: {err.strerror or err}", path=path,
-                        hint="check the file exists and is readable") from err
+    if isinstance(path, EncodedFrame):
+        data = path.data
+    else:
+        path = Path(path)
+        try:
+            data = path.read_bytes()
+        except OSError as err:
+            raise DataError(f"cannot read image: {err.strerror or err}", path=path,
+                            hint="check the file exists and is readable") from err
     if not data:
         raise DataError("empty image file", path=path, hint="remove it or re-export the frame")
     reason = _truncation(data, path.suffix.lower())
@@ -172,8 +200,8 @@ def whole_image_dim(width: int, height: int, cell: int) -> int:
 
 
 def _whole_settings(cfg: dict) -> tuple[int, int, int] | None:
-    w = cfg.get("whole_image")
-    if not w or not w.get("enabled", False):
+    w = cfg["whole_image"]
+    if not w["enabled"]:
         return None
     width, height, cell = int(w["width"]), int(w["height"]), int(w["cell"])
     if cell < 2 or width < 2 * cell or height < 2 * cell:
@@ -184,18 +212,17 @@ def _whole_settings(cfg: dict) -> tuple[int, int, int] | None:
 
 def make_sift(cfg: dict):
     """An OpenCV SIFT detector from the ``extract.vision`` section."""
-    n = cfg.get("n_features", 200)
+    n = cfg["n_features"]
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ConfigError(f"extract.vision.n_features must be a positive integer, not {n!r}",
                           hint="e.g. --set extract.vision.n_features=200")
-    side = cfg.get("resize_max_side")
+    side = cfg["resize_max_side"]
     if side is not None and (isinstance(side, bool) or not isinstance(side, int) or side < 16):
         raise ConfigError(f"extract.vision.resize_max_side must be null or an integer >= 16, not {side!r}",
                           hint="e.g. --set extract.vision.resize_max_side=640")
     return cv2.SIFT_create(nfeatures=n,
-                           contrastThreshold=float(cfg.get("contrast_threshold", 0.04)),
-                           edgeThreshold=float(cfg.get("edge_threshold", 10.0)),
-                           sigma=float(cfg.get("sigma", 1.6)))
+                           contrastThreshold=float(cfg["contrast_threshold"]),
+                           edgeThreshold=float(cfg["edge_threshold"]), sigma=float(cfg["sigma"]))
 
 
 def _keypoint_array(kps, scale: float) -> np.ndarray:
@@ -222,13 +249,13 @@ def extract_sift(paths, cfg: dict, *, on_bad_input: str = "fail", progress: bool
     keypoint with two orientations); the strongest ``n_features`` are kept so every frame is
     bounded as configured.
     """
-    if on_bad_input not in ("fail", "skip"):
+    if on_bad_input not in choices("dataset.on_bad_input"):
         raise ConfigError(f"on_bad_input must be fail or skip, not {on_bad_input!r}",
                           hint="e.g. --set dataset.on_bad_input=skip")
-    paths = [Path(p) for p in paths]
+    paths = [p if p is None or isinstance(p, EncodedFrame) else Path(p) for p in paths]
     sift = make_sift(cfg)
-    n_max = int(cfg.get("n_features", 200))
-    side = cfg.get("resize_max_side")
+    n_max = cfg["n_features"]
+    side = cfg["resize_max_side"]
     keypoints, descriptors, skipped = [], [], []
     ok = np.ones(len(paths), bool)
     empty_k = np.zeros((0, 6), np.float32)
@@ -236,6 +263,11 @@ def extract_sift(paths, cfg: dict, *, on_bad_input: str = "fail", progress: bool
     whole_cfg = _whole_settings(cfg)
     whole = None if whole_cfg is None else np.zeros((len(paths), whole_image_dim(*whole_cfg)), np.float32)
     for i, path in enumerate(tqdm(paths, desc="sift", unit="img", disable=not progress)):
+        if path is None:            # no frame for this view: no features, not a bad input
+            ok[i] = False
+            keypoints.append(empty_k)
+            descriptors.append(empty_d)
+            continue
         try:
             image, scale = read_gray(path, side)
         except DataError as err:
@@ -325,10 +357,7 @@ def whole_image_bits(ref: np.ndarray, work: np.ndarray, ref_ok: np.ndarray, work
     laser histograms, ``features.laser.uniform_ladder``), so the mixture's likelihood ranks
     places as a whole-image L1 match would.  Unreadable frames get no bits.
     """
-    levels, z_max = int(cfg["levels"]), float(cfg["z_max"])
-    if levels < 1 or not z_max > 0:
-        raise ConfigError(f"binarise.vision.whole_image needs levels >= 1 and z_max > 0, not {levels}, {z_max}",
-                          hint="e.g. levels: 6, z_max: 1.5")
+    levels, z_max = cfg["levels"], cfg["z_max"]
     ref = np.asarray(ref, np.float64)
     work = np.asarray(work, np.float64)
     good = ref[np.asarray(ref_ok, bool)]
