@@ -49,7 +49,7 @@ from bmmplace.features.vision import PCA, extract_sift, list_images  # noqa: E40
 
 CAMPUS = ROOT.parent / "shared" / "datasets" / "images" / "campus"
 CFG = {"n_features": 200, "resize_max_side": None, "contrast_threshold": 0.04,
-       "edge_threshold": 10.0, "sigma": 1.6}
+       "edge_threshold": 10.0, "sigma": 1.6, "whole_image": {"enabled": False}}   # SIFT alone vs a bare cv2 loop
 MATCH_DISTANCE, RATIO = 250.0, 0.8
 FLANN = {"flann_trees": 4, "flann_checks": 64, "index_buffer": 16384}   # the binarise.vision defaults
 

@@ -298,10 +298,10 @@ def test_real_log_features_shapes(cfg):
     L = read_laser_log(DATA / "intel-corrected.log.gz")
     F = extract_laser_features(L.ranges, L.angles, L.max_range, cfg[0])
     B = laser_bits(F, cfg[1])
-    assert set(B) == {"laser/lines", "laser/boundary", "laser/ranges"}      # polar is off by default
+    assert set(B) == {"laser/lines", "laser/boundary", "laser/ranges", "laser/d2"}   # polar is off by default
     cfg[1]["polar"]["enabled"] = True
     B = laser_bits(F, cfg[1])
-    assert set(B) == {"laser/lines", "laser/boundary", "laser/ranges", "laser/polar"}
+    assert set(B) == {"laser/lines", "laser/boundary", "laser/ranges", "laser/d2", "laser/polar"}
     assert all(b.shape[0] == 910 and b.dtype == bool and b.shape[1] == len(n) for b, n in B.values())
     assert len(hu_vectors(F)) == 910
     assert 0.5 < len(F["line_distance"]) / 910 < 5
@@ -345,8 +345,8 @@ def test_polar_is_off_and_every_block_can_be_switched_off(cfg):
     # The schema's defaults (default.yaml: polar off) are the library's: no block is on by a
     # default of its own.
     F = feats(room(), cfg[0])
-    assert set(laser_bits(F, cfg[1])) == {"laser/lines", "laser/boundary", "laser/ranges"}
-    for block in ("lines", "boundary", "ranges"):
+    assert set(laser_bits(F, cfg[1])) == {"laser/lines", "laser/boundary", "laser/ranges", "laser/d2"}
+    for block in ("lines", "boundary", "ranges", "d2"):
         off = config.section_defaults("binarise.laser", {block: {"enabled": False}})
         assert f"laser/{block}" not in laser_bits(F, off)
     on = config.section_defaults("binarise.laser", {"polar": {"enabled": True}})
@@ -358,9 +358,49 @@ def test_hu_and_the_camera_blocks_switch_off_from_the_config(cfg):
 
     seq = {"cameras": {}, "laser": {"features": feats(np.stack([room(), room()]), cfg[0])}}
     blocks = compute_blocks(seq, seq, config.load(None, []))
-    assert set(blocks) == {"laser/boundary", "laser/hu", "laser/lines", "laser/ranges"}
+    assert set(blocks) == {"laser/boundary", "laser/hu", "laser/lines", "laser/ranges", "laser/d2"}
     off = config.load(None, ["binarise.laser.hu.enabled=false", "binarise.laser.lines.enabled=false"])
-    assert set(compute_blocks(seq, seq, off)) == {"laser/boundary", "laser/ranges"}
+    assert set(compute_blocks(seq, seq, off)) == {"laser/boundary", "laser/ranges", "laser/d2"}
     # Hu's first `invariants` (the schema's 4) are what the database matches on.
     db = compute_blocks(seq, seq, config.load(None, []))["laser/hu"]["database"]
     assert np.asarray(db["entries"]).shape[1] == config.Config().binarise.laser.hu.invariants == 4
+
+
+def test_d2_histogram_of_three_points_by_hand(cfg):
+    # Three returns (every one used: d2_step 1) at (1, 0), (0, 1), (-1, 0) — bearings 0, 90, 180
+    # degrees at range 1: pair distances sqrt(2), sqrt(2), 2.  With 0.5 m bins soft-binned between
+    # bin centres (0.25, 0.75, ...): sqrt(2) = 1.414 lies between centres 1.25 and 1.75 at 0.328
+    # of the way -> 0.672 to bin 2, 0.328 to bin 3; 2.0 lies between 1.75 and 2.25 halfway -> 0.5
+    # to bins 3 and 4.  Shares over 3 pairs.
+    ext = dict(cfg[0], d2_step=1, d2_bins=40, d2_max_range=20.0)
+    angles = np.array([0.0, np.pi / 2, np.pi])
+    F = extract_laser_features(np.ones((1, 3), np.float32), angles, [30.0], ext)
+    f = (np.sqrt(2) / 0.5 - 0.5) - 2
+    want = np.zeros(40)
+    want[2] += 2 * (1 - f)
+    want[3] += 2 * f + 0.5
+    want[4] += 0.5
+    np.testing.assert_allclose(F["d2"][0], want / 3, atol=1e-6)
+    np.testing.assert_allclose(F["d2_edges"], np.linspace(0, 20, 41))
+
+
+def test_d2_is_invariant_to_heading_and_its_bits_measure_l1(cfg):
+    r = room() + np.random.default_rng(4).normal(0, 0.01, 180)
+    R = np.atleast_2d(r).astype(np.float32)
+    F1 = extract_laser_features(R, ANGLES, [30.0], cfg[0])
+    F2 = extract_laser_features(R, ANGLES + 1.1, [30.0], cfg[0])         # the robot turned
+    np.testing.assert_allclose(F1["d2"], F2["d2"], atol=1e-6)
+    assert F1["d2"].sum() == pytest.approx(F1["d2"][0, :40].sum()) and F1["d2"].sum() <= 1 + 1e-9
+    # Uniform thermometer bits: Hamming distance = L1 distance of the histograms in steps.
+    from bmmplace.features.laser import uniform_ladder
+    levels, top = cfg[1]["d2"]["levels"], cfg[1]["d2"]["top"]
+    assert uniform_ladder(4, 0.2) == pytest.approx([0.05, 0.1, 0.15, 0.2])
+    F3 = feats(cast([("x", 6.0), ("x", -3.0), ("y", 2.5), ("y", -1.0)]), cfg[0])
+    b1 = laser_bits(F1, cfg[1])["laser/d2"][0][0]
+    b3 = laser_bits(F3, cfg[1])["laser/d2"][0][0]
+    step = top / levels
+    q1 = np.minimum(np.floor(F1["d2"][0] / step + 1e-12), levels)
+    q3 = np.minimum(np.floor(F3["d2"][0] / step + 1e-12), levels)
+    assert int(np.sum(b1 != b3)) == int(np.abs(q1 - q3).sum()) > 0
+    assert laser_bits(F1, {**cfg[1], "d2": {**cfg[1]["d2"], "enabled": False}}).keys() >= {"laser/ranges"}
+    assert "laser/d2" not in laser_bits(F1, {**cfg[1], "d2": {**cfg[1]["d2"], "enabled": False}})

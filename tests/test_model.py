@@ -448,3 +448,27 @@ def test_one_em_arithmetic_path_in_the_package():
     src = "".join((MODEL_DIR / f"{m}.py").read_text() for m in MODULES)
     for gone in ("_theta_from_T", "_em_fused_step", "def _m_step", "def extend", 'co["'):
         assert gone not in src, gone
+
+
+def test_estimated_false_positives_count_bits_that_appear_in_the_next_view():
+    # Two blocks, worked out by hand over three views (consecutive pairs 0->1 and 1->2):
+    # block a (2 bits): view bits [1,0], [1,1], [0,1]: set bits seen again 1+1 of 1+2 -> fn = 1/3;
+    #   unset bits set next time 1 (bit 1 in view 1) of 1+0 unset -> fp = 1.
+    # block b (3 bits): [0,0,0], [0,0,1], [0,0,1]: fn = 1 - 1/1 = 0 -> clipped to 0.01;
+    #   unset set next time: 1 of 3 (0->1) + 0 of 2 (1->2) -> fp = 1/5.
+    X = sp.csr_matrix(np.array([[1, 0, 0, 0, 0], [1, 1, 0, 0, 1], [0, 1, 0, 0, 1]], np.uint8))
+    ids = np.array([0, 0, 1, 1, 1])
+    fp, fn = estimate_noise(X, ids, 2, false_positive=0.5)
+    assert fn == pytest.approx([1 / 3, 0.01])
+    assert fp == pytest.approx([0.5, 1 / 5])          # block a capped by false_positive
+
+
+def test_dense_bits_get_a_symmetric_channel():
+    # Thermometer-like dense bits that flip as often 0->1 as 1->0 between views: fp ~ fn.
+    rng = np.random.default_rng(3)
+    base = rng.random(400) < 0.5
+    rows = [base ^ (rng.random(400) < 0.1) for _ in range(300)]
+    X = sp.csr_matrix(np.array(rows, np.uint8))
+    fp, fn = estimate_noise(X, np.zeros(400, np.int32), 1, false_positive=0.5)
+    assert fp[0] == pytest.approx(fn[0], rel=0.1)
+    assert 0.1 < fp[0] < 0.25

@@ -10,8 +10,9 @@ from bmmplace.features.vision import PCA, extract_sift, list_images, read_gray
 
 from conftest import CAMPUS
 
-CFG = {"n_features": 50, "resize_max_side": None, "contrast_threshold": 0.04,
-       "edge_threshold": 10.0, "sigma": 1.6}
+from bmmplace.config import section_defaults
+
+CFG = section_defaults("extract.vision", {"n_features": 50})
 
 
 def textured(seed=0, size=(120, 160)):
@@ -117,3 +118,43 @@ def test_campus_photos_read():
     assert len(paths) == 20
     img, scale = read_gray(paths[0], 320)
     assert max(img.shape) == 320 and scale == pytest.approx(0.5)
+
+
+def test_whole_image_descriptor_hog_by_hand_and_size_free():
+    from bmmplace.features.vision import whole_image_descriptor, whole_image_dim
+    # A vertical step edge: every gradient is horizontal (orientation bin 0), so each 2x2-cell block
+    # that sees the edge holds its energy in bin 0 of its cells only, and blocks away from it are zero.
+    img = np.zeros((48, 64), np.uint8)
+    img[:, 32:] = 200
+    d = whole_image_descriptor(img, 64, 48, 8)
+    assert d.shape == (whole_image_dim(64, 48, 8),) == (7 * 5 * 36,)
+    blocks = d.reshape(5, 7, 4, 9)
+    assert np.all(blocks[..., 1:8] == 0)                 # only orientation bins 0 (and 8 by wrap) see energy
+    assert np.all(blocks[:, :2] == 0) and np.all(blocks[:, 5:] == 0)   # far from the edge: nothing
+    assert np.all(np.linalg.norm(blocks[:, 3].reshape(5, -1), axis=1) == pytest.approx(1.0, abs=1e-3))
+    # The same scene at another resolution gives (almost) the same descriptor: the grid is fixed.
+    big = cv2.resize(img, (640, 480), interpolation=cv2.INTER_NEAREST)
+    np.testing.assert_allclose(whole_image_descriptor(big, 64, 48, 8), d, atol=0.05)
+
+
+def test_whole_image_bits_are_thermometer_codes_of_z_scores():
+    from bmmplace.features.vision import whole_image_bits
+    ref = np.array([[0.0, 1.0], [2.0, 1.0], [4.0, 1.0]])      # dim 0: mean 2, std 1.633; dim 1 constant
+    work = np.array([[2.0, 1.0], [9.0, 0.0]])
+    rb, wb, names, db = whole_image_bits(ref, work, np.ones(3, bool), np.array([True, False]),
+                                         {"levels": 3, "z_max": 1.0})
+    np.testing.assert_allclose(db["thresholds"], [-1.0, 0.0, 1.0])
+    # ref dim 0 z = -1.22, 0, 1.22 -> bits [0,0,0], [1,1,0], [1,1,1]; dim 1: z = 0 -> [1, 1, 0]
+    assert rb.astype(int).tolist() == [[0, 0, 0, 1, 1, 0], [1, 1, 0, 1, 1, 0], [1, 1, 1, 1, 1, 0]]
+    assert wb[0].astype(int).tolist() == [1, 1, 0, 1, 1, 0]
+    assert not wb[1].any()                                     # an unreadable frame has no bits
+    assert len(names) == 6
+
+
+def test_extract_sift_gives_whole_image_descriptors_for_every_frame(tmp_path):
+    p = tmp_path / "a.png"
+    cv2.imwrite(str(p), textured(1))
+    res = extract_sift([p, p], CFG)
+    assert res.whole.shape == (2, 1260) and np.all(res.whole[0] == res.whole[1]) and res.whole.any()
+    off = extract_sift([p], {**CFG, "whole_image": {**CFG["whole_image"], "enabled": False}})
+    assert off.whole is None
