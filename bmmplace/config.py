@@ -30,7 +30,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "model.noise": ("estimated", "fixed", "none"),
     "model.weighting": ("none", "per-bit", "learnt"),
     "model.precision": ("auto", "float32", "float64"),
-    "match.prior": ("uniform", "sequence", "file"),
+    "match.prior": ("auto", "uniform", "sequence", "file"),
     "evaluate.truth": ("auto", "poses", "loops", "csv"),
     "extract.laser.boundary_no_return": ("cap", "drop"),
     "binarise.vision.index": ("auto", "exact", "flann"),

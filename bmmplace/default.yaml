@@ -14,6 +14,7 @@ dataset:
   reference: null             # image-folders / sequences: folder of the reference sequence
   working: null               # image-folders / sequences: folder of the working sequence
   ground_truth: null          # optional CSV with columns query,matches (matches separated by ';')
+  ordered: false              # image-folders: the files sort in capture order (time-ordered: match.prior auto uses the sequence prior, SeqSLAM runs)
   on_bad_input: fail          # fail | skip: stop at an unreadable frame / malformed line, or skip and count it
 
 extract:
@@ -110,7 +111,7 @@ model:
   threads: 0                  # threads for the sparse products (0 = all cores)
 
 match:
-  prior: uniform              # uniform | sequence | file: the prior P(V=i) of eq. 4
+  prior: auto                 # auto | uniform | sequence | file: the prior P(V=i) of eq. 4 (auto = sequence on time-ordered data: laser logs, sequences, image folders with dataset.ordered; else uniform)
   prior_file: null            # prior: file -> CSV of one weight per reference place, in place order
   sequence_window: 2          # prior: sequence -> the filter moves the belief up to this many places either way
   sequence_floor: 0.01        # prior: sequence -> share of the prior spread uniformly, to recover when lost
@@ -130,4 +131,5 @@ evaluate:
   max_combinations: 64        # refuse to fit more subsets than this
   baselines: [cosine, jaccard, tfidf, tfidf-l1]  # nearest-neighbour rows on the full FIM: cosine | jaccard | tfidf (L2, cosine) | tfidf-l1 (DBoW L1 score)
   baselines_per_subset: false # also score the baselines on every subset of blocks
+  peers: null                 # raw-data peers in metrics.json, the table and the PR plot: sad | bow | scancontext | range-hist | d2 | seqslam (null = every one the run's sensors allow; [] = none)
   report_queries: null        # working views (positions or ids) with a posterior panel in the report (null = three spread over the views with a true place)

@@ -39,13 +39,14 @@ STAGES: tuple[Stage, ...] = (
     Stage("binarise", "binary", "binary.h5", ("seed", "binarise"), ("extract",)),
     Stage("build-fim", "fim", "fim.h5", ("fim",), ("binarise",)),
     Stage("train-em", "model", "model.h5", ("seed", "model"), ("build-fim",)),
-    Stage("match", "matches", "matches.h5", ("match",), ("build-fim", "train-em")),
+    Stage("match", "matches", "matches.h5", ("match", "dataset.ordered"), ("build-fim", "train-em")),
     Stage("evaluate", "metrics", "metrics.json", ("evaluate", "dataset.ground_truth"), ("extract", "match")),
 )
 STAGE_BY_NAME = {s.name: s for s in STAGES}
 
-# Dataset keys that do not change what extract reads (only evaluate uses them).
-_EXTRACT_IGNORES = ("ground_truth",)
+# Dataset keys that do not change what extract reads (evaluate uses ground_truth; match and,
+# through it, evaluate use ordered).
+_EXTRACT_IGNORES = ("ground_truth", "ordered")
 
 
 @dataclass

@@ -247,12 +247,13 @@ def choose_queries(n_queries: int, truth=None, wanted=None, query_ids=None) -> l
 
 # --------------------------------------------------------------------------- the table
 
-def write_combinations(ctx, *, truth, source: str, cache_key: str) -> list[dict]:
+def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict | None = None) -> list[dict]:
     """Fit, match and score every subset and baseline; write the table files; return the rows.
 
     ``truth`` (queries × places) and ``source`` come from ``evaluate.load_truth``;
     ``cache_key`` is the key of the ``metrics.json`` written alongside, stored in
-    ``combinations.h5`` so the report can tell a stale table from a current one.
+    ``combinations.h5`` so the report can tell a stale table from a current one.  ``peers``:
+    the raw-data peers already scored (``peers.run_peers``), one row each (method ``peer``).
     """
     from bmmplace.stages.build_fim import read_fim
     from bmmplace.stages.match import read_matches
@@ -345,6 +346,12 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str) -> list[dict]
             m, c, s, confidence = score_baseline(name, R, Q)
             add(_metrics_row(f"{name} ({sub.name})", name, sub.blocks, int(mask.sum()), m,
                              round(time.perf_counter() - t0, 3), "ok"), c, s, confidence, False)
+
+    for name, r in (peers or {}).items():
+        label = name + (f" on {r['metrics']['front_end']}" if r["metrics"].get("front_end") else "")
+        add(_metrics_row(f"{label} (raw data)", "peer", (), 0, r["metrics"], round(float(r["seconds"]), 3), "ok"),
+            r["curve"], None, None, False)
+        best[-1], conf[-1] = np.asarray(r["best_place"], np.int64), np.asarray(r["confidence"], np.float64)
 
     _write_csv(ctx.run_dir / CSV_NAME, rows)
     write_text_atomic(ctx.run_dir / MD_NAME, table_markdown(rows, source=source) + "\n")

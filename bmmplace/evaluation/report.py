@@ -12,7 +12,7 @@ was evaluated with ``--combinations``, ``combinations.h5``/``.csv``) and writes
   ``FIM_MIN_BLOCK_SHARE`` of the height (noted in the title);
 * ``posterior_<view>.png`` — the posterior over the reference places of a chosen working view,
   one panel per sensor combination (Fig. 6), the true places shaded;
-* ``pr_curves.png`` — precision–recall curves of every combination and baseline;
+* ``pr_curves.png`` — precision–recall curves of every combination, baseline and raw-data peer;
 * ``trajectory.png`` — x, y of the reference and working poses, each working view coloured by
   whether its best place is a true place (only when the views have poses);
 * ``report.html`` — those pictures with ``metrics.json`` and the combination table, linking
@@ -190,7 +190,7 @@ def plot_posteriors(path, panels, truth_row, *, title: str) -> Path:
 # --------------------------------------------------------------------------- PR curves
 
 def plot_pr_curves(path, curves, *, title: str) -> Path:
-    """``curves``: list of ``(label, recall, precision, kind)``, kind ``mixture``/``run``/baseline.
+    """``curves``: list of ``(label, recall, precision, kind)``, kind ``mixture``/``run``/``peer``/baseline.
 
     Two panels when the table has both: (a) whole sensors, their subsets and the baselines;
     (b) single feature types and groups of them (labels holding ``/``); the run is drawn in both.
@@ -215,11 +215,17 @@ def plot_pr_curves(path, curves, *, title: str) -> Path:
     styles = ["--", ":", "-.", (0, (5, 1, 1, 1))]
     for k, (name, items) in enumerate(panels):
         ax = fig.add_axes([(0.7 + 6.2 * k) / width, (leg_h + 0.5) / height, 5.3 / width, ax_h / height])
-        n_mix = n_base = 0
+        n_mix = n_base = n_peer = 0
+        peer_colours = colormaps["Dark2"]
         for label, r, p, kind in items:
             x, y = np.r_[0.0, r], np.r_[p[:1] if len(p) else [1.0], p]
             if kind == "run":
                 ax.plot(x, y, drawstyle="steps-post", lw=2.6, color="black", label=label + "  (the run)")
+            elif kind == "peer":
+                # Raw-data peers (evaluation.peers): coloured dash-dot, apart from the grey FIM baselines.
+                ax.plot(x, y, drawstyle="steps-post", lw=1.5, ls="-.", color=peer_colours(n_peer % 8),
+                        label=f"peer {label}")
+                n_peer += 1
             elif kind == "mixture":
                 ax.plot(x, y, drawstyle="steps-post", lw=1.4, color=cmap(n_mix % 20), label=label)
                 n_mix += 1
@@ -440,11 +446,20 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
         _, c = evaluate_matches(m["log_posterior"], truth,
                                 p_new=m["p_new"] if ecfg.get("use_p_new", True) else None, return_curve=True)
         curves.append(("all blocks", np.asarray(c["recall"]), np.asarray(c["precision"]), "run"))
+        from bmmplace.evaluation.peers import read_peers
+        peers = read_peers(run_dir)
+        # Only peers of this metrics.json (a stale peers.h5 of another evaluation is left out).
+        wanted = set(metrics.get("baselines") or {})
+        for i, name in enumerate(peers["names"] if peers is not None else []):
+            c = peers["curves"][i]
+            if str(name) in wanted and len(c["recall"]):
+                curves.append((str(name), np.asarray(c["recall"]), np.asarray(c["precision"]), "peer"))
     if curves and not all(np.isnan(r).all() for _, r, _, _ in curves):
         plot_pr_curves(out / "pr_curves.png", curves,
                        title=f"Precision–recall over the confidence ({n_q} working views, ground truth: {source})")
         figures.append(("pr", "pr_curves.png", "Precision–recall curves: accepting a working view when its "
-                                              "confidence is above a threshold; baselines dashed."))
+                                              "confidence is above a threshold; FIM baselines grey dashed, "
+                                              "raw-data peers coloured dash-dot."))
 
     # Trajectory: right / wrong best place of the run along the working sequence.
     rp, wp = _poses(run_dir)

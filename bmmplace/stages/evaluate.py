@@ -2,7 +2,9 @@
 
 Ground truth comes from the views' poses (within ``evaluate.radius_m``), the log's loop
 edges, or a CSV (``groundtruth.build_truth``); the metrics — recall@k, the precision–recall
-curve over the confidence, its area, recall at 100 % precision — from ``metrics``.
+curve over the confidence, its area, recall at 100 % precision — from ``metrics``.  The
+raw-data peers of ``evaluate.peers`` (``evaluation.peers``) are scored on the same ground
+truth and kept under ``baselines``; ``prior_used`` records the prior the match used.
 """
 from __future__ import annotations
 
@@ -12,7 +14,7 @@ import numpy as np
 
 from bmmplace import schema
 from bmmplace.stages.extract import read_sequence
-from bmmplace.stages.match import read_matches
+from bmmplace.stages.match import read_matches, resolve_prior, time_ordered
 
 log = logging.getLogger(__name__)
 
@@ -39,12 +41,13 @@ def run(ctx, prov: schema.Provenance) -> None:
 
     with schema.open_artifact(ctx.path("match"), "matches") as g:
         m = read_matches(g)
+    prior_used = m.get("prior_used") or resolve_prior(ctx.cfg)
     truth, source = load_truth(ctx, m["query_ids"], m["place_ids"])
     if truth is None:
         # Unlabelled data (image folders without a CSV): the matches stand; nothing to score.
         log.warning("evaluate: no ground truth (no poses, loop edges or dataset.ground_truth); "
                     "metrics.json records the run without scores")
-        metrics = {"n_queries": len(m["query_ids"]), "n_queries_with_match": None,
+        metrics = {"n_queries": len(m["query_ids"]), "n_queries_with_match": None, "prior_used": prior_used,
                    "n_places": len(m["place_ids"]), "radius_m": None, "recall_at_1": None,
                    "recall_at_5": None, "recall_at_10": None, "auc_pr": None,
                    "recall_at_100_precision": None, "truth_source": "none",
@@ -58,18 +61,27 @@ def run(ctx, prov: schema.Provenance) -> None:
         radius_m=ecfg["radius_m"] if source.startswith("poses") else None,
         ks=tuple(ecfg.get("recall_ks", (1, 5, 10))), return_curve=True)
     metrics["truth_source"] = source
+    metrics["prior_used"] = prior_used
+    # The raw-data peers (evaluation.peers) on the same views and ground truth.
+    from bmmplace.evaluation.peers import run_peers, summary
+    peers = run_peers(ctx.run_dir, ctx.path("extract"), ctx.cfg, truth, ordered=time_ordered(ctx.cfg),
+                      radius_m=ecfg["radius_m"] if source.startswith("poses") else None,
+                      ks=tuple(ecfg.get("recall_ks", (1, 5, 10))), progress=ctx.progress)
+    metrics["baselines"] = {name: summary(r["metrics"]) for name, r in peers.items()}
     if ecfg.get("combinations", False):
         # Before metrics.json: a failure here leaves the stage to rerun, not a stale table.
         from bmmplace.evaluation.combinations import write_combinations
-        write_combinations(ctx, truth=truth, source=source, cache_key=prov.key("metrics"))
+        write_combinations(ctx, truth=truth, source=source, cache_key=prov.key("metrics"), peers=peers)
         metrics["combinations"] = "combinations.csv"
     metrics["provenance"] = {"cache_key": prov.key("metrics"), "inputs": prov.inputs, "config": prov.config}
     if curve is not None:
         write_pr_csv(ctx.run_dir / "pr_curve.csv", curve)
     schema.write_json_atomic(ctx.path("evaluate"), metrics)
-    log.info("evaluate: recall@1 %s, AUC-PR %s over %d queries (%d with a true place)",
+    log.info("evaluate: recall@1 %s, AUC-PR %s over %d queries (%d with a true place; %s prior)",
              _fmt(metrics.get("recall_at_1")), _fmt(metrics.get("auc_pr")), metrics["n_queries"],
-             metrics["n_queries_with_match"])
+             metrics["n_queries_with_match"], prior_used)
+    for name, b in metrics["baselines"].items():
+        log.info("evaluate: peer %-11s recall@1 %s, AUC-PR %s", name, _fmt(b["recall_at_1"]), _fmt(b["auc_pr"]))
 
 
 def _fmt(value) -> str:

@@ -19,9 +19,31 @@ from bmmplace.stages.train_em import read_model
 log = logging.getLogger(__name__)
 
 
+TIME_ORDERED_KINDS = ("laser-log", "sequences")
+
+
+def time_ordered(cfg: dict) -> bool:
+    """Whether the working views come in capture order: laser logs and ``sequences`` always
+    (file order and timestamps are the truth), image folders when ``dataset.ordered`` says
+    their files sort in capture order."""
+    d = cfg["dataset"]
+    return d["kind"] in TIME_ORDERED_KINDS or (d["kind"] == "image-folders" and bool(d.get("ordered", False)))
+
+
+def resolve_prior(cfg: dict) -> str:
+    """The prior a run uses: ``match.prior``, with ``auto`` read as ``sequence`` on time-ordered
+    data (``time_ordered``) and ``uniform`` otherwise — eq. 4's P(V=i) carried along the
+    reference sequence only where consecutive working views are neighbours in time."""
+    prior = cfg["match"].get("prior", "uniform")
+    if prior == "auto":
+        return "sequence" if time_ordered(cfg) else "uniform"
+    return prior
+
+
 def match_config(cfg: dict, n_places: int) -> dict:
-    """The ``match`` section as ``posterior.match_views`` takes it (a file prior read in)."""
+    """The ``match`` section as ``posterior.match_views`` takes it (``auto`` resolved, a file prior read in)."""
     mcfg = dict(cfg["match"])
+    mcfg["prior"] = resolve_prior(cfg)
     if mcfg.get("prior") == "file":
         mcfg["prior_weights"] = _read_prior_file(mcfg["prior_file"], n_places)
     return mcfg
@@ -61,16 +83,18 @@ def run(ctx, prov: schema.Provenance) -> None:
         g.create_dataset("best_place", data=best)
         g.create_dataset("confidence", data=conf)
         g.create_dataset("p_new", data=p_new)
+        g.attrs["prior_used"] = resolve_prior(ctx.cfg)
         for key, value in out.items():
             if key not in ("log_posterior", "p_new"):
                 g.create_dataset(f"extra/{key}", data=np.asarray(value))
 
     schema.write_artifact(ctx.path("match"), "matches", prov, fill)
-    log.info("match: %d working views against %d places; median confidence %.3f",
-             len(best), len(place_ids), float(np.median(conf)) if len(conf) else float("nan"))
+    log.info("match: %d working views against %d places (%s prior); median confidence %.3f",
+             len(best), len(place_ids), resolve_prior(ctx.cfg), float(np.median(conf)) if len(conf) else float("nan"))
 
 
 def read_matches(g) -> dict:
     return {"query_ids": schema.read_strings(g, "query_ids"), "place_ids": schema.read_strings(g, "place_ids"),
             "log_posterior": g["log_posterior"][()], "best_place": g["best_place"][()],
-            "confidence": g["confidence"][()], "p_new": g["p_new"][()]}
+            "confidence": g["confidence"][()], "p_new": g["p_new"][()],
+            "prior_used": str(g.attrs.get("prior_used", ""))}
