@@ -18,14 +18,11 @@ reproduce: $(STAMP)
 	$(BIN)/bmmplace run -c configs/sample.yaml -o runs/sample --combinations
 	$(BIN)/bmmplace report runs/sample
 
-# The README's results on the shared real data (../shared/datasets): every combination and a report each.
+# The results table over every dataset under ../shared/datasets (found by layout): bmmplace single
+# view and with the sequence prior against the raw-data peers and SeqSLAM -> runs/results.md, .csv.
 SHARED ?= ../shared/datasets
 results: $(STAMP)
-	$(BIN)/bmmplace run -q -c configs/laser-log.yaml --set dataset.path=$(SHARED)/laser/intel-corrected.log.gz -o runs/intel --combinations
-	$(BIN)/bmmplace run -q -c configs/laser-log.yaml --set dataset.path=$(SHARED)/laser/aces-corrected.log.gz -o runs/aces --combinations
-	$(BIN)/bmmplace run -q -c configs/laser-log.yaml --set dataset.path=$(SHARED)/laser/killian.g2o.gz -o runs/killian --combinations
-	$(BIN)/bmmplace run -q -c configs/image-folders.yaml --set dataset.reference=$(SHARED)/images/campus --set dataset.working=$(SHARED)/images/campus/holdout --set dataset.ground_truth=$(SHARED)/images/campus/ground_truth.csv -o runs/campus --combinations
-	for r in intel aces killian campus; do $(BIN)/bmmplace report -q runs/$$r; done
+	$(BIN)/python scripts/results.py --shared $(SHARED) --out runs
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -243,7 +243,8 @@ def scan_context(ranges, angles, max_range, *, n_rings: int = SC_RINGS, n_sector
     valid &= np.where(np.isfinite(R), R, np.inf) < max_radius
     step = float(np.median(np.abs(np.diff(a)))) if a.size > 1 else 2 * np.pi
     fov = min(float(a.max() - a.min()) + step, 2 * np.pi)
-    sector = np.clip(((a - a.min()) / fov * n_sectors).astype(np.int64), 0, n_sectors - 1)
+    # (+1e-9: a beam on a sector boundary belongs to the sector it starts, despite rounding.)
+    sector = np.clip(np.floor((a - a.min()) / fov * n_sectors + 1e-9).astype(np.int64), 0, n_sectors - 1)
     out = np.zeros((len(R), n_rings, n_sectors))
     rows, beams = np.nonzero(valid)
     r = R[rows, beams]
@@ -531,6 +532,8 @@ def _fmt(value) -> str:
 # --------------------------------------------------------------------------- the evaluate stage's peers
 
 PEERS_FILE = "peers.h5"
+# Part of peers.h5's cache key: raise it when a peer's scores change, so old caches are redone.
+PEERS_VERSION = 2
 
 
 def summary(metrics: dict) -> dict:
@@ -559,8 +562,9 @@ def run_peers(run_dir, features_path, cfg: dict, truth, *, ordered: bool, radius
     with schema.open_artifact(features_path, "features") as f:
         roles = [f[r] for r in ("reference", "working")]
         has_cam = all("camera" in g and len(g["camera"]) for g in roles)
-        has_desc = has_cam and int(sum(g["camera"][c]["descriptors"]["data"].shape[0]
-                                       for c in roles[0]["camera"])) > 0
+        # BoW needs reference descriptors to build its vocabulary.
+        has_desc = has_cam and sum(int(roles[0]["camera"][c]["descriptors"]["data"].shape[0])
+                                   for c in roles[0]["camera"]) > 0
         has_laser = all("laser" in g for g in roles)
         feat_key = str(f.attrs.get("cache_key", ""))
     names = check_peers(cfg["evaluate"].get("peers"), applicable_peers(has_cam, has_desc, has_laser, ordered))
@@ -569,7 +573,7 @@ def run_peers(run_dir, features_path, cfg: dict, truth, *, ordered: bool, radius
     t = np.ascontiguousarray(np.asarray(truth, dtype=bool))
     key = sha256_text(canonical_json({"features": feat_key, "peers": names, "seed": cfg["seed"],
                                       "truth": hashlib.sha256(np.packbits(t).tobytes()).hexdigest() + str(t.shape),
-                                      "radius_m": radius_m, "ks": list(ks),
+                                      "radius_m": radius_m, "ks": list(ks), "peers_version": PEERS_VERSION,
                                       "version": __import__("bmmplace").__version__}))
     cached = schema.read_checkpoint(run_dir / PEERS_FILE)
     if cached is not None and len(cached.get("cache_key", [])) and str(cached["cache_key"][0]) == key:

@@ -1,0 +1,216 @@
+"""One results table over every dataset under the shared data folder (``make results``).
+
+Finds the datasets by their layout, not by a list of names:
+
+* laser logs: ``laser/*.log``, ``*.log.gz``, ``*.g2o``, ``*.g2o.gz`` — split in time at 0.5,
+  a reference scan within 3 m of a working scan is a true place (``configs/laser-log.yaml``);
+* image sets: a folder under ``images/`` holding ``ground_truth.csv`` and either ``ref/`` +
+  ``query/`` (two traversals, frames sorting in capture order: ``dataset.ordered=true``) or
+  images directly inside plus one subfolder of images, the working views (e.g. ``holdout/``;
+  queries taken here and there, not a sequence).
+
+Each set runs through the real command line (``bmmplace run``) in ``RUN_DIR/results/<set>``:
+once with ``match.prior=uniform`` (single view) and, on time-ordered data, once with
+``match.prior=sequence``; the second run reuses the cached extract … train-em artifacts and the
+peers' ``peers.h5``.  ``metrics.json`` of each is kept as ``metrics-uniform.json`` /
+``metrics-sequence.json``.  Writes ``RUN_DIR/results.md`` and ``RUN_DIR/results.csv``: per set
+bmmplace single view and with the sequence prior, every raw-data peer (single view), SeqSLAM,
+the ratios bmmplace / best single-view peer and bmmplace-sequence / SeqSLAM (recall@1), and the
+geometric mean of each ratio over the sets.
+
+    python scripts/results.py [--shared ../shared/datasets] [--out runs] [--only NAME ...]
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+IMAGE_EXT = {".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm", ".tif", ".tiff"}
+LASER_SUFFIXES = (".log", ".log.gz", ".g2o", ".g2o.gz")
+SINGLE_PEERS = ("sad", "bow", "scancontext", "range-hist", "d2")
+
+
+def _images(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXT)
+
+
+def find_sets(shared: Path) -> list[dict]:
+    """Every dataset under ``shared`` by its layout (module docstring), in name order."""
+    sets = []
+    laser = shared / "laser"
+    if laser.is_dir():
+        for p in sorted(laser.iterdir()):
+            if p.is_file() and p.name.endswith(LASER_SUFFIXES):
+                name = p.name
+                for suf in sorted(LASER_SUFFIXES, key=len, reverse=True):
+                    if name.endswith(suf):
+                        name = name[: -len(suf)]
+                        break
+                name = name.removesuffix("-corrected")
+                sets.append({"name": name, "kind": "laser", "ordered": True,
+                             "config": "configs/laser-log.yaml",
+                             "sets": [f"dataset.path={p}", "dataset.split=0.5", "evaluate.radius_m=3.0"]})
+    images = shared / "images"
+    if images.is_dir():
+        for d in sorted(p for p in images.iterdir() if p.is_dir()):
+            gt = d / "ground_truth.csv"
+            if not gt.is_file():
+                continue
+            if (d / "ref").is_dir() and (d / "query").is_dir():
+                ref, work, ordered = d / "ref", d / "query", True
+            else:
+                subs = [s for s in sorted(d.iterdir()) if s.is_dir() and _images(s)]
+                if not _images(d) or len(subs) != 1:
+                    print(f"results: {d}: neither ref/ + query/ nor images with one working subfolder; skipped",
+                          file=sys.stderr)
+                    continue
+                ref, work, ordered = d, subs[0], False
+            sets.append({"name": d.name, "kind": "images", "ordered": ordered,
+                         "config": "configs/image-folders.yaml",
+                         "sets": [f"dataset.reference={ref}", f"dataset.working={work}",
+                                  f"dataset.ground_truth={gt}", f"dataset.ordered={'true' if ordered else 'false'}"]})
+    return sets
+
+
+def run_set(s: dict, run_dir: Path, bmmplace: str) -> dict:
+    """The set's runs; returns {"uniform": metrics, "sequence": metrics or None, "seconds": ...}."""
+    out = {"uniform": None, "sequence": None}
+    t0 = time.perf_counter()
+    priors = ["uniform"] + (["sequence"] if s["ordered"] else [])
+    for prior in priors:
+        cmd = [bmmplace, "run", "-q", "-c", s["config"], "-o", str(run_dir)]
+        for item in s["sets"] + [f"match.prior={prior}"]:
+            cmd += ["--set", item]
+        t = time.perf_counter()
+        proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+        if proc.returncode not in (0, 3):     # 3: finished, some input skipped
+            sys.stderr.write(proc.stderr)
+            raise SystemExit(f"results: {s['name']}: `{' '.join(cmd)}` failed (exit {proc.returncode})")
+        shutil.copyfile(run_dir / "metrics.json", run_dir / f"metrics-{prior}.json")
+        out[prior] = json.loads((run_dir / "metrics.json").read_text())
+        print(f"results: {s['name']:<20} prior {prior:<8} recall@1 {_f(out[prior].get('recall_at_1'))} "
+              f"({time.perf_counter() - t:.0f} s)", file=sys.stderr, flush=True)
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+def _f(x, nd: int = 3) -> str:
+    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
+
+
+def _ratio(a, b):
+    if a is None or b is None:
+        return None
+    if b == 0:
+        return math.inf if a > 0 else None
+    return a / b
+
+
+def _gmean(values) -> tuple[float | None, int]:
+    vals = [v for v in values if v is not None and math.isfinite(v) and v > 0]
+    if not vals:
+        return None, 0
+    return math.exp(sum(math.log(v) for v in vals) / len(vals)), len(vals)
+
+
+def table_rows(sets: list[dict], results: dict) -> list[dict]:
+    rows = []
+    for s in sets:
+        r = results[s["name"]]
+        mu, ms = r["uniform"], r["sequence"]
+        peers = mu.get("baselines") or {}
+        single = {p: peers[p]["recall_at_1"] for p in SINGLE_PEERS if p in peers and peers[p]["recall_at_1"] is not None}
+        best = max(single, key=single.get) if single else None
+        seq = (ms or {}).get("baselines", {}).get("seqslam") or peers.get("seqslam")
+        row = {"set": s["name"], "kind": s["kind"], "time_ordered": s["ordered"],
+               "queries_with_truth": mu.get("n_queries_with_match"), "places": mu.get("n_places"),
+               "bmmplace": mu.get("recall_at_1"), "bmmplace_sequence": (ms or {}).get("recall_at_1"),
+               "prior_used_single": mu.get("prior_used"), "prior_used_sequence": (ms or {}).get("prior_used")}
+        for p in SINGLE_PEERS:
+            row[p] = single.get(p)
+        row["best_peer"] = best
+        row["best_peer_recall_at_1"] = single.get(best) if best else None
+        row["seqslam"] = seq["recall_at_1"] if seq else None
+        row["seqslam_front_end"] = seq.get("front_end") if seq else None
+        row["ratio_single"] = _ratio(row["bmmplace"], row["best_peer_recall_at_1"])
+        row["ratio_sequence"] = _ratio(row["bmmplace_sequence"], row["seqslam"])
+        row["bmmplace_auc_pr"] = mu.get("auc_pr")
+        row["bmmplace_sequence_auc_pr"] = (ms or {}).get("auc_pr")
+        row["seconds"] = round(r["seconds"], 1)
+        rows.append(row)
+    return rows
+
+
+def markdown(rows: list[dict], wall: float) -> str:
+    head = ["set", "kind", "queries", "bmmplace", "bmmplace + seq", *SINGLE_PEERS, "best peer",
+            "bmmplace / best peer", "SeqSLAM (front end)", "bmmplace + seq / SeqSLAM", "s"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * 2 + ["---:"] * (len(head) - 2)) + "|"]
+    for r in rows:
+        seq = "–" if r["seqslam"] is None else f"{_f(r['seqslam'])} ({r['seqslam_front_end']})"
+        lines.append("| " + " | ".join([
+            r["set"], r["kind"] + (", ordered" if r["time_ordered"] else ""), str(r["queries_with_truth"]),
+            _f(r["bmmplace"]), _f(r["bmmplace_sequence"]), *[_f(r[p]) for p in SINGLE_PEERS],
+            r["best_peer"] or "–", _f(r["ratio_single"], 2) + ("×" if r["ratio_single"] is not None else ""),
+            seq, _f(r["ratio_sequence"], 2) + ("×" if r["ratio_sequence"] is not None else ""),
+            f"{r['seconds']:.0f}"]) + " |")
+    g1, n1 = _gmean(r["ratio_single"] for r in rows)
+    g2, n2 = _gmean(r["ratio_sequence"] for r in rows)
+    lines.append("")
+    lines.append(f"Geometric mean over the sets: bmmplace / best single-view peer **{_f(g1, 2)}×** ({n1} sets), "
+                 f"bmmplace with the sequence prior / SeqSLAM **{_f(g2, 2)}×** ({n2} sets).")
+    lines.append("")
+    lines.append("recall@1 of the working views that have a true place. bmmplace: `bmmplace run` with the "
+                 "defaults and `match.prior=uniform`; + seq: `match.prior=sequence` (time-ordered sets). Peers "
+                 "(`bmmplace.evaluation.peers`) single view; SeqSLAM on the best single-view peer's distances. "
+                 "Laser logs split at 0.5, true place within 3 m; image sets scored by their ground_truth.csv. "
+                 "A ratio against a peer of recall 0 is left out of the means. "
+                 f"Wall time {wall / 60:.1f} min (`make results`, one process at a time).")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--shared", default="../shared/datasets", help="folder of the shared datasets")
+    ap.add_argument("--out", default="runs", help="run folder: results/<set>/ and results.md, results.csv")
+    ap.add_argument("--only", nargs="*", default=None, help="run only these sets (by name)")
+    args = ap.parse_args(argv)
+    shared = (ROOT / args.shared).resolve() if not Path(args.shared).is_absolute() else Path(args.shared)
+    out = ROOT / args.out
+    bmmplace = str(Path(sys.executable).parent / "bmmplace")
+    if not os.access(bmmplace, os.X_OK):
+        bmmplace = shutil.which("bmmplace") or "bmmplace"
+    sets = find_sets(shared)
+    if args.only:
+        sets = [s for s in sets if s["name"] in args.only]
+    if not sets:
+        print(f"results: no dataset found under {shared}", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    results = {s["name"]: run_set(s, out / "results" / s["name"], bmmplace) for s in sets}
+    wall = time.perf_counter() - t0
+    rows = table_rows(sets, results)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.md").write_text(markdown(rows, wall))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if v is None else v) for k, v in r.items()})
+    (out / "results.csv").write_text(buf.getvalue())
+    print((out / "results.md").read_text())
+    print(f"results: {len(rows)} sets in {wall / 60:.1f} min -> {out / 'results.md'}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
