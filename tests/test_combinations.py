@@ -112,9 +112,13 @@ def test_table_has_one_row_per_subset_and_baseline(intel_run):
     plan = plan_subsets(LASER)
     assert [r["name"] for r in rows if r["method"] == "mixture"] == [s.name for s in plan]
     assert len(fim_blocks) == len(plan)
-    base = [r for r in rows if r["method"] != "mixture"]
+    base = [r for r in rows if r["method"] not in ("mixture", "peer")]
     assert [r["method"] for r in base] == ["cosine", "jaccard", "tfidf", "tfidf-l1"]
     assert all(r["blocks"] == ";".join(LASER) for r in base)
+    # The raw-data peers of a laser log (evaluate.peers: null), after the FIM baselines, on no FIM rows.
+    peer_rows = [r for r in rows if r["method"] == "peer"]
+    assert [r["name"].split(" ")[0] for r in peer_rows] == ["scancontext", "range-hist", "d2", "seqslam"]
+    assert rows[-len(peer_rows):] == peer_rows and all(r["blocks"] == "" for r in peer_rows)
     for r in rows:
         assert r["status"] in ("ok", "from run"), r
         for k in ("recall_at_1", "recall_at_5", "recall_at_10", "auc_pr", "recall_at_100_precision"):
@@ -184,7 +188,7 @@ def test_explicit_units_and_per_subset_baselines_rerun_only_evaluate(intel_run, 
     for stage in ("extract", "binarise", "build-fim", "train-em", "match"):
         assert f"  {stage:<10} up to date" in res.stderr
     assert "  evaluate   up to date" not in res.stderr
-    rows = _csv(run)
+    rows = [r for r in _csv(run) if r["method"] != "peer"]
     assert [(r["name"], r["method"]) for r in rows] == [
         ("laser/lines", "mixture"), ("laser/polar", "mixture"), ("laser/lines+polar", "mixture"),
         ("jaccard (laser/lines)", "jaccard"), ("jaccard (laser/polar)", "jaccard"),

@@ -136,6 +136,16 @@ def test_d2_three_scans_by_hand():
     want_c[4] = 1 / 3          # beams 1-5: 2 m
     want_c[2] = 2 / 3          # beams 1-7 and 5-7: √2 m
     np.testing.assert_allclose(hc, want_c)
+    # Two end points 30 m apart (15 m each side): their one pair lies beyond the bins -> 0.
+    far = peers.d2_histogram(np.array([[15.0, 80.0, 15.0, 80.0]]), four, np.array([80.0]))
+    np.testing.assert_allclose(far, 0.0)
+    # A pair beyond 20 m is left out of the normalisation: beams 0, 2, 4 at (1,0), (0,1), (-19.5,0) -> √2 m and
+    # 20.5 m (dropped) from the first, 19.53 m (bin 39) from the second: shares 1/2, 1/2.
+    six = np.deg2rad([0.0, 45.0, 90.0, 135.0, 180.0, 225.0])
+    hf = peers.d2_histogram(np.array([[1.0, 1.0, 1.0, 1.0, 19.5, 1.0]]), six, np.array([80.0]))[0]
+    want_f = np.zeros(40)
+    want_f[2] = want_f[39] = 0.5
+    np.testing.assert_allclose(hf, want_f)
     # C against A: |1/3 - 1| + 2/3 = 4/3; against B: 1 + 1/3 + 2/3 = 2.
     np.testing.assert_allclose(peers.d2_scores(h, hc[None]), [[-4 / 3, -2.0]])
 

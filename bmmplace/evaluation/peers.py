@@ -29,7 +29,7 @@ Laser peers (need a laser):
   (``laser/features/range_hist``: shares of the valid returns per bin).
 * ``d2`` — Osada et al. 2002, the D2 shape distribution: the histogram of the distances between
   all pairs of the scan's end points (every 2nd valid return within 20 m), 40 bins of 0.5 m,
-  as shares of the pairs; L1 nearest neighbour.  Invariant to the robot's heading.
+  normalised to sum 1; L1 nearest neighbour.  Invariant to the robot's heading.
 
 Sequence peer (time-ordered data):
 
@@ -312,8 +312,9 @@ def d2_histogram(ranges, angles, max_range, *, every: int = D2_EVERY, bins: int 
 
     End points: every ``every``-th valid return (in beam order) closer than ``max_distance``;
     histogram of the distances of all pairs of them in ``bins`` equal bins over
-    [0, ``max_distance``), as shares of all pairs (a pair farther apart counts in no bin, so
-    rows of large open spaces sum to less than 1).  A scan with fewer than two end points is 0.
+    [0, ``max_distance``), normalised to a distribution over those bins (pairs farther apart
+    are left out; findings §5 measured this form).  A scan without two end points closer than
+    ``max_distance`` is 0.
     """
     R = np.atleast_2d(np.asarray(ranges, dtype=np.float64))
     a = np.asarray(angles, dtype=np.float64).ravel()
@@ -328,7 +329,8 @@ def d2_histogram(ranges, angles, max_range, *, every: int = D2_EVERY, bins: int 
         iu = np.triu_indices(len(pts), k=1)
         dist = np.sqrt(((pts[:, None, :] - pts[None, :, :]) ** 2).sum(axis=2))[iu]
         h, _ = np.histogram(dist, bins=bins, range=(0.0, max_distance))
-        out[i] = h / len(dist)
+        if h.sum():
+            out[i] = h / h.sum()
     return out
 
 
@@ -533,7 +535,7 @@ def _fmt(value) -> str:
 
 PEERS_FILE = "peers.h5"
 # Part of peers.h5's cache key: raise it when a peer's scores change, so old caches are redone.
-PEERS_VERSION = 2
+PEERS_VERSION = 3
 
 
 def summary(metrics: dict) -> dict:
