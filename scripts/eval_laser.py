@@ -74,6 +74,7 @@ def evaluate_log(name: str, run_root: Path, sets: list[str], progress: bool = Fa
     from bmmplace.stages.evaluate import load_truth
     from bmmplace.stages.extract import read_sequence
     from bmmplace.stages.build_fim import assemble
+    from bmmplace.stages.match import match_config
     from bmmplace.evaluation.metrics import evaluate_matches, evaluate_scores
     from bmmplace.model.mixture import BernoulliMixture
     from bmmplace.pipeline import Context, run_all
@@ -114,7 +115,7 @@ def evaluate_log(name: str, run_root: Path, sets: list[str], progress: bool = Fa
             continue
         model = BernoulliMixture.from_config(cfg["model"], seed=cfg["seed"])
         model.fit(X, blocks=fblock)
-        out = match_views(model, model.predict_proba(X), Xq, dict(cfg["match"]))
+        out = match_views(model, model.predict_proba(X), Xq, match_config(cfg, X.shape[0]))
         lp = np.asarray(out["log_posterior"], np.float64)
         m = evaluate_matches(lp, truth, p_new=out["p_new"] if use_p_new else None, radius_m=radius)
         row(label, X.shape[1], m, *fair_recall_at_1(lp, truth), time.perf_counter() - t0)

@@ -31,6 +31,7 @@ sys.path.insert(0, str(ROOT))
 from bmmplace import config, schema  # noqa: E402
 from bmmplace.stages.evaluate import load_truth  # noqa: E402
 from bmmplace.stages.build_fim import read_fim  # noqa: E402
+from bmmplace.stages.match import match_config  # noqa: E402
 from bmmplace.evaluation.metrics import evaluate_matches  # noqa: E402
 from bmmplace.model.mixture import BernoulliMixture  # noqa: E402
 from bmmplace.pipeline import Context, run_all  # noqa: E402
@@ -95,7 +96,7 @@ def fit_match(cfg, X, Q, blocks, model_over, match_over):
         warnings.simplefilter("ignore")
         m.fit(X, blocks=blocks)
     t_fit = time.perf_counter() - t0
-    out = match_views(m, m.predict_proba(X), Q, {**cfg["match"], **match_over})
+    out = match_views(m, m.predict_proba(X), Q, {**match_config(cfg, X.shape[0]), **match_over})
     return out, t_fit
 
 

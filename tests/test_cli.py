@@ -25,7 +25,7 @@ def test_unknown_config_key(tmp_path):
     res = invoke(["extract", "-c", str(cfg), "-o", str(tmp_path / "run")])
     assert res.exit_code == 2
     assert res.stderr.strip() == (f"Error: {cfg}: unknown key 'dataset.splitt' (known keys under dataset: "
-                                  "ground_truth, kind, max_views, on_bad_input, path, reference, split, stride, working)")
+                                  "ground_truth, kind, max_views, on_bad_input, ordered, path, reference, split, stride, working)")
 
 
 def test_set_of_a_key_that_does_not_exist(tmp_path):

@@ -216,5 +216,5 @@ def test_campus_one_camera(tmp_path):
           "-o", str(out), "--combinations"])
     rows = _csv(out)
     assert [r["name"] for r in rows] == ["camera1", "cosine (camera1)", "jaccard (camera1)", "tfidf (camera1)",
-                                         "tfidf-l1 (camera1)"]
+                                         "tfidf-l1 (camera1)", "sad (raw data)", "bow (raw data)"]
     assert all(int(r["n_queries"]) == 5 for r in rows)

@@ -60,7 +60,10 @@ def check_run_dir(run: Path) -> list[str]:
     """Every .h5 under a final name opens as its kind; checkpoints are readable. Returns the names."""
     present = []
     for p in sorted(run.iterdir()):
-        if p.suffix == ".h5":
+        if p.name in ("peers.h5", "combinations.h5"):
+            # evaluate's tables (checkpoint format, no kind): written atomically, so readable.
+            assert schema.read_checkpoint(p) is not None, f"unreadable {p}"
+        elif p.suffix == ".h5":
             assert p.name in schema.KIND_BY_FILE, f"unexpected {p}"
             schema.open_artifact(p, schema.KIND_BY_FILE[p.name].name).close()
             present.append(p.name)

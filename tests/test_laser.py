@@ -325,7 +325,7 @@ def test_identical_bits_give_uniform_posterior_and_chance_recall():
     X = sp.csr_matrix(np.tile([1, 0, 1, 1, 0], (30, 1)).astype(bool))      # every view the same
     model = BernoulliMixture.from_config(d["model"], seed=0)
     model.fit(X)
-    lp = match_views(model, model.predict_proba(X), X[:10], d["match"])["log_posterior"]
+    lp = match_views(model, model.predict_proba(X), X[:10], {**d["match"], "prior": "uniform"})["log_posterior"]
     assert np.ptp(lp, axis=1).max() == 0.0                                 # uniform posterior
     truth = np.zeros((10, 30), bool)
     truth[:, 0] = True                                                     # place 0 is the true place
