@@ -166,8 +166,11 @@ def markdown(rows: list[dict], wall: float) -> str:
     g1, n1 = _gmean(r["ratio_single"] for r in rows)
     g2, n2 = _gmean(r["ratio_sequence"] for r in rows)
     lines.append("")
-    lines.append(f"Geometric mean over the sets: bmmplace / best single-view peer **{_f(g1, 2)}×** ({n1} sets), "
-                 f"bmmplace with the sequence prior / SeqSLAM **{_f(g2, 2)}×** ({n2} sets).")
+    def sets(n):
+        return f"{n} set" + ("" if n == 1 else "s")
+
+    lines.append(f"Geometric mean over the sets: bmmplace / best single-view peer **{_f(g1, 2)}×** ({sets(n1)}), "
+                 f"bmmplace with the sequence prior / SeqSLAM **{_f(g2, 2)}×** ({sets(n2)}).")
     lines.append("")
     lines.append("recall@1 of the working views that have a true place. bmmplace: `bmmplace run` with the "
                  "defaults and `match.prior=uniform`; + seq: `match.prior=sequence` (time-ordered sets). Peers "

@@ -1,0 +1,65 @@
+"""scripts/results.py: datasets found by their layout, and the table's ratios."""
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("results_script", ROOT / "scripts" / "results.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _touch(path: Path, text: str = "x") -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
+def test_sets_are_found_by_layout(tmp_path):
+    r = _script()
+    _touch(tmp_path / "laser" / "hall-corrected.log.gz")
+    _touch(tmp_path / "laser" / "yard.g2o.gz")
+    _touch(tmp_path / "laser" / "notes.txt")
+    for role in ("ref", "query"):
+        _touch(tmp_path / "images" / "walk" / role / "a.png")
+    _touch(tmp_path / "images" / "walk" / "ground_truth.csv", "query,matches\n")
+    _touch(tmp_path / "images" / "photos" / "p1.png")
+    _touch(tmp_path / "images" / "photos" / "holdout" / "q1.png")
+    _touch(tmp_path / "images" / "photos" / "ground_truth.csv", "query,matches\n")
+    _touch(tmp_path / "images" / "unlabelled" / "ref" / "a.png")           # no ground_truth.csv
+    sets = {s["name"]: s for s in r.find_sets(tmp_path)}
+    assert set(sets) == {"hall", "yard", "walk", "photos"}
+    assert sets["hall"]["kind"] == "laser" and "dataset.split=0.5" in sets["hall"]["sets"]
+    assert "evaluate.radius_m=3.0" in sets["yard"]["sets"]
+    walk, photos = sets["walk"], sets["photos"]
+    assert walk["ordered"] and "dataset.ordered=true" in walk["sets"]
+    assert f"dataset.working={tmp_path / 'images' / 'walk' / 'query'}" in walk["sets"]
+    assert not photos["ordered"] and "dataset.ordered=false" in photos["sets"]
+    assert f"dataset.reference={tmp_path / 'images' / 'photos'}" in photos["sets"]
+    assert f"dataset.working={tmp_path / 'images' / 'photos' / 'holdout'}" in photos["sets"]
+
+
+def test_rows_take_the_best_single_view_peer_and_the_geometric_mean():
+    r = _script()
+    sets = [{"name": "a", "kind": "laser", "ordered": True}, {"name": "b", "kind": "images", "ordered": False}]
+    peers_a = {"d2": {"recall_at_1": 0.4}, "range-hist": {"recall_at_1": 0.2},
+               "seqslam": {"recall_at_1": 0.5, "front_end": "d2"}}
+    results = {
+        "a": {"uniform": {"recall_at_1": 0.6, "baselines": peers_a, "prior_used": "uniform"},
+              "sequence": {"recall_at_1": 1.0, "baselines": peers_a, "prior_used": "sequence"}, "seconds": 1.0},
+        "b": {"uniform": {"recall_at_1": 0.3, "baselines": {"sad": {"recall_at_1": 0.6}}}, "sequence": None,
+              "seconds": 2.0},
+    }
+    rows = r.table_rows(sets, results)
+    assert rows[0]["best_peer"] == "d2" and math.isclose(rows[0]["ratio_single"], 1.5)
+    assert math.isclose(rows[0]["ratio_sequence"], 2.0) and rows[0]["seqslam_front_end"] == "d2"
+    assert rows[1]["best_peer"] == "sad" and math.isclose(rows[1]["ratio_single"], 0.5)
+    assert rows[1]["ratio_sequence"] is None
+    md = r.markdown(rows, 60.0)
+    # sqrt(1.5 * 0.5) = 0.866; one set with a sequence ratio.
+    assert "**0.87×** (2 sets)" in md and "**2.00×** (1 set)" in md
