@@ -2,8 +2,10 @@
 
 For every working view, eq. 4: P(V=i | V_obs) ∝ Σ_j P(V=i) z_ij α_j P(V_obs | Θ_j), in
 log space, with the prior P(V=i) uniform, read from a file, or carried along the sequence
-(``posterior.match_views``).  Also stores the best place, its probability, and ``p_new``,
-the confidence that the view shows none of the reference places.
+(``posterior.match_views``); ``match.prior: auto`` is the sequence prior on time-ordered data
+and the uniform one otherwise (``resolve_prior``), recorded as ``prior_used``.  Also stores the
+best place, its probability, and ``p_new``, the confidence that the view shows none of the
+reference places.
 """
 from __future__ import annotations
 
