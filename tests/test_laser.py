@@ -324,7 +324,7 @@ def test_identical_bits_give_uniform_posterior_and_chance_recall():
     d = config.defaults()
     X = sp.csr_matrix(np.tile([1, 0, 1, 1, 0], (30, 1)).astype(bool))      # every view the same
     model, cal, Z = fit_model(X, None, d)
-    lp = cal.match(model, Z, X[:10], d["match"])["log_posterior"]
+    lp = cal.match(model, Z, X[:10], {**d["match"], "prior": "uniform"})["log_posterior"]
     assert np.ptp(lp, axis=1).max() == 0.0                                 # uniform posterior
     truth = np.zeros((10, 30), bool)
     truth[:, 0] = True                                                     # place 0 is the true place
