@@ -412,13 +412,14 @@ def check_peers(names, available: list[str]) -> list[str]:
 
 # --------------------------------------------------------------------------- data
 
-def load_peer_data(features_path, *, progress: bool = False) -> dict:
+def load_peer_data(features_path, *, progress: bool = False, dataset_cfg: dict | None = None) -> dict:
     """What the peers read, per role: ``{"reference": {...}, "working": {...}}``.
 
     From ``features.h5``: the camera frames' files (``stages.extract`` records them), whether
     each was read, the SIFT descriptors, the laser ranges, bearings, maximum ranges and the
     stored range histogram.  The frames themselves are read from disk here (grey, as the
-    extract stage reads them) and reduced to SAD thumbnails.
+    extract stage reads them) and reduced to SAD thumbnails.  Frames that are no files (images
+    inside a ROS bag) are read again through the dataset (``dataset_cfg``: the run's config).
     """
     from bmmplace import schema
     from bmmplace.features.vision import read_gray
@@ -439,17 +440,26 @@ def load_peer_data(features_path, *, progress: bool = False) -> dict:
                               "max_range": lg["max_range"][()],
                               "range_hist": lg["features"]["range_hist"][()] if "range_hist" in lg["features"] else None}
             out[role] = d
+    frames = None
+    if dataset_cfg is not None and any(not Path(p).is_file() for d in out.values() for c in d["cameras"].values()
+                                       for p, ok in zip(c["files"], c["ok"]) if ok):
+        from bmmplace.io.datasets import load_dataset
+        data = load_dataset(dataset_cfg)
+        frames = {role: getattr(data, role).cameras for role in out}
     for role, d in out.items():
         for name, cam in d["cameras"].items():
+            if frames is not None:
+                cam["files"] = frames[role][name]
             thumbs = np.zeros((len(cam["files"]), SAD_SIZE[0] * SAD_SIZE[1]))
             cache: dict[str, np.ndarray] = {}
             for i, p in enumerate(tqdm(cam["files"], disable=not progress, desc=f"peers: {role} {name}",
                                        unit="frame")):
                 if not bool(cam["ok"][i]):
                     continue                      # an unreadable frame (on_bad_input: skip): no thumbnail
-                if p not in cache:
-                    cache[p] = sad_thumbnail(read_gray(p)[0])
-                thumbs[i] = cache[p]
+                k = getattr(p, "name", p)
+                if k not in cache:
+                    cache[k] = sad_thumbnail(read_gray(p)[0])
+                thumbs[i] = cache[k]
             cam["thumbnails"] = thumbs
     return out
 
@@ -587,7 +597,7 @@ def run_peers(run_dir, features_path, cfg: dict, truth, *, ordered: bool, radius
                          "best_place": cached["best_place"][i], "confidence": cached["confidence"][i],
                          "seconds": float(cached["seconds"][i])}
         return out
-    data = load_peer_data(features_path, progress=progress)
+    data = load_peer_data(features_path, progress=progress, dataset_cfg=cfg)
     res = compute_peers(data, names, t, radius_m=radius_m, ks=ks, seed=int(cfg["seed"]), progress=progress)
     out = {}
     for name, r in res.items():

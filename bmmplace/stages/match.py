@@ -21,7 +21,7 @@ from bmmplace.stages.train_em import read_model
 log = logging.getLogger(__name__)
 
 
-TIME_ORDERED_KINDS = ("laser-log", "sequences")
+TIME_ORDERED_KINDS = ("laser-log", "sequences", "rosbag")
 
 
 def time_ordered(cfg: dict) -> bool:
