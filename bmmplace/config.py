@@ -89,6 +89,11 @@ class Dataset(Section):
     on_bad_input: Literal["fail", "skip"] = F(
         "fail", "fail | skip: stop at an unreadable frame / malformed line, or skip and count it"
     )
+    ordered: bool = F(
+        False,
+        "image-folders: the files sort in capture order (time-ordered: match.prior auto uses the sequence "
+        "prior, SeqSLAM runs)",
+    )
     sync_tolerance_s: float | None = F(
         0.1,
         "sequences / rosbag: a view takes the image / scan nearest to it in time only within this many "
@@ -332,7 +337,11 @@ class Model(Section):
 
 
 class Match(Section):
-    prior: Literal["uniform", "sequence", "file"] = F("uniform", "uniform | sequence | file: the prior P(V=i) of eq. 4")
+    prior: Literal["auto", "uniform", "sequence", "file"] = F(
+        "auto",
+        "auto | uniform | sequence | file: the prior P(V=i) of eq. 4 (auto = sequence on time-ordered data: "
+        "laser logs, sequences, image folders with dataset.ordered; else uniform)",
+    )
     prior_file: PathStr | None = F(None, "prior: file -> CSV of one weight per reference place, in place order")
     sequence_window: Int = F(2, "prior: sequence -> the filter moves the belief up to this many places either way")
     sequence_floor: float = F(0.01, "prior: sequence -> share of the prior spread uniformly, to recover when lost")
@@ -366,6 +375,11 @@ class Evaluate(Section):
         "nearest-neighbour rows on the full FIM: cosine | jaccard | tfidf (L2, cosine) | tfidf-l1 (DBoW L1 score)",
     )
     baselines_per_subset: bool = F(False, "also score the baselines on every subset of blocks")
+    peers: list[Literal["sad", "bow", "scancontext", "range-hist", "d2", "seqslam"]] | None = F(
+        None,
+        "raw-data peers in metrics.json, the table and the PR plot: sad | bow | scancontext | range-hist | d2 | "
+        "seqslam (null = every one the run's sensors allow; [] = none)",
+    )
     report_queries: list[Int | str] | None = F(
         None,
         "working views (positions or ids) with a posterior panel in the report (null = three spread "

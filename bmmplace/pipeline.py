@@ -46,13 +46,14 @@ STAGES: tuple[Stage, ...] = (
     Stage("fim", ("fim",), ("binarise", "extract")),      # extract: the reference poses
     # evaluate.radius_m: the calibration's true places by pose (calibration.ReferenceTruth).
     Stage("model", ("seed", "model", "evaluate.radius_m"), ("build-fim",)),
-    Stage("matches", ("match",), ("build-fim", "train-em")),
+    Stage("matches", ("match", "dataset.ordered"), ("build-fim", "train-em")),
     Stage("metrics", ("evaluate", "dataset.ground_truth"), ("extract", "match")),
 )
 STAGE_BY_NAME = {s.name: s for s in STAGES}
 
-# Dataset keys that do not change what extract reads (only evaluate uses them).
-_EXTRACT_IGNORES = ("ground_truth",)
+# Dataset keys that do not change what extract reads (evaluate uses ground_truth; match and,
+# through it, evaluate use ordered).
+_EXTRACT_IGNORES = ("ground_truth", "ordered")
 
 
 @dataclass

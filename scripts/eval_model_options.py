@@ -33,6 +33,7 @@ sys.path.insert(0, str(ROOT))
 from bmmplace import config, schema  # noqa: E402
 from bmmplace.stages.evaluate import load_truth  # noqa: E402
 from bmmplace.stages.build_fim import read_fim  # noqa: E402
+from bmmplace.stages.match import match_config  # noqa: E402
 from bmmplace.evaluation.metrics import evaluate_matches  # noqa: E402
 from bmmplace.pipeline import Context, run_all  # noqa: E402
 from bmmplace.stages.match import match_config  # noqa: E402
