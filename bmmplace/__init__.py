@@ -6,6 +6,7 @@ Layout (imports run downwards): ``cli`` → ``pipeline`` → ``stages`` (one mod
 ``features`` (SIFT and Algorithm 1, laser blocks), ``io`` (readers of logs and image folders)
 → ``schema`` (the HDF5 layout), ``config``, ``errors``.
 """
+
 __version__ = "0.1.0"
 
 
@@ -13,5 +14,6 @@ def __getattr__(name):
     # Lazy: importing the package for the CLI should not pull in the model's dependencies.
     if name == "BernoulliMixture":
         from bmmplace.model.mixture import BernoulliMixture
+
         return BernoulliMixture
     raise AttributeError(name)

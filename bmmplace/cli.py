@@ -4,6 +4,7 @@ Only this module imports click and configures logging.  Library errors (``BmmErr
 become one ``Error: …`` line on stderr and their exit code (see ``errors``); a traceback
 is shown only with ``-v``.
 """
+
 from __future__ import annotations
 
 import functools
@@ -55,6 +56,7 @@ def _fail(err: BaseException, verbose: bool, code: int, message: str | None = No
 
 def guarded(fn):
     """Run a command body; turn bmmplace errors into one ``Error:`` line and an exit code."""
+
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         verbose = kwargs.get("verbose", False)
@@ -71,11 +73,20 @@ def guarded(fn):
             # A file system error no stage turned into a RunError (e.g. a full disk while a
             # helper writes its file): still one line naming the file.
             where = f"{err.filename}: " if err.filename else ""
-            _fail(err, verbose, 1, f"{where}{err.strerror or err} "
-                                   f"(check free disk space and that the run directory is writable)")
+            _fail(
+                err,
+                verbose,
+                1,
+                f"{where}{err.strerror or err} (check free disk space and that the run directory is writable)",
+            )
         except Exception as err:  # noqa: BLE001 - the last line of defence against tracebacks
-            _fail(err, verbose, 1, f"internal error: {type(err).__name__}: {err} "
-                                   f"(rerun with -v for the traceback and report it)")
+            _fail(
+                err,
+                verbose,
+                1,
+                f"internal error: {type(err).__name__}: {err} (rerun with -v for the traceback and report it)",
+            )
+
     return wrapper
 
 
@@ -83,15 +94,38 @@ def common_options(fn):
     fn = click.option("-v", "--verbose", is_flag=True, help="Debug logging; tracebacks on error.")(fn)
     fn = click.option("-q", "--quiet", is_flag=True, help="Warnings and errors only; no progress bars.")(fn)
     fn = click.option("--force", is_flag=True, help="Redo the stage(s) even if up to date.")(fn)
-    fn = click.option("--on-bad-input", "on_bad_input", type=click.Choice(["fail", "skip"]), default=None,
-                      help="Stop at bad input (fail) or skip, count and list it (skip; exit code 3). "
-                           "Same as --set dataset.on_bad_input=….")(fn)
-    fn = click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
-                      help="Override a config key (dotted), e.g. --set model.method=vb. Repeatable.")(fn)
-    fn = click.option("-o", "--out", "out", type=click.Path(file_okay=False), default="runs/default",
-                      show_default=True, help="Run directory holding the artifacts.")(fn)
-    fn = click.option("-c", "--config", "config_file", type=click.Path(dir_okay=False), default=None,
-                      help="YAML config (keys not given take their defaults).")(fn)
+    fn = click.option(
+        "--on-bad-input",
+        "on_bad_input",
+        type=click.Choice(["fail", "skip"]),
+        default=None,
+        help="Stop at bad input (fail) or skip, count and list it (skip; exit code 3). "
+        "Same as --set dataset.on_bad_input=….",
+    )(fn)
+    fn = click.option(
+        "--set",
+        "sets",
+        multiple=True,
+        metavar="KEY=VALUE",
+        help="Override a config key (dotted), e.g. --set model.method=vb. Repeatable.",
+    )(fn)
+    fn = click.option(
+        "-o",
+        "--out",
+        "out",
+        type=click.Path(file_okay=False),
+        default="runs/default",
+        show_default=True,
+        help="Run directory holding the artifacts.",
+    )(fn)
+    fn = click.option(
+        "-c",
+        "--config",
+        "config_file",
+        type=click.Path(dir_okay=False),
+        default=None,
+        help="YAML config (keys not given take their defaults).",
+    )(fn)
     return fn
 
 
@@ -109,6 +143,7 @@ def _context(config_file, sets, out, force, quiet, on_bad_input=None):
 def _skipped_summary(ctx) -> int:
     """Exit code 3 (and a summary) when the run's features.h5 lists skipped input."""
     from bmmplace import schema
+
     p = ctx.path("extract")
     if not p.exists():
         return 0
@@ -143,9 +178,12 @@ def cli():
 
 
 def _combinations_option(fn):
-    return click.option("--combinations", is_flag=True,
-                        help="Also fit, match and score every subset of the FIM's blocks and the baselines "
-                             "(combinations.csv/.md). Same as --set evaluate.combinations=true.")(fn)
+    return click.option(
+        "--combinations",
+        is_flag=True,
+        help="Also fit, match and score every subset of the FIM's blocks and the baselines "
+        "(combinations.csv/.md). Same as --set evaluate.combinations=true.",
+    )(fn)
 
 
 def _with_combinations(sets, combinations: bool):
@@ -157,6 +195,7 @@ def _make_stage_command(name: str):
     @guarded
     def command(config_file, out, sets, force, on_bad_input, quiet, verbose, combinations=False):
         from bmmplace.pipeline import RunLock, run_stage
+
         _setup_logging(quiet, verbose)
         ctx = _context(config_file, _with_combinations(sets, combinations), out, force, quiet, on_bad_input)
         with RunLock(ctx.run_dir):
@@ -166,6 +205,7 @@ def _make_stage_command(name: str):
         code = _skipped_summary(ctx) if name == "extract" else 0
         if code:
             sys.exit(code)
+
     if name == "evaluate":
         command = _combinations_option(command)
     command.__doc__ = STAGE_HELP[name]
@@ -188,6 +228,7 @@ def run_cmd(config_file, out, sets, force, on_bad_input, quiet, verbose, combina
       bmmplace run -c configs/sample.yaml -o runs/sample
     """
     from bmmplace.pipeline import STAGES, RunLock, run_all
+
     _setup_logging(quiet, verbose)
     ctx = _context(config_file, _with_combinations(sets, combinations), out, force, quiet, on_bad_input)
     with RunLock(ctx.run_dir):
@@ -199,8 +240,19 @@ def run_cmd(config_file, out, sets, force, on_bad_input, quiet, verbose, combina
         metrics_path = ctx.path("evaluate")
         if metrics_path.exists():
             m = json.loads(metrics_path.read_text())
-            shown = {k: m[k] for k in ("recall_at_1", "recall_at_5", "auc_pr", "recall_at_100_precision",
-                                       "n_queries", "n_queries_with_match", "n_places") if k in m}
+            shown = {
+                k: m[k]
+                for k in (
+                    "recall_at_1",
+                    "recall_at_5",
+                    "auc_pr",
+                    "recall_at_100_precision",
+                    "n_queries",
+                    "n_queries_with_match",
+                    "n_places",
+                )
+                if k in m
+            }
             click.echo(json.dumps(shown, indent=2))
             click.echo(f"artifacts in {ctx.run_dir}/", err=True)
     code = _skipped_summary(ctx)
@@ -214,14 +266,21 @@ def config_group():
 
 
 @config_group.command("show")
-@click.option("-c", "--config", "config_file", type=click.Path(dir_okay=False), default=None,
-              help="YAML config (keys not given take their defaults).")
+@click.option(
+    "-c",
+    "--config",
+    "config_file",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="YAML config (keys not given take their defaults).",
+)
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Override a config key (dotted).")
 @click.option("-v", "--verbose", is_flag=True, help="Tracebacks on error.")
 @guarded
 def config_show(config_file, sets, verbose):
     """Print the effective, fully defaulted configuration as YAML."""
     from bmmplace.config import dump, load
+
     click.echo(dump(load(config_file, sets)), nl=False)
 
 
@@ -232,14 +291,19 @@ def config_show(config_file, sets, verbose):
 def inspect_cmd(artifact, verbose):
     """Show an artifact's kind, schema version, provenance, datasets and shapes."""
     from bmmplace.schema import describe
+
     click.echo(describe(artifact))
 
 
 @cli.command("report")
 @click.argument("run_dir", type=click.Path(file_okay=False))
-@click.option("--queries", default=None, metavar="VIEWS",
-              help="Working views given a posterior panel, comma-separated positions or ids, e.g. 2,9,52 "
-                   "(default: evaluate.report_queries of the run, else three spread over the views).")
+@click.option(
+    "--queries",
+    default=None,
+    metavar="VIEWS",
+    help="Working views given a posterior panel, comma-separated positions or ids, e.g. 2,9,52 "
+    "(default: evaluate.report_queries of the run, else three spread over the views).",
+)
 @click.option("-q", "--quiet", is_flag=True, help="Warnings and errors only.")
 @click.option("-v", "--verbose", is_flag=True, help="Debug logging; tracebacks on error.")
 @guarded
@@ -251,13 +315,15 @@ def report_cmd(run_dir, queries, quiet, verbose):
       bmmplace run -c configs/sample.yaml -o runs/sample --combinations
       bmmplace report runs/sample --queries 2,9,52
     """
-    from bmmplace.pipeline import RunLock
     from bmmplace.evaluation.report import write_report
+    from bmmplace.pipeline import RunLock
+
     _setup_logging(quiet, verbose)
     wanted = None if queries is None else [q for q in queries.split(",") if q.strip()]
     if not Path(run_dir).is_dir():
-        raise ConfigError("run directory not found", path=run_dir,
-                          hint="give the -o/--out directory of a finished `bmmplace run`")
+        raise ConfigError(
+            "run directory not found", path=run_dir, hint="give the -o/--out directory of a finished `bmmplace run`"
+        )
     with RunLock(Path(run_dir)):
         path = write_report(run_dir, queries=wanted, progress=not quiet and sys.stderr.isatty())
     table = Path(run_dir) / "combinations.md"
@@ -270,15 +336,37 @@ def report_cmd(run_dir, queries, quiet, verbose):
 
 @cli.command("convert")
 @click.argument("bag", type=click.Path())
-@click.option("-o", "--out", "out", type=click.Path(file_okay=False), required=True,
-              help="Folder to write (the sequences layout); refused if not empty, unless --force.")
-@click.option("-c", "--config", "config_file", type=click.Path(dir_okay=False), default=None,
-              help="YAML config: its dataset.rosbag topics, dataset.sync_tolerance_s, max_views, stride.")
-@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
-              help="Override a config key (dotted), e.g. --set dataset.rosbag.laser_topic=/scan. Repeatable.")
+@click.option(
+    "-o",
+    "--out",
+    "out",
+    type=click.Path(file_okay=False),
+    required=True,
+    help="Folder to write (the sequences layout); refused if not empty, unless --force.",
+)
+@click.option(
+    "-c",
+    "--config",
+    "config_file",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="YAML config: its dataset.rosbag topics, dataset.sync_tolerance_s, max_views, stride.",
+)
+@click.option(
+    "--set",
+    "sets",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Override a config key (dotted), e.g. --set dataset.rosbag.laser_topic=/scan. Repeatable.",
+)
 @click.option("--force", is_flag=True, help="Write into a non-empty OUT, replacing what an earlier convert wrote.")
-@click.option("--on-bad-input", "on_bad_input", type=click.Choice(["fail", "skip"]), default=None,
-              help="Stop at a bad message (fail) or skip, count and list it (skip; exit code 3).")
+@click.option(
+    "--on-bad-input",
+    "on_bad_input",
+    type=click.Choice(["fail", "skip"]),
+    default=None,
+    help="Stop at a bad message (fail) or skip, count and list it (skip; exit code 3).",
+)
 @click.option("-q", "--quiet", is_flag=True, help="Warnings and errors only; no progress bars.")
 @click.option("-v", "--verbose", is_flag=True, help="Debug logging; tracebacks on error.")
 @guarded
@@ -295,6 +383,7 @@ def convert_cmd(bag, out, config_file, sets, force, on_bad_input, quiet, verbose
     """
     from bmmplace.config import load
     from bmmplace.io.rosbag import convert_bag
+
     _setup_logging(quiet, verbose)
     if on_bad_input is not None:
         sets = (*sets, f"dataset.on_bad_input={on_bad_input}")

@@ -104,7 +104,9 @@ class Dataset(Section):
 
 
 class WholeImage(Section):
-    enabled: bool = F(True, "also describe each whole frame (HOG of a thumbnail): the camera speaks where keypoints fail")
+    enabled: bool = F(
+        True, "also describe each whole frame (HOG of a thumbnail): the camera speaks where keypoints fail"
+    )
     width: Int = F(64, "thumbnail width (pixels) every frame is shrunk (or stretched) to, whatever its size", ge=4)
     height: Int = F(48, "thumbnail height (pixels)", ge=4)
     cell: Int = F(8, "HOG cell side (pixels): 8 gives 8 x 6 cells, 7 x 5 blocks of 36 values", ge=2)
@@ -251,9 +253,15 @@ class LaserHu(Section):
 
 class LaserD2(Section):
     enabled: bool = F(True, "laser/d2: emit the block (heading-invariant shape of the room)")
-    levels: Int = F(32, "laser/d2: uniform thermometer bits per bin (Hamming = L1 distance in steps of top/levels)", ge=1)
-    top: float = F(0.2, "laser/d2: the highest threshold, a share of the end-point pairs (above the 99th percentile "
-                        "on the shared logs)", gt=0)
+    levels: Int = F(
+        32, "laser/d2: uniform thermometer bits per bin (Hamming = L1 distance in steps of top/levels)", ge=1
+    )
+    top: float = F(
+        0.2,
+        "laser/d2: the highest threshold, a share of the end-point pairs (above the 99th percentile "
+        "on the shared logs)",
+        gt=0,
+    )
     scales: list[Int] = F([1], "laser/d2: bits for bins of k merged neighbours (thresholds times k)")
 
 

@@ -11,6 +11,7 @@ Exit codes (documented in the README):
     2  a usage or configuration error (``ConfigError``)
     3  the run finished, but bad input was skipped (``on_bad_input: skip``); see the summary
 """
+
 from __future__ import annotations
 
 EXIT_OK = 0
@@ -24,8 +25,7 @@ class BmmError(Exception):
 
     exit_code = EXIT_DATA
 
-    def __init__(self, message: str, *, path=None, line: int | None = None,
-                 hint: str | None = None):
+    def __init__(self, message: str, *, path=None, line: int | None = None, hint: str | None = None):
         self.message = message
         self.path = None if path is None else str(path)
         self.line = line

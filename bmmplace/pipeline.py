@@ -7,6 +7,7 @@ sections, the cache keys of its upstream artifacts and the content hashes of raw
 files — and skips the stage exactly when the existing artifact carries the same key.
 Because keys chain, changing one value reruns that stage and everything downstream.
 """
+
 from __future__ import annotations
 
 import errno
@@ -26,7 +27,7 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class Stage:
-    kind: str                  # what it writes: a key of ``schema.OUTPUTS``, which names its command and file
+    kind: str  # what it writes: a key of ``schema.OUTPUTS``, which names its command and file
     sections: tuple[str, ...]  # config keys (dotted) that make up the stage's config
     upstream: tuple[str, ...]  # stage names whose artifacts it reads
 
@@ -43,7 +44,7 @@ class Stage:
 STAGES: tuple[Stage, ...] = (
     Stage("features", ("seed", "dataset", "extract"), ()),
     Stage("binary", ("seed", "binarise"), ("extract",)),
-    Stage("fim", ("fim",), ("binarise", "extract")),      # extract: the reference poses
+    Stage("fim", ("fim",), ("binarise", "extract")),  # extract: the reference poses
     # evaluate.radius_m: the calibration's true places by pose (calibration.ReferenceTruth).
     Stage("model", ("seed", "model", "evaluate.radius_m"), ("build-fim",)),
     Stage("matches", ("match", "dataset.ordered"), ("build-fim", "train-em")),
@@ -90,13 +91,17 @@ def raw_inputs(cfg: dict, stage: Stage) -> dict:
     elif stage.name == "evaluate" and cfg["dataset"]["ground_truth"]:
         p = Path(cfg["dataset"]["ground_truth"])
         if not p.is_file():
-            raise ConfigError("dataset.ground_truth does not exist", path=p,
-                              hint="check the path given as dataset.ground_truth")
+            raise ConfigError(
+                "dataset.ground_truth does not exist", path=p, hint="check the path given as dataset.ground_truth"
+            )
         files = [p]
     elif stage.name == "match" and cfg["match"]["prior"] == "file":
         if not cfg["match"]["prior_file"]:
-            raise ConfigError("match.prior is file but match.prior_file is not set", path="config",
-                              hint="e.g. --set match.prior_file=prior.csv")
+            raise ConfigError(
+                "match.prior is file but match.prior_file is not set",
+                path="config",
+                hint="e.g. --set match.prior_file=prior.csv",
+            )
         p = Path(cfg["match"]["prior_file"])
         if not p.is_file():
             raise ConfigError("match.prior_file does not exist", path=p, hint="check the path")
@@ -106,8 +111,11 @@ def raw_inputs(cfg: dict, stage: Stage) -> dict:
         try:
             out[f"file:{f}"] = file_sha256(f)
         except OSError as err:
-            raise ConfigError(f"cannot read input file: {err.strerror or err}", path=f,
-                              hint="check that the file exists and is readable") from err
+            raise ConfigError(
+                f"cannot read input file: {err.strerror or err}",
+                path=f,
+                hint="check that the file exists and is readable",
+            ) from err
     return out
 
 
@@ -145,10 +153,13 @@ def provenance(ctx: Context, stage: Stage, *, check_upstream: bool = True) -> sc
         p = ctx.path(up)
         key = artifact_key(p)
         if key is None:
-            raise ArtifactError(f"{up_stage.filename} not found or unreadable", path=p,
-                                hint=f"run `bmmplace {up}` (or `bmmplace run`) first")
+            raise ArtifactError(
+                f"{up_stage.filename} not found or unreadable",
+                path=p,
+                hint=f"run `bmmplace {up}` (or `bmmplace run`) first",
+            )
         if up_stage.kind in schema.KINDS:
-            schema.open_artifact(p, up_stage.kind).close()   # refuses another kind or schema
+            schema.open_artifact(p, up_stage.kind).close()  # refuses another kind or schema
         inputs[up_stage.filename] = key
         if check_upstream:
             check_fresh(ctx, up_stage)
@@ -164,9 +175,11 @@ def check_fresh(ctx: Context, stage: Stage) -> None:
         now = artifact_key(ctx.path(up))
         was = recorded.get(up_stage.filename)
         if was is not None and now is not None and now != was:
-            raise ArtifactError(f"{stage.filename} is stale: {up_stage.filename} changed since it was made",
-                                path=ctx.path(stage.name),
-                                hint=f"rerun `bmmplace {stage.name}` (or `bmmplace run`)")
+            raise ArtifactError(
+                f"{stage.filename} is stale: {up_stage.filename} changed since it was made",
+                path=ctx.path(stage.name),
+                hint=f"rerun `bmmplace {stage.name}` (or `bmmplace run`)",
+            )
         check_fresh(ctx, up_stage)
 
 
@@ -177,6 +190,7 @@ def up_to_date(ctx: Context, stage: Stage, prov: schema.Provenance) -> bool:
 
 def _module(stage: Stage):
     from importlib import import_module
+
     return import_module(f"bmmplace.stages.{stage.name.replace('-', '_')}")
 
 
@@ -210,6 +224,7 @@ def run_all(ctx: Context, until: str | None = None) -> list[str]:
 
 # --------------------------------------------------------------------------- locking
 
+
 class RunLock:
     """An exclusive lock on a run directory, held for the whole command.
 
@@ -229,8 +244,11 @@ class RunLock:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as err:
-            raise RunError(f"cannot create the run directory's lock: {err.strerror or err}", path=self.path,
-                           hint="check that the run directory is writable") from err
+            raise RunError(
+                f"cannot create the run directory's lock: {err.strerror or err}",
+                path=self.path,
+                hint="check that the run directory is writable",
+            ) from err
         deadline = time.monotonic() + self.wait
         while True:
             try:
@@ -239,14 +257,20 @@ class RunLock:
             except OSError as err:
                 if err.errno not in (errno.EAGAIN, errno.EACCES):
                     os.close(fd)
-                    raise RunError(f"cannot lock the run directory: {err.strerror}", path=self.path,
-                                   hint="check the file system supports locks") from err
+                    raise RunError(
+                        f"cannot lock the run directory: {err.strerror}",
+                        path=self.path,
+                        hint="check the file system supports locks",
+                    ) from err
                 if time.monotonic() >= deadline:
                     owner = _read_pid(fd)
                     os.close(fd)
                     who = f"process {owner}" if owner else "another process"
-                    raise RunError(f"run directory is in use by {who}", path=self.run_dir,
-                                   hint="wait for it to finish, or use another -o/--out") from None
+                    raise RunError(
+                        f"run directory is in use by {who}",
+                        path=self.run_dir,
+                        hint="wait for it to finish, or use another -o/--out",
+                    ) from None
                 time.sleep(0.2)
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n".encode())
@@ -273,4 +297,3 @@ def _read_pid(fd) -> int | None:
         return int(text) if text else None
     except (OSError, ValueError):
         return None
-

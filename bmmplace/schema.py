@@ -57,6 +57,7 @@ matches.h5 (match)
 
 Version history: 1 — first schema.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -102,21 +103,36 @@ STR = h5py.string_dtype("utf-8")
 def library_versions() -> dict:
     import cv2
     import scipy
-    return {"numpy": np.__version__, "scipy": scipy.__version__, "h5py": h5py.__version__,
-            "opencv": cv2.__version__, "python": ".".join(map(str, __import__("sys").version_info[:3]))}
+
+    return {
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "h5py": h5py.__version__,
+        "opencv": cv2.__version__,
+        "python": ".".join(map(str, __import__("sys").version_info[:3])),
+    }
 
 
 def cache_key(kind: str, config_json: str, inputs: dict) -> str:
     """The key that decides whether a stage is up to date (see module docstring)."""
     # The package version is part of the key: artifacts made by another release are redone.
-    return sha256_text(canonical_json({"kind": kind, "schema_version": SCHEMA_VERSION,
-                                       "bmmplace_version": __version__,
-                                       "config": config_json, "inputs": inputs}))
+    return sha256_text(
+        canonical_json(
+            {
+                "kind": kind,
+                "schema_version": SCHEMA_VERSION,
+                "bmmplace_version": __version__,
+                "config": config_json,
+                "inputs": inputs,
+            }
+        )
+    )
 
 
 @dataclass
 class Provenance:
     """What a stage records about how its artifact was made."""
+
     config: dict
     inputs: dict
 
@@ -129,6 +145,7 @@ class Provenance:
 
 
 # --------------------------------------------------------------------------- writing
+
 
 def write_artifact(path, kind: str, prov: Provenance, fill) -> str:
     """Write an artifact atomically: ``fill(h5file)`` into ``path.tmp``, then rename.
@@ -150,7 +167,7 @@ def write_artifact(path, kind: str, prov: Provenance, fill) -> str:
         f.attrs["config_sha256"] = sha256_text(prov.config_json)
         f.attrs["inputs_json"] = canonical_json(prov.inputs)
         f.attrs["cache_key"] = key
-        f.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        f.attrs["created"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
         f.attrs["libraries_json"] = canonical_json(library_versions())
         fill(f)
 
@@ -176,8 +193,11 @@ def replace_atomically(path, data: bytes, what: str) -> None:
         _fsync_dir(path.parent)
     except OSError as err:
         _unlink(tmp)
-        raise RunError(f"cannot write {what}: {err.strerror or err}", path=path,
-                       hint="check free disk space and that the run directory is writable") from err
+        raise RunError(
+            f"cannot write {what}: {err.strerror or err}",
+            path=path,
+            hint="check free disk space and that the run directory is writable",
+        ) from err
     except BaseException:
         _unlink(tmp)
         raise
@@ -230,6 +250,7 @@ def _unlink(path) -> None:
 
 # --------------------------------------------------------------------------- reading
 
+
 def read_attrs(path) -> dict | None:
     """Root attributes of an artifact, or None if the file is missing or unreadable."""
     try:
@@ -244,31 +265,44 @@ def open_artifact(path, kind: str) -> h5py.File:
     path = Path(path)
     info = KINDS[kind]
     if not path.exists():
-        raise ArtifactError(f"{info.filename} not found",
-                            path=path, hint=f"run `bmmplace {info.stage}` (or `bmmplace run`) first")
+        raise ArtifactError(
+            f"{info.filename} not found", path=path, hint=f"run `bmmplace {info.stage}` (or `bmmplace run`) first"
+        )
     try:
         f = h5py.File(path, "r")
     except OSError as err:
-        raise ArtifactError("not a readable HDF5 file", path=path,
-                            hint=f"delete it and rerun `bmmplace {info.stage}`") from err
+        raise ArtifactError(
+            "not a readable HDF5 file", path=path, hint=f"delete it and rerun `bmmplace {info.stage}`"
+        ) from err
     try:
         found = f.attrs.get("bmmplace_kind")
         if isinstance(found, bytes):
             found = found.decode()
         if found is None:
-            raise ArtifactError("not a bmmplace artifact (no bmmplace_kind attribute)", path=path,
-                                hint=f"give the {info.filename} written by `bmmplace {info.stage}`")
+            raise ArtifactError(
+                "not a bmmplace artifact (no bmmplace_kind attribute)",
+                path=path,
+                hint=f"give the {info.filename} written by `bmmplace {info.stage}`",
+            )
         if found != kind:
-            raise ArtifactError(f"is a {found} artifact, expected {kind}", path=path,
-                                hint=f"give the {info.filename} written by `bmmplace {info.stage}`")
+            raise ArtifactError(
+                f"is a {found} artifact, expected {kind}",
+                path=path,
+                hint=f"give the {info.filename} written by `bmmplace {info.stage}`",
+            )
         version = int(f.attrs.get("schema_version", -1))
         if version > SCHEMA_VERSION:
-            raise ArtifactError(f"schema version {version} is newer than this bmmplace knows "
-                                f"({SCHEMA_VERSION})", path=path,
-                                hint=f"upgrade bmmplace, or rerun `bmmplace {info.stage}` with --force")
+            raise ArtifactError(
+                f"schema version {version} is newer than this bmmplace knows ({SCHEMA_VERSION})",
+                path=path,
+                hint=f"upgrade bmmplace, or rerun `bmmplace {info.stage}` with --force",
+            )
         if version != SCHEMA_VERSION:
-            raise ArtifactError(f"schema version {version} is stale (current {SCHEMA_VERSION})",
-                                path=path, hint=f"rerun `bmmplace {info.stage}` with --force")
+            raise ArtifactError(
+                f"schema version {version} is stale (current {SCHEMA_VERSION})",
+                path=path,
+                hint=f"rerun `bmmplace {info.stage}` with --force",
+            )
     except BaseException:
         f.close()
         raise
@@ -276,6 +310,7 @@ def open_artifact(path, kind: str) -> h5py.File:
 
 
 # --------------------------------------------------------------------------- helpers
+
 
 def write_checkpoint(path, arrays: dict) -> None:
     """An internal checkpoint (no kind): a flat dict of arrays, written atomically."""
@@ -295,8 +330,7 @@ def read_checkpoint(path) -> dict | None:
     """The arrays of a checkpoint, or None when it is missing or unreadable (then recompute)."""
     try:
         with h5py.File(path, "r") as f:
-            return {k: (np.asarray(f[k].asstr()[()], dtype=object) if f[k].dtype.kind == "O" else f[k][()])
-                    for k in f}
+            return {k: (np.asarray(f[k].asstr()[()], dtype=object) if f[k].dtype.kind == "O" else f[k][()]) for k in f}
     except (OSError, KeyError):
         return None
 
@@ -333,7 +367,7 @@ def read_ragged(group: h5py.Group, name: str) -> list[np.ndarray]:
     g = group[name]
     data = g["data"][()]
     off = g["offsets"][()]
-    return [data[off[i]:off[i + 1]] for i in range(len(off) - 1)]
+    return [data[off[i] : off[i + 1]] for i in range(len(off) - 1)]
 
 
 def write_csr(group: h5py.Group, name: str, matrix) -> None:
@@ -363,14 +397,18 @@ def describe(path) -> str:
     try:
         f = h5py.File(path, "r")
     except OSError as err:
-        raise ArtifactError("not a readable HDF5 file", path=path,
-                            hint="give a .h5 artifact written by bmmplace") from err
+        raise ArtifactError(
+            "not a readable HDF5 file", path=path, hint="give a .h5 artifact written by bmmplace"
+        ) from err
     lines = []
     with f:
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
         if "bmmplace_kind" not in attrs:
-            raise ArtifactError("not a bmmplace artifact (no bmmplace_kind attribute)", path=path,
-                                hint="give a .h5 artifact written by bmmplace")
+            raise ArtifactError(
+                "not a bmmplace artifact (no bmmplace_kind attribute)",
+                path=path,
+                hint="give a .h5 artifact written by bmmplace",
+            )
         lines.append(f"{path}")
         lines.append(f"  kind:            {attrs.get('bmmplace_kind')}")
         lines.append(f"  schema_version:  {attrs.get('schema_version')}")
@@ -388,5 +426,6 @@ def describe(path) -> str:
         def visit(name, obj):
             if isinstance(obj, h5py.Dataset):
                 lines.append(f"    {name}  {obj.shape}  {obj.dtype}")
+
         f.visititems(visit)
     return "\n".join(lines)

@@ -12,6 +12,7 @@ Every ratio is measured in this one run against a reference run in the same proc
     .venv/bin/python scripts/bench_em.py            # 10,000 × 50,000, M = 500 and 2,000 × 20,000, M = 200
     .venv/bin/python scripts/bench_em.py --quick    # sizes divided by 5
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,12 +27,13 @@ import scipy.sparse as sp
 from scipy.special import logsumexp
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from bmmplace.model.base import Chunks, ConvergenceWarning, start_responsibilities as start_resp  # noqa: E402
+from bmmplace.model.base import Chunks, ConvergenceWarning  # noqa: E402
+from bmmplace.model.base import start_responsibilities as start_resp
 from bmmplace.model.mixture import BernoulliMixture  # noqa: E402
 from bmmplace.model.posterior import match_views  # noqa: E402
 
-A, B = 1.01, 1.01          # Beta prior
-FP, FN = 0.001, 0.5        # detector channel used by both implementations
+A, B = 1.01, 1.01  # Beta prior
+FP, FN = 0.001, 0.5  # detector channel used by both implementations
 
 
 def synthetic_fim(n, N, ones, M, rng):
@@ -41,8 +43,9 @@ def synthetic_fim(n, N, ones, M, rng):
     rows, cols = [], []
     k_own = int(0.7 * ones)
     for i in range(n):
-        c = np.unique(np.concatenate([rng.choice(protos[label[i]], k_own, replace=False),
-                                      rng.integers(N, size=ones - k_own)]))
+        c = np.unique(
+            np.concatenate([rng.choice(protos[label[i]], k_own, replace=False), rng.integers(N, size=ones - k_own)])
+        )
         rows.append(np.full(c.size, i))
         cols.append(c)
     r, c = np.concatenate(rows), np.concatenate(cols)
@@ -65,12 +68,12 @@ def reference_em(X, R0, iters):
     n = X.shape[0]
     R = R0.astype(np.float64)
     Nk = R.sum(axis=0)
-    S = (X.T @ R).T                                           # M × N
+    S = (X.T @ R).T  # M × N
     theta = np.clip((S + A - 1) / (Nk[:, None] + A + B - 2), 1e-6, 1 - 1e-6)
     lbs, times = [], []
     for _ in range(iters):
         t0 = time.perf_counter()
-        if lbs:                                              # M-step (nested channel E-step)
+        if lbs:  # M-step (nested channel E-step)
             Nk = R.sum(axis=0)
             S = (X.T @ R).T
             p = FP + theta * (1 - FP - FN)
@@ -95,8 +98,17 @@ def initial_resp(X, M, rng):
 
 
 def fit_ours(X, R0, iters, precision="float32", threads=0):
-    m = BernoulliMixture(R0.shape[1], noise="fixed", false_positive=FP, false_negative=FN, beta_prior=(A, B),
-                         max_iter=iters, tol=0.0, precision=precision, threads=threads)
+    m = BernoulliMixture(
+        R0.shape[1],
+        noise="fixed",
+        false_positive=FP,
+        false_negative=FN,
+        beta_prior=(A, B),
+        max_iter=iters,
+        tol=0.0,
+        precision=precision,
+        threads=threads,
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         m.fit(X, initial_resp=R0)
@@ -145,8 +157,17 @@ def stepmix_per_iter(X, R0, iters):
         print(f"  stepmix: not importable ({err}); ratio skipped (.venv/bin/pip install stepmix)")
         return None
     Xd = X.toarray().astype(np.float64)
-    model = StepMix(n_components=R0.shape[1], measurement="binary", max_iter=iters, n_init=1, abs_tol=0.0,
-                    rel_tol=0.0, verbose=0, random_state=0, progress_bar=0)
+    model = StepMix(
+        n_components=R0.shape[1],
+        measurement="binary",
+        max_iter=iters,
+        n_init=1,
+        abs_tol=0.0,
+        rel_tol=0.0,
+        verbose=0,
+        random_state=0,
+        progress_bar=0,
+    )
     log = {"e": [], "m": [], "init": []}
 
     def timed(key, fn):
@@ -155,12 +176,14 @@ def stepmix_per_iter(X, R0, iters):
             out = fn(*a, **k)
             log[key].append(time.perf_counter() - t0)
             return out
+
         return run
 
     def same_start(Xa, random_state):
         model.log_resp_ = np.log(np.clip(R0.astype(np.float64), 1e-15, 1 - 1e-15))
         model.weights_ = np.ones(R0.shape[1]) / R0.shape[1]
         model._initialize_parameters_measurement(Xa, random_state)
+
     model._initialize_parameters = timed("init", same_start)
     model._e_step = timed("e", model._e_step)
     model._m_step = timed("m", model._m_step)
@@ -170,7 +193,7 @@ def stepmix_per_iter(X, R0, iters):
         model.fit(Xd)
     t_fit = time.perf_counter() - t0
     e, m = np.asarray(log["e"]), np.asarray(log["m"])
-    per = e[:iters] + m[:iters]               # the last E-step is stepmix's final bound
+    per = e[:iters] + m[:iters]  # the last E-step is stepmix's final bound
     fit_based = (t_fit - sum(log["init"]) - e[iters:].sum()) / iters
     return float(np.median(per[1:])), float(fit_based), float(np.median(e[1:iters])), float(np.median(m[1:]))
 
@@ -200,23 +223,31 @@ def main():
     t_ours = min(t_all, t_one)
     t_ref = float(np.median(ref_t[1:]))
     rel = np.max(np.abs(ours.lower_bounds_ - ref_lb) / np.abs(ref_lb))
-    print(f"  ours (float32, fused Theta pass, sparse Z), {os.cpu_count()} threads: {t_all:.3f} s/iteration, "
-          f"peak {mem_ours:.0f} MiB")
+    print(
+        f"  ours (float32, fused Theta pass, sparse Z), {os.cpu_count()} threads: {t_all:.3f} s/iteration, "
+        f"peak {mem_ours:.0f} MiB"
+    )
     print(f"  ours, 1 thread (model.threads=1):   {t_one:.3f} s/iteration")
     print(f"  reference EM (float64 scipy):       {t_ref:.3f} s/iteration, peak {mem_ref:.0f} MiB")
-    print(f"  speed-up per iteration: {t_ref / t_all:.1f}x with {os.cpu_count()} threads, {t_ref / t_one:.1f}x "
-          f"with 1 (target >= 5x)")
-    print(f"  lower bounds: ours {ours.lower_bounds_[-1]:.8f}, reference {ref_lb[-1]:.8f}, "
-          f"max relative difference {rel:.2e} (target <= 1e-6)")
+    print(
+        f"  speed-up per iteration: {t_ref / t_all:.1f}x with {os.cpu_count()} threads, {t_ref / t_one:.1f}x "
+        f"with 1 (target >= 5x)"
+    )
+    print(
+        f"  lower bounds: ours {ours.lower_bounds_[-1]:.8f}, reference {ref_lb[-1]:.8f}, "
+        f"max relative difference {rel:.2e} (target <= 1e-6)"
+    )
     g1, gt = gather_bound(X, M)
     g = min(g1, gt)
-    print(f"  sparse-gather bound X @ W: {g1:.3f} s single-threaded, {gt:.3f} s threaded; "
-          f"an iteration costs {t_ours / g:.2f}x the best gather")
+    print(
+        f"  sparse-gather bound X @ W: {g1:.3f} s single-threaded, {gt:.3f} s threaded; "
+        f"an iteration costs {t_ours / g:.2f}x the best gather"
+    )
 
     nq = 1000 // div
     Q = queries(protos, nq, N, ones, rng)
     Z = ours.predict_proba(X)
-    match_views(ours, Z, Q[:10], {"prior": "uniform"})       # warm the cached operands
+    match_views(ours, Z, Q[:10], {"prior": "uniform"})  # warm the cached operands
     ts = []
     for _ in range(3):
         t0 = time.perf_counter()
@@ -224,8 +255,10 @@ def main():
         ts.append(time.perf_counter() - t0)
     tm = float(np.median(ts))
     assert np.allclose(logsumexp(out["log_posterior"], axis=1), 0.0)
-    print(f"  matching {nq} working views against {n} places (M = {M}): {tm:.3f} s, "
-          f"{nq / tm:.0f} views/s (target >= 2000)")
+    print(
+        f"  matching {nq} working views against {n} places (M = {M}): {tm:.3f} s, "
+        f"{nq / tm:.0f} views/s (target >= 2000)"
+    )
 
     # ---------------- small: ours vs stepmix and the reference EM
     n, N, ones, M = small
@@ -240,8 +273,10 @@ def main():
             ti = float(np.median(m.iter_times_[1:]))
             rel = float(np.max(np.abs(m.lower_bounds_ - ref_lb) / np.abs(ref_lb)))
             ok = rel <= 1e-6
-            print(f"  ours {prec}, {t or os.cpu_count()} thread(s): {ti:.4f} s/iteration, lower bound vs reference "
-                  f"EM: max relative difference {rel:.2e}{'' if ok else ' (fails 1e-6: not counted)'}")
+            print(
+                f"  ours {prec}, {t or os.cpu_count()} thread(s): {ti:.4f} s/iteration, lower bound vs reference "
+                f"EM: max relative difference {rel:.2e}{'' if ok else ' (fails 1e-6: not counted)'}"
+            )
             if ok and (best is None or ti < best[0]):
                 best = (ti, prec, t or os.cpu_count())
     t_ref = float(np.median(ref_t[1:]))
@@ -249,16 +284,23 @@ def main():
     g1, gt = gather_bound(X, M)
     print(f"  sparse-gather bound X @ W (float32): {g1:.4f} s single-threaded, {gt:.4f} s threaded")
     t_small, prec, thr = best
-    print(f"  ours, fastest within 1e-6 of the reference: {t_small:.4f} s/iteration ({prec}, {thr} thread(s)), "
-          f"{t_small / min(g1, gt):.2f}x the best gather")
+    print(
+        f"  ours, fastest within 1e-6 of the reference: {t_small:.4f} s/iteration ({prec}, {thr} thread(s)), "
+        f"{t_small / min(g1, gt):.2f}x the best gather"
+    )
     sm = stepmix_per_iter(X, R0, args.iters)
     if sm is not None:
         ts, tf, te, tm_ = sm
-        print(f"  stepmix (same start, {args.iters} iterations; median of its timed E-step + M-step over "
-              f"iterations 2..{args.iters}): {ts:.3f} s/iteration (E {te:.3f} s, M {tm_:.3f} s); "
-              f"from its fit time: {tf:.3f} s/iteration")
-        print(f"  speed-up per iteration vs stepmix: {ts / t_small:.1f}x (fit-time based {tf / t_small:.1f}x; "
-              f"target >= 10x)")
+        print(
+            f"  stepmix (same start, {args.iters} iterations; median of its timed E-step + M-step over "
+            f"iterations 2..{args.iters}): {ts:.3f} s/iteration (E {te:.3f} s, M {tm_:.3f} s); "
+            f"from its fit time: {tf:.3f} s/iteration"
+        )
+        print(
+            f"  speed-up per iteration vs stepmix: {ts / t_small:.1f}x (fit-time based {tf / t_small:.1f}x; "
+            f"target >= 10x)"
+        )
+
 
 if __name__ == "__main__":
     main()

@@ -5,6 +5,7 @@ binarisation, and the extraction's ratio to the 500 scans/s target.
 
     .venv/bin/python scripts/bench_laser.py [--repeats 5] [--log PATH]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -14,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-TARGET = 500.0          # scans per second, laser feature extraction
+TARGET = 500.0  # scans per second, laser feature extraction
 
 
 def main() -> int:
@@ -24,7 +25,7 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")            # one core
+        os.environ.setdefault(var, "1")  # one core
     from bmmplace import config
     from bmmplace.features.laser import extract_laser_features, laser_bits
     from bmmplace.io.laserlog import read_laser_log
@@ -44,17 +45,23 @@ def main() -> int:
         t2 = time.perf_counter()
         laser_bits(feats, binz)
         t3 = time.perf_counter()
-        t_read.append(t1 - t0); t_ext.append(t2 - t1); t_bits.append(t3 - t2)
+        t_read.append(t1 - t0)
+        t_ext.append(t2 - t1)
+        t_bits.append(t3 - t2)
     n = log.n_scans
     med = statistics.median
     ext_rate = n / med(t_ext)
     print(f"log: {args.log.name}, {n} scans x {log.ranges.shape[1]} beams, {args.repeats} repeats (median)")
     print(f"reader:      {med(t_read):.3f} s  ({n / med(t_read):,.0f} scans/s)")
-    print(f"extraction:  {med(t_ext):.3f} s  ({ext_rate:,.0f} scans/s)  "
-          f"ratio to target {TARGET:.0f} scans/s: {ext_rate / TARGET:.2f}x")
+    print(
+        f"extraction:  {med(t_ext):.3f} s  ({ext_rate:,.0f} scans/s)  "
+        f"ratio to target {TARGET:.0f} scans/s: {ext_rate / TARGET:.2f}x"
+    )
     print(f"binarise:    {med(t_bits):.4f} s  ({n / med(t_bits):,.0f} scans/s)")
-    print(f"reader + extraction: {n / (med(t_read) + med(t_ext)):,.0f} scans/s, "
-          f"ratio to target {n / (med(t_read) + med(t_ext)) / TARGET:.2f}x")
+    print(
+        f"reader + extraction: {n / (med(t_read) + med(t_ext)):,.0f} scans/s, "
+        f"ratio to target {n / (med(t_read) + med(t_ext)) / TARGET:.2f}x"
+    )
     print(f"features: {len(feats['line_distance'])} long lines, {len(feats['hu'])} Hu pieces")
     return 0
 

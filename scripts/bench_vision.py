@@ -19,6 +19,7 @@ Usage: .venv/bin/python scripts/bench_vision.py [--only build] [--repeats 3] [--
        [--big-sizes 300000 1000000] [--exact-max 300000] [--pool-cache /tmp/pool.npz]
 Data: ../shared/datasets/images/campus (Corke, Robotics, Vision and Control, mvtb-data).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,10 +49,16 @@ from bmmplace.features.featuredb import FeatureDatabase, binarise_descriptors  #
 from bmmplace.features.vision import PCA, extract_sift, list_images  # noqa: E402
 
 CAMPUS = ROOT.parent / "shared" / "datasets" / "images" / "campus"
-CFG = {"n_features": 200, "resize_max_side": None, "contrast_threshold": 0.04,
-       "edge_threshold": 10.0, "sigma": 1.6, "whole_image": {"enabled": False}}   # SIFT alone vs a bare cv2 loop
+CFG = {
+    "n_features": 200,
+    "resize_max_side": None,
+    "contrast_threshold": 0.04,
+    "edge_threshold": 10.0,
+    "sigma": 1.6,
+    "whole_image": {"enabled": False},
+}  # SIFT alone vs a bare cv2 loop
 MATCH_DISTANCE, RATIO = 250.0, 0.8
-FLANN = {"flann_trees": 4, "flann_checks": 64, "index_buffer": 16384}   # the binarise.vision defaults
+FLANN = {"flann_trees": 4, "flann_checks": 64, "index_buffer": 16384}  # the binarise.vision defaults
 
 
 # -- 1. extraction ------------------------------------------------------------------------
@@ -64,12 +71,18 @@ def bare_loop(paths):
 
 def bench_extraction(name, paths, repeats):
     ours, bare = [], []
-    for _ in range(repeats):         # interleaved, so load from other jobs hits both alike
-        t = time.perf_counter(); bare_loop(paths); bare.append((time.perf_counter() - t) / len(paths))
-        t = time.perf_counter(); extract_sift(paths, CFG); ours.append((time.perf_counter() - t) / len(paths))
+    for _ in range(repeats):  # interleaved, so load from other jobs hits both alike
+        t = time.perf_counter()
+        bare_loop(paths)
+        bare.append((time.perf_counter() - t) / len(paths))
+        t = time.perf_counter()
+        extract_sift(paths, CFG)
+        ours.append((time.perf_counter() - t) / len(paths))
     o, b = statistics.median(ours), statistics.median(bare)
-    print(f"  {name:28s} {len(paths):4d} images  extract_sift {1e3 * o:7.1f} ms/img   "
-          f"bare loop {1e3 * b:7.1f} ms/img   ratio {o / b:.3f}")
+    print(
+        f"  {name:28s} {len(paths):4d} images  extract_sift {1e3 * o:7.1f} ms/img   "
+        f"bare loop {1e3 * b:7.1f} ms/img   ratio {o / b:.3f}"
+    )
 
 
 # -- 2. database build --------------------------------------------------------------------
@@ -107,7 +120,7 @@ def augmented_frames(n_descriptors, seed=0):
                 warped = cv2.warpAffine(img, m, (w, h), borderMode=cv2.BORDER_REFLECT)
                 cw, ch = int(w * rng.uniform(0.6, 1.0)), int(h * rng.uniform(0.6, 1.0))
                 x0, y0 = rng.integers(0, w - cw + 1), rng.integers(0, h - ch + 1)
-                _, d = sift.detectAndCompute(warped[y0:y0 + ch, x0:x0 + cw], None)
+                _, d = sift.detectAndCompute(warped[y0 : y0 + ch, x0 : x0 + cw], None)
                 if d is not None and len(d):
                     frames.append(d.astype(np.float32))
                     total += len(d)
@@ -123,11 +136,12 @@ def literal_algorithm1(frames, match_distance, ratio):
     Returns, per descriptor, the index of the descriptor that created its entry.
     """
     from scipy.spatial import cKDTree
+
     entries = np.zeros((0, frames[0].shape[1]))
     creators = np.zeros(0, np.int64)
     out = []
     tree = None
-    bound = match_distance / ratio          # a farther second neighbour cannot fail the ratio test
+    bound = match_distance / ratio  # a farther second neighbour cannot fail the ratio test
     row = 0
     for f in frames:
         f = f.astype(np.float64)
@@ -145,7 +159,7 @@ def literal_algorithm1(frames, match_distance, ratio):
         out.append(who)
         entries = np.concatenate([entries, f[~hit]])
         creators = np.concatenate([creators, rows[~hit]])
-        tree = cKDTree(entries)              # destroy and rebuild with the unique points
+        tree = cKDTree(entries)  # destroy and rebuild with the unique points
     return np.concatenate(out)
 
 
@@ -162,12 +176,13 @@ def peak_rss_mib() -> float:
 def _worker(kind, path, n, pca_dim, out_path, queue):
     cv2.setNumThreads(THREADS)
     frames, total = [], 0
-    with np.load(path, allow_pickle=False) as npz:   # lazily: only the frames needed
+    with np.load(path, allow_pickle=False) as npz:  # lazily: only the frames needed
         for key in sorted(npz.files):
             if total >= n:
                 break
             f = npz[key]
-            frames.append(f); total += len(f)
+            frames.append(f)
+            total += len(f)
     base = peak_rss_mib()
     t = time.perf_counter()
     creators = None
@@ -182,7 +197,7 @@ def _worker(kind, path, n, pca_dim, out_path, queue):
         ids = np.concatenate(db.build(frames))
         n_entries = len(db.entries_)
         first = np.full(n_entries, -1, np.int64)
-        first[ids[::-1]] = np.arange(len(ids))[::-1]    # creator = first descriptor of each entry
+        first[ids[::-1]] = np.arange(len(ids))[::-1]  # creator = first descriptor of each entry
         creators = first[ids]
     else:
         n_entries = 0
@@ -222,22 +237,28 @@ def bench_build(sizes, big_sizes, repeats, skip_literal_100k, exact_max, pool_ca
         frames = augmented_frames(need)
         if cache is not None:
             np.savez(cache, **{f"f{i:06d}": f for i, f in enumerate(frames)})
-    print(f"  pool: {sum(map(len, frames))} descriptors in {len(frames)} frames from "
-          f"{len(pool_photos())} photos ({time.perf_counter() - t:.0f} s); FLANN {FLANN}")
+    print(
+        f"  pool: {sum(map(len, frames))} descriptors in {len(frames)} frames from "
+        f"{len(pool_photos())} photos ({time.perf_counter() - t:.0f} s); FLANN {FLANN}"
+    )
     times = {"exact": [], "flann": []}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "frames.npz"
         np.savez(path, **{f"f{i:06d}": f for i, f in enumerate(frames)})
-        hdr = (f"  {'N':>8s} {'build':7s} {'time s':>8s} {'entries':>8s} {'peak MiB':>9s} "
-               f"{'(+build)':>9s} {'speed-up':>9s} {'entries vs lit':>15s} {'other entry':>12s}")
+        hdr = (
+            f"  {'N':>8s} {'build':7s} {'time s':>8s} {'entries':>8s} {'peak MiB':>9s} "
+            f"{'(+build)':>9s} {'speed-up':>9s} {'entries vs lit':>15s} {'other entry':>12s}"
+        )
         print(hdr)
         for n in sizes + big_sizes:
             lit = None
             if n in sizes and not (skip_literal_100k and n >= 100_000):
-                lit = median_run("literal", path, n, repeats if n <= 30_000 else 1,
-                                 Path(tmp) / "lit.npy")
-                print(f"  {lit[2]:8d} {'literal':7s} {lit[0]:8.2f} {lit[1]:8d} {lit[3]:9.0f} "
-                      f"{lit[3] - lit[4]:+9.0f}   (median of {lit[5]})", flush=True)
+                lit = median_run("literal", path, n, repeats if n <= 30_000 else 1, Path(tmp) / "lit.npy")
+                print(
+                    f"  {lit[2]:8d} {'literal':7s} {lit[0]:8.2f} {lit[1]:8d} {lit[3]:9.0f} "
+                    f"{lit[3] - lit[4]:+9.0f}   (median of {lit[5]})",
+                    flush=True,
+                )
             elif n in sizes:
                 print(f"  {n:8d} literal  skipped (--skip-literal-100k): no ratios at this size")
             for kind in ("exact", "flann"):
@@ -250,10 +271,13 @@ def bench_build(sizes, big_sizes, repeats, skip_literal_100k, exact_max, pool_ca
                 if lit is not None:
                     a = np.load(Path(tmp) / "lit.npy", allow_pickle=False)
                     b = np.load(Path(tmp) / f"{kind}.npy", allow_pickle=False)
-                    line += (f" {lit[0] / r[0]:8.1f}x {100 * (r[1] - lit[1]) / lit[1]:+14.3f}% "
-                             f"{100 * np.mean(a != b):11.3f}%")
-                line += f"   (median of {r[5]}; peak {r[3] / lit[3]:.2f}x literal's)" if lit else \
-                    f"   (median of {r[5]})"
+                    line += (
+                        f" {lit[0] / r[0]:8.1f}x {100 * (r[1] - lit[1]) / lit[1]:+14.3f}% "
+                        f"{100 * np.mean(a != b):11.3f}%"
+                    )
+                line += (
+                    f"   (median of {r[5]}; peak {r[3] / lit[3]:.2f}x literal's)" if lit else f"   (median of {r[5]})"
+                )
                 print(line, flush=True)
         for kind, pts in times.items():
             if len(pts) >= 3:
@@ -265,8 +289,7 @@ def bench_build(sizes, big_sizes, repeats, skip_literal_100k, exact_max, pool_ca
         n = max(sizes)
         for dim in (64, 32):
             r = run_isolated("exact", path, n, dim)
-            print(f"  {r[2]:8d} exact with pca_dim={dim}: {r[0]:7.2f} s, {r[1]:6d} entries, "
-                  f"peak {r[3]:5.0f} MiB")
+            print(f"  {r[2]:8d} exact with pca_dim={dim}: {r[0]:7.2f} s, {r[1]:6d} entries, peak {r[3]:5.0f} MiB")
 
 
 # -- 3. campus recall ---------------------------------------------------------------------
@@ -282,8 +305,7 @@ def campus_recall():
     names = [p.name for p in db_paths]
     for pca_dim in (None, 64, 32):
         for md in (150.0, 200.0, 250.0, 300.0):
-            cfg = {"match_distance": md, "ratio": RATIO, "min_views": 1,
-                   "max_view_fraction": 1.0, "pca_dim": pca_dim}
+            cfg = {"match_distance": md, "ratio": RATIO, "min_views": 1, "max_view_fraction": 1.0, "pca_dim": pca_dim}
             bits = binarise_descriptors(ref, work, cfg)
             r = bits.reference.astype(float).toarray()
             w = bits.working.astype(float).toarray()
@@ -291,24 +313,41 @@ def campus_recall():
             wn = w / np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-12)
             best = (wn @ rn.T).argmax(axis=1)
             hits = sum(names[b] in truth[q.name] for b, q in zip(best, q_paths))
-            print(f"  pca_dim={str(pca_dim):4s} match_distance={md:5.0f}: {bits.info['n_entries']:5d} "
-                  f"entries, {bits.info['mean_bits_reference']:5.1f} bits/ref view, "
-                  f"{bits.info['mean_bits_working']:5.1f} bits/query, recall@1 {hits}/{len(q_paths)}")
+            print(
+                f"  pca_dim={str(pca_dim):4s} match_distance={md:5.0f}: {bits.info['n_entries']:5d} "
+                f"entries, {bits.info['mean_bits_reference']:5.1f} bits/ref view, "
+                f"{bits.info['mean_bits_working']:5.1f} bits/query, recall@1 {hits}/{len(q_paths)}"
+            )
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[10_000, 30_000, 100_000],
-                    help="sizes where the literal Algorithm 1 is run as the reference")
-    ap.add_argument("--big-sizes", type=int, nargs="*", default=[300_000, 1_000_000],
-                    help="larger sizes, our builds only (growth rate)")
+    ap.add_argument(
+        "--sizes",
+        type=int,
+        nargs="+",
+        default=[10_000, 30_000, 100_000],
+        help="sizes where the literal Algorithm 1 is run as the reference",
+    )
+    ap.add_argument(
+        "--big-sizes",
+        type=int,
+        nargs="*",
+        default=[300_000, 1_000_000],
+        help="larger sizes, our builds only (growth rate)",
+    )
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--skip-literal-100k", action="store_true",
-                    help="do not run the literal algorithm at 100k and above (printed as skipped)")
-    ap.add_argument("--exact-max", type=int, default=300_000,
-                    help="do not run the exact build above this many descriptors")
-    ap.add_argument("--pool-cache", default=None,
-                    help="npz file keeping the extracted descriptor pool between runs (inputs only)")
+    ap.add_argument(
+        "--skip-literal-100k",
+        action="store_true",
+        help="do not run the literal algorithm at 100k and above (printed as skipped)",
+    )
+    ap.add_argument(
+        "--exact-max", type=int, default=300_000, help="do not run the exact build above this many descriptors"
+    )
+    ap.add_argument(
+        "--pool-cache", default=None, help="npz file keeping the extracted descriptor pool between runs (inputs only)"
+    )
     ap.add_argument("--threads", type=int, default=1, help="threads for BLAS and cKDTree")
     ap.add_argument("--only", choices=["extract", "build", "recall"], nargs="*")
     args = ap.parse_args()
@@ -319,16 +358,18 @@ def main():
     if "extract" in only:
         print("1. SIFT extraction (median of", args.repeats, "repeats)")
         bench_extraction("campus", list_images(CAMPUS) + list_images(CAMPUS / "holdout"), args.repeats)
-        sample = sorted((ROOT / "data_samples" / "floor").glob("*/camera*")) \
-            if (ROOT / "data_samples" / "floor").is_dir() else []
+        sample = (
+            sorted((ROOT / "data_samples" / "floor").glob("*/camera*"))
+            if (ROOT / "data_samples" / "floor").is_dir()
+            else []
+        )
         if not sample:
             print("  data_samples/floor/*/camera*/ absent: skipped")
         for folder in sample:
             bench_extraction(str(folder.relative_to(ROOT)), list_images(folder), args.repeats)
     if "build" in only:
         print(f"2. Feature database build (match_distance {MATCH_DISTANCE}, ratio {RATIO})")
-        bench_build(args.sizes, args.big_sizes, args.repeats, args.skip_literal_100k,
-                    args.exact_max, args.pool_cache)
+        bench_build(args.sizes, args.big_sizes, args.repeats, args.skip_literal_100k, args.exact_max, args.pool_cache)
     if "recall" in only:
         print("3. Campus recall@1, cosine nearest neighbour on the presence bits")
         campus_recall()

@@ -18,6 +18,7 @@ the top, so a block whose bits cannot tell places apart shows as chance, not as 
 
 ``--set`` overrides apply to every run (e.g. ``--set model.weighting=per-bit``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,7 +44,7 @@ def range_hist_l1_scores(ref_hist: np.ndarray, work_hist: np.ndarray) -> np.ndar
     Q = Q / np.maximum(Q.sum(axis=1, keepdims=True), 1e-12)
     out = np.empty((len(Q), len(R)))
     for lo in range(0, len(Q), 256):
-        out[lo:lo + 256] = -np.abs(Q[lo:lo + 256, None, :] - R[None, :, :]).sum(axis=2)
+        out[lo : lo + 256] = -np.abs(Q[lo : lo + 256, None, :] - R[None, :, :]).sum(axis=2)
     return out
 
 
@@ -67,16 +68,17 @@ def subsets(blocks: list[str]) -> list[tuple[str, tuple[str, ...]]]:
     return out
 
 
-def evaluate_log(name: str, run_root: Path, sets: list[str], progress: bool = False,
-                 only: list[str] | None = None) -> list[dict]:
+def evaluate_log(
+    name: str, run_root: Path, sets: list[str], progress: bool = False, only: list[str] | None = None
+) -> list[dict]:
     from bmmplace import config, schema
-    from bmmplace.stages.binarise import read_blocks
-    from bmmplace.stages.evaluate import load_truth
-    from bmmplace.stages.extract import read_sequence
-    from bmmplace.stages.build_fim import assemble
-    from bmmplace.stages.match import match_config
     from bmmplace.evaluation.metrics import evaluate_matches, evaluate_scores
     from bmmplace.pipeline import Context, run_all
+    from bmmplace.stages.binarise import read_blocks
+    from bmmplace.stages.build_fim import assemble
+    from bmmplace.stages.evaluate import load_truth
+    from bmmplace.stages.extract import read_sequence
+    from bmmplace.stages.match import match_config
     from bmmplace.stages.train_em import fit_model
 
     cfg = config.load(ROOT / "configs" / "laser-log.yaml", [f"dataset.path={DATA / LOGS[name]}", *sets])
@@ -97,8 +99,18 @@ def evaluate_log(name: str, run_root: Path, sets: list[str], progress: bool = Fa
     rows = []
 
     def row(label, n_bits, metrics, fair, tied, seconds):
-        rows.append({"log": name, "method": label, "bits": n_bits, "recall_at_1": metrics["recall_at_1"],
-                     "fair_recall_at_1": fair, "tied": tied, "auc_pr": metrics["auc_pr"], "seconds": seconds})
+        rows.append(
+            {
+                "log": name,
+                "method": label,
+                "bits": n_bits,
+                "recall_at_1": metrics["recall_at_1"],
+                "fair_recall_at_1": fair,
+                "tied": tied,
+                "auc_pr": metrics["auc_pr"],
+                "seconds": seconds,
+            }
+        )
 
     t0 = time.perf_counter()
     s = range_hist_l1_scores(ref_hist, work_hist)
@@ -111,8 +123,18 @@ def evaluate_log(name: str, run_root: Path, sets: list[str], progress: bool = Fa
         fim, work, _s, _t, _n, fblock = assemble(blocks, list(sub), cfg["fim"]["drop_constant"])
         X, Xq = fim.T.tocsr(), work.T.tocsr()
         if X.shape[1] == 0:
-            rows.append({"log": name, "method": label, "bits": 0, "recall_at_1": None, "fair_recall_at_1": None,
-                         "tied": None, "auc_pr": None, "seconds": 0.0})
+            rows.append(
+                {
+                    "log": name,
+                    "method": label,
+                    "bits": 0,
+                    "recall_at_1": None,
+                    "fair_recall_at_1": None,
+                    "tied": None,
+                    "auc_pr": None,
+                    "seconds": 0.0,
+                }
+            )
             continue
         model, cal, Z = fit_model(X, fblock, cfg, ref_poses)
         out = cal.match(model, Z, Xq, match_config(cfg, X.shape[0]))
@@ -128,11 +150,12 @@ def _f(v) -> str:
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| log | method | bits | recall@1 | R@1 fair | tied | AUC-PR | s |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| log | method | bits | recall@1 | R@1 fair | tied | AUC-PR | s |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['log']} | {r['method']} | {r['bits']} | {_f(r['recall_at_1'])} | "
-                     f"{_f(r['fair_recall_at_1'])} | {_f(r['tied'])} | {_f(r['auc_pr'])} | {r['seconds']:.1f} |")
+        lines.append(
+            f"| {r['log']} | {r['method']} | {r['bits']} | {_f(r['recall_at_1'])} | "
+            f"{_f(r['fair_recall_at_1'])} | {_f(r['tied'])} | {_f(r['auc_pr'])} | {r['seconds']:.1f} |"
+        )
     return "\n".join(lines)
 
 
@@ -141,8 +164,13 @@ def main(argv=None) -> int:
     ap.add_argument("--logs", nargs="+", default=list(LOGS), choices=list(LOGS))
     ap.add_argument("--run-root", type=Path, default=ROOT / "runs" / "eval-laser")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
-    ap.add_argument("--only", nargs="+", default=None, metavar="METHOD",
-                    help="fit only these rows: block names (ranges, hu, ...), paper's, all")
+    ap.add_argument(
+        "--only",
+        nargs="+",
+        default=None,
+        metavar="METHOD",
+        help="fit only these rows: block names (ranges, hu, ...), paper's, all",
+    )
     ap.add_argument("--out", type=Path, default=None, help="also write the Markdown table here")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
@@ -161,13 +189,18 @@ def main(argv=None) -> int:
             return 1
         print(table([r for r in rows if r["log"] == name]), flush=True)
     cmd = "    .venv/bin/python scripts/eval_laser.py " + " ".join(
-        [f"--logs {' '.join(args.logs)}"] + [f"--set {s}" for s in args.sets]
-        + ([f"--only {' '.join(args.only)}"] if args.only else []))
+        [f"--logs {' '.join(args.logs)}"]
+        + [f"--set {s}" for s in args.sets]
+        + ([f"--only {' '.join(args.only)}"] if args.only else [])
+    )
     from bmmplace import config
+
     weighting = config.load(ROOT / "configs" / "laser-log.yaml", args.sets)["model"]["weighting"]
-    text = (f"Laser blocks on the real logs (split 0.5, true place within 3 m; model.weighting "
-            f"{weighting}); command:\n\n{cmd}\n\n"
-            f"{table(rows)}\n")
+    text = (
+        f"Laser blocks on the real logs (split 0.5, true place within 3 m; model.weighting "
+        f"{weighting}); command:\n\n{cmd}\n\n"
+        f"{table(rows)}\n"
+    )
     print()
     print(text)
     if args.out:

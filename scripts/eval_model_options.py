@@ -16,6 +16,7 @@ Also printed:
     .venv/bin/python scripts/eval_model_options.py --out runs/m/model_options.md
     .venv/bin/python scripts/eval_model_options.py --datasets intel sample --out /tmp/t.md
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,11 +32,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from bmmplace import config, schema  # noqa: E402
-from bmmplace.stages.evaluate import load_truth  # noqa: E402
-from bmmplace.stages.build_fim import read_fim  # noqa: E402
-from bmmplace.stages.match import match_config  # noqa: E402
 from bmmplace.evaluation.metrics import evaluate_matches  # noqa: E402
 from bmmplace.pipeline import Context, run_all  # noqa: E402
+from bmmplace.stages.build_fim import read_fim  # noqa: E402
+from bmmplace.stages.evaluate import load_truth  # noqa: E402
 from bmmplace.stages.match import match_config  # noqa: E402
 from bmmplace.stages.train_em import fit_model  # noqa: E402
 
@@ -44,9 +44,14 @@ DATASETS = {
     "intel": ("configs/laser-log.yaml", [f"dataset.path={SHARED}/laser/intel-corrected.log.gz"]),
     "aces": ("configs/laser-log.yaml", [f"dataset.path={SHARED}/laser/aces-corrected.log.gz"]),
     "killian": ("configs/laser-log.yaml", [f"dataset.path={SHARED}/laser/killian.g2o.gz"]),
-    "campus": ("configs/image-folders.yaml", [f"dataset.reference={SHARED}/images/campus",
-                                              f"dataset.working={SHARED}/images/campus/holdout",
-                                              f"dataset.ground_truth={SHARED}/images/campus/ground_truth.csv"]),
+    "campus": (
+        "configs/image-folders.yaml",
+        [
+            f"dataset.reference={SHARED}/images/campus",
+            f"dataset.working={SHARED}/images/campus/holdout",
+            f"dataset.ground_truth={SHARED}/images/campus/ground_truth.csv",
+        ],
+    ),
     "sample": ("configs/sample.yaml", []),
 }
 # (row name, overrides of the model / match sections); the first row is the defaults.
@@ -69,7 +74,7 @@ def auc_roc(score, positive) -> float | None:
         return None
     vals, inv = np.unique(score, return_inverse=True)
     cnt = np.bincount(inv)
-    mid = np.cumsum(cnt) - (cnt - 1) / 2.0            # average rank of each distinct value
+    mid = np.cumsum(cnt) - (cnt - 1) / 2.0  # average rank of each distinct value
     r_pos = mid[inv][pos].sum()
     n_p, n_n = pos.sum(), (~pos).sum()
     return float((r_pos - n_p * (n_p + 1) / 2) / (n_p * n_n))
@@ -80,7 +85,7 @@ def load(name: str, runs: Path):
     cfg = config.load(ROOT / cfg_file, sets)
     ctx = Context(cfg=cfg, run_dir=runs / name, progress=False)
     ctx.run_dir.mkdir(parents=True, exist_ok=True)
-    run_all(ctx, until="build-fim")             # skips what is up to date, rebuilds what is stale
+    run_all(ctx, until="build-fim")  # skips what is up to date, rebuilds what is stale
     with schema.open_artifact(ctx.path("build-fim"), "fim") as f:
         d = read_fim(f)
     truth, source = load_truth(ctx, d["query_ids"], d["place_ids"])
@@ -116,45 +121,68 @@ def main():
     ap.add_argument("--datasets", nargs="+", default=list(DATASETS), choices=list(DATASETS))
     ap.add_argument("--runs", type=Path, default=ROOT / "runs" / "m", help="run directories, one per data set")
     ap.add_argument("--out", type=Path, required=True, help="Markdown file for the tables")
-    ap.add_argument("--strides", type=int, nargs="+", default=[8, 32], help="scarce data: keep every s-th reference view")
+    ap.add_argument(
+        "--strides", type=int, nargs="+", default=[8, 32], help="scarce data: keep every s-th reference view"
+    )
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     os.chdir(ROOT)
     res, times, pnew, scarce = {}, {}, {}, {}
     for name in args.datasets:
         cfg, X, Q, blocks, truth, source, poses = load(name, args.runs)
-        print(f"{name}: {X.shape[0]} places, {Q.shape[0]} working views, {X.shape[1]} bits, "
-              f"truth {source}", flush=True)
+        print(f"{name}: {X.shape[0]} places, {Q.shape[0]} working views, {X.shape[1]} bits, truth {source}", flush=True)
         for row, mo, mm in OPTIONS:
             out, t_fit = fit_match(cfg, X, Q, blocks, mo, mm, poses)
             res[row, name] = score(out, truth, cfg, source)
             times[row, name] = t_fit
             if row == "defaults" and source.startswith("poses"):
                 pnew[name] = auc_roc(out["p_new"], ~truth.any(axis=1))
-            print(f"  {row:18s} recall@1 {fmt(res[row, name][0])}  AUC-PR {fmt(res[row, name][1])}  "
-                  f"fit {t_fit:.1f} s", flush=True)
+            print(
+                f"  {row:18s} recall@1 {fmt(res[row, name][0])}  AUC-PR {fmt(res[row, name][1])}  fit {t_fit:.1f} s",
+                flush=True,
+            )
         for s in args.strides:
             keep = np.arange(0, X.shape[0], s)
             if keep.size < 3:
                 continue
             for method in ("em", "vb"):
-                out, _ = fit_match(cfg, X[keep], Q, blocks, {"method": method}, {},
-                                   None if poses is None else poses[keep])
+                out, _ = fit_match(
+                    cfg, X[keep], Q, blocks, {"method": method}, {}, None if poses is None else poses[keep]
+                )
                 scarce[name, s, method] = score(out, truth[:, keep], cfg, source) + (keep.size,)
     names = args.datasets
-    lines = ["## Model options (one change from the defaults per row): recall@1 / AUC-PR", "",
-             "| option | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    lines = [
+        "## Model options (one change from the defaults per row): recall@1 / AUC-PR",
+        "",
+        "| option | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
     for row, _, _ in OPTIONS:
         cells = [f"{fmt(res[row, n][0])} / {fmt(res[row, n][1])}" for n in names]
         lines.append(f"| {row} | " + " | ".join(cells) + " |")
-    lines += ["", "Fit time (s) of train-em: " + ", ".join(
-        f"{n}: none {times['weighting none', n]:.1f}, learnt {times['weighting learnt', n]:.1f}" for n in names)]
+    lines += [
+        "",
+        "Fit time (s) of train-em: "
+        + ", ".join(
+            f"{n}: none {times['weighting none', n]:.1f}, learnt {times['weighting learnt', n]:.1f}" for n in names
+        ),
+    ]
     if pnew:
-        lines += ["", "## p_new: AUC separating working views without a true place from those with one", "",
-                  "| data set | AUC |", "|---|---|"] + [f"| {n} | {fmt(v)} |" for n, v in pnew.items()]
+        lines += [
+            "",
+            "## p_new: AUC separating working views without a true place from those with one",
+            "",
+            "| data set | AUC |",
+            "|---|---|",
+        ] + [f"| {n} | {fmt(v)} |" for n, v in pnew.items()]
     if scarce:
-        lines += ["", "## Scarce reference data: every s-th reference view kept, EM vs VB (recall@1 / AUC-PR)", "",
-                  "| data set | s | places | em | vb |", "|---|---|---|---|---|"]
+        lines += [
+            "",
+            "## Scarce reference data: every s-th reference view kept, EM vs VB (recall@1 / AUC-PR)",
+            "",
+            "| data set | s | places | em | vb |",
+            "|---|---|---|---|---|",
+        ]
         for n in names:
             for s in args.strides:
                 if (n, s, "em") in scarce:

@@ -31,6 +31,7 @@ The same seed gives byte-identical files.  Only numpy, OpenCV and tqdm are used.
 Usage:
     python scripts/make_sample.py --out data_samples/floor --seed 0
 """
+
 from __future__ import annotations
 
 import argparse
@@ -53,66 +54,86 @@ log = logging.getLogger(__name__)
 # The free space is carved out of a solid occupancy grid as axis-aligned rectangles (metres);
 # the walls are the boundary between free and solid cells.  The route is the centre line of a
 # 2.5 m wide corridor loop, 28 m x 12 m, driven counter-clockwise from (2, 0) heading east.
-GRID_M = 0.25                                     # occupancy cell size
-GRID_BOUNDS = (-16.0, -11.0, 46.0, 20.0)          # x0, y0, x1, y1 of the grid
+GRID_M = 0.25  # occupancy cell size
+GRID_BOUNDS = (-16.0, -11.0, 46.0, 20.0)  # x0, y0, x1, y1 of the grid
 FREE = [
-    (-1.25, -1.25, 29.25, 1.25),    # south corridor
-    (26.75, -1.25, 29.25, 13.25),   # east corridor
-    (-14.0, 10.75, 29.25, 13.25),   # north corridor, running on 13 m west of the loop
-    (-1.25, -1.25, 1.25, 13.25),    # west corridor
-    (3.0, -6.5, 9.0, -1.5),         # room A (office), south of the south corridor
-    (5.0, -1.5, 6.0, -1.25),        #   its door
-    (9.5, -4.0, 12.0, -1.5),        # room B (store)
-    (10.25, -1.5, 11.25, -1.25),    #   its door
-    (19.5, -9.0, 25.0, -1.5),       # hall C
-    (20.5, -1.5, 24.0, -1.25),      #   its wide opening
-    (29.25, 5.0, 44.0, 7.0),        # branch corridor east, longer than the laser's range
-    (20.0, 2.5, 26.75, 4.25),       # dead-end stub into the central block
-    (8.0, 5.0, 16.0, 10.5),         # room D inside the central block
-    (11.0, 10.5, 12.5, 10.75),      #   its door, off the north corridor
-    (3.0, 13.5, 7.0, 17.5),         # office E, north of the north corridor
-    (4.5, 13.25, 5.5, 13.5),        #   its door
-    (7.25, 13.5, 11.0, 17.5),       # office F
-    (9.0, 13.25, 10.0, 13.5),       #   its door
-    (22.0, 13.25, 25.0, 14.5),      # shallow alcove
-    (-7.0, 3.0, -1.5, 8.0),         # room G, west of the west corridor
-    (-1.5, 5.0, -1.25, 6.5),        #   its door
+    (-1.25, -1.25, 29.25, 1.25),  # south corridor
+    (26.75, -1.25, 29.25, 13.25),  # east corridor
+    (-14.0, 10.75, 29.25, 13.25),  # north corridor, running on 13 m west of the loop
+    (-1.25, -1.25, 1.25, 13.25),  # west corridor
+    (3.0, -6.5, 9.0, -1.5),  # room A (office), south of the south corridor
+    (5.0, -1.5, 6.0, -1.25),  #   its door
+    (9.5, -4.0, 12.0, -1.5),  # room B (store)
+    (10.25, -1.5, 11.25, -1.25),  #   its door
+    (19.5, -9.0, 25.0, -1.5),  # hall C
+    (20.5, -1.5, 24.0, -1.25),  #   its wide opening
+    (29.25, 5.0, 44.0, 7.0),  # branch corridor east, longer than the laser's range
+    (20.0, 2.5, 26.75, 4.25),  # dead-end stub into the central block
+    (8.0, 5.0, 16.0, 10.5),  # room D inside the central block
+    (11.0, 10.5, 12.5, 10.75),  #   its door, off the north corridor
+    (3.0, 13.5, 7.0, 17.5),  # office E, north of the north corridor
+    (4.5, 13.25, 5.5, 13.5),  #   its door
+    (7.25, 13.5, 11.0, 17.5),  # office F
+    (9.0, 13.25, 10.0, 13.5),  #   its door
+    (22.0, 13.25, 25.0, 14.5),  # shallow alcove
+    (-7.0, 3.0, -1.5, 8.0),  # room G, west of the west corridor
+    (-1.5, 5.0, -1.25, 6.5),  #   its door
 ]
 SOLID = [
-    (21.5, -5.5, 22.0, -5.0),       # pillars in hall C
+    (21.5, -5.5, 22.0, -5.0),  # pillars in hall C
     (23.0, -7.5, 23.5, -7.0),
-    (14.5, 6.0, 15.5, 9.0),         # cabinet in room D
-    (-1.25, 9.0, -1.0, 10.0),       # low cupboard against the west corridor's wall
+    (14.5, 6.0, 15.5, 9.0),  # cabinet in room D
+    (-1.25, 9.0, -1.0, 10.0),  # low cupboard against the west corridor's wall
 ]
 ROUTE_CORNERS = [(0.0, 0.0), (28.0, 0.0), (28.0, 12.0), (0.0, 12.0)]
 ROUTE_START = (2.0, 0.0)
 CORNER_RADIUS = 1.0
 
 # --- the sensors -----------------------------------------------------------------------------
-WALL_HEIGHT = 2.6          # m, floor to ceiling
-CAMERA_HEIGHT = 1.2        # m above the floor
-FOV_DEG = 65.0             # horizontal field of view of both cameras
-CAMERAS = {"camera1": 0.0, "camera2": math.pi / 2}   # mounting yaw: ahead, to the left
-TEX_RES = 160              # wall texels per metre
+WALL_HEIGHT = 2.6  # m, floor to ceiling
+CAMERA_HEIGHT = 1.2  # m above the floor
+FOV_DEG = 65.0  # horizontal field of view of both cameras
+CAMERAS = {"camera1": 0.0, "camera2": math.pi / 2}  # mounting yaw: ahead, to the left
+TEX_RES = 160  # wall texels per metre
 MIP_LEVELS = 6
-SEG_PAD = 32               # texels of plain padding between segments in the texture atlas
+SEG_PAD = 32  # texels of plain padding between segments in the texture atlas
 LASER_BEAMS = 180
 LASER_ANGLES = np.deg2rad(np.arange(-90, 90, 1.0))
-LASER_MAX_RANGE = 10.0     # m; a return beyond it is no return
-LASER_NO_RETURN = 81.83    # what a CARMEN log writes for no return (as in the Intel log)
-LASER_SIGMA = 0.015        # m, range noise
-LASER_DROPOUT = 0.005      # probability that a beam returns nothing
-VIEW_PERIOD = 0.5          # s between views
-WORKING_START = 300.0      # s, the working run's first timestamp
+LASER_MAX_RANGE = 10.0  # m; a return beyond it is no return
+LASER_NO_RETURN = 81.83  # what a CARMEN log writes for no return (as in the Intel log)
+LASER_SIGMA = 0.015  # m, range noise
+LASER_DROPOUT = 0.005  # probability that a beam returns nothing
+VIEW_PERIOD = 0.5  # s between views
+WORKING_START = 300.0  # s, the working run's first timestamp
 
 # The two traversals.  Offsets are to the right of the direction of travel (metres).
 RUNS = {
-    "reference": dict(t0=0.0, phase=0.0, offset=0.0, offset_jitter=0.02, heading_sigma_deg=1.0,
-                      gain=1.0, bias=0.0, falloff_m=10.0, gradient=(0.0, 0.0),
-                      tint=(1.0, 1.0, 1.0), stream=1),
-    "working": dict(t0=WORKING_START, phase=0.5, offset=0.4, offset_jitter=0.03,
-                    heading_sigma_deg=2.5, gain=0.75, bias=22.0, falloff_m=7.0,
-                    gradient=(-0.25, 0.12), tint=(0.90, 0.97, 1.06), stream=2),
+    "reference": dict(
+        t0=0.0,
+        phase=0.0,
+        offset=0.0,
+        offset_jitter=0.02,
+        heading_sigma_deg=1.0,
+        gain=1.0,
+        bias=0.0,
+        falloff_m=10.0,
+        gradient=(0.0, 0.0),
+        tint=(1.0, 1.0, 1.0),
+        stream=1,
+    ),
+    "working": dict(
+        t0=WORKING_START,
+        phase=0.5,
+        offset=0.4,
+        offset_jitter=0.03,
+        heading_sigma_deg=2.5,
+        gain=0.75,
+        bias=22.0,
+        falloff_m=7.0,
+        gradient=(-0.25, 0.12),
+        tint=(0.90, 0.97, 1.06),
+        stream=2,
+    ),
 }
 WORKING_OFFSET_M = RUNS["working"]["offset"]
 
@@ -122,12 +143,12 @@ WORKING_OFFSET_M = RUNS["working"]["offset"]
 class World:
     """Wall segments (free space on their right when walking from p0 along d) and textures."""
 
-    p0: np.ndarray        # (S, 2) start points
-    d: np.ndarray         # (S, 2) unit directions
-    length: np.ndarray    # (S,) metres
-    normal: np.ndarray    # (S, 2) unit normals pointing into free space
-    offset: np.ndarray    # (S,) first atlas column of each segment
-    mips: list            # texture atlas, level 0 = TEX_RES texels per metre, then halved
+    p0: np.ndarray  # (S, 2) start points
+    d: np.ndarray  # (S, 2) unit directions
+    length: np.ndarray  # (S,) metres
+    normal: np.ndarray  # (S, 2) unit normals pointing into free space
+    offset: np.ndarray  # (S,) first atlas column of each segment
+    mips: list  # texture atlas, level 0 = TEX_RES texels per metre, then halved
 
 
 def occupancy_grid() -> tuple[np.ndarray, float, float]:
@@ -136,8 +157,10 @@ def occupancy_grid() -> tuple[np.ndarray, float, float]:
     solid = np.ones((ny, nx), dtype=bool)
 
     def cells(r):
-        return (slice(round((r[1] - y0) / GRID_M), round((r[3] - y0) / GRID_M)),
-                slice(round((r[0] - x0) / GRID_M), round((r[2] - x0) / GRID_M)))
+        return (
+            slice(round((r[1] - y0) / GRID_M), round((r[3] - y0) / GRID_M)),
+            slice(round((r[0] - x0) / GRID_M), round((r[2] - x0) / GRID_M)),
+        )
 
     for r in FREE:
         solid[cells(r)] = False
@@ -152,8 +175,8 @@ def wall_segments(solid: np.ndarray, x0: float, y0: float) -> list[tuple]:
     ny, nx = solid.shape
     # vertical boundaries at x = x0 + i*GRID_M between columns i-1 and i
     for i in range(1, nx):
-        left_free = ~solid[:, i - 1] & solid[:, i]     # wall faces -x
-        right_free = solid[:, i - 1] & ~solid[:, i]    # wall faces +x
+        left_free = ~solid[:, i - 1] & solid[:, i]  # wall faces -x
+        right_free = solid[:, i - 1] & ~solid[:, i]  # wall faces +x
         x = x0 + i * GRID_M
         for mask, facing in ((left_free, -1), (right_free, +1)):
             for a, b in _runs(mask):
@@ -161,8 +184,8 @@ def wall_segments(solid: np.ndarray, x0: float, y0: float) -> list[tuple]:
                 # normal n = (facing, 0); direction d = (-n_y, n_x) = (0, facing)
                 segs.append(((x, ya), (x, yb)) if facing > 0 else ((x, yb), (x, ya)))
     for j in range(1, ny):
-        below_free = ~solid[j - 1, :] & solid[j, :]    # wall faces -y
-        above_free = solid[j - 1, :] & ~solid[j, :]    # wall faces +y
+        below_free = ~solid[j - 1, :] & solid[j, :]  # wall faces -y
+        above_free = solid[j - 1, :] & ~solid[j, :]  # wall faces +y
         y = y0 + j * GRID_M
         for mask, facing in ((below_free, -1), (above_free, +1)):
             for a, b in _runs(mask):
@@ -184,7 +207,7 @@ def cast(world: World, origin: np.ndarray, rays: np.ndarray):
     ``rays`` need not be unit vectors; t is in units of the ray's length (for camera rays of
     the form forward + k*right it is the depth along the optical axis).
     """
-    w = world.p0 - origin                                              # (S, 2)
+    w = world.p0 - origin  # (S, 2)
     d = world.d
     denom = rays[:, None, 0] * d[None, :, 1] - rays[:, None, 1] * d[None, :, 0]
     w_x_d = w[:, 0] * d[:, 1] - w[:, 1] * d[:, 0]
@@ -202,8 +225,16 @@ def cast(world: World, origin: np.ndarray, rays: np.ndarray):
 
 
 # --- wall textures ---------------------------------------------------------------------------
-PAINTS = [(200, 205, 210), (185, 200, 215), (170, 190, 200), (205, 200, 190), (190, 210, 200),
-          (215, 215, 215), (160, 175, 185), (200, 190, 210)]                 # BGR wall paints
+PAINTS = [
+    (200, 205, 210),
+    (185, 200, 215),
+    (170, 190, 200),
+    (205, 200, 190),
+    (190, 210, 200),
+    (215, 215, 215),
+    (160, 175, 185),
+    (200, 190, 210),
+]  # BGR wall paints
 LETTERS = "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789"
 
 
@@ -245,30 +276,36 @@ def _draw_text(rng, img, paper=None):
     ink = _colour(rng, 0, 90)
     y = int(rng.integers(14, 26))
     title = "".join(rng.choice(list(LETTERS), int(rng.integers(3, 8))))
-    cv2.putText(img, title, (6, y), cv2.FONT_HERSHEY_DUPLEX, float(rng.uniform(0.7, 1.1)),
-                _colour(rng, 0, 160), 2, cv2.LINE_AA)
+    cv2.putText(
+        img, title, (6, y), cv2.FONT_HERSHEY_DUPLEX, float(rng.uniform(0.7, 1.1)), _colour(rng, 0, 160), 2, cv2.LINE_AA
+    )
     y += int(rng.integers(14, 24))
     while y < h - 6:
         line = "".join(rng.choice(list(LETTERS + "   "), int(rng.integers(6, 24))))
-        cv2.putText(img, line, (6, y), cv2.FONT_HERSHEY_SIMPLEX, float(rng.uniform(0.35, 0.55)),
-                    ink, 1, cv2.LINE_AA)
+        cv2.putText(img, line, (6, y), cv2.FONT_HERSHEY_SIMPLEX, float(rng.uniform(0.35, 0.55)), ink, 1, cv2.LINE_AA)
         y += int(rng.integers(11, 18))
 
 
 def _draw_grating(rng, img):
     h, w = img.shape[:2]
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    if rng.random() < 0.5:          # straight grating at a random angle and period
+    if rng.random() < 0.5:  # straight grating at a random angle and period
         a = rng.uniform(0, np.pi)
         phase = (xx * np.cos(a) + yy * np.sin(a)) / rng.uniform(8, 26)
-    else:                           # rings about a random centre
+    else:  # rings about a random centre
         phase = np.hypot(xx - rng.uniform(0, w), yy - rng.uniform(0, h)) / rng.uniform(8, 22)
     s = 0.5 + 0.5 * np.sin(2 * np.pi * phase)
     c0, c1 = np.array(_colour(rng, 0, 120)), np.array(_colour(rng, 140, 255))
     img[:] = (c0 + s[..., None] * (c1 - c0)).astype(np.uint8)
-    for _ in range(int(rng.integers(1, 4))):   # a few marks break the grating's repetition
-        cv2.circle(img, (int(rng.integers(0, w)), int(rng.integers(0, h))),
-                   int(rng.integers(6, 20)), _colour(rng), -1, cv2.LINE_AA)
+    for _ in range(int(rng.integers(1, 4))):  # a few marks break the grating's repetition
+        cv2.circle(
+            img,
+            (int(rng.integers(0, w)), int(rng.integers(0, h))),
+            int(rng.integers(6, 20)),
+            _colour(rng),
+            -1,
+            cv2.LINE_AA,
+        )
 
 
 def _draw_mosaic(rng, img):
@@ -276,18 +313,18 @@ def _draw_mosaic(rng, img):
     cell = int(rng.integers(10, 26))
     for y in range(0, h, cell):
         for x in range(0, w, cell):
-            img[y:y + cell, x:x + cell] = _colour(rng)
+            img[y : y + cell, x : x + cell] = _colour(rng)
 
 
 def _draw_notices(rng, img):
     h, w = img.shape[:2]
-    img[:] = (60, 110, 160)                      # cork board
+    img[:] = (60, 110, 160)  # cork board
     for _ in range(int(rng.integers(3, 7))):
         pw, ph = int(rng.integers(30, max(31, w // 2))), int(rng.integers(40, max(41, h // 2)))
         x, y = int(rng.integers(0, max(1, w - pw))), int(rng.integers(0, max(1, h - ph)))
         sheet = np.zeros((ph, pw, 3), np.uint8)
         _draw_text(rng, sheet, paper=_colour(rng, 200, 255))
-        img[y:y + ph, x:x + pw] = sheet[: h - y, : w - x]
+        img[y : y + ph, x : x + pw] = sheet[: h - y, : w - x]
         cv2.circle(img, (x + pw // 2, y + 4), 3, _colour(rng), -1, cv2.LINE_AA)
 
 
@@ -298,28 +335,34 @@ def _draw_picture(rng, img):
     img[:horizon] = sky
     img[horizon:] = ground
     for _ in range(int(rng.integers(3, 8))):
-        cv2.circle(img, (int(rng.integers(0, w)), int(rng.integers(0, h))),
-                   int(rng.integers(8, max(10, h // 3))), _colour(rng), -1, cv2.LINE_AA)
+        cv2.circle(
+            img,
+            (int(rng.integers(0, w)), int(rng.integers(0, h))),
+            int(rng.integers(8, max(10, h // 3))),
+            _colour(rng),
+            -1,
+            cv2.LINE_AA,
+        )
     img[:] = cv2.GaussianBlur(img, (0, 0), 1.5)
 
 
-DRAWERS = [_draw_blobs, _draw_shapes, _draw_text, _draw_grating, _draw_mosaic, _draw_notices,
-           _draw_picture]
+DRAWERS = [_draw_blobs, _draw_shapes, _draw_text, _draw_grating, _draw_mosaic, _draw_notices, _draw_picture]
 
 
 def segment_texture(rng, length_m: float) -> np.ndarray:
     """A wall: paint, skirting board, then framed items (panels) side by side, each different."""
     h, w = _row(0.0), max(1, int(math.ceil(length_m * TEX_RES)))
     paint = np.array(PAINTS[int(rng.integers(len(PAINTS)))], np.float32)
-    mottle = cv2.resize(rng.normal(0, 1, (max(2, h // 48), max(2, w // 48))).astype(np.float32),
-                        (w, h), interpolation=cv2.INTER_CUBIC)
+    mottle = cv2.resize(
+        rng.normal(0, 1, (max(2, h // 48), max(2, w // 48))).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC
+    )
     img = np.clip(paint[None, None, :] + 6.0 * mottle[..., None], 0, 255).astype(np.uint8)
-    img[_row(0.10):] = (40, 45, 50)                                    # skirting board
-    if rng.random() < 0.4:                                             # dado rail
-        img[_row(1.0) - 3:_row(1.0) + 3] = _colour(rng, 60, 140)
+    img[_row(0.10) :] = (40, 45, 50)  # skirting board
+    if rng.random() < 0.4:  # dado rail
+        img[_row(1.0) - 3 : _row(1.0) + 3] = _colour(rng, 60, 140)
     x = int(rng.uniform(0.05, 0.3) * TEX_RES)
     while x < w - 0.3 * TEX_RES:
-        if rng.random() < 0.08:                                        # a closed door
+        if rng.random() < 0.08:  # a closed door
             dw = int(0.9 * TEX_RES)
             if x + dw > w:
                 break
@@ -327,17 +370,16 @@ def segment_texture(rng, length_m: float) -> np.ndarray:
             door = _colour(rng, 40, 200)
             cv2.rectangle(img, (x, top), (x + dw, _row(0.0) - 1), (30, 30, 30), -1)
             cv2.rectangle(img, (x + 5, top + 5), (x + dw - 5, _row(0.0) - 1), door, -1)
-            cv2.rectangle(img, (x + 16, top + 20), (x + dw - 16, _row(1.2)),
-                          tuple(int(c * 0.8) for c in door), 3)
+            cv2.rectangle(img, (x + 16, top + 20), (x + dw - 16, _row(1.2)), tuple(int(c * 0.8) for c in door), 3)
             cv2.circle(img, (x + dw - 18, _row(1.0)), 5, (170, 170, 170), -1, cv2.LINE_AA)
             plate = np.zeros((_row(1.45) - _row(1.6), int(0.3 * TEX_RES), 3), np.uint8)
-            _draw_text(rng, plate)                                     # room sign
-            img[_row(1.6):_row(1.45), x + 24:x + 24 + plate.shape[1]] = plate
-            if rng.random() < 0.6:                                     # a notice taped on it
+            _draw_text(rng, plate)  # room sign
+            img[_row(1.6) : _row(1.45), x + 24 : x + 24 + plate.shape[1]] = plate
+            if rng.random() < 0.6:  # a notice taped on it
                 sheet = np.zeros((_row(0.95) - _row(1.35), int(0.25 * TEX_RES), 3), np.uint8)
                 DRAWERS[int(rng.integers(len(DRAWERS)))](rng, sheet)
                 sx = x + int(rng.integers(20, dw - 20 - sheet.shape[1]))
-                img[_row(1.35):_row(0.95), sx:sx + sheet.shape[1]] = sheet
+                img[_row(1.35) : _row(0.95), sx : sx + sheet.shape[1]] = sheet
             x += dw + int(rng.uniform(0.1, 0.5) * TEX_RES)
             continue
         iw = int(rng.uniform(0.35, 0.9) * TEX_RES)
@@ -350,9 +392,8 @@ def segment_texture(rng, length_m: float) -> np.ndarray:
         item = np.zeros((bot - top, iw, 3), np.uint8)
         DRAWERS[int(rng.integers(len(DRAWERS)))](rng, item)
         frame = int(rng.integers(2, 8))
-        cv2.rectangle(img, (x - frame, top - frame), (x + iw + frame - 1, bot + frame - 1),
-                      _colour(rng, 0, 80), -1)
-        img[top:bot, x:x + iw] = item
+        cv2.rectangle(img, (x - frame, top - frame), (x + iw + frame - 1, bot + frame - 1), _colour(rng, 0, 80), -1)
+        img[top:bot, x : x + iw] = item
         x += iw + frame * 2 + int(rng.uniform(0.05, 0.45) * TEX_RES)
     return img
 
@@ -364,13 +405,13 @@ def build_world(rng) -> World:
     p1 = np.array([s[1] for s in segs], float)
     length = np.linalg.norm(p1 - p0, axis=1)
     d = (p1 - p0) / length[:, None]
-    normal = np.stack([d[:, 1], -d[:, 0]], 1)          # right of the direction: free space
+    normal = np.stack([d[:, 1], -d[:, 0]], 1)  # right of the direction: free space
     textures = [segment_texture(rng, L) for L in length]
     widths = np.array([t.shape[1] for t in textures])
     offset = np.concatenate([[0], np.cumsum(widths + SEG_PAD)[:-1]]) + SEG_PAD // 2
     atlas = np.full((_row(0.0), int(offset[-1] + widths[-1] + SEG_PAD), 3), 128, np.uint8)
     for o, t in zip(offset, textures):
-        atlas[:, o:o + t.shape[1]] = t
+        atlas[:, o : o + t.shape[1]] = t
     mips = [atlas]
     for _ in range(MIP_LEVELS - 1):
         mips.append(cv2.pyrDown(mips[-1]))
@@ -417,7 +458,7 @@ def route_poses(views: int, run: dict, rng) -> np.ndarray:
     xb, yb = np.interp((si - ds) % total, s, closed[:, 0]), np.interp((si - ds) % total, s, closed[:, 1])
     heading = np.arctan2(ya - yb, xa - xb)
     lateral = run["offset"] + rng.normal(0, run["offset_jitter"], views)
-    x = x + lateral * np.sin(heading)          # right of heading = (sin, -cos)
+    x = x + lateral * np.sin(heading)  # right of heading = (sin, -cos)
     y = y - lateral * np.cos(heading)
     theta = heading + np.deg2rad(run["heading_sigma_deg"]) * rng.normal(0, 1, views)
     return np.stack([x, y, _wrap(theta)], 1)
@@ -430,7 +471,7 @@ def odometry(poses: np.ndarray, rng) -> np.ndarray:
     for i in range(1, len(poses)):
         x0, y0, t0 = poses[i - 1]
         dx, dy = poses[i, 0] - x0, poses[i, 1] - y0
-        fx = math.cos(t0) * dx + math.sin(t0) * dy          # motion in the previous robot frame
+        fx = math.cos(t0) * dx + math.sin(t0) * dy  # motion in the previous robot frame
         fy = -math.sin(t0) * dx + math.cos(t0) * dy
         dth = _wrap(poses[i, 2] - t0)
         dist = math.hypot(fx, fy)
@@ -438,8 +479,11 @@ def odometry(poses: np.ndarray, rng) -> np.ndarray:
         fy += rng.normal(0, 0.01) * dist
         dth += 0.01 * dist + rng.normal(0, 0.01) * dist + rng.normal(0, 0.003)
         ox, oy, ot = odom[i - 1]
-        odom[i] = (ox + math.cos(ot) * fx - math.sin(ot) * fy,
-                   oy + math.sin(ot) * fx + math.cos(ot) * fy, _wrap(ot + dth))
+        odom[i] = (
+            ox + math.cos(ot) * fx - math.sin(ot) * fy,
+            oy + math.sin(ot) * fx + math.cos(ot) * fy,
+            _wrap(ot + dth),
+        )
     return odom
 
 
@@ -471,8 +515,7 @@ def _bilinear(img: np.ndarray, ty: np.ndarray, tx: np.ndarray) -> np.ndarray:
     return (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + e * fx) * fy
 
 
-def render(world: World, pose: np.ndarray, yaw: float, size: tuple[int, int], run: dict,
-           rng) -> np.ndarray:
+def render(world: World, pose: np.ndarray, yaw: float, size: tuple[int, int], run: dict, rng) -> np.ndarray:
     """One camera image (BGR uint8) by column-wise raycasting, lit as the run says."""
     W, H = size
     f = (W / 2) / math.tan(math.radians(FOV_DEG) / 2)
@@ -482,7 +525,7 @@ def render(world: World, pose: np.ndarray, yaw: float, size: tuple[int, int], ru
     right = np.array([math.sin(phi), -math.cos(phi)])
     k = (np.arange(W) + 0.5 - cx) / f
     rays = fwd[None, :] + k[:, None] * right[None, :]
-    depth, seg, u = cast(world, pose[:2], rays)                       # depth along the axis
+    depth, seg, u = cast(world, pose[:2], rays)  # depth along the axis
     depth = np.minimum(depth, 200.0)
     tex_x = world.offset[seg] + u * TEX_RES
     # Texels per pixel decide the mip level: vertically depth/f*TEX_RES, horizontally the
@@ -492,10 +535,9 @@ def render(world: World, pose: np.ndarray, yaw: float, size: tuple[int, int], ru
     same = np.ones(W, bool)
     same[1:-1] = (seg[:-2] == seg[1:-1]) & (seg[2:] == seg[1:-1])
     horiz = np.where(same, step, vert)
-    level = np.clip(np.log2(np.maximum(np.maximum(vert, np.minimum(horiz, 4 * vert)), 1.0)),
-                    0, MIP_LEVELS - 1)
+    level = np.clip(np.log2(np.maximum(np.maximum(vert, np.minimum(horiz, 4 * vert)), 1.0)), 0, MIP_LEVELS - 1)
     rows = np.arange(H) + 0.5
-    z = CAMERA_HEIGHT + (cy - rows)[:, None] * depth[None, :] / f     # (H, W) height on the wall
+    z = CAMERA_HEIGHT + (cy - rows)[:, None] * depth[None, :] / f  # (H, W) height on the wall
     tex_y = (WALL_HEIGHT - z) * TEX_RES
     wall = (z >= 0) & (z <= WALL_HEIGHT)
     img = np.zeros((H, W, 3), np.float32)
@@ -505,7 +547,7 @@ def render(world: World, pose: np.ndarray, yaw: float, size: tuple[int, int], ru
         cols = np.flatnonzero((lo == L) | ((lo + 1 == L) & (frac[0, :, 0] > 0)))
         if cols.size == 0:
             continue
-        s = 2.0 ** L
+        s = 2.0**L
         sample = _bilinear(world.mips[L], tex_y[:, cols] / s, np.broadcast_to(tex_x[cols] / s, (H, cols.size)))
         wgt = np.where(lo[cols] == L, 1 - frac[0, cols, 0], frac[0, cols, 0])
         img[:, cols] += sample * wgt[None, :, None]
@@ -548,12 +590,24 @@ def _check_replaceable(run_dir: Path) -> None:
     except OSError:
         first = ""
     if not first.startswith(MARKER):
-        raise RunError("folder exists and is not a sample written by this script",
-                       path=run_dir, hint="choose another --out or delete the folder")
+        raise RunError(
+            "folder exists and is not a sample written by this script",
+            path=run_dir,
+            hint="choose another --out or delete the folder",
+        )
 
 
-def write_run(world: World, out: Path, name: str, views: int, size: tuple[int, int], fmt: str,
-              quality: int, seed: int, progress: bool) -> tuple[Path, np.ndarray]:
+def write_run(
+    world: World,
+    out: Path,
+    name: str,
+    views: int,
+    size: tuple[int, int],
+    fmt: str,
+    quality: int,
+    seed: int,
+    progress: bool,
+) -> tuple[Path, np.ndarray]:
     run = RUNS[name]
     rng = np.random.default_rng([seed, run["stream"]])
     poses = route_poses(views, run, rng)
@@ -567,11 +621,13 @@ def write_run(world: World, out: Path, name: str, views: int, size: tuple[int, i
     for cam in CAMERAS:
         (tmp / cam).mkdir(parents=True)
     params = [cv2.IMWRITE_JPEG_QUALITY, quality] if fmt == "jpg" else [cv2.IMWRITE_PNG_COMPRESSION, 9]
-    lines = [f"{MARKER}: run {name}, seed {seed}, {views} views, one FLASER line per view",
-             f"# FLASER {LASER_BEAMS} beams from -90 to +89 deg, 1 deg apart; sensor range "
-             f"{LASER_MAX_RANGE:g} m; no return written as {LASER_NO_RETURN}",
-             "# pose = ground truth; odom = pose with simulated wheel-odometry drift",
-             f"PARAM robot_front_laser_max {LASER_NO_RETURN} sim 0"]
+    lines = [
+        f"{MARKER}: run {name}, seed {seed}, {views} views, one FLASER line per view",
+        f"# FLASER {LASER_BEAMS} beams from -90 to +89 deg, 1 deg apart; sensor range "
+        f"{LASER_MAX_RANGE:g} m; no return written as {LASER_NO_RETURN}",
+        "# pose = ground truth; odom = pose with simulated wheel-odometry drift",
+        f"PARAM robot_front_laser_max {LASER_NO_RETURN} sim 0",
+    ]
     csv = ["view,timestamp,x,y,theta"]
     for i in tqdm(range(views), desc=name, unit="view", disable=not progress):
         t = times[i]
@@ -583,8 +639,10 @@ def write_run(world: World, out: Path, name: str, views: int, size: tuple[int, i
         r = laser_scan(world, poses[i], rng)
         x, y, th = poses[i]
         ox, oy, ot = odom[i]
-        lines.append("FLASER %d %s %.6f %.6f %.6f %.6f %.6f %.6f %.6f sim %.6f" % (
-            LASER_BEAMS, " ".join(f"{v:.2f}" for v in r), x, y, th, ox, oy, ot, t, t))
+        lines.append(
+            f"FLASER {LASER_BEAMS} {' '.join(f'{v:.2f}' for v in r)} {x:.6f} {y:.6f} {th:.6f} "
+            f"{ox:.6f} {oy:.6f} {ot:.6f} {t:.6f} sim {t:.6f}"
+        )
         csv.append(f"{i},{t:.6f},{x:.6f},{y:.6f},{th:.6f}")
     (tmp / "laser.log").write_text("\n".join(lines) + "\n")
     (tmp / "poses.csv").write_text("\n".join(csv) + "\n")
@@ -610,14 +668,28 @@ def draw_map(world: World, runs: dict, path: Path, px_per_m: float = 16.0) -> No
             continue
         for x, y, th in poses:
             cv2.circle(img, px((x, y)), 2, colour, -1)
-            cv2.arrowedLine(img, px((x, y)), px((x + 0.6 * math.cos(th), y + 0.6 * math.sin(th))),
-                            colour, 1, cv2.LINE_AA, tipLength=0.4)
+            cv2.arrowedLine(
+                img,
+                px((x, y)),
+                px((x + 0.6 * math.cos(th), y + 0.6 * math.sin(th))),
+                colour,
+                1,
+                cv2.LINE_AA,
+                tipLength=0.4,
+            )
         cv2.circle(img, px(poses[0]), 6, colour, 1)
     cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, 9])
 
 
-def make_sample(out: Path, seed: int = 0, views: int = 120, image_size=(320, 240), fmt: str = "jpg",
-                quality: int = 90, progress: bool = True) -> list[Path]:
+def make_sample(
+    out: Path,
+    seed: int = 0,
+    views: int = 120,
+    image_size=(320, 240),
+    fmt: str = "jpg",
+    quality: int = 90,
+    progress: bool = True,
+) -> list[Path]:
     """Write the sample into ``out``; returns the run folders and the map written."""
     if views < 2:
         raise ConfigError(f"--views must be at least 2, got {views}", hint="e.g. --views 120")
@@ -626,10 +698,11 @@ def make_sample(out: Path, seed: int = 0, views: int = 120, image_size=(320, 240
     if not 1 <= quality <= 100:
         raise ConfigError(f"--quality must be between 1 and 100, got {quality}", hint="e.g. --quality 90")
     if min(image_size) < 16:
-        raise ConfigError(f"image size {image_size[0]}x{image_size[1]} is too small",
-                          hint="use e.g. --image-size 320x240")
+        raise ConfigError(
+            f"image size {image_size[0]}x{image_size[1]} is too small", hint="use e.g. --image-size 320x240"
+        )
     out = Path(out)
-    for name in RUNS:                      # refuse before spending time on the textures
+    for name in RUNS:  # refuse before spending time on the textures
         _check_replaceable(out / name)
     out.mkdir(parents=True, exist_ok=True)
     world = build_world(np.random.default_rng([seed, 0]))
@@ -651,21 +724,29 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="example:\n  python scripts/make_sample.py --out data_samples/floor --seed 0")
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="example:\n  python scripts/make_sample.py --out data_samples/floor --seed 0",
+    )
     p.add_argument("--out", type=Path, required=True, help="folder to write (reference/, working/, map.png)")
     p.add_argument("--seed", type=int, default=0, help="seeds the textures, routes, noise (default 0)")
     p.add_argument("--views", type=int, default=120, help="views per traversal (default 120)")
-    p.add_argument("--image-size", type=_size, default=(320, 240), metavar="WxH",
-                   help="camera image size in pixels (default 320x240)")
+    p.add_argument(
+        "--image-size",
+        type=_size,
+        default=(320, 240),
+        metavar="WxH",
+        help="camera image size in pixels (default 320x240)",
+    )
     p.add_argument("--format", choices=["jpg", "png"], default="jpg", help="image format (default jpg)")
     p.add_argument("--quality", type=int, default=90, help="JPEG quality (default 90)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
     try:
-        written = make_sample(a.out, a.seed, a.views, a.image_size, a.format, a.quality,
-                              progress=not a.quiet and sys.stderr.isatty())
+        written = make_sample(
+            a.out, a.seed, a.views, a.image_size, a.format, a.quality, progress=not a.quiet and sys.stderr.isatty()
+        )
     except BmmError as err:
         print(f"Error: {err}", file=sys.stderr)
         return err.exit_code
@@ -676,9 +757,11 @@ def main(argv=None) -> int:
         total += size
         if path.is_dir():
             n = {cam: len(list((path / cam).iterdir())) for cam in CAMERAS}
-            print(f"wrote {path}: poses.csv, laser.log ({a.views} FLASER lines), "
-                  + ", ".join(f"{cam}/ {k} .{a.format}" for cam, k in n.items())
-                  + f"  [{size / 1e6:.2f} MB]")
+            print(
+                f"wrote {path}: poses.csv, laser.log ({a.views} FLASER lines), "
+                + ", ".join(f"{cam}/ {k} .{a.format}" for cam, k in n.items())
+                + f"  [{size / 1e6:.2f} MB]"
+            )
         else:
             print(f"wrote {path}  [{size / 1e6:.2f} MB]")
     print(f"total {total / 1e6:.2f} MB")

@@ -20,6 +20,7 @@ geometric mean of each ratio over the sets.
 
     python scripts/results.py [--shared ../shared/datasets] [--out runs] [--only NAME ...]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -57,9 +58,15 @@ def find_sets(shared: Path) -> list[dict]:
                         name = name[: -len(suf)]
                         break
                 name = name.removesuffix("-corrected")
-                sets.append({"name": name, "kind": "laser", "ordered": True,
-                             "config": "configs/laser-log.yaml",
-                             "sets": [f"dataset.path={p}", "dataset.split=0.5", "evaluate.radius_m=3.0"]})
+                sets.append(
+                    {
+                        "name": name,
+                        "kind": "laser",
+                        "ordered": True,
+                        "config": "configs/laser-log.yaml",
+                        "sets": [f"dataset.path={p}", "dataset.split=0.5", "evaluate.radius_m=3.0"],
+                    }
+                )
     images = shared / "images"
     if images.is_dir():
         for d in sorted(p for p in images.iterdir() if p.is_dir()):
@@ -71,14 +78,26 @@ def find_sets(shared: Path) -> list[dict]:
             else:
                 subs = [s for s in sorted(d.iterdir()) if s.is_dir() and _images(s)]
                 if not _images(d) or len(subs) != 1:
-                    print(f"results: {d}: neither ref/ + query/ nor images with one working subfolder; skipped",
-                          file=sys.stderr)
+                    print(
+                        f"results: {d}: neither ref/ + query/ nor images with one working subfolder; skipped",
+                        file=sys.stderr,
+                    )
                     continue
                 ref, work, ordered = d, subs[0], False
-            sets.append({"name": d.name, "kind": "images", "ordered": ordered,
-                         "config": "configs/image-folders.yaml",
-                         "sets": [f"dataset.reference={ref}", f"dataset.working={work}",
-                                  f"dataset.ground_truth={gt}", f"dataset.ordered={'true' if ordered else 'false'}"]})
+            sets.append(
+                {
+                    "name": d.name,
+                    "kind": "images",
+                    "ordered": ordered,
+                    "config": "configs/image-folders.yaml",
+                    "sets": [
+                        f"dataset.reference={ref}",
+                        f"dataset.working={work}",
+                        f"dataset.ground_truth={gt}",
+                        f"dataset.ordered={'true' if ordered else 'false'}",
+                    ],
+                }
+            )
     return sets
 
 
@@ -93,13 +112,17 @@ def run_set(s: dict, run_dir: Path, bmmplace: str) -> dict:
             cmd += ["--set", item]
         t = time.perf_counter()
         proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-        if proc.returncode not in (0, 3):     # 3: finished, some input skipped
+        if proc.returncode not in (0, 3):  # 3: finished, some input skipped
             sys.stderr.write(proc.stderr)
             raise SystemExit(f"results: {s['name']}: `{' '.join(cmd)}` failed (exit {proc.returncode})")
         shutil.copyfile(run_dir / "metrics.json", run_dir / f"metrics-{prior}.json")
         out[prior] = json.loads((run_dir / "metrics.json").read_text())
-        print(f"results: {s['name']:<20} prior {prior:<8} recall@1 {_f(out[prior].get('recall_at_1'))} "
-              f"({time.perf_counter() - t:.0f} s)", file=sys.stderr, flush=True)
+        print(
+            f"results: {s['name']:<20} prior {prior:<8} recall@1 {_f(out[prior].get('recall_at_1'))} "
+            f"({time.perf_counter() - t:.0f} s)",
+            file=sys.stderr,
+            flush=True,
+        )
     out["seconds"] = time.perf_counter() - t0
     return out
 
@@ -129,13 +152,22 @@ def table_rows(sets: list[dict], results: dict) -> list[dict]:
         r = results[s["name"]]
         mu, ms = r["uniform"], r["sequence"]
         peers = mu.get("baselines") or {}
-        single = {p: peers[p]["recall_at_1"] for p in SINGLE_PEERS if p in peers and peers[p]["recall_at_1"] is not None}
+        single = {
+            p: peers[p]["recall_at_1"] for p in SINGLE_PEERS if p in peers and peers[p]["recall_at_1"] is not None
+        }
         best = max(single, key=single.get) if single else None
         seq = (ms or {}).get("baselines", {}).get("seqslam") or peers.get("seqslam")
-        row = {"set": s["name"], "kind": s["kind"], "time_ordered": s["ordered"],
-               "queries_with_truth": mu.get("n_queries_with_match"), "places": mu.get("n_places"),
-               "bmmplace": mu.get("recall_at_1"), "bmmplace_sequence": (ms or {}).get("recall_at_1"),
-               "prior_used_single": mu.get("prior_used"), "prior_used_sequence": (ms or {}).get("prior_used")}
+        row = {
+            "set": s["name"],
+            "kind": s["kind"],
+            "time_ordered": s["ordered"],
+            "queries_with_truth": mu.get("n_queries_with_match"),
+            "places": mu.get("n_places"),
+            "bmmplace": mu.get("recall_at_1"),
+            "bmmplace_sequence": (ms or {}).get("recall_at_1"),
+            "prior_used_single": mu.get("prior_used"),
+            "prior_used_sequence": (ms or {}).get("prior_used"),
+        }
         for p in SINGLE_PEERS:
             row[p] = single.get(p)
         row["best_peer"] = best
@@ -152,32 +184,61 @@ def table_rows(sets: list[dict], results: dict) -> list[dict]:
 
 
 def markdown(rows: list[dict], wall: float) -> str:
-    head = ["set", "kind", "queries", "bmmplace", "bmmplace + seq", *SINGLE_PEERS, "best peer",
-            "bmmplace / best peer", "SeqSLAM (front end)", "bmmplace + seq / SeqSLAM", "s"]
+    head = [
+        "set",
+        "kind",
+        "queries",
+        "bmmplace",
+        "bmmplace + seq",
+        *SINGLE_PEERS,
+        "best peer",
+        "bmmplace / best peer",
+        "SeqSLAM (front end)",
+        "bmmplace + seq / SeqSLAM",
+        "s",
+    ]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * 2 + ["---:"] * (len(head) - 2)) + "|"]
     for r in rows:
         seq = "–" if r["seqslam"] is None else f"{_f(r['seqslam'])} ({r['seqslam_front_end']})"
-        lines.append("| " + " | ".join([
-            r["set"], r["kind"] + (", ordered" if r["time_ordered"] else ""), str(r["queries_with_truth"]),
-            _f(r["bmmplace"]), _f(r["bmmplace_sequence"]), *[_f(r[p]) for p in SINGLE_PEERS],
-            r["best_peer"] or "–", _f(r["ratio_single"], 2) + ("×" if r["ratio_single"] is not None else ""),
-            seq, _f(r["ratio_sequence"], 2) + ("×" if r["ratio_sequence"] is not None else ""),
-            f"{r['seconds']:.0f}"]) + " |")
+        lines.append(
+            "| "
+            + " | ".join(
+                [
+                    r["set"],
+                    r["kind"] + (", ordered" if r["time_ordered"] else ""),
+                    str(r["queries_with_truth"]),
+                    _f(r["bmmplace"]),
+                    _f(r["bmmplace_sequence"]),
+                    *[_f(r[p]) for p in SINGLE_PEERS],
+                    r["best_peer"] or "–",
+                    _f(r["ratio_single"], 2) + ("×" if r["ratio_single"] is not None else ""),
+                    seq,
+                    _f(r["ratio_sequence"], 2) + ("×" if r["ratio_sequence"] is not None else ""),
+                    f"{r['seconds']:.0f}",
+                ]
+            )
+            + " |"
+        )
     g1, n1 = _gmean(r["ratio_single"] for r in rows)
     g2, n2 = _gmean(r["ratio_sequence"] for r in rows)
     lines.append("")
+
     def sets(n):
         return f"{n} set" + ("" if n == 1 else "s")
 
-    lines.append(f"Geometric mean over the sets: bmmplace / best single-view peer **{_f(g1, 2)}×** ({sets(n1)}), "
-                 f"bmmplace with the sequence prior / SeqSLAM **{_f(g2, 2)}×** ({sets(n2)}).")
+    lines.append(
+        f"Geometric mean over the sets: bmmplace / best single-view peer **{_f(g1, 2)}×** ({sets(n1)}), "
+        f"bmmplace with the sequence prior / SeqSLAM **{_f(g2, 2)}×** ({sets(n2)})."
+    )
     lines.append("")
-    lines.append("recall@1 of the working views that have a true place. bmmplace: `bmmplace run` with the "
-                 "defaults and `match.prior=uniform`; + seq: `match.prior=sequence` (time-ordered sets). Peers "
-                 "(`bmmplace.evaluation.peers`) single view; SeqSLAM on the best single-view peer's distances. "
-                 "Laser logs split at 0.5, true place within 3 m; image sets scored by their ground_truth.csv. "
-                 "A ratio against a peer of recall 0 is left out of the means. "
-                 f"Wall time {wall / 60:.1f} min (`make results`, one process at a time).")
+    lines.append(
+        "recall@1 of the working views that have a true place. bmmplace: `bmmplace run` with the "
+        "defaults and `match.prior=uniform`; + seq: `match.prior=sequence` (time-ordered sets). Peers "
+        "(`bmmplace.evaluation.peers`) single view; SeqSLAM on the best single-view peer's distances. "
+        "Laser logs split at 0.5, true place within 3 m; image sets scored by their ground_truth.csv. "
+        "A ratio against a peer of recall 0 is left out of the means. "
+        f"Wall time {wall / 60:.1f} min (`make results`, one process at a time)."
+    )
     return "\n".join(lines) + "\n"
 
 

@@ -1,4 +1,5 @@
 """Baselines against hand-computed tiny cases: cosine, Jaccard, tf-idf (L2) and the DBoW L1 score."""
+
 from __future__ import annotations
 
 import math
@@ -7,18 +8,24 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from bmmplace.evaluation.baselines import (BASELINES, baseline_scores, check_names, cosine_scores, idf_weights,
-                                jaccard_scores, tfidf_l1_scores, tfidf_scores)
 from bmmplace.errors import ConfigError, DataError
+from bmmplace.evaluation.baselines import (
+    BASELINES,
+    baseline_scores,
+    check_names,
+    cosine_scores,
+    idf_weights,
+    jaccard_scores,
+    tfidf_l1_scores,
+    tfidf_scores,
+)
 from bmmplace.evaluation.metrics import evaluate_scores, rank_places
 
 # Three places over seven bits, one query; the four scores rank the places three different ways.
 #   r0 = {2, 4, 5}   r1 = {0, 1, 2, 4, 6}   r2 = {5}   q = {2, 3, 5, 6}
-R = np.array([[0, 0, 1, 0, 1, 1, 0],
-              [1, 1, 1, 0, 1, 0, 1],
-              [0, 0, 0, 0, 0, 1, 0]])
+R = np.array([[0, 0, 1, 0, 1, 1, 0], [1, 1, 1, 0, 1, 0, 1], [0, 0, 0, 0, 0, 1, 0]])
 Q = np.array([[0, 0, 1, 1, 0, 1, 1]])
-L1, L2 = math.log(3 / 1), math.log(3 / 2)    # idf of a bit in one / two of the K = 3 places
+L1, L2 = math.log(3 / 1), math.log(3 / 2)  # idf of a bit in one / two of the K = 3 places
 
 
 def test_cosine_by_hand():
@@ -45,13 +52,13 @@ def test_idf_by_hand():
 
 
 def test_tfidf_cosine_by_hand():
-    nq = math.sqrt(2 * L2 ** 2 + 2 * L1 ** 2)                    # q: bits 2, 5 (L2) and 3, 6 (L1)
-    nr = [math.sqrt(3 * L2 ** 2), math.sqrt(3 * L1 ** 2 + 2 * L2 ** 2), L2]
-    dots = [2 * L2 ** 2, L2 ** 2 + L1 ** 2, L2 ** 2]
+    nq = math.sqrt(2 * L2**2 + 2 * L1**2)  # q: bits 2, 5 (L2) and 3, 6 (L1)
+    nr = [math.sqrt(3 * L2**2), math.sqrt(3 * L1**2 + 2 * L2**2), L2]
+    dots = [2 * L2**2, L2**2 + L1**2, L2**2]
     want = [d / (nq * n) for d, n in zip(dots, nr)]
     got = tfidf_scores(R, Q)
     np.testing.assert_allclose(got[0], want)
-    assert rank_places(got)[0].tolist() == [1, 0, 2]   # the rare shared bit 6 lifts place 1
+    assert rank_places(got)[0].tolist() == [1, 0, 2]  # the rare shared bit 6 lifts place 1
 
 
 def test_tfidf_l1_by_hand():
@@ -70,7 +77,10 @@ def test_tfidf_l1_is_dbow_l1_score():
     ref = (rng.random((9, 30)) < 0.3).astype(int)
     qry = (rng.random((5, 30)) < 0.3).astype(int)
     idf = idf_weights(ref)
-    tf = lambda x: x / x.sum()                                  # DBoW's tf: count over words in the view
+
+    def tf(x):  # DBoW's tf: count over words in the view
+        return x / x.sum()
+
     want = np.zeros((5, 9))
     for i, q in enumerate(qry):
         for j, r in enumerate(ref):

@@ -1,5 +1,6 @@
 """Tests of bmmplace.model.calibration: learnt block weights, the new-place model, the
 temperature, and true places by the reference poses."""
+
 import warnings
 
 import numpy as np
@@ -37,7 +38,7 @@ def test_learnt_weighting_downweights_a_noise_block():
     w = dict(zip(m.block_labels_, cal.block_weights))
     assert w["good"] > 2 * w["bad"]
     assert cal.learnt_objective > -1.5
-    assert np.all(m.block_weights_ == 1.0)                      # the estimator itself is untouched
+    assert np.all(m.block_weights_ == 1.0)  # the estimator itself is untouched
 
 
 def test_learnt_weights_never_lose_to_equal_weights_and_p_new_is_calibrated():
@@ -47,7 +48,7 @@ def test_learnt_weights_never_lose_to_equal_weights_and_p_new_is_calibrated():
     m = fit(X)
     cal = Calibration.fit(m, X, learn_weights=True, seed=0)
     assert cal.learnt_objective >= cal.learnt_objective_equal
-    assert cal.new_place_scale > 0                             # p_new keeps the ranking of the ratio
+    assert cal.new_place_scale > 0  # p_new keeps the ranking of the ratio
     r = Calibration.from_arrays(cal.to_arrays())
     assert np.array_equal(r.block_weights, cal.block_weights) and r.truth == "window"
     assert (r.new_place_scale, r.new_place_offset, r.temperature) == (cal.new_place_scale, cal.new_place_offset, 1.0)
@@ -73,7 +74,7 @@ def test_reference_poses_decide_true_places_so_loops_inside_the_reference_count(
     by_pose = ReferenceTruth(80, window=2, place_poses=poses, radius_m=1.5)
     by_index = ReferenceTruth(80, window=2)
     t_pose, t_idx = by_pose.true_places(np.array([45])), by_index.true_places(np.array([45]))
-    assert t_pose[0, 5] and t_pose[0, 44] and t_pose[0, 46] and not t_pose[0, 45]   # the revisit is true
+    assert t_pose[0, 5] and t_pose[0, 44] and t_pose[0, 46] and not t_pose[0, 45]  # the revisit is true
     assert not t_idx[0, 5] and t_idx[0, 43] and t_idx[0, 47]
     assert by_pose.unrelated_places(np.array([45]))[0, 20] and not by_pose.unrelated_places(np.array([45]))[0, 5]
     # Learnt weights: by index the revisit is a wrong match, so the place block (which finds it)
@@ -102,6 +103,7 @@ def route(n_views=120, n_land=300, q=0.3, dup=20, seed=0):
         vis = (pos[:, None] >= start) & (pos[:, None] < start + length)
         bits = (vis & (rng.random(vis.shape) < q)) | (rng.random(vis.shape) < 0.002)
         return sp.csr_matrix(np.repeat(bits, dup, axis=1).astype(np.uint8))
+
     work_pos = np.arange(n_views) + rng.uniform(-0.5, 0.5, n_views)
     return views(np.arange(n_views, dtype=float)), views(work_pos), np.rint(work_pos).astype(int)
 
@@ -118,11 +120,11 @@ def test_temperature_makes_held_out_confidence_calibrated():
     m = fit(ref, noise="estimated")
     plain = Calibration.fit(m, ref, seed=0)
     hot = Calibration.fit(m, ref, temperature="learnt", seed=0)
-    assert plain.temperature == 1.0 and hot.temperature > 5          # near the 20 copies per landmark
+    assert plain.temperature == 1.0 and hot.temperature > 5  # near the 20 copies per landmark
     Z = m.predict_proba(ref)
     before, right = log_loss(plain.match(m, Z, work, {}), truth)
     after, right2 = log_loss(hot.match(m, Z, work, {}), truth)
-    assert np.array_equal(right, right2)                              # uniform prior: same best places
+    assert np.array_equal(right, right2)  # uniform prior: same best places
     assert 0.2 < right.mean() < 0.9
     assert after < 0.5 * before, (before, after)
     r = Calibration.from_arrays(hot.to_arrays())
@@ -131,6 +133,7 @@ def test_temperature_makes_held_out_confidence_calibrated():
 
 def test_split_config_and_bad_settings():
     from bmmplace import config
+
     est, cal = split_config(config.defaults()["model"])
     assert est["weighting"] == "none" and cal["learn_weights"] is True
     assert set(cal) == {"learn_window", "learn_max_views", "temperature", "learn_weights"}

@@ -1,4 +1,5 @@
 """The command-line contract: exit codes and the exact ``Error:`` lines."""
+
 from __future__ import annotations
 
 import pytest
@@ -24,9 +25,11 @@ def test_unknown_config_key(tmp_path):
     cfg.write_text("dataset:\n  kind: laser-log\n  splitt: 0.5\n")
     res = invoke(["extract", "-c", str(cfg), "-o", str(tmp_path / "run")])
     assert res.exit_code == 2
-    assert res.stderr.strip() == (f"Error: {cfg}: unknown key 'dataset.splitt' (known keys under dataset: "
-                                  "ground_truth, kind, max_views, on_bad_input, ordered, path, reference, rosbag, split, "
-                                  "stride, sync_tolerance_s, working)")
+    assert res.stderr.strip() == (
+        f"Error: {cfg}: unknown key 'dataset.splitt' (known keys under dataset: "
+        "ground_truth, kind, max_views, on_bad_input, ordered, path, reference, rosbag, split, "
+        "stride, sync_tolerance_s, working)"
+    )
 
 
 def test_set_of_a_key_that_does_not_exist(tmp_path):
@@ -38,11 +41,13 @@ def test_set_of_a_key_that_does_not_exist(tmp_path):
 
 def test_missing_input_file(tmp_path):
     missing = tmp_path / "nope.log.gz"
-    res = invoke(["run", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={missing}",
-                  "-o", str(tmp_path / "run")])
+    res = invoke(
+        ["run", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={missing}", "-o", str(tmp_path / "run")]
+    )
     assert res.exit_code == 2
-    assert res.stderr.strip() == (f"Error: {missing}: dataset.path does not exist "
-                                  "(check the path given as dataset.path)")
+    assert res.stderr.strip() == (
+        f"Error: {missing}: dataset.path does not exist (check the path given as dataset.path)"
+    )
 
 
 def test_missing_required_path(tmp_path):
@@ -58,8 +63,9 @@ def test_artifact_of_the_wrong_kind(tmp_path):
     schema.write_artifact(run / "fim.h5", "model", schema.Provenance({}, {}), lambda f: None)
     res = invoke(["train-em", "-o", str(run)])
     assert res.exit_code == 1
-    assert res.stderr.strip() == (f"Error: {run / 'fim.h5'}: is a model artifact, expected fim "
-                                  "(give the fim.h5 written by `bmmplace build-fim`)")
+    assert res.stderr.strip() == (
+        f"Error: {run / 'fim.h5'}: is a model artifact, expected fim (give the fim.h5 written by `bmmplace build-fim`)"
+    )
 
 
 def test_missing_upstream_names_the_stage(tmp_path):
@@ -83,8 +89,12 @@ def test_config_show_prints_effective_config():
 
 def test_inspect_shows_kind_and_datasets(tmp_path):
     p = tmp_path / "matches.h5"
-    schema.write_artifact(p, "matches", schema.Provenance({"a": 1}, {"model.h5": "abc"}),
-                          lambda f: f.create_dataset("confidence", data=[0.5, 0.25]))
+    schema.write_artifact(
+        p,
+        "matches",
+        schema.Provenance({"a": 1}, {"model.h5": "abc"}),
+        lambda f: f.create_dataset("confidence", data=[0.5, 0.25]),
+    )
     res = invoke(["inspect", str(p)])
     assert res.exit_code == 0
     assert "kind:            matches" in res.output

@@ -1,4 +1,5 @@
 """Sensor combinations: the subset plan, and the table of a real (small) run."""
+
 from __future__ import annotations
 
 import csv
@@ -9,17 +10,16 @@ import pytest
 from click.testing import CliRunner
 
 from bmmplace.cli import cli
-from bmmplace.evaluation.combinations import choose_queries, plan_subsets, read_combinations, subset_name
 from bmmplace.errors import ConfigError
-
+from bmmplace.evaluation.combinations import choose_queries, plan_subsets, read_combinations, subset_name
 from conftest import CAMPUS, INTEL
-
 
 LASER = ["laser/boundary", "laser/hu", "laser/lines", "laser/polar", "laser/ranges"]
 ALL = ["camera1/sift", "camera2/sift", *LASER]
 
 
 # --------------------------------------------------------------------------- the plan
+
 
 def test_auto_plan_for_two_cameras_and_a_laser():
     subs = plan_subsets(ALL)
@@ -71,7 +71,7 @@ def test_subset_names():
 
 def test_choose_queries():
     truth = np.zeros((12, 4), bool)
-    truth[6:, 0] = True                         # only views 6..11 have a true place
+    truth[6:, 0] = True  # only views 6..11 have a true place
     assert choose_queries(12, truth) == [7, 9, 11]
     assert choose_queries(3, None) == [0, 1, 2]
     assert choose_queries(5, None, ["b", "3", 0], query_ids=["a", "b", "c", "d", "e"]) == [1, 3, 0]
@@ -82,6 +82,7 @@ def test_choose_queries():
 
 
 # --------------------------------------------------------------------------- real runs
+
 
 def _run(args):
     res = CliRunner().invoke(cli, args)
@@ -94,8 +95,23 @@ def intel_run(tmp_path_factory):
     if not INTEL.exists():
         pytest.skip(f"{INTEL} is not available")
     out = tmp_path_factory.mktemp("intel") / "run"
-    _run(["run", "-q", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={INTEL}",
-          "--set", "dataset.max_views=200", "--set", "binarise.laser.polar.enabled=true", "-o", str(out), "--combinations"])
+    _run(
+        [
+            "run",
+            "-q",
+            "-c",
+            "configs/laser-log.yaml",
+            "--set",
+            f"dataset.path={INTEL}",
+            "--set",
+            "dataset.max_views=200",
+            "--set",
+            "binarise.laser.polar.enabled=true",
+            "-o",
+            str(out),
+            "--combinations",
+        ]
+    )
     return out
 
 
@@ -117,7 +133,7 @@ def test_table_has_one_row_per_subset_and_baseline(intel_run):
     # The raw-data peers of a laser log (evaluate.peers: null), after the FIM baselines, on no FIM rows.
     peer_rows = [r for r in rows if r["method"] == "peer"]
     assert [r["name"].split(" ")[0] for r in peer_rows] == ["scancontext", "range-hist", "d2", "seqslam"]
-    assert rows[-len(peer_rows):] == peer_rows and all(r["blocks"] == "" for r in peer_rows)
+    assert rows[-len(peer_rows) :] == peer_rows and all(r["blocks"] == "" for r in peer_rows)
     for r in rows:
         assert r["status"] in ("ok", "from run"), r
         for k in ("recall_at_1", "recall_at_5", "recall_at_10", "auc_pr", "recall_at_100_precision"):
@@ -147,8 +163,24 @@ def test_full_set_row_is_the_run(intel_run):
 def test_subset_row_equals_a_run_on_those_blocks(intel_run, tmp_path):
     """A combination row is what train-em, match and evaluate give with fim.blocks set to it."""
     out = tmp_path / "ranges"
-    _run(["run", "-q", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={INTEL}",
-          "--set", "dataset.max_views=200", "--set", "binarise.laser.polar.enabled=true", "--set", "fim.blocks=[laser/ranges]", "-o", str(out)])
+    _run(
+        [
+            "run",
+            "-q",
+            "-c",
+            "configs/laser-log.yaml",
+            "--set",
+            f"dataset.path={INTEL}",
+            "--set",
+            "dataset.max_views=200",
+            "--set",
+            "binarise.laser.polar.enabled=true",
+            "--set",
+            "fim.blocks=[laser/ranges]",
+            "-o",
+            str(out),
+        ]
+    )
     metrics = json.loads((out / "metrics.json").read_text())
     row = next(r for r in _csv(intel_run) if r["name"] == "laser/ranges" and r["method"] == "mixture")
     for k in ("recall_at_1", "recall_at_5", "auc_pr", "recall_at_100_precision"):
@@ -180,35 +212,79 @@ def test_stored_arrays(intel_run):
 @pytest.mark.slow
 def test_explicit_units_and_per_subset_baselines_rerun_only_evaluate(intel_run, tmp_path):
     import shutil
+
     run = tmp_path / "copy"
     shutil.copytree(intel_run, run)
-    res = CliRunner().invoke(cli, ["run", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={INTEL}",
-                                   "--set", "dataset.max_views=200", "--set", "binarise.laser.polar.enabled=true", "-o", str(run), "--combinations",
-                                   "--set", "evaluate.combination_blocks=[laser/lines, laser/polar]",
-                                   "--set", "evaluate.baselines_per_subset=true",
-                                   "--set", "evaluate.baselines=[jaccard]"])
+    res = CliRunner().invoke(
+        cli,
+        [
+            "run",
+            "-c",
+            "configs/laser-log.yaml",
+            "--set",
+            f"dataset.path={INTEL}",
+            "--set",
+            "dataset.max_views=200",
+            "--set",
+            "binarise.laser.polar.enabled=true",
+            "-o",
+            str(run),
+            "--combinations",
+            "--set",
+            "evaluate.combination_blocks=[laser/lines, laser/polar]",
+            "--set",
+            "evaluate.baselines_per_subset=true",
+            "--set",
+            "evaluate.baselines=[jaccard]",
+        ],
+    )
     assert res.exit_code == 0, res.output
     for stage in ("extract", "binarise", "build-fim", "train-em", "match"):
         assert f"  {stage:<10} up to date" in res.stderr
     assert "  evaluate   up to date" not in res.stderr
     rows = [r for r in _csv(run) if r["method"] != "peer"]
     assert [(r["name"], r["method"]) for r in rows] == [
-        ("laser/lines", "mixture"), ("laser/polar", "mixture"), ("laser/lines+polar", "mixture"),
-        ("jaccard (laser/lines)", "jaccard"), ("jaccard (laser/polar)", "jaccard"),
-        ("jaccard (laser/lines+polar)", "jaccard"), ("jaccard (laser)", "jaccard")]
+        ("laser/lines", "mixture"),
+        ("laser/polar", "mixture"),
+        ("laser/lines+polar", "mixture"),
+        ("jaccard (laser/lines)", "jaccard"),
+        ("jaccard (laser/polar)", "jaccard"),
+        ("jaccard (laser/lines+polar)", "jaccard"),
+        ("jaccard (laser)", "jaccard"),
+    ]
 
 
 @pytest.mark.slow
 def test_bad_baseline_name_is_a_usage_error(intel_run, tmp_path):
     import shutil
+
     run = tmp_path / "copy"
     shutil.copytree(intel_run, run)
-    res = CliRunner().invoke(cli, ["evaluate", "-q", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={INTEL}",
-                                   "--set", "dataset.max_views=200", "--set", "binarise.laser.polar.enabled=true", "-o", str(run), "--combinations",
-                                   "--set", "evaluate.baselines=[cosine, bm25]"])
+    res = CliRunner().invoke(
+        cli,
+        [
+            "evaluate",
+            "-q",
+            "-c",
+            "configs/laser-log.yaml",
+            "--set",
+            f"dataset.path={INTEL}",
+            "--set",
+            "dataset.max_views=200",
+            "--set",
+            "binarise.laser.polar.enabled=true",
+            "-o",
+            str(run),
+            "--combinations",
+            "--set",
+            "evaluate.baselines=[cosine, bm25]",
+        ],
+    )
     assert res.exit_code == 2
-    assert res.stderr.strip() == ("Error: config: evaluate.baselines names 'bm25', which is not a baseline "
-                                  "(choose from cosine, jaccard, tfidf, tfidf-l1)")
+    assert res.stderr.strip() == (
+        "Error: config: evaluate.baselines names 'bm25', which is not a baseline "
+        "(choose from cosine, jaccard, tfidf, tfidf-l1)"
+    )
 
 
 @pytest.mark.slow
@@ -216,16 +292,38 @@ def test_campus_one_camera(tmp_path):
     if not CAMPUS.exists():
         pytest.skip(f"{CAMPUS} is not available")
     out = tmp_path / "campus"
-    _run(["run", "-q", "-c", "configs/image-folders.yaml", "--set", f"dataset.reference={CAMPUS}",
-          "--set", f"dataset.working={CAMPUS / 'holdout'}", "--set", f"dataset.ground_truth={CAMPUS / 'ground_truth.csv'}",
-          "-o", str(out), "--combinations"])
+    _run(
+        [
+            "run",
+            "-q",
+            "-c",
+            "configs/image-folders.yaml",
+            "--set",
+            f"dataset.reference={CAMPUS}",
+            "--set",
+            f"dataset.working={CAMPUS / 'holdout'}",
+            "--set",
+            f"dataset.ground_truth={CAMPUS / 'ground_truth.csv'}",
+            "-o",
+            str(out),
+            "--combinations",
+        ]
+    )
     rows = _csv(out)
-    assert [r["name"] for r in rows] == ["camera1", "cosine (camera1)", "jaccard (camera1)", "tfidf (camera1)",
-                                         "tfidf-l1 (camera1)", "sad (raw data)", "bow (raw data)"]
+    assert [r["name"] for r in rows] == [
+        "camera1",
+        "cosine (camera1)",
+        "jaccard (camera1)",
+        "tfidf (camera1)",
+        "tfidf-l1 (camera1)",
+        "sad (raw data)",
+        "bow (raw data)",
+    ]
     assert all(int(r["n_queries"]) == 5 for r in rows)
 
 
 # --------------------------------------------------------------------------- failures
+
 
 def _tiny_run(run):
     import scipy.sparse as sp
@@ -233,17 +331,22 @@ def _tiny_run(run):
     from bmmplace import schema
 
     rng = np.random.default_rng(0)
-    fim = sp.csr_matrix(rng.random((12, 6)) < 0.4)          # 12 bits x 6 places
-    work = sp.csr_matrix(rng.random((12, 4)) < 0.4)         # the same rows x 4 queries
+    fim = sp.csr_matrix(rng.random((12, 6)) < 0.4)  # 12 bits x 6 places
+    work = sp.csr_matrix(rng.random((12, 4)) < 0.4)  # the same rows x 4 queries
     blocks = ["laser/lines"] * 6 + ["laser/boundary"] * 6
 
     def fill_fim(f):
         schema.write_csr(f, "fim", fim)
         schema.write_csr(f, "working", work)
-        for key, values in (("sensor", ["laser"] * 12), ("feature_type", [b.split("/")[1] for b in blocks]),
-                            ("feature_name", [f"bit {i}" for i in range(12)]), ("feature_block", blocks),
-                            ("block_names", ["laser/boundary", "laser/lines"]),
-                            ("place_ids", [str(i) for i in range(6)]), ("query_ids", [str(i) for i in range(4)])):
+        for key, values in (
+            ("sensor", ["laser"] * 12),
+            ("feature_type", [b.split("/")[1] for b in blocks]),
+            ("feature_name", [f"bit {i}" for i in range(12)]),
+            ("feature_block", blocks),
+            ("block_names", ["laser/boundary", "laser/lines"]),
+            ("place_ids", [str(i) for i in range(6)]),
+            ("query_ids", [str(i) for i in range(4)]),
+        ):
             schema.write_strings(f, key, values)
 
     def fill_matches(g):

@@ -16,7 +16,7 @@ def test_defaults_documented_every_key_has_a_comment():
         if not stripped or stripped.startswith("#"):
             continue
         key, _, rest = stripped.partition(":")
-        if rest.strip() == "":     # a section header
+        if rest.strip() == "":  # a section header
             continue
         assert "#" in rest, f"undocumented key: {line!r}"
 
@@ -32,15 +32,18 @@ def test_int_for_float_key_is_coerced():
     assert config.load(None, ["dataset.split=1"])["dataset"]["split"] == 1.0
 
 
-@pytest.mark.parametrize("item, message", [
-    ("model.nope=1", "unknown key 'model.nope'"),
-    ("nope=1", "unknown key 'nope'"),
-    ("dataset.split=abc", "dataset.split must be a number"),
-    ("model.method=xyz", "model.method must be one of em, vb"),
-    ("model.n_components=many", "model.n_components must be a number or one of views, bic"),
-    ("dataset.stride=1.5", "dataset.stride must be an integer"),
-    ("noequals", "is not KEY=VALUE"),
-])
+@pytest.mark.parametrize(
+    "item, message",
+    [
+        ("model.nope=1", "unknown key 'model.nope'"),
+        ("nope=1", "unknown key 'nope'"),
+        ("dataset.split=abc", "dataset.split must be a number"),
+        ("model.method=xyz", "model.method must be one of em, vb"),
+        ("model.n_components=many", "model.n_components must be a number or one of views, bic"),
+        ("dataset.stride=1.5", "dataset.stride must be an integer"),
+        ("noequals", "is not KEY=VALUE"),
+    ],
+)
 def test_bad_set_is_a_config_error(item, message):
     with pytest.raises(ConfigError, match=message):
         config.load(None, [item])
@@ -90,6 +93,7 @@ def test_committed_default_yaml_is_the_schema_printed():
 
 def yaml_load(text):
     import yaml
+
     return yaml.safe_load(text)
 
 
@@ -100,12 +104,15 @@ def test_section_defaults_fill_a_partial_section_from_the_schema():
     assert laser["hu"]["invariants"] == 4 and laser["lines"]["counts"] == [1, 2, 3]
 
 
-@pytest.mark.parametrize("item, message", [
-    ("binarise.laser.hu.enabled=maybe", "binarise.laser.hu.enabled must be true or false, not 'maybe'"),
-    ("evaluate.recall_ks=[1, x]", "evaluate.recall_ks must be a list of integers, not list"),
-    ("model.max_iter=", "model.max_iter must be an integer, not null None"),
-    ("dataset.max_views=lots", "dataset.max_views must be an integer or null, not str 'lots'"),
-])
+@pytest.mark.parametrize(
+    "item, message",
+    [
+        ("binarise.laser.hu.enabled=maybe", "binarise.laser.hu.enabled must be true or false, not 'maybe'"),
+        ("evaluate.recall_ks=[1, x]", "evaluate.recall_ks must be a list of integers, not list"),
+        ("model.max_iter=", "model.max_iter must be an integer, not null None"),
+        ("dataset.max_views=lots", "dataset.max_views must be an integer or null, not str 'lots'"),
+    ],
+)
 def test_schema_types_every_key(item, message):
     with pytest.raises(ConfigError, match=message.replace("[", r"\[")):
         config.load(None, [item])
@@ -122,12 +129,14 @@ def test_relative_paths_in_a_config_file_resolve_against_its_folder(tmp_path, mo
     (tmp_path / "cfgs").mkdir()
     (tmp_path / "elsewhere").mkdir()
     c = tmp_path / "cfgs" / "c.yaml"
-    c.write_text("dataset:\n  path: data/x.log\n  reference: /abs/ref\n  ground_truth: ../gt.csv\n"
-                 "match:\n  prior_file: prior.csv\n")
+    c.write_text(
+        "dataset:\n  path: data/x.log\n  reference: /abs/ref\n  ground_truth: ../gt.csv\n"
+        "match:\n  prior_file: prior.csv\n"
+    )
     monkeypatch.chdir(tmp_path / "elsewhere")
     cfg = config.load(c, ["dataset.working=work"])
     assert cfg["dataset"]["path"] == str(tmp_path / "cfgs" / "data" / "x.log")
     assert cfg["dataset"]["reference"] == "/abs/ref"
     assert cfg["dataset"]["ground_truth"] == str(tmp_path / "gt.csv")
     assert cfg["match"]["prior_file"] == str(tmp_path / "cfgs" / "prior.csv")
-    assert cfg["dataset"]["working"] == "work"            # --set: as given, against the working directory
+    assert cfg["dataset"]["working"] == "work"  # --set: as given, against the working directory

@@ -1,4 +1,5 @@
 """Dataset layouts: laser-log split, image folders, and the multi-sensor ``sequences`` layout."""
+
 from __future__ import annotations
 
 import cv2
@@ -6,9 +7,8 @@ import numpy as np
 import pytest
 
 from bmmplace import config
-from bmmplace.io.datasets import list_input_files, load_dataset
 from bmmplace.errors import ConfigError, DataError
-
+from bmmplace.io.datasets import list_input_files, load_dataset
 from conftest import INTEL, need
 
 
@@ -59,8 +59,11 @@ def test_sequences_pair_images_and_scans_by_time(tmp_path):
     d = load_dataset(cfg)
     assert d.reference.ids == ["0", "1", "2", "3"]
     assert sorted(d.reference.cameras) == ["camera1", "camera2"]
-    assert [p.name for p in d.working.cameras["camera2"]] == ["00100.000000.png", "00100.500000.png",
-                                                              "00101.000000.png"]
+    assert [p.name for p in d.working.cameras["camera2"]] == [
+        "00100.000000.png",
+        "00100.500000.png",
+        "00101.000000.png",
+    ]
     assert d.working.laser.ranges.shape == (3, 180)
     files = list_input_files(cfg["dataset"])
     assert len(files) == 2 * (1 + 1) + 2 * 4 + 2 * 3
@@ -94,7 +97,7 @@ def _sequence(folder, view_times, image_times):
     cam = folder / "camera1"
     cam.mkdir()
     for t in image_times:
-        (cam / f"{t:012.6f}.png").write_bytes(b"")      # pairing looks at names only
+        (cam / f"{t:012.6f}.png").write_bytes(b"")  # pairing looks at names only
 
 
 def test_a_gap_in_a_camera_stream_leaves_those_views_without_an_image(tmp_path, caplog):
@@ -105,19 +108,27 @@ def test_a_gap_in_a_camera_stream_leaves_those_views_without_an_image(tmp_path, 
     _sequence(tmp_path / "work", times, [0.02, 0.5, 1.0])
     d = load_dataset(_cfg(kind="sequences", reference=tmp_path / "ref", working=tmp_path / "work"))
     work = d.working.cameras["camera1"]
-    assert [p.name if p else None for p in work] == ["00000.020000.png", "00000.500000.png", "00001.000000.png",
-                                                     None, None, None]
+    assert [p.name if p else None for p in work] == [
+        "00000.020000.png",
+        "00000.500000.png",
+        "00001.000000.png",
+        None,
+        None,
+        None,
+    ]
     assert all(p is not None for p in d.reference.cameras["camera1"])
     assert d.stats["unsynced_working_camera1"] == 3 and d.stats["unsynced_reference_camera1"] == 0
     assert "3 of 6 views have no camera1 frame" in caplog.text
     # null: no limit (the old nearest-in-time pairing)
-    d = load_dataset(_cfg(kind="sequences", reference=tmp_path / "ref", working=tmp_path / "work",
-                          sync_tolerance_s="null"))
+    d = load_dataset(
+        _cfg(kind="sequences", reference=tmp_path / "ref", working=tmp_path / "work", sync_tolerance_s="null")
+    )
     assert [p.name for p in d.working.cameras["camera1"]][3:] == ["00001.000000.png"] * 3
     assert d.stats["unsynced_working_camera1"] == 0
     # a tighter tolerance also drops the 0.02 s frame of view 0
-    d = load_dataset(_cfg(kind="sequences", reference=tmp_path / "ref", working=tmp_path / "work",
-                          sync_tolerance_s=0.01))
+    d = load_dataset(
+        _cfg(kind="sequences", reference=tmp_path / "ref", working=tmp_path / "work", sync_tolerance_s=0.01)
+    )
     assert d.working.cameras["camera1"][0] is None and d.stats["unsynced_working_camera1"] == 4
 
 

@@ -1,4 +1,5 @@
 """End to end: the whole pipeline on a slice of the real Intel log and on the shipped sample."""
+
 from __future__ import annotations
 
 import json
@@ -9,14 +10,20 @@ from click.testing import CliRunner
 
 from bmmplace import schema
 from bmmplace.cli import cli
-
 from conftest import INTEL, SAMPLE, need
 
 # Whole runs on a real log and on the 2 x 120-view sample: minutes, not seconds (`make test-fast` skips them).
 pytestmark = pytest.mark.slow
 
-METRIC_KEYS = ("recall_at_1", "auc_pr", "recall_at_100_precision", "n_queries", "n_queries_with_match",
-               "n_places", "radius_m")
+METRIC_KEYS = (
+    "recall_at_1",
+    "auc_pr",
+    "recall_at_100_precision",
+    "n_queries",
+    "n_queries_with_match",
+    "n_places",
+    "radius_m",
+)
 
 
 def _run(args):
@@ -27,8 +34,18 @@ def _run(args):
 
 def test_intel_slice(tmp_path):
     run = tmp_path / "intel"
-    _run(["-c", "configs/laser-log.yaml", "--set", f"dataset.path={need(INTEL)}",
-          "--set", "dataset.max_views=300", "-o", str(run)])
+    _run(
+        [
+            "-c",
+            "configs/laser-log.yaml",
+            "--set",
+            f"dataset.path={need(INTEL)}",
+            "--set",
+            "dataset.max_views=300",
+            "-o",
+            str(run),
+        ]
+    )
     m = json.loads((run / "metrics.json").read_text())
     for key in METRIC_KEYS:
         assert key in m
@@ -45,9 +62,9 @@ def test_intel_slice(tmp_path):
         assert {"lines", "boundary", "hu", "ranges"} <= set(f["feature_type"].asstr()[()])
         place_poses = f["place_poses"][()]
     with schema.open_artifact(run / "features.h5", "features") as f:
-        np.testing.assert_array_equal(place_poses, f["reference/poses"][()])     # the reference poses
+        np.testing.assert_array_equal(place_poses, f["reference/poses"][()])  # the reference poses
     with schema.open_artifact(run / "model.h5", "model") as f:
-        assert f["calibration/truth"].asstr()[0] == "poses"          # train-em calibrated by them
+        assert f["calibration/truth"].asstr()[0] == "poses"  # train-em calibrated by them
     # Laser place recognition on real scans is far better than chance (1 / 150).
     assert m["recall_at_1"] > 0.15
 

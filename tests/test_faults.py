@@ -7,6 +7,7 @@ a hook in the code.  After a fault every ``.h5`` under a final name must open as
 artifact of its kind, and a resumed ``run`` must end with the same results as an uninterrupted
 one (``matches.h5`` ``log_posterior``; ``features.h5`` dataset by dataset).
 """
+
 from __future__ import annotations
 
 import math
@@ -35,8 +36,17 @@ def bmm(*args: str) -> list[str]:
 
 
 def killian_args(run: Path) -> list[str]:
-    return ["run", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={need(KILLIAN)}",
-            "--set", "dataset.max_views=2400", "-o", str(run)]
+    return [
+        "run",
+        "-c",
+        "configs/laser-log.yaml",
+        "--set",
+        f"dataset.path={need(KILLIAN)}",
+        "--set",
+        "dataset.max_views=2400",
+        "-o",
+        str(run),
+    ]
 
 
 def corridor_log(path: Path, n: int = 24) -> Path:
@@ -83,9 +93,11 @@ def log_posterior(run: Path) -> np.ndarray:
 def datasets(path: Path) -> dict:
     out = {}
     with h5py.File(path, "r") as f:
+
         def visit(name, obj):
             if isinstance(obj, h5py.Dataset):
                 out[name] = obj.asstr()[()] if obj.dtype.kind == "O" else obj[()]
+
         f.visititems(visit)
         out["@attrs"] = {k: v for k, v in f.attrs.items() if k != "created"}
     return out
@@ -126,6 +138,7 @@ def killian_reference(tmp_path_factory):
 
 # --------------------------------------------------------------------------- SIGKILL
 
+
 @pytest.mark.slow
 @pytest.mark.parametrize("stage, after", [("binarise", 0.0), ("train-em", 0.1), ("match", 0.0), ("evaluate", 0.0)])
 def test_sigkill_during_a_stage_then_resume(killian_reference, tmp_path, stage, after):
@@ -135,13 +148,13 @@ def test_sigkill_during_a_stage_then_resume(killian_reference, tmp_path, stage, 
     order = [s.name for s in pipeline.STAGES]
     done = [s.filename for s in pipeline.STAGES[: order.index(stage)]]
     assert set(done) <= set(present)
-    if stage == "train-em":                    # train-em takes about a second here: killed inside it
+    if stage == "train-em":  # train-em takes about a second here: killed inside it
         assert "model.h5" not in present
     first_missing = next(s.name for s in pipeline.STAGES if s.filename not in present)
     res = subprocess.run(bmm(*killian_args(run)), cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     ran = RUNNING.findall(res.stderr)
-    assert ran[0] == first_missing, res.stderr      # resumes at the first incomplete stage
+    assert ran[0] == first_missing, res.stderr  # resumes at the first incomplete stage
     assert check_run_dir(run) == sorted(FILES)
     np.testing.assert_array_equal(log_posterior(run), log_posterior(killian_reference))
 
@@ -149,12 +162,21 @@ def test_sigkill_during_a_stage_then_resume(killian_reference, tmp_path, stage, 
 @pytest.mark.slow
 def test_sigkill_during_extract_resumes_from_checkpoints(tmp_path):
     campus = need(CAMPUS)
-    args = ["extract", "-c", "configs/image-folders.yaml", "--set", f"dataset.reference={campus}",
-            "--set", f"dataset.working={campus / 'holdout'}", "--set", "extract.vision.n_features=60",
-            "--set", "extract.chunk_size=2"]
+    args = [
+        "extract",
+        "-c",
+        "configs/image-folders.yaml",
+        "--set",
+        f"dataset.reference={campus}",
+        "--set",
+        f"dataset.working={campus / 'holdout'}",
+        "--set",
+        "extract.vision.n_features=60",
+        "--set",
+        "extract.chunk_size=2",
+    ]
     run, whole = tmp_path / "run", tmp_path / "whole"
-    proc = subprocess.Popen(bmm(*args, "-o", str(run)), cwd=ROOT, stderr=subprocess.DEVNULL,
-                            stdout=subprocess.DEVNULL)
+    proc = subprocess.Popen(bmm(*args, "-o", str(run)), cwd=ROOT, stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
     deadline = time.monotonic() + 60
     try:
         while time.monotonic() < deadline and proc.poll() is None:
@@ -172,7 +194,7 @@ def test_sigkill_during_extract_resumes_from_checkpoints(tmp_path):
     res = subprocess.run(bmm(*args, "-o", str(run)), cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert res.stderr.count("from checkpoint") >= len(done), res.stderr
-    assert not list(run.glob(".partial/extract-*"))            # cleaned up once features.h5 is written
+    assert not list(run.glob(".partial/extract-*"))  # cleaned up once features.h5 is written
     res = subprocess.run(bmm(*args, "-q", "-o", str(whole)), cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert_same_datasets(run / "features.h5", whole / "features.h5")
@@ -180,14 +202,16 @@ def test_sigkill_during_extract_resumes_from_checkpoints(tmp_path):
 
 # --------------------------------------------------------------------------- concurrency
 
+
 @pytest.mark.slow
 def test_two_runs_on_one_run_dir_never_both_write(killian_reference, tmp_path):
     # The second run starts once the first has taken the lock and is running a stage, so the
     # two overlap for certain: RunLock (no wait) must refuse the second, and the first finishes
     # as if alone.
     run = tmp_path / "run"
-    first = subprocess.Popen(bmm(*killian_args(run)), cwd=ROOT, stderr=subprocess.PIPE,
-                             stdout=subprocess.DEVNULL, text=True)
+    first = subprocess.Popen(
+        bmm(*killian_args(run)), cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True
+    )
     seen = []
     for line in first.stderr:
         seen.append(line)
@@ -199,18 +223,21 @@ def test_two_runs_on_one_run_dir_never_both_write(killian_reference, tmp_path):
     first.stderr.close()
     assert first.wait(timeout=300) == 0, "".join(seen)
     assert second.returncode == 1, second.stderr
-    assert second.stderr.strip() == (f"Error: {run}: run directory is in use by process {first.pid} "
-                                     "(wait for it to finish, or use another -o/--out)")
+    assert second.stderr.strip() == (
+        f"Error: {run}: run directory is in use by process {first.pid} (wait for it to finish, or use another -o/--out)"
+    )
     assert check_run_dir(run) == sorted(FILES)
     np.testing.assert_array_equal(log_posterior(run), log_posterior(killian_reference))
 
 
 # --------------------------------------------------------------------------- disk full, read-only
 
+
 def _fsize_limit(n: int):
     def apply():
         # CPython ignores SIGXFSZ, so a write past the limit fails with EFBIG, as on a full disk.
         resource.setrlimit(resource.RLIMIT_FSIZE, (n, n))
+
     return apply
 
 
@@ -229,22 +256,31 @@ def test_disk_full_is_one_clean_error_and_keeps_previous_artifacts(tmp_path, lim
     args, run = _small_run(tmp_path)
     before = {name: pipeline.artifact_key(run / name) for name in FILES}
     sizes = sorted((run / name).stat().st_size for name in FILES if name.endswith(".h5"))
-    n = 2048 if limit == "tiny" else sizes[-1] // 2     # the smaller artifacts still fit
+    n = 2048 if limit == "tiny" else sizes[-1] // 2  # the smaller artifacts still fit
     assert limit == "tiny" or sizes[0] < n
     # Another config value: every stage reruns and writes again.
-    res = subprocess.run(bmm(*args, "-q", "--set", "extract.laser.hist_bins=31"), cwd=ROOT, capture_output=True,
-                         text=True, timeout=120, preexec_fn=_fsize_limit(n))
+    res = subprocess.run(
+        bmm(*args, "-q", "--set", "extract.laser.hist_bins=31"),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        preexec_fn=_fsize_limit(n),
+    )
     assert res.returncode == 1, res.stderr
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("Error: "), res.stderr
-    assert re.fullmatch(rf"Error: {re.escape(str(run))}/\S+: cannot write (artifact|checkpoint|file): File too large "
-                        r"\(check free disk space and that the run directory is writable\)", lines[0]), lines[0]
+    assert re.fullmatch(
+        rf"Error: {re.escape(str(run))}/\S+: cannot write (artifact|checkpoint|file): File too large "
+        r"\(check free disk space and that the run directory is writable\)",
+        lines[0],
+    ), lines[0]
     assert not list(run.rglob("*.tmp"))
     check_run_dir(run)
     after = {name: pipeline.artifact_key(run / name) for name in FILES}
     changed = [name for name in FILES if after[name] != before[name]]
-    assert len(changed) < len(FILES)                   # at least the failed stage kept its old artifact
-    for name in FILES:                                  # each is either the old one or a complete new one
+    assert len(changed) < len(FILES)  # at least the failed stage kept its old artifact
+    for name in FILES:  # each is either the old one or a complete new one
         assert after[name] is not None, name
 
 
@@ -252,15 +288,22 @@ def test_disk_full_is_one_clean_error_and_keeps_previous_artifacts(tmp_path, lim
 def test_read_only_run_dir(tmp_path):
     args, run = _small_run(tmp_path)
     before = {name: (run / name).read_bytes() for name in FILES}
-    script = (f"mount --bind {run} {run} && mount -o remount,bind,ro {run} && exec \"$@\"")
+    script = f'mount --bind {run} {run} && mount -o remount,bind,ro {run} && exec "$@"'
     probe = subprocess.run(["unshare", "-m", "sh", "-c", script, "sh", "true"], capture_output=True, text=True)
     if probe.returncode != 0:
         pytest.skip(f"cannot make a read-only bind mount here: {probe.stderr.strip()}")
-    res = subprocess.run(["unshare", "-m", "sh", "-c", script, "sh", *bmm(*args, "-q", "--force")],
-                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        ["unshare", "-m", "sh", "-c", script, "sh", *bmm(*args, "-q", "--force")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 1, res.stderr
-    assert res.stderr.strip() == (f"Error: {run / '.lock'}: cannot create the run directory's lock: "
-                                  "Read-only file system (check that the run directory is writable)")
+    assert res.stderr.strip() == (
+        f"Error: {run / '.lock'}: cannot create the run directory's lock: "
+        "Read-only file system (check that the run directory is writable)"
+    )
     assert {name: (run / name).read_bytes() for name in FILES} == before
 
 
@@ -268,9 +311,15 @@ def test_run_dir_that_is_a_file(tmp_path):
     log = corridor_log(tmp_path / "corridor.log")
     target = tmp_path / "not-a-dir"
     target.write_text("x")
-    res = subprocess.run(bmm("run", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={log}",
-                             "-o", str(target)), cwd=ROOT, capture_output=True, text=True, timeout=60)
+    res = subprocess.run(
+        bmm("run", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={log}", "-o", str(target)),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert res.returncode == 2
-    assert res.stderr.strip() == (f"Error: Invalid value for '-o' / '--out': Directory '{target}' is a file. "
-                                  "(see `bmmplace run --help`)")
+    assert res.stderr.strip() == (
+        f"Error: Invalid value for '-o' / '--out': Directory '{target}' is a file. (see `bmmplace run --help`)"
+    )
     assert target.read_text() == "x"

@@ -7,7 +7,6 @@ from scipy.spatial.distance import cdist
 
 from bmmplace.errors import ConfigError, DataError
 from bmmplace.features.featuredb import FeatureDatabase, binarise_descriptors
-
 from conftest import CAMPUS
 
 
@@ -67,16 +66,16 @@ def test_same_frame_descriptors_never_alias_each_other():
     x = np.array([[0.0, 0.0], [0.01, 0.0]], np.float32)
     db = FeatureDatabase(1.0, 1.0)
     ids = db.build([x, x[:1]])
-    assert ids[0].tolist() == [0, 1]          # two entries, although 0.01 apart
-    assert ids[1].tolist() == [0]             # the next frame's copy is an alias of entry 0
+    assert ids[0].tolist() == [0, 1]  # two entries, although 0.01 apart
+    assert ids[1].tolist() == [0]  # the next frame's copy is an alias of entry 0
 
 
 def test_ratio_test_rejects_ambiguous_matches():
     frame0 = np.array([[0.0, 0.0], [2.0, 0.0]])
     db = FeatureDatabase(5.0, 0.8)
     ids = db.build([frame0, np.array([[1.0, 0.0], [0.1, 0.0]])])
-    assert ids[1][0] == 2                     # equidistant from both entries: new entry
-    assert ids[1][1] == 0                     # clearly nearest entry 0: alias
+    assert ids[1][0] == 2  # equidistant from both entries: new entry
+    assert ids[1][1] == 0  # clearly nearest entry 0: alias
 
 
 def test_match_uses_the_same_rule_and_never_adds_entries():
@@ -129,8 +128,7 @@ def test_bad_parameters_are_config_errors():
 
 
 def cfg(**kw):
-    c = {"match_distance": 1.5, "ratio": 0.8, "min_views": 1, "max_view_fraction": 1.0,
-         "pca_dim": None}
+    c = {"match_distance": 1.5, "ratio": 0.8, "min_views": 1, "max_view_fraction": 1.0, "pca_dim": None}
     c.update(kw)
     return c
 
@@ -138,7 +136,7 @@ def cfg(**kw):
 def test_binarise_bits_follow_the_build_and_working_views_add_nothing():
     ref = clustered_frames(7)
     work = clustered_frames(8, n_frames=5)
-    ref.insert(3, np.zeros((0, 16), np.float32))       # an image with no keypoints
+    ref.insert(3, np.zeros((0, 16), np.float32))  # an image with no keypoints
     bits = binarise_descriptors(ref, work, cfg())
     db = FeatureDatabase(1.5, 0.8)
     ids = db.build(ref)
@@ -207,6 +205,7 @@ def test_hu_like_vectors_on_exact_kdtree_levels_and_auto_stays_exact():
 def augmented_sift(n_photos=12, per_photo=4, seed=0):
     """Real SIFT frames: campus photos, each seen several times rotated, scaled and cropped."""
     from bmmplace.features.vision import list_images
+
     if not CAMPUS.is_dir():
         pytest.skip("campus photos absent (../shared/datasets)")
     rng = np.random.default_rng(seed)

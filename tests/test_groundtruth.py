@@ -1,4 +1,5 @@
 """Ground truth: poses within a radius (and heading), g2o loop edges, the query,matches CSV."""
+
 from __future__ import annotations
 
 import gzip
@@ -8,13 +9,17 @@ import numpy as np
 import pytest
 
 from bmmplace.errors import ConfigError, DataError
-from bmmplace.evaluation.groundtruth import (build_truth, match_view_id, truth_from_csv, truth_from_edges,
-                                  truth_from_poses)
-
+from bmmplace.evaluation.groundtruth import (
+    build_truth,
+    match_view_id,
+    truth_from_csv,
+    truth_from_edges,
+    truth_from_poses,
+)
 from conftest import CAMPUS, SHARED
 
-
 # --------------------------------------------------------------------------- poses
+
 
 def test_radius_is_inclusive_at_the_boundary():
     places = np.array([[3.0, 0.0], [0.0, -3.0 - 1e-9], [0.0, 2.0], [10.0, 10.0]])
@@ -35,9 +40,13 @@ def test_radius_matches_brute_force_on_random_poses():
 
 def test_heading_difference_wraps_around_180_degrees():
     q = np.array([[0.0, 0.0, np.radians(179.0)]])
-    p = np.array([[0.5, 0.0, np.radians(-179.0)],    # 2 degrees away across the wrap
-                  [0.5, 0.0, np.radians(170.0)],     # 9 degrees away
-                  [0.5, 0.0, np.radians(0.0)]])      # 179 degrees away
+    p = np.array(
+        [
+            [0.5, 0.0, np.radians(-179.0)],  # 2 degrees away across the wrap
+            [0.5, 0.0, np.radians(170.0)],  # 9 degrees away
+            [0.5, 0.0, np.radians(0.0)],
+        ]
+    )  # 179 degrees away
     assert truth_from_poses(q, p, 3.0, heading_deg=5.0).tolist() == [[True, False, False]]
     assert truth_from_poses(q, p, 3.0, heading_deg=9.5).tolist() == [[True, True, False]]
     assert truth_from_poses(q, p, 3.0, heading_deg=180.0).tolist() == [[True, True, True]]
@@ -46,7 +55,7 @@ def test_heading_difference_wraps_around_180_degrees():
 
 def test_heading_in_degrees_and_inclusive_tolerance():
     q = np.array([[0.0, 0.0, 350.0]])
-    p = np.array([[0.0, 0.0, 20.0], [0.0, 0.0, 21.0]])     # 30 and 31 degrees away
+    p = np.array([[0.0, 0.0, 20.0], [0.0, 0.0, 21.0]])  # 30 and 31 degrees away
     assert truth_from_poses(q, p, 1.0, heading_deg=30.0, heading_unit="deg").tolist() == [[True, False]]
 
 
@@ -94,6 +103,7 @@ def test_query_without_true_place_is_kept_as_new_place():
 
 # --------------------------------------------------------------------------- loop edges
 
+
 def test_edges_in_either_order_map_to_query_and_place():
     queries, places = ["10", "11", "12"], ["0", "1", "2", "3"]
     edges = [("1", "10"), ("11", "3"), ("10", "11"), ("0", "2"), ("99", "1"), ("12", "0")]
@@ -125,6 +135,7 @@ def test_duplicate_view_ids_are_a_data_error():
 
 # --------------------------------------------------------------------------- CSV
 
+
 def _write(tmp_path, text, name="gt.csv"):
     path = tmp_path / name
     path.write_text(text)
@@ -139,7 +150,7 @@ def test_match_view_id_prefers_exact_then_longest_suffix():
     assert match_view_id(r"holdout\x.png", index) == 2
     assert match_view_id("./x.png", index) == 2
     assert match_view_id("P1.png/extra", index) is None
-    assert match_view_id("xx.png", index) is None      # components, not characters
+    assert match_view_id("xx.png", index) is None  # components, not characters
 
 
 @pytest.mark.skipif(not (CAMPUS / "ground_truth.csv").exists(), reason="shared datasets absent")
@@ -159,8 +170,7 @@ def test_campus_csv_with_ids_relative_to_their_folders():
 
 def test_csv_empty_matches_unlisted_queries_duplicates_and_bom(tmp_path):
     path = tmp_path / "gt.csv"
-    path.write_bytes("\ufeffquery,matches\nq1.png,p1.png; p2.png;\nq2.png,\n\nq1.png,p3.png\n"
-                     .encode("utf-8"))
+    path.write_bytes("\ufeffquery,matches\nq1.png,p1.png; p2.png;\nq2.png,\n\nq1.png,p3.png\n".encode("utf-8"))
     truth = truth_from_csv(path, ["q1.png", "q2.png", "q3.png"], ["p1.png", "p2.png", "p3.png"])
     assert truth.tolist() == [[True, True, True], [False, False, False], [False, False, False]]
 
@@ -170,18 +180,21 @@ def test_csv_extra_columns_in_any_order(tmp_path):
     assert truth_from_csv(path, ["q1"], ["p1", "p2"]).tolist() == [[False, True]]
 
 
-@pytest.mark.parametrize("text, message, line", [
-    ("", "is empty", None),
-    ("q1.png,p1.png\n", "no header query,matches", 1),
-    ("query,match\nq1.png,p1.png\n", "no header query,matches", 1),
-    ("query,matches\nq1.png,p1.png,p2.png\n", "row has 3 fields", 2),
-    ("query,matches\n,p1.png\n", "empty query field", 2),
-    ("query,matches\nq1.png,p1.png\nq9.png,p1.png\n", "'q9.png' names no working view", 3),
-    ("query,matches\nq1.png,p1.png;p9.png\n", "'p9.png' names no reference view", 2),
-    ("query,matches\nq1.png,q1.png\n", "names a working view, not a reference view", 2),
-    ("query,matches\np1.png,p1.png\n", "names a reference view, not a working view", 2),
-    ('query,matches\n"q1.png,p1.png\n', "not a valid CSV", None),
-])
+@pytest.mark.parametrize(
+    "text, message, line",
+    [
+        ("", "is empty", None),
+        ("q1.png,p1.png\n", "no header query,matches", 1),
+        ("query,match\nq1.png,p1.png\n", "no header query,matches", 1),
+        ("query,matches\nq1.png,p1.png,p2.png\n", "row has 3 fields", 2),
+        ("query,matches\n,p1.png\n", "empty query field", 2),
+        ("query,matches\nq1.png,p1.png\nq9.png,p1.png\n", "'q9.png' names no working view", 3),
+        ("query,matches\nq1.png,p1.png;p9.png\n", "'p9.png' names no reference view", 2),
+        ("query,matches\nq1.png,q1.png\n", "names a working view, not a reference view", 2),
+        ("query,matches\np1.png,p1.png\n", "names a reference view, not a working view", 2),
+        ('query,matches\n"q1.png,p1.png\n', "not a valid CSV", None),
+    ],
+)
 def test_malformed_csv_is_a_data_error_with_file_and_line(tmp_path, text, message, line):
     path = _write(tmp_path, text)
     with pytest.raises(DataError, match=message) as err:
@@ -225,8 +238,13 @@ CFG = {"radius_m": 3.0, "heading_deg": None, "truth": "auto", "add_loops": False
 
 def test_auto_prefers_csv_then_poses_then_loops(tmp_path):
     csv_path = _write(tmp_path, "query,matches\nq,p1\n")
-    kw = dict(query_ids=["q"], place_ids=["p0", "p1"], query_poses=[[0.0, 0.0]],
-              place_poses=[[0.0, 0.0], [50.0, 0.0]], loop_edges=[("p1", "q")])
+    kw = dict(
+        query_ids=["q"],
+        place_ids=["p0", "p1"],
+        query_poses=[[0.0, 0.0]],
+        place_poses=[[0.0, 0.0], [50.0, 0.0]],
+        loop_edges=[("p1", "q")],
+    )
     truth, source = build_truth(CFG, csv_path=csv_path, **kw)
     assert source == "csv" and truth.tolist() == [[False, True]]
     truth, source = build_truth(CFG, **kw)
@@ -252,19 +270,18 @@ def test_explicit_source_the_dataset_lacks_is_a_config_error():
 
 def test_pose_count_mismatch_is_a_data_error():
     with pytest.raises(DataError, match="1 query poses for 2 working views"):
-        build_truth(CFG, query_ids=["a", "b"], place_ids=["p"], query_poses=[[0.0, 0.0]],
-                    place_poses=[[0.0, 0.0]])
+        build_truth(CFG, query_ids=["a", "b"], place_ids=["p"], query_poses=[[0.0, 0.0]], place_poses=[[0.0, 0.0]])
 
 
 def test_build_truth_passes_radius_and_heading():
-    kw = dict(query_ids=["q"], place_ids=["p"], query_poses=[[0.0, 0.0, 0.0]],
-              place_poses=[[2.0, 0.0, np.pi / 2]])
+    kw = dict(query_ids=["q"], place_ids=["p"], query_poses=[[0.0, 0.0, 0.0]], place_poses=[[2.0, 0.0, np.pi / 2]])
     assert build_truth(CFG, **kw)[0].tolist() == [[True]]
     assert build_truth({**CFG, "radius_m": 1.5}, **kw)[0].tolist() == [[False]]
     assert build_truth({**CFG, "heading_deg": 45.0}, **kw)[0].tolist() == [[False]]
 
 
 # --------------------------------------------------------------------------- real logs
+
 
 def _flaser_poses(path: Path) -> np.ndarray:
     """x, y, theta of each FLASER line (the fields after the n ranges)."""
@@ -287,13 +304,13 @@ def test_split_laser_logs_have_revisits_within_3m(name, n_scans, n_with_place):
     assert len(poses) == n_scans
     half = n_scans // 2
     truth = truth_from_poses(poses[half:], poses[:half], 3.0)
-    d = np.hypot(poses[half:, None, 0] - poses[None, :half, 0],
-                 poses[half:, None, 1] - poses[None, :half, 1])
+    d = np.hypot(poses[half:, None, 0] - poses[None, :half, 0], poses[half:, None, 1] - poses[None, :half, 1])
     np.testing.assert_array_equal(truth, d <= 3.0)
     assert int(truth.any(axis=1).sum()) == n_with_place
 
 
 # --------------------------------------------------------------------------- the evaluate stage
+
 
 def _features_h5(run, ref_poses, work_poses):
     from bmmplace import schema

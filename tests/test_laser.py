@@ -1,4 +1,5 @@
 """Laser features (Section III): geometry with known answers on synthetic scans."""
+
 from __future__ import annotations
 
 import copy
@@ -11,10 +12,9 @@ import pytest
 from bmmplace import config
 from bmmplace.errors import ConfigError, DataError
 from bmmplace.features.laser import extract_laser_features, hu_invariants, hu_vectors, laser_bits
-
 from conftest import SHARED
 
-ANGLES = -math.pi / 2 + math.pi / 180 * np.arange(180)      # 1 deg, -90..+89, as the real logs
+ANGLES = -math.pi / 2 + math.pi / 180 * np.arange(180)  # 1 deg, -90..+89, as the real logs
 DATA = SHARED / "laser"
 
 
@@ -47,13 +47,13 @@ def feats(ranges, ext, max_range=30.0):
 
 def scan_lines(F, i=0):
     o = F["line_offsets"]
-    return np.sort(F["line_distance"][o[i]:o[i + 1]]), F["line_length"][o[i]:o[i + 1]]
+    return np.sort(F["line_distance"][o[i] : o[i + 1]]), F["line_length"][o[i] : o[i + 1]]
 
 
 def test_room_boundary_area_and_principal_dimensions(cfg):
     F = feats(room(), cfg[0])
     area, max_dim, min_dim = F["boundary"][0]
-    assert area == pytest.approx(30.0, abs=0.3)        # 10 x 3 minus the chords cut at corners
+    assert area == pytest.approx(30.0, abs=0.3)  # 10 x 3 minus the chords cut at corners
     assert max_dim == pytest.approx(10.0, abs=0.1)
     assert min_dim == pytest.approx(3.0, abs=0.1)
 
@@ -81,14 +81,23 @@ def test_room_lines_survive_sensor_noise(cfg):
 def test_boundary_bits_table_ii(cfg):
     F = feats(room(), cfg[0])
     bits, names = laser_bits(F, cfg[1])["laser/boundary"]
-    assert names == ["area >= 2 m2", "area >= 4 m2", "area >= 8 m2", "MaxDim >= 4 m", "MaxDim >= 8 m",
-                     "MaxDim >= 16 m", "MaxDim/MinDim >= 1", "MaxDim/MinDim >= 4", "MaxDim/MinDim >= 8"]
+    assert names == [
+        "area >= 2 m2",
+        "area >= 4 m2",
+        "area >= 8 m2",
+        "MaxDim >= 4 m",
+        "MaxDim >= 8 m",
+        "MaxDim >= 16 m",
+        "MaxDim/MinDim >= 1",
+        "MaxDim/MinDim >= 4",
+        "MaxDim/MinDim >= 8",
+    ]
     # area 30, MaxDim 10, ratio 3.3
     assert bits[0].tolist() == [True, True, True, True, True, False, True, False, False]
 
 
 def test_corridor_with_open_ends(cfg):
-    r = cast([("y", 1.0), ("y", -1.0)], max_range=30.0)   # walls to the horizon: no-returns ahead
+    r = cast([("y", 1.0), ("y", -1.0)], max_range=30.0)  # walls to the horizon: no-returns ahead
     F = feats(r, cfg[0], max_range=30.0)
     dist, length = scan_lines(F)
     assert len(dist) == 2
@@ -96,23 +105,23 @@ def test_corridor_with_open_ends(cfg):
     # beyond x ~ 7.5 m consecutive wall points lie more than segment_max_gap (1 m) apart
     assert np.all((length > 6.5) & (length < 7.6))
     area, max_dim, min_dim = F["boundary"][0]
-    assert max_dim == pytest.approx(20.0, abs=0.1)          # clipped at boundary_cap
+    assert max_dim == pytest.approx(20.0, abs=0.1)  # clipped at boundary_cap
     assert min_dim == pytest.approx(2.0, abs=0.05)
     bits, _ = laser_bits(F, cfg[1])["laser/boundary"]
-    assert bits[0, 7] and bits[0, 8]                        # MaxDim/MinDim >= 4 and >= 8
+    assert bits[0, 7] and bits[0, 8]  # MaxDim/MinDim >= 4 and >= 8
 
 
 def test_no_return_gap_cap_versus_drop(cfg):
     ext = cfg[0]
     r = cast([("x", 4.0), ("y", 2.0), ("y", -2.0)], max_range=30.0)
-    door = np.abs(np.tan(ANGLES) * 4.0) < 0.5               # an opening in the front wall
-    r[door] = 30.0                                          # ... seen as no-return
+    door = np.abs(np.tan(ANGLES) * 4.0) < 0.5  # an opening in the front wall
+    r[door] = 30.0  # ... seen as no-return
     ext["boundary_no_return"] = "drop"
     area_drop = feats(r, ext)["boundary"][0, 0]
     ext["boundary_no_return"] = "cap"
     area_cap = feats(r, ext)["boundary"][0, 0]
-    assert area_drop == pytest.approx(16.0, abs=0.2)       # the polygon closes along the wall
-    assert area_cap > area_drop + 5                         # the opening counts as free space
+    assert area_drop == pytest.approx(16.0, abs=0.2)  # the polygon closes along the wall
+    assert area_cap > area_drop + 5  # the opening counts as free space
     # The schema owns the valid words: a bad one never reaches the feature code.
     with pytest.raises(ConfigError, match="extract.laser.boundary_no_return must be one of cap, drop"):
         config.load(None, ["extract.laser.boundary_no_return=sideways"])
@@ -123,14 +132,14 @@ def test_invalid_and_empty_scans_are_harmless(cfg):
     r[10:20] = np.nan
     r[30:35] = 0.0
     r[40:42] = -1.0
-    empty = np.full(180, 30.0)                               # all no-return
+    empty = np.full(180, 30.0)  # all no-return
     F = feats(np.stack([r, empty, np.full(180, np.nan)]), cfg[0])
     assert np.all(np.isfinite(F["boundary"]))
     assert len(F["line_offsets"]) == 4 and F["line_offsets"][-1] == F["line_offsets"][1]
     assert F["range_hist"][1].sum() == 0 and F["range_hist"][2].sum() == 0
     assert F["boundary"][2].tolist() == [0.0, 0.0, 0.0]
     bits = laser_bits(F, cfg[1])
-    assert bits["laser/boundary"][0][:, 6].all()           # row 6 is always true
+    assert bits["laser/boundary"][0][:, 6].all()  # row 6 is always true
     assert not bits["laser/ranges"][0][1:].any()
 
 
@@ -151,18 +160,20 @@ def test_hu_invariants_rigid_motion_and_known_line():
     th = 1.1
     rot = pts @ np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]]).T + [5.0, -2.0]
     pid = np.zeros(40, np.int64)
-    np.testing.assert_allclose(hu_invariants(pts[:, 0], pts[:, 1], w, pid),
-                               hu_invariants(rot[:, 0], rot[:, 1], w, pid), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(
+        hu_invariants(pts[:, 0], pts[:, 1], w, pid), hu_invariants(rot[:, 0], rot[:, 1], w, pid), rtol=1e-6, atol=1e-6
+    )
     # a uniform straight piece of length L: h1 = eta20 = (L^3/12) / L^2 = L/12
     x = np.linspace(0, 3.0, 301)
-    wl = np.full(301, 0.01); wl[[0, -1]] = 0.005
+    wl = np.full(301, 0.01)
+    wl[[0, -1]] = 0.005
     h = hu_invariants(x, 0 * x, wl, np.zeros(301, np.int64))
     assert h[0, 0] == pytest.approx(-math.log10(3.0 / 12), abs=1e-3)
 
 
 def test_hu_pieces_split_at_range_jumps(cfg):
     r = np.full(180, 3.0)
-    r[60:120] = 6.0                                          # a jump of 3 m each side
+    r[60:120] = 6.0  # a jump of 3 m each side
     F = feats(r, cfg[0])
     assert np.diff(F["hu_offsets"]).tolist() == [3]
     cfg[0]["hu_min_points"] = 61
@@ -171,15 +182,15 @@ def test_hu_pieces_split_at_range_jumps(cfg):
 
 def test_range_histogram_and_thermometer_bits(cfg):
     r = np.full(180, 30.0)
-    r[:90] = 1.2                                             # half the beams at 1.2 m
-    r[90:92] = 7.7                                           # 2 of 92 returns at 7.7 m
+    r[:90] = 1.2  # half the beams at 1.2 m
+    r[90:92] = 7.7  # 2 of 92 returns at 7.7 m
     F = feats(r, cfg[0])
     h = F["range_hist"][0]
     assert h[2] == pytest.approx(90 / 92) and h[15] == pytest.approx(2 / 92) and h.sum() == pytest.approx(1)
     cfg[1]["ranges"].update(soft=False, shares=[0.01, 0.03, 0.06], scales=[1])
     bits, names = laser_bits(F, cfg[1])["laser/ranges"]
     assert bits.shape == (1, 120)
-    assert bits[0, 6:9].tolist() == [True, True, True]      # bin 1.0-1.5 m
+    assert bits[0, 6:9].tolist() == [True, True, True]  # bin 1.0-1.5 m
     assert bits[0, 45:48].tolist() == [True, False, False]  # bin 7.5-8.0 m: 2.2 %
     assert names[45] == "ranges 7.5-8 m >= 1 %"
 
@@ -201,8 +212,8 @@ def test_polar_bits_tolerate_small_rotation(cfg):
 
 def test_soft_range_histogram_splits_a_return_between_bin_centres(cfg):
     r = np.full(180, 30.0)
-    r[:100] = 1.25                                           # centre of bin 2 (1.0-1.5 m)
-    r[100:150] = 1.5                                         # edge of bins 2 and 3
+    r[:100] = 1.25  # centre of bin 2 (1.0-1.5 m)
+    r[100:150] = 1.5  # edge of bins 2 and 3
     F = feats(r, cfg[0])
     soft, hard = F["range_hist_soft"][0], F["range_hist"][0]
     assert hard[3] == pytest.approx(50 / 150) and hard[2] == pytest.approx(100 / 150)
@@ -229,7 +240,7 @@ def test_soft_range_bits_change_less_under_a_small_move(cfg):
 def test_coarse_range_scale_merges_bins(cfg):
     r = np.full(180, 30.0)
     r[:90] = 1.25
-    r[90:180] = 1.75                                         # half in bin 2, half in bin 3
+    r[90:180] = 1.75  # half in bin 2, half in bin 3
     F = feats(r, cfg[0])
     cfg[1]["ranges"].update(scales=[1, 4], shares=[0.05, 0.2, 0.3])
     bits, names = laser_bits(F, cfg[1])["laser/ranges"]
@@ -265,7 +276,7 @@ def test_threshold_ladders_are_thermometers(cfg):
 
 def test_features_without_soft_histogram_are_a_clean_error(cfg):
     F = feats(room(), cfg[0])
-    del F["range_hist_soft"]                                 # as extracted by an older version
+    del F["range_hist_soft"]  # as extracted by an older version
     with pytest.raises(DataError, match="range_hist_soft"):
         laser_bits(F, cfg[1])
     cfg[1]["ranges"]["soft"] = False
@@ -281,7 +292,7 @@ def test_deterministic_and_chunk_independent(cfg):
     for k in F:
         np.testing.assert_array_equal(F[k], G[k])
     o = F["line_offsets"]
-    np.testing.assert_array_equal(F["line_distance"][o[600]:], H["line_distance"])
+    np.testing.assert_array_equal(F["line_distance"][o[600] :], H["line_distance"])
     np.testing.assert_array_equal(F["boundary"][600:], H["boundary"])
 
 
@@ -295,10 +306,11 @@ def test_bad_binarise_config(cfg):
 @pytest.mark.skipif(not (DATA / "intel-corrected.log.gz").exists(), reason="shared datasets absent")
 def test_real_log_features_shapes(cfg):
     from bmmplace.io.laserlog import read_laser_log
+
     L = read_laser_log(DATA / "intel-corrected.log.gz")
     F = extract_laser_features(L.ranges, L.angles, L.max_range, cfg[0])
     B = laser_bits(F, cfg[1])
-    assert set(B) == {"laser/lines", "laser/boundary", "laser/ranges", "laser/d2"}   # polar is off by default
+    assert set(B) == {"laser/lines", "laser/boundary", "laser/ranges", "laser/d2"}  # polar is off by default
     cfg[1]["polar"]["enabled"] = True
     B = laser_bits(F, cfg[1])
     assert set(B) == {"laser/lines", "laser/boundary", "laser/ranges", "laser/d2", "laser/polar"}
@@ -309,6 +321,7 @@ def test_real_log_features_shapes(cfg):
 
 def _eval_script():
     import importlib.util
+
     path = Path(__file__).resolve().parents[1] / "scripts" / "eval_laser.py"
     spec = importlib.util.spec_from_file_location("eval_laser", path)
     mod = importlib.util.module_from_spec(spec)
@@ -320,23 +333,24 @@ def test_identical_bits_give_uniform_posterior_and_chance_recall():
     import scipy.sparse as sp
 
     from bmmplace.stages.train_em import fit_model
+
     ev = _eval_script()
     d = config.defaults()
-    X = sp.csr_matrix(np.tile([1, 0, 1, 1, 0], (30, 1)).astype(bool))      # every view the same
+    X = sp.csr_matrix(np.tile([1, 0, 1, 1, 0], (30, 1)).astype(bool))  # every view the same
     model, cal, Z = fit_model(X, None, d)
     lp = cal.match(model, Z, X[:10], {**d["match"], "prior": "uniform"})["log_posterior"]
-    assert np.ptp(lp, axis=1).max() == 0.0                                 # uniform posterior
+    assert np.ptp(lp, axis=1).max() == 0.0  # uniform posterior
     truth = np.zeros((10, 30), bool)
-    truth[:, 0] = True                                                     # place 0 is the true place
+    truth[:, 0] = True  # place 0 is the true place
     fair, tied = ev.fair_recall_at_1(lp, truth)
-    assert fair == pytest.approx(1 / 30) and tied == 1.0                   # chance, not a lucky index 0
+    assert fair == pytest.approx(1 / 30) and tied == 1.0  # chance, not a lucky index 0
 
 
 def test_range_hist_l1_baseline_ranks_the_same_histogram_first():
     ev = _eval_script()
     rng = np.random.default_rng(6)
     R = rng.random((20, 40))
-    s = ev.range_hist_l1_scores(R, 3.0 * R[[4, 7]])                        # normalised: scale is irrelevant
+    s = ev.range_hist_l1_scores(R, 3.0 * R[[4, 7]])  # normalised: scale is irrelevant
     assert s.argmax(axis=1).tolist() == [4, 7]
     assert s.max(axis=1) == pytest.approx([0.0, 0.0], abs=1e-12)
 
@@ -388,11 +402,12 @@ def test_d2_is_invariant_to_heading_and_its_bits_measure_l1(cfg):
     r = room() + np.random.default_rng(4).normal(0, 0.01, 180)
     R = np.atleast_2d(r).astype(np.float32)
     F1 = extract_laser_features(R, ANGLES, [30.0], cfg[0])
-    F2 = extract_laser_features(R, ANGLES + 1.1, [30.0], cfg[0])         # the robot turned
+    F2 = extract_laser_features(R, ANGLES + 1.1, [30.0], cfg[0])  # the robot turned
     np.testing.assert_allclose(F1["d2"], F2["d2"], atol=1e-6)
     assert F1["d2"].sum() == pytest.approx(F1["d2"][0, :40].sum()) and F1["d2"].sum() <= 1 + 1e-9
     # Uniform thermometer bits: Hamming distance = L1 distance of the histograms in steps.
     from bmmplace.features.laser import uniform_ladder
+
     levels, top = cfg[1]["d2"]["levels"], cfg[1]["d2"]["top"]
     assert uniform_ladder(4, 0.2) == pytest.approx([0.05, 0.1, 0.15, 0.2])
     F3 = feats(cast([("x", 6.0), ("x", -3.0), ("y", 2.5), ("y", -1.0)]), cfg[0])

@@ -1,4 +1,5 @@
 """Metrics: recall@k with ties, the PR curve, AUC-PR, recall at 100 % precision, evaluate_*."""
+
 from __future__ import annotations
 
 import csv
@@ -8,10 +9,20 @@ import math
 import numpy as np
 import pytest
 
-from bmmplace.evaluation.metrics import (auc_pr, best_places, evaluate_matches, evaluate_scores,
-                              first_true_rank, posterior_confidence, pr_curve, rank_places,
-                              recall_at_full_precision, recall_at_k, scores_to_log_posterior,
-                              write_pr_csv)
+from bmmplace.evaluation.metrics import (
+    auc_pr,
+    best_places,
+    evaluate_matches,
+    evaluate_scores,
+    first_true_rank,
+    posterior_confidence,
+    pr_curve,
+    rank_places,
+    recall_at_full_precision,
+    recall_at_k,
+    scores_to_log_posterior,
+    write_pr_csv,
+)
 
 
 def _truth(shape, pairs):
@@ -23,23 +34,26 @@ def _truth(shape, pairs):
 
 # --------------------------------------------------------------------------- recall@k
 
+
 def test_recall_at_k_hand_computed():
-    scores = np.array([[0.9, 0.1, 0.5, 0.3],    # true 0: rank 0
-                       [0.9, 0.1, 0.5, 0.3],    # true 2: rank 1
-                       [0.9, 0.1, 0.5, 0.3],    # true 1: rank 3
-                       [0.2, 0.8, 0.4, 0.1]])   # no true place: not counted
+    scores = np.array(
+        [
+            [0.9, 0.1, 0.5, 0.3],  # true 0: rank 0
+            [0.9, 0.1, 0.5, 0.3],  # true 2: rank 1
+            [0.9, 0.1, 0.5, 0.3],  # true 1: rank 3
+            [0.2, 0.8, 0.4, 0.1],
+        ]
+    )  # no true place: not counted
     truth = _truth((4, 4), [(0, 0), (1, 2), (2, 1)])
     assert recall_at_k(scores, truth, 1) == pytest.approx(1 / 3)
     assert recall_at_k(scores, truth, 2) == pytest.approx(2 / 3)
     assert recall_at_k(scores, truth, 3) == pytest.approx(2 / 3)
     assert recall_at_k(scores, truth, 4) == 1.0
-    assert recall_at_k(scores, truth, 10) == 1.0          # k beyond n_places: every place
+    assert recall_at_k(scores, truth, 10) == 1.0  # k beyond n_places: every place
 
 
 def test_ties_are_broken_by_increasing_place_index():
-    scores = np.array([[0.5, 0.5, 0.5, 0.1],
-                       [0.5, 0.5, 0.5, 0.1],
-                       [0.5, 0.5, 0.5, 0.1]])
+    scores = np.array([[0.5, 0.5, 0.5, 0.1], [0.5, 0.5, 0.5, 0.1], [0.5, 0.5, 0.5, 0.1]])
     truth = _truth((3, 4), [(0, 0), (1, 1), (2, 2)])
     assert first_true_rank(scores, truth).tolist() == [0, 1, 2]
     assert recall_at_k(scores, truth, 1) == pytest.approx(1 / 3)
@@ -88,10 +102,11 @@ def test_recall_rejects_bad_k_and_shapes():
 
 # --------------------------------------------------------------------------- PR curve
 
+
 def test_pr_curve_hand_computed_with_tied_confidences_and_new_places():
     conf = [0.9, 0.8, 0.8, 0.5, 0.3]
     correct = [True, False, True, False, True]
-    has = [True, True, True, False, True]         # query 3 is a new place: FP when accepted
+    has = [True, True, True, False, True]  # query 3 is a new place: FP when accepted
     curve = pr_curve(conf, correct, has)
     np.testing.assert_array_equal(curve["threshold"], [0.9, 0.8, 0.5, 0.3])
     np.testing.assert_array_equal(curve["tp"], [1, 2, 2, 3])
@@ -133,7 +148,7 @@ def test_precision_exactly_one_at_the_top_then_falls():
 
 def test_auc_matches_an_independent_step_wise_average_precision():
     rng = np.random.default_rng(2)
-    conf = np.round(rng.random(300), 2)               # many ties
+    conf = np.round(rng.random(300), 2)  # many ties
     has = rng.random(300) < 0.7
     correct = has & (rng.random(300) < conf)
     curve = pr_curve(conf, correct, has)
@@ -173,11 +188,16 @@ def test_recall_at_full_precision_from_precision_only():
 
 # --------------------------------------------------------------------------- evaluate_*
 
+
 def test_evaluate_matches_on_a_hand_computed_posterior():
-    post = np.array([[0.7, 0.2, 0.1],     # best 0, true 0: correct, conf .7
-                     [0.4, 0.5, 0.1],     # best 1, true 0: wrong (rank 1), conf .5
-                     [0.1, 0.1, 0.8],     # best 2, new place: FP, conf .8
-                     [0.3, 0.3, 0.4]])    # best 2, true 2: correct, conf .4
+    post = np.array(
+        [
+            [0.7, 0.2, 0.1],  # best 0, true 0: correct, conf .7
+            [0.4, 0.5, 0.1],  # best 1, true 0: wrong (rank 1), conf .5
+            [0.1, 0.1, 0.8],  # best 2, new place: FP, conf .8
+            [0.3, 0.3, 0.4],
+        ]
+    )  # best 2, true 2: correct, conf .4
     truth = _truth((4, 3), [(0, 0), (1, 0), (3, 2)])
     out = evaluate_matches(np.log(post), truth, radius_m=3.0)
     assert out["n_queries"] == 4 and out["n_queries_with_match"] == 3 and out["n_places"] == 3
@@ -266,13 +286,18 @@ def test_write_pr_csv_round_trips(tmp_path):
 
 def test_tie_fair_recall_counts_ties_at_the_top_as_chance():
     from bmmplace.evaluation.metrics import evaluate_scores, tie_fair_recall_at_1
+
     truth = np.array([[1, 0, 0, 0], [0, 0, 0, 1], [0, 1, 0, 0]], dtype=bool)
-    scores = np.array([[5.0, 5.0, 5.0, 5.0],     # four tied: true place is 1 of 4 -> 0.25
-                       [0.0, 1.0, 2.0, 3.0],     # clear hit -> 1
-                       [2.0, 2.0, 0.0, 0.0]])    # two tied, one true -> 0.5
+    scores = np.array(
+        [
+            [5.0, 5.0, 5.0, 5.0],  # four tied: true place is 1 of 4 -> 0.25
+            [0.0, 1.0, 2.0, 3.0],  # clear hit -> 1
+            [2.0, 2.0, 0.0, 0.0],
+        ]
+    )  # two tied, one true -> 0.5
     fair, tied = tie_fair_recall_at_1(scores, truth)
     assert fair == pytest.approx((0.25 + 1 + 0.5) / 3)
     assert tied == pytest.approx(2 / 3)
     m = evaluate_scores(scores, truth)
-    assert m["recall_at_1"] == pytest.approx(2 / 3)     # the stable order's lucky hit on query 0
+    assert m["recall_at_1"] == pytest.approx(2 / 3)  # the stable order's lucky hit on query 0
     assert m["recall_at_1_tie_fair"] == pytest.approx(fair)

@@ -1,5 +1,6 @@
 """Tests of bmmplace.model (base, em, vb, mixture): EM / VB fitting against independent
 computations, the noise channel, weighting, persistence, and the package's module structure."""
+
 import ast
 import subprocess
 import sys
@@ -13,8 +14,14 @@ from scipy.special import logsumexp
 
 from bmmplace import BernoulliMixture
 from bmmplace.errors import ConfigError, DataError, NotFittedError
-from bmmplace.model.base import (ConvergenceWarning, MixtureBase, e_step_block, estimate_noise, loglik_operands,
-                                 stats_block)
+from bmmplace.model.base import (
+    ConvergenceWarning,
+    MixtureBase,
+    e_step_block,
+    estimate_noise,
+    loglik_operands,
+    stats_block,
+)
 from bmmplace.model.em import EMMixture
 from bmmplace.model.vb import VBMixture
 
@@ -37,21 +44,21 @@ def match_components(theta_hat, theta):
 
 def test_em_lower_bound_never_decreases():
     X, _, _ = planted(600)
-    m = BernoulliMixture(4, noise="fixed", false_positive=0.02, false_negative=0.2, init="random",
-                         max_iter=60, tol=0.0, random_state=1)
+    m = BernoulliMixture(
+        4, noise="fixed", false_positive=0.02, false_negative=0.2, init="random", max_iter=60, tol=0.0, random_state=1
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         m.fit(X)
     d = np.diff(m.lower_bounds_)
     assert m.lower_bounds_.size == 60
     assert np.all(d >= -1e-10 * np.abs(m.lower_bounds_[1:])), d.min()
-    assert d[:5].max() > 1e-4          # it does climb
+    assert d[:5].max() > 1e-4  # it does climb
 
 
 def test_em_recovers_planted_parameters():
     X, theta, alpha = planted(3000)
-    m = BernoulliMixture(3, noise="none", init="kmeans++", n_init=3, max_iter=300, tol=1e-8,
-                         random_state=0).fit(X)
+    m = BernoulliMixture(3, noise="none", init="kmeans++", n_init=3, max_iter=300, tol=1e-8, random_state=0).fit(X)
     idx = match_components(m.theta_, theta)
     assert sorted(idx) == [0, 1, 2]
     assert np.abs(m.theta_[idx] - theta).max() < 0.08
@@ -74,15 +81,21 @@ def channel_loglik(X, theta, fp, fn, w=None):
     """log P(x | θ_j) written out: Σ_d w_d [x_d log(fp + θ(1−fp−fn)) + (1−x_d) log(1 − fp − θ(1−fp−fn))]."""
     X = np.asarray(X, dtype=np.float64)
     w = np.ones(X.shape[1]) if w is None else w
-    p = fp[None, :] + theta * (1 - fp - fn)[None, :]            # M × N
+    p = fp[None, :] + theta * (1 - fp - fn)[None, :]  # M × N
     return (X * w) @ np.log(p).T + ((1 - X) * w) @ np.log(1 - fp[None, :] - theta * (1 - fp - fn)[None, :]).T
 
 
 def test_noise_channel_likelihood_is_the_written_out_formula():
     X, _, _ = planted(300)
     blocks = np.array(["a"] * 15 + ["b"] * 25)
-    m = BernoulliMixture(3, noise="fixed", false_positive={"a": 0.01, "b": 0.05},
-                         false_negative={"a": 0.3, "b": 0.6}, random_state=0, precision="float64").fit(X, blocks)
+    m = BernoulliMixture(
+        3,
+        noise="fixed",
+        false_positive={"a": 0.01, "b": 0.05},
+        false_negative={"a": 0.3, "b": 0.6},
+        random_state=0,
+        precision="float64",
+    ).fit(X, blocks)
     fp = np.where(blocks == "a", 0.01, 0.05)
     fn = np.where(blocks == "a", 0.3, 0.6)
     ref = channel_loglik(X, m.theta_, fp, fn)
@@ -91,8 +104,11 @@ def test_noise_channel_likelihood_is_the_written_out_formula():
     np.testing.assert_allclose(m.score_samples(X), logsumexp(ref + np.log(m.weights_), axis=1), rtol=1e-10)
     # Block weights multiply each block's per-feature terms.
     wb = np.array([2.0, 0.25])
-    np.testing.assert_allclose(m.log_likelihood(X, wb, mixing=False),
-                               channel_loglik(X, m.theta_, fp, fn, np.where(blocks == "a", 2.0, 0.25)), rtol=1e-10)
+    np.testing.assert_allclose(
+        m.log_likelihood(X, wb, mixing=False),
+        channel_loglik(X, m.theta_, fp, fn, np.where(blocks == "a", 2.0, 0.25)),
+        rtol=1e-10,
+    )
     # The E-step building block gives the same.
     Xs = sp.csr_matrix(X, dtype=np.float64)
     D, c = loglik_operands(np.ascontiguousarray(m.theta_.T), fp, fn, np.ones(40), True)
@@ -121,13 +137,13 @@ def reference_em(X, R0, iters, *, a, b, fp, fn, w):
     lbs = []
     for _ in range(iters):
         Nk = R.sum(axis=0)
-        S = R.T @ X                                           # M × N observed counts
+        S = R.T @ X  # M × N observed counts
         if theta is None:
             T = S
-        else:                                                 # nested E-step of the channel
+        else:  # nested E-step of the channel
             p = fp + theta * (1 - fp - fn)
-            r1 = theta * (1 - fn) / p                         # P(true 1 | x = 1)
-            r0 = theta * fn / (1 - p)                         # P(true 1 | x = 0)
+            r1 = theta * (1 - fn) / p  # P(true 1 | x = 1)
+            r0 = theta * fn / (1 - p)  # P(true 1 | x = 0)
             T = r1 * S + r0 * (Nk[:, None] - S)
         theta = np.clip((T + a - 1) / (Nk[:, None] + a + b - 2), 1e-6, 1 - 1e-6)
         alpha = (Nk + 10 * np.finfo(float).eps) / (Nk + 10 * np.finfo(float).eps).sum()
@@ -139,16 +155,23 @@ def reference_em(X, R0, iters, *, a, b, fp, fn, w):
     return np.array(lbs), theta, alpha
 
 
-@pytest.mark.parametrize("case", ["channel, asymmetric prior, per-bit weights, mean smoothing",
-                                  "no channel, symmetric prior"])
+@pytest.mark.parametrize(
+    "case", ["channel, asymmetric prior, per-bit weights, mean smoothing", "no channel, symmetric prior"]
+)
 def test_em_matches_an_independent_reference_em(case):
     X, _, _ = planted(300)
     blocks = np.array(["a"] * 15 + ["b"] * 25)
     n, N = X.shape
     R0 = np.random.default_rng(3).dirichlet(np.ones(3), size=n)
     if case.startswith("channel"):
-        kw = dict(noise="fixed", false_positive={"a": 0.01, "b": 0.03}, false_negative={"a": 0.3, "b": 0.5},
-                  beta_prior=(1.5, 1.2), weighting="per-bit", mean_prior_strength=2.0)
+        kw = dict(
+            noise="fixed",
+            false_positive={"a": 0.01, "b": 0.03},
+            false_negative={"a": 0.3, "b": 0.5},
+            beta_prior=(1.5, 1.2),
+            weighting="per-bit",
+            mean_prior_strength=2.0,
+        )
         fp, fn = np.where(blocks == "a", 0.01, 0.03), np.where(blocks == "a", 0.3, 0.5)
         w = np.where(blocks == "a", 40 / (2 * 15), 40 / (2 * 25))
         mu = X.mean(axis=0)
@@ -166,16 +189,25 @@ def test_em_matches_an_independent_reference_em(case):
     np.testing.assert_allclose(m.lower_bounds_, lbs, rtol=1e-6)
     np.testing.assert_allclose(m.theta_, theta, rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(m.weights_, alpha, rtol=1e-6)
-    assert np.all(np.diff(lbs) >= -1e-12)                     # the reference's bound climbs too
+    assert np.all(np.diff(lbs) >= -1e-12)  # the reference's bound climbs too
     assert lbs[-1] - lbs[0] > 1e-3
 
 
 def test_vb_elbo_never_decreases_and_prunes_unsupported_components():
     X, theta, _ = planted(1500)
     # Dense planted bits: a flat Beta prior (the sparse default keeps small exact-fit components).
-    m = BernoulliMixture(8, method="vb", noise="none", init="kmeans++", weight_concentration=1e-3,
-                         vb_beta_prior=(1.01, 1.01), prune_threshold=1.0, max_iter=400, tol=1e-9,
-                         random_state=2)
+    m = BernoulliMixture(
+        8,
+        method="vb",
+        noise="none",
+        init="kmeans++",
+        weight_concentration=1e-3,
+        vb_beta_prior=(1.01, 1.01),
+        prune_threshold=1.0,
+        max_iter=400,
+        tol=1e-9,
+        random_state=2,
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         m.fit(X)
@@ -187,8 +219,17 @@ def test_vb_elbo_never_decreases_and_prunes_unsupported_components():
 
 def test_vb_with_noise_channel_is_monotone():
     X, _, _ = planted(500)
-    m = BernoulliMixture(4, method="vb", noise="fixed", false_positive=0.05, false_negative=0.3,
-                         init="random", max_iter=50, tol=0.0, random_state=0)
+    m = BernoulliMixture(
+        4,
+        method="vb",
+        noise="fixed",
+        false_positive=0.05,
+        false_negative=0.3,
+        init="random",
+        max_iter=50,
+        tol=0.0,
+        random_state=0,
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         m.fit(X)
@@ -197,8 +238,9 @@ def test_vb_with_noise_channel_is_monotone():
 
 def test_float32_matches_float64():
     X, _, _ = planted(500)
-    kw = dict(noise="fixed", false_positive=0.01, false_negative=0.3, init="kmeans++", max_iter=10,
-              tol=0.0, random_state=0)
+    kw = dict(
+        noise="fixed", false_positive=0.01, false_negative=0.3, init="kmeans++", max_iter=10, tol=0.0, random_state=0
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         a = BernoulliMixture(3, precision="float32", **kw).fit(X)
@@ -245,7 +287,7 @@ def test_degenerate_inputs():
     with pytest.warns(UserWarning, match="1 of 50 reference views have no bit set"):
         BernoulliMixture(2, random_state=0).fit(Xz)
     dup = np.vstack([X[:10], X[:10]])
-    m = BernoulliMixture("views", random_state=0).fit(dup)        # duplicates are legal
+    m = BernoulliMixture("views", random_state=0).fit(dup)  # duplicates are legal
     assert np.isfinite(m.lower_bound_)
     with pytest.raises(ConfigError, match="model.noise"):
         BernoulliMixture(2, noise="loud").fit(X)
@@ -284,6 +326,7 @@ def test_round_trip_through_arrays_and_config():
     np.testing.assert_allclose(r.log_likelihood(X), m.log_likelihood(X))
     from bmmplace import config
     from bmmplace.model.calibration import split_config
+
     cfg, cal = split_config(config.defaults()["model"])
     mc = BernoulliMixture.from_config(cfg, seed=7)
     assert isinstance(mc, EMMixture) and mc.random_state == 7 and mc.n_components == "views"
@@ -301,7 +344,7 @@ def test_from_arrays_refuses_arrays_without_counts():
     with pytest.raises(DataError, match="lack counts"):
         BernoulliMixture.from_arrays(arrays)
     r = BernoulliMixture.from_arrays(BernoulliMixture(2, random_state=0).fit(X).to_arrays())
-    assert r.counts_.sum() == pytest.approx(100)           # view counts, not fractions
+    assert r.counts_.sum() == pytest.approx(100)  # view counts, not fractions
 
 
 def test_not_fitted_is_its_own_error():
@@ -314,9 +357,17 @@ def test_not_fitted_is_its_own_error():
 
 def test_library_errors_do_not_name_cli_flags():
     X, _, _ = planted(50)
-    bad = [dict(noise="loud"), dict(beta_prior=(0.5, 1.0)), dict(n_init=0), dict(max_iter=0),
-           dict(mean_prior_strength=-1), dict(precision="half"), dict(init="views"),
-           dict(noise="fixed", false_positive=0.6, false_negative=0.6), dict(weighting="learnt")]
+    bad = [
+        dict(noise="loud"),
+        dict(beta_prior=(0.5, 1.0)),
+        dict(n_init=0),
+        dict(max_iter=0),
+        dict(mean_prior_strength=-1),
+        dict(precision="half"),
+        dict(init="views"),
+        dict(noise="fixed", false_positive=0.6, false_negative=0.6),
+        dict(weighting="learnt"),
+    ]
     for kw in bad:
         with pytest.raises(ConfigError) as err:
             BernoulliMixture(3, **kw).fit(X)
@@ -340,9 +391,12 @@ def test_bic_search_leaves_the_estimator_alone_while_it_runs(monkeypatch):
     real = EMMixture._fit_one
 
     def spy(self, *a, **k):
-        seen.append({k2: v for k2, v in vars(self).items() if k2 != "_ops"} == {k2: v for k2, v in before.items()
-                                                                                if k2 != "_ops"})
+        seen.append(
+            {k2: v for k2, v in vars(self).items() if k2 != "_ops"}
+            == {k2: v for k2, v in before.items() if k2 != "_ops"}
+        )
         return real(self, *a, **k)
+
     monkeypatch.setattr(EMMixture, "_fit_one", spy)
     m.fit(X)
     assert len(seen) >= 3 and all(seen)
@@ -353,24 +407,36 @@ def test_vb_lower_bound_is_the_bishop_elbo():
     """The reported bound equals E[ln p(X, Z, π, Θ)] − E[ln q] written out (Bishop §10.2)."""
     from scipy import stats
     from scipy.special import digamma, gammaln
+
     X, _, _ = planted(200, N=12)
-    m = BernoulliMixture(3, method="vb", noise="none", init="kmeans++", vb_beta_prior=(0.5, 2.0),
-                         weight_concentration=0.3, prune_threshold=0.0, max_iter=5, tol=0.0,
-                         precision="float64", random_state=0)
+    m = BernoulliMixture(
+        3,
+        method="vb",
+        noise="none",
+        init="kmeans++",
+        vb_beta_prior=(0.5, 2.0),
+        weight_concentration=0.3,
+        prune_threshold=0.0,
+        max_iter=5,
+        tol=0.0,
+        precision="float64",
+        random_state=0,
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         m.fit(X)
-    A, B, gam = m.beta_a_, m.beta_b_, m.weight_concentration_   # N × M, N × M, M
+    A, B, gam = m.beta_a_, m.beta_b_, m.weight_concentration_  # N × M, N × M, M
     elt, el1 = digamma(A) - digamma(A + B), digamma(B) - digamma(A + B)
     elp = digamma(gam) - digamma(gam.sum())
-    L = elp + X @ elt + (1 - X) @ el1                      # q(z) ∝ exp(E ln π + Σ_d E ln p(x_d | θ))
+    L = elp + X @ elt + (1 - X) @ el1  # q(z) ∝ exp(E ln π + Σ_d E ln p(x_d | θ))
     R = np.exp(L - L.max(axis=1, keepdims=True))
     R /= R.sum(axis=1, keepdims=True)
     a, b, a0 = 0.5, 2.0, 0.3
     e_lik = np.sum(R * (X @ elt + (1 - X) @ el1)) + np.sum(R * elp) - np.sum(R * np.log(R))
     e_pi = gammaln(3 * a0) - 3 * gammaln(a0) + (a0 - 1) * elp.sum() + stats.dirichlet(gam).entropy()
-    e_th = np.sum((a - 1) * elt + (b - 1) * el1 - (gammaln(a) + gammaln(b) - gammaln(a + b))
-                  + stats.beta(A, B).entropy())
+    e_th = np.sum(
+        (a - 1) * elt + (b - 1) * el1 - (gammaln(a) + gammaln(b) - gammaln(a + b)) + stats.beta(A, B).entropy()
+    )
     assert m.lower_bound_ * X.shape[0] == pytest.approx(e_lik + e_pi + e_th, rel=1e-9)
 
 
@@ -438,8 +504,14 @@ def test_model_modules_have_no_import_cycle_and_read_no_private_names():
     for name in ("posterior", "calibration"):
         tree = ast.parse((MODEL_DIR / f"{name}.py").read_text())
         own = {n.name for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
-        private = [n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute) and n.attr.startswith("_")
-                   and not n.attr.startswith("__") and n.attr not in own]
+        private = [
+            n.attr
+            for n in ast.walk(tree)
+            if isinstance(n, ast.Attribute)
+            and n.attr.startswith("_")
+            and not n.attr.startswith("__")
+            and n.attr not in own
+        ]
         assert not private, (name, private)
 
 
@@ -460,7 +532,7 @@ def test_estimated_false_positives_count_bits_that_appear_in_the_next_view():
     ids = np.array([0, 0, 1, 1, 1])
     fp, fn = estimate_noise(X, ids, 2, false_positive=0.5)
     assert fn == pytest.approx([1 / 3, 0.01])
-    assert fp == pytest.approx([0.5, 1 / 5])          # block a capped by false_positive
+    assert fp == pytest.approx([0.5, 1 / 5])  # block a capped by false_positive
 
 
 def test_dense_bits_get_a_symmetric_channel():

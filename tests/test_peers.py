@@ -1,4 +1,5 @@
 """Raw-data peers against cases worked out by hand; ``match.prior: auto``; the peers in a run."""
+
 from __future__ import annotations
 
 import json
@@ -13,11 +14,10 @@ from bmmplace.cli import cli
 from bmmplace.errors import ConfigError
 from bmmplace.evaluation import peers
 from bmmplace.stages.match import match_config, resolve_prior, time_ordered
-
 from conftest import CAMPUS, INTEL, need
 
-
 # --------------------------------------------------------------------------- SAD
+
 
 def _halves(top: float, bottom: float) -> np.ndarray:
     """A 24×32 image whose every 4×4 patch has ``top`` in its upper two rows, ``bottom`` below."""
@@ -49,18 +49,19 @@ def test_sad_two_places_by_hand():
 
 # --------------------------------------------------------------------------- BoW
 
+
 def test_kmeans_finds_separated_clusters_and_caps_k():
     rng = np.random.default_rng(1)
     centres = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])
     X = np.concatenate([c + 0.1 * rng.standard_normal((30, 2)) for c in centres])
     found = peers.kmeans(X, 3, seed=0)
     assert np.allclose(np.sort(found, axis=0), np.sort(centres, axis=0), atol=0.1)
-    assert np.array_equal(found, peers.kmeans(X, 3, seed=0))          # seeded
-    assert len(peers.kmeans(X[:2], 500)) == 2                         # at most one word per descriptor
+    assert np.array_equal(found, peers.kmeans(X, 3, seed=0))  # seeded
+    assert len(peers.kmeans(X[:2], 500)) == 2  # at most one word per descriptor
 
 
 def test_bow_tfidf_cosine_by_hand():
-    vocab = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])        # words a, b, c
+    vocab = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])  # words a, b, c
     a, b, c = vocab + 0.2
     ref = [np.array([a, a, b]), np.array([b, c]), np.array([c, c])]
     work = [np.array([a, b]), np.zeros((0, 2))]
@@ -72,39 +73,40 @@ def test_bow_tfidf_cosine_by_hand():
     cos = [vq @ v / np.linalg.norm(vq) / np.linalg.norm(v) for v in vr]
     np.testing.assert_allclose(s[0], cos)
     assert s[0, 0] > s[0, 1] > s[0, 2] == 0.0
-    np.testing.assert_allclose(s[1], 0.0)                             # a view without descriptors
+    np.testing.assert_allclose(s[1], 0.0)  # a view without descriptors
 
 
 # --------------------------------------------------------------------------- Scan Context
 
+
 def test_scan_context_cells_by_hand():
-    angles = np.deg2rad(np.arange(8) * 45.0)                         # 360°, 8 beams: two per sector
-    ranges = np.array([[1.2, 1.7, 3.2, 10.0, 0.0, 5.0, 2.5, 0.5]])   # 10.0 = no return
+    angles = np.deg2rad(np.arange(8) * 45.0)  # 360°, 8 beams: two per sector
+    ranges = np.array([[1.2, 1.7, 3.2, 10.0, 0.0, 5.0, 2.5, 0.5]])  # 10.0 = no return
     sc = peers.scan_context(ranges, angles, np.array([10.0]), n_rings=4, n_sectors=4, max_radius=4.0)
     want = np.zeros((4, 4))
-    want[1, 0] = 1.7          # beams 0, 1 (0°, 45°) in ring 1: the larger range
-    want[3, 1] = 3.2          # beam 2; beam 3 is a no-return
+    want[1, 0] = 1.7  # beams 0, 1 (0°, 45°) in ring 1: the larger range
+    want[3, 1] = 3.2  # beam 2; beam 3 is a no-return
     # sector 2: beam 4 reads 0 (invalid), beam 5 lies beyond 4 m; sector 3: beams 6 and 7
     want[2, 3], want[0, 3] = 2.5, 0.5
     np.testing.assert_allclose(sc[0], want)
 
 
 def test_scancontext_distance_and_shift_by_hand():
-    q = np.array([[1, 0, 1], [0, 1, 1]], float)          # 2 rings × 3 sectors: columns (1,0) (0,1) (1,1)
-    c = np.roll(q, 1, axis=1)                              # the same place seen from another heading
-    d = np.array([[1, 1, 0], [0, 0, 0]], float)            # columns (1,0) (1,0) (0,0)
+    q = np.array([[1, 0, 1], [0, 1, 1]], float)  # 2 rings × 3 sectors: columns (1,0) (0,1) (1,1)
+    c = np.roll(q, 1, axis=1)  # the same place seen from another heading
+    d = np.array([[1, 1, 0], [0, 0, 0]], float)  # columns (1,0) (1,0) (0,0)
     s = peers.scancontext_scores(np.stack([c, d]), q[None])
-    assert s[0, 0] == pytest.approx(0.0, abs=1e-6)         # shift 1 aligns c with q exactly
+    assert s[0, 0] == pytest.approx(0.0, abs=1e-6)  # shift 1 aligns c with q exactly
     # d, shift 1: columns (1,0) (0,0) (1,0); sectors 0 and 2 occupied in both: cos 1 and 1/√2.
     assert s[0, 1] == pytest.approx(-(1 - (1 + 1 / math.sqrt(2)) / 2), abs=1e-6)
 
 
 def test_scancontext_finds_a_rotated_scan():
     rng = np.random.default_rng(3)
-    angles = np.deg2rad(np.arange(360.0))                  # a 360° scan, 6 beams per sector
+    angles = np.deg2rad(np.arange(360.0))  # a 360° scan, 6 beams per sector
     place = 2 + 15 * rng.random(360)
     other = 2 + 15 * rng.random(360)
-    rotated = np.roll(place, 42)                           # 42° = 7 sectors of 6°
+    rotated = np.roll(place, 42)  # 42° = 7 sectors of 6°
     ref = peers.scan_context(np.stack([other, place]), angles, np.full(2, 80.0))
     work = peers.scan_context(rotated[None], angles, np.full(1, 80.0))
     s = peers.scancontext_scores(ref, work)
@@ -112,6 +114,7 @@ def test_scancontext_finds_a_rotated_scan():
 
 
 # --------------------------------------------------------------------------- histograms
+
 
 def test_range_hist_l1_by_hand():
     ref = np.array([[0.5, 0.5, 0.0], [0.0, 0.2, 0.8]])
@@ -121,8 +124,8 @@ def test_range_hist_l1_by_hand():
 
 def test_d2_three_scans_by_hand():
     four = np.deg2rad([0.0, 90.0, 180.0, 270.0])
-    A = np.array([1.0, 1.0, 1.0, 1.0])     # every 2nd return: (1,0), (-1,0): one pair, 2 m -> bin 4
-    B = np.array([1.0, 5.0, 3.0, 5.0])     # (1,0), (-3,0): 4 m -> bin 8
+    A = np.array([1.0, 1.0, 1.0, 1.0])  # every 2nd return: (1,0), (-1,0): one pair, 2 m -> bin 4
+    B = np.array([1.0, 5.0, 3.0, 5.0])  # (1,0), (-3,0): 4 m -> bin 8
     h = peers.d2_histogram(np.stack([A, B]), four, np.array([80.0, 80.0]))
     want = np.zeros((2, 40))
     want[0, 4] = want[1, 8] = 1.0
@@ -133,8 +136,8 @@ def test_d2_three_scans_by_hand():
     C = np.array([80.0, 1.0, 30.0, 1.0, 0.0, 1.0, 1.0, 1.0])
     hc = peers.d2_histogram(C[None], eight, np.array([80.0]))[0]
     want_c = np.zeros(40)
-    want_c[4] = 1 / 3          # beams 1-5: 2 m
-    want_c[2] = 2 / 3          # beams 1-7 and 5-7: √2 m
+    want_c[4] = 1 / 3  # beams 1-5: 2 m
+    want_c[2] = 2 / 3  # beams 1-7 and 5-7: √2 m
     np.testing.assert_allclose(hc, want_c)
     # Two end points 30 m apart (15 m each side): their one pair lies beyond the bins -> 0.
     far = peers.d2_histogram(np.array([[15.0, 80.0, 15.0, 80.0]]), four, np.array([80.0]))
@@ -155,11 +158,12 @@ def test_d2_is_heading_invariant():
     angles = np.deg2rad(np.arange(0.0, 360.0, 1.0))
     r = 1 + 10 * rng.random(360)
     a = peers.d2_histogram(r[None], angles, np.array([80.0]))
-    b = peers.d2_histogram(np.roll(r, 90)[None], angles, np.array([80.0]))   # same returns, turned 90°
+    b = peers.d2_histogram(np.roll(r, 90)[None], angles, np.array([80.0]))  # same returns, turned 90°
     np.testing.assert_allclose(a, b)
 
 
 # --------------------------------------------------------------------------- SeqSLAM
+
 
 def test_seqslam_line_search_by_hand():
     # 4 working views × 5 places: the route runs along place = view + 1 (difference 0), everything
@@ -177,7 +181,7 @@ def test_seqslam_line_search_by_hand():
     np.testing.assert_allclose(s[0], -D[0])
     # View 1, place 2: (1,2)=0, (0,1)=0.
     assert s[1, 2] == pytest.approx(0.0)
-    assert np.argmax(s[3]) == 4 and np.argmax(-D[3]) == 2      # the single view alone is fooled
+    assert np.argmax(s[3]) == 4 and np.argmax(-D[3]) == 2  # the single view alone is fooled
 
 
 def test_seqslam_takes_the_best_velocity():
@@ -187,12 +191,13 @@ def test_seqslam_takes_the_best_velocity():
     T, j = 4, 10
     for k in range(5):
         D[T - k, j - int(np.rint(1.2 * k))] = 0.0
-    s = peers.seqslam_scores(D, length=5)                          # velocities 0.8 … 1.2
+    s = peers.seqslam_scores(D, length=5)  # velocities 0.8 … 1.2
     s1 = peers.seqslam_scores(D, length=5, velocities=(1.0,))
     assert s[T, j] == pytest.approx(0.0) and s1[T, j] < -0.1
 
 
 # --------------------------------------------------------------------------- choice of peers
+
 
 def test_applicable_and_checked_peers():
     assert peers.applicable_peers(True, True, False, False) == ["sad", "bow"]
@@ -205,12 +210,20 @@ def test_applicable_and_checked_peers():
         peers.check_peers(["sad"], avail)
     with pytest.raises(ConfigError, match="not a peer"):
         peers.check_peers(["nope"], avail)
-    assert peers.best_peer({"d2": {"recall_at_1": 0.5, "auc_pr": 0.1},
-                            "scancontext": {"recall_at_1": 0.6, "auc_pr": 0.0},
-                            "seqslam": {"recall_at_1": 0.9}}) == "scancontext"
+    assert (
+        peers.best_peer(
+            {
+                "d2": {"recall_at_1": 0.5, "auc_pr": 0.1},
+                "scancontext": {"recall_at_1": 0.6, "auc_pr": 0.0},
+                "seqslam": {"recall_at_1": 0.9},
+            }
+        )
+        == "scancontext"
+    )
 
 
 # --------------------------------------------------------------------------- match.prior auto
+
 
 def _cfg(**dataset):
     cfg = config.defaults()
@@ -236,8 +249,18 @@ def test_prior_auto_follows_the_data():
 
 def test_run_records_prior_and_peers(tmp_path):
     run = tmp_path / "intel"
-    base = ["run", "-q", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={need(INTEL)}",
-            "--set", "dataset.max_views=160", "-o", str(run)]
+    base = [
+        "run",
+        "-q",
+        "-c",
+        "configs/laser-log.yaml",
+        "--set",
+        f"dataset.path={need(INTEL)}",
+        "--set",
+        "dataset.max_views=160",
+        "-o",
+        str(run),
+    ]
     res = CliRunner().invoke(cli, base)
     assert res.exit_code == 0, res.output
     m = json.loads((run / "metrics.json").read_text())
@@ -246,9 +269,10 @@ def test_run_records_prior_and_peers(tmp_path):
     for b in m["baselines"].values():
         assert set(b) >= {"recall_at_1", "recall_at_5", "auc_pr", "recall_at_100_precision"}
     assert m["baselines"]["seqslam"]["front_end"] in ("scancontext", "range-hist", "d2")
-    assert m["baselines"]["d2"]["recall_at_1"] > 1 / 80                # far better than chance
-    res = CliRunner().invoke(cli, base + ["--set", "match.prior=uniform", "--set", "evaluate.peers=[d2]",
-                                          "--combinations"])
+    assert m["baselines"]["d2"]["recall_at_1"] > 1 / 80  # far better than chance
+    res = CliRunner().invoke(
+        cli, base + ["--set", "match.prior=uniform", "--set", "evaluate.peers=[d2]", "--combinations"]
+    )
     assert res.exit_code == 0, res.output
     m = json.loads((run / "metrics.json").read_text())
     assert m["prior_used"] == "uniform" and list(m["baselines"]) == ["d2"]
@@ -262,11 +286,24 @@ def test_run_records_prior_and_peers(tmp_path):
 def test_image_run_has_image_peers(tmp_path):
     campus = need(CAMPUS)
     run = tmp_path / "campus"
-    res = CliRunner().invoke(cli, ["run", "-q", "-c", "configs/image-folders.yaml",
-                                   "--set", f"dataset.reference={campus}",
-                                   "--set", f"dataset.working={campus / 'holdout'}",
-                                   "--set", f"dataset.ground_truth={campus / 'ground_truth.csv'}", "-o", str(run)])
+    res = CliRunner().invoke(
+        cli,
+        [
+            "run",
+            "-q",
+            "-c",
+            "configs/image-folders.yaml",
+            "--set",
+            f"dataset.reference={campus}",
+            "--set",
+            f"dataset.working={campus / 'holdout'}",
+            "--set",
+            f"dataset.ground_truth={campus / 'ground_truth.csv'}",
+            "-o",
+            str(run),
+        ],
+    )
     assert res.exit_code == 0, res.output
     m = json.loads((run / "metrics.json").read_text())
-    assert m["prior_used"] == "uniform"                      # image folders are not ordered by default
+    assert m["prior_used"] == "uniform"  # image folders are not ordered by default
     assert set(m["baselines"]) == {"sad", "bow"}

@@ -1,4 +1,5 @@
 """Caching, staleness and locking of the staged pipeline (on the real campus photos)."""
+
 from __future__ import annotations
 
 import os
@@ -12,7 +13,6 @@ from click.testing import CliRunner
 
 from bmmplace import pipeline, schema
 from bmmplace.cli import cli
-
 from conftest import CAMPUS, need
 
 FILES = ["features.h5", "binary.h5", "fim.h5", "model.h5", "matches.h5", "metrics.json"]
@@ -20,9 +20,20 @@ FILES = ["features.h5", "binary.h5", "fim.h5", "model.h5", "matches.h5", "metric
 
 def campus_args(run):
     c = need(CAMPUS)
-    return ["-c", "configs/image-folders.yaml", "--set", f"dataset.reference={c}",
-            "--set", f"dataset.working={c / 'holdout'}", "--set", f"dataset.ground_truth={c / 'ground_truth.csv'}",
-            "--set", "extract.vision.n_features=80", "-o", str(run)]
+    return [
+        "-c",
+        "configs/image-folders.yaml",
+        "--set",
+        f"dataset.reference={c}",
+        "--set",
+        f"dataset.working={c / 'holdout'}",
+        "--set",
+        f"dataset.ground_truth={c / 'ground_truth.csv'}",
+        "--set",
+        "extract.vision.n_features=80",
+        "-o",
+        str(run),
+    ]
 
 
 def keys(run):
@@ -118,33 +129,54 @@ def test_changing_an_input_file_reruns_extract(tmp_path):
         if name.endswith(".png"):
             shutil.copy(c / name, ref / name)
     run = tmp_path / "run"
-    args = ["-c", "configs/image-folders.yaml", "--set", f"dataset.reference={ref}",
-            "--set", f"dataset.working={c / 'holdout'}", "--set", "extract.vision.n_features=50", "-o", str(run)]
+    args = [
+        "-c",
+        "configs/image-folders.yaml",
+        "--set",
+        f"dataset.reference={ref}",
+        "--set",
+        f"dataset.working={c / 'holdout'}",
+        "--set",
+        "extract.vision.n_features=50",
+        "-o",
+        str(run),
+    ]
     assert CliRunner().invoke(cli, ["extract", *args]).exit_code == 0
     k1 = pipeline.artifact_key(run / "features.h5")
     assert "up to date" in CliRunner().invoke(cli, ["extract", *args]).stderr
     assert pipeline.artifact_key(run / "features.h5") == k1
     first = sorted(ref.iterdir())[0]
-    shutil.copy(sorted(ref.iterdir())[1], first)      # same name, other content
+    shutil.copy(sorted(ref.iterdir())[1], first)  # same name, other content
     assert CliRunner().invoke(cli, ["extract", *args]).exit_code == 0
     assert pipeline.artifact_key(run / "features.h5") != k1
 
 
 def test_second_process_on_the_same_run_dir_fails_at_once(tmp_path):
     run = tmp_path / "run"
-    holder = subprocess.Popen([sys.executable, "-c", (
-        "import sys, time; from pathlib import Path; from bmmplace.pipeline import RunLock\n"
-        f"with RunLock(Path({str(run)!r})):\n    print('locked', flush=True); time.sleep(30)\n")],
-        stdout=subprocess.PIPE, text=True)
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            (
+                "import sys, time; from pathlib import Path; from bmmplace.pipeline import RunLock\n"
+                f"with RunLock(Path({str(run)!r})):\n    print('locked', flush=True); time.sleep(30)\n"
+            ),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert holder.stdout.readline().strip() == "locked"
         t0 = time.monotonic()
-        res = subprocess.run([sys.executable, "-m", "bmmplace.cli", "build-fim", "-o", str(run)],
-                             capture_output=True, text=True)
+        res = subprocess.run(
+            [sys.executable, "-m", "bmmplace.cli", "build-fim", "-o", str(run)], capture_output=True, text=True
+        )
         assert time.monotonic() - t0 < 20
         assert res.returncode == 1
-        assert res.stderr.strip() == (f"Error: {run}: run directory is in use by process {holder.pid} "
-                                      "(wait for it to finish, or use another -o/--out)")
+        assert res.stderr.strip() == (
+            f"Error: {run}: run directory is in use by process {holder.pid} "
+            "(wait for it to finish, or use another -o/--out)"
+        )
     finally:
         holder.kill()
         holder.wait()
@@ -165,7 +197,7 @@ def test_same_config_gives_identical_artifacts(campus_run, tmp_path):
     for name in ("binary.h5", "fim.h5", "model.h5", "matches.h5"):
         with h5py.File(run / name) as a, h5py.File(campus_run / name) as b:
             names = []
-            a.visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) else None)
+            a.visititems(lambda n, o, names=names: names.append(n) if isinstance(o, h5py.Dataset) else None)
             for n in names:
                 np.testing.assert_array_equal(a[n][()], b[n][()], err_msg=f"{name}:{n}")
 
@@ -173,11 +205,25 @@ def test_same_config_gives_identical_artifacts(campus_run, tmp_path):
 @pytest.mark.slow
 def test_unlabelled_image_folders_still_match(tmp_path):
     import json
+
     c = need(CAMPUS)
     run = tmp_path / "run"
-    res = CliRunner().invoke(cli, ["run", "-c", "configs/image-folders.yaml", "--set", f"dataset.reference={c}",
-                                   "--set", f"dataset.working={c / 'holdout'}", "--set",
-                                   "extract.vision.n_features=50", "-o", str(run)])
+    res = CliRunner().invoke(
+        cli,
+        [
+            "run",
+            "-c",
+            "configs/image-folders.yaml",
+            "--set",
+            f"dataset.reference={c}",
+            "--set",
+            f"dataset.working={c / 'holdout'}",
+            "--set",
+            "extract.vision.n_features=50",
+            "-o",
+            str(run),
+        ],
+    )
     assert res.exit_code == 0, res.output
     m = json.loads((run / "metrics.json").read_text())
     assert m["truth_source"] == "none" and m["recall_at_1"] is None and m["n_queries"] == 5

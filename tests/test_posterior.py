@@ -1,5 +1,6 @@
 """Tests of bmmplace.model.posterior (eq. 4, its priors, the sequence filter, the temperature)
 and of p_new through the calibration's match."""
+
 import warnings
 
 import numpy as np
@@ -24,6 +25,7 @@ def route(n_views=120, n_land=2500, q=0.15, fp=0.002, n_new=0, seed=0):
     def views(pos):
         vis = (pos[:, None] >= start) & (pos[:, None] < start + length)
         return sp.csr_matrix(((vis & (rng.random(vis.shape) < q)) | (rng.random(vis.shape) < fp)).astype(np.uint8))
+
     work_pos = np.arange(total) + rng.uniform(-0.5, 0.5, total)
     return views(np.arange(n_views, dtype=float)), views(work_pos), np.rint(work_pos).astype(int)
 
@@ -58,10 +60,9 @@ def test_eq4_equals_brute_force_with_soft_responsibilities():
     m = BernoulliMixture(5, noise="fixed", false_positive=0.01, false_negative=0.3, random_state=0).fit(X)
     Z = m.predict_proba(X)
     Q = X[:7]
-    out = match_views(m, Z, Q, {"prior": "file", "prior_weights": np.arange(1, 41, dtype=float),
-                                 "z_floor": 0.0})
+    out = match_views(m, Z, Q, {"prior": "file", "prior_weights": np.arange(1, 41, dtype=float), "z_floor": 0.0})
     # eq. 4 written out: P(i|x) ∝ Σ_j P(i) z_ij α_j P(x|Θ_j)
-    lik = np.exp(m.log_likelihood(Q))           # α_j P(x|Θ_j)
+    lik = np.exp(m.log_likelihood(Q))  # α_j P(x|Θ_j)
     prior = np.arange(1, 41) / np.arange(1, 41).sum()
     num = prior[None, :] * (lik @ Z.T)
     np.testing.assert_allclose(np.exp(out["log_posterior"]), num / num.sum(axis=1, keepdims=True), rtol=1e-8)
@@ -82,7 +83,7 @@ def test_noise_channel_makes_sparse_bits_recognisable():
         noisy = BernoulliMixture("views", noise="estimated", random_state=0).fit(ref)
     r_plain = recall(match_views(plain, plain.predict_proba(ref), work, {})["best_place"], truth)
     r_noisy = recall(match_views(noisy, noisy.predict_proba(ref), work, {})["best_place"], truth)
-    assert noisy.block_fn_[0] > 0.7                       # most present landmarks are missed
+    assert noisy.block_fn_[0] > 0.7  # most present landmarks are missed
     assert r_noisy > r_plain + 0.2, (r_plain, r_noisy)
 
 
@@ -137,7 +138,7 @@ def test_match_errors(fitted):
 def test_dense_and_segment_paths_of_eq4_agree():
     rng = np.random.default_rng(0)
     Lc = rng.normal(0, 300, (7, 30))
-    Z = rng.random((50, 30)) ** 8                          # soft: the linear-space product path
+    Z = rng.random((50, 30)) ** 8  # soft: the linear-space product path
     Z /= Z.sum(axis=1, keepdims=True)
     dense = place_log_scores(Lc, Z, z_floor=0.0)
     brute = logsumexp(Lc[:, None, :] + np.log(Z)[None], axis=2)
@@ -147,8 +148,9 @@ def test_dense_and_segment_paths_of_eq4_agree():
     H[:5] = 0.5 * H[:5] + 0.5 * np.eye(30)[rng.integers(30, size=5)]
     with np.errstate(divide="ignore"):
         logH = np.log(H)
-    np.testing.assert_allclose(place_log_scores(Lc, H, z_floor=0.0),
-                               logsumexp(Lc[:, None, :] + logH[None], axis=2), rtol=1e-10)
+    np.testing.assert_allclose(
+        place_log_scores(Lc, H, z_floor=0.0), logsumexp(Lc[:, None, :] + logH[None], axis=2), rtol=1e-10
+    )
 
 
 def test_temperature_divides_the_place_scores_and_keeps_the_evidence():

@@ -1,4 +1,5 @@
 """The report: valid, non-trivial PNGs and an HTML page whose images all exist."""
+
 from __future__ import annotations
 
 import shutil
@@ -12,7 +13,6 @@ from click.testing import CliRunner
 
 from bmmplace.cli import cli
 from bmmplace.evaluation.report import plot_fim, plot_posteriors, plot_pr_curves, plot_trajectory
-
 from conftest import CAMPUS, INTEL
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -76,8 +76,23 @@ def intel_run(tmp_path_factory):
     if not INTEL.exists():
         pytest.skip(f"{INTEL} is not available")
     out = tmp_path_factory.mktemp("intel") / "run"
-    res = _invoke(["run", "-q", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={INTEL}",
-                   "--set", "dataset.max_views=200", "--set", "binarise.laser.polar.enabled=true", "-o", str(out), "--combinations"])
+    res = _invoke(
+        [
+            "run",
+            "-q",
+            "-c",
+            "configs/laser-log.yaml",
+            "--set",
+            f"dataset.path={INTEL}",
+            "--set",
+            "dataset.max_views=200",
+            "--set",
+            "binarise.laser.polar.enabled=true",
+            "-o",
+            str(out),
+            "--combinations",
+        ]
+    )
     assert res.exit_code == 0, res.output
     res = _invoke(["report", "-q", str(out)])
     assert res.exit_code == 0, res.output
@@ -108,9 +123,12 @@ def test_html_links_only_files_that_exist(intel_run):
         assert (run / "report" / src).is_file(), src
     # The metrics table and the combination table (16 rows + header).
     assert page.tables == 2
-    n_rows = len((run / "combinations.csv").read_text().strip().splitlines())   # header + rows
-    metrics_rows = sum(1 for line in (run / "metrics.json").read_text().splitlines()
-                       if line.startswith('  "') and not line.startswith('  "provenance"'))
+    n_rows = len((run / "combinations.csv").read_text().strip().splitlines())  # header + rows
+    metrics_rows = sum(
+        1
+        for line in (run / "metrics.json").read_text().splitlines()
+        if line.startswith('  "') and not line.startswith('  "provenance"')
+    )
     assert page.rows == n_rows + metrics_rows + 1
     text = "".join(page.text)
     assert "laser/boundary+hu+lines" in text and "tfidf-l1 (laser)" in text
@@ -129,10 +147,10 @@ def test_report_command_prints_the_table_and_the_path(intel_run):
 def test_queries_by_id_and_position(intel_run, tmp_path):
     run = tmp_path / "copy"
     shutil.copytree(intel_run[0], run)
-    res = _invoke(["report", "-q", str(run), "--queries", "5,107"])   # position 5; id '107'
+    res = _invoke(["report", "-q", str(run), "--queries", "5,107"])  # position 5; id '107'
     assert res.exit_code == 0, res.output
     posts = sorted(p.name for p in (run / "report").glob("posterior_*.png"))
-    assert posts == ["posterior_0005_105.png", "posterior_0007_107.png"]   # earlier pictures removed
+    assert posts == ["posterior_0005_105.png", "posterior_0007_107.png"]  # earlier pictures removed
     res = _invoke(["report", "-q", str(run), "--queries", "500"])
     assert res.exit_code == 2
     assert res.stderr.strip() == "Error: config: working view position 500 is out of range (give positions 0..99)"
@@ -142,8 +160,24 @@ def test_queries_by_id_and_position(intel_run, tmp_path):
 def test_stale_table_is_left_out(intel_run, tmp_path):
     run = tmp_path / "copy"
     shutil.copytree(intel_run[0], run)
-    res = _invoke(["evaluate", "-q", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={INTEL}",
-                   "--set", "dataset.max_views=200", "--set", "binarise.laser.polar.enabled=true", "--set", "evaluate.radius_m=2.0", "-o", str(run)])
+    res = _invoke(
+        [
+            "evaluate",
+            "-q",
+            "-c",
+            "configs/laser-log.yaml",
+            "--set",
+            f"dataset.path={INTEL}",
+            "--set",
+            "dataset.max_views=200",
+            "--set",
+            "binarise.laser.polar.enabled=true",
+            "--set",
+            "evaluate.radius_m=2.0",
+            "-o",
+            str(run),
+        ]
+    )
     assert res.exit_code == 0, res.output
     res = _invoke(["report", str(run)])
     assert res.exit_code == 0, res.output
@@ -158,13 +192,17 @@ def test_stale_table_is_left_out(intel_run, tmp_path):
 def test_report_errors(tmp_path):
     res = _invoke(["report", str(tmp_path / "nope")])
     assert res.exit_code == 2
-    assert res.stderr.strip() == (f"Error: {tmp_path / 'nope'}: run directory not found "
-                                  "(give the -o/--out directory of a finished `bmmplace run`)")
+    assert res.stderr.strip() == (
+        f"Error: {tmp_path / 'nope'}: run directory not found "
+        "(give the -o/--out directory of a finished `bmmplace run`)"
+    )
     (tmp_path / "empty").mkdir()
     res = _invoke(["report", str(tmp_path / "empty")])
     assert res.exit_code == 1
-    assert res.stderr.strip() == (f"Error: {tmp_path / 'empty' / 'metrics.json'}: metrics.json not found "
-                                  f"(run `bmmplace run -o {tmp_path / 'empty'}` (or `bmmplace evaluate`) first)")
+    assert res.stderr.strip() == (
+        f"Error: {tmp_path / 'empty' / 'metrics.json'}: metrics.json not found "
+        f"(run `bmmplace run -o {tmp_path / 'empty'}` (or `bmmplace evaluate`) first)"
+    )
 
 
 @pytest.mark.slow
@@ -172,14 +210,27 @@ def test_campus_without_poses_or_combinations(tmp_path):
     if not CAMPUS.exists():
         pytest.skip(f"{CAMPUS} is not available")
     out = tmp_path / "campus"
-    res = _invoke(["run", "-q", "-c", "configs/image-folders.yaml", "--set", f"dataset.reference={CAMPUS}",
-                   "--set", f"dataset.working={CAMPUS / 'holdout'}",
-                   "--set", f"dataset.ground_truth={CAMPUS / 'ground_truth.csv'}", "-o", str(out)])
+    res = _invoke(
+        [
+            "run",
+            "-q",
+            "-c",
+            "configs/image-folders.yaml",
+            "--set",
+            f"dataset.reference={CAMPUS}",
+            "--set",
+            f"dataset.working={CAMPUS / 'holdout'}",
+            "--set",
+            f"dataset.ground_truth={CAMPUS / 'ground_truth.csv'}",
+            "-o",
+            str(out),
+        ]
+    )
     assert res.exit_code == 0, res.output
     res = _invoke(["report", "-q", str(out), "--queries", "P1070508.png"])
     assert res.exit_code == 0, res.output
     names = sorted(p.name for p in (out / "report").glob("*.png"))
-    assert names == ["fim_camera1.png", "posterior_0002_P1070508.png", "pr_curves.png"]   # no poses: no trajectory
+    assert names == ["fim_camera1.png", "posterior_0002_P1070508.png", "pr_curves.png"]  # no poses: no trajectory
     for n in names:
         assert_real_picture(out / "report" / n, min_side=250)
     page = parse(out / "report" / "report.html")
@@ -188,23 +239,27 @@ def test_campus_without_poses_or_combinations(tmp_path):
 
 # --------------------------------------------------------------------------- plots alone
 
+
 def test_plot_functions_on_synthetic_data(tmp_path):
     import scipy.sparse as sp
 
     rng = np.random.default_rng(0)
     fim = sp.csr_matrix(rng.random((3000, 50)) < 0.05)
-    blocks = ["camera1/sift"] * 2990 + ["laser/lines"] * 10        # a 10-bit block beside 2990
+    blocks = ["camera1/sift"] * 2990 + ["laser/lines"] * 10  # a 10-bit block beside 2990
     assert_real_picture(plot_fim(tmp_path / "f.png", fim, blocks, title="synthetic"))
     truth = np.zeros(50, bool)
     truth[[10, 11]] = True
     post = np.full(50, 0.01)
     post[11] = 0.51
-    assert_real_picture(plot_posteriors(tmp_path / "p.png", [("a", post, 11), ("b", post[::-1], 38)], truth,
-                                        title="synthetic"))
-    curves = [("a", np.array([0.1, 0.5]), np.array([1.0, 0.6]), "mixture"),
-              ("laser/x", np.array([0.2]), np.array([0.5]), "mixture"),
-              ("all", np.array([0.3, 0.6]), np.array([1.0, 0.7]), "run"),
-              ("cosine (all)", np.array([0.2, 0.55]), np.array([0.9, 0.6]), "cosine")]
+    assert_real_picture(
+        plot_posteriors(tmp_path / "p.png", [("a", post, 11), ("b", post[::-1], 38)], truth, title="synthetic")
+    )
+    curves = [
+        ("a", np.array([0.1, 0.5]), np.array([1.0, 0.6]), "mixture"),
+        ("laser/x", np.array([0.2]), np.array([0.5]), "mixture"),
+        ("all", np.array([0.3, 0.6]), np.array([1.0, 0.7]), "run"),
+        ("cosine (all)", np.array([0.2, 0.55]), np.array([0.9, 0.6]), "cosine"),
+    ]
     assert_real_picture(plot_pr_curves(tmp_path / "r.png", curves, title="synthetic"))
     ref = np.c_[np.arange(50.0), np.zeros(50), np.zeros(50)]
     t = np.zeros((40, 50), bool)
@@ -220,8 +275,20 @@ def test_unlabelled_image_folders(tmp_path):
     if not CAMPUS.exists():
         pytest.skip(f"{CAMPUS} is not available")
     out = tmp_path / "campus"
-    res = _invoke(["run", "-q", "-c", "configs/image-folders.yaml", "--set", f"dataset.reference={CAMPUS}",
-                   "--set", f"dataset.working={CAMPUS / 'holdout'}", "-o", str(out)])
+    res = _invoke(
+        [
+            "run",
+            "-q",
+            "-c",
+            "configs/image-folders.yaml",
+            "--set",
+            f"dataset.reference={CAMPUS}",
+            "--set",
+            f"dataset.working={CAMPUS / 'holdout'}",
+            "-o",
+            str(out),
+        ]
+    )
     assert res.exit_code == 0, res.output
     res = _invoke(["report", "-q", str(out)])
     assert res.exit_code == 0, res.output

@@ -1,4 +1,5 @@
 """scripts/results.py: datasets found by their layout, and the table's ratios."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -31,7 +32,7 @@ def test_sets_are_found_by_layout(tmp_path):
     _touch(tmp_path / "images" / "photos" / "p1.png")
     _touch(tmp_path / "images" / "photos" / "holdout" / "q1.png")
     _touch(tmp_path / "images" / "photos" / "ground_truth.csv", "query,matches\n")
-    _touch(tmp_path / "images" / "unlabelled" / "ref" / "a.png")           # no ground_truth.csv
+    _touch(tmp_path / "images" / "unlabelled" / "ref" / "a.png")  # no ground_truth.csv
     sets = {s["name"]: s for s in r.find_sets(tmp_path)}
     assert set(sets) == {"hall", "yard", "walk", "photos"}
     assert sets["hall"]["kind"] == "laser" and "dataset.split=0.5" in sets["hall"]["sets"]
@@ -47,13 +48,22 @@ def test_sets_are_found_by_layout(tmp_path):
 def test_rows_take_the_best_single_view_peer_and_the_geometric_mean():
     r = _script()
     sets = [{"name": "a", "kind": "laser", "ordered": True}, {"name": "b", "kind": "images", "ordered": False}]
-    peers_a = {"d2": {"recall_at_1": 0.4}, "range-hist": {"recall_at_1": 0.2},
-               "seqslam": {"recall_at_1": 0.5, "front_end": "d2"}}
+    peers_a = {
+        "d2": {"recall_at_1": 0.4},
+        "range-hist": {"recall_at_1": 0.2},
+        "seqslam": {"recall_at_1": 0.5, "front_end": "d2"},
+    }
     results = {
-        "a": {"uniform": {"recall_at_1": 0.6, "baselines": peers_a, "prior_used": "uniform"},
-              "sequence": {"recall_at_1": 1.0, "baselines": peers_a, "prior_used": "sequence"}, "seconds": 1.0},
-        "b": {"uniform": {"recall_at_1": 0.3, "baselines": {"sad": {"recall_at_1": 0.6}}}, "sequence": None,
-              "seconds": 2.0},
+        "a": {
+            "uniform": {"recall_at_1": 0.6, "baselines": peers_a, "prior_used": "uniform"},
+            "sequence": {"recall_at_1": 1.0, "baselines": peers_a, "prior_used": "sequence"},
+            "seconds": 1.0,
+        },
+        "b": {
+            "uniform": {"recall_at_1": 0.3, "baselines": {"sad": {"recall_at_1": 0.6}}},
+            "sequence": None,
+            "seconds": 2.0,
+        },
     }
     rows = r.table_rows(sets, results)
     assert rows[0]["best_peer"] == "d2" and math.isclose(rows[0]["ratio_single"], 1.5)

@@ -1,4 +1,5 @@
 """The shipped multi-sensor sample (data_samples/floor) and its simulator (scripts/make_sample.py)."""
+
 from __future__ import annotations
 
 import csv
@@ -22,7 +23,7 @@ CAMS = ("camera1", "camera2")
 def _load_script():
     spec = importlib.util.spec_from_file_location("make_sample", ROOT / "scripts" / "make_sample.py")
     module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module          # dataclasses look their module up there
+    sys.modules[spec.name] = module  # dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
 
@@ -31,8 +32,11 @@ ms = _load_script()
 
 
 def _digest(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file() and p.suffix != ".md"}
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.suffix != ".md"
+    }
 
 
 def _poses(run_dir: Path) -> tuple[list[str], np.ndarray]:
@@ -44,8 +48,7 @@ def _poses(run_dir: Path) -> tuple[list[str], np.ndarray]:
 
 
 def _flaser(run_dir: Path) -> list[list[str]]:
-    return [line.split() for line in (run_dir / "laser.log").read_text().splitlines()
-            if line.startswith("FLASER")]
+    return [line.split() for line in (run_dir / "laser.log").read_text().splitlines() if line.startswith("FLASER")]
 
 
 # --- the simulator ---------------------------------------------------------------------------
@@ -61,7 +64,7 @@ def small(tmp_path_factory):
 def test_same_seed_writes_byte_identical_files(small):
     a, b = small
     da, db = _digest(a), _digest(b)
-    assert len(da) == 2 * (2 * 6 + 2) + 1          # 2 runs x (2 cameras x 6 + csv + log) + map
+    assert len(da) == 2 * (2 * 6 + 2) + 1  # 2 runs x (2 cameras x 6 + csv + log) + map
     assert da == db
 
 
@@ -95,8 +98,7 @@ def test_refuses_to_replace_a_foreign_folder(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_cli_prints_what_it_wrote_and_checks_options(tmp_path, capsys):
-    assert ms.main(["--out", str(tmp_path), "--views", "2", "--image-size", "64x48",
-                    "--format", "png", "-q"]) == 0
+    assert ms.main(["--out", str(tmp_path), "--views", "2", "--image-size", "64x48", "--format", "png", "-q"]) == 0
     out = capsys.readouterr().out
     assert "reference" in out and "working" in out and "total" in out
     img = cv2.imread(str(next((tmp_path / "working" / "camera2").glob("*.png"))))
@@ -122,11 +124,11 @@ def test_walls_face_free_space():
 
 def test_laser_sees_corridor_walls_and_no_return_down_the_corridor():
     world = ms.build_world(np.random.default_rng(0))
-    pose = np.array([15.0, 0.0, 0.0])            # mid south corridor, heading east
+    pose = np.array([15.0, 0.0, 0.0])  # mid south corridor, heading east
     r = ms.laser_scan(world, pose, np.random.default_rng(0))
     assert r.shape == (180,)
-    assert abs(r[0] - 1.25) < 0.06 and abs(r[179] - 1.25) < 0.06   # -90 and +89 degrees
-    assert r[90] == ms.LASER_NO_RETURN                              # 14 m to the east wall
+    assert abs(r[0] - 1.25) < 0.06 and abs(r[179] - 1.25) < 0.06  # -90 and +89 degrees
+    assert r[90] == ms.LASER_NO_RETURN  # 14 m to the east wall
 
 
 # --- the committed sample --------------------------------------------------------------------
@@ -145,7 +147,7 @@ def test_committed_sample_layout(run):
     stamps = [f"{t:012.6f}" for t in poses[:, 1]]
     for cam in CAMS:
         names = sorted(p.stem for p in (run_dir / cam).iterdir())
-        assert names == stamps                                       # one image a view, named by t
+        assert names == stamps  # one image a view, named by t
     lines = _flaser(run_dir)
     assert len(lines) == n
     for line, t in zip(lines, poses[:, 1]):
@@ -154,10 +156,10 @@ def test_committed_sample_layout(run):
     ranges = np.array([[float(v) for v in line[2:182]] for line in lines])
     assert np.all(ranges > 0)
     nr = ranges == ms.LASER_NO_RETURN
-    assert 0.01 < nr.mean() < 0.3                                    # long corridors, open doors
+    assert 0.01 < nr.mean() < 0.3  # long corridors, open doors
     assert ranges[~nr].max() < ms.LASER_MAX_RANGE + 0.1
     laser_pose = np.array([[float(v) for v in line[182:185]] for line in lines])
-    assert np.allclose(laser_pose, poses[:, 2:5], atol=1e-5)        # the pose is the true pose
+    assert np.allclose(laser_pose, poses[:, 2:5], atol=1e-5)  # the pose is the true pose
     assert np.diff(poses[:, 1]).min() > 0
 
 
@@ -165,9 +167,9 @@ def test_committed_sample_layout(run):
 def test_working_run_is_offset_sideways_by_the_intended_amount():
     _, ref = _poses(SAMPLE / "reference")
     _, work = _poses(SAMPLE / "working")
-    a, b = ref[:, 2:4], np.roll(ref[:, 2:4], -1, axis=0)           # closed reference path
+    a, b = ref[:, 2:4], np.roll(ref[:, 2:4], -1, axis=0)  # closed reference path
     dist, side = [], []
-    for x, y, th in work[:, 2:5]:
+    for x, y, _th in work[:, 2:5]:
         p = np.array([x, y])
         ab = b - a
         s = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.einsum("ij,ij->i", ab, ab), 0, 1)
@@ -178,8 +180,8 @@ def test_working_run_is_offset_sideways_by_the_intended_amount():
     dist = np.array(dist)
     assert abs(np.median(dist) - ms.WORKING_OFFSET_M) < 0.05
     assert dist.min() > 0.25 and dist.max() < 0.6
-    assert np.mean(np.array(side) < 0) > 0.95                       # to the right of travel
-    assert work[0, 1] > ref[-1, 1]                                   # recorded after the reference
+    assert np.mean(np.array(side) < 0) > 0.95  # to the right of travel
+    assert work[0, 1] > ref[-1, 1]  # recorded after the reference
 
 
 @needs_sample

@@ -55,6 +55,7 @@ def test_reader_refuses_wrong_kind_and_unknown_version(tmp_path):
     with pytest.raises(ArtifactError, match="is a model artifact, expected fim.*bmmplace build-fim"):
         schema.open_artifact(path, "fim")
     import h5py
+
     with h5py.File(path, "a") as f:
         f.attrs["schema_version"] = schema.SCHEMA_VERSION + 1
     with pytest.raises(ArtifactError, match="newer than this bmmplace knows"):

@@ -1,24 +1,26 @@
 """Tests of image listing, reading and SIFT extraction, including bad input."""
+
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from bmmplace.config import section_defaults
 from bmmplace.errors import ConfigError, DataError
 from bmmplace.features.vision import PCA, extract_sift, list_images, read_gray
-
 from conftest import CAMPUS
-
-from bmmplace.config import section_defaults
 
 CFG = section_defaults("extract.vision", {"n_features": 50})
 
 
 def textured(seed=0, size=(120, 160)):
     rng = np.random.default_rng(seed)
-    img = cv2.resize(rng.integers(0, 256, (size[0] // 8, size[1] // 8), dtype=np.uint8),
-                     (size[1], size[0]), interpolation=cv2.INTER_CUBIC)
+    img = cv2.resize(
+        rng.integers(0, 256, (size[0] // 8, size[1] // 8), dtype=np.uint8),
+        (size[1], size[0]),
+        interpolation=cv2.INTER_CUBIC,
+    )
     return img
 
 
@@ -26,7 +28,7 @@ def textured(seed=0, size=(120, 160)):
 def folder(tmp_path):
     cv2.imwrite(str(tmp_path / "b.png"), textured(1))
     cv2.imwrite(str(tmp_path / "a.jpg"), textured(2))
-    cv2.imwrite(str(tmp_path / "c.png"), np.full((60, 80), 128, np.uint8))   # no keypoints
+    cv2.imwrite(str(tmp_path / "c.png"), np.full((60, 80), 128, np.uint8))  # no keypoints
     (tmp_path / "notes.txt").write_text("not an image")
     (tmp_path / "sub").mkdir()
     cv2.imwrite(str(tmp_path / "sub" / "d.png"), textured(3))
@@ -62,14 +64,18 @@ def test_extract_is_deterministic_and_resize_keeps_original_coordinates(folder):
         np.testing.assert_array_equal(x, y)
     small = extract_sift(paths, dict(CFG, resize_max_side=80))
     k = small.keypoints[1]
-    assert len(k) and k[:, 0].max() > 80       # x in pixels of the 160-wide original
+    assert len(k) and k[:, 0].max() > 80  # x in pixels of the 160-wide original
 
 
 def bad_files(tmp_path):
     png = cv2.imencode(".png", textured(4))[1].tobytes()
     jpg = cv2.imencode(".jpg", textured(5))[1].tobytes()
-    files = {"p_trunc.png": png[: len(png) // 2], "j_trunc.jpg": jpg[: len(jpg) // 2],
-             "text.png": b"hello, this is text\n", "empty.png": b""}
+    files = {
+        "p_trunc.png": png[: len(png) // 2],
+        "j_trunc.jpg": jpg[: len(jpg) // 2],
+        "text.png": b"hello, this is text\n",
+        "empty.png": b"",
+    }
     for name, data in files.items():
         (tmp_path / name).write_bytes(data)
     return files
@@ -122,6 +128,7 @@ def test_campus_photos_read():
 
 def test_whole_image_descriptor_hog_by_hand_and_size_free():
     from bmmplace.features.vision import whole_image_descriptor, whole_image_dim
+
     # A vertical step edge: every gradient is horizontal (orientation bin 0), so each 2x2-cell block
     # that sees the edge holds its energy in bin 0 of its cells only, and blocks away from it are zero.
     img = np.zeros((48, 64), np.uint8)
@@ -129,8 +136,8 @@ def test_whole_image_descriptor_hog_by_hand_and_size_free():
     d = whole_image_descriptor(img, 64, 48, 8)
     assert d.shape == (whole_image_dim(64, 48, 8),) == (7 * 5 * 36,)
     blocks = d.reshape(5, 7, 4, 9)
-    assert np.all(blocks[..., 1:8] == 0)                 # only orientation bins 0 (and 8 by wrap) see energy
-    assert np.all(blocks[:, :2] == 0) and np.all(blocks[:, 5:] == 0)   # far from the edge: nothing
+    assert np.all(blocks[..., 1:8] == 0)  # only orientation bins 0 (and 8 by wrap) see energy
+    assert np.all(blocks[:, :2] == 0) and np.all(blocks[:, 5:] == 0)  # far from the edge: nothing
     assert np.all(np.linalg.norm(blocks[:, 3].reshape(5, -1), axis=1) == pytest.approx(1.0, abs=1e-3))
     # The same scene at another resolution gives (almost) the same descriptor: the grid is fixed.
     big = cv2.resize(img, (640, 480), interpolation=cv2.INTER_NEAREST)
@@ -139,15 +146,17 @@ def test_whole_image_descriptor_hog_by_hand_and_size_free():
 
 def test_whole_image_bits_are_thermometer_codes_of_z_scores():
     from bmmplace.features.vision import whole_image_bits
-    ref = np.array([[0.0, 1.0], [2.0, 1.0], [4.0, 1.0]])      # dim 0: mean 2, std 1.633; dim 1 constant
+
+    ref = np.array([[0.0, 1.0], [2.0, 1.0], [4.0, 1.0]])  # dim 0: mean 2, std 1.633; dim 1 constant
     work = np.array([[2.0, 1.0], [9.0, 0.0]])
-    rb, wb, names, db = whole_image_bits(ref, work, np.ones(3, bool), np.array([True, False]),
-                                         {"levels": 3, "z_max": 1.0})
+    rb, wb, names, db = whole_image_bits(
+        ref, work, np.ones(3, bool), np.array([True, False]), {"levels": 3, "z_max": 1.0}
+    )
     np.testing.assert_allclose(db["thresholds"], [-1.0, 0.0, 1.0])
     # ref dim 0 z = -1.22, 0, 1.22 -> bits [0,0,0], [1,1,0], [1,1,1]; dim 1: z = 0 -> [1, 1, 0]
     assert rb.astype(int).tolist() == [[0, 0, 0, 1, 1, 0], [1, 1, 0, 1, 1, 0], [1, 1, 1, 1, 1, 0]]
     assert wb[0].astype(int).tolist() == [1, 1, 0, 1, 1, 0]
-    assert not wb[1].any()                                     # an unreadable frame has no bits
+    assert not wb[1].any()  # an unreadable frame has no bits
     assert len(names) == 6
 
 

@@ -21,6 +21,7 @@ A bit absent from every reference view gets n_d = 1 (it cannot contribute to a d
 with a reference view anyway).  Because FIM bits are binary, tf = 1 / |view|: a per-view
 constant that normalisation cancels, so the tf-idf vector is idf ⊙ x up to scale.
 """
+
 from __future__ import annotations
 
 import logging
@@ -32,8 +33,16 @@ from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BASELINES", "baseline_scores", "check_names", "cosine_scores", "jaccard_scores", "idf_weights",
-           "tfidf_scores", "tfidf_l1_scores"]
+__all__ = [
+    "BASELINES",
+    "baseline_scores",
+    "check_names",
+    "cosine_scores",
+    "jaccard_scores",
+    "idf_weights",
+    "tfidf_scores",
+    "tfidf_l1_scores",
+]
 
 
 def _binary(X, name: str) -> sp.csr_matrix:
@@ -41,18 +50,22 @@ def _binary(X, name: str) -> sp.csr_matrix:
     M.sum_duplicates()
     M.eliminate_zeros()
     if M.ndim != 2:
-        raise DataError(f"{name} must be a 2-D views × features matrix, got shape {M.shape}",
-                        hint="pass the FIM's rows transposed: one row per view")
+        raise DataError(
+            f"{name} must be a 2-D views × features matrix, got shape {M.shape}",
+            hint="pass the FIM's rows transposed: one row per view",
+        )
     out = M.astype(np.float64)
-    out.data[:] = 1.0           # any nonzero is a set bit
+    out.data[:] = 1.0  # any nonzero is a set bit
     return out
 
 
 def _pair(ref, query):
     R, Q = _binary(ref, "reference views"), _binary(query, "working views")
     if R.shape[1] != Q.shape[1]:
-        raise DataError(f"reference views have {R.shape[1]} features, working views {Q.shape[1]}",
-                        hint="take both from the same FIM rows")
+        raise DataError(
+            f"reference views have {R.shape[1]} features, working views {Q.shape[1]}",
+            hint="take both from the same FIM rows",
+        )
     return R, Q
 
 
@@ -115,7 +128,7 @@ def tfidf_l1_scores(ref, query) -> np.ndarray:
     """
     R, Q = _pair(ref, query)
     idf = idf_weights(R)
-    common = _dense(_weighted(Q, idf) @ R.T)           # Σ_{d ∈ q ∧ r} idf_d
+    common = _dense(_weighted(Q, idf) @ R.T)  # Σ_{d ∈ q ∧ r} idf_d
     A = np.asarray(_weighted(Q, idf).sum(axis=1)).ravel()
     B = np.asarray(_weighted(R, idf).sum(axis=1)).ravel()
     den = np.maximum(A[:, None], B[None, :])
@@ -137,13 +150,18 @@ def check_names(names) -> list[str]:
     if names is None:
         return []
     if isinstance(names, str) or not isinstance(names, (list, tuple)):
-        raise ConfigError(f"evaluate.baselines must be a list, not {names!r}",
-                          hint=f"e.g. --set 'evaluate.baselines=[{', '.join(BASELINES)}]'")
+        raise ConfigError(
+            f"evaluate.baselines must be a list, not {names!r}",
+            hint=f"e.g. --set 'evaluate.baselines=[{', '.join(BASELINES)}]'",
+        )
     out = []
     for n in names:
         if n not in BASELINES:
-            raise ConfigError(f"evaluate.baselines names {n!r}, which is not a baseline", path="config",
-                              hint=f"choose from {', '.join(BASELINES)}")
+            raise ConfigError(
+                f"evaluate.baselines names {n!r}, which is not a baseline",
+                path="config",
+                hint=f"choose from {', '.join(BASELINES)}",
+            )
         if n not in out:
             out.append(n)
     return out

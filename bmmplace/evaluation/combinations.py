@@ -40,6 +40,7 @@ set in any reference view: ``unfittable``) keeps its row with empty figures and 
 ``status``.  Any other error while fitting or matching a subset propagates and the stage
 fails: a table must not hide a broken fit behind an exit code of 0.
 """
+
 from __future__ import annotations
 
 import csv
@@ -55,13 +56,23 @@ import numpy as np
 from tqdm import tqdm
 
 from bmmplace import schema
-from bmmplace.evaluation.baselines import baseline_scores, check_names
 from bmmplace.errors import ConfigError
+from bmmplace.evaluation.baselines import baseline_scores, check_names
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Subset", "plan_subsets", "subset_name", "write_combinations", "read_combinations",
-           "write_text_atomic", "table_markdown", "choose_queries", "TABLE_COLUMNS", "PAPER_LASER_TYPES"]
+__all__ = [
+    "Subset",
+    "plan_subsets",
+    "subset_name",
+    "write_combinations",
+    "read_combinations",
+    "write_text_atomic",
+    "table_markdown",
+    "choose_queries",
+    "TABLE_COLUMNS",
+    "PAPER_LASER_TYPES",
+]
 
 CSV_NAME = "combinations.csv"
 MD_NAME = "combinations.md"
@@ -70,9 +81,21 @@ H5_NAME = "combinations.h5"
 # Section III: the laser feature types of the paper (Table I lines, Table II boundary, Hu moments).
 PAPER_LASER_TYPES = ("lines", "boundary", "hu")
 
-TABLE_COLUMNS = ("name", "method", "n_bits", "recall_at_1", "recall_at_5", "recall_at_10", "auc_pr",
-                 "recall_at_100_precision", "n_queries", "n_queries_with_match", "seconds", "status",
-                 "blocks")
+TABLE_COLUMNS = (
+    "name",
+    "method",
+    "n_bits",
+    "recall_at_1",
+    "recall_at_5",
+    "recall_at_10",
+    "auc_pr",
+    "recall_at_100_precision",
+    "n_queries",
+    "n_queries_with_match",
+    "seconds",
+    "status",
+    "blocks",
+)
 METRIC_COLUMNS = ("recall_at_1", "recall_at_5", "recall_at_10", "auc_pr", "recall_at_100_precision")
 
 # Above this many (queries × places) values per row, combinations.h5 keeps the posterior of
@@ -87,6 +110,7 @@ class Subset:
 
 
 # --------------------------------------------------------------------------- planning
+
 
 def _sensor(block: str) -> str:
     return block.split("/", 1)[0]
@@ -110,15 +134,21 @@ def subset_name(blocks, all_blocks) -> str:
 
 def _resolve_unit(unit, available: list[str]) -> tuple[str, ...]:
     if not isinstance(unit, str) or not unit.strip():
-        raise ConfigError(f"evaluate.combination_blocks holds {unit!r}, not a block or sensor name",
-                          path="config", hint="e.g. --set 'evaluate.combination_blocks=[camera1, laser/lines]'")
+        raise ConfigError(
+            f"evaluate.combination_blocks holds {unit!r}, not a block or sensor name",
+            path="config",
+            hint="e.g. --set 'evaluate.combination_blocks=[camera1, laser/lines]'",
+        )
     out: list[str] = []
     for part in unit.split("+"):
         part = part.strip()
         hits = [b for b in available if b == part or _sensor(b) == part]
         if not hits:
-            raise ConfigError(f"evaluate.combination_blocks names {part!r}, which this run's FIM does not have",
-                              path="config", hint=f"available blocks: {', '.join(available) or 'none'}")
+            raise ConfigError(
+                f"evaluate.combination_blocks names {part!r}, which this run's FIM does not have",
+                path="config",
+                hint=f"available blocks: {', '.join(available) or 'none'}",
+            )
         out += [h for h in hits if h not in out]
     return tuple(out)
 
@@ -161,14 +191,19 @@ def plan_subsets(available, spec=None, max_subsets: int = 64) -> list[Subset]:
         candidates = _auto_units(available)
     else:
         if isinstance(spec, str) or not isinstance(spec, (list, tuple)) or not spec:
-            raise ConfigError(f"evaluate.combination_blocks must be null or a non-empty list, not {spec!r}",
-                              path="config", hint="e.g. --set 'evaluate.combination_blocks=[camera1, laser]'")
+            raise ConfigError(
+                f"evaluate.combination_blocks must be null or a non-empty list, not {spec!r}",
+                path="config",
+                hint="e.g. --set 'evaluate.combination_blocks=[camera1, laser]'",
+            )
         units = [_resolve_unit(u, available) for u in spec]
         n = 2 ** len(units) - 1
         if n > max_subsets:
-            raise ConfigError(f"evaluate.combination_blocks gives {n} subsets, more than "
-                              f"evaluate.max_combinations ({max_subsets})", path="config",
-                              hint="name fewer units (a sensor counts as one), or raise evaluate.max_combinations")
+            raise ConfigError(
+                f"evaluate.combination_blocks gives {n} subsets, more than evaluate.max_combinations ({max_subsets})",
+                path="config",
+                hint="name fewer units (a sensor counts as one), or raise evaluate.max_combinations",
+            )
         candidates = []
         for r in range(1, len(units) + 1):
             for combo in itertools.combinations(units, r):
@@ -181,18 +216,28 @@ def plan_subsets(available, spec=None, max_subsets: int = 64) -> list[Subset]:
             seen.add(key)
             subsets.append(key)
     full = tuple(available)
-    subsets.sort(key=lambda s: s == full)        # stable: the plan's order, the run's own set last
+    subsets.sort(key=lambda s: s == full)  # stable: the plan's order, the run's own set last
     if len(subsets) > max_subsets:
-        raise ConfigError(f"{len(subsets)} subsets of blocks, more than evaluate.max_combinations ({max_subsets})",
-                          path="config", hint="raise evaluate.max_combinations or list units in evaluate.combination_blocks")
+        raise ConfigError(
+            f"{len(subsets)} subsets of blocks, more than evaluate.max_combinations ({max_subsets})",
+            path="config",
+            hint="raise evaluate.max_combinations or list units in evaluate.combination_blocks",
+        )
     return [Subset(subset_name(s, available), s) for s in subsets]
 
 
 # --------------------------------------------------------------------------- one row
 
+
 def _metrics_row(name: str, method: str, blocks, n_bits: int, metrics: dict | None, seconds, status: str) -> dict:
-    row = {"name": name, "method": method, "n_bits": int(n_bits), "seconds": seconds, "status": status,
-           "blocks": ";".join(blocks)}
+    row = {
+        "name": name,
+        "method": method,
+        "n_bits": int(n_bits),
+        "seconds": seconds,
+        "status": status,
+        "blocks": ";".join(blocks),
+    }
     for key in (*METRIC_COLUMNS, "n_queries", "n_queries_with_match"):
         row[key] = None if metrics is None else metrics.get(key)
     return row
@@ -251,16 +296,21 @@ def choose_queries(n_queries: int, truth=None, wanted=None, query_ids=None) -> l
         try:
             i = int(s)
         except ValueError:
-            raise ConfigError(f"working view {s!r} is neither a view id nor a position", path="config",
-                              hint=f"give positions 0..{n_queries - 1} or ids such as {', '.join(ids[:3])}") from None
+            raise ConfigError(
+                f"working view {s!r} is neither a view id nor a position",
+                path="config",
+                hint=f"give positions 0..{n_queries - 1} or ids such as {', '.join(ids[:3])}",
+            ) from None
         if not 0 <= i < n_queries:
-            raise ConfigError(f"working view position {i} is out of range", path="config",
-                              hint=f"give positions 0..{n_queries - 1}")
+            raise ConfigError(
+                f"working view position {i} is out of range", path="config", hint=f"give positions 0..{n_queries - 1}"
+            )
         out.append(i)
     return list(dict.fromkeys(out))
 
 
 # --------------------------------------------------------------------------- the table
+
 
 def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict | None = None) -> list[dict]:
     """Fit, match and score every subset and baseline; write the table files; return the rows.
@@ -270,9 +320,9 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict |
     ``combinations.h5`` so the report can tell a stale table from a current one.  ``peers``:
     the raw-data peers already scored (``peers.run_peers``), one row each (method ``peer``).
     """
+    from bmmplace.evaluation.metrics import evaluate_matches, evaluate_scores
     from bmmplace.stages.build_fim import read_fim
     from bmmplace.stages.match import read_matches
-    from bmmplace.evaluation.metrics import evaluate_matches, evaluate_scores
 
     cfg, ecfg = ctx.cfg, ctx.cfg["evaluate"]
     baselines = check_names(ecfg["baselines"])
@@ -289,11 +339,15 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict |
     ks = tuple(ecfg["recall_ks"])
     use_p_new = ecfg["use_p_new"]
     from bmmplace.stages.match import match_config
+
     mcfg = match_config(cfg, n_p)
 
     keep_all = n_q * n_p <= FULL_POSTERIOR_LIMIT
-    post_rows = (np.arange(n_q) if keep_all else
-                 np.asarray(choose_queries(n_q, truth, ecfg["report_queries"], d["query_ids"]), dtype=np.int64))
+    post_rows = (
+        np.arange(n_q)
+        if keep_all
+        else np.asarray(choose_queries(n_q, truth, ecfg["report_queries"], d["query_ids"]), dtype=np.int64)
+    )
 
     rows, curves, best, conf, posts, post_of = [], [], [], [], [], []
 
@@ -305,8 +359,9 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict |
             conf.append(np.full(n_q, np.nan))
             return
         s = np.asarray(logp_or_scores, dtype=np.float64)
-        best.append(np.argmax(np.where(np.isnan(s), -np.inf, s), axis=1).astype(np.int64)
-                    if n_p else np.full(n_q, -1, np.int64))
+        best.append(
+            np.argmax(np.where(np.isnan(s), -np.inf, s), axis=1).astype(np.int64) if n_p else np.full(n_q, -1, np.int64)
+        )
         conf.append(np.asarray(confidence, dtype=np.float64))
         if is_posterior:
             lp = s[post_rows]
@@ -317,6 +372,7 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict |
 
     def score_mixture(logp, p_new):
         from bmmplace.evaluation.metrics import posterior_confidence
+
         pn = p_new if use_p_new else None
         m, c = evaluate_matches(logp, truth, p_new=pn, radius_m=radius, ks=ks, return_curve=True)
         return m, c, posterior_confidence(logp, pn)
@@ -339,8 +395,13 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict |
             why = unfittable(X)
             if why is not None:
                 log.warning("combination %s: not fitted: %s", sub.name, why)
-                add(_metrics_row(sub.name, "mixture", sub.blocks, n_bits, None, None, f"failed: {why}"),
-                    None, None, None, False)
+                add(
+                    _metrics_row(sub.name, "mixture", sub.blocks, n_bits, None, None, f"failed: {why}"),
+                    None,
+                    None,
+                    None,
+                    False,
+                )
                 continue
             logp, p_new = _fit_and_match(X, work[mask].T.tocsr(), fblock[mask], cfg, mcfg, d["place_poses"])
             status = "ok"
@@ -358,13 +419,31 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict |
         for name in baselines:
             t0 = time.perf_counter()
             m, c, s, confidence = score_baseline(name, R, Q)
-            add(_metrics_row(f"{name} ({sub.name})", name, sub.blocks, int(mask.sum()), m,
-                             round(time.perf_counter() - t0, 3), "ok"), c, s, confidence, False)
+            add(
+                _metrics_row(
+                    f"{name} ({sub.name})",
+                    name,
+                    sub.blocks,
+                    int(mask.sum()),
+                    m,
+                    round(time.perf_counter() - t0, 3),
+                    "ok",
+                ),
+                c,
+                s,
+                confidence,
+                False,
+            )
 
     for name, r in (peers or {}).items():
         label = name + (f" on {r['metrics']['front_end']}" if r["metrics"].get("front_end") else "")
-        add(_metrics_row(f"{label} (raw data)", "peer", (), 0, r["metrics"], round(float(r["seconds"]), 3), "ok"),
-            r["curve"], None, None, False)
+        add(
+            _metrics_row(f"{label} (raw data)", "peer", (), 0, r["metrics"], round(float(r["seconds"]), 3), "ok"),
+            r["curve"],
+            None,
+            None,
+            False,
+        )
         best[-1], conf[-1] = np.asarray(r["best_place"], np.int64), np.asarray(r["confidence"], np.float64)
 
     _write_csv(ctx.run_dir / CSV_NAME, rows)
@@ -399,8 +478,7 @@ def _fmt(value) -> str:
 
 def table_markdown(rows: list[dict], *, source: str | None = None) -> str:
     """The combination table as Markdown: one line per subset and per baseline."""
-    head = ["combination", "method", "bits", "recall@1", "recall@5", "recall@10", "AUC-PR",
-            "recall@100%P", "s"]
+    head = ["combination", "method", "bits", "recall@1", "recall@5", "recall@10", "AUC-PR", "recall@100%P", "s"]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * 2 + ["---:"] * (len(head) - 2)) + "|"]
     for r in rows:
         cells = [r["name"] + (" *" if r.get("status") == "from run" else ""), r["method"], str(r["n_bits"])]
@@ -408,7 +486,7 @@ def table_markdown(rows: list[dict], *, source: str | None = None) -> str:
         sec = _num(r.get("seconds"))
         cells.append("" if sec is None or math.isnan(sec) else f"{sec:.1f}")
         if str(r.get("status", "")).startswith("failed"):
-            cells[3] = f"failed: {r['status'][len('failed: '):][:60]}"
+            cells[3] = f"failed: {r['status'][len('failed: ') :][:60]}"
         lines.append("| " + " | ".join(cells) + " |")
     n_q = next((r.get("n_queries") for r in rows if r.get("n_queries") not in (None, "")), None)
     n_m = next((r.get("n_queries_with_match") for r in rows if r.get("n_queries_with_match") not in (None, "")), None)
@@ -444,8 +522,13 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
         w = csv.DictWriter(fh, fieldnames=list(TABLE_COLUMNS))
         w.writeheader()
         for r in rows:
-            w.writerow({k: ("" if r.get(k) is None else (repr(r[k]) if isinstance(r[k], float) else r[k]))
-                        for k in TABLE_COLUMNS})
+            w.writerow(
+                {
+                    k: ("" if r.get(k) is None else (repr(r[k]) if isinstance(r[k], float) else r[k]))
+                    for k in TABLE_COLUMNS
+                }
+            )
+
     _atomic(Path(path), write)
 
 

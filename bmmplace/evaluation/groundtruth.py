@@ -20,12 +20,13 @@ reference folder, the CSV's entries may be relative to their parent).  Backslash
 ``/`` and a leading ``./`` is ignored.  When several ids fit, the longest (most specific)
 one wins.
 """
+
 from __future__ import annotations
 
 import csv
 import logging
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -40,17 +41,22 @@ SOURCES = choices("evaluate.truth")
 
 # --------------------------------------------------------------------------- poses
 
+
 def _as_poses(poses, name: str) -> np.ndarray:
     arr = np.asarray(poses, dtype=float)
     if arr.ndim == 1 and arr.size == 0:
         arr = arr.reshape(0, 2)
     if arr.ndim != 2 or arr.shape[1] < 2:
-        raise DataError(f"{name} must be an (n, 2) or (n, 3) array of x, y[, theta], "
-                        f"not shape {arr.shape}", hint="give one pose per view")
+        raise DataError(
+            f"{name} must be an (n, 2) or (n, 3) array of x, y[, theta], not shape {arr.shape}",
+            hint="give one pose per view",
+        )
     if not np.all(np.isfinite(arr)):
         bad = int(np.flatnonzero(~np.all(np.isfinite(arr), axis=1))[0])
-        raise DataError(f"{name}: pose of view {bad} is not finite ({arr[bad].tolist()})",
-                        hint="drop views without a pose, or use another ground-truth source")
+        raise DataError(
+            f"{name}: pose of view {bad} is not finite ({arr[bad].tolist()})",
+            hint="drop views without a pose, or use another ground-truth source",
+        )
     return arr
 
 
@@ -59,8 +65,9 @@ def _wrap_deg(d: np.ndarray) -> np.ndarray:
     return (d + 180.0) % 360.0 - 180.0
 
 
-def truth_from_poses(query_poses, place_poses, radius_m: float, heading_deg: float | None = None,
-                     *, heading_unit: str = "rad") -> np.ndarray:
+def truth_from_poses(
+    query_poses, place_poses, radius_m: float, heading_deg: float | None = None, *, heading_unit: str = "rad"
+) -> np.ndarray:
     """``truth[q, p]`` = place ``p`` lies within ``radius_m`` of query ``q`` (bool, n_q × n_p).
 
     Poses are arrays of rows ``x, y[, theta]`` (metres; theta in radians, as in CARMEN and
@@ -70,19 +77,26 @@ def truth_from_poses(query_poses, place_poses, radius_m: float, heading_deg: flo
     query uses a k-d tree on the places, so logs of thousands of scans stay fast.
     """
     if isinstance(radius_m, bool) or not isinstance(radius_m, (int, float)) or not radius_m > 0:
-        raise ConfigError(f"evaluate.radius_m must be a positive number of metres, not {radius_m!r}",
-                          hint="e.g. --set evaluate.radius_m=3.0")
-    if heading_deg is not None and (isinstance(heading_deg, bool)
-                                    or not isinstance(heading_deg, (int, float)) or heading_deg < 0):
-        raise ConfigError(f"evaluate.heading_deg must be null or a number of degrees >= 0, "
-                          f"not {heading_deg!r}", hint="e.g. --set evaluate.heading_deg=30")
+        raise ConfigError(
+            f"evaluate.radius_m must be a positive number of metres, not {radius_m!r}",
+            hint="e.g. --set evaluate.radius_m=3.0",
+        )
+    if heading_deg is not None and (
+        isinstance(heading_deg, bool) or not isinstance(heading_deg, (int, float)) or heading_deg < 0
+    ):
+        raise ConfigError(
+            f"evaluate.heading_deg must be null or a number of degrees >= 0, not {heading_deg!r}",
+            hint="e.g. --set evaluate.heading_deg=30",
+        )
     if heading_unit not in ("rad", "deg"):
         raise ValueError(f"heading_unit must be 'rad' or 'deg', not {heading_unit!r}")
     q = _as_poses(query_poses, "query poses")
     p = _as_poses(place_poses, "place poses")
     if heading_deg is not None and (q.shape[1] < 3 or p.shape[1] < 3):
-        raise DataError("evaluate.heading_deg is set but the poses have no heading",
-                        hint="set evaluate.heading_deg: null, or give poses as x, y, theta")
+        raise DataError(
+            "evaluate.heading_deg is set but the poses have no heading",
+            hint="set evaluate.heading_deg: null, or give poses as x, y, theta",
+        )
     truth = np.zeros((len(q), len(p)), dtype=bool)
     if len(q) == 0 or len(p) == 0:
         return truth
@@ -102,13 +116,16 @@ def truth_from_poses(query_poses, place_poses, radius_m: float, heading_deg: flo
 
 # --------------------------------------------------------------------------- ids
 
+
 def _index(ids: Sequence, name: str) -> dict[str, int]:
     out: dict[str, int] = {}
     for i, v in enumerate(ids):
         key = _norm(str(v))
         if key in out:
-            raise DataError(f"{name}: view id {key!r} occurs twice (views {out[key]} and {i})",
-                            hint="view ids must be unique within the working and the reference sequence")
+            raise DataError(
+                f"{name}: view id {key!r} occurs twice (views {out[key]} and {i})",
+                hint="view ids must be unique within the working and the reference sequence",
+            )
         out[key] = i
     return out
 
@@ -139,7 +156,8 @@ def match_view_id(entry: str, index: dict[str, int]) -> int | None:
 
 # --------------------------------------------------------------------------- loop edges
 
-def truth_from_edges(edges: "list[tuple[str, str]] | np.ndarray", query_ids, place_ids) -> np.ndarray:
+
+def truth_from_edges(edges: list[tuple[str, str]] | np.ndarray, query_ids, place_ids) -> np.ndarray:
     """``truth[q, p]`` from pairs of view ids joined by loop closures (g2o ``#LOOP EDGES``).
 
     A pair may come in either order; ids are compared as strings (so a g2o vertex ``130`` is
@@ -154,8 +172,10 @@ def truth_from_edges(edges: "list[tuple[str, str]] | np.ndarray", query_ids, pla
     if arr.size == 0:
         return truth
     if arr.ndim != 2 or arr.shape[1] != 2:
-        raise DataError(f"loop edges must be pairs of view ids, not an array of shape {arr.shape}",
-                        hint="give a list of (id_a, id_b) tuples")
+        raise DataError(
+            f"loop edges must be pairs of view ids, not an array of shape {arr.shape}",
+            hint="give a list of (id_a, id_b) tuples",
+        )
     used = ignored = 0
     for a, b in arr:
         a, b = _norm(str(a)), _norm(str(b))
@@ -171,6 +191,7 @@ def truth_from_edges(edges: "list[tuple[str, str]] | np.ndarray", query_ids, pla
 
 
 # --------------------------------------------------------------------------- CSV
+
 
 def _examples(index: dict[str, int], n: int = 3) -> str:
     keys = list(index)[:n]
@@ -198,11 +219,11 @@ def truth_from_csv(path, query_ids, place_ids, *, on_unknown: str = "error") -> 
     try:
         fh = path.open(newline="", encoding="utf-8-sig")
     except FileNotFoundError as err:
-        raise DataError("ground-truth CSV not found", path=path,
-                        hint="check dataset.ground_truth") from err
+        raise DataError("ground-truth CSV not found", path=path, hint="check dataset.ground_truth") from err
     except OSError as err:
-        raise DataError(f"cannot read ground-truth CSV: {err.strerror or err}", path=path,
-                        hint="check dataset.ground_truth") from err
+        raise DataError(
+            f"cannot read ground-truth CSV: {err.strerror or err}", path=path, hint="check dataset.ground_truth"
+        ) from err
     skipped = 0
     with fh:
         reader = csv.reader(fh, strict=True)  # a stray quote is an error, not a silent merge
@@ -213,33 +234,47 @@ def truth_from_csv(path, query_ids, place_ids, *, on_unknown: str = "error") -> 
             names = [h.strip().lower() for h in header]
             if "query" not in names or "matches" not in names:
                 found = ",".join(h.strip() for h in header)
-                raise DataError(f"ground-truth CSV has no header query,matches (first line: {found!r})",
-                                path=path, line=1, hint=hint_cols)
+                raise DataError(
+                    f"ground-truth CSV has no header query,matches (first line: {found!r})",
+                    path=path,
+                    line=1,
+                    hint=hint_cols,
+                )
             cq, cm = names.index("query"), names.index("matches")
             for row in reader:
                 line = reader.line_num
                 if not row or all(not c.strip() for c in row):
                     continue
                 if len(row) != len(header):
-                    raise DataError(f"row has {len(row)} fields, the header has {len(header)}",
-                                    path=path, line=line,
-                                    hint="quote fields containing commas; separate matches with ';'")
+                    raise DataError(
+                        f"row has {len(row)} fields, the header has {len(header)}",
+                        path=path,
+                        line=line,
+                        hint="quote fields containing commas; separate matches with ';'",
+                    )
                 entry = row[cq].strip()
                 if not entry:
-                    raise DataError("empty query field", path=path, line=line,
-                                    hint="name a working view in the query column")
+                    raise DataError(
+                        "empty query field", path=path, line=line, hint="name a working view in the query column"
+                    )
                 q = match_view_id(entry, qi)
                 if q is None:
                     is_place = match_view_id(entry, pi) is not None
-                    msg = (f"query {entry!r} names a reference view, not a working view" if is_place
-                           else f"query {entry!r} names no working view")
+                    msg = (
+                        f"query {entry!r} names a reference view, not a working view"
+                        if is_place
+                        else f"query {entry!r} names no working view"
+                    )
                     if on_unknown == "ignore":
                         log.warning("%s:%d: %s; skipped", path, line, msg)
                         skipped += 1
                         continue
-                    raise DataError(msg, path=path, line=line,
-                                    hint=f"give a working-view id or a path ending in one "
-                                         f"(known: {_examples(qi)})")
+                    raise DataError(
+                        msg,
+                        path=path,
+                        line=line,
+                        hint=f"give a working-view id or a path ending in one (known: {_examples(qi)})",
+                    )
                 listed[q] = True
                 for m in row[cm].split(";"):
                     m = m.strip()
@@ -248,22 +283,28 @@ def truth_from_csv(path, query_ids, place_ids, *, on_unknown: str = "error") -> 
                     p = match_view_id(m, pi)
                     if p is None:
                         is_query = match_view_id(m, qi) is not None
-                        msg = (f"match {m!r} names a working view, not a reference view" if is_query
-                               else f"match {m!r} names no reference view")
+                        msg = (
+                            f"match {m!r} names a working view, not a reference view"
+                            if is_query
+                            else f"match {m!r} names no reference view"
+                        )
                         if on_unknown == "ignore":
                             log.warning("%s:%d: %s; skipped", path, line, msg)
                             skipped += 1
                             continue
-                        raise DataError(msg, path=path, line=line,
-                                        hint=f"give reference-view ids or paths ending in one "
-                                             f"(known: {_examples(pi)})")
+                        raise DataError(
+                            msg,
+                            path=path,
+                            line=line,
+                            hint=f"give reference-view ids or paths ending in one (known: {_examples(pi)})",
+                        )
                     truth[q, p] = True
         except csv.Error as err:
-            raise DataError(f"not a valid CSV: {err}", path=path, line=reader.line_num,
-                            hint="check the quoting") from err
+            raise DataError(
+                f"not a valid CSV: {err}", path=path, line=reader.line_num, hint="check the quoting"
+            ) from err
         except UnicodeDecodeError as err:
-            raise DataError("ground-truth CSV is not UTF-8 text", path=path,
-                            hint="save it as UTF-8") from err
+            raise DataError("ground-truth CSV is not UTF-8 text", path=path, hint="save it as UTF-8") from err
     missing = int((~listed).sum())
     if missing:
         log.info("%s: %d working view(s) not listed; they have no true place", path, missing)
@@ -272,8 +313,10 @@ def truth_from_csv(path, query_ids, place_ids, *, on_unknown: str = "error") -> 
 
 # --------------------------------------------------------------------------- dispatch
 
-def build_truth(eval_cfg: dict, *, query_ids, place_ids, query_poses=None, place_poses=None,
-                loop_edges=None, csv_path=None) -> tuple[np.ndarray, str]:
+
+def build_truth(
+    eval_cfg: dict, *, query_ids, place_ids, query_poses=None, place_poses=None, loop_edges=None, csv_path=None
+) -> tuple[np.ndarray, str]:
     """Ground truth from the ``evaluate`` config section; returns ``(truth, source)``.
 
     ``evaluate.truth: auto`` picks csv if ``csv_path`` is given, else poses if both pose
@@ -284,21 +327,28 @@ def build_truth(eval_cfg: dict, *, query_ids, place_ids, query_poses=None, place
     """
     source = eval_cfg["truth"]
     if source not in SOURCES:
-        raise ConfigError(f"evaluate.truth must be one of {', '.join(SOURCES)}, not {source!r}",
-                          hint="e.g. --set evaluate.truth=auto")
+        raise ConfigError(
+            f"evaluate.truth must be one of {', '.join(SOURCES)}, not {source!r}", hint="e.g. --set evaluate.truth=auto"
+        )
     have_poses = query_poses is not None and place_poses is not None
     have = {"csv": csv_path is not None, "poses": have_poses, "loops": loop_edges is not None}
     if source == "auto":
         source = next((s for s in ("csv", "poses", "loops") if have[s]), None)
         if source is None:
-            raise ConfigError("no ground truth available: no CSV, no poses, no loop edges",
-                              hint="set dataset.ground_truth to a CSV with columns query,matches")
+            raise ConfigError(
+                "no ground truth available: no CSV, no poses, no loop edges",
+                hint="set dataset.ground_truth to a CSV with columns query,matches",
+            )
     elif not have[source]:
-        what = {"csv": "no ground-truth CSV is given", "poses": "the dataset has no poses",
-                "loops": "the dataset has no loop edges"}[source]
-        raise ConfigError(f"evaluate.truth is {source}, but {what}",
-                          hint="use --set evaluate.truth=auto"
-                               + (" or set dataset.ground_truth" if source == "csv" else ""))
+        what = {
+            "csv": "no ground-truth CSV is given",
+            "poses": "the dataset has no poses",
+            "loops": "the dataset has no loop edges",
+        }[source]
+        raise ConfigError(
+            f"evaluate.truth is {source}, but {what}",
+            hint="use --set evaluate.truth=auto" + (" or set dataset.ground_truth" if source == "csv" else ""),
+        )
     n_q, n_p = len(query_ids), len(place_ids)
     if source == "csv":
         truth = truth_from_csv(csv_path, query_ids, place_ids)
@@ -306,13 +356,16 @@ def build_truth(eval_cfg: dict, *, query_ids, place_ids, query_poses=None, place
         truth = truth_from_edges(loop_edges, query_ids, place_ids)
     else:
         if len(query_poses) != n_q or len(place_poses) != n_p:
-            raise DataError(f"{len(query_poses)} query poses for {n_q} working views and "
-                            f"{len(place_poses)} place poses for {n_p} reference views",
-                            hint="give one pose per view")
+            raise DataError(
+                f"{len(query_poses)} query poses for {n_q} working views and "
+                f"{len(place_poses)} place poses for {n_p} reference views",
+                hint="give one pose per view",
+            )
         truth = truth_from_poses(query_poses, place_poses, eval_cfg["radius_m"], eval_cfg["heading_deg"])
         if eval_cfg["add_loops"] and loop_edges is not None:
             truth |= truth_from_edges(loop_edges, query_ids, place_ids)
             source = "poses+loops"
-    log.info("ground truth from %s: %d of %d working views have a true place",
-             source, int(truth.any(axis=1).sum()), n_q)
+    log.info(
+        "ground truth from %s: %d of %d working views have a true place", source, int(truth.any(axis=1).sum()), n_q
+    )
     return truth, source

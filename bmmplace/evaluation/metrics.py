@@ -35,6 +35,7 @@ Conventions (the tests pin each of them):
 The paper evaluates by eye (Fig. 6); these figures follow the datasets README's protocol.
 Shape mismatches between the arrays are programming errors and raise ``ValueError``.
 """
+
 from __future__ import annotations
 
 import csv
@@ -52,6 +53,7 @@ DEFAULT_KS = (1, 5, 10)
 
 
 # --------------------------------------------------------------------------- helpers
+
 
 def _scores(scores) -> np.ndarray:
     s = np.asarray(scores, dtype=float)
@@ -115,7 +117,7 @@ def first_true_rank(ranking_or_scores, truth, *, ranked: bool = False) -> np.nda
         return out
     s, t = s[has], t[has]
     masked = np.where(t, s, -np.inf)
-    p_star = np.argmax(masked, axis=1)               # first true place of highest score
+    p_star = np.argmax(masked, axis=1)  # first true place of highest score
     # A true place scored -inf is still a true place: argmax over an all -inf row is 0,
     # so pick the first true place instead.
     all_neg_inf = np.isneginf(masked).all(axis=1)
@@ -150,7 +152,7 @@ def posterior_confidence(log_posterior, p_new=None) -> np.ndarray:
     else:
         with np.errstate(invalid="ignore"):
             conf = np.exp(lp.max(axis=1) - logsumexp(lp, axis=1))
-        conf = np.where(np.isnan(conf), 0.0, conf)   # a row of all -inf: no evidence at all
+        conf = np.where(np.isnan(conf), 0.0, conf)  # a row of all -inf: no evidence at all
     return _apply_p_new(conf, p_new)
 
 
@@ -167,6 +169,7 @@ def _apply_p_new(conf: np.ndarray, p_new) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- metrics
+
 
 def recall_at_k(ranking_or_scores, truth, k: int, *, ranked: bool = False) -> float:
     """Share of queries with a true place whose top-k places contain a true place.
@@ -212,8 +215,7 @@ def pr_curve(confidence, correct, has_truth) -> dict[str, np.ndarray]:
     corr = np.asarray(correct, dtype=bool).reshape(-1)
     has = np.asarray(has_truth, dtype=bool).reshape(-1)
     if not (conf.shape == corr.shape == has.shape):
-        raise ValueError(f"confidence, correct and has_truth differ in length "
-                         f"({conf.size}, {corr.size}, {has.size})")
+        raise ValueError(f"confidence, correct and has_truth differ in length ({conf.size}, {corr.size}, {has.size})")
     if np.isnan(conf).any():
         raise ValueError("confidence holds NaN")
     if np.any(corr & ~has):
@@ -229,8 +231,13 @@ def pr_curve(confidence, correct, has_truth) -> dict[str, np.ndarray]:
     n_pos = int(has.sum())
     precision = tp / accepted if len(accepted) else np.zeros(0)
     recall = tp / n_pos if n_pos else np.full(len(tp), np.nan)
-    return {"threshold": c[last], "precision": precision.astype(float),
-            "recall": np.asarray(recall, dtype=float), "tp": tp, "fp": fp}
+    return {
+        "threshold": c[last],
+        "precision": precision.astype(float),
+        "recall": np.asarray(recall, dtype=float),
+        "tp": tp,
+        "fp": fp,
+    }
 
 
 def auc_pr(curve: dict) -> float:
@@ -263,12 +270,12 @@ def recall_at_full_precision(curve: dict) -> float:
 
 # --------------------------------------------------------------------------- one call
 
+
 def _json_float(x: float):
     return None if x is None or not math.isfinite(x) else float(x)
 
 
-def _evaluate(scores: np.ndarray, truth, confidence: np.ndarray, *, radius_m, ks,
-              return_curve: bool, kind: str):
+def _evaluate(scores: np.ndarray, truth, confidence: np.ndarray, *, radius_m, ks, return_curve: bool, kind: str):
     t = _truth(truth, scores.shape)
     n_q, n_p = scores.shape
     has = t.any(axis=1)
@@ -279,8 +286,13 @@ def _evaluate(scores: np.ndarray, truth, confidence: np.ndarray, *, radius_m, ks
     ranks = first_true_rank(scores, t)
     ks = sorted({int(k) for k in (*DEFAULT_KS, *ks)})
     curve = pr_curve(confidence, correct, has)
-    out = {"n_queries": int(n_q), "n_queries_with_match": int(has.sum()), "n_places": int(n_p),
-           "radius_m": None if radius_m is None else float(radius_m), "scores": kind}
+    out = {
+        "n_queries": int(n_q),
+        "n_queries_with_match": int(has.sum()),
+        "n_places": int(n_p),
+        "radius_m": None if radius_m is None else float(radius_m),
+        "scores": kind,
+    }
     for k in ks:
         if k < 1:
             raise ValueError(f"recall@k needs k >= 1, not {k}")
@@ -292,10 +304,8 @@ def _evaluate(scores: np.ndarray, truth, confidence: np.ndarray, *, radius_m, ks
     out["recall_at_100_precision"] = _json_float(recall_at_full_precision(curve))
     out["n_correct_at_1"] = int(correct.sum())
     out["n_new_places"] = int((~has).sum())
-    out["mean_confidence_correct"] = _json_float(float(confidence[correct].mean())
-                                                 if correct.any() else math.nan)
-    out["mean_confidence_wrong"] = _json_float(float(confidence[~correct].mean())
-                                               if (~correct).any() else math.nan)
+    out["mean_confidence_correct"] = _json_float(float(confidence[correct].mean()) if correct.any() else math.nan)
+    out["mean_confidence_wrong"] = _json_float(float(confidence[~correct].mean()) if (~correct).any() else math.nan)
     if return_curve:
         return out, curve
     return out
@@ -308,8 +318,9 @@ def _given_confidence(confidence, n_q: int) -> np.ndarray:
     return c
 
 
-def evaluate_matches(log_posterior, truth, *, confidence=None, p_new=None, radius_m=None,
-                     ks=DEFAULT_KS, return_curve: bool = False):
+def evaluate_matches(
+    log_posterior, truth, *, confidence=None, p_new=None, radius_m=None, ks=DEFAULT_KS, return_curve: bool = False
+):
     """All figures of a match (eq. 4 log posterior) against ``truth``, as a JSON-ready dict.
 
     Keys: ``recall_at_<k>`` for k in 1, 5, 10 and ``ks``, ``auc_pr``,
@@ -324,12 +335,10 @@ def evaluate_matches(log_posterior, truth, *, confidence=None, p_new=None, radiu
         conf = posterior_confidence(lp, p_new)
     else:
         conf = _apply_p_new(_given_confidence(confidence, lp.shape[0]), p_new)
-    return _evaluate(lp, truth, conf, radius_m=radius_m, ks=ks, return_curve=return_curve,
-                     kind="log_posterior")
+    return _evaluate(lp, truth, conf, radius_m=radius_m, ks=ks, return_curve=return_curve, kind="log_posterior")
 
 
-def evaluate_scores(scores, truth, *, confidence=None, radius_m=None, ks=DEFAULT_KS,
-                    return_curve: bool = False):
+def evaluate_scores(scores, truth, *, confidence=None, radius_m=None, ks=DEFAULT_KS, return_curve: bool = False):
     """``evaluate_matches`` for a plain similarity matrix (baselines: cosine, Jaccard, tf-idf NN).
 
     Higher scores are better (negate distances).  The default confidence is the best score
@@ -340,8 +349,7 @@ def evaluate_scores(scores, truth, *, confidence=None, radius_m=None, ks=DEFAULT
         conf = s.max(axis=1) if s.shape[1] else np.zeros(s.shape[0])
     else:
         conf = _given_confidence(confidence, s.shape[0])
-    return _evaluate(s, truth, conf, radius_m=radius_m, ks=ks, return_curve=return_curve,
-                     kind="scores")
+    return _evaluate(s, truth, conf, radius_m=radius_m, ks=ks, return_curve=return_curve, kind="scores")
 
 
 def write_pr_csv(path, curve: dict) -> None:

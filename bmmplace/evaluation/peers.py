@@ -45,6 +45,7 @@ Ties, empty views: a view without a descriptor, a scan without returns, or an un
 frame has an all-zero descriptor and scores equally against every place with one; ties rank
 by place index, as everywhere in ``metrics``.
 """
+
 from __future__ import annotations
 
 import logging
@@ -58,9 +59,25 @@ from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["IMAGE_PEERS", "LASER_PEERS", "PEERS", "sad_thumbnail", "sad_scores", "kmeans", "bow_scores",
-           "scan_context", "scancontext_scores", "range_hist_scores", "d2_histogram", "d2_scores",
-           "seqslam_scores", "applicable_peers", "check_peers", "load_peer_data", "compute_peers"]
+__all__ = [
+    "IMAGE_PEERS",
+    "LASER_PEERS",
+    "PEERS",
+    "sad_thumbnail",
+    "sad_scores",
+    "kmeans",
+    "bow_scores",
+    "scan_context",
+    "scancontext_scores",
+    "range_hist_scores",
+    "d2_histogram",
+    "d2_scores",
+    "seqslam_scores",
+    "applicable_peers",
+    "check_peers",
+    "load_peer_data",
+    "compute_peers",
+]
 
 IMAGE_PEERS = ("sad", "bow")
 LASER_PEERS = ("scancontext", "range-hist", "d2")
@@ -68,7 +85,7 @@ SEQUENCE_PEERS = ("seqslam",)
 PEERS = IMAGE_PEERS + LASER_PEERS + SEQUENCE_PEERS
 
 # Milford 2013 / SeqSLAM: thumbnail and patch size.
-SAD_SIZE = (32, 24)          # width, height
+SAD_SIZE = (32, 24)  # width, height
 SAD_PATCH = 4
 # BoW vocabulary.
 BOW_WORDS = 500
@@ -87,6 +104,7 @@ SEQ_VELOCITIES = (0.8, 0.9, 1.0, 1.1, 1.2)
 
 
 # --------------------------------------------------------------------------- SAD
+
 
 def sad_thumbnail(image: np.ndarray, size=SAD_SIZE, patch: int = SAD_PATCH) -> np.ndarray:
     """The patch-normalised thumbnail of a grey image, flattened (height·width floats).
@@ -117,14 +135,17 @@ def sad_scores(ref_thumbs, work_thumbs) -> np.ndarray:
     R = np.asarray(ref_thumbs, dtype=np.float64)
     Q = np.asarray(work_thumbs, dtype=np.float64)
     if R.ndim != 2 or Q.ndim != 2 or R.shape[1] != Q.shape[1]:
-        raise DataError(f"thumbnails of shapes {R.shape} and {Q.shape} cannot be compared",
-                        hint="make both with sad_thumbnail and the same size")
+        raise DataError(
+            f"thumbnails of shapes {R.shape} and {Q.shape} cannot be compared",
+            hint="make both with sad_thumbnail and the same size",
+        )
     if len(R) == 0 or len(Q) == 0:
         return np.zeros((len(Q), len(R)))
     return -cdist(Q, R, "cityblock") / R.shape[1]
 
 
 # --------------------------------------------------------------------------- BoW
+
 
 def _sq_dist(X: np.ndarray, C: np.ndarray, cn: np.ndarray | None = None) -> np.ndarray:
     cn = (C * C).sum(axis=1) if cn is None else cn
@@ -135,7 +156,7 @@ def _nearest(X: np.ndarray, C: np.ndarray, block: int = 8192) -> np.ndarray:
     cn = (C * C).sum(axis=1)
     out = np.empty(len(X), dtype=np.int64)
     for s in range(0, len(X), block):
-        out[s:s + block] = np.argmin(_sq_dist(X[s:s + block], C, cn), axis=1)
+        out[s : s + block] = np.argmin(_sq_dist(X[s : s + block], C, cn), axis=1)
     return out
 
 
@@ -159,7 +180,7 @@ def kmeans(X, k: int, *, seed: int = 0, n_iter: int = BOW_ITERATIONS) -> np.ndar
         # All points on chosen centres already (duplicates): any point will do.
         j = int(rng.choice(n, p=d2 / total)) if total > 0 else int(rng.integers(n))
         centres[i] = X[j]
-        d2 = np.minimum(d2, _sq_dist(X, centres[i:i + 1]).ravel())
+        d2 = np.minimum(d2, _sq_dist(X, centres[i : i + 1]).ravel())
     labels = None
     for _ in range(max(1, n_iter)):
         new = _nearest(X, centres)
@@ -184,8 +205,9 @@ def _word_histograms(descriptors, vocabulary: np.ndarray) -> np.ndarray:
     return H
 
 
-def bow_scores(ref_descriptors, work_descriptors, *, n_words: int = BOW_WORDS, seed: int = 0,
-               vocabulary: np.ndarray | None = None) -> np.ndarray:
+def bow_scores(
+    ref_descriptors, work_descriptors, *, n_words: int = BOW_WORDS, seed: int = 0, vocabulary: np.ndarray | None = None
+) -> np.ndarray:
     """tf-idf cosine of bag-of-visual-words histograms (n_q × n_p).
 
     ``ref_descriptors`` / ``work_descriptors``: one (n_i × dim) array per view.  The vocabulary
@@ -213,11 +235,15 @@ def bow_scores(ref_descriptors, work_descriptors, *, n_words: int = BOW_WORDS, s
 
 # --------------------------------------------------------------------------- laser helpers
 
+
 def _valid_returns(ranges, max_range) -> np.ndarray:
     """Mask of the returns: finite, > 0 and below the scan's maximum range (no-returns are not)."""
     R = np.asarray(ranges, dtype=np.float64)
-    mr = np.broadcast_to(np.asarray(max_range, dtype=np.float64).reshape(-1, 1), R.shape) if R.ndim == 2 \
+    mr = (
+        np.broadcast_to(np.asarray(max_range, dtype=np.float64).reshape(-1, 1), R.shape)
+        if R.ndim == 2
         else np.asarray(max_range, dtype=np.float64)
+    )
     finite = np.isfinite(R)
     Rf = np.where(finite, R, 0.0)
     return finite & (Rf > 0) & (Rf < mr)
@@ -225,8 +251,16 @@ def _valid_returns(ranges, max_range) -> np.ndarray:
 
 # --------------------------------------------------------------------------- Scan Context
 
-def scan_context(ranges, angles, max_range, *, n_rings: int = SC_RINGS, n_sectors: int = SC_SECTORS,
-                 max_radius: float = SC_MAX_RADIUS) -> np.ndarray:
+
+def scan_context(
+    ranges,
+    angles,
+    max_range,
+    *,
+    n_rings: int = SC_RINGS,
+    n_sectors: int = SC_SECTORS,
+    max_radius: float = SC_MAX_RADIUS,
+) -> np.ndarray:
     """Scan Contexts of a block of scans, (n_scans, n_rings, n_sectors).
 
     Ring ``i`` holds ranges in [i, i+1)·max_radius/n_rings; sector ``j`` the bearings in the
@@ -264,12 +298,14 @@ def scancontext_scores(ref_contexts, work_contexts, *, block: int = 512) -> np.n
     C = np.asarray(ref_contexts, dtype=np.float64)
     Q = np.asarray(work_contexts, dtype=np.float64)
     if C.ndim != 3 or Q.ndim != 3 or C.shape[1:] != Q.shape[1:]:
-        raise DataError(f"scan contexts of shapes {C.shape} and {Q.shape} cannot be compared",
-                        hint="make both with scan_context and the same grid")
+        raise DataError(
+            f"scan contexts of shapes {C.shape} and {Q.shape} cannot be compared",
+            hint="make both with scan_context and the same grid",
+        )
     n_s = C.shape[2]
 
     def unit(X):
-        norm = np.linalg.norm(X, axis=1, keepdims=True)          # per sector (column)
+        norm = np.linalg.norm(X, axis=1, keepdims=True)  # per sector (column)
         return np.where(norm > 0, X / np.where(norm > 0, norm, 1.0), 0.0), (norm[:, 0, :] > 0)
 
     Cu, Cv = unit(C)
@@ -281,21 +317,23 @@ def scancontext_scores(ref_contexts, work_contexts, *, block: int = 512) -> np.n
         Cs = np.roll(Cu, -s, axis=2).reshape(len(C), -1).astype(np.float32)
         Cvs = np.roll(Cv, -s, axis=1).astype(np.float32)
         for a in range(0, len(Q), block):
-            sim = Qf[a:a + block] @ Cs.T
-            cnt = Qvf[a:a + block] @ Cvs.T
+            sim = Qf[a : a + block] @ Cs.T
+            cnt = Qvf[a : a + block] @ Cvs.T
             d = np.where(cnt > 0, 1.0 - sim / np.maximum(cnt, 1.0), 1.0)
-            np.minimum(best[a:a + block], d, out=best[a:a + block])
+            np.minimum(best[a : a + block], d, out=best[a : a + block])
     return -best
 
 
 # --------------------------------------------------------------------------- histograms
 
+
 def _l1_scores(ref_hist, work_hist) -> np.ndarray:
     R = np.asarray(ref_hist, dtype=np.float64)
     Q = np.asarray(work_hist, dtype=np.float64)
     if R.ndim != 2 or Q.ndim != 2 or R.shape[1] != Q.shape[1]:
-        raise DataError(f"histograms of shapes {R.shape} and {Q.shape} cannot be compared",
-                        hint="make both with the same bins")
+        raise DataError(
+            f"histograms of shapes {R.shape} and {Q.shape} cannot be compared", hint="make both with the same bins"
+        )
     if len(R) == 0 or len(Q) == 0:
         return np.zeros((len(Q), len(R)))
     return -cdist(Q, R, "cityblock")
@@ -306,8 +344,9 @@ def range_hist_scores(ref_hist, work_hist) -> np.ndarray:
     return _l1_scores(ref_hist, work_hist)
 
 
-def d2_histogram(ranges, angles, max_range, *, every: int = D2_EVERY, bins: int = D2_BINS,
-                 max_distance: float = D2_MAX) -> np.ndarray:
+def d2_histogram(
+    ranges, angles, max_range, *, every: int = D2_EVERY, bins: int = D2_BINS, max_distance: float = D2_MAX
+) -> np.ndarray:
     """D2 shape distributions of a block of scans, (n_scans, bins), each row summing to 1.
 
     End points: every ``every``-th valid return (in beam order) closer than ``max_distance``;
@@ -341,8 +380,8 @@ def d2_scores(ref_d2, work_d2) -> np.ndarray:
 
 # --------------------------------------------------------------------------- SeqSLAM
 
-def seqslam_scores(difference, *, length: int = SEQ_LENGTH, velocities=SEQ_VELOCITIES,
-                   order=None) -> np.ndarray:
+
+def seqslam_scores(difference, *, length: int = SEQ_LENGTH, velocities=SEQ_VELOCITIES, order=None) -> np.ndarray:
     """SeqSLAM's sequence search over a difference matrix (n_q × n_p, lower = more alike).
 
     For working view T (in ``order``, default the given order) and candidate place j, a line
@@ -362,9 +401,9 @@ def seqslam_scores(difference, *, length: int = SEQ_LENGTH, velocities=SEQ_VELOC
     j = np.arange(n_p)
     for pos, T in enumerate(order):
         m = min(int(length), pos + 1)
-        views = order[pos - np.arange(m)]                                    # T, T-1, ...
+        views = order[pos - np.arange(m)]  # T, T-1, ...
         places = j[None, :, None] - np.rint(v[:, None, None] * np.arange(m)[None, None, :]).astype(np.int64)
-        inside = places >= 0                                                  # (n_v, n_p, m)
+        inside = places >= 0  # (n_v, n_p, m)
         vals = D[views[None, None, :], np.where(inside, places, 0)]
         mean = np.where(inside, vals, 0.0).sum(axis=2) / np.maximum(inside.sum(axis=2), 1)
         out[T] = -mean.min(axis=0)
@@ -372,6 +411,7 @@ def seqslam_scores(difference, *, length: int = SEQ_LENGTH, velocities=SEQ_VELOC
 
 
 # --------------------------------------------------------------------------- which peers
+
 
 def applicable_peers(has_camera: bool, has_descriptors: bool, has_laser: bool, ordered: bool) -> list[str]:
     """Every peer the run's data allows: image peers with a camera, laser peers with a laser,
@@ -393,24 +433,34 @@ def check_peers(names, available: list[str]) -> list[str]:
     if names is None:
         return list(available)
     if isinstance(names, str) or not isinstance(names, (list, tuple)):
-        raise ConfigError(f"evaluate.peers must be null or a list, not {names!r}", path="config",
-                          hint=f"e.g. --set 'evaluate.peers=[{', '.join(available or PEERS)}]'")
+        raise ConfigError(
+            f"evaluate.peers must be null or a list, not {names!r}",
+            path="config",
+            hint=f"e.g. --set 'evaluate.peers=[{', '.join(available or PEERS)}]'",
+        )
     out = []
     for n in names:
         if n not in PEERS:
-            raise ConfigError(f"evaluate.peers names {n!r}, which is not a peer", path="config",
-                              hint=f"choose from {', '.join(PEERS)}")
+            raise ConfigError(
+                f"evaluate.peers names {n!r}, which is not a peer",
+                path="config",
+                hint=f"choose from {', '.join(PEERS)}",
+            )
         if n not in available:
-            raise ConfigError(f"evaluate.peers names {n!r}, which this run's data does not allow",
-                              path="config", hint=f"this run allows: {', '.join(available) or 'none'}")
+            raise ConfigError(
+                f"evaluate.peers names {n!r}, which this run's data does not allow",
+                path="config",
+                hint=f"this run allows: {', '.join(available) or 'none'}",
+            )
         if n not in out:
             out.append(n)
     if "seqslam" in out and len(out) == 1:
-        out = [p for p in available if p != "seqslam"] + out   # SeqSLAM searches a single-view peer's matrix
+        out = [p for p in available if p != "seqslam"] + out  # SeqSLAM searches a single-view peer's matrix
     return out
 
 
 # --------------------------------------------------------------------------- data
+
 
 def load_peer_data(features_path, *, progress: bool = False, dataset_cfg: dict | None = None) -> dict:
     """What the peers read, per role: ``{"reference": {...}, "working": {...}}``.
@@ -432,18 +482,30 @@ def load_peer_data(features_path, *, progress: bool = False, dataset_cfg: dict |
             if "camera" in g:
                 for name in sorted(g["camera"]):
                     c = g["camera"][name]
-                    d["cameras"][name] = {"files": schema.read_strings(c, "files"), "ok": c["ok"][()],
-                                          "descriptors": schema.read_ragged(c, "descriptors")}
+                    d["cameras"][name] = {
+                        "files": schema.read_strings(c, "files"),
+                        "ok": c["ok"][()],
+                        "descriptors": schema.read_ragged(c, "descriptors"),
+                    }
             if "laser" in g:
                 lg = g["laser"]
-                d["laser"] = {"ranges": lg["ranges"][()], "angles": lg["angles"][()],
-                              "max_range": lg["max_range"][()],
-                              "range_hist": lg["features"]["range_hist"][()] if "range_hist" in lg["features"] else None}
+                d["laser"] = {
+                    "ranges": lg["ranges"][()],
+                    "angles": lg["angles"][()],
+                    "max_range": lg["max_range"][()],
+                    "range_hist": lg["features"]["range_hist"][()] if "range_hist" in lg["features"] else None,
+                }
             out[role] = d
     frames = None
-    if dataset_cfg is not None and any(not Path(p).is_file() for d in out.values() for c in d["cameras"].values()
-                                       for p, ok in zip(c["files"], c["ok"]) if ok):
+    if dataset_cfg is not None and any(
+        not Path(p).is_file()
+        for d in out.values()
+        for c in d["cameras"].values()
+        for p, ok in zip(c["files"], c["ok"])
+        if ok
+    ):
         from bmmplace.io.datasets import load_dataset
+
         data = load_dataset(dataset_cfg)
         frames = {role: getattr(data, role).cameras for role in out}
     for role, d in out.items():
@@ -452,10 +514,9 @@ def load_peer_data(features_path, *, progress: bool = False, dataset_cfg: dict |
                 cam["files"] = frames[role][name]
             thumbs = np.zeros((len(cam["files"]), SAD_SIZE[0] * SAD_SIZE[1]))
             cache: dict[str, np.ndarray] = {}
-            for i, p in enumerate(tqdm(cam["files"], disable=not progress, desc=f"peers: {role} {name}",
-                                       unit="frame")):
+            for i, p in enumerate(tqdm(cam["files"], disable=not progress, desc=f"peers: {role} {name}", unit="frame")):
                 if not bool(cam["ok"][i]):
-                    continue                      # an unreadable frame (on_bad_input: skip): no thumbnail
+                    continue  # an unreadable frame (on_bad_input: skip): no thumbnail
                 k = getattr(p, "name", p)
                 if k not in cache:
                     cache[k] = sad_thumbnail(read_gray(p)[0])
@@ -478,15 +539,21 @@ def _peer(name: str, ref: dict, work: dict, seed: int) -> np.ndarray:
     rl, wl = ref["laser"], work["laser"]
     if name == "range-hist":
         if rl["range_hist"] is None:
-            raise DataError("features.h5 has no range histogram (laser/features/range_hist)",
-                            hint="rerun `bmmplace extract --force`")
+            raise DataError(
+                "features.h5 has no range histogram (laser/features/range_hist)",
+                hint="rerun `bmmplace extract --force`",
+            )
         return range_hist_scores(rl["range_hist"], wl["range_hist"])
     if name == "d2":
-        return d2_scores(d2_histogram(rl["ranges"], rl["angles"], rl["max_range"]),
-                         d2_histogram(wl["ranges"], wl["angles"], wl["max_range"]))
+        return d2_scores(
+            d2_histogram(rl["ranges"], rl["angles"], rl["max_range"]),
+            d2_histogram(wl["ranges"], wl["angles"], wl["max_range"]),
+        )
     if name == "scancontext":
-        return scancontext_scores(scan_context(rl["ranges"], rl["angles"], rl["max_range"]),
-                                  scan_context(wl["ranges"], wl["angles"], wl["max_range"]))
+        return scancontext_scores(
+            scan_context(rl["ranges"], rl["angles"], rl["max_range"]),
+            scan_context(wl["ranges"], wl["angles"], wl["max_range"]),
+        )
     raise ValueError(f"not a single-view peer: {name!r}")
 
 
@@ -503,8 +570,9 @@ def best_peer(results: dict) -> str | None:
     return max(single, key=lambda nm: (nm[1]["recall_at_1"], nm[1].get("auc_pr") or 0.0))[0]
 
 
-def compute_peers(data: dict, names: list[str], truth, *, radius_m=None, ks=(1, 5, 10), seed: int = 0,
-                  progress: bool = False) -> dict:
+def compute_peers(
+    data: dict, names: list[str], truth, *, radius_m=None, ks=(1, 5, 10), seed: int = 0, progress: bool = False
+) -> dict:
     """``{name: {"metrics", "curve", "scores", "seconds"}}`` for every peer in ``names``.
 
     ``data``: ``load_peer_data``'s dict; ``truth``: the run's (n_q × n_p) ground truth.
@@ -517,8 +585,7 @@ def compute_peers(data: dict, names: list[str], truth, *, radius_m=None, ks=(1, 
 
     ref, work = data["reference"], data["working"]
     out: dict = {}
-    for name in tqdm([n for n in names if n not in SEQUENCE_PEERS], disable=not progress, desc="peers",
-                     unit="peer"):
+    for name in tqdm([n for n in names if n not in SEQUENCE_PEERS], disable=not progress, desc="peers", unit="peer"):
         t0 = time.perf_counter()
         s = _peer(name, ref, work, seed)
         m, c = evaluate_scores(s, truth, radius_m=radius_m, ks=ks, return_curve=True)
@@ -532,8 +599,12 @@ def compute_peers(data: dict, names: list[str], truth, *, radius_m=None, ks=(1, 
             m, c = evaluate_scores(s, truth, radius_m=radius_m, ks=ks, return_curve=True)
             m["front_end"] = front
             out["seqslam"] = {"metrics": m, "curve": c, "scores": s, "seconds": time.perf_counter() - t0}
-            log.info("peer seqslam     recall@1 %s on %s (%.1f s)", _fmt(m.get("recall_at_1")), front,
-                     out["seqslam"]["seconds"])
+            log.info(
+                "peer seqslam     recall@1 %s on %s (%.1f s)",
+                _fmt(m.get("recall_at_1")),
+                front,
+                out["seqslam"]["seconds"],
+            )
     return out
 
 
@@ -556,8 +627,9 @@ def summary(metrics: dict) -> dict:
     return out
 
 
-def run_peers(run_dir, features_path, cfg: dict, truth, *, ordered: bool, radius_m=None, ks=(1, 5, 10),
-              progress: bool = False) -> dict:
+def run_peers(
+    run_dir, features_path, cfg: dict, truth, *, ordered: bool, radius_m=None, ks=(1, 5, 10), progress: bool = False
+) -> dict:
     """The peers of ``evaluate.peers`` on a run, cached in ``RUN_DIR/peers.h5``.
 
     Returns ``{name: {"metrics", "curve", "best_place", "confidence", "seconds"}}``.  The cache
@@ -575,27 +647,41 @@ def run_peers(run_dir, features_path, cfg: dict, truth, *, ordered: bool, radius
         roles = [f[r] for r in ("reference", "working")]
         has_cam = all("camera" in g and len(g["camera"]) for g in roles)
         # BoW needs reference descriptors to build its vocabulary.
-        has_desc = has_cam and sum(int(roles[0]["camera"][c]["descriptors"]["data"].shape[0])
-                                   for c in roles[0]["camera"]) > 0
+        has_desc = (
+            has_cam and sum(int(roles[0]["camera"][c]["descriptors"]["data"].shape[0]) for c in roles[0]["camera"]) > 0
+        )
         has_laser = all("laser" in g for g in roles)
         feat_key = str(f.attrs.get("cache_key", ""))
     names = check_peers(cfg["evaluate"]["peers"], applicable_peers(has_cam, has_desc, has_laser, ordered))
     if not names:
         return {}
     t = np.ascontiguousarray(np.asarray(truth, dtype=bool))
-    key = sha256_text(canonical_json({"features": feat_key, "peers": names, "seed": cfg["seed"],
-                                      "truth": hashlib.sha256(np.packbits(t).tobytes()).hexdigest() + str(t.shape),
-                                      "radius_m": radius_m, "ks": list(ks), "peers_version": PEERS_VERSION,
-                                      "version": __import__("bmmplace").__version__}))
+    key = sha256_text(
+        canonical_json(
+            {
+                "features": feat_key,
+                "peers": names,
+                "seed": cfg["seed"],
+                "truth": hashlib.sha256(np.packbits(t).tobytes()).hexdigest() + str(t.shape),
+                "radius_m": radius_m,
+                "ks": list(ks),
+                "peers_version": PEERS_VERSION,
+                "version": __import__("bmmplace").__version__,
+            }
+        )
+    )
     cached = schema.read_checkpoint(run_dir / PEERS_FILE)
     if cached is not None and len(cached.get("cache_key", [])) and str(cached["cache_key"][0]) == key:
         log.info("peers: %s from %s", ", ".join(names), run_dir / PEERS_FILE)
         out = {}
         for i, name in enumerate(str(n) for n in cached["names"]):
-            out[name] = {"metrics": json.loads(str(cached["metrics_json"][i])),
-                         "curve": {"recall": cached[f"pr_{i:03d}_recall"], "precision": cached[f"pr_{i:03d}_precision"]},
-                         "best_place": cached["best_place"][i], "confidence": cached["confidence"][i],
-                         "seconds": float(cached["seconds"][i])}
+            out[name] = {
+                "metrics": json.loads(str(cached["metrics_json"][i])),
+                "curve": {"recall": cached[f"pr_{i:03d}_recall"], "precision": cached[f"pr_{i:03d}_precision"]},
+                "best_place": cached["best_place"][i],
+                "confidence": cached["confidence"][i],
+                "seconds": float(cached["seconds"][i]),
+            }
         return out
     data = load_peer_data(features_path, progress=progress, dataset_cfg=cfg)
     res = compute_peers(data, names, t, radius_m=radius_m, ks=ks, seed=int(cfg["seed"]), progress=progress)
@@ -604,14 +690,21 @@ def run_peers(run_dir, features_path, cfg: dict, truth, *, ordered: bool, radius
         s = r["scores"]
         best = np.argmax(np.where(np.isnan(s), -np.inf, s), axis=1) if s.shape[1] else np.full(len(s), -1)
         conf = s.max(axis=1) if s.shape[1] else np.zeros(len(s))
-        out[name] = {"metrics": r["metrics"], "curve": r["curve"], "best_place": best.astype(np.int64),
-                     "confidence": conf.astype(np.float64), "seconds": r["seconds"]}
-    arrays = {"cache_key": np.asarray([key], dtype=object),
-              "names": np.asarray(list(out), dtype=object),
-              "metrics_json": np.asarray([json.dumps(r["metrics"]) for r in out.values()], dtype=object),
-              "best_place": np.asarray([r["best_place"] for r in out.values()], dtype=np.int64).reshape(len(out), -1),
-              "confidence": np.asarray([r["confidence"] for r in out.values()], dtype=np.float64).reshape(len(out), -1),
-              "seconds": np.asarray([r["seconds"] for r in out.values()], dtype=np.float64)}
+        out[name] = {
+            "metrics": r["metrics"],
+            "curve": r["curve"],
+            "best_place": best.astype(np.int64),
+            "confidence": conf.astype(np.float64),
+            "seconds": r["seconds"],
+        }
+    arrays = {
+        "cache_key": np.asarray([key], dtype=object),
+        "names": np.asarray(list(out), dtype=object),
+        "metrics_json": np.asarray([json.dumps(r["metrics"]) for r in out.values()], dtype=object),
+        "best_place": np.asarray([r["best_place"] for r in out.values()], dtype=np.int64).reshape(len(out), -1),
+        "confidence": np.asarray([r["confidence"] for r in out.values()], dtype=np.float64).reshape(len(out), -1),
+        "seconds": np.asarray([r["seconds"] for r in out.values()], dtype=np.float64),
+    }
     for i, r in enumerate(out.values()):
         arrays[f"pr_{i:03d}_recall"] = np.asarray(r["curve"]["recall"], dtype=np.float64)
         arrays[f"pr_{i:03d}_precision"] = np.asarray(r["curve"]["precision"], dtype=np.float64)
@@ -626,6 +719,8 @@ def read_peers(run_dir) -> dict | None:
     arrays = schema.read_checkpoint(Path(run_dir) / PEERS_FILE)
     if arrays is None or "names" not in arrays:
         return None
-    arrays["curves"] = [{"recall": arrays[f"pr_{i:03d}_recall"], "precision": arrays[f"pr_{i:03d}_precision"]}
-                        for i in range(len(arrays["names"]))]
+    arrays["curves"] = [
+        {"recall": arrays[f"pr_{i:03d}_recall"], "precision": arrays[f"pr_{i:03d}_precision"]}
+        for i in range(len(arrays["names"]))
+    ]
     return arrays

@@ -6,7 +6,8 @@ was evaluated with ``--combinations``, ``combinations.h5``/``.csv``) and writes
 
 * ``fim_<sensor>.png`` and, with several sensors, ``fim_all.png`` — the Feature Incidence
   Matrix of each sensor and of all together (Fig. 5): features × places, a black pixel is a
-  one, rows grouped by block with the block's label and bit count.  Tall matrices are max-pooled over rows (within each block)
+  one, rows grouped by block with the block's label and bit count.
+  Tall matrices are max-pooled over rows (within each block)
   to at most ``FIM_MAX_ROWS`` pixel rows, so a pixel is black when any of its bits is set;
   the title says by how much; a block of a few bits is drawn with its rows repeated up to
   ``FIM_MIN_BLOCK_SHARE`` of the height (noted in the title);
@@ -21,6 +22,7 @@ was evaluated with ``--combinations``, ``combinations.h5``/``.csv``) and writes
 Pictures are drawn on ``matplotlib.figure.Figure`` objects (the Agg canvas), never through
 pyplot's global state.
 """
+
 from __future__ import annotations
 
 import html
@@ -40,18 +42,26 @@ from bmmplace.errors import ArtifactError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["write_report", "plot_fim", "plot_posteriors", "plot_pr_curves", "plot_trajectory",
-           "REPORT_DIR", "FIM_MAX_ROWS"]
+__all__ = [
+    "write_report",
+    "plot_fim",
+    "plot_posteriors",
+    "plot_pr_curves",
+    "plot_trajectory",
+    "REPORT_DIR",
+    "FIM_MAX_ROWS",
+]
 
 REPORT_DIR = "report"
-FIM_MAX_ROWS = 900      # pixel rows of a FIM picture at most (rows are max-pooled above this)
-FIM_MAX_COLS = 1200     # pixel columns at most (places are max-pooled above this)
+FIM_MAX_ROWS = 900  # pixel rows of a FIM picture at most (rows are max-pooled above this)
+FIM_MAX_COLS = 1200  # pixel columns at most (places are max-pooled above this)
 FIM_MIN_BLOCK_SHARE = 0.06  # a block is drawn at least this share of the picture's height
 DPI = 110
-MAX_WRONG_LINES = 60    # trajectory: draw a line to the best place of at most this many wrong views
+MAX_WRONG_LINES = 60  # trajectory: draw a line to the best place of at most this many wrong views
 
 
 # --------------------------------------------------------------------------- helpers
+
 
 def _figure(width: float, height: float):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -83,6 +93,7 @@ def _pool(mat: np.ndarray, factor: int, axis: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- Fig. 5
+
 
 def plot_fim(path, fim, row_blocks, *, title: str) -> Path:
     """Features × places binary image of ``fim`` (sparse, features × places), grouped by block.
@@ -121,9 +132,16 @@ def plot_fim(path, fim, row_blocks, *, title: str) -> Path:
     height = 2.2 + 4.6 * min(1.0, max(0.35, img.shape[0] / 300))
     fig = _figure(9.0, height)
     ax = fig.add_axes([0.25, 0.12, 0.70, 0.78])
-    ax.imshow(img, aspect="auto", cmap="Greys", interpolation="nearest", vmin=0, vmax=1,
-              extent=(-0.5, n_places - 0.5, img.shape[0] - 0.5, -0.5))
-    for i, (b, a, e, n, dens) in enumerate(spans):
+    ax.imshow(
+        img,
+        aspect="auto",
+        cmap="Greys",
+        interpolation="nearest",
+        vmin=0,
+        vmax=1,
+        extent=(-0.5, n_places - 0.5, img.shape[0] - 0.5, -0.5),
+    )
+    for i, (_b, a, _e, _n, _dens) in enumerate(spans):
         if i:
             ax.axhline(a - 0.5, color="tab:red", lw=1.0)
     ax.set_yticks([(a + e - 1) / 2 for _, a, e, _, _ in spans])
@@ -133,7 +151,9 @@ def plot_fim(path, fim, row_blocks, *, title: str) -> Path:
     ax.set_ylabel("binary features, grouped by block")
     notes = []
     if factor > 1 or cfactor > 1:
-        notes.append(f"max-pooled: {factor} feature rows" + (f" × {cfactor} places" if cfactor > 1 else "") + " per pixel")
+        notes.append(
+            f"max-pooled: {factor} feature rows" + (f" × {cfactor} places" if cfactor > 1 else "") + " per pixel"
+        )
     if enlarged:
         notes.append(f"blocks under {FIM_MIN_BLOCK_SHARE:.0%} of the height drawn enlarged")
     pooled = f"\n({'; '.join(notes)})" if notes else ""
@@ -142,6 +162,7 @@ def plot_fim(path, fim, row_blocks, *, title: str) -> Path:
 
 
 # --------------------------------------------------------------------------- Fig. 6
+
 
 def plot_posteriors(path, panels, truth_row, *, title: str) -> Path:
     """One panel per combination: posterior over the reference places of one working view.
@@ -167,15 +188,28 @@ def plot_posteriors(path, panels, truth_row, *, title: str) -> Path:
         ax.fill_between(x, p, step="mid", color="tab:blue", alpha=0.8, lw=0)
         ax.plot(x, p, drawstyle="steps-mid", color="tab:blue", lw=0.8)
         ok = bool(truth_row[best]) if 0 <= best < n_places else False
-        ax.plot([best], [p[best] if 0 <= best < n_places else 0], marker="v", ms=7,
-                color="tab:green" if ok else "tab:red", ls="none")
+        ax.plot(
+            [best],
+            [p[best] if 0 <= best < n_places else 0],
+            marker="v",
+            ms=7,
+            color="tab:green" if ok else "tab:red",
+            ls="none",
+        )
         ax.set_ylim(0, 1.08)
         ax.set_yticks([0, 0.5, 1])
         ax.tick_params(labelsize=7)
         verdict = "right" if ok else ("wrong" if len(true_idx) else "no true place")
         name = name.replace(" + ", " +\n") if len(name) > 30 else name
-        ax.text(-0.06, 0.5, f"{name}\nbest {best} ({verdict}), P={p[best]:.2f}" if 0 <= best < n_places else name,
-                transform=ax.transAxes, ha="right", va="center", fontsize=8)
+        ax.text(
+            -0.06,
+            0.5,
+            f"{name}\nbest {best} ({verdict}), P={p[best]:.2f}" if 0 <= best < n_places else name,
+            transform=ax.transAxes,
+            ha="right",
+            va="center",
+            fontsize=8,
+        )
         if i < len(panels) - 1:
             ax.tick_params(labelbottom=False)
     if ax0 is not None:
@@ -188,6 +222,7 @@ def plot_posteriors(path, panels, truth_row, *, title: str) -> Path:
 
 
 # --------------------------------------------------------------------------- PR curves
+
 
 def plot_pr_curves(path, curves, *, title: str) -> Path:
     """``curves``: list of ``(label, recall, precision, kind)``, kind ``mixture``/``run``/``peer``/baseline.
@@ -223,15 +258,23 @@ def plot_pr_curves(path, curves, *, title: str) -> Path:
                 ax.plot(x, y, drawstyle="steps-post", lw=2.6, color="black", label=label + "  (the run)")
             elif kind == "peer":
                 # Raw-data peers (evaluation.peers): coloured dash-dot, apart from the grey FIM baselines.
-                ax.plot(x, y, drawstyle="steps-post", lw=1.5, ls="-.", color=peer_colours(n_peer % 8),
-                        label=f"peer {label}")
+                ax.plot(
+                    x, y, drawstyle="steps-post", lw=1.5, ls="-.", color=peer_colours(n_peer % 8), label=f"peer {label}"
+                )
                 n_peer += 1
             elif kind == "mixture":
                 ax.plot(x, y, drawstyle="steps-post", lw=1.4, color=cmap(n_mix % 20), label=label)
                 n_mix += 1
             else:
-                ax.plot(x, y, drawstyle="steps-post", lw=1.5, ls=styles[n_base % len(styles)], color="dimgray",
-                        label=f"baseline {label}")
+                ax.plot(
+                    x,
+                    y,
+                    drawstyle="steps-post",
+                    lw=1.5,
+                    ls=styles[n_base % len(styles)],
+                    color="dimgray",
+                    label=f"baseline {label}",
+                )
                 n_base += 1
         # Recall stops at recall@1 (every view accepted): zoom to it rather than leave [r, 1] empty.
         ax.set_xlim(0, min(1.0, 1.08 * top + 0.02))
@@ -240,13 +283,13 @@ def plot_pr_curves(path, curves, *, title: str) -> Path:
         ax.set_ylabel("precision")
         ax.grid(alpha=0.3)
         ax.set_title(name, fontsize=10, loc="left")
-        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.55 / ax_h), ncol=2, fontsize=7.5,
-                  frameon=False)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.55 / ax_h), ncol=2, fontsize=7.5, frameon=False)
     fig.suptitle(title, fontsize=11, y=1 - 0.15 / height)
     return _save(fig, Path(path))
 
 
 # --------------------------------------------------------------------------- trajectory
+
 
 def plot_trajectory(path, ref_poses, work_poses, best_place, truth, *, title: str) -> Path:
     """Reference path and working views coloured by a right / wrong best place."""
@@ -269,11 +312,20 @@ def plot_trajectory(path, ref_poses, work_poses, best_place, truth, *, title: st
     # A line from each wrong view to its best place, while there are few enough to follow.
     draw_lines = int(wrong.sum()) <= MAX_WRONG_LINES
     for i in np.flatnonzero(wrong & valid if draw_lines else np.zeros(len(best), bool)):
-        ax.plot([work[i, 0], ref[best[i], 0]], [work[i, 1], ref[best[i], 1]], "-", color="tab:red",
-                lw=0.4, alpha=0.35, zorder=2)
-    groups = [(ok, "tab:green", f"right best place ({int(ok.sum())})"),
-              (wrong, "tab:red", f"wrong best place ({int(wrong.sum())})" + (", line to it" if draw_lines else "")),
-              (~has, "tab:orange", f"no true place in the reference ({int((~has).sum())})")]
+        ax.plot(
+            [work[i, 0], ref[best[i], 0]],
+            [work[i, 1], ref[best[i], 1]],
+            "-",
+            color="tab:red",
+            lw=0.4,
+            alpha=0.35,
+            zorder=2,
+        )
+    groups = [
+        (ok, "tab:green", f"right best place ({int(ok.sum())})"),
+        (wrong, "tab:red", f"wrong best place ({int(wrong.sum())})" + (", line to it" if draw_lines else "")),
+        (~has, "tab:orange", f"no true place in the reference ({int((~has).sum())})"),
+    ]
     for sel, color, label in groups:
         if sel.any():
             ax.scatter(work[sel, 0], work[sel, 1], s=12, color=color, zorder=3, label=label, edgecolors="none")
@@ -288,33 +340,39 @@ def plot_trajectory(path, ref_poses, work_poses, best_place, truth, *, title: st
 
 # --------------------------------------------------------------------------- the report
 
+
 def _read_metrics(run_dir: Path) -> dict:
     p = run_dir / "metrics.json"
     if not p.exists():
-        raise ArtifactError("metrics.json not found", path=p,
-                            hint=f"run `bmmplace run -o {run_dir}` (or `bmmplace evaluate`) first")
+        raise ArtifactError(
+            "metrics.json not found", path=p, hint=f"run `bmmplace run -o {run_dir}` (or `bmmplace evaluate`) first"
+        )
     try:
         return json.loads(p.read_text())
     except (OSError, ValueError) as err:
-        raise ArtifactError(f"cannot read metrics.json: {err}", path=p,
-                            hint=f"rerun `bmmplace evaluate -o {run_dir} --force`") from err
+        raise ArtifactError(
+            f"cannot read metrics.json: {err}", path=p, hint=f"rerun `bmmplace evaluate -o {run_dir} --force`"
+        ) from err
 
 
 def _recorded_evaluate(metrics: dict) -> dict:
     """The run's ``evaluate`` section as recorded in metrics.json, keys it lacks from the schema."""
     from bmmplace.config import section_defaults
+
     return section_defaults("evaluate", metrics.get("provenance", {}).get("config", {}).get("evaluate", {}))
 
 
 def _truth_of_run(run_dir: Path, metrics: dict, query_ids, place_ids):
     """The run's ground truth, rebuilt from the config recorded in ``metrics.json``."""
-    from bmmplace.stages.evaluate import load_truth
     from bmmplace.pipeline import Context
+    from bmmplace.stages.evaluate import load_truth
 
     cfg = metrics.get("provenance", {}).get("config", {})
-    ctx = Context(cfg={"evaluate": _recorded_evaluate(metrics),
-                       "dataset": {"ground_truth": cfg.get("dataset.ground_truth")}},
-                  run_dir=run_dir, progress=False)
+    ctx = Context(
+        cfg={"evaluate": _recorded_evaluate(metrics), "dataset": {"ground_truth": cfg.get("dataset.ground_truth")}},
+        run_dir=run_dir,
+        progress=False,
+    )
     return load_truth(ctx, query_ids, place_ids)
 
 
@@ -365,8 +423,9 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        raise ArtifactError("run directory not found", path=run_dir,
-                            hint="give the -o/--out directory of a finished `bmmplace run`")
+        raise ArtifactError(
+            "run directory not found", path=run_dir, hint="give the -o/--out directory of a finished `bmmplace run`"
+        )
     metrics = _read_metrics(run_dir)
     with schema.open_artifact(run_dir / "fim.h5", "fim") as f:
         d = read_fim(f)
@@ -377,16 +436,29 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
         out.mkdir(exist_ok=True)
     except OSError as err:
         from bmmplace.errors import RunError
-        raise RunError(f"cannot create the report folder: {err.strerror or err}", path=out,
-                       hint="check that the run directory is writable") from err
-    for old in [*out.glob("fim_*.png"), *out.glob("posterior_*.png"), out / "pr_curves.png",
-                out / "trajectory.png", out / "combinations.csv", out / "combinations.md"]:
-        old.unlink(missing_ok=True)              # pictures of an earlier report of this run
+
+        raise RunError(
+            f"cannot create the report folder: {err.strerror or err}",
+            path=out,
+            hint="check that the run directory is writable",
+        ) from err
+    for old in [
+        *out.glob("fim_*.png"),
+        *out.glob("posterior_*.png"),
+        out / "pr_curves.png",
+        out / "trajectory.png",
+        out / "combinations.csv",
+        out / "combinations.md",
+    ]:
+        old.unlink(missing_ok=True)  # pictures of an earlier report of this run
     run_key = metrics.get("provenance", {}).get("cache_key")
     combos = read_combinations(run_dir)
     if combos is not None and combos["cache_key"] != run_key:
-        log.warning("%s is from another evaluation than metrics.json; left out of the report "
-                    "(rerun `bmmplace evaluate --combinations`)", run_dir / "combinations.h5")
+        log.warning(
+            "%s is from another evaluation than metrics.json; left out of the report "
+            "(rerun `bmmplace evaluate --combinations`)",
+            run_dir / "combinations.h5",
+        )
         combos = None
     if combos is not None:
         truth = np.asarray(combos["truth"], dtype=bool)
@@ -397,7 +469,7 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
             # Unlabelled data: the pictures still show the FIM and the posteriors, without truth.
             truth = np.zeros((len(m["query_ids"]), len(m["place_ids"])), dtype=bool)
     n_q, n_p = truth.shape
-    figures: list[tuple[str, str, str]] = []          # (section, file name, caption)
+    figures: list[tuple[str, str, str]] = []  # (section, file name, caption)
 
     # Fig. 5: the FIM of each sensor and of all together.
     sensors = list(dict.fromkeys(d["sensor"]))
@@ -428,18 +500,32 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
                 panels.append((name, combos["posterior"][slab, at], int(combos["best_place"][row, q])))
         else:
             if combos is not None:
-                log.warning("working view %d has no stored posterior per combination; showing the run's only "
-                            "(set evaluate.report_queries and rerun `bmmplace evaluate --combinations`)", q)
+                log.warning(
+                    "working view %d has no stored posterior per combination; showing the run's only "
+                    "(set evaluate.report_queries and rerun `bmmplace evaluate --combinations`)",
+                    q,
+                )
             p = run_post[q] / run_post[q].sum()
             panels.append(("the run (all blocks)", p, int(m["best_place"][q])))
         name = f"posterior_{q:04d}_{_slug(Path(str(m['query_ids'][q])).stem)}.png"
-        plot_posteriors(out / name, panels, truth[q],
-                        title=f"Posterior over the reference places for working view {q} (id {m['query_ids'][q]})")
-        figures.append(("posterior", name, f"Working view {q} (id {m['query_ids'][q]}): eq. 4 posterior per "
-                                           f"sensor combination (Fig. 6); shaded: its true places."))
+        plot_posteriors(
+            out / name,
+            panels,
+            truth[q],
+            title=f"Posterior over the reference places for working view {q} (id {m['query_ids'][q]})",
+        )
+        figures.append(
+            (
+                "posterior",
+                name,
+                f"Working view {q} (id {m['query_ids'][q]}): eq. 4 posterior per "
+                f"sensor combination (Fig. 6); shaded: its true places.",
+            )
+        )
 
     # PR curves of every combination and baseline (the run's own curve when there is no table).
     from bmmplace.evaluation.metrics import evaluate_matches
+
     curves = []
     if combos is not None:
         for i, c in enumerate(combos["curves"]):
@@ -448,11 +534,15 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
             kind = "run" if combos["status"][i] == "from run" else str(combos["methods"][i])
             curves.append((str(combos["names"][i]), np.asarray(c["recall"]), np.asarray(c["precision"]), kind))
     else:
-        _, c = evaluate_matches(m["log_posterior"], truth,
-                                p_new=m["p_new"] if _recorded_evaluate(metrics)["use_p_new"] else None,
-                                return_curve=True)
+        _, c = evaluate_matches(
+            m["log_posterior"],
+            truth,
+            p_new=m["p_new"] if _recorded_evaluate(metrics)["use_p_new"] else None,
+            return_curve=True,
+        )
         curves.append(("all blocks", np.asarray(c["recall"]), np.asarray(c["precision"]), "run"))
         from bmmplace.evaluation.peers import read_peers
+
         peers = read_peers(run_dir)
         # Only peers of this metrics.json (a stale peers.h5 of another evaluation is left out).
         wanted = set(metrics.get("baselines") or {})
@@ -461,25 +551,47 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
             if str(name) in wanted and len(c["recall"]):
                 curves.append((str(name), np.asarray(c["recall"]), np.asarray(c["precision"]), "peer"))
     if curves and not all(np.isnan(r).all() for _, r, _, _ in curves):
-        plot_pr_curves(out / "pr_curves.png", curves,
-                       title=f"Precision–recall over the confidence ({n_q} working views, ground truth: {source})")
-        figures.append(("pr", "pr_curves.png", "Precision–recall curves: accepting a working view when its "
-                                              "confidence is above a threshold; FIM baselines grey dashed, "
-                                              "raw-data peers coloured dash-dot."))
+        plot_pr_curves(
+            out / "pr_curves.png",
+            curves,
+            title=f"Precision–recall over the confidence ({n_q} working views, ground truth: {source})",
+        )
+        figures.append(
+            (
+                "pr",
+                "pr_curves.png",
+                "Precision–recall curves: accepting a working view when its "
+                "confidence is above a threshold; FIM baselines grey dashed, "
+                "raw-data peers coloured dash-dot.",
+            )
+        )
 
     # Trajectory: right / wrong best place of the run along the working sequence.
     rp, wp = _poses(run_dir)
     if rp is not None and len(rp) == n_p and len(wp) == n_q:
-        plot_trajectory(out / "trajectory.png", rp, wp, m["best_place"], truth,
-                        title="Working views by their best place (the run, all blocks)")
-        figures.append(("trajectory", "trajectory.png", "Reference path (grey) and working views, green where "
-                                                        "the best place is a true place, red where it is not."))
+        plot_trajectory(
+            out / "trajectory.png",
+            rp,
+            wp,
+            m["best_place"],
+            truth,
+            title="Working views by their best place (the run, all blocks)",
+        )
+        figures.append(
+            (
+                "trajectory",
+                "trajectory.png",
+                "Reference path (grey) and working views, green where "
+                "the best place is a true place, red where it is not.",
+            )
+        )
     else:
         log.info("report: no poses, no trajectory picture")
 
     if combos is not None:
         # Copies beside report.html, so the folder links only to its own files.
         from bmmplace.evaluation.combinations import write_text_atomic
+
         for name in ("combinations.csv", "combinations.md"):
             write_text_atomic(out / name, (run_dir / name).read_text(encoding="utf-8"))
     html_path = out / "report.html"
@@ -490,37 +602,77 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
 
 def _write_html(path: Path, run_dir: Path, metrics: dict, combos, figures) -> None:
     keys = [k for k in metrics if k not in ("provenance",)]
-    parts = ["<!DOCTYPE html>", "<html lang=\"en\"><head><meta charset=\"utf-8\">",
-             f"<title>bmmplace report: {html.escape(str(run_dir))}</title>", f"<style>{_CSS}</style></head><body>",
-             f"<h1>bmmplace report: <code>{html.escape(str(run_dir))}</code></h1>",
-             "<h2>Metrics of the run</h2>",
-             _html_table(["metric", "value"], [(k, metrics[k]) for k in keys])]
+    parts = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        f"<title>bmmplace report: {html.escape(str(run_dir))}</title>",
+        f"<style>{_CSS}</style></head><body>",
+        f"<h1>bmmplace report: <code>{html.escape(str(run_dir))}</code></h1>",
+        "<h2>Metrics of the run</h2>",
+        _html_table(["metric", "value"], [(k, metrics[k]) for k in keys]),
+    ]
     parts.append("<h2>Sensor combinations and baselines</h2>")
     if combos is not None:
-        header = ["combination", "method", "bits", "recall@1", "recall@5", "recall@10", "AUC-PR",
-                  "recall@100% precision", "seconds", "status"]
-        rows = [(r["name"], r["method"], r["n_bits"], r["recall_at_1"], r["recall_at_5"], r["recall_at_10"],
-                 r["auc_pr"], r["recall_at_100_precision"], r["seconds"], r["status"]) for r in combos["rows"]]
+        header = [
+            "combination",
+            "method",
+            "bits",
+            "recall@1",
+            "recall@5",
+            "recall@10",
+            "AUC-PR",
+            "recall@100% precision",
+            "seconds",
+            "status",
+        ]
+        rows = [
+            (
+                r["name"],
+                r["method"],
+                r["n_bits"],
+                r["recall_at_1"],
+                r["recall_at_5"],
+                r["recall_at_10"],
+                r["auc_pr"],
+                r["recall_at_100_precision"],
+                r["seconds"],
+                r["status"],
+            )
+            for r in combos["rows"]
+        ]
         parts.append(_html_table(header, rows))
-        parts.append("<p>“from run”: the run's own fit of every block (<code>matches.h5</code>). "
-                     "The same table: <a href=\"combinations.csv\">combinations.csv</a>, "
-                     "<a href=\"combinations.md\">combinations.md</a>.</p>")
+        parts.append(
+            "<p>“from run”: the run's own fit of every block (<code>matches.h5</code>). "
+            'The same table: <a href="combinations.csv">combinations.csv</a>, '
+            '<a href="combinations.md">combinations.md</a>.</p>'
+        )
     else:
-        parts.append("<p>Not computed: rerun with <code>bmmplace evaluate --combinations</code> "
-                     "(or <code>bmmplace run … --combinations</code>).</p>")
-    titles = {"fim": "Feature Incidence Matrices (Fig. 5)", "posterior": "Posteriors per combination (Fig. 6)",
-              "pr": "Precision–recall", "trajectory": "Trajectory"}
+        parts.append(
+            "<p>Not computed: rerun with <code>bmmplace evaluate --combinations</code> "
+            "(or <code>bmmplace run … --combinations</code>).</p>"
+        )
+    titles = {
+        "fim": "Feature Incidence Matrices (Fig. 5)",
+        "posterior": "Posteriors per combination (Fig. 6)",
+        "pr": "Precision–recall",
+        "trajectory": "Trajectory",
+    }
     for section, title in titles.items():
         mine = [f for f in figures if f[0] == section]
         if not mine:
             continue
         parts.append(f"<h2>{html.escape(title)}</h2>")
         for _, name, caption in mine:
-            parts.append(f"<figure><img src=\"{html.escape(name)}\" alt=\"{html.escape(caption)}\">"
-                         f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+            parts.append(
+                f'<figure><img src="{html.escape(name)}" alt="{html.escape(caption)}">'
+                f"<figcaption>{html.escape(caption)}</figcaption></figure>"
+            )
     prov = metrics.get("provenance", {})
-    parts.append("<h2>Provenance</h2><details><summary>config and inputs of the evaluation</summary>"
-                 f"<pre>{html.escape(json.dumps(prov, indent=2))}</pre></details>")
+    parts.append(
+        "<h2>Provenance</h2><details><summary>config and inputs of the evaluation</summary>"
+        f"<pre>{html.escape(json.dumps(prov, indent=2))}</pre></details>"
+    )
     parts.append("</body></html>")
     from bmmplace.evaluation.combinations import write_text_atomic
+
     write_text_atomic(path, "\n".join(parts) + "\n")

@@ -62,6 +62,7 @@ one of its descriptors matches that entry of the final database under the same r
 views never add entries.  Entries seen in fewer than ``min_views`` reference views, or in more
 than ``max_view_fraction`` of them (stop words, as in text retrieval), can be pruned.
 """
+
 from __future__ import annotations
 
 import logging
@@ -152,18 +153,19 @@ class _Level:
     returns the two nearest entry positions of each query row (-1 where there is none).
     """
 
-    def __init__(self, kind: str, lo: int, hi: int, pts32: np.ndarray, pts64, *,
-                 trees: int, checks: int, seed: int):
+    def __init__(self, kind: str, lo: int, hi: int, pts32: np.ndarray, pts64, *, trees: int, checks: int, seed: int):
         self.kind, self.lo, self.hi, self.checks = kind, lo, hi, checks
         if kind == "kdtree":
             from scipy.spatial import cKDTree
+
             self.index = cKDTree(pts64)
         else:
             import cv2
+
             # FLANN draws its split dimensions from OpenCV's RNG: seed it for each build so
             # the same seed and data give the same forest (and the same database).
             cv2.setRNGSeed(int(seed) & 0x7FFFFFFF)
-            self.pts = np.ascontiguousarray(pts32, np.float32)   # the index refers to it
+            self.pts = np.ascontiguousarray(pts32, np.float32)  # the index refers to it
             self.index = cv2.flann_Index(self.pts, {"algorithm": 1, "trees": int(trees)})
 
     @property
@@ -177,8 +179,7 @@ class _Level:
             idx = np.asarray(idx, np.int64).reshape(len(q64), k)
             idx[idx >= self.size] = -1
         else:
-            idx, _ = self.index.knnSearch(np.ascontiguousarray(q32, np.float32), k,
-                                          params={"checks": int(self.checks)})
+            idx, _ = self.index.knnSearch(np.ascontiguousarray(q32, np.float32), k, params={"checks": int(self.checks)})
             idx = np.asarray(idx, np.int64).reshape(len(q32), k)
             idx[(idx < 0) | (idx >= self.size)] = -1
         out = np.where(idx >= 0, idx + self.lo, -1)
@@ -204,31 +205,51 @@ class FeatureDatabase:
     ``index_used_`` (``exact`` or ``flann``, what ``auto`` resolved to).
     """
 
-    def __init__(self, match_distance: float, ratio: float = 0.8, *, seed: int = 0,
-                 block_size: int = 4096, noise: float = 0.0, index: str = "auto",
-                 auto_threshold: int = 200_000, flann_trees: int = 4, flann_checks: int = 64,
-                 index_buffer: int = 16384):
-        if isinstance(match_distance, bool) or not isinstance(match_distance, (int, float)) \
-                or not np.isfinite(match_distance) or match_distance <= 0:
-            raise ConfigError(f"match_distance must be a positive number, not {match_distance!r}",
-                              hint="e.g. match_distance: 250.0 for SIFT")
+    def __init__(
+        self,
+        match_distance: float,
+        ratio: float = 0.8,
+        *,
+        seed: int = 0,
+        block_size: int = 4096,
+        noise: float = 0.0,
+        index: str = "auto",
+        auto_threshold: int = 200_000,
+        flann_trees: int = 4,
+        flann_checks: int = 64,
+        index_buffer: int = 16384,
+    ):
+        if (
+            isinstance(match_distance, bool)
+            or not isinstance(match_distance, (int, float))
+            or not np.isfinite(match_distance)
+            or match_distance <= 0
+        ):
+            raise ConfigError(
+                f"match_distance must be a positive number, not {match_distance!r}",
+                hint="e.g. match_distance: 250.0 for SIFT",
+            )
         if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not 0 < ratio <= 1:
-            raise ConfigError(f"ratio must be in (0, 1], not {ratio!r}",
-                              hint="e.g. ratio: 0.8 (1.0 disables Lowe's ratio test)")
+            raise ConfigError(
+                f"ratio must be in (0, 1], not {ratio!r}", hint="e.g. ratio: 0.8 (1.0 disables Lowe's ratio test)"
+            )
         if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not 0 <= noise < 0.05:
-            raise ConfigError(f"noise must be in [0, 0.05), not {noise!r}",
-                              hint="Algorithm 1 uses less than 0.005; 0 turns it off")
+            raise ConfigError(
+                f"noise must be in [0, 0.05), not {noise!r}", hint="Algorithm 1 uses less than 0.005; 0 turns it off"
+            )
         if index not in INDEXES:
-            raise ConfigError(f"index must be one of {', '.join(INDEXES)}, not {index!r}",
-                              hint="e.g. index: auto")
-        for name, value, least, example in (("block_size", block_size, 1, 4096),
-                                             ("auto_threshold", auto_threshold, 0, 200000),
-                                             ("flann_trees", flann_trees, 1, 4),
-                                             ("flann_checks", flann_checks, 1, 64),
-                                             ("index_buffer", index_buffer, 2, 16384)):
+            raise ConfigError(f"index must be one of {', '.join(INDEXES)}, not {index!r}", hint="e.g. index: auto")
+        for name, value, least, example in (
+            ("block_size", block_size, 1, 4096),
+            ("auto_threshold", auto_threshold, 0, 200000),
+            ("flann_trees", flann_trees, 1, 4),
+            ("flann_checks", flann_checks, 1, 64),
+            ("index_buffer", index_buffer, 2, 16384),
+        ):
             if not _is_int(value) or value < least:
-                raise ConfigError(f"{name} must be an integer >= {least}, not {value!r}",
-                                  hint=f"e.g. {name}: {example}")
+                raise ConfigError(
+                    f"{name} must be an integer >= {least}, not {value!r}", hint=f"e.g. {name}: {example}"
+                )
         self.match_distance = float(match_distance)
         self.ratio = float(ratio)
         self.seed = int(seed)
@@ -247,7 +268,7 @@ class FeatureDatabase:
     # -- the decision rule ---------------------------------------------------------------
     def _decide(self, d1sq: np.ndarray, d2sq: np.ndarray) -> np.ndarray:
         """Which queries match their nearest entry: d1 < match_distance and d1 < ratio * d2."""
-        return (d1sq < self.match_distance ** 2) & (d1sq < (self.ratio ** 2) * d2sq)
+        return (d1sq < self.match_distance**2) & (d1sq < (self.ratio**2) * d2sq)
 
     def resolve_index(self, n: int, d: int) -> str:
         """``exact`` or ``flann`` for ``n`` descriptors of dimension ``d`` (what ``auto`` means).
@@ -274,19 +295,23 @@ class FeatureDatabase:
             if a.ndim != 2 and a.size > 0:
                 raise DataError(f"frame {i}: descriptors must be a 2-d array, not shape {a.shape}")
         if len(dims) > 1:
-            raise DataError(f"frames have descriptors of different dimensions {sorted(dims)}",
-                            hint="extract every frame of a stream with the same settings")
+            raise DataError(
+                f"frames have descriptors of different dimensions {sorted(dims)}",
+                hint="extract every frame of a stream with the same settings",
+            )
         d = dims.pop() if dims else max((a.shape[1] for a in arrays if a.ndim == 2), default=0)
-        dtype = np.result_type(*[a.dtype for a in arrays if a.size], np.float32) \
-            if any(a.size for a in arrays) else np.dtype(np.float32)
+        dtype = (
+            np.result_type(*[a.dtype for a in arrays if a.size], np.float32)
+            if any(a.size for a in arrays)
+            else np.dtype(np.float32)
+        )
         if not np.issubdtype(dtype, np.floating):
             dtype = np.dtype(np.float32)
         sizes = np.array([a.shape[0] if a.size else 0 for a in arrays], np.int64)
         parts = [a.reshape(-1, d) for a in arrays if a.size]
         x = np.concatenate(parts).astype(dtype, copy=False) if parts else np.zeros((0, d), dtype)
         if not np.all(np.isfinite(x)):
-            raise DataError("descriptors contain NaN or infinite values",
-                            hint="check the feature extraction")
+            raise DataError("descriptors contain NaN or infinite values", hint="check the feature extraction")
         return x, np.concatenate([[0], np.cumsum(sizes)]), dtype
 
     # -- Algorithm 1 -----------------------------------------------------------------------
@@ -307,15 +332,17 @@ class FeatureDatabase:
         rng = np.random.default_rng(self.seed)
         scale = 0.0
         if self.noise > 0 and n:
-            sq = sum(float(np.einsum("ij,ij->", x[i:i + 65536], x[i:i + 65536], dtype=np.float64))
-                     for i in range(0, n, 65536))
+            sq = sum(
+                float(np.einsum("ij,ij->", x[i : i + 65536], x[i : i + 65536], dtype=np.float64))
+                for i in range(0, n, 65536)
+            )
             scale = self.noise * float(np.sqrt(sq / n / max(d, 1)))
 
         # Entry store, in id order.  np.empty only reserves address space: pages are touched
         # as entries are written, so memory grows with the entries, not with n.
-        ent32 = np.empty((n, d), np.float32)      # centred indexed point of each entry
-        half = np.empty(n, np.float32)            # |p|^2 / 2 of each, for the score
-        ent_rows = np.empty(n, np.int64)          # descriptor index of the creator
+        ent32 = np.empty((n, d), np.float32)  # centred indexed point of each entry
+        half = np.empty(n, np.float32)  # |p|^2 / 2 of each, for the score
+        ent_rows = np.empty(n, np.int64)  # descriptor index of the creator
         ent_noise = np.empty((n, d), np.float64) if scale > 0 else None
         levels: list[_Level] = []
 
@@ -337,8 +364,8 @@ class FeatureDatabase:
             return p + ent_noise[lo:hi] if ent_noise is not None else p
 
         entry_of = np.full(n, -1, np.int64)
-        n_ent = 0                  # entries so far
-        buf_lo = 0                 # entries [buf_lo, frozen) are scanned by brute force
+        n_ent = 0  # entries so far
+        buf_lo = 0  # entries [buf_lo, frozen) are scanned by brute force
         n_frames = len(offsets) - 1
         bar = tqdm(total=n_frames, desc="feature db", unit="frame", disable=not progress)
         f0 = 0
@@ -348,7 +375,7 @@ class FeatureDatabase:
                 f1 += 1
             r0, r1 = int(offsets[f0]), int(offsets[f1])
             frozen = n_ent
-            qb = x[r0:r1].astype(np.float32) - c32          # centring keeps float32 scores accurate
+            qb = x[r0:r1].astype(np.float32) - c32  # centring keeps float32 scores accurate
             if scale > 0:
                 nb = rng.normal(0.0, scale, size=qb.shape)
                 pb = (qb + nb).astype(np.float32)
@@ -360,8 +387,7 @@ class FeatureDatabase:
             cand = []
             if frozen > buf_lo:
                 i1, _, i2, _ = _top2(qb, ent32[buf_lo:frozen], half[buf_lo:frozen])
-                cand.append(np.stack([np.where(i1 >= 0, i1 + buf_lo, -1),
-                                      np.where(i2 >= 0, i2 + buf_lo, -1)], axis=1))
+                cand.append(np.stack([np.where(i1 >= 0, i1 + buf_lo, -1), np.where(i2 >= 0, i2 + buf_lo, -1)], axis=1))
             if levels:
                 q64 = x[r0:r1].astype(np.float64) - center if kind == "kdtree" else None
                 cand.extend(lv.query(qb, q64) for lv in levels)
@@ -384,7 +410,7 @@ class FeatureDatabase:
                 k = b - a
                 qrows = np.arange(r0 + a, r0 + b)
                 c_rows, c_d = fc[a:b], fd[a:b]
-                m = n_ent - frozen            # entries made by earlier frames of this block
+                m = n_ent - frozen  # entries made by earlier frames of this block
                 if m:
                     s = half[frozen:n_ent] - qb[a:b] @ ent32[frozen:n_ent].T
                     li1, li2 = _top2_dense(s)
@@ -401,11 +427,11 @@ class FeatureDatabase:
                 nf = len(fresh)
                 entry_of[fresh] = n_ent + np.arange(nf)
                 p = pb[fresh - r0]
-                ent32[n_ent:n_ent + nf] = p
-                half[n_ent:n_ent + nf] = 0.5 * np.einsum("ij,ij->i", p, p)
-                ent_rows[n_ent:n_ent + nf] = fresh
+                ent32[n_ent : n_ent + nf] = p
+                half[n_ent : n_ent + nf] = 0.5 * np.einsum("ij,ij->i", p, p)
+                ent_rows[n_ent : n_ent + nf] = fresh
                 if ent_noise is not None:
-                    ent_noise[n_ent:n_ent + nf] = nb[fresh - r0]
+                    ent_noise[n_ent : n_ent + nf] = nb[fresh - r0]
                 n_ent += nf
             bar.update(f1 - f0)
             # Bentley-Saxe: a full buffer becomes a static index level; levels of similar
@@ -424,14 +450,20 @@ class FeatureDatabase:
         self.entries_ = x[rows].astype(dtype)
         counts = np.bincount(entry_of, minlength=n_ent) if n else np.zeros(0, np.int64)
         self.alias_counts_ = (counts - 1).astype(np.int64)
-        log.info("feature database (%s index): %d descriptors in %d frames -> %d entries",
-                 index, n, n_frames, n_ent)
-        return [entry_of[offsets[i]:offsets[i + 1]] for i in range(n_frames)]
+        log.info("feature database (%s index): %d descriptors in %d frames -> %d entries", index, n, n_frames, n_ent)
+        return [entry_of[offsets[i] : offsets[i + 1]] for i in range(n_frames)]
 
     def _level(self, kind, lo, hi, ent32, points64) -> _Level:
-        return _Level(kind, lo, hi, ent32[lo:hi], points64(lo, hi) if kind == "kdtree" else None,
-                      trees=self.flann_trees, checks=self.flann_checks,
-                      seed=self.seed * 1_000_003 + lo)
+        return _Level(
+            kind,
+            lo,
+            hi,
+            ent32[lo:hi],
+            points64(lo, hi) if kind == "kdtree" else None,
+            trees=self.flann_trees,
+            checks=self.flann_checks,
+            seed=self.seed * 1_000_003 + lo,
+        )
 
     def match(self, descriptors: np.ndarray) -> np.ndarray:
         """Entry id matched by each descriptor under the same rule, -1 where none matches.
@@ -442,14 +474,17 @@ class FeatureDatabase:
         candidates' distances are recomputed exactly before the decision.
         """
         if self.entries_ is None:
-            raise DataError("the feature database has not been built",
-                            hint="call build() or load it with from_arrays()")
+            raise DataError(
+                "the feature database has not been built", hint="call build() or load it with from_arrays()"
+            )
         q = np.asarray(descriptors)
         if q.size == 0:
             return np.zeros(0 if q.ndim < 2 else q.shape[0], np.int64)
         if q.ndim != 2 or q.shape[1] != self.entries_.shape[1]:
-            raise DataError(f"descriptors of shape {q.shape} do not fit a database of "
-                            f"{self.entries_.shape[1]}-d entries", hint="use the same extraction settings")
+            raise DataError(
+                f"descriptors of shape {q.shape} do not fit a database of {self.entries_.shape[1]}-d entries",
+                hint="use the same extraction settings",
+            )
         ne, d = self.entries_.shape
         out = np.full(len(q), -1, np.int64)
         if ne == 0:
@@ -457,14 +492,15 @@ class FeatureDatabase:
         index = self.index_used_ or self.resolve_index(ne, d)
         kind = self._level_kind(index, d)
         if kind == "flann" and ne <= self.index_buffer:
-            kind = None                # as in the build, a buffer this small is scanned exactly
+            kind = None  # as in the build, a buffer this small is scanned exactly
         c32 = self.center_.astype(np.float32)
         e32 = (self.entries_.astype(np.float32) - c32).astype(np.float32)
         e64 = None
         if kind is not None:
             e64 = self.entries_.astype(np.float64) - self.center_ if kind == "kdtree" else None
-            level = _Level(kind, 0, ne, e32, e64, trees=self.flann_trees,
-                           checks=self.flann_checks, seed=self.seed * 1_000_003 + 7)
+            level = _Level(
+                kind, 0, ne, e32, e64, trees=self.flann_trees, checks=self.flann_checks, seed=self.seed * 1_000_003 + 7
+            )
         else:
             half = 0.5 * np.einsum("ij,ij->i", e32, e32)
         step = max(256, _CHUNK_ELEMENTS // max(ne, 1))
@@ -493,45 +529,56 @@ class FeatureDatabase:
         """The database as plain arrays (entries, alias counts, centre, build parameters)."""
         if self.entries_ is None:
             raise DataError("the feature database has not been built", hint="call build() first")
-        return {"entries": self.entries_, "alias_counts": self.alias_counts_,
-                "center": self.center_,
-                "match_distance": np.float64(self.match_distance),
-                "ratio": np.float64(self.ratio), "seed": np.int64(self.seed),
-                "block_size": np.int64(self.block_size), "noise": np.float64(self.noise),
-                "index": np.bytes_(self.index_used_ or self.index),
-                "flann_trees": np.int64(self.flann_trees),
-                "flann_checks": np.int64(self.flann_checks),
-                "index_buffer": np.int64(self.index_buffer)}
+        return {
+            "entries": self.entries_,
+            "alias_counts": self.alias_counts_,
+            "center": self.center_,
+            "match_distance": np.float64(self.match_distance),
+            "ratio": np.float64(self.ratio),
+            "seed": np.int64(self.seed),
+            "block_size": np.int64(self.block_size),
+            "noise": np.float64(self.noise),
+            "index": np.bytes_(self.index_used_ or self.index),
+            "flann_trees": np.int64(self.flann_trees),
+            "flann_checks": np.int64(self.flann_checks),
+            "index_buffer": np.int64(self.index_buffer),
+        }
 
     @classmethod
-    def from_arrays(cls, arrays) -> "FeatureDatabase":
+    def from_arrays(cls, arrays) -> FeatureDatabase:
         """Rebuild a database stored with ``to_arrays`` (artifacts without ``index`` are exact)."""
+
         def opt(key, default):
             if key not in arrays:
                 return default
             v = arrays[key]
             if hasattr(v, "shape") and not isinstance(v, (np.generic, np.ndarray)):
-                v = v[()]                     # an HDF5 dataset
+                v = v[()]  # an HDF5 dataset
             v = np.asarray(v).item()
             return v.decode() if isinstance(v, bytes) else v
+
         for key in ("entries", "alias_counts", "center", "match_distance", "ratio"):
             if key not in arrays:
-                raise DataError(f"stored feature database lacks {key!r}",
-                                hint="re-run the binarise stage")
+                raise DataError(f"stored feature database lacks {key!r}", hint="re-run the binarise stage")
         try:
             index = str(opt("index", "exact"))
-            db = cls(float(opt("match_distance", None)), float(opt("ratio", None)),
-                     seed=int(opt("seed", 0)), block_size=int(opt("block_size", 4096)),
-                     noise=float(opt("noise", 0.0)), index=index,
-                     flann_trees=int(opt("flann_trees", 4)), flann_checks=int(opt("flann_checks", 64)),
-                     index_buffer=int(opt("index_buffer", 16384)))
+            db = cls(
+                float(opt("match_distance", None)),
+                float(opt("ratio", None)),
+                seed=int(opt("seed", 0)),
+                block_size=int(opt("block_size", 4096)),
+                noise=float(opt("noise", 0.0)),
+                index=index,
+                flann_trees=int(opt("flann_trees", 4)),
+                flann_checks=int(opt("flann_checks", 64)),
+                index_buffer=int(opt("index_buffer", 16384)),
+            )
             db.entries_ = np.asarray(arrays["entries"])
             db.alias_counts_ = np.asarray(arrays["alias_counts"], np.int64)
             db.center_ = np.asarray(arrays["center"], np.float64)
             db.index_used_ = db.resolve_index(*db.entries_.shape)
         except KeyError as err:
-            raise DataError(f"stored feature database lacks {err.args[0]!r}",
-                            hint="re-run the binarise stage") from err
+            raise DataError(f"stored feature database lacks {err.args[0]!r}", hint="re-run the binarise stage") from err
         return db
 
 
@@ -542,7 +589,7 @@ def _top2_dense(s: np.ndarray):
     i1 = s.argmin(axis=1)
     if m < 2:
         return i1, np.full(n, -1, np.int64)
-    s[rows, i1] = np.inf                # s is a scratch matrix of the caller
+    s[rows, i1] = np.inf  # s is a scratch matrix of the caller
     return i1, s.argmin(axis=1)
 
 
@@ -550,8 +597,8 @@ def _top2_dense(s: np.ndarray):
 class DescriptorBits:
     """Presence bits of the reference and working views over the kept database entries."""
 
-    reference: sp.csr_matrix            # (n_ref_views, n_kept_entries) bool
-    working: sp.csr_matrix              # (n_work_views, n_kept_entries) bool
+    reference: sp.csr_matrix  # (n_ref_views, n_kept_entries) bool
+    working: sp.csr_matrix  # (n_work_views, n_kept_entries) bool
     database: dict[str, np.ndarray] = field(default_factory=dict)
     info: dict = field(default_factory=dict)
 
@@ -563,8 +610,7 @@ def _bits(ids_per_view: list[np.ndarray], n_cols: int) -> sp.csr_matrix:
         indices.append(u)
         indptr.append(indptr[-1] + len(u))
     ind = np.concatenate(indices) if indices else np.zeros(0, np.int64)
-    return sp.csr_matrix((np.ones(len(ind), bool), ind, np.asarray(indptr)),
-                         shape=(len(ids_per_view), n_cols))
+    return sp.csr_matrix((np.ones(len(ind), bool), ind, np.asarray(indptr)), shape=(len(ids_per_view), n_cols))
 
 
 def _check_cfg(cfg: dict) -> dict:
@@ -579,13 +625,15 @@ def _check_cfg(cfg: dict) -> dict:
         raise ConfigError(f"min_views must be an integer >= 1, not {mv!r}", hint="e.g. min_views: 1")
     f = out["max_view_fraction"]
     if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0 < f <= 1:
-        raise ConfigError(f"max_view_fraction must be in (0, 1], not {f!r}",
-                          hint="e.g. max_view_fraction: 1.0 (no stop words)")
+        raise ConfigError(
+            f"max_view_fraction must be in (0, 1], not {f!r}", hint="e.g. max_view_fraction: 1.0 (no stop words)"
+        )
     return out
 
 
-def binarise_descriptors(ref_batches, work_batches, cfg: dict, *, seed: int = 0,
-                         progress: bool = False) -> DescriptorBits:
+def binarise_descriptors(
+    ref_batches, work_batches, cfg: dict, *, seed: int = 0, progress: bool = False
+) -> DescriptorBits:
     """Presence bits of each view over the entries of the reference database (Algorithm 1).
 
     ``cfg`` is the ``binarise.vision`` section (or ``binarise.laser.hu`` for Hu vectors):
@@ -606,15 +654,24 @@ def binarise_descriptors(ref_batches, work_batches, cfg: dict, *, seed: int = 0,
     if c["pca_dim"] is not None:
         stacked = [b for b in ref if b.size]
         if not stacked:
-            raise DataError("no reference descriptors to fit PCA on",
-                            hint="set pca_dim: null or check the reference sequence")
+            raise DataError(
+                "no reference descriptors to fit PCA on", hint="set pca_dim: null or check the reference sequence"
+            )
         pca = PCA.fit(np.concatenate(stacked), c["pca_dim"], seed=seed)
         ref = [pca.transform(b) if b.size else np.zeros((0, c["pca_dim"])) for b in ref]
         work = [pca.transform(b) if b.size else np.zeros((0, c["pca_dim"])) for b in work]
-    db = FeatureDatabase(c["match_distance"], c["ratio"], seed=seed,
-                         block_size=c["block_size"], noise=c["noise"], index=c["index"],
-                         auto_threshold=c["auto_threshold"], flann_trees=c["flann_trees"],
-                         flann_checks=c["flann_checks"], index_buffer=c["index_buffer"])
+    db = FeatureDatabase(
+        c["match_distance"],
+        c["ratio"],
+        seed=seed,
+        block_size=c["block_size"],
+        noise=c["noise"],
+        index=c["index"],
+        auto_threshold=c["auto_threshold"],
+        flann_trees=c["flann_trees"],
+        flann_checks=c["flann_checks"],
+        index_buffer=c["index_buffer"],
+    )
     ref_ids = db.build(ref, progress=progress)
     t_build = time.perf_counter() - t0
     n_entries = len(db.entries_)
@@ -628,29 +685,47 @@ def binarise_descriptors(ref_batches, work_batches, cfg: dict, *, seed: int = 0,
     flat = [b for b in work if b.size]
     all_ids = db.match(np.concatenate(flat)) if flat else np.zeros(0, np.int64)
     bounds = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-    work_ids = [all_ids[bounds[i]:bounds[i + 1]] for i in range(len(work))]
+    work_ids = [all_ids[bounds[i] : bounds[i + 1]] for i in range(len(work))]
     work_bits = _bits(work_ids, n_entries)
 
     ref_bits, work_bits = ref_bits[:, kept].tocsr(), work_bits[:, kept].tocsr()
     arrays = db.to_arrays()
-    database = {"entries": arrays["entries"], "alias_counts": arrays["alias_counts"],
-                "view_counts": view_counts, "kept": kept.astype(np.int64), "center": arrays["center"],
-                "match_distance": arrays["match_distance"], "ratio": arrays["ratio"],
-                "min_views": np.int64(c["min_views"]),
-                "max_view_fraction": np.float64(c["max_view_fraction"]),
-                "pca_dim": np.int64(-1 if pca is None else c["pca_dim"]),
-                "block_size": arrays["block_size"], "noise": arrays["noise"], "seed": arrays["seed"],
-                "index": arrays["index"], "flann_trees": arrays["flann_trees"],
-                "flann_checks": arrays["flann_checks"], "index_buffer": arrays["index_buffer"]}
+    database = {
+        "entries": arrays["entries"],
+        "alias_counts": arrays["alias_counts"],
+        "view_counts": view_counts,
+        "kept": kept.astype(np.int64),
+        "center": arrays["center"],
+        "match_distance": arrays["match_distance"],
+        "ratio": arrays["ratio"],
+        "min_views": np.int64(c["min_views"]),
+        "max_view_fraction": np.float64(c["max_view_fraction"]),
+        "pca_dim": np.int64(-1 if pca is None else c["pca_dim"]),
+        "block_size": arrays["block_size"],
+        "noise": arrays["noise"],
+        "seed": arrays["seed"],
+        "index": arrays["index"],
+        "flann_trees": arrays["flann_trees"],
+        "flann_checks": arrays["flann_checks"],
+        "index_buffer": arrays["index_buffer"],
+    }
     if pca is not None:
         database["pca_mean"] = pca.mean
         database["pca_components"] = pca.components
-    info = {"n_entries": n_entries, "n_kept": int(len(kept)), "n_pruned": int(n_entries - len(kept)),
-            "n_reference_descriptors": int(sum(len(b) for b in ref)),
-            "mean_bits_reference": float(ref_bits.sum(axis=1).mean()) if n_ref else 0.0,
-            "mean_bits_working": float(work_bits.sum(axis=1).mean()) if work else 0.0,
-            "build_seconds": round(t_build, 3), "index": db.index_used_,
-            "pca_variance_kept": None if pca is None else round(pca.variance_kept, 4)}
-    log.info("binarised: %(n_entries)d entries, %(n_pruned)d pruned, %(mean_bits_reference).1f bits "
-             "per reference view, %(mean_bits_working).1f per working view", info)
+    info = {
+        "n_entries": n_entries,
+        "n_kept": int(len(kept)),
+        "n_pruned": int(n_entries - len(kept)),
+        "n_reference_descriptors": int(sum(len(b) for b in ref)),
+        "mean_bits_reference": float(ref_bits.sum(axis=1).mean()) if n_ref else 0.0,
+        "mean_bits_working": float(work_bits.sum(axis=1).mean()) if work else 0.0,
+        "build_seconds": round(t_build, 3),
+        "index": db.index_used_,
+        "pca_variance_kept": None if pca is None else round(pca.variance_kept, 4),
+    }
+    log.info(
+        "binarised: %(n_entries)d entries, %(n_pruned)d pruned, %(mean_bits_reference).1f bits "
+        "per reference view, %(mean_bits_working).1f per working view",
+        info,
+    )
     return DescriptorBits(reference=ref_bits, working=work_bits, database=database, info=info)

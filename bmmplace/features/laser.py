@@ -72,6 +72,7 @@ blocks of bits (:func:`laser_bits`, config section ``binarise.laser``):
 All extraction is deterministic (no randomness) and vectorised over scans with numpy; only the
 greedy fusion of short segments into lines walks the segments in Python.
 """
+
 from __future__ import annotations
 
 import logging
@@ -84,12 +85,13 @@ from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
-_CHUNK = 512          # scans per vectorised block (bounds the memory of the window arrays)
-_HU_FLOOR = 1e-30     # |h| below this is taken as this before the log
+_CHUNK = 512  # scans per vectorised block (bounds the memory of the window arrays)
+_HU_FLOOR = 1e-30  # |h| below this is taken as this before the log
 
 
 # ---------------------------------------------------------------------------------------------
 # helpers
+
 
 def _valid_masks(ranges: np.ndarray, max_range: np.ndarray):
     """(returns, no_return): a valid return is finite, > 0 and below the maximum range."""
@@ -116,6 +118,7 @@ def _tls(n, sx, sy, sxx, sxy, syy):
 # ---------------------------------------------------------------------------------------------
 # Table I: lines
 
+
 def _segments(x, y, ok, kmax, max_res, max_gap):
     """Incremental short segments of 2..kmax points for a block of scans.
 
@@ -137,7 +140,7 @@ def _segments(x, y, ok, kmax, max_res, max_gap):
         if m <= 0:
             break
         # all k-1 links inside the window
-        chained = (linkc[:, k - 1:k - 1 + m] - linkc[:, :m]) == k - 1
+        chained = (linkc[:, k - 1 : k - 1 + m] - linkc[:, :m]) == k - 1
         wx = np.lib.stride_tricks.sliding_window_view(x, k, axis=1)
         wy = np.lib.stride_tricks.sliding_window_view(y, k, axis=1)
         cx, cy = wx.mean(axis=2), wy.mean(axis=2)
@@ -159,9 +162,13 @@ def _segments(x, y, ok, kmax, max_res, max_gap):
         r, p = rows[act], pos[act]
         k = longest[r, p]
         keep = k >= 2
-        out_s.append(r[keep]); out_i.append(p[keep]); out_k.append(k[keep])
+        out_s.append(r[keep])
+        out_i.append(p[keep])
+        out_k.append(k[keep])
         pos[act] = p + k
-    s = np.concatenate(out_s); i = np.concatenate(out_i); k = np.concatenate(out_k)
+    s = np.concatenate(out_s)
+    i = np.concatenate(out_i)
+    k = np.concatenate(out_k)
     order = np.lexsort((i, s))
     return s[order], i[order], k[order]
 
@@ -169,8 +176,7 @@ def _segments(x, y, ok, kmax, max_res, max_gap):
 def _lines_block(x, y, ok, cfg):
     """Long lines of a block of scans: (scan index, distance, length, normal angle) arrays."""
     kmax = cfg["segment_max_points"]
-    seg_s, seg_i, seg_k = _segments(x, y, ok, kmax, cfg["segment_max_residual"],
-                                    cfg["segment_max_gap"])
+    seg_s, seg_i, seg_k = _segments(x, y, ok, kmax, cfg["segment_max_residual"], cfg["segment_max_gap"])
     fuse_gap = cfg["fuse_gap"]
     fuse_ang = math.radians(cfg["fuse_angle_deg"])
     fuse_off = cfg["fuse_offset"]
@@ -192,13 +198,14 @@ def _lines_block(x, y, ok, cfg):
         sums.append(P[seg_s, j] - P[seg_s, seg_i])
     kk = seg_k.astype(np.float64)
     _, _, seg_phi, _ = _tls(kk, *sums)
-    fx, fy = x[seg_s, seg_i], y[seg_s, seg_i]             # first point
-    lx, ly = x[seg_s, j - 1], y[seg_s, j - 1]             # last point
+    fx, fy = x[seg_s, seg_i], y[seg_s, seg_i]  # first point
+    lx, ly = x[seg_s, j - 1], y[seg_s, j - 1]  # last point
 
     # greedy fusion in scan order (sequential by nature: each test is against the fused line)
     L = dict(scan=[], dist=[], length=[], angle=[])
-    cols = [seg_s.tolist(), seg_k.tolist(), seg_phi.tolist(), fx.tolist(), fy.tolist(),
-            lx.tolist(), ly.tolist()] + [s.tolist() for s in sums]
+    cols = [seg_s.tolist(), seg_k.tolist(), seg_phi.tolist(), fx.tolist(), fy.tolist(), lx.tolist(), ly.tolist()] + [
+        s.tolist() for s in sums
+    ]
     cos, sin, atan2, sqrt, hypot, pi = math.cos, math.sin, math.atan2, math.sqrt, math.hypot, math.pi
 
     def close(st):
@@ -212,7 +219,7 @@ def _lines_block(x, y, ok, cfg):
             L["scan"].append(scan)
             L["dist"].append(abs(-cx * uy + cy * ux))
             L["length"].append(length)
-            L["angle"].append(atan2(ux, -uy))          # bearing of the line's normal
+            L["angle"].append(atan2(ux, -uy))  # bearing of the line's normal
 
     st = None
     for scan, k, phi, ax, ay, bx, by, sx, sy, sxx, sxy, syy in zip(*cols):
@@ -223,9 +230,11 @@ def _lines_block(x, y, ok, cfg):
             d = abs(phi - lphi) % pi
             d = min(d, pi - d)
             nx, ny = -sin(lphi), cos(lphi)
-            if ((k < 3 or st[11] < 3 or d <= fuse_ang)
-                    and abs((ax - cx) * nx + (ay - cy) * ny) <= fuse_off
-                    and abs((bx - cx) * nx + (by - cy) * ny) <= fuse_off):
+            if (
+                (k < 3 or st[11] < 3 or d <= fuse_ang)
+                and abs((ax - cx) * nx + (ay - cy) * ny) <= fuse_off
+                and abs((bx - cx) * nx + (by - cy) * ny) <= fuse_off
+            ):
                 m2 = m + k
                 t = [st[2] + sx, st[3] + sy, st[4] + sxx, st[5] + sxy, st[6] + syy]
                 ccx, ccy = t[0] / m2, t[1] / m2
@@ -240,12 +249,12 @@ def _lines_block(x, y, ok, cfg):
             close(st)
         st = [scan, k, sx, sy, sxx, sxy, syy, ax, ay, bx, by, k]
     close(st)
-    return (np.asarray(L["scan"], np.int64), np.asarray(L["dist"]), np.asarray(L["length"]),
-            np.asarray(L["angle"]))
+    return (np.asarray(L["scan"], np.int64), np.asarray(L["dist"]), np.asarray(L["length"]), np.asarray(L["angle"]))
 
 
 # ---------------------------------------------------------------------------------------------
 # Table II: boundary
+
 
 def _boundary_block(r, angles, ret, no_ret, cfg):
     """(S, 3) area, MaxDim, MinDim of the scan boundary polygon (see the module docstring)."""
@@ -277,7 +286,7 @@ def _boundary_block(r, angles, ret, no_ret, cfg):
     c = (dy * dy).sum(axis=1) + cy * cy
     phi = 0.5 * np.arctan2(2 * b, a - c)
     ux, uy = np.cos(phi)[:, None], np.sin(phi)[:, None]
-    pu = x * ux + y * uy                       # origin projects to 0 on both axes
+    pu = x * ux + y * uy  # origin projects to 0 on both axes
     pv = -x * uy + y * ux
     big = np.inf
     d1 = np.maximum(np.where(use, pu, -big).max(axis=1), 0) - np.minimum(np.where(use, pu, big).min(axis=1), 0)
@@ -288,6 +297,7 @@ def _boundary_block(r, angles, ret, no_ret, cfg):
 
 # ---------------------------------------------------------------------------------------------
 # Section III-C: Hu moments
+
 
 def hu_invariants(x, y, w, piece):
     """The 7 log-scaled Hu invariants of weighted point sets.
@@ -319,12 +329,12 @@ def hu_invariants(x, y, w, piece):
     a, b = n30 + n12, n21 + n03
     h = np.empty((npc, 7))
     h[:, 0] = n20 + n02
-    h[:, 1] = (n20 - n02) ** 2 + 4 * n11 ** 2
+    h[:, 1] = (n20 - n02) ** 2 + 4 * n11**2
     h[:, 2] = (n30 - 3 * n12) ** 2 + (3 * n21 - n03) ** 2
-    h[:, 3] = a ** 2 + b ** 2
-    h[:, 4] = (n30 - 3 * n12) * a * (a ** 2 - 3 * b ** 2) + (3 * n21 - n03) * b * (3 * a ** 2 - b ** 2)
-    h[:, 5] = (n20 - n02) * (a ** 2 - b ** 2) + 4 * n11 * a * b
-    h[:, 6] = (3 * n21 - n03) * a * (a ** 2 - 3 * b ** 2) - (n30 - 3 * n12) * b * (3 * a ** 2 - b ** 2)
+    h[:, 3] = a**2 + b**2
+    h[:, 4] = (n30 - 3 * n12) * a * (a**2 - 3 * b**2) + (3 * n21 - n03) * b * (3 * a**2 - b**2)
+    h[:, 5] = (n20 - n02) * (a**2 - b**2) + 4 * n11 * a * b
+    h[:, 6] = (3 * n21 - n03) * a * (a**2 - 3 * b**2) - (n30 - 3 * n12) * b * (3 * a**2 - b**2)
     return -np.sign(h) * np.log10(np.maximum(np.abs(h), _HU_FLOOR))
 
 
@@ -333,11 +343,11 @@ def _hu_block(x, y, ret, r, cfg):
     jump = cfg["hu_jump"]
     min_pts = cfg["hu_min_points"]
     S, n = x.shape
-    brk = np.ones((S, n), bool)                 # a piece starts at beam i
+    brk = np.ones((S, n), bool)  # a piece starts at beam i
     brk[:, 1:] = ~(ret[:, 1:] & ret[:, :-1] & (np.abs(np.diff(r, axis=1)) <= jump))
     flat_ret = ret.ravel()
     start = (brk.ravel() & flat_ret)[flat_ret]
-    pid = np.cumsum(start) - 1                  # piece id of each return, in scan order
+    pid = np.cumsum(start) - 1  # piece id of each return, in scan order
     if len(pid) == 0:
         return np.zeros(0, np.int64), np.zeros((0, 7))
     px, py = x.ravel()[flat_ret], y.ravel()[flat_ret]
@@ -358,12 +368,13 @@ def _hu_block(x, y, ret, r, cfg):
     piece_scan = scan_of[np.r_[True, pid[1:] != pid[:-1]]]
     m00 = np.bincount(pid, weights=w)
     hu = hu_invariants(px, py, w, pid)
-    good = m00 > 1e-9                           # a piece of coincident points has no shape
+    good = m00 > 1e-9  # a piece of coincident points has no shape
     return piece_scan[good], hu[good]
 
 
 # ---------------------------------------------------------------------------------------------
 # beyond the paper: range histogram and polar grid
+
 
 def _hist_block(r, ret, cfg):
     """(hard, soft) range histograms of a block of scans, as shares of the valid returns.
@@ -383,7 +394,7 @@ def _hist_block(r, ret, cfg):
     b = np.floor(r / width).astype(np.int64)
     inb = ret & (b < bins)
     h = np.bincount((rows + np.minimum(b, bins - 1))[inb], minlength=S * bins).reshape(S, bins)
-    u = r / width - 0.5                         # position in units of bins, 0 = first bin centre
+    u = r / width - 0.5  # position in units of bins, 0 = first bin centre
     lo = np.floor(u).astype(np.int64)
     frac = u - lo
     soft = np.zeros(S * bins)
@@ -396,15 +407,17 @@ def _hist_block(r, ret, cfg):
 def _polar_block(r, angles, ret, no_ret, cfg):
     edges = np.asarray(cfg["polar_ring_edges"], np.float64)
     if edges.ndim != 1 or len(edges) < 1 or np.any(np.diff(edges) <= 0):
-        raise ConfigError(f"extract.laser.polar_ring_edges must be increasing numbers, not {edges.tolist()}",
-                          hint="e.g. [0.0, 1.0, 2.0, 4.0, 8.0, 16.0]")
+        raise ConfigError(
+            f"extract.laser.polar_ring_edges must be increasing numbers, not {edges.tolist()}",
+            hint="e.g. [0.0, 1.0, 2.0, 4.0, 8.0, 16.0]",
+        )
     n_sec = cfg["polar_sectors"]
     n_ring = len(edges)
     S, n = r.shape
     step = (angles[-1] - angles[0]) / max(n - 1, 1)
     span = angles[-1] - angles[0] + step
     sec = np.minimum(((angles - angles[0]) / span * n_sec).astype(np.int64), n_sec - 1)
-    ring = np.searchsorted(edges, r, side="right") - 1          # last ring is open-ended
+    ring = np.searchsorted(edges, r, side="right") - 1  # last ring is open-ended
     ring = np.where(no_ret, n_ring - 1, np.clip(ring, 0, n_ring - 1))
     use = (ret & (r >= edges[0])) | no_ret
     cell = (np.arange(S)[:, None] * n_sec + sec[None, :]) * n_ring + ring
@@ -447,6 +460,7 @@ def _d2_block(x, y, ret, r, cfg):
 # ---------------------------------------------------------------------------------------------
 # public API
 
+
 def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=False) -> dict[str, np.ndarray]:
     """Compute the laser features of every scan.
 
@@ -467,7 +481,8 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
         two nearest bin centres;
         ``polar`` (n, polar_sectors * rings) share of each sector's beams per ring, sector-major;
         ``d2`` (n, d2_bins) the soft D2 shape distribution, share of end-point pairs per distance bin;
-        ``range_hist_edges`` (hist_bins+1,), ``d2_edges`` (d2_bins+1,) and ``polar_ring_edges`` (rings,), the bin edges in
+        ``range_hist_edges`` (hist_bins+1,), ``d2_edges`` (d2_bins+1,) and ``polar_ring_edges``
+        (rings,), the bin edges in
         metres, so that :func:`laser_bits` can name the bits.
     """
     R = np.asarray(ranges, dtype=np.float64)
@@ -487,12 +502,17 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
         ret, no_ret, r = _valid_masks(R[lo:hi], MR[lo:hi])
         x, y = r * cosA, r * sinA
         ls, ld, ll, la = _lines_block(x, y, ret, cfg)
-        parts["ls"].append(ls + lo); parts["ld"].append(ld); parts["ll"].append(ll); parts["la"].append(la)
+        parts["ls"].append(ls + lo)
+        parts["ld"].append(ld)
+        parts["ll"].append(ll)
+        parts["la"].append(la)
         parts["bd"].append(_boundary_block(r, A, ret, no_ret, cfg))
         hs, hu = _hu_block(x, y, ret, r, cfg)
-        parts["hs"].append(hs + lo); parts["hu"].append(hu)
+        parts["hs"].append(hs + lo)
+        parts["hu"].append(hu)
         hard, soft = _hist_block(r, ret, cfg)
-        parts["rh"].append(hard); parts["rs"].append(soft)
+        parts["rh"].append(hard)
+        parts["rs"].append(soft)
         parts["po"].append(_polar_block(r, A, ret, no_ret, cfg))
         parts["d2"].append(_d2_block(x, y, ret, r, cfg))
 
@@ -528,7 +548,7 @@ def hu_vectors(features) -> list[np.ndarray]:
     """Per scan, its (k_i, 7) float32 Hu vectors, split from ``hu`` / ``hu_offsets``."""
     hu = np.asarray(features["hu"], dtype=np.float32).reshape(-1, 7)
     off = np.asarray(features["hu_offsets"], dtype=np.int64)
-    return [hu[off[i]:off[i + 1]] for i in range(len(off) - 1)]
+    return [hu[off[i] : off[i + 1]] for i in range(len(off) - 1)]
 
 
 def _thresholds(cfg: dict, section: str, key: str) -> list[float]:
@@ -571,14 +591,19 @@ def _lines_bits(features, cfg: dict, off: np.ndarray, n: int):
     # Table I: counts of long lines per distance class
     bounds = _thresholds(cfg, "lines", "distance_bounds")
     if len(bounds) != 2 or not bounds[0] < bounds[1]:
-        raise ConfigError(f"binarise.laser.lines.distance_bounds must be two increasing distances, not {bounds}",
-                          hint="e.g. [2.0, 4.0]")
+        raise ConfigError(
+            f"binarise.laser.lines.distance_bounds must be two increasing distances, not {bounds}",
+            hint="e.g. [2.0, 4.0]",
+        )
     lo_b, hi_b = bounds
     counts = [int(c) for c in _thresholds(cfg, "lines", "counts")]
     d = np.asarray(features["line_distance"], np.float64)
     scan = np.repeat(np.arange(n), np.diff(off))
-    classes = [(d >= hi_b, f"{_fmt(hi_b)}+ m"), ((d >= lo_b) & (d < hi_b), f"{_fmt(lo_b)}+ & {_fmt(hi_b)}- m"),
-               (d < lo_b, f"{_fmt(lo_b)}- m")]
+    classes = [
+        (d >= hi_b, f"{_fmt(hi_b)}+ m"),
+        ((d >= lo_b) & (d < hi_b), f"{_fmt(lo_b)}+ & {_fmt(hi_b)}- m"),
+        (d < lo_b, f"{_fmt(lo_b)}- m"),
+    ]
     bits, names = [], []
     for mask, label in classes:
         per = np.bincount(scan[mask], minlength=n)
@@ -592,10 +617,15 @@ def _boundary_bits(features, cfg: dict, n: int):
     # Table II: area, MaxDim, MaxDim/MinDim
     bd = np.asarray(features["boundary"], np.float64).reshape(-1, 3)
     with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(bd[:, 2] > 0, bd[:, 1] / np.where(bd[:, 2] > 0, bd[:, 2], 1), np.where(bd[:, 1] > 0, np.inf, 1.0))
+        ratio = np.where(
+            bd[:, 2] > 0, bd[:, 1] / np.where(bd[:, 2] > 0, bd[:, 2], 1), np.where(bd[:, 1] > 0, np.inf, 1.0)
+        )
     bits, names = [], []
-    for values, key, label in ((bd[:, 0], "area", "area >= {} m2"), (bd[:, 1], "max_dim", "MaxDim >= {} m"),
-                               (ratio, "ratio", "MaxDim/MinDim >= {}")):
+    for values, key, label in (
+        (bd[:, 0], "area", "area >= {} m2"),
+        (bd[:, 1], "max_dim", "MaxDim >= {} m"),
+        (ratio, "ratio", "MaxDim/MinDim >= {}"),
+    ):
         for t in _thresholds(cfg, "boundary", key):
             bits.append(values >= t)
             names.append(label.format(_fmt(t)))
@@ -606,15 +636,18 @@ def _ranges_bits(features, cfg: dict, n: int):
     # range histogram: thermometer bits per bin, on the soft histogram unless told otherwise
     key = "range_hist_soft" if cfg["ranges"]["soft"] else "range_hist"
     if key not in features:
-        raise DataError("the laser features have no soft range histogram (range_hist_soft): "
-                        "they were extracted by an older version",
-                        hint="rerun the extract stage with --force, or set binarise.laser.ranges.soft=false")
+        raise DataError(
+            "the laser features have no soft range histogram (range_hist_soft): "
+            "they were extracted by an older version",
+            hint="rerun the extract stage with --force, or set binarise.laser.ranges.soft=false",
+        )
     rh = np.asarray(features[key], np.float64).reshape(n, -1)
     shares = _thresholds(cfg, "ranges", "shares")
     scales = [int(v) for v in _thresholds(cfg, "ranges", "scales")]
     if not scales or min(scales) < 1:
-        raise ConfigError(f"binarise.laser.ranges.scales must be bin counts >= 1, not {scales}",
-                          hint="e.g. scales: [1, 4]")
+        raise ConfigError(
+            f"binarise.laser.ranges.scales must be bin counts >= 1, not {scales}", hint="e.g. scales: [1, 4]"
+        )
     edges = np.asarray(features.get("range_hist_edges", np.arange(rh.shape[1] + 1)), np.float64)
     return _ladder_bits(rh, edges, shares, scales, "ranges")
 
@@ -641,10 +674,13 @@ def _ladder_bits(hist: np.ndarray, edges: np.ndarray, shares, scales, label: str
         # Coarser scales: k adjacent bins merged, each share threshold k times as large, so a
         # pose change that moves a wall across several fine bins still leaves a bit unchanged.
         nb = hist.shape[1] // k
-        h = hist[:, :nb * k].reshape(n, nb, k).sum(axis=2)
+        h = hist[:, : nb * k].reshape(n, nb, k).sum(axis=2)
         bits.append((h[:, :, None] >= k * np.asarray(shares)[None, None, :]).reshape(n, -1))
-        names += [f"{label} {_fmt(edges[b * k])}-{_fmt(edges[(b + 1) * k])} m >= {_fmt(100 * k * t)} %"
-                  for b in range(nb) for t in shares]
+        names += [
+            f"{label} {_fmt(edges[b * k])}-{_fmt(edges[(b + 1) * k])} m >= {_fmt(100 * k * t)} %"
+            for b in range(nb)
+            for t in shares
+        ]
     return np.concatenate(bits, axis=1), names
 
 
@@ -661,18 +697,24 @@ def _polar_bits(features, cfg: dict, n: int):
     min_share = _thresholds(cfg, "polar", "min_share")
     dil = cfg["polar"]["dilate"]
     if len(min_share) < 1 or dil < 0:
-        raise ConfigError("binarise.laser.polar.min_share must be one or more shares and .dilate a number >= 0",
-                          hint="e.g. min_share: [0.05, 0.1, 0.2, 0.4], dilate: 1")
+        raise ConfigError(
+            "binarise.laser.polar.min_share must be one or more shares and .dilate a number >= 0",
+            hint="e.g. min_share: [0.05, 0.1, 0.2, 0.4], dilate: 1",
+        )
     po = np.asarray(features["polar"], np.float64).reshape(n, -1)
     redges = np.asarray(features["polar_ring_edges"], np.float64)
     n_ring = len(redges)
     n_sec = po.shape[1] // max(n_ring, 1)
     occ = (po[:, :, None] >= np.asarray(min_share)[None, None, :]).reshape(n, n_sec, n_ring, len(min_share))
     dz = occ.copy()
-    for k in range(1, dil + 1):                 # no wrap-around: the field of view is not a circle
+    for k in range(1, dil + 1):  # no wrap-around: the field of view is not a circle
         dz[:, k:] |= occ[:, :-k]
         dz[:, :-k] |= occ[:, k:]
     ring_names = [f"{_fmt(redges[g])}-{_fmt(redges[g + 1])} m" for g in range(n_ring - 1)] + [f"{_fmt(redges[-1])}+ m"]
-    names = [f"polar sector {q} at {ring_names[g]} >= {_fmt(100 * t)} %"
-             for q in range(n_sec) for g in range(n_ring) for t in min_share]
+    names = [
+        f"polar sector {q} at {ring_names[g]} >= {_fmt(100 * t)} %"
+        for q in range(n_sec)
+        for g in range(n_ring)
+        for t in min_share
+    ]
     return dz.reshape(n, -1), names

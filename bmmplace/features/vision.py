@@ -18,6 +18,7 @@ Bad input: an unreadable or truncated image is a ``DataError`` naming the file u
 as an empty view (``ok`` False) so frame indices stay aligned with the folder listing.  An
 image in which SIFT finds no keypoint is a valid frame with no features.
 """
+
 from __future__ import annotations
 
 import logging
@@ -38,7 +39,7 @@ IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".
 # Columns of SiftResult.keypoints.
 KEYPOINT_COLUMNS = ("x", "y", "size", "angle", "response", "octave")
 DESCRIPTOR_DIM = 128
-_HOG_BINS = 9          # unsigned orientation bins of a HOG cell (Dalal & Triggs)
+_HOG_BINS = 9  # unsigned orientation bins of a HOG cell (Dalal & Triggs)
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"IEND"
@@ -72,17 +73,23 @@ def list_images(folder) -> list[Path]:
     """
     folder = Path(folder)
     if not folder.exists():
-        raise DataError("image folder does not exist", path=folder,
-                        hint="check dataset.reference / dataset.working")
+        raise DataError("image folder does not exist", path=folder, hint="check dataset.reference / dataset.working")
     if not folder.is_dir():
-        raise DataError("expected a folder of images, found a file", path=folder,
-                        hint="give the folder that holds the frames")
-    paths = sorted((p for p in folder.iterdir()
-                    if p.is_file() and not p.name.startswith(".")
-                    and p.suffix.lower() in IMAGE_EXTENSIONS), key=lambda p: p.name)
+        raise DataError(
+            "expected a folder of images, found a file", path=folder, hint="give the folder that holds the frames"
+        )
+    paths = sorted(
+        (
+            p
+            for p in folder.iterdir()
+            if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_EXTENSIONS
+        ),
+        key=lambda p: p.name,
+    )
     if not paths:
-        raise DataError("no images in folder", path=folder,
-                        hint=f"expected files ending in {', '.join(IMAGE_EXTENSIONS)}")
+        raise DataError(
+            "no images in folder", path=folder, hint=f"expected files ending in {', '.join(IMAGE_EXTENSIONS)}"
+        )
     return paths
 
 
@@ -90,7 +97,7 @@ def list_images(folder) -> list[Path]:
 class SiftResult:
     """SIFT features of one camera stream, one entry per input path (in input order)."""
 
-    keypoints: list[np.ndarray]    # per frame (k, 6) float32: x, y, size, angle, response, octave
+    keypoints: list[np.ndarray]  # per frame (k, 6) float32: x, y, size, angle, response, octave
     descriptors: list[np.ndarray]  # per frame (k, 128) float32 (uint8 values)
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (path, reason) skipped frames
     ok: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # False where skipped
@@ -137,18 +144,17 @@ def read_gray(path, resize_max_side: int | None = None) -> tuple[np.ndarray, flo
         try:
             data = path.read_bytes()
         except OSError as err:
-            raise DataError(f"cannot read image: {err.strerror or err}", path=path,
-                            hint="check the file exists and is readable") from err
+            raise DataError(
+                f"cannot read image: {err.strerror or err}", path=path, hint="check the file exists and is readable"
+            ) from err
     if not data:
         raise DataError("empty image file", path=path, hint="remove it or re-export the frame")
     reason = _truncation(data, path.suffix.lower())
     if reason is not None:
-        raise DataError(reason, path=path,
-                        hint="re-export the frame, or set dataset.on_bad_input: skip")
+        raise DataError(reason, path=path, hint="re-export the frame, or set dataset.on_bad_input: skip")
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
     if image is None or image.size == 0:
-        raise DataError("cannot decode image", path=path,
-                        hint="re-export the frame, or set dataset.on_bad_input: skip")
+        raise DataError("cannot decode image", path=path, hint="re-export the frame, or set dataset.on_bad_input: skip")
     scale = 1.0
     if resize_max_side:
         side = max(image.shape[:2])
@@ -184,13 +190,15 @@ def whole_image_descriptor(image: np.ndarray, width: int, height: int, cell: int
     b1 = (b0 + 1) % _HOG_BINS
     yy, xx = np.mgrid[0:h, 0:w]
     cell_id = ((yy // cell) * cx + (xx // cell)).ravel() * _HOG_BINS
-    hist = (np.bincount(cell_id + b0, weights=mag * (1 - frac), minlength=cy * cx * _HOG_BINS)
-            + np.bincount(cell_id + b1, weights=mag * frac, minlength=cy * cx * _HOG_BINS)).reshape(cy, cx, _HOG_BINS)
+    hist = (
+        np.bincount(cell_id + b0, weights=mag * (1 - frac), minlength=cy * cx * _HOG_BINS)
+        + np.bincount(cell_id + b1, weights=mag * frac, minlength=cy * cx * _HOG_BINS)
+    ).reshape(cy, cx, _HOG_BINS)
     blocks = np.concatenate([hist[:-1, :-1], hist[:-1, 1:], hist[1:, :-1], hist[1:, 1:]], axis=2)
     blocks = blocks.reshape(-1, 4 * _HOG_BINS)
-    blocks /= np.sqrt((blocks ** 2).sum(axis=1, keepdims=True) + 1e-6)
+    blocks /= np.sqrt((blocks**2).sum(axis=1, keepdims=True) + 1e-6)
     np.minimum(blocks, 0.2, out=blocks)
-    blocks /= np.sqrt((blocks ** 2).sum(axis=1, keepdims=True) + 1e-6)
+    blocks /= np.sqrt((blocks**2).sum(axis=1, keepdims=True) + 1e-6)
     return blocks.ravel().astype(np.float32)
 
 
@@ -205,8 +213,11 @@ def _whole_settings(cfg: dict) -> tuple[int, int, int] | None:
         return None
     width, height, cell = int(w["width"]), int(w["height"]), int(w["cell"])
     if cell < 2 or width < 2 * cell or height < 2 * cell:
-        raise ConfigError(f"extract.vision.whole_image needs width and height of at least two cells, "
-                          f"not {width}x{height} with cell {cell}", hint="e.g. width 64, height 48, cell 8")
+        raise ConfigError(
+            f"extract.vision.whole_image needs width and height of at least two cells, "
+            f"not {width}x{height} with cell {cell}",
+            hint="e.g. width 64, height 48, cell 8",
+        )
     return width, height, cell
 
 
@@ -214,15 +225,22 @@ def make_sift(cfg: dict):
     """An OpenCV SIFT detector from the ``extract.vision`` section."""
     n = cfg["n_features"]
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ConfigError(f"extract.vision.n_features must be a positive integer, not {n!r}",
-                          hint="e.g. --set extract.vision.n_features=200")
+        raise ConfigError(
+            f"extract.vision.n_features must be a positive integer, not {n!r}",
+            hint="e.g. --set extract.vision.n_features=200",
+        )
     side = cfg["resize_max_side"]
     if side is not None and (isinstance(side, bool) or not isinstance(side, int) or side < 16):
-        raise ConfigError(f"extract.vision.resize_max_side must be null or an integer >= 16, not {side!r}",
-                          hint="e.g. --set extract.vision.resize_max_side=640")
-    return cv2.SIFT_create(nfeatures=n,
-                           contrastThreshold=float(cfg["contrast_threshold"]),
-                           edgeThreshold=float(cfg["edge_threshold"]), sigma=float(cfg["sigma"]))
+        raise ConfigError(
+            f"extract.vision.resize_max_side must be null or an integer >= 16, not {side!r}",
+            hint="e.g. --set extract.vision.resize_max_side=640",
+        )
+    return cv2.SIFT_create(
+        nfeatures=n,
+        contrastThreshold=float(cfg["contrast_threshold"]),
+        edgeThreshold=float(cfg["edge_threshold"]),
+        sigma=float(cfg["sigma"]),
+    )
 
 
 def _keypoint_array(kps, scale: float) -> np.ndarray:
@@ -250,8 +268,9 @@ def extract_sift(paths, cfg: dict, *, on_bad_input: str = "fail", progress: bool
     bounded as configured.
     """
     if on_bad_input not in choices("dataset.on_bad_input"):
-        raise ConfigError(f"on_bad_input must be fail or skip, not {on_bad_input!r}",
-                          hint="e.g. --set dataset.on_bad_input=skip")
+        raise ConfigError(
+            f"on_bad_input must be fail or skip, not {on_bad_input!r}", hint="e.g. --set dataset.on_bad_input=skip"
+        )
     paths = [p if p is None or isinstance(p, EncodedFrame) else Path(p) for p in paths]
     sift = make_sift(cfg)
     n_max = cfg["n_features"]
@@ -263,7 +282,7 @@ def extract_sift(paths, cfg: dict, *, on_bad_input: str = "fail", progress: bool
     whole_cfg = _whole_settings(cfg)
     whole = None if whole_cfg is None else np.zeros((len(paths), whole_image_dim(*whole_cfg)), np.float32)
     for i, path in enumerate(tqdm(paths, desc="sift", unit="img", disable=not progress)):
-        if path is None:            # no frame for this view: no features, not a bad input
+        if path is None:  # no frame for this view: no features, not a bad input
             ok[i] = False
             keypoints.append(empty_k)
             descriptors.append(empty_d)
@@ -306,9 +325,9 @@ class PCA:
     and equal them up to the discarded variance; ``variance_kept`` says how much was kept.
     """
 
-    mean: np.ndarray          # (d,)
-    components: np.ndarray    # (k, d), rows orthonormal, by decreasing variance
-    variance_kept: float      # share of the total variance the k components carry
+    mean: np.ndarray  # (d,)
+    components: np.ndarray  # (k, d), rows orthonormal, by decreasing variance
+    variance_kept: float  # share of the total variance the k components carry
 
     def transform(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, np.float64)
@@ -317,18 +336,19 @@ class PCA:
         return (x - self.mean) @ self.components.T
 
     @classmethod
-    def fit(cls, x: np.ndarray, n_components: int, *, seed: int = 0,
-            max_samples: int = 200_000) -> "PCA":
+    def fit(cls, x: np.ndarray, n_components: int, *, seed: int = 0, max_samples: int = 200_000) -> PCA:
         """Fit on the rows of ``x``; more than ``max_samples`` rows are subsampled (seeded)."""
         x = np.asarray(x, np.float64)
         d = x.shape[1] if x.ndim == 2 else 0
-        if isinstance(n_components, bool) or not isinstance(n_components, int) \
-                or not 1 <= n_components <= d:
-            raise ConfigError(f"pca_dim must be an integer between 1 and the descriptor "
-                              f"dimension {d}, not {n_components!r}", hint="e.g. pca_dim: 32, or null")
+        if isinstance(n_components, bool) or not isinstance(n_components, int) or not 1 <= n_components <= d:
+            raise ConfigError(
+                f"pca_dim must be an integer between 1 and the descriptor dimension {d}, not {n_components!r}",
+                hint="e.g. pca_dim: 32, or null",
+            )
         if x.shape[0] < 2:
-            raise DataError("too few reference descriptors to fit PCA",
-                            hint="set pca_dim: null or give a longer reference sequence")
+            raise DataError(
+                "too few reference descriptors to fit PCA", hint="set pca_dim: null or give a longer reference sequence"
+            )
         if x.shape[0] > max_samples:
             rng = np.random.default_rng(seed)
             x = x[np.sort(rng.choice(x.shape[0], max_samples, replace=False))]
@@ -342,12 +362,12 @@ class PCA:
         vectors = vectors * np.where(signs == 0, 1.0, signs)
         total = float(values.clip(min=0).sum())
         kept = float(values[:n_components].clip(min=0).sum() / total) if total > 0 else 1.0
-        return cls(mean=mean, components=np.ascontiguousarray(vectors[:, :n_components].T),
-                   variance_kept=kept)
+        return cls(mean=mean, components=np.ascontiguousarray(vectors[:, :n_components].T), variance_kept=kept)
 
 
-def whole_image_bits(ref: np.ndarray, work: np.ndarray, ref_ok: np.ndarray, work_ok: np.ndarray,
-                     cfg: dict) -> tuple[np.ndarray, np.ndarray, list[str], dict]:
+def whole_image_bits(
+    ref: np.ndarray, work: np.ndarray, ref_ok: np.ndarray, work_ok: np.ndarray, cfg: dict
+) -> tuple[np.ndarray, np.ndarray, list[str], dict]:
     """The ``<camera>/whole`` block: uniform thermometer bits of z-scored HOG values.
 
     Each descriptor dimension is z-scored with the mean and spread of the reference frames

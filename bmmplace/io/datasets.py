@@ -22,6 +22,7 @@ Four layouts (see the README):
 Relative paths in a config file were resolved against its folder by ``config.load``; any
 other relative path is taken relative to the current directory.  Nothing here writes files.
 """
+
 from __future__ import annotations
 
 import csv
@@ -39,17 +40,18 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class LaserData:
-    ranges: np.ndarray     # float32 (n, beams)
-    angles: np.ndarray     # float64 (beams,)
+    ranges: np.ndarray  # float32 (n, beams)
+    angles: np.ndarray  # float64 (beams,)
     max_range: np.ndarray  # float32 (n,)
 
 
 @dataclass
 class Sequence:
     """One traversal: views with optional poses, camera images and laser scans."""
+
     ids: list[str]
-    poses: np.ndarray                       # (n, 3), NaN when unknown
-    timestamps: np.ndarray                  # (n,), NaN when unknown
+    poses: np.ndarray  # (n, 3), NaN when unknown
+    timestamps: np.ndarray  # (n,), NaN when unknown
     cameras: dict[str, list] = field(default_factory=dict)  # frames: paths, EncodedFrames, or None (no frame in sync)
     laser: LaserData | None = None
 
@@ -62,7 +64,7 @@ class Dataset:
     kind: str
     reference: Sequence
     working: Sequence
-    input_files: list[Path]                 # every raw file read (hashed for the cache key)
+    input_files: list[Path]  # every raw file read (hashed for the cache key)
     loop_edges: list[tuple[str, str]] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     stats: dict = field(default_factory=dict)
@@ -82,16 +84,16 @@ def file_sha256(path, chunk: int = 1 << 20) -> str:
 def _require(cfg: dict, key: str, example: str):
     value = cfg[key]
     if value in (None, ""):
-        raise ConfigError(f"dataset.{key} is not set", path="config",
-                          hint=f"give it, e.g. --set dataset.{key}={example}")
+        raise ConfigError(
+            f"dataset.{key} is not set", path="config", hint=f"give it, e.g. --set dataset.{key}={example}"
+        )
     return value
 
 
 def _existing(path_value, key: str, want_dir: bool) -> Path:
     p = Path(str(path_value)).expanduser()
     if not p.exists():
-        raise ConfigError(f"dataset.{key} does not exist", path=p,
-                          hint=f"check the path given as dataset.{key}")
+        raise ConfigError(f"dataset.{key} does not exist", path=p, hint=f"check the path given as dataset.{key}")
     if want_dir and not p.is_dir():
         raise ConfigError(f"dataset.{key} is not a folder", path=p, hint=f"give a folder as dataset.{key}")
     if not want_dir and not p.is_file():
@@ -104,8 +106,11 @@ def _select(n: int, cfg: dict) -> np.ndarray:
     idx = np.arange(n)
     if cfg["max_views"] is not None:
         if cfg["max_views"] < 1:
-            raise ConfigError("dataset.max_views must be at least 1", path="config",
-                              hint="e.g. --set dataset.max_views=200, or null for all")
+            raise ConfigError(
+                "dataset.max_views must be at least 1",
+                path="config",
+                hint="e.g. --set dataset.max_views=200, or null for all",
+            )
         idx = idx[: cfg["max_views"]]
     stride = cfg["stride"]
     if stride < 1:
@@ -126,12 +131,15 @@ def load_dataset(cfg: dict) -> Dataset:
         return _load_sequences(d)
     if kind == "rosbag":
         from bmmplace.io.rosbag import load_rosbag
+
         return load_rosbag(d)
-    raise ConfigError(f"unknown dataset.kind {kind!r}", path="config",
-                      hint="use laser-log, image-folders, sequences or rosbag")
+    raise ConfigError(
+        f"unknown dataset.kind {kind!r}", path="config", hint="use laser-log, image-folders, sequences or rosbag"
+    )
 
 
 # --------------------------------------------------------------------------- laser-log
+
 
 def _load_laser_log(d: dict) -> Dataset:
     from bmmplace.io.laserlog import read_laser_log
@@ -142,29 +150,39 @@ def _load_laser_log(d: dict) -> Dataset:
     keep = _select(n, d)
     split = d["split"]
     if not 0.0 < split < 1.0:
-        raise ConfigError(f"dataset.split must be between 0 and 1 (exclusive), not {split}", path="config",
-                          hint="e.g. --set dataset.split=0.5")
+        raise ConfigError(
+            f"dataset.split must be between 0 and 1 (exclusive), not {split}",
+            path="config",
+            hint="e.g. --set dataset.split=0.5",
+        )
     n_ref = int(round(split * len(keep)))
     if n_ref < 1 or n_ref >= len(keep):
-        raise DataError(f"{len(keep)} scans are too few to split at {split}", path=path,
-                        hint="use a longer log or another dataset.split")
+        raise DataError(
+            f"{len(keep)} scans are too few to split at {split}",
+            path=path,
+            hint="use a longer log or another dataset.split",
+        )
     ids = [str(i) for i in keep]
 
     def seq(sel: np.ndarray, id_list: list[str]) -> Sequence:
         return Sequence(
-            ids=id_list, poses=logdata.poses[sel].astype(np.float64),
+            ids=id_list,
+            poses=logdata.poses[sel].astype(np.float64),
             timestamps=logdata.timestamps[sel].astype(np.float64),
-            laser=LaserData(ranges=logdata.ranges[sel], angles=logdata.angles,
-                            max_range=logdata.max_range[sel]))
+            laser=LaserData(ranges=logdata.ranges[sel], angles=logdata.angles, max_range=logdata.max_range[sel]),
+        )
 
     ref = seq(keep[:n_ref], ids[:n_ref])
     work = seq(keep[n_ref:], ids[n_ref:])
     edges = [(str(a), str(b)) for a, b in np.asarray(logdata.loop_edges).reshape(-1, 2)]
     skipped = [f"{path}:{line}: {reason}" for line, reason in logdata.skipped]
     skipped += _check_scans(logdata, path, d["on_bad_input"])
-    stats = {"n_scans": n, "n_invalid_readings": int(logdata.n_invalid),
-             "n_no_return_readings": int(getattr(logdata, "n_no_return", 0)),
-             "n_unordered_timestamps": int(getattr(logdata, "n_unordered_timestamps", 0))}
+    stats = {
+        "n_scans": n,
+        "n_invalid_readings": int(logdata.n_invalid),
+        "n_no_return_readings": int(getattr(logdata, "n_no_return", 0)),
+        "n_unordered_timestamps": int(getattr(logdata, "n_unordered_timestamps", 0)),
+    }
     return Dataset("laser-log", ref, work, [path], edges, skipped, stats)
 
 
@@ -192,13 +210,18 @@ def _check_scans(logdata, path: Path, on_bad: str) -> list[str]:
         else:
             what = f"scan {i} has {int(n_nonfinite[i])} NaN/inf readings"
         if on_bad != "skip":
-            raise DataError(what, path=path, line=line,
-                            hint="fix the log, or use --on-bad-input skip to keep the scan with those readings masked")
+            raise DataError(
+                what,
+                path=path,
+                line=line,
+                hint="fix the log, or use --on-bad-input skip to keep the scan with those readings masked",
+            )
         out.append(f"{path}:{line}: {what} (kept, invalid readings masked)")
     return out
 
 
 # --------------------------------------------------------------------------- image-folders
+
 
 def _load_image_folders(d: dict) -> Dataset:
     from bmmplace.features.vision import list_images
@@ -211,8 +234,14 @@ def _load_image_folders(d: dict) -> Dataset:
         images = list_images(folder)
         images = [images[i] for i in _select(len(images), d)]
         n = len(images)
-        seqs.append(Sequence(ids=[p.name for p in images], poses=np.full((n, 3), np.nan),
-                             timestamps=np.full(n, np.nan), cameras={"camera1": images}))
+        seqs.append(
+            Sequence(
+                ids=[p.name for p in images],
+                poses=np.full((n, 3), np.nan),
+                timestamps=np.full(n, np.nan),
+                cameras={"camera1": images},
+            )
+        )
         files.extend(images)
     if d["ground_truth"]:
         files.append(_existing(d["ground_truth"], "ground_truth", False))
@@ -221,10 +250,14 @@ def _load_image_folders(d: dict) -> Dataset:
 
 # --------------------------------------------------------------------------- sequences
 
+
 def _read_poses_csv(path: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
     if not path.is_file():
-        raise DataError("poses.csv not found", path=path,
-                        hint="a sequences folder needs poses.csv with columns view,timestamp,x,y,theta")
+        raise DataError(
+            "poses.csv not found",
+            path=path,
+            hint="a sequences folder needs poses.csv with columns view,timestamp,x,y,theta",
+        )
     ids, stamps, poses = [], [], []
     # Undecodable bytes become U+FFFD and then fail the header or number checks with a line.
     with open(path, newline="", encoding="utf-8-sig", errors="replace") as fh:
@@ -232,8 +265,9 @@ def _read_poses_csv(path: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
         header = next(reader, None)
         want = ["view", "timestamp", "x", "y", "theta"]
         if header is None or [h.strip() for h in header[:5]] != want:
-            raise DataError(f"header must be {','.join(want)}", path=path, line=1,
-                            hint="see the sequences layout in the README")
+            raise DataError(
+                f"header must be {','.join(want)}", path=path, line=1, hint="see the sequences layout in the README"
+            )
         for lineno, row in enumerate(reader, start=2):
             if not row or not "".join(row).strip():
                 continue
@@ -242,14 +276,21 @@ def _read_poses_csv(path: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
                     raise ValueError
                 t, x, y, th = (float(v) for v in row[1:5])
             except ValueError:
-                raise DataError("expected view,timestamp,x,y,theta with numbers", path=path, line=lineno,
-                                hint="fix or remove the line") from None
+                raise DataError(
+                    "expected view,timestamp,x,y,theta with numbers",
+                    path=path,
+                    line=lineno,
+                    hint="fix or remove the line",
+                ) from None
             # Views are paired with images and scans by time, so time must not run backwards
             # here (unlike a laser log, where file order is the truth and this is a warning).
             if stamps and t < stamps[-1]:
-                raise DataError(f"timestamp {t:g} is earlier than the previous row's {stamps[-1]:g}",
-                                path=path, line=lineno,
-                                hint="sort the rows by time; views are paired with images and scans by time")
+                raise DataError(
+                    f"timestamp {t:g} is earlier than the previous row's {stamps[-1]:g}",
+                    path=path,
+                    line=lineno,
+                    hint="sort the rows by time; views are paired with images and scans by time",
+                )
             ids.append(row[0].strip())
             stamps.append(t)
             poses.append((x, y, th))
@@ -264,8 +305,11 @@ def _image_time(path: Path) -> float:
     try:
         return float(path.stem)
     except ValueError:
-        raise DataError("image file name is not a timestamp", path=path,
-                        hint="name camera images by their time in seconds, e.g. 00012.500000.jpg") from None
+        raise DataError(
+            "image file name is not a timestamp",
+            path=path,
+            hint="name camera images by their time in seconds, e.g. 00012.500000.jpg",
+        ) from None
 
 
 def _nearest(times: np.ndarray, query: np.ndarray) -> np.ndarray:
@@ -287,8 +331,8 @@ def _in_sync(times: np.ndarray, pick: np.ndarray, stamps: np.ndarray, tolerance)
 
 
 def _load_one_sequence(folder: Path, d: dict) -> tuple[Sequence, list[Path], list[str], dict]:
-    from bmmplace.io.laserlog import read_laser_log
     from bmmplace.features.vision import IMAGE_EXTENSIONS
+    from bmmplace.io.laserlog import read_laser_log
 
     ids, poses, stamps = _read_poses_csv(folder / "poses.csv")
     keep = _select(len(ids), d)
@@ -314,8 +358,7 @@ def _load_one_sequence(folder: Path, d: dict) -> tuple[Sequence, list[Path], lis
     if not log_path.exists() and (folder / "laser.log.gz").exists():
         log_path = folder / "laser.log.gz"
     if log_path.exists():
-        logdata = read_laser_log(log_path, on_bad_input=d["on_bad_input"],
-                                 flaser_max_range=d["_flaser_max_range"])
+        logdata = read_laser_log(log_path, on_bad_input=d["on_bad_input"], flaser_max_range=d["_flaser_max_range"])
         skipped += [f"{log_path}:{line}: {reason}" for line, reason in logdata.skipped]
         skipped += _check_scans(logdata, log_path, d["on_bad_input"])
         t = logdata.timestamps
@@ -326,20 +369,33 @@ def _load_one_sequence(folder: Path, d: dict) -> tuple[Sequence, list[Path], lis
         elif len(logdata.ranges) >= len(ids):
             pick = keep  # no usable times: scans pair with poses by order
         else:
-            raise DataError(f"{len(logdata.ranges)} scans for {len(ids)} views and no timestamps to pair them",
-                            path=log_path, hint="give each scan the timestamp of its view")
+            raise DataError(
+                f"{len(logdata.ranges)} scans for {len(ids)} views and no timestamps to pair them",
+                path=log_path,
+                hint="give each scan the timestamp of its view",
+            )
         ranges = logdata.ranges[pick].copy()
-        ranges[~in_sync] = np.nan               # no scan near this view: every reading invalid, no features
+        ranges[~in_sync] = np.nan  # no scan near this view: every reading invalid, no features
         laser = LaserData(ranges=ranges, angles=logdata.angles, max_range=logdata.max_range[pick])
         unsynced["laser"] = int((~in_sync).sum())
         files.append(log_path)
     if not cameras and laser is None:
-        raise DataError("no camera folders and no laser.log", path=folder,
-                        hint="a sequences folder holds camera subfolders of images and/or laser.log")
+        raise DataError(
+            "no camera folders and no laser.log",
+            path=folder,
+            hint="a sequences folder holds camera subfolders of images and/or laser.log",
+        )
     for sensor, n in unsynced.items():
         if n:
-            log.warning("%s: %d of %d views have no %s frame within %s s of their time; they get no %s features",
-                        folder, n, len(ids), sensor, tol, sensor)
+            log.warning(
+                "%s: %d of %d views have no %s frame within %s s of their time; they get no %s features",
+                folder,
+                n,
+                len(ids),
+                sensor,
+                tol,
+                sensor,
+            )
     return Sequence(ids=ids, poses=poses, timestamps=stamps, cameras=cameras, laser=laser), files, skipped, unsynced
 
 
@@ -349,14 +405,18 @@ def _load_sequences(d: dict) -> Dataset:
     ref, f1, s1, u1 = _load_one_sequence(ref_dir, d)
     work, f2, s2, u2 = _load_one_sequence(work_dir, d)
     if set(ref.cameras) != set(work.cameras) or (ref.laser is None) != (work.laser is None):
-        raise DataError(f"the working sequence has sensors {sorted(work.cameras) + (['laser'] if work.laser else [])}"
-                        f" but the reference has {sorted(ref.cameras) + (['laser'] if ref.laser else [])}",
-                        path=work_dir, hint="both sequences need the same cameras and laser")
+        raise DataError(
+            f"the working sequence has sensors {sorted(work.cameras) + (['laser'] if work.laser else [])}"
+            f" but the reference has {sorted(ref.cameras) + (['laser'] if ref.laser else [])}",
+            path=work_dir,
+            hint="both sequences need the same cameras and laser",
+        )
     files = f1 + f2
     if d["ground_truth"]:
         files.append(_existing(d["ground_truth"], "ground_truth", False))
-    stats = {f"unsynced_{role}_{sensor}": n for role, u in (("reference", u1), ("working", u2))
-             for sensor, n in u.items()}
+    stats = {
+        f"unsynced_{role}_{sensor}": n for role, u in (("reference", u1), ("working", u2)) for sensor, n in u.items()
+    }
     return Dataset("sequences", ref, work, files, [], s1 + s2, stats)
 
 
@@ -371,10 +431,12 @@ def list_input_files(d: dict) -> list[Path]:
         files.append(_existing(_require(d, "path", "../shared/datasets/laser/intel-corrected.log.gz"), "path", False))
     elif kind == "image-folders":
         from bmmplace.features.vision import list_images
+
         for key in ("reference", "working"):
             files.extend(list_images(_existing(_require(d, key, "DIR"), key, True)))
     elif kind == "sequences":
         from bmmplace.features.vision import IMAGE_EXTENSIONS
+
         for key in ("reference", "working"):
             folder = _existing(_require(d, key, "DIR"), key, True)
             files.append(folder / "poses.csv")
@@ -382,10 +444,10 @@ def list_input_files(d: dict) -> list[Path]:
                 if (folder / name).exists():
                     files.append(folder / name)
             for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
-                files.extend(sorted(p for p in sub.iterdir()
-                                    if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS))
+                files.extend(sorted(p for p in sub.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS))
     elif kind == "rosbag":
         from bmmplace.io.rosbag import bag_files, bag_paths
+
         for bag in bag_paths(d)[0]:
             files.extend(bag_files(bag))
     return files

@@ -38,6 +38,7 @@ or beam geometry different from the log's first scan, a loop edge naming an unkn
 ``on_bad_input="skip"``: then the line is skipped and recorded in ``skipped``.  Timestamps out of
 order are counted (``n_unordered_timestamps``), never fatal: the order in the file is the truth.
 """
+
 from __future__ import annotations
 
 import gzip
@@ -58,8 +59,8 @@ log = logging.getLogger(__name__)
 LASER_KEYWORDS = ("FLASER", "ROBOTLASER1")
 VERTEX_KEYWORDS = ("VERTEX_SE2", "VERTEX2")
 EDGE_KEYWORDS = ("EDGE_SE2", "EDGE2")
-_SNIFF_LINES = 5000          # is_laser_log looks this far for a laser line
-_GEOMETRY_TOL = 1e-6         # radians: ROBOTLASER1 beam geometry must match the first scan's
+_SNIFF_LINES = 5000  # is_laser_log looks this far for a laser line
+_GEOMETRY_TOL = 1e-6  # radians: ROBOTLASER1 beam geometry must match the first scan's
 # A record starts with an upper-case message name (FLASER, ODOM, VERTEX_SE2, ...); a line that
 # does not is garbage (a torn write, binary junk), a malformed line rather than a record to skip.
 _RECORD_NAME = re.compile(r"[A-Z][A-Z0-9_]*\Z")
@@ -114,11 +115,11 @@ def _open_text(path: Path):
         with open(path, "rb") as fh:
             magic = fh.read(2)
     except IsADirectoryError as err:
-        raise DataError("is a folder, not a laser log", path=path,
-                        hint="give the log file itself") from err
+        raise DataError("is a folder, not a laser log", path=path, hint="give the log file itself") from err
     except OSError as err:
-        raise DataError(f"cannot read the laser log: {err.strerror or err}", path=path,
-                        hint="check the path and its permissions") from err
+        raise DataError(
+            f"cannot read the laser log: {err.strerror or err}", path=path, hint="check the path and its permissions"
+        ) from err
     raw = gzip.open(path, "rb") if magic == b"\x1f\x8b" else open(path, "rb")
     return io.TextIOWrapper(raw, encoding="utf-8", errors="replace")
 
@@ -181,8 +182,8 @@ def _parse_flaser(tok, flaser_max_range):
         raise _Bad(f"FLASER announces {n} ranges but has {len(tok) - 2}")
     if len(tok) < 2 + n + 6:
         raise _Bad(f"FLASER has {len(tok)} fields, needs at least {n + 8} (ranges and 6 pose values)")
-    r = _floats(tok[2:2 + n], "FLASER range")
-    pose = _floats(tok[2 + n:5 + n], "FLASER pose")
+    r = _floats(tok[2 : 2 + n], "FLASER range")
+    pose = _floats(tok[2 + n : 5 + n], "FLASER pose")
     ts = _timestamp(tok, 8 + n)
     return r, _flaser_angles(n), float(flaser_max_range), pose, ts
 
@@ -199,17 +200,17 @@ def _parse_robotlaser(tok):
         raise _Bad(f"ROBOTLASER1 announces {n} beams")
     if len(tok) < 10 + n:
         raise _Bad(f"ROBOTLASER1 announces {n} ranges but has {max(len(tok) - 9, 0)} fields after the count")
-    r = _floats(tok[9:9 + n], "ROBOTLASER1 range")
+    r = _floats(tok[9 : 9 + n], "ROBOTLASER1 range")
     try:
         n_rem = int(tok[9 + n])
     except ValueError:
         raise _Bad(f"ROBOTLASER1 remission count {tok[9 + n]!r} is not an integer") from None
     if n_rem < 0:
         raise _Bad(f"ROBOTLASER1 announces {n_rem} remissions")
-    k = 10 + n + n_rem          # first field of the laser pose
+    k = 10 + n + n_rem  # first field of the laser pose
     if len(tok) < k + 6:
         raise _Bad(f"ROBOTLASER1 has {len(tok)} fields, needs at least {k + 6} (ranges, remissions, poses)")
-    pose = _floats(tok[k + 3:k + 6], "ROBOTLASER1 robot pose")
+    pose = _floats(tok[k + 3 : k + 6], "ROBOTLASER1 robot pose")
     start, _fov, res, max_range = head[0], head[1], head[2], head[3]
     if not (math.isfinite(max_range) and max_range > 0):
         raise _Bad(f"ROBOTLASER1 maximum range {max_range!r} is not a positive number")
@@ -242,12 +243,14 @@ def read_laser_log(path, *, on_bad_input: str = "fail", flaser_max_range: float 
         ConfigError: a bad ``on_bad_input`` or ``flaser_max_range``.
     """
     if on_bad_input not in ("fail", "skip"):
-        raise ConfigError(f"on_bad_input must be fail or skip, not {on_bad_input!r}",
-                          hint="e.g. --set dataset.on_bad_input=skip")
-    if not (isinstance(flaser_max_range, (int, float)) and math.isfinite(flaser_max_range)
-            and flaser_max_range > 0):
-        raise ConfigError(f"flaser_max_range must be a positive number of metres, not {flaser_max_range!r}",
-                          hint="e.g. 81.0 for the Intel log")
+        raise ConfigError(
+            f"on_bad_input must be fail or skip, not {on_bad_input!r}", hint="e.g. --set dataset.on_bad_input=skip"
+        )
+    if not (isinstance(flaser_max_range, (int, float)) and math.isfinite(flaser_max_range) and flaser_max_range > 0):
+        raise ConfigError(
+            f"flaser_max_range must be a positive number of metres, not {flaser_max_range!r}",
+            hint="e.g. 81.0 for the Intel log",
+        )
     p = Path(path)
     if not p.exists():
         raise DataError("no such laser log", path=p, hint="check the path (dataset.path)")
@@ -256,17 +259,16 @@ def read_laser_log(path, *, on_bad_input: str = "fail", flaser_max_range: float 
     angles = None
     fmt = None
     skipped: list[tuple[int, str]] = []
-    vertex_of_scan: dict[int, int] = {}     # g2o vertex id -> scan index
-    pending_vertex = None                   # (id, pose) waiting for its scan
-    raw_edges: list[tuple[int, int, int]] = []   # (line, i, j) in vertex ids
+    vertex_of_scan: dict[int, int] = {}  # g2o vertex id -> scan index
+    pending_vertex = None  # (id, pose) waiting for its scan
+    raw_edges: list[tuple[int, int, int]] = []  # (line, i, j) in vertex ids
     in_loop = False
 
     def bad(lineno: int, reason: str):
         if on_bad_input == "skip":
             skipped.append((lineno, reason))
             return
-        raise DataError(reason, path=p, line=lineno,
-                        hint="fix or delete the line, or set dataset.on_bad_input: skip")
+        raise DataError(reason, path=p, line=lineno, hint="fix or delete the line, or set dataset.on_bad_input: skip")
 
     try:
         fh = _open_text(p)
@@ -278,7 +280,7 @@ def read_laser_log(path, *, on_bad_input: str = "fail", flaser_max_range: float 
                 key = tok[0]
                 if key.startswith("#"):
                     text = line.strip().lstrip("#").strip().upper()
-                    if text.endswith("EDGES"):            # section header: #LOOP EDGES, #SEQUENTIAL EDGES
+                    if text.endswith("EDGES"):  # section header: #LOOP EDGES, #SEQUENTIAL EDGES
                         in_loop = text.startswith("LOOP")
                     continue
                 try:
@@ -322,12 +324,14 @@ def read_laser_log(path, *, on_bad_input: str = "fail", flaser_max_range: float 
                 except _Bad as why:
                     bad(lineno, str(why))
     except (OSError, EOFError, gzip.BadGzipFile, zlib.error) as err:
-        raise DataError(f"cannot read the laser log: {err}", path=p,
-                        hint="the file may be truncated or not gzip; re-download it") from err
+        raise DataError(
+            f"cannot read the laser log: {err}", path=p, hint="the file may be truncated or not gzip; re-download it"
+        ) from err
 
     if not ranges:
-        raise DataError("no laser scans (FLASER or ROBOTLASER1 lines) in the file", path=p,
-                        hint="give a CARMEN or g2o laser log")
+        raise DataError(
+            "no laser scans (FLASER or ROBOTLASER1 lines) in the file", path=p, hint="give a CARMEN or g2o laser log"
+        )
 
     edges = []
     for lineno, i, j in raw_edges:
@@ -363,14 +367,22 @@ def read_laser_log(path, *, on_bad_input: str = "fail", flaser_max_range: float 
         n_empty_scans=int(np.count_nonzero(empty)),
         format=fmt or "",
     )
-    log.info("%s: %d %s scans of %d beams, %d loop edges, %d invalid and %d no-return readings",
-             p, out.n_scans, out.format, len(out.angles), len(out.loop_edges), out.n_invalid,
-             out.n_no_return)
+    log.info(
+        "%s: %d %s scans of %d beams, %d loop edges, %d invalid and %d no-return readings",
+        p,
+        out.n_scans,
+        out.format,
+        len(out.angles),
+        len(out.loop_edges),
+        out.n_invalid,
+        out.n_no_return,
+    )
     if out.n_empty_scans:
         log.warning("%s: %d scans have no valid return", p, out.n_empty_scans)
     if n_unordered:
         log.warning("%s: %d timestamps are earlier than the one before; keeping file order", p, n_unordered)
     if skipped:
-        log.warning("%s: skipped %d malformed lines (first at line %d: %s)", p, len(skipped),
-                    skipped[0][0], skipped[0][1])
+        log.warning(
+            "%s: skipped %d malformed lines (first at line %d: %s)", p, len(skipped), skipped[0][0], skipped[0][1]
+        )
     return out

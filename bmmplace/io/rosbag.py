@@ -28,6 +28,7 @@ Laser readings follow REP 117: ``+inf`` is a no-return (kept as ``range_max``), 
 readings below ``range_min`` are invalid (kept as 0); readings at or beyond ``range_max`` are
 no-returns, as in the laser logs.
 """
+
 from __future__ import annotations
 
 import logging
@@ -51,32 +52,53 @@ log = logging.getLogger(__name__)
 
 LASER_TYPES = ("sensor_msgs/msg/LaserScan",)
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
-POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped",
-              "geometry_msgs/msg/PoseWithCovarianceStamped")
+POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped")
 TF_TYPE = "tf2_msgs/msg/TFMessage"
 
 # Raw sensor_msgs/Image encodings: (channels, numpy dtype, OpenCV conversion to BGR or None).
 # Bayer codes follow cv_bridge (ROS names the pattern from the top-left pixel, OpenCV from the
 # second row's second pixel).
 _ENCODINGS = {
-    "mono8": (1, np.uint8, None), "8uc1": (1, np.uint8, None),
-    "mono16": (1, np.uint16, None), "16uc1": (1, np.uint16, None),
-    "bgr8": (3, np.uint8, None), "8uc3": (3, np.uint8, None), "rgb8": (3, np.uint8, "COLOR_RGB2BGR"),
-    "bgra8": (4, np.uint8, "COLOR_BGRA2BGR"), "8uc4": (4, np.uint8, "COLOR_BGRA2BGR"),
+    "mono8": (1, np.uint8, None),
+    "8uc1": (1, np.uint8, None),
+    "mono16": (1, np.uint16, None),
+    "16uc1": (1, np.uint16, None),
+    "bgr8": (3, np.uint8, None),
+    "8uc3": (3, np.uint8, None),
+    "rgb8": (3, np.uint8, "COLOR_RGB2BGR"),
+    "bgra8": (4, np.uint8, "COLOR_BGRA2BGR"),
+    "8uc4": (4, np.uint8, "COLOR_BGRA2BGR"),
     "rgba8": (4, np.uint8, "COLOR_RGBA2BGR"),
-    "bgr16": (3, np.uint16, None), "rgb16": (3, np.uint16, "COLOR_RGB2BGR"),
-    "bayer_rggb8": (1, np.uint8, "COLOR_BayerBG2BGR"), "bayer_bggr8": (1, np.uint8, "COLOR_BayerRG2BGR"),
-    "bayer_gbrg8": (1, np.uint8, "COLOR_BayerGR2BGR"), "bayer_grbg8": (1, np.uint8, "COLOR_BayerGB2BGR"),
-    "yuv422": (2, np.uint8, "COLOR_YUV2BGR_UYVY"), "uyvy": (2, np.uint8, "COLOR_YUV2BGR_UYVY"),
-    "yuv422_yuy2": (2, np.uint8, "COLOR_YUV2BGR_YUY2"), "yuyv": (2, np.uint8, "COLOR_YUV2BGR_YUY2"),
+    "bgr16": (3, np.uint16, None),
+    "rgb16": (3, np.uint16, "COLOR_RGB2BGR"),
+    "bayer_rggb8": (1, np.uint8, "COLOR_BayerBG2BGR"),
+    "bayer_bggr8": (1, np.uint8, "COLOR_BayerRG2BGR"),
+    "bayer_gbrg8": (1, np.uint8, "COLOR_BayerGR2BGR"),
+    "bayer_grbg8": (1, np.uint8, "COLOR_BayerGB2BGR"),
+    "yuv422": (2, np.uint8, "COLOR_YUV2BGR_UYVY"),
+    "uyvy": (2, np.uint8, "COLOR_YUV2BGR_UYVY"),
+    "yuv422_yuy2": (2, np.uint8, "COLOR_YUV2BGR_YUY2"),
+    "yuyv": (2, np.uint8, "COLOR_YUV2BGR_YUY2"),
 }
 # Topic name parts that say what kind of image a topic carries, not which camera it is.
-_GENERIC_PARTS = {"image", "image_raw", "image_rect", "image_color", "image_rect_color", "image_mono",
-                  "image_rect_raw", "compressed", "raw", "rgb", "color"}
-_GEOMETRY_TOL = 1e-6        # radians: beams of every scan must match the first scan's
+_GENERIC_PARTS = {
+    "image",
+    "image_raw",
+    "image_rect",
+    "image_color",
+    "image_rect_color",
+    "image_mono",
+    "image_rect_raw",
+    "compressed",
+    "raw",
+    "rgb",
+    "color",
+}
+_GEOMETRY_TOL = 1e-6  # radians: beams of every scan must match the first scan's
 
 
 # --------------------------------------------------------------------------- opening
+
 
 def bag_files(path) -> list[Path]:
     """The files of a bag (hashed for the cache key): the ``.bag``, or a ROS2 bag's
@@ -86,27 +108,38 @@ def bag_files(path) -> list[Path]:
         raise ConfigError("the bag does not exist", path=p, hint="check the path given for the bag")
     if p.is_file():
         if p.suffix != ".bag":
-            raise ConfigError("not a ROS bag: a ROS1 bag is a .bag file, a ROS2 bag a folder with metadata.yaml",
-                              path=p, hint="give a .bag file (rename it to end in .bag) or a ROS2 bag folder")
+            raise ConfigError(
+                "not a ROS bag: a ROS1 bag is a .bag file, a ROS2 bag a folder with metadata.yaml",
+                path=p,
+                hint="give a .bag file (rename it to end in .bag) or a ROS2 bag folder",
+            )
         return [p]
     meta = p / "metadata.yaml"
     if not meta.is_file():
-        raise DataError("not a ROS2 bag folder: no metadata.yaml", path=p,
-                        hint="give the folder `ros2 bag record` wrote, or a ROS1 .bag file")
+        raise DataError(
+            "not a ROS2 bag folder: no metadata.yaml",
+            path=p,
+            hint="give the folder `ros2 bag record` wrote, or a ROS1 .bag file",
+        )
     import yaml
+
     try:
         info = yaml.safe_load(meta.read_text(errors="replace")) or {}
         rel = info["rosbag2_bagfile_information"]["relative_file_paths"]
         names = [str(r) for r in rel]
     except (yaml.YAMLError, KeyError, TypeError) as err:
-        raise DataError(f"cannot read the bag's metadata.yaml: {err}", path=meta,
-                        hint="the bag may be damaged; re-copy it") from None
+        raise DataError(
+            f"cannot read the bag's metadata.yaml: {err}", path=meta, hint="the bag may be damaged; re-copy it"
+        ) from None
     files = [meta]
     for name in names:
         f = p / name
         if not f.is_file():
-            raise DataError(f"the bag's storage file {name} is missing", path=p,
-                            hint="metadata.yaml names it; re-copy the whole bag folder")
+            raise DataError(
+                f"the bag's storage file {name} is missing",
+                path=p,
+                hint="metadata.yaml names it; re-copy the whole bag folder",
+            )
         files.append(f)
     return files
 
@@ -117,21 +150,33 @@ def _rosbags_errors() -> tuple[type, ...]:
     from rosbags.rosbag2 import ReaderError as ReaderError2
     from rosbags.serde import SerdeError
     from rosbags.typesys import TypesysError
-    errors: list[type] = [AnyReaderError, ReaderError1, ReaderError2, SerdeError, TypesysError,
-                          struct.error, EOFError, OSError]
+
+    errors: list[type] = [
+        AnyReaderError,
+        ReaderError1,
+        ReaderError2,
+        SerdeError,
+        TypesysError,
+        struct.error,
+        EOFError,
+        OSError,
+    ]
     try:
         import apsw
+
         errors.append(apsw.Error)
-    except ImportError:     # pragma: no cover - rosbags installs apsw for its sqlite3 storage
+    except ImportError:  # pragma: no cover - rosbags installs apsw for its sqlite3 storage
         pass
     return tuple(errors)
 
 
 def _damaged(path, err) -> DataError:
     what = " ".join(str(a) for a in getattr(err, "args", ()) if a) or type(err).__name__
-    return DataError(f"cannot read the bag: {what}", path=path,
-                     hint="the bag may be truncated or damaged: reindex a ROS1 bag (rosbag reindex) "
-                          "or re-copy it")
+    return DataError(
+        f"cannot read the bag: {what}",
+        path=path,
+        hint="the bag may be truncated or damaged: reindex a ROS1 bag (rosbag reindex) or re-copy it",
+    )
 
 
 class _Bag:
@@ -187,8 +232,11 @@ class _Bag:
         try:
             return self.reader.deserialize(raw, msgtype)
         except self.errors + (KeyError, ValueError, IndexError) as err:
-            raise DataError(f"cannot decode a {_short(msgtype)} message on {topic}: {err}", path=self.path,
-                            hint="the bag may be damaged, or its message type definition unknown") from None
+            raise DataError(
+                f"cannot decode a {_short(msgtype)} message on {topic}: {err}",
+                path=self.path,
+                hint="the bag may be damaged, or its message type definition unknown",
+            ) from None
 
 
 def _short(msgtype) -> str:
@@ -206,6 +254,7 @@ def _stamp(msg, receive_ns: int) -> float:
 
 # --------------------------------------------------------------------------- topics
 
+
 def camera_names(topics: list[str]) -> dict[str, str]:
     """A name for each camera topic: its parts without the generic ones, joined by ``_``.
 
@@ -213,6 +262,7 @@ def camera_names(topics: list[str]) -> dict[str, str]:
     every part (``/cam/image_raw`` and ``/cam/image_raw/compressed`` → ``cam_image_raw``,
     ``cam_image_raw_compressed``).  A name is never ``laser`` (the laser's blocks are named so).
     """
+
     def clean(parts):
         name = "_".join(re.sub(r"[^A-Za-z0-9_.-]", "_", p) for p in parts) or "camera"
         return "camera_laser" if name == "laser" else name
@@ -229,7 +279,7 @@ def camera_names(topics: list[str]) -> dict[str, str]:
         clash = [u for u in topics if short[u] == short[t]]
         names[t] = short[t] if len(clash) == 1 else clean(full[t])
     seen: dict[str, int] = {}
-    for t in topics:                                    # /a/b and /a_b: number the second
+    for t in topics:  # /a/b and /a_b: number the second
         n = names[t]
         if n in seen:
             seen[n] += 1
@@ -241,15 +291,24 @@ def camera_names(topics: list[str]) -> dict[str, str]:
 
 def _check_topic(bag: _Bag, topic, key: str, types: tuple[str, ...]) -> str:
     if not isinstance(topic, str) or not topic:
-        raise ConfigError(f"dataset.rosbag.{key} must be a topic name, not {topic!r}", path="config",
-                          hint=f"e.g. --set dataset.rosbag.{key}=/scan, or null to find it by type")
+        raise ConfigError(
+            f"dataset.rosbag.{key} must be a topic name, not {topic!r}",
+            path="config",
+            hint=f"e.g. --set dataset.rosbag.{key}=/scan, or null to find it by type",
+        )
     if topic not in bag.topics:
-        raise ConfigError(f"topic {topic} named by dataset.rosbag.{key} is not in the bag", path=bag.path,
-                          hint=f"the bag has: {bag.listing()}")
+        raise ConfigError(
+            f"topic {topic} named by dataset.rosbag.{key} is not in the bag",
+            path=bag.path,
+            hint=f"the bag has: {bag.listing()}",
+        )
     if bag.topics[topic] not in types:
-        raise ConfigError(f"topic {topic} named by dataset.rosbag.{key} has message type "
-                          f"{_short(bag.topics[topic])}, not {' or '.join(_short(t) for t in types)}",
-                          path=bag.path, hint=f"the bag has: {bag.listing()}")
+        raise ConfigError(
+            f"topic {topic} named by dataset.rosbag.{key} has message type "
+            f"{_short(bag.topics[topic])}, not {' or '.join(_short(t) for t in types)}",
+            path=bag.path,
+            hint=f"the bag has: {bag.listing()}",
+        )
     return topic
 
 
@@ -258,15 +317,18 @@ def _of_type(bag: _Bag, types) -> list[str]:
 
 
 def _several(bag: _Bag, key: str, what: str, candidates: list[str]) -> ConfigError:
-    return ConfigError(f"the bag has {len(candidates)} {what} topics: {', '.join(candidates)}",
-                       path=bag.path, hint=f"choose one with --set dataset.rosbag.{key}={candidates[0]}")
+    return ConfigError(
+        f"the bag has {len(candidates)} {what} topics: {', '.join(candidates)}",
+        path=bag.path,
+        hint=f"choose one with --set dataset.rosbag.{key}={candidates[0]}",
+    )
 
 
 @dataclass
 class Topics:
     laser: str | None
-    cameras: dict[str, str]         # camera name -> topic
-    pose: str                       # a pose topic, or "tf"
+    cameras: dict[str, str]  # camera name -> topic
+    pose: str  # a pose topic, or "tf"
     tf: list[str] = field(default_factory=list)
 
 
@@ -287,12 +349,16 @@ def resolve_topics(bag: _Bag, rcfg: dict) -> Topics:
         if isinstance(cams, str):
             cams = [cams]
         if not isinstance(cams, list):
-            raise ConfigError(f"dataset.rosbag.camera_topics must be a list of topics, not {cams!r}",
-                              path="config", hint="e.g. --set 'dataset.rosbag.camera_topics=[/camera1/image_raw]'")
+            raise ConfigError(
+                f"dataset.rosbag.camera_topics must be a list of topics, not {cams!r}",
+                path="config",
+                hint="e.g. --set 'dataset.rosbag.camera_topics=[/camera1/image_raw]'",
+            )
         cams = [_check_topic(bag, c, "camera_topics", IMAGE_TYPES) for c in cams]
         if len(set(cams)) != len(cams):
-            raise ConfigError("dataset.rosbag.camera_topics names a topic twice", path="config",
-                              hint="list each camera topic once")
+            raise ConfigError(
+                "dataset.rosbag.camera_topics names a topic twice", path="config", hint="list each camera topic once"
+            )
     tf_topics = _of_type(bag, (TF_TYPE,))
     pose = rcfg.get("pose_topic")
     if pose is None:
@@ -304,20 +370,25 @@ def resolve_topics(bag: _Bag, rcfg: dict) -> Topics:
         elif tf_topics:
             pose = "tf"
         else:
-            raise DataError("no pose source: the bag has no Odometry, PoseStamped or PoseWithCovarianceStamped "
-                            "topic and no tf", path=bag.path,
-                            hint=f"record one, or name it with --set dataset.rosbag.pose_topic=TOPIC; "
-                                 f"the bag has: {bag.listing()}")
+            raise DataError(
+                "no pose source: the bag has no Odometry, PoseStamped or PoseWithCovarianceStamped topic and no tf",
+                path=bag.path,
+                hint=f"record one, or name it with --set dataset.rosbag.pose_topic=TOPIC; the bag has: {bag.listing()}",
+            )
     elif pose == "tf":
         if not tf_topics:
-            raise DataError("no pose source: dataset.rosbag.pose_topic is tf but the bag has no tf topic",
-                            path=bag.path, hint=f"name a pose topic instead; the bag has: {bag.listing()}")
+            raise DataError(
+                "no pose source: dataset.rosbag.pose_topic is tf but the bag has no tf topic",
+                path=bag.path,
+                hint=f"name a pose topic instead; the bag has: {bag.listing()}",
+            )
     else:
         pose = _check_topic(bag, pose, "pose_topic", POSE_TYPES)
     return Topics(laser=laser, cameras={n: t for t, n in camera_names(cams).items()}, pose=pose, tf=tf_topics)
 
 
 # --------------------------------------------------------------------------- poses
+
 
 def _yaw(qx, qy, qz, qw) -> float:
     return math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
@@ -333,10 +404,14 @@ def _quat_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrices (n, 3, 3) of quaternions (n, 4) given as x, y, z, w."""
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
     x, y, z, w = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1)], axis=1)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1),
+        ],
+        axis=1,
+    )
 
 
 def _edge_at(samples, times: np.ndarray) -> np.ndarray:
@@ -347,7 +422,7 @@ def _edge_at(samples, times: np.ndarray) -> np.ndarray:
     t = t[order]
     tr = np.array([s[1] for s in samples])[order]
     q = np.array([s[2] for s in samples])[order]
-    for i in range(1, len(q)):                      # same hemisphere, so interpolation takes the short way
+    for i in range(1, len(q)):  # same hemisphere, so interpolation takes the short way
         if np.dot(q[i], q[i - 1]) < 0:
             q[i] = -q[i]
     out = np.tile(np.eye(4), (len(times), 1, 1))
@@ -361,14 +436,20 @@ def _edge_at(samples, times: np.ndarray) -> np.ndarray:
 def _tf_poses(edges: dict, static: set, frames, path) -> tuple[np.ndarray, np.ndarray]:
     """Times and (x, y, yaw) of frame ``frames[1]`` in frame ``frames[0]`` from tf edges."""
     if not (isinstance(frames, list) and len(frames) == 2 and all(isinstance(f, str) and f for f in frames)):
-        raise ConfigError(f"dataset.rosbag.tf_frames must be two frame names, not {frames!r}", path="config",
-                          hint="e.g. --set 'dataset.rosbag.tf_frames=[map, base_link]'")
+        raise ConfigError(
+            f"dataset.rosbag.tf_frames must be two frame names, not {frames!r}",
+            path="config",
+            hint="e.g. --set 'dataset.rosbag.tf_frames=[map, base_link]'",
+        )
     root, target = (f.strip("/") for f in frames)
     known = sorted({f for e in edges for f in e})
     for f in (root, target):
         if f not in known:
-            raise DataError(f"no pose source: frame {f} is not in the bag's tf", path=path,
-                            hint=f"set dataset.rosbag.tf_frames to two of: {', '.join(known) or 'none'}")
+            raise DataError(
+                f"no pose source: frame {f} is not in the bag's tf",
+                path=path,
+                hint=f"set dataset.rosbag.tf_frames to two of: {', '.join(known) or 'none'}",
+            )
     nbr: dict[str, list[tuple[str, tuple[str, str], bool]]] = {}
     for parent, child in edges:
         nbr.setdefault(parent, []).append((child, (parent, child), True))
@@ -382,8 +463,11 @@ def _tf_poses(edges: dict, static: set, frames, path) -> tuple[np.ndarray, np.nd
                 prev[g] = (f, edge, forward)
                 queue.append(g)
     if target not in prev:
-        raise DataError(f"no pose source: tf does not connect {root} and {target}", path=path,
-                        hint="record the transforms between them, or set dataset.rosbag.tf_frames")
+        raise DataError(
+            f"no pose source: tf does not connect {root} and {target}",
+            path=path,
+            hint="record the transforms between them, or set dataset.rosbag.tf_frames",
+        )
     chain = []
     f = target
     while prev[f] is not None:
@@ -393,9 +477,12 @@ def _tf_poses(edges: dict, static: set, frames, path) -> tuple[np.ndarray, np.nd
     chain.reverse()
     moving = [e for e, _ in chain if e not in static]
     if not moving:
-        raise DataError(f"no pose source: the transform from {root} to {target} is static", path=path,
-                        hint="record the moving transform on /tf, or name a pose topic")
-    driver = max(moving, key=lambda e: len(edges[e]))       # views at the fastest moving edge's times
+        raise DataError(
+            f"no pose source: the transform from {root} to {target} is static",
+            path=path,
+            hint="record the moving transform on /tf, or name a pose topic",
+        )
+    driver = max(moving, key=lambda e: len(edges[e]))  # views at the fastest moving edge's times
     times = np.sort(np.array([s[0] for s in edges[driver]]))
     T = np.tile(np.eye(4), (len(times), 1, 1))
     for edge, forward in chain:
@@ -406,6 +493,7 @@ def _tf_poses(edges: dict, static: set, frames, path) -> tuple[np.ndarray, np.nd
 
 
 # --------------------------------------------------------------------------- images and scans
+
 
 def _compressed_suffix(fmt: str, data: bytes) -> str | None:
     if data.startswith(b"\xff\xd8"):
@@ -435,7 +523,7 @@ def raw_image_png(msg) -> bytes:
     data = np.asarray(msg.data, dtype=np.uint8).ravel()
     if h <= 0 or w <= 0 or step < w * ch * size or data.size < h * step:
         raise ValueError(f"image of {w}x{h} {enc} with row step {step} needs {h * step} bytes, has {data.size}")
-    rows = data[:h * step].reshape(h, step)[:, :w * ch * size]
+    rows = data[: h * step].reshape(h, step)[:, : w * ch * size]
     img = np.ascontiguousarray(rows).view(np.dtype(dtype).newbyteorder(">" if msg.is_bigendian else "<"))
     img = img.astype(dtype).reshape((h, w) if ch == 1 else (h, w, ch))
     if conv is not None:
@@ -463,43 +551,55 @@ def _scan_ranges(msg) -> tuple[np.ndarray, float]:
     """Ranges as float32 with REP 117's special values mapped; returns (ranges, max range)."""
     r = np.array(msg.ranges, dtype=np.float32)
     rmax, rmin = float(msg.range_max), float(msg.range_min)
-    r[np.isposinf(r)] = rmax                       # +inf: nothing within range, a no-return
-    bad = ~np.isfinite(r)                          # NaN: erroneous, -inf: too close
+    r[np.isposinf(r)] = rmax  # +inf: nothing within range, a no-return
+    bad = ~np.isfinite(r)  # NaN: erroneous, -inf: too close
     if rmin > 0:
         bad |= r < rmin
-    r[bad] = 0.0                                   # 0 is an invalid reading for the laser features
+    r[bad] = 0.0  # 0 is an invalid reading for the laser features
     return r, rmax
 
 
 # --------------------------------------------------------------------------- reading a traversal
 
+
 @dataclass
 class Traversal:
     """Every view of one bag, with the sensor messages paired with them."""
+
     path: Path
     topics: Topics
-    times: np.ndarray                   # (n,) seconds
-    poses: np.ndarray                   # (n, 3)
-    laser: LaserData | None             # per view; NaN ranges where unpaired
-    laser_times: np.ndarray             # (n,) time of each view's scan, NaN where unpaired
-    cameras: dict[str, list]            # name -> per view EncodedFrame or None
+    times: np.ndarray  # (n,) seconds
+    poses: np.ndarray  # (n, 3)
+    laser: LaserData | None  # per view; NaN ranges where unpaired
+    laser_times: np.ndarray  # (n,) time of each view's scan, NaN where unpaired
+    cameras: dict[str, list]  # name -> per view EncodedFrame or None
     camera_times: dict[str, np.ndarray]
     unpaired: dict[str, int]
     skipped: list[str]
     n_pose_messages: int
-    beams: tuple[float, float] | None = None    # the scans' angle_min and angle_increment
+    beams: tuple[float, float] | None = None  # the scans' angle_min and angle_increment
 
-    def subset(self, sel: np.ndarray) -> "Traversal":
+    def subset(self, sel: np.ndarray) -> Traversal:
         las = None
         if self.laser is not None:
             las = LaserData(self.laser.ranges[sel], self.laser.angles, self.laser.max_range[sel])
         unpaired = {"laser": int(np.count_nonzero(np.isnan(self.laser_times[sel])))} if las is not None else {}
         for name, frames in self.cameras.items():
             unpaired[name] = sum(frames[i] is None for i in sel)
-        return Traversal(self.path, self.topics, self.times[sel], self.poses[sel], las, self.laser_times[sel],
-                         {n: [f[i] for i in sel] for n, f in self.cameras.items()},
-                         {n: t[sel] for n, t in self.camera_times.items()}, unpaired, self.skipped,
-                         self.n_pose_messages, self.beams)
+        return Traversal(
+            self.path,
+            self.topics,
+            self.times[sel],
+            self.poses[sel],
+            las,
+            self.laser_times[sel],
+            {n: [f[i] for i in sel] for n, f in self.cameras.items()},
+            {n: t[sel] for n, t in self.camera_times.items()},
+            unpaired,
+            self.skipped,
+            self.n_pose_messages,
+            self.beams,
+        )
 
 
 def _rcfg(d: dict) -> dict:
@@ -507,19 +607,28 @@ def _rcfg(d: dict) -> dict:
     for key in ("view_every_m", "view_every_s"):
         v = r.get(key)
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0):
-            raise ConfigError(f"dataset.rosbag.{key} must be a positive number or null, not {v!r}", path="config",
-                              hint=f"e.g. --set dataset.rosbag.{key}=0.5")
+            raise ConfigError(
+                f"dataset.rosbag.{key} must be a positive number or null, not {v!r}",
+                path="config",
+                hint=f"e.g. --set dataset.rosbag.{key}=0.5",
+            )
     if r.get("view_every_m") is not None and r.get("view_every_s") is not None:
-        raise ConfigError("dataset.rosbag.view_every_m and view_every_s are both set", path="config",
-                          hint="set one of them, or neither for one view per pose message")
+        raise ConfigError(
+            "dataset.rosbag.view_every_m and view_every_s are both set",
+            path="config",
+            hint="set one of them, or neither for one view per pose message",
+        )
     return r
 
 
 def _tolerance(d: dict) -> float:
     tol = d.get("sync_tolerance_s", 0.1)
     if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not tol >= 0:
-        raise ConfigError(f"dataset.sync_tolerance_s must be a number of seconds >= 0, not {tol!r}", path="config",
-                          hint="e.g. --set dataset.sync_tolerance_s=0.1")
+        raise ConfigError(
+            f"dataset.sync_tolerance_s must be a number of seconds >= 0, not {tol!r}",
+            path="config",
+            hint="e.g. --set dataset.sync_tolerance_s=0.1",
+        )
     return float(tol)
 
 
@@ -552,14 +661,15 @@ def _pair(sensor_times: np.ndarray, view_times: np.ndarray, tol: float) -> np.nd
 @dataclass
 class _Streams:
     """What the first pass over a bag keeps: poses, tf, every scan, and image times only."""
+
     pose_t: list = field(default_factory=list)
     pose_xyt: list = field(default_factory=list)
-    tf_edges: dict = field(default_factory=dict)     # (parent, child) -> [(t, xyz, quaternion)]
+    tf_edges: dict = field(default_factory=dict)  # (parent, child) -> [(t, xyz, quaternion)]
     tf_static: set = field(default_factory=set)
-    scans: list = field(default_factory=list)        # (ranges, max range)
+    scans: list = field(default_factory=list)  # (ranges, max range)
     scan_t: list = field(default_factory=list)
-    geometry: tuple | None = None                    # (beams, angle_min, angle_increment)
-    frames: dict = field(default_factory=dict)       # camera -> [(position in its topic, t)]
+    geometry: tuple | None = None  # (beams, angle_min, angle_increment)
+    frames: dict = field(default_factory=dict)  # camera -> [(position in its topic, t)]
 
 
 def _first_pass(bag: _Bag, topics: Topics, bad, skip_message) -> _Streams:
@@ -593,12 +703,15 @@ def _first_pass(bag: _Bag, topics: Topics, bad, skip_message) -> _Streams:
             if g is None:
                 s.geometry = geo
             elif n != g[0] or abs(geo[1] - g[1]) > _GEOMETRY_TOL or abs(geo[2] - g[2]) * max(n, 1) > _GEOMETRY_TOL:
-                bad(f"scan at {t:.6f} on {topic} has {n} beams from {geo[1]:.6f} rad, the first scan "
-                    f"{g[0]} from {g[1]:.6f} rad", "give one laser's scans on the topic")
+                bad(
+                    f"scan at {t:.6f} on {topic} has {n} beams from {geo[1]:.6f} rad, the first scan "
+                    f"{g[0]} from {g[1]:.6f} rad",
+                    "give one laser's scans on the topic",
+                )
                 continue
             s.scans.append(_scan_ranges(msg))
             s.scan_t.append(t)
-        else:                                               # tf
+        else:  # tf
             for tr in msg.transforms:
                 key = (tr.header.frame_id.strip("/"), tr.child_frame_id.strip("/"))
                 v, q = tr.transform.translation, tr.transform.rotation
@@ -666,15 +779,21 @@ def read_traversal(path, d: dict) -> Traversal:
         path = bag.path
         topics = resolve_topics(bag, rcfg)
         if topics.laser is None and not topics.cameras:
-            raise DataError("the bag has no LaserScan and no image topic", path=path,
-                            hint=f"name them in dataset.rosbag; the bag has: {bag.listing()}")
+            raise DataError(
+                "the bag has no LaserScan and no image topic",
+                path=path,
+                hint=f"name them in dataset.rosbag; the bag has: {bag.listing()}",
+            )
         s = _first_pass(bag, topics, bad, skip_message)
         if topics.pose == "tf":
             times, poses = _tf_poses(s.tf_edges, s.tf_static, rcfg.get("tf_frames", ["map", "base_link"]), path)
         else:
             if not s.pose_t:
-                raise DataError(f"no pose source: the pose topic {topics.pose} has no messages", path=path,
-                                hint="name another with --set dataset.rosbag.pose_topic=TOPIC, or tf")
+                raise DataError(
+                    f"no pose source: the pose topic {topics.pose} has no messages",
+                    path=path,
+                    hint="name another with --set dataset.rosbag.pose_topic=TOPIC, or tf",
+                )
             order = np.argsort(np.asarray(s.pose_t), kind="stable")
             times = np.asarray(s.pose_t, dtype=np.float64)[order]
             poses = np.asarray(s.pose_xyt, dtype=np.float64).reshape(-1, 3)[order]
@@ -687,13 +806,16 @@ def read_traversal(path, d: dict) -> Traversal:
         unpaired: dict[str, int] = {}
         if topics.laser is not None:
             if not s.scans:
-                raise DataError(f"the laser topic {topics.laser} has no usable scans", path=path,
-                                hint="name another with --set dataset.rosbag.laser_topic=TOPIC")
+                raise DataError(
+                    f"the laser topic {topics.laser} has no usable scans",
+                    path=path,
+                    hint="name another with --set dataset.rosbag.laser_topic=TOPIC",
+                )
             st = np.asarray(s.scan_t)
             pick = _pair(st, times, tol)
             have = pick >= 0
             n_beams = s.geometry[0]
-            R = np.full((len(times), n_beams), np.nan, dtype=np.float32)   # NaN: no scan, no laser features
+            R = np.full((len(times), n_beams), np.nan, dtype=np.float32)  # NaN: no scan, no laser features
             MR = np.full(len(times), s.scans[0][1], dtype=np.float32)
             for i in np.flatnonzero(have):
                 R[i], MR[i] = s.scans[pick[i]]
@@ -719,17 +841,42 @@ def read_traversal(path, d: dict) -> Traversal:
 
     if laser is not None:
         unpaired["laser"] = int(np.count_nonzero(np.isnan(laser_times)))
-    for name in cameras:                # frames dropped as bad input count as unpaired too
+    for name in cameras:  # frames dropped as bad input count as unpaired too
         unpaired[name] = sum(f is None for f in cameras[name])
-    tr = Traversal(path, topics, times, poses, laser, laser_times, cameras, camera_times, unpaired,
-                   skipped, n_pose, None if s.geometry is None else s.geometry[1:])
-    log.info("%s: %d views from %d pose messages (%s); laser %s; cameras %s", path, len(times), n_pose,
-             topics.pose, topics.laser or "none",
-             ", ".join(f"{n} ({t})" for n, t in topics.cameras.items()) or "none")
+    tr = Traversal(
+        path,
+        topics,
+        times,
+        poses,
+        laser,
+        laser_times,
+        cameras,
+        camera_times,
+        unpaired,
+        skipped,
+        n_pose,
+        None if s.geometry is None else s.geometry[1:],
+    )
+    log.info(
+        "%s: %d views from %d pose messages (%s); laser %s; cameras %s",
+        path,
+        len(times),
+        n_pose,
+        topics.pose,
+        topics.laser or "none",
+        ", ".join(f"{n} ({t})" for n, t in topics.cameras.items()) or "none",
+    )
     for sensor, k in unpaired.items():
         if k:
-            log.warning("%s: %d of %d views have no %s message within %g s: no %s features for them",
-                        path, k, len(times), sensor, tol, sensor)
+            log.warning(
+                "%s: %d of %d views have no %s message within %g s: no %s features for them",
+                path,
+                k,
+                len(times),
+                sensor,
+                tol,
+                sensor,
+            )
     return tr
 
 
@@ -742,16 +889,21 @@ def bag_paths(d: dict) -> tuple[list[Path], bool]:
     one = d.get("path")
     two = (d.get("reference"), d.get("working"))
     if one not in (None, "") and any(v not in (None, "") for v in two):
-        raise ConfigError("dataset.path and dataset.reference/working are both set", path="config",
-                          hint="give dataset.path (one bag, split by dataset.split) or "
-                               "dataset.reference and dataset.working (two bags)")
+        raise ConfigError(
+            "dataset.path and dataset.reference/working are both set",
+            path="config",
+            hint="give dataset.path (one bag, split by dataset.split) or "
+            "dataset.reference and dataset.working (two bags)",
+        )
     if one not in (None, ""):
         return [Path(str(one)).expanduser()], True
     for key, v in zip(("reference", "working"), two):
         if v in (None, ""):
-            raise ConfigError(f"dataset.{key} is not set", path="config",
-                              hint="give dataset.reference and dataset.working (two bags), "
-                                   "or dataset.path (one bag to split)")
+            raise ConfigError(
+                f"dataset.{key} is not set",
+                path="config",
+                hint="give dataset.reference and dataset.working (two bags), or dataset.path (one bag to split)",
+            )
     return [Path(str(v)).expanduser() for v in two], False
 
 
@@ -764,12 +916,18 @@ def load_rosbag(d: dict) -> Dataset:
         keep = _select(len(tr.times), d)
         split = d["split"]
         if not 0.0 < split < 1.0:
-            raise ConfigError(f"dataset.split must be between 0 and 1 (exclusive), not {split}", path="config",
-                              hint="e.g. --set dataset.split=0.5")
+            raise ConfigError(
+                f"dataset.split must be between 0 and 1 (exclusive), not {split}",
+                path="config",
+                hint="e.g. --set dataset.split=0.5",
+            )
         n_ref = int(round(split * len(keep)))
         if n_ref < 1 or n_ref >= len(keep):
-            raise DataError(f"{len(keep)} views are too few to split at {split}", path=paths[0],
-                            hint="use a longer bag, more views (view_every_m) or another dataset.split")
+            raise DataError(
+                f"{len(keep)} views are too few to split at {split}",
+                path=paths[0],
+                hint="use a longer bag, more views (view_every_m) or another dataset.split",
+            )
         ids = [str(i) for i in keep]
         parts = [tr.subset(keep[:n_ref]), tr.subset(keep[n_ref:])]
         seqs = [_sequence(parts[0], ids[:n_ref]), _sequence(parts[1], ids[n_ref:])]
@@ -783,13 +941,19 @@ def load_rosbag(d: dict) -> Dataset:
         seqs = [_sequence(t, [str(i) for i in range(len(t.times))]) for t in parts]
         ref, work = parts
         if set(ref.cameras) != set(work.cameras) or (ref.laser is None) != (work.laser is None):
+
             def sensors(t):
                 return sorted(t.cameras) + (["laser"] if t.laser is not None else [])
-            raise DataError(f"the working bag has sensors {sensors(work)} but the reference has {sensors(ref)}",
-                            path=paths[1], hint="name the same topics for both with dataset.rosbag")
+
+            raise DataError(
+                f"the working bag has sensors {sensors(work)} but the reference has {sensors(ref)}",
+                path=paths[1],
+                hint="name the same topics for both with dataset.rosbag",
+            )
         skipped = ref.skipped + work.skipped
     if d.get("ground_truth"):
         from bmmplace.io.datasets import _existing
+
         files.append(_existing(d["ground_truth"], "ground_truth", False))
     n_pose = parts[0].n_pose_messages if split_one else sum(t.n_pose_messages for t in parts)
     stats = {"n_pose_messages": int(n_pose)}
@@ -799,6 +963,7 @@ def load_rosbag(d: dict) -> Dataset:
 
 
 # --------------------------------------------------------------------------- convert
+
 
 def _fmt_range(v: np.float32) -> str:
     # The shortest text that reads back as the same float32, so a scan round-trips exactly.
@@ -825,8 +990,9 @@ def _laser_lines(tr: Traversal, flaser_max_range: float) -> list[str]:
     r_all = las.ranges[list(rows.values())] if rows else np.zeros((0, n), np.float32)
     mr = las.max_range[list(rows.values())] if rows else np.zeros(0, np.float32)
     valid = np.isfinite(r_all) & (r_all > 0) & (r_all < mr[:, None])
-    flaser = (np.max(np.abs(las.angles - _flaser_angles(n))) <= _GEOMETRY_TOL
-              and not np.any(valid & (r_all >= flaser_max_range)))
+    flaser = np.max(np.abs(las.angles - _flaser_angles(n))) <= _GEOMETRY_TOL and not np.any(
+        valid & (r_all >= flaser_max_range)
+    )
     out = []
     for (t, i), r, m in zip(rows.items(), r_all, mr):
         x, y, th = tr.poses[i]
@@ -838,8 +1004,10 @@ def _laser_lines(tr: Traversal, flaser_max_range: float) -> list[str]:
         else:
             # The message's own start and step, so the reader's start + i * step gives the bag's bearings.
             a0, step = tr.beams
-            out.append(f"ROBOTLASER1 0 {a0!r} {step * n!r} {step!r} {_fmt_range(m)} 0.01 0 {n} "
-                       f"{' '.join(_fmt_range(v) for v in r)} 0 {pose} {pose} 0 0 0 0 0 {stamp}")
+            out.append(
+                f"ROBOTLASER1 0 {a0!r} {step * n!r} {step!r} {_fmt_range(m)} 0.01 0 {n} "
+                f"{' '.join(_fmt_range(v) for v in r)} 0 {pose} {pose} 0 0 0 0 0 {stamp}"
+            )
     return out
 
 
@@ -854,8 +1022,11 @@ def _replaceable(out: Path, names: list[str]) -> list[Path]:
         if p.is_dir() and not p.is_symlink():
             other = [q.name for q in p.iterdir() if not (q.is_file() and q.suffix.lower() in IMAGE_EXTENSIONS)]
             if other:
-                raise ConfigError(f"{p} holds files that are not images ({', '.join(sorted(other)[:3])})",
-                                  path=out, hint="give an empty or new output folder")
+                raise ConfigError(
+                    f"{p} holds files that are not images ({', '.join(sorted(other)[:3])})",
+                    path=out,
+                    hint="give an empty or new output folder",
+                )
         victims.append(p)
     return victims
 
@@ -866,8 +1037,11 @@ def _check_out(out: Path, force: bool) -> bool:
         raise ConfigError("the output is a file, not a folder", path=out, hint="give a folder with -o")
     non_empty = out.is_dir() and any(out.iterdir())
     if non_empty and not force:
-        raise ConfigError("the output folder is not empty", path=out,
-                          hint="give a new folder, or --force to replace what an earlier convert wrote")
+        raise ConfigError(
+            "the output folder is not empty",
+            path=out,
+            hint="give a new folder, or --force to replace what an earlier convert wrote",
+        )
     return non_empty
 
 
@@ -891,8 +1065,10 @@ def write_sequence(tr: Traversal, out, *, flaser_max_range: float = 81.0, force:
         (stage / "poses.csv").write_text("\n".join(rows) + "\n")
         if tr.laser is not None:
             lines = _laser_lines(tr, flaser_max_range)
-            head = [f"# bmmplace convert of {tr.path}, laser topic {tr.topics.laser}: one line per scan paired "
-                    f"with a view", "# pose and odom fields: the view's pose"]
+            head = [
+                f"# bmmplace convert of {tr.path}, laser topic {tr.topics.laser}: one line per scan paired with a view",
+                "# pose and odom fields: the view's pose",
+            ]
             (stage / "laser.log").write_text("\n".join(head + lines) + "\n")
             counts["scans"] = len(lines)
         for name, frames in tr.cameras.items():
@@ -912,8 +1088,12 @@ def write_sequence(tr: Traversal, out, *, flaser_max_range: float = 81.0, force:
             os.replace(p, out / p.name)
     except OSError as err:
         from bmmplace.errors import RunError
-        raise RunError(f"cannot write the converted folder: {err.strerror or err}", path=err.filename or out,
-                       hint="check free disk space and that the folder is writable") from err
+
+        raise RunError(
+            f"cannot write the converted folder: {err.strerror or err}",
+            path=err.filename or out,
+            hint="check free disk space and that the folder is writable",
+        ) from err
     finally:
         shutil.rmtree(stage, ignore_errors=True)
     return counts
@@ -923,10 +1103,11 @@ def convert_bag(bag, out, cfg: dict, *, force: bool = False) -> tuple[dict, list
     """``bmmplace convert``: read ``bag`` as one traversal (all its views, after
     ``view_every_*``, ``max_views`` and ``stride``) and write it to ``out``."""
     d = dict(cfg["dataset"])
-    _check_out(Path(out), force)            # before reading a long bag
+    _check_out(Path(out), force)  # before reading a long bag
     tr = read_traversal(bag, d)
     tr = tr.subset(_select(len(tr.times), d))
-    counts = write_sequence(tr, out, flaser_max_range=cfg["extract"]["laser"].get("flaser_max_range", 81.0),
-                            force=force)
+    counts = write_sequence(
+        tr, out, flaser_max_range=cfg["extract"]["laser"].get("flaser_max_range", 81.0), force=force
+    )
     counts.update({f"unpaired {k}": v for k, v in tr.unpaired.items() if v})
     return counts, tr.skipped

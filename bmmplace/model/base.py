@@ -29,6 +29,7 @@ Beyond the paper (each flagged where it is implemented):
 Array layout: Θ is kept feature-major (N × M) so the E-step's sparse product ``X @ D`` reads
 contiguous rows; ``theta_`` exposes the M × N view the paper uses.
 """
+
 from __future__ import annotations
 
 import logging
@@ -45,9 +46,23 @@ from bmmplace.errors import ConfigError, DataError, NotFittedError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["MixtureBase", "FitSetup", "ConvergenceWarning", "THETA_EPS", "as_binary_csr", "block_ids",
-           "estimate_noise", "loglik_operands", "e_step_block", "stats_block", "add_stats", "Chunks",
-           "logsumexp_rows", "start_responsibilities", "BLOCK_ELEMS"]
+__all__ = [
+    "MixtureBase",
+    "FitSetup",
+    "ConvergenceWarning",
+    "THETA_EPS",
+    "as_binary_csr",
+    "block_ids",
+    "estimate_noise",
+    "loglik_operands",
+    "e_step_block",
+    "stats_block",
+    "add_stats",
+    "Chunks",
+    "logsumexp_rows",
+    "start_responsibilities",
+    "BLOCK_ELEMS",
+]
 
 # Θ is kept inside [THETA_EPS, 1 − THETA_EPS] whatever the prior, so log Θ stays finite.
 THETA_EPS = 1e-6
@@ -69,6 +84,7 @@ class ConvergenceWarning(UserWarning):
 # Input checks
 # --------------------------------------------------------------------------------------------
 
+
 def as_binary_csr(X, *, name: str = "X", n_features: int | None = None) -> sp.csr_matrix:
     """``X`` (views × features; scipy.sparse or dense 0/1) as a float32 CSR matrix of ones.
 
@@ -82,23 +98,28 @@ def as_binary_csr(X, *, name: str = "X", n_features: int | None = None) -> sp.cs
     else:
         arr = np.asarray(X)
         if arr.dtype == object:
-            raise DataError(f"{name} holds Python objects, not numbers",
-                            hint="pass a numeric 0/1 array or a scipy.sparse matrix")
+            raise DataError(
+                f"{name} holds Python objects, not numbers", hint="pass a numeric 0/1 array or a scipy.sparse matrix"
+            )
         if arr.ndim != 2:
-            raise DataError(f"{name} must be 2-D (views × features), got shape {arr.shape}",
-                            hint="reshape to one row per view, e.g. X.reshape(1, -1) for one view")
+            raise DataError(
+                f"{name} must be 2-D (views × features), got shape {arr.shape}",
+                hint="reshape to one row per view, e.g. X.reshape(1, -1) for one view",
+            )
         M = None
         data = arr.ravel()
     if data.size and not np.issubdtype(data.dtype, np.bool_):
         if not np.issubdtype(data.dtype, np.number):
-            raise DataError(f"{name} has non-numeric dtype {data.dtype}",
-                            hint="pass a 0/1 array of bool, uint8 or float")
+            raise DataError(
+                f"{name} has non-numeric dtype {data.dtype}", hint="pass a 0/1 array of bool, uint8 or float"
+            )
         bad = ~((data == 0) | (data == 1))
         if bad.any():
             first = data[bad][0]
-            raise DataError(f"{name} must be binary (0/1) but holds {int(bad.sum())} other value(s), "
-                            f"e.g. {first!r}",
-                            hint="binarise first (the binarise stage), or threshold with X > 0")
+            raise DataError(
+                f"{name} must be binary (0/1) but holds {int(bad.sum())} other value(s), e.g. {first!r}",
+                hint="binarise first (the binarise stage), or threshold with X > 0",
+            )
     if M is None:
         M = sp.csr_matrix(np.asarray(X) != 0, dtype=np.float32)
     else:
@@ -107,25 +128,35 @@ def as_binary_csr(X, *, name: str = "X", n_features: int | None = None) -> sp.cs
         M = M.astype(np.float32)
     M.sort_indices()
     if n_features is not None and M.shape[1] != n_features:
-        raise DataError(f"{name} has {M.shape[1]} features but the model was fitted on {n_features}",
-                        hint="use views binarised against the same feature database as the reference")
+        raise DataError(
+            f"{name} has {M.shape[1]} features but the model was fitted on {n_features}",
+            hint="use views binarised against the same feature database as the reference",
+        )
     return M
 
 
 def _check_fit_input(X: sp.csr_matrix) -> None:
     n = X.shape[0]
     if n == 0 or X.shape[1] == 0:
-        raise DataError(f"no data to fit: {X.shape[0]} views × {X.shape[1]} features",
-                        hint="check the FIM: the reference sequence has no views or no feature rows")
+        raise DataError(
+            f"no data to fit: {X.shape[0]} views × {X.shape[1]} features",
+            hint="check the FIM: the reference sequence has no views or no feature rows",
+        )
     empty = np.flatnonzero(np.diff(X.indptr) == 0)
     if empty.size == n:
-        raise DataError("every reference view is all zeros: there is nothing to learn",
-                        hint="check the binarisation thresholds or the feature database")
+        raise DataError(
+            "every reference view is all zeros: there is nothing to learn",
+            hint="check the binarisation thresholds or the feature database",
+        )
     if empty.size:
-        warnings.warn(f"{empty.size} of {n} reference views have no bit set (first: view {empty[0]}); "
-                      "they can only be matched by the absence of features", UserWarning, stacklevel=3)
+        warnings.warn(
+            f"{empty.size} of {n} reference views have no bit set (first: view {empty[0]}); "
+            "they can only be matched by the absence of features",
+            UserWarning,
+            stacklevel=3,
+        )
     # Duplicate views are legal (a robot standing still) but worth knowing about.
-    rows = [X.indices[X.indptr[i]:X.indptr[i + 1]].tobytes() for i in range(n)]
+    rows = [X.indices[X.indptr[i] : X.indptr[i + 1]].tobytes() for i in range(n)]
     n_dup = n - len(set(rows))
     if n_dup:
         log.info("%d of %d reference views duplicate an earlier view", n_dup, n)
@@ -137,8 +168,10 @@ def block_ids(blocks, n_features: int) -> tuple[np.ndarray, np.ndarray]:
         return np.array(["all"]), np.zeros(n_features, dtype=np.int32)
     arr = np.asarray(blocks).astype(str)
     if arr.ndim != 1 or arr.size != n_features:
-        raise DataError(f"blocks must give one label per feature ({n_features}), got shape {arr.shape}",
-                        hint="pass the FIM's per-row block label array, e.g. sensor/feature_type")
+        raise DataError(
+            f"blocks must give one label per feature ({n_features}), got shape {arr.shape}",
+            hint="pass the FIM's per-row block label array, e.g. sensor/feature_type",
+        )
     labels, first, inv = np.unique(arr, return_index=True, return_inverse=True)
     order = np.argsort(first)
     remap = np.empty_like(order)
@@ -159,8 +192,10 @@ def logsumexp_rows(a: np.ndarray, axis: int) -> np.ndarray:
 # Noise channel (open problem 1)
 # --------------------------------------------------------------------------------------------
 
-def estimate_noise(X: sp.csr_matrix, ids: np.ndarray, n_blocks: int, *, false_positive: float,
-                   fn_max: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+
+def estimate_noise(
+    X: sp.csr_matrix, ids: np.ndarray, n_blocks: int, *, false_positive: float, fn_max: float = 0.95
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-block (fp, fn) from consecutive reference views.
 
     A bit set in view k and seen again in view k+1 was detected twice; the share of set bits
@@ -192,8 +227,9 @@ def estimate_noise(X: sp.csr_matrix, ids: np.ndarray, n_blocks: int, *, false_po
     return fp, np.clip(fn, 0.01, fn_max)
 
 
-def loglik_operands(theta_t: np.ndarray, fp: np.ndarray, fn: np.ndarray, w: np.ndarray,
-                    noisy: bool) -> tuple[np.ndarray, np.ndarray]:
+def loglik_operands(
+    theta_t: np.ndarray, fp: np.ndarray, fn: np.ndarray, w: np.ndarray, noisy: bool
+) -> tuple[np.ndarray, np.ndarray]:
     """(D, c) with log P(x | Θ_j) = (x @ D)_j + c_j, through the channel and block weights.
 
     ``theta_t`` is N × M; D = w·(log p − log(1 − p)) is N × M and c_j = Σ_d w_d log(1 − p_dj)
@@ -205,8 +241,8 @@ def loglik_operands(theta_t: np.ndarray, fp: np.ndarray, fn: np.ndarray, w: np.n
     else:
         p = theta_t.copy()
     q = np.negative(p)
-    np.log1p(q, out=q)                    # log(1 − p)
-    np.log(p, out=p)                      # log p
+    np.log1p(q, out=q)  # log(1 − p)
+    np.log(p, out=p)  # log p
     p -= q
     if np.all(w == 1.0):
         c = q.sum(axis=0, dtype=np.float64)
@@ -221,8 +257,8 @@ def loglik_operands(theta_t: np.ndarray, fp: np.ndarray, fn: np.ndarray, w: np.n
 # results add up.
 # --------------------------------------------------------------------------------------------
 
-def e_step_block(Xc: sp.csr_matrix, D: np.ndarray, offset: np.ndarray,
-                 want_resp: bool = True):
+
+def e_step_block(Xc: sp.csr_matrix, D: np.ndarray, offset: np.ndarray, want_resp: bool = True):
     """E-step of eq. 3 on a block of views.
 
     Returns ``(resp, log_norm)``: responsibilities Z (n_c × M) and log Σ_j α_j P(x|Θ_j) per
@@ -243,7 +279,7 @@ def e_step_block(Xc: sp.csr_matrix, D: np.ndarray, offset: np.ndarray,
     for s in range(0, n_c, step):
         e = min(s + step, n_c)
         L = out[s:e]
-        L[...] = Xc[s:e] @ D                          # sparse gather: the cost of an iteration
+        L[...] = Xc[s:e] @ D  # sparse gather: the cost of an iteration
         L += off
         if not want_resp:
             continue
@@ -357,6 +393,7 @@ class FitSetup:
     ``fp``, ``fn``: the detector channel; ``w``: the block weights; ``a``, ``b``: the Beta prior
     of the fitting method with the mean smoothing; ``noisy``: the channel is not the identity.
     """
+
     dtype: np.dtype
     fp: np.ndarray
     fn: np.ndarray
@@ -369,6 +406,7 @@ class FitSetup:
 # --------------------------------------------------------------------------------------------
 # The estimator base class
 # --------------------------------------------------------------------------------------------
+
 
 class MixtureBase:
     """A Bernoulli mixture of a FIM; subclasses (``EMMixture``, ``VBMixture``) say how it is fitted.
@@ -395,13 +433,28 @@ class MixtureBase:
     ``_point_estimate``; they may override ``_select_n_components`` and ``_finish``.
     """
 
-    method = ""               # "em" or "vb": stored with the model, chooses the class on load
-    _own_arrays: tuple[str, ...] = ()   # subclass parameters stored by to_arrays
+    method = ""  # "em" or "vb": stored with the model, chooses the class on load
+    _own_arrays: tuple[str, ...] = ()  # subclass parameters stored by to_arrays
 
-    def __init__(self, n_components="views", *, max_iter=100, tol=1e-4, n_init=1, init="auto",
-                 mean_prior_strength=0.0, random_state=None, noise="estimated", false_positive=0.001,
-                 false_negative=0.8, weighting="none", resp_truncate=1e-7, threads=0, precision="auto",
-                 verbose=False):
+    def __init__(
+        self,
+        n_components="views",
+        *,
+        max_iter=100,
+        tol=1e-4,
+        n_init=1,
+        init="auto",
+        mean_prior_strength=0.0,
+        random_state=None,
+        noise="estimated",
+        false_positive=0.001,
+        false_negative=0.8,
+        weighting="none",
+        resp_truncate=1e-7,
+        threads=0,
+        precision="auto",
+        verbose=False,
+    ):
         self.n_components = n_components
         self.max_iter = max_iter
         self.tol = tol
@@ -421,22 +474,33 @@ class MixtureBase:
 
     # ---------------------------------------------------------------- checks
     def _check_params(self, n_views: int) -> int | str:
-        for key, val, allowed in (("noise", self.noise, NOISE), ("weighting", self.weighting, WEIGHTING),
-                                  ("init", self.init, INIT), ("precision", self.precision, PRECISION)):
+        for key, val, allowed in (
+            ("noise", self.noise, NOISE),
+            ("weighting", self.weighting, WEIGHTING),
+            ("init", self.init, INIT),
+            ("precision", self.precision, PRECISION),
+        ):
             if val not in allowed:
-                extra = (" (learnt block weights are fitted after the fit, by bmmplace.model.calibration)"
-                         if key == "weighting" and val == "learnt" else "")
-                raise ConfigError(f"model.{key} must be one of {', '.join(allowed)}, not {val!r}{extra}",
-                                  hint=f"set model.{key} to {allowed[0]}")
+                extra = (
+                    " (learnt block weights are fitted after the fit, by bmmplace.model.calibration)"
+                    if key == "weighting" and val == "learnt"
+                    else ""
+                )
+                raise ConfigError(
+                    f"model.{key} must be one of {', '.join(allowed)}, not {val!r}{extra}",
+                    hint=f"set model.{key} to {allowed[0]}",
+                )
         self._check_own_params()
         if self.mean_prior_strength < 0:
             raise ConfigError("model.mean_prior_strength must be >= 0", hint="set model.mean_prior_strength to 0")
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
-            raise ConfigError(f"model.max_iter must be a positive integer, not {self.max_iter!r}",
-                              hint="e.g. model.max_iter 100")
+            raise ConfigError(
+                f"model.max_iter must be a positive integer, not {self.max_iter!r}", hint="e.g. model.max_iter 100"
+            )
         if not (isinstance(self.n_init, int) and self.n_init >= 1):
-            raise ConfigError(f"model.n_init must be a positive integer, not {self.n_init!r}",
-                              hint="e.g. model.n_init 1")
+            raise ConfigError(
+                f"model.n_init must be a positive integer, not {self.n_init!r}", hint="e.g. model.n_init 1"
+            )
         m = self.n_components
         if m == "views":
             return n_views
@@ -444,19 +508,25 @@ class MixtureBase:
             self._check_bic()
             return "bic"
         if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 1:
-            raise ConfigError(f"model.n_components must be a positive integer, views or bic, not {m!r}",
-                              hint="e.g. model.n_components views")
+            raise ConfigError(
+                f"model.n_components must be a positive integer, views or bic, not {m!r}",
+                hint="e.g. model.n_components views",
+            )
         if m > n_views:
-            raise ConfigError(f"model.n_components = {m} exceeds the {n_views} reference views",
-                              hint="use at most one component per view (model.n_components views)")
+            raise ConfigError(
+                f"model.n_components = {m} exceeds the {n_views} reference views",
+                hint="use at most one component per view (model.n_components views)",
+            )
         return int(m)
 
     def _check_own_params(self) -> None:
         raise NotImplementedError
 
     def _check_bic(self) -> None:
-        raise ConfigError(f"model.n_components bic is a model selection for method em, not {self.method}",
-                          hint="give model.n_components a number or views")
+        raise ConfigError(
+            f"model.n_components bic is a model selection for method em, not {self.method}",
+            hint="give model.n_components a number or views",
+        )
 
     # ---------------------------------------------------------------- fitting
     def fit(self, X, blocks=None, *, initial_resp=None):
@@ -476,8 +546,15 @@ class MixtureBase:
         w_b = self._fit_block_weights(labels, of_feature, N)
         a, b = self._prior_from(feature_mean)
         dt = self._choose_dtype(N, n if M == "bic" else M)
-        setup = FitSetup(dtype=dt, fp=fp_b[of_feature], fn=fn_b[of_feature], w=w_b[of_feature],
-                         a=a, b=b, noisy=bool(np.any(fp_b > 0) or np.any(fn_b > 0)))
+        setup = FitSetup(
+            dtype=dt,
+            fp=fp_b[of_feature],
+            fn=fn_b[of_feature],
+            w=w_b[of_feature],
+            a=a,
+            b=b,
+            noisy=bool(np.any(fp_b > 0) or np.any(fn_b > 0)),
+        )
         rng = np.random.default_rng(self.random_state)
         chunks = Chunks(X.astype(dt), self.threads or os.cpu_count() or 1, with_transpose=True)
         selection = None
@@ -507,21 +584,25 @@ class MixtureBase:
         self.lower_bound_ = float(best["lb"])
         self.lower_bounds_ = np.asarray(best["lbs"], float)
         self.n_iter_ = int(best["n_iter"])
-        self.iter_times_ = np.asarray(best["times"], float)     # seconds per M-step + E-step
+        self.iter_times_ = np.asarray(best["times"], float)  # seconds per M-step + E-step
         self.converged_ = bool(best["converged"])
         self.counts_ = np.asarray(best["params"]["Nk"], float)
         self._set_components(best["params"], dt)
         self._ops = None
         if not self.converged_:
             last = abs(np.diff(self.lower_bounds_[-2:])).max() if len(self.lower_bounds_) > 1 else float("nan")
-            warnings.warn(f"the best of {starts} start(s) did not converge in {self.max_iter} iterations "
-                          f"(last change of the lower bound {last:.3g} > tol {self.tol}); "
-                          "raise model.max_iter or model.tol", ConvergenceWarning, stacklevel=2)
+            warnings.warn(
+                f"the best of {starts} start(s) did not converge in {self.max_iter} iterations "
+                f"(last change of the lower bound {last:.3g} > tol {self.tol}); "
+                "raise model.max_iter or model.tol",
+                ConvergenceWarning,
+                stacklevel=2,
+            )
         self._finish()
         return self
 
     def _select_n_components(self, X, chunks, rng, setup):
-        raise NotImplementedError        # only reached through _check_bic, which the subclass allows
+        raise NotImplementedError  # only reached through _check_bic, which the subclass allows
 
     def _finish(self) -> None:
         """After the fitted attributes are set (VB prunes here)."""
@@ -539,8 +620,10 @@ class MixtureBase:
         if self.init == "auto":
             return "views" if M == n else "kmeans++"
         if self.init == "views" and M != n:
-            raise ConfigError(f"model.init views needs one component per view (M = {n}), got M = {M}",
-                              hint="set model.n_components to views, or model.init to kmeans++")
+            raise ConfigError(
+                f"model.init views needs one component per view (M = {n}), got M = {M}",
+                hint="set model.n_components to views, or model.init to kmeans++",
+            )
         return self.init
 
     def _noise_rates(self, X, labels, ids):
@@ -556,13 +639,17 @@ class MixtureBase:
             fp0 = self._per_block(self.false_positive, "false_positive", labels)
             fp, fn = estimate_noise(X, ids, nb, false_positive=1.0)
             fp = np.minimum(fp, fp0)
-            fp = np.minimum(fp, np.maximum(1.0 - fn - 1e-3, 1e-6))   # keep fp + fn < 1
+            fp = np.minimum(fp, np.maximum(1.0 - fn - 1e-3, 1e-6))  # keep fp + fn < 1
         if np.any(fp < 0) or np.any(fn < 0) or np.any(fp + fn >= 1):
-            raise ConfigError(f"noise rates must be >= 0 with false_positive + false_negative < 1 "
-                              f"(got fp={fp.tolist()}, fn={fn.tolist()})",
-                              hint="e.g. model.false_negative 0.8 and model.false_positive 0.001")
-        log.info("noise channel per block: %s", ", ".join(
-            f"{lab}: fp={a:.4g} fn={b:.3g}" for lab, a, b in zip(labels, fp, fn)))
+            raise ConfigError(
+                f"noise rates must be >= 0 with false_positive + false_negative < 1 "
+                f"(got fp={fp.tolist()}, fn={fn.tolist()})",
+                hint="e.g. model.false_negative 0.8 and model.false_positive 0.001",
+            )
+        log.info(
+            "noise channel per block: %s",
+            ", ".join(f"{lab}: fp={a:.4g} fn={b:.3g}" for lab, a, b in zip(labels, fp, fn)),
+        )
         return fp, fn
 
     @staticmethod
@@ -571,14 +658,15 @@ class MixtureBase:
         if isinstance(value, dict):
             missing = [lab for lab in labels if lab not in value]
             if missing:
-                raise ConfigError(f"model.{key} gives no rate for block(s) {', '.join(missing)}",
-                                  hint=f"give a number, or a rate for every block: {list(labels)}")
+                raise ConfigError(
+                    f"model.{key} gives no rate for block(s) {', '.join(missing)}",
+                    hint=f"give a number, or a rate for every block: {list(labels)}",
+                )
             return np.array([float(value[lab]) for lab in labels])
         try:
             return np.full(nb, float(value))
         except (TypeError, ValueError) as err:
-            raise ConfigError(f"model.{key} must be a number, not {value!r}",
-                              hint=f"e.g. model.{key} 0.001") from err
+            raise ConfigError(f"model.{key} must be a number, not {value!r}", hint=f"e.g. model.{key} 0.001") from err
 
     def _fit_block_weights(self, labels, ids, N):
         nb = labels.size
@@ -604,8 +692,10 @@ class MixtureBase:
         if initial_resp is not None:
             R = np.asarray(initial_resp, dtype=setup.dtype)
             if R.shape != (n, M):
-                raise DataError(f"initial_resp has shape {R.shape}, expected {(n, M)}",
-                                hint="give one row per view and one column per component")
+                raise DataError(
+                    f"initial_resp has shape {R.shape}, expected {(n, M)}",
+                    hint="give one row per view and one column per component",
+                )
         else:
             R = start_responsibilities(X, M, rng, self._init_kind(M, n), setup.dtype)
         Rs = np.array_split(R, chunks.n_threads) if chunks.n_threads > 1 else [R]
@@ -627,8 +717,7 @@ class MixtureBase:
             if len(lbs) > 1 and abs(lbs[-1] - lbs[-2]) < self.tol:
                 converged = True
                 break
-        return {"params": params, "lb": lbs[-1], "lbs": lbs, "n_iter": it, "converged": converged,
-                "times": times}
+        return {"params": params, "lb": lbs[-1], "lbs": lbs, "n_iter": it, "converged": converged, "times": times}
 
     def _e_stats(self, chunks, ops, n):
         """E-step over all blocks: (bound per view, the next M-step's statistics).
@@ -640,6 +729,7 @@ class MixtureBase:
         def job(Xc, XTc):
             R, ln = e_step_block(Xc, D, offset)
             return ln.sum(), stats_block(XTc, R, self.resp_truncate)
+
         out = chunks.map(job, chunks.blocks, chunks.T)
         ll = float(sum(o[0] for o in out))
         stats = add_stats([o[1] for o in out])
@@ -670,8 +760,10 @@ class MixtureBase:
 
     def _check_fitted(self):
         if not hasattr(self, "_theta_t"):
-            raise NotFittedError(f"this {type(self).__name__} is not fitted yet",
-                                 hint="call fit(X) first, or load a fitted model with from_arrays")
+            raise NotFittedError(
+                f"this {type(self).__name__} is not fitted yet",
+                hint="call fit(X) first, or load a fitted model with from_arrays",
+            )
 
     def prior(self) -> tuple[np.ndarray, np.ndarray]:
         """The fitted model's per-feature Beta prior (a_d, b_d), mean smoothing included."""
@@ -681,8 +773,11 @@ class MixtureBase:
     def _block_weight_per_feature(self, block_weights) -> np.ndarray:
         w = self.block_weights_ if block_weights is None else np.asarray(block_weights, float)
         if w.shape != self.block_labels_.shape:
-            raise DataError(f"block_weights has shape {w.shape}, but the model has {self.block_labels_.size} "
-                            f"block(s) {list(self.block_labels_)}", hint="give one weight per block, in model order")
+            raise DataError(
+                f"block_weights has shape {w.shape}, but the model has {self.block_labels_.size} "
+                f"block(s) {list(self.block_labels_)}",
+                hint="give one weight per block, in model order",
+            )
         return w[self.block_of_feature_]
 
     @property
@@ -714,7 +809,7 @@ class MixtureBase:
         out = np.empty((X.shape[0], D.shape[1]))
         step = 4096
         for s in range(0, X.shape[0], step):
-            out[s:s + step] = X[s:s + step] @ D
+            out[s : s + step] = X[s : s + step] @ D
         out += off if mixing else c
         return out
 
@@ -724,8 +819,10 @@ class MixtureBase:
         X = as_binary_csr(X, n_features=self.n_features_in_)
         th = np.asarray(theta, dtype=self._theta_t.dtype)
         if th.ndim != 2 or th.shape[0] != self.n_features_in_:
-            raise DataError(f"theta must be (features × k) with {self.n_features_in_} features, got {th.shape}",
-                            hint="give one column per hypothesis")
+            raise DataError(
+                f"theta must be (features × k) with {self.n_features_in_} features, got {th.shape}",
+                hint="give one column per hypothesis",
+            )
         D, c = self._operands_for(th, block_weights)
         return np.asarray(X @ D, dtype=np.float64) + c
 
@@ -740,7 +837,7 @@ class MixtureBase:
         a, b = self.prior()
         nj = float(np.median(self.counts_))
         fp, fn = self.block_fp_[self.block_of_feature_], self.block_fn_[self.block_of_feature_]
-        th = self._point_estimate(0.0, nj, a, b)          # the first M-step: no bit observed
+        th = self._point_estimate(0.0, nj, a, b)  # the first M-step: no bit observed
         if self._noisy:
             for _ in range(max(int(self.n_iter_), 1) - 1):
                 p = fp + th * (1 - fp - fn)
@@ -764,9 +861,23 @@ class MixtureBase:
         return float(np.mean(self.score_samples(X, block_weights)))
 
     # ---------------------------------------------------------------- persistence
-    _FITTED = ("theta", "weights", "counts", "feature_mean", "block_labels", "block_of_feature", "block_fp",
-               "block_fn", "block_weights", "lower_bounds", "lower_bound", "n_iter", "converged", "n_views",
-               "per_view")
+    _FITTED = (
+        "theta",
+        "weights",
+        "counts",
+        "feature_mean",
+        "block_labels",
+        "block_of_feature",
+        "block_fp",
+        "block_fn",
+        "block_weights",
+        "lower_bounds",
+        "lower_bound",
+        "n_iter",
+        "converged",
+        "n_views",
+        "per_view",
+    )
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Everything needed to restore the fitted model, as HDF5-storable arrays and scalars."""
@@ -778,16 +889,21 @@ class MixtureBase:
             "feature_mean": np.asarray(self.feature_mean_, float),
             "block_labels": np.asarray(self.block_labels_, dtype=str),
             "block_of_feature": np.asarray(self.block_of_feature_, np.int32),
-            "block_fp": self.block_fp_, "block_fn": self.block_fn_,
+            "block_fp": self.block_fp_,
+            "block_fn": self.block_fn_,
             "block_weights": np.asarray(self.block_weights_, float),
             "lower_bounds": np.asarray(self.lower_bounds_, float),
-            "lower_bound": np.float64(self.lower_bound_), "n_iter": np.int64(self.n_iter_),
-            "converged": np.bool_(self.converged_), "n_views": np.int64(self.n_views_),
+            "lower_bound": np.float64(self.lower_bound_),
+            "n_iter": np.int64(self.n_iter_),
+            "converged": np.bool_(self.converged_),
+            "n_views": np.int64(self.n_views_),
             "per_view": np.bool_(self.per_view_),
-            "method": np.str_(self.method), "noise": np.str_(self.noise),
+            "method": np.str_(self.method),
+            "noise": np.str_(self.noise),
             "weighting": np.str_(self.weighting),
             "mean_prior_strength": np.float64(self.mean_prior_strength),
-            "max_iter": np.int64(self.max_iter), "tol": np.float64(self.tol),
+            "max_iter": np.int64(self.max_iter),
+            "tol": np.float64(self.tol),
             "resp_truncate": np.float64(self.resp_truncate),
         }
         for key in self._own_arrays:
@@ -800,8 +916,10 @@ class MixtureBase:
         need = cls._FITTED + ("method", "noise", "weighting", "mean_prior_strength") + cls._own_arrays
         missing = [k for k in need if k not in arrays]
         if missing:
-            raise DataError(f"model arrays lack {', '.join(missing)}",
-                            hint="the model file is incomplete or from an older version; rerun train-em")
+            raise DataError(
+                f"model arrays lack {', '.join(missing)}",
+                hint="the model file is incomplete or from an older version; rerun train-em",
+            )
         g = {k: np.asarray(v) for k, v in arrays.items()}
 
         def s(k):
@@ -809,10 +927,16 @@ class MixtureBase:
             # HDF5 string scalars come back as one-element arrays of bytes or str.
             v = v.item() if v.ndim == 0 or (v.dtype.kind in "OSU" and v.size == 1) else v
             return v.decode() if isinstance(v, bytes) else v
+
         own = {k: tuple(np.asarray(g[k], float)) for k in cls._own_arrays}
         opt = {k: t(s(k)) for k, t in (("max_iter", int), ("tol", float), ("resp_truncate", float)) if k in g}
-        m = cls(noise=str(s("noise")), weighting=str(s("weighting")),
-                mean_prior_strength=float(s("mean_prior_strength")), **opt, **own)
+        m = cls(
+            noise=str(s("noise")),
+            weighting=str(s("weighting")),
+            mean_prior_strength=float(s("mean_prior_strength")),
+            **opt,
+            **own,
+        )
         theta_t = np.ascontiguousarray(np.asarray(g["theta"]).T)
         if theta_t.dtype not in (np.float32, np.float64):
             theta_t = theta_t.astype(np.float32)
@@ -835,6 +959,8 @@ class MixtureBase:
         m.per_view_ = bool(s("per_view"))
         m.n_components = "views" if m.per_view_ else int(m.weights_.size)
         if m.block_of_feature_.size != m.n_features_in_ or m.counts_.shape != m.weights_.shape:
-            raise DataError("model arrays disagree: theta, block_of_feature, weights and counts do not fit together",
-                            hint="the model file is corrupt; rerun train-em")
+            raise DataError(
+                "model arrays disagree: theta, block_of_feature, weights and counts do not fit together",
+                hint="the model file is corrupt; rerun train-em",
+            )
         return m

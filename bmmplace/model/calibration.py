@@ -26,6 +26,7 @@ the reference counts as true — else the views within ``learn_window`` of k in 
 
 This module sits above both the model and ``posterior`` and uses only their public names.
 """
+
 from __future__ import annotations
 
 import logging
@@ -76,12 +77,15 @@ class ReferenceTruth:
         if place_poses is not None:
             P = np.asarray(place_poses, dtype=np.float64)
             if P.ndim != 2 or P.shape[0] != n or P.shape[1] < 2:
-                raise DataError(f"place_poses must be (places × 3) for the {n} reference places, got {P.shape}",
-                                hint="give one x, y, theta row per reference view")
+                raise DataError(
+                    f"place_poses must be (places × 3) for the {n} reference places, got {P.shape}",
+                    hint="give one x, y, theta row per reference view",
+                )
             if np.isfinite(P[:, :2]).all():
                 if radius_m is None or not radius_m > 0:
-                    raise ConfigError(f"true places by pose need a positive radius, not {radius_m!r}",
-                                      hint="set evaluate.radius_m")
+                    raise ConfigError(
+                        f"true places by pose need a positive radius, not {radius_m!r}", hint="set evaluate.radius_m"
+                    )
                 self.xy = P[:, :2]
                 self.radius = float(radius_m)
         self.source = "poses" if self.xy is not None else "window"
@@ -115,31 +119,45 @@ class ReferenceTruth:
 @dataclass
 class Calibration:
     """Block weights, temperature and new-place model of a fitted mixture (see module docs)."""
+
     block_weights: np.ndarray
     temperature: float = 1.0
     new_place_scale: float = 1.0
     new_place_offset: float = 0.0
-    truth: str = "none"                       # how true places were decided: poses | window | none
-    learnt_objective: float = float("nan")    # learnt weights: mean log mass on true places
-    learnt_objective_equal: float = float("nan")   # the same with equal weights
+    truth: str = "none"  # how true places were decided: poses | window | none
+    learnt_objective: float = float("nan")  # learnt weights: mean log mass on true places
+    learnt_objective_equal: float = float("nan")  # the same with equal weights
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def identity(cls, model) -> "Calibration":
+    def identity(cls, model) -> Calibration:
         """No calibration: the fit's block weights, τ = 1 and the plain Bayes ratio for p_new."""
         return cls(block_weights=np.asarray(model.block_weights_, float).copy())
 
     @classmethod
-    def fit(cls, model, X, *, learn_weights: bool = False, learn_window: int = 2, learn_max_views: int = 400,
-            temperature: str = "none", place_poses=None, radius_m=None, seed=None) -> "Calibration":
+    def fit(
+        cls,
+        model,
+        X,
+        *,
+        learn_weights: bool = False,
+        learn_window: int = 2,
+        learn_max_views: int = 400,
+        temperature: str = "none",
+        place_poses=None,
+        radius_m=None,
+        seed=None,
+    ) -> Calibration:
         """Calibrate ``model`` on its reference views ``X`` (places × features, sequence order).
 
         ``place_poses`` (places × 3) with ``radius_m`` decide the true places when given and
         finite, else ``learn_window``.  ``seed`` draws the ``learn_max_views`` pseudo-queries.
         """
         if temperature not in TEMPERATURES:
-            raise ConfigError(f"model.temperature must be one of {', '.join(TEMPERATURES)}, not {temperature!r}",
-                              hint="set model.temperature to none")
+            raise ConfigError(
+                f"model.temperature must be one of {', '.join(TEMPERATURES)}, not {temperature!r}",
+                hint="set model.temperature to none",
+            )
         n = X.shape[0]
         truth = ReferenceTruth(n, window=learn_window, place_poses=place_poses, radius_m=radius_m)
         cal = cls.identity(model)
@@ -211,12 +229,11 @@ class Calibration:
                 return -val
             return -val, -g * wv
 
-        bounds = [(np.log(2.0 ** -6), np.log(2.0 ** 4))] * nb
+        bounds = [(np.log(2.0**-6), np.log(2.0**4))] * nb
         u0 = np.zeros(nb)
         base = -objective(u0)[0] if one else -objective(u0)
         with np.errstate(under="ignore", invalid="ignore"):
-            res = minimize(objective, u0, jac=one, method="L-BFGS-B", bounds=bounds,
-                           options={"maxiter": 100})
+            res = minimize(objective, u0, jac=one, method="L-BFGS-B", bounds=bounds, options={"maxiter": 100})
         wv = np.exp(res.x)
         best = float(-res.fun)
         if not np.isfinite(best) or best < base:
@@ -224,17 +241,23 @@ class Calibration:
         self.block_weights = wv
         self.learnt_objective = best
         self.learnt_objective_equal = base
-        log.info("learnt block weights in %.2f s (true places by %s): %s (objective %.4f, equal weights %.4f)",
-                 time.perf_counter() - t0, truth.source,
-                 ", ".join(f"{lab}={w:.3g}" for lab, w in zip(model.block_labels_, wv)), best, base)
+        log.info(
+            "learnt block weights in %.2f s (true places by %s): %s (objective %.4f, equal weights %.4f)",
+            time.perf_counter() - t0,
+            truth.source,
+            ", ".join(f"{lab}={w:.3g}" for lab, w in zip(model.block_labels_, wv)),
+            best,
+            base,
+        )
 
     def _fit_new_place(self, model, X, idx, truth: ReferenceTruth):
         """Scale and offset of p_new's log-likelihood ratio (module docs); returns the
         pseudo-queries' place scores (len(idx) × n) for the temperature."""
         n = X.shape[0]
         Xs = X[idx]
-        S = place_log_scores(model.log_likelihood(Xs, self.block_weights),
-                             sparse_z(model.predict_proba(X, self.block_weights), 1e-10))
+        S = place_log_scores(
+            model.log_likelihood(Xs, self.block_weights), sparse_z(model.predict_proba(X, self.block_weights), 1e-10)
+        )
         far = truth.unrelated_places(idx)
         if far is None:
             return S
@@ -248,8 +271,10 @@ class Calibration:
             lref = logsumexp_rows(np.where(mask, S, -np.inf), axis=1) - np.log(np.maximum(cnt, 1))
             d.append((bg - lref)[ok])
         if d[0].size == 0 or d[1].size == 0:
-            log.warning("p_new calibration: no %s pseudo-queries; p_new keeps the plain Bayes ratio",
-                        "seen" if d[0].size == 0 else "new")
+            log.warning(
+                "p_new calibration: no %s pseudo-queries; p_new keeps the plain Bayes ratio",
+                "seen" if d[0].size == 0 else "new",
+            )
             return S
         x = np.concatenate(d)
         y = np.concatenate([np.zeros(d[0].size), np.ones(d[1].size)])
@@ -262,12 +287,18 @@ class Calibration:
             ll = y * z - np.logaddexp(0, z)
             g = y - 1 / (1 + np.exp(-z))
             return -float(np.sum(wt * ll)), -np.array([np.sum(wt * g * xs), np.sum(wt * g)])
+
         res = minimize(nll, np.zeros(2), jac=True, method="L-BFGS-B", bounds=[(0.0, 50.0), (-50.0, 50.0)])
         a = float(res.x[0]) / sd
         self.new_place_scale = a
         self.new_place_offset = float(res.x[1]) - a * float(np.mean(x))
-        log.info("p_new calibration: scale %.4g, offset %.4g (on %d seen and %d new pseudo-queries)",
-                 self.new_place_scale, self.new_place_offset, d[0].size, d[1].size)
+        log.info(
+            "p_new calibration: scale %.4g, offset %.4g (on %d seen and %d new pseudo-queries)",
+            self.new_place_scale,
+            self.new_place_offset,
+            d[0].size,
+            d[1].size,
+        )
         return S
 
     def _fit_temperature(self, S, idx, truth: ReferenceTruth) -> None:
@@ -280,23 +311,33 @@ class Calibration:
         best = np.argmax(P, axis=1)
         y = target[rows][np.arange(best.size), best]
         if y.size == 0 or y.all() or not y.any():
-            log.info("temperature: the %d leave-one-out matches are all %s; τ stays 1", y.size,
-                     "right" if y.size and y.all() else "wrong")
+            log.info(
+                "temperature: the %d leave-one-out matches are all %s; τ stays 1",
+                y.size,
+                "right" if y.size and y.all() else "wrong",
+            )
             return
-        gap = P - P[np.arange(best.size), best][:, None]          # ≤ 0, -inf for k itself
+        gap = P - P[np.arange(best.size), best][:, None]  # ≤ 0, -inf for k itself
 
         def loss(u):
             g = gap / np.exp(u)
-            log_conf = -logsumexp_rows(g, axis=1)                   # log P_best
+            log_conf = -logsumexp_rows(g, axis=1)  # log P_best
             log_wrong = np.log(-np.expm1(np.minimum(log_conf, -1e-300)))
             return -float(np.mean(np.where(y, log_conf, log_wrong)))
+
         with np.errstate(under="ignore", divide="ignore"):
             res = minimize_scalar(loss, bounds=(np.log(1e-3), np.log(1e4)), method="bounded")
             before = loss(0.0)
         if res.fun < before:
             self.temperature = float(np.exp(res.x))
-        log.info("temperature %.4g (log loss of the best match %.4f, %.4f at τ = 1; %d of %d right)",
-                 self.temperature, min(res.fun, before), before, int(y.sum()), y.size)
+        log.info(
+            "temperature %.4g (log loss of the best match %.4f, %.4f at τ = 1; %d of %d right)",
+            self.temperature,
+            min(res.fun, before),
+            before,
+            int(y.sum()),
+            y.size,
+        )
 
     # ------------------------------------------------------------------ use
     def responsibilities(self, model, X) -> np.ndarray:
@@ -311,8 +352,16 @@ class Calibration:
     def match(self, model, Z_ref, X_query, match_cfg: dict, *, query_order=None, progress: bool = False) -> dict:
         """Eq. 4 under this calibration (``posterior.match_views``) plus ``p_new`` (n_q,)."""
         cfg = match_settings(match_cfg)
-        out = match_views(model, Z_ref, X_query, cfg, block_weights=self.block_weights,
-                          temperature=self.temperature, query_order=query_order, progress=progress)
+        out = match_views(
+            model,
+            Z_ref,
+            X_query,
+            cfg,
+            block_weights=self.block_weights,
+            temperature=self.temperature,
+            query_order=query_order,
+            progress=progress,
+        )
         nq = out["log_posterior"].shape[0]
         pn = float(cfg["new_place_prior"])
         if pn <= 0:
@@ -320,26 +369,30 @@ class Calibration:
             return out
         bg = self.new_place_log_likelihood(model, X_query)
         logit = self.new_place_scale * (bg - out["log_evidence"]) + self.new_place_offset + np.log(pn) - np.log1p(-pn)
-        out["p_new"] = 0.5 * (1 + np.tanh(0.5 * np.clip(logit, -700, 700)))   # stable sigmoid
+        out["p_new"] = 0.5 * (1 + np.tanh(0.5 * np.clip(logit, -700, 700)))  # stable sigmoid
         return out
 
     # ------------------------------------------------------------------ persistence
     def to_arrays(self) -> dict[str, np.ndarray]:
-        return {"block_weights": np.asarray(self.block_weights, float),
-                "temperature": np.float64(self.temperature),
-                "new_place_scale": np.float64(self.new_place_scale),
-                "new_place_offset": np.float64(self.new_place_offset),
-                "truth": np.str_(self.truth),
-                "learnt_objective": np.float64(self.learnt_objective),
-                "learnt_objective_equal": np.float64(self.learnt_objective_equal)}
+        return {
+            "block_weights": np.asarray(self.block_weights, float),
+            "temperature": np.float64(self.temperature),
+            "new_place_scale": np.float64(self.new_place_scale),
+            "new_place_offset": np.float64(self.new_place_offset),
+            "truth": np.str_(self.truth),
+            "learnt_objective": np.float64(self.learnt_objective),
+            "learnt_objective_equal": np.float64(self.learnt_objective_equal),
+        }
 
     @classmethod
-    def from_arrays(cls, arrays: dict) -> "Calibration":
+    def from_arrays(cls, arrays: dict) -> Calibration:
         need = ("block_weights", "temperature", "new_place_scale", "new_place_offset")
         missing = [k for k in need if k not in arrays]
         if missing:
-            raise DataError(f"calibration arrays lack {', '.join(missing)}",
-                            hint="the model file is incomplete or from an older version; rerun train-em")
+            raise DataError(
+                f"calibration arrays lack {', '.join(missing)}",
+                hint="the model file is incomplete or from an older version; rerun train-em",
+            )
         g = {k: np.asarray(v) for k, v in arrays.items()}
 
         def scalar(k, default):
@@ -347,8 +400,13 @@ class Calibration:
                 return default
             v = g[k].item() if g[k].size == 1 else g[k]
             return v.decode() if isinstance(v, bytes) else v
-        return cls(block_weights=np.asarray(g["block_weights"], float), temperature=float(scalar("temperature", 1.0)),
-                   new_place_scale=float(scalar("new_place_scale", 1.0)),
-                   new_place_offset=float(scalar("new_place_offset", 0.0)), truth=str(scalar("truth", "none")),
-                   learnt_objective=float(scalar("learnt_objective", np.nan)),
-                   learnt_objective_equal=float(scalar("learnt_objective_equal", np.nan)))
+
+        return cls(
+            block_weights=np.asarray(g["block_weights"], float),
+            temperature=float(scalar("temperature", 1.0)),
+            new_place_scale=float(scalar("new_place_scale", 1.0)),
+            new_place_offset=float(scalar("new_place_offset", 0.0)),
+            truth=str(scalar("truth", "none")),
+            learnt_objective=float(scalar("learnt_objective", np.nan)),
+            learnt_objective_equal=float(scalar("learnt_objective_equal", np.nan)),
+        )

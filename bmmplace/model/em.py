@@ -15,6 +15,7 @@ The M-step and the next E-step's operands (D, c, the log prior) are one cache-bl
 holds a plain float64 reference to check it against.  ``n_components="bic"`` fits every M on
 a grid and keeps the lowest BIC.
 """
+
 from __future__ import annotations
 
 import logging
@@ -36,20 +37,21 @@ __all__ = ["EMMixture", "EMRowConstants", "em_rows"]
 class EMRowConstants:
     """The per-feature (N,) and per-component (M,) constants of one fused EM pass, in Θ's dtype
     unless noted."""
-    noisy: bool               # the channel is not the identity
-    unit_w: bool              # every block weight is 1
-    symmetric: bool           # a_d = b_d: the log prior takes one logarithm
-    fp: np.ndarray            # channel false-positive rate
-    fn: np.ndarray            # channel false-negative rate
-    keep: np.ndarray          # 1 − fp − fn
-    one_m_fn: np.ndarray      # 1 − fn
-    am1: np.ndarray           # a_d − 1
-    w: np.ndarray             # block weight per feature
-    w64: np.ndarray           # the same in float64
-    pa: np.ndarray            # (a_d − 1)·w_d, float64: the log prior's weight on log θ
-    pb: np.ndarray            # (b_d − 1)·w_d, float64: on log(1 − θ)
-    Nk: np.ndarray            # N_j, expected views per component (M,)
-    invden: np.ndarray        # 1 / (N_j + a + b + s − 2) (M,)
+
+    noisy: bool  # the channel is not the identity
+    unit_w: bool  # every block weight is 1
+    symmetric: bool  # a_d = b_d: the log prior takes one logarithm
+    fp: np.ndarray  # channel false-positive rate
+    fn: np.ndarray  # channel false-negative rate
+    keep: np.ndarray  # 1 − fp − fn
+    one_m_fn: np.ndarray  # 1 − fn
+    am1: np.ndarray  # a_d − 1
+    w: np.ndarray  # block weight per feature
+    w64: np.ndarray  # the same in float64
+    pa: np.ndarray  # (a_d − 1)·w_d, float64: the log prior's weight on log θ
+    pb: np.ndarray  # (b_d − 1)·w_d, float64: on log(1 − θ)
+    Nk: np.ndarray  # N_j, expected views per component (M,)
+    invden: np.ndarray  # 1 / (N_j + a + b + s − 2) (M,)
 
 
 def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
@@ -73,12 +75,12 @@ def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
             old = th_prev[r:e]
             fnb = co.fn[r:e, None]
             p1 = old * co.keep[r:e, None]
-            p1 += co.fp[r:e, None]                    # p = P(x=1 | θ)
+            p1 += co.fp[r:e, None]  # p = P(x=1 | θ)
             r1 = old * co.one_m_fn[r:e, None]
-            r1 /= p1                                  # r1 = P(t=1 | x=1)
+            r1 /= p1  # r1 = P(t=1 | x=1)
             np.subtract(1, p1, out=p1)
             r0 = np.multiply(old, fnb, out=th)
-            r0 /= p1                                  # r0 = P(t=1 | x=0)
+            r0 /= p1  # r0 = P(t=1 | x=0)
             r1 -= r0
             r1 *= Sb
             r0 *= Nk
@@ -150,23 +152,28 @@ class EMMixture(MixtureBase):
     def _check_own_params(self):
         a, b = self.beta_prior
         if not (a > 0 and b > 0):
-            raise ConfigError(f"model.beta_prior must be two positive numbers, not {self.beta_prior!r}",
-                              hint="e.g. model.beta_prior [1.01, 1.01]")
+            raise ConfigError(
+                f"model.beta_prior must be two positive numbers, not {self.beta_prior!r}",
+                hint="e.g. model.beta_prior [1.01, 1.01]",
+            )
         if a < 1 or b < 1:
-            raise ConfigError("model.beta_prior below 1 has no MAP estimate for EM",
-                              hint="use a, b >= 1 with method em, or method vb")
+            raise ConfigError(
+                "model.beta_prior below 1 has no MAP estimate for EM", hint="use a, b >= 1 with method em, or method vb"
+            )
 
     def _check_bic(self):
         lo, hi = self.bic_range
         if not (1 <= lo <= hi):
-            raise ConfigError(f"model.bic_range must be [low, high] with 1 <= low <= high, not {self.bic_range}",
-                              hint="e.g. model.bic_range [2, 64]")
+            raise ConfigError(
+                f"model.bic_range must be [low, high] with 1 <= low <= high, not {self.bic_range}",
+                hint="e.g. model.bic_range [2, 64]",
+            )
 
     def _beta_prior(self):
         return self.beta_prior
 
     def _point_estimate(self, T, n_j, a, b):
-        return (T + a - 1) / (n_j + a + b - 2)          # the MAP
+        return (T + a - 1) / (n_j + a + b - 2)  # the MAP
 
     def _new_state(self, N, M, setup):
         return _Buffers(N, M, setup.dtype)
@@ -189,15 +196,25 @@ class EMMixture(MixtureBase):
         # a_d + b_d = a + b + s for every feature: the denominator is per component.
         den = np.maximum(Nk + a0 + b0 + self.mean_prior_strength - 2, 1e-12)
         co = EMRowConstants(
-            noisy=setup.noisy, unit_w=bool(np.all(w == 1.0)), symmetric=bool(np.array_equal(a, b)),
-            fp=fp.astype(dt), fn=fn.astype(dt), keep=(1.0 - fp - fn).astype(dt), one_m_fn=(1.0 - fn).astype(dt),
-            am1=(a - 1).astype(dt), w=w.astype(dt), w64=w, pa=(a - 1) * w, pb=(b - 1) * w,
-            Nk=Nk.astype(dt), invden=(1.0 / den).astype(dt))
+            noisy=setup.noisy,
+            unit_w=bool(np.all(w == 1.0)),
+            symmetric=bool(np.array_equal(a, b)),
+            fp=fp.astype(dt),
+            fn=fn.astype(dt),
+            keep=(1.0 - fp - fn).astype(dt),
+            one_m_fn=(1.0 - fn).astype(dt),
+            am1=(a - 1).astype(dt),
+            w=w.astype(dt),
+            w64=w,
+            pa=(a - 1) * w,
+            pb=(b - 1) * w,
+            Nk=Nk.astype(dt),
+            invden=(1.0 / den).astype(dt),
+        )
         if sp.issparse(S):
             S = S.tocsr()
         edges = np.linspace(0, N, chunks.n_threads + 1).astype(np.int64)
-        parts = chunks.map(lambda lo, hi: em_rows(lo, hi, S, th_prev, th_out, state.D, co),
-                           edges[:-1], edges[1:])
+        parts = chunks.map(lambda lo, hi: em_rows(lo, hi, S, th_prev, th_out, state.D, co), edges[:-1], edges[1:])
         c = sum(p[0] for p in parts)
         extra = float(sum(p[1] for p in parts))
         wk = Nk + 10 * np.finfo(float).eps
@@ -222,7 +239,7 @@ class EMMixture(MixtureBase):
         vals = []
         for m in grid:
             res = self._fit_one(X, chunks, m, rng, None, setup)
-            ll = res["lb"] * n     # the MAP bound ≈ log-likelihood for a weak prior
+            ll = res["lb"] * n  # the MAP bound ≈ log-likelihood for a weak prior
             vals.append(-2 * ll + (m * N + m - 1) * math.log(n))
             log.info("BIC M=%d: %.1f", m, vals[-1])
         return int(grid[int(np.argmin(vals))]), (np.asarray(grid), np.asarray(vals))

@@ -7,6 +7,7 @@ method — ``em.EMMixture`` (MAP-EM, eqs. 1-3) or ``vb.VBMixture`` (variational 
 ``predict_proba``, ``log_likelihood(X, block_weights=…)``, ``prior()``, ``score_samples``,
 ``predict``, ``score``, ``to_arrays``.  See ``base`` for the model and what goes beyond the paper.
 """
+
 from __future__ import annotations
 
 import inspect
@@ -57,11 +58,14 @@ class BernoulliMixture:
         everything = set().union(*(_params(k) for k in ESTIMATORS.values())) - {"random_state", "verbose"}
         unknown = sorted(set(c) - everything)
         if unknown:
-            raise ConfigError(f"unknown key(s) in the model section: {', '.join(unknown)}",
-                              hint=f"known keys: {', '.join(sorted(everything | {'method'}))}")
+            raise ConfigError(
+                f"unknown key(s) in the model section: {', '.join(unknown)}",
+                hint=f"known keys: {', '.join(sorted(everything | {'method'}))}",
+            )
         own = _params(cls)
-        kw = {k: (tuple(v) if k in ("beta_prior", "vb_beta_prior", "bic_range") else v)
-              for k, v in c.items() if k in own}
+        kw = {
+            k: (tuple(v) if k in ("beta_prior", "vb_beta_prior", "bic_range") else v) for k, v in c.items() if k in own
+        }
         n_comp = kw.pop("n_components", "views")
         return cls(n_comp, random_state=seed, **kw)
 
@@ -74,6 +78,8 @@ class BernoulliMixture:
         method = method.item() if method.size == 1 else method
         method = method.decode() if isinstance(method, bytes) else str(method)
         if method not in ESTIMATORS:
-            raise DataError(f"model arrays name an unknown method {method!r}",
-                            hint="the model file is from another tool; rerun train-em")
+            raise DataError(
+                f"model arrays name an unknown method {method!r}",
+                hint="the model file is from another tool; rerun train-em",
+            )
         return ESTIMATORS[method].from_arrays(arrays)

@@ -14,6 +14,7 @@ confidence ``p_new`` — lives in ``calibration``, which calls ``match_views`` w
 weights and temperature; ``match_views`` returns the evidence log Σ_i P(V=i) Σ_j z_ij α_j P(x|Θ_j)
 that the new-place model compares against.
 """
+
 from __future__ import annotations
 
 import logging
@@ -46,21 +47,26 @@ def sparse_z(Z, z_floor: float) -> sp.csr_matrix:
     else:
         Zd = np.asarray(Z, dtype=np.float64)
         if Zd.ndim != 2:
-            raise DataError(f"Z_ref must be 2-D (places × components), got shape {Zd.shape}",
-                            hint="pass the model's responsibilities of the reference views")
+            raise DataError(
+                f"Z_ref must be 2-D (places × components), got shape {Zd.shape}",
+                hint="pass the model's responsibilities of the reference views",
+            )
         keep = Zd > z_floor
         keep[np.arange(Zd.shape[0]), np.argmax(Zd, axis=1)] = True
         r, c = np.nonzero(keep)
         Zs = sp.csr_matrix((Zd[r, c], (r, c)), shape=Zd.shape)
     if Zs.nnz and (np.any(Zs.data < 0) or not np.all(np.isfinite(Zs.data))):
-        raise DataError("Z_ref holds negative or non-finite responsibilities",
-                        hint="pass predict_proba() of the reference views")
+        raise DataError(
+            "Z_ref holds negative or non-finite responsibilities", hint="pass predict_proba() of the reference views"
+        )
     Zs.eliminate_zeros()
     Zs.sort_indices()
     if np.any(np.diff(Zs.indptr) == 0):
         bad = int(np.flatnonzero(np.diff(Zs.indptr) == 0)[0])
-        raise DataError(f"Z_ref row {bad} is all zeros: that place belongs to no component",
-                        hint="pass predict_proba() of the reference views")
+        raise DataError(
+            f"Z_ref row {bad} is all zeros: that place belongs to no component",
+            hint="pass predict_proba() of the reference views",
+        )
     return Zs
 
 
@@ -74,8 +80,10 @@ def place_log_scores(Lc: np.ndarray, Z, *, z_floor: float = 1e-10, chunk_size: i
     Zs = Z if sp.issparse(Z) and Z.format == "csr" else sparse_z(Z, z_floor)
     nq, M = Lc.shape
     if Zs.shape[1] != M:
-        raise DataError(f"Z_ref has {Zs.shape[1]} components but the model has {M}",
-                        hint="use the responsibilities stored with this model")
+        raise DataError(
+            f"Z_ref has {Zs.shape[1]} components but the model has {M}",
+            hint="use the responsibilities stored with this model",
+        )
     K = Zs.shape[0]
     out = np.empty((nq, K))
     if Zs.nnz > 0.05 * K * M and K * M <= 50_000_000:
@@ -84,7 +92,7 @@ def place_log_scores(Lc: np.ndarray, Z, *, z_floor: float = 1e-10, chunk_size: i
         # underflow there are summed again in log space.
         ZT = np.ascontiguousarray(Zs.toarray().T)
         for s in range(0, nq, chunk_size):
-            blk = Lc[s:s + chunk_size]
+            blk = Lc[s : s + chunk_size]
             mx = blk.max(axis=1, keepdims=True)
             E = np.maximum(blk - mx, -700.0)
             np.exp(E, out=E)
@@ -93,10 +101,10 @@ def place_log_scores(Lc: np.ndarray, Z, *, z_floor: float = 1e-10, chunk_size: i
             with np.errstate(divide="ignore"):
                 np.log(V, out=V)
             V += mx
-            out[s:s + chunk_size] = V
+            out[s : s + chunk_size] = V
             cols = np.flatnonzero(low.any(axis=0))
             if cols.size:
-                out[s:s + chunk_size, cols] = _segment_lse(blk, Zs[cols])
+                out[s : s + chunk_size, cols] = _segment_lse(blk, Zs[cols])
         return out
     counts = np.diff(Zs.indptr)
     logz = np.log(Zs.data)
@@ -112,14 +120,14 @@ def place_log_scores(Lc: np.ndarray, Z, *, z_floor: float = 1e-10, chunk_size: i
     rows = max(1, min(chunk_size, (1 << 24) // max(1, sub.nnz if sub is not None else 1)))
     all_one = one.size == K
     for s in range(0, nq, rows):
-        blk = Lc[s:s + rows]
+        blk = Lc[s : s + rows]
         if all_one:
-            np.take(blk, cols1, axis=1, out=out[s:s + rows])
-            out[s:s + rows] += lz1
+            np.take(blk, cols1, axis=1, out=out[s : s + rows])
+            out[s : s + rows] += lz1
         elif one.size:
-            out[s:s + rows, one] = blk[:, cols1] + lz1
+            out[s : s + rows, one] = blk[:, cols1] + lz1
         if sub is not None:
-            out[s:s + rows, multi] = _segment_lse(blk, sub)
+            out[s : s + rows, multi] = _segment_lse(blk, sub)
     return out
 
 
@@ -140,15 +148,15 @@ def _log_normalise(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     step = 256
     with np.errstate(under="ignore"):
         for s in range(0, a.shape[0], step):
-            blk = a[s:s + step]
+            blk = a[s : s + step]
             mx = blk.max(axis=1, keepdims=True)
-            e = np.subtract(blk, mx, out=out[s:s + step])
+            e = np.subtract(blk, mx, out=out[s : s + step])
             # exp of a double below -708 takes a slow (subnormal) path: clip, nothing lost.
             np.maximum(e, -700.0, out=e)
             np.exp(e, out=e)
             ls = np.log(e.sum(axis=1)) + mx[:, 0]
-            np.subtract(blk, ls[:, None], out=out[s:s + step])
-            lse[s:s + step] = ls
+            np.subtract(blk, ls[:, None], out=out[s : s + step])
+            lse[s : s + step] = ls
     return out, lse
 
 
@@ -177,36 +185,53 @@ def match_settings(match_cfg: dict) -> dict:
     cfg = dict(MATCH_DEFAULTS)
     cfg.update({k: v for k, v in (match_cfg or {}).items() if v is not None or k == "prior_weights"})
     if cfg["prior"] not in ("uniform", "sequence", "file"):
-        raise ConfigError(f"match.prior must be uniform, sequence or file, not {cfg['prior']!r}",
-                          hint="set match.prior to uniform")
+        raise ConfigError(
+            f"match.prior must be uniform, sequence or file, not {cfg['prior']!r}", hint="set match.prior to uniform"
+        )
     if not (0.0 <= float(cfg["sequence_floor"]) <= 1.0):
-        raise ConfigError(f"match.sequence_floor must lie in [0, 1], not {cfg['sequence_floor']!r}",
-                          hint="e.g. match.sequence_floor 0.01")
+        raise ConfigError(
+            f"match.sequence_floor must lie in [0, 1], not {cfg['sequence_floor']!r}",
+            hint="e.g. match.sequence_floor 0.01",
+        )
     if int(cfg["sequence_window"]) < 0:
         raise ConfigError("match.sequence_window must be >= 0", hint="e.g. match.sequence_window 5")
     if not (0.0 <= float(cfg["new_place_prior"]) < 1.0):
-        raise ConfigError(f"match.new_place_prior must lie in [0, 1), not {cfg['new_place_prior']!r}",
-                          hint="e.g. match.new_place_prior 0.1")
+        raise ConfigError(
+            f"match.new_place_prior must lie in [0, 1), not {cfg['new_place_prior']!r}",
+            hint="e.g. match.new_place_prior 0.1",
+        )
     return cfg
 
 
 def _file_prior(weights, K: int) -> np.ndarray:
     if weights is None:
-        raise ConfigError("match.prior is file but no prior weights were given",
-                          hint="set match.prior_file to a CSV of one weight per reference place")
+        raise ConfigError(
+            "match.prior is file but no prior weights were given",
+            hint="set match.prior_file to a CSV of one weight per reference place",
+        )
     w = np.asarray(weights, dtype=np.float64).ravel()
     if w.size != K:
-        raise DataError(f"the prior gives {w.size} weights for {K} reference places",
-                        hint="give one weight per reference place, in place order")
+        raise DataError(
+            f"the prior gives {w.size} weights for {K} reference places",
+            hint="give one weight per reference place, in place order",
+        )
     if not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
-        raise DataError("prior weights must be finite, >= 0 and not all zero",
-                        hint="check the prior file")
+        raise DataError("prior weights must be finite, >= 0 and not all zero", hint="check the prior file")
     with np.errstate(divide="ignore"):
         return np.log(w / w.sum())
 
 
-def match_views(model, Z_ref, X_query, match_cfg: dict, *, block_weights=None, temperature: float = 1.0,
-                query_order=None, progress: bool = False) -> dict[str, np.ndarray]:
+def match_views(
+    model,
+    Z_ref,
+    X_query,
+    match_cfg: dict,
+    *,
+    block_weights=None,
+    temperature: float = 1.0,
+    query_order=None,
+    progress: bool = False,
+) -> dict[str, np.ndarray]:
     """Eq. 4 for every working view.
 
     Returns ``log_posterior`` (n_q × K, each row's logsumexp = 0), ``log_likelihood`` (n_q × K,
@@ -222,8 +247,10 @@ def match_views(model, Z_ref, X_query, match_cfg: dict, *, block_weights=None, t
     cfg = match_settings(match_cfg)
     tau = float(temperature)
     if not (np.isfinite(tau) and tau > 0):
-        raise DataError(f"the temperature must be a positive number, not {temperature!r}",
-                        hint="the calibration is corrupt; rerun train-em")
+        raise DataError(
+            f"the temperature must be a positive number, not {temperature!r}",
+            hint="the calibration is corrupt; rerun train-em",
+        )
     Lc = model.log_likelihood(X_query, block_weights)
     nq = Lc.shape[0]
     S = place_log_scores(Lc, Z_ref, z_floor=float(cfg["z_floor"]), chunk_size=int(cfg["chunk_size"]))
@@ -241,8 +268,10 @@ def match_views(model, Z_ref, X_query, match_cfg: dict, *, block_weights=None, t
     else:
         order = np.arange(nq) if query_order is None else np.asarray(query_order, dtype=np.int64)
         if order.shape != (nq,) or not np.array_equal(np.sort(order), np.arange(nq)):
-            raise DataError(f"query_order must be a permutation of the {nq} working views",
-                            hint="pass each working view's index once, in time order")
+            raise DataError(
+                f"query_order must be a permutation of the {nq} working views",
+                hint="pass each working view's index once, in time order",
+            )
         log_post = np.empty_like(S)
         log_ref = np.empty(nq)
         log_prior = np.empty_like(S) if tau != 1.0 else None
@@ -265,6 +294,10 @@ def match_views(model, Z_ref, X_query, match_cfg: dict, *, block_weights=None, t
         else:
             log_ref = _log_normalise(S + log_prior)[1]
     best = np.argmax(log_post, axis=1)
-    return {"log_posterior": log_post, "log_likelihood": S, "log_evidence": log_ref,
-            "best_place": best.astype(np.int64),
-            "confidence": np.exp(log_post[np.arange(nq), best])}
+    return {
+        "log_posterior": log_post,
+        "log_likelihood": S,
+        "log_evidence": log_ref,
+        "best_place": best.astype(np.int64),
+        "confidence": np.exp(log_post[np.arange(nq), best]),
+    }

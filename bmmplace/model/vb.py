@@ -12,6 +12,7 @@ lets the ELBO merge all views into one component (a one-view component predicts 
 with 2/3 only), which leaves eq. 4 nothing to tell places apart by.  Components with fewer
 expected views than ``prune_threshold`` are dropped after the fit.
 """
+
 from __future__ import annotations
 
 import logging
@@ -47,8 +48,15 @@ class VBMixture(MixtureBase):
     method = "vb"
     _own_arrays = ("vb_beta_prior",)
 
-    def __init__(self, n_components="views", *, vb_beta_prior=(0.01, 0.01), weight_concentration=None,
-                 prune_threshold=0.01, **params):
+    def __init__(
+        self,
+        n_components="views",
+        *,
+        vb_beta_prior=(0.01, 0.01),
+        weight_concentration=None,
+        prune_threshold=0.01,
+        **params,
+    ):
         super().__init__(n_components, **params)
         self.vb_beta_prior = tuple(vb_beta_prior)
         self.weight_concentration = weight_concentration
@@ -57,8 +65,10 @@ class VBMixture(MixtureBase):
     def _check_own_params(self):
         va, vb = self.vb_beta_prior
         if not (va > 0 and vb > 0):
-            raise ConfigError(f"model.vb_beta_prior must be two positive numbers, not {self.vb_beta_prior!r}",
-                              hint="e.g. model.vb_beta_prior [0.01, 0.01]")
+            raise ConfigError(
+                f"model.vb_beta_prior must be two positive numbers, not {self.vb_beta_prior!r}",
+                hint="e.g. model.vb_beta_prior [0.01, 0.01]",
+            )
 
     def _beta_prior(self):
         return self.vb_beta_prior
@@ -132,10 +142,15 @@ class VBMixture(MixtureBase):
         gam = params["gamma"]
         elog_pi = digamma(gam) - digamma(gam.sum())
         a0 = self._alpha0(gam.size)
-        kl_pi = (gammaln(gam.sum()) - gammaln(gam).sum() - gammaln(a0 * gam.size) + gam.size * gammaln(a0)
-                 + ((gam - a0) * elog_pi).sum())
+        kl_pi = (
+            gammaln(gam.sum())
+            - gammaln(gam).sum()
+            - gammaln(a0 * gam.size)
+            + gam.size * gammaln(a0)
+            + ((gam - a0) * elog_pi).sum()
+        )
         aa, bb = a[:, None], b[:, None]
-        kl_th = (betaln(aa, bb) - betaln(A, B) + (A - aa) * elt + (B - bb) * el1)
+        kl_th = betaln(aa, bb) - betaln(A, B) + (A - aa) * elt + (B - bb) * el1
         kl_th = float((kl_th * w[:, None]).sum())
         return D, c + elog_pi, -(kl_pi + kl_th)
 

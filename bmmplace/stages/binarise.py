@@ -13,6 +13,7 @@ Every block can be switched off: ``binarise.vision.enabled`` (the camera SIFT bl
 Databases are built on the reference sequence only; working views are matched against them
 and never add entries.
 """
+
 from __future__ import annotations
 
 import logging
@@ -28,6 +29,7 @@ log = logging.getLogger(__name__)
 
 def _database_block(ref_batches, work_batches, cfg, seed, progress):
     from bmmplace.features.featuredb import binarise_descriptors
+
     return binarise_descriptors(ref_batches, work_batches, cfg, seed=seed, progress=progress)
 
 
@@ -44,34 +46,54 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) 
         w = work["cameras"][name]["descriptors"]
         res = _database_block(r, w, bcfg["vision"], seed, progress)
         n_bits = res.reference.shape[1]
-        blocks[f"{name}/sift"] = {"reference": res.reference, "working": res.working,
-                                  "bit_names": [f"{name} entry {i}" for i in range(n_bits)],
-                                  "database": res.database}
+        blocks[f"{name}/sift"] = {
+            "reference": res.reference,
+            "working": res.working,
+            "bit_names": [f"{name} entry {i}" for i in range(n_bits)],
+            "database": res.database,
+        }
         log.info("binarise: %s/sift %s", name, res.info)
         rw, ww = ref["cameras"][name].get("whole"), work["cameras"][name].get("whole")
         if rw is not None and ww is not None and bcfg["vision"]["whole_image"]["enabled"]:
             from bmmplace.features.vision import whole_image_bits
-            rb, wb, names, db = whole_image_bits(rw, ww, ref["cameras"][name]["ok"], work["cameras"][name]["ok"],
-                                                 bcfg["vision"]["whole_image"])
-            blocks[f"{name}/whole"] = {"reference": sp.csr_matrix(rb), "working": sp.csr_matrix(wb),
-                                       "bit_names": names, "database": db}
+
+            rb, wb, names, db = whole_image_bits(
+                rw, ww, ref["cameras"][name]["ok"], work["cameras"][name]["ok"], bcfg["vision"]["whole_image"]
+            )
+            blocks[f"{name}/whole"] = {
+                "reference": sp.csr_matrix(rb),
+                "working": sp.csr_matrix(wb),
+                "bit_names": names,
+                "database": db,
+            }
     if ref["laser"] is not None:
         rb = laser_bits(ref["laser"]["features"], bcfg["laser"])
         wb = laser_bits(work["laser"]["features"], bcfg["laser"])
         for block, (bits, names) in rb.items():
-            blocks[block] = {"reference": sp.csr_matrix(bits.astype(bool)),
-                             "working": sp.csr_matrix(wb[block][0].astype(bool)), "bit_names": list(names)}
+            blocks[block] = {
+                "reference": sp.csr_matrix(bits.astype(bool)),
+                "working": sp.csr_matrix(wb[block][0].astype(bool)),
+                "bit_names": list(names),
+            }
         hu_cfg = bcfg["laser"]["hu"]
         if hu_cfg["enabled"]:
             # Hu's first `invariants` (default.yaml: 4; h5-h7 flip sign on near-symmetric pieces).
             k = hu_cfg["invariants"]
             db_cfg = {key: v for key, v in hu_cfg.items() if key not in ("invariants", "enabled")}
-            res = _database_block([h[:, :k] for h in hu_vectors(ref["laser"]["features"])],
-                                  [h[:, :k] for h in hu_vectors(work["laser"]["features"])],
-                                  db_cfg, seed, progress)
+            res = _database_block(
+                [h[:, :k] for h in hu_vectors(ref["laser"]["features"])],
+                [h[:, :k] for h in hu_vectors(work["laser"]["features"])],
+                db_cfg,
+                seed,
+                progress,
+            )
             n_bits = res.reference.shape[1]
-            blocks["laser/hu"] = {"reference": res.reference, "working": res.working,
-                                  "bit_names": [f"hu entry {i}" for i in range(n_bits)], "database": res.database}
+            blocks["laser/hu"] = {
+                "reference": res.reference,
+                "working": res.working,
+                "bit_names": [f"hu entry {i}" for i in range(n_bits)],
+                "database": res.database,
+            }
             log.info("binarise: laser/hu %s", res.info)
     return dict(sorted(blocks.items()))
 
@@ -109,6 +131,9 @@ def read_blocks(h) -> tuple[list[str], list[str], dict]:
     blocks = {}
     for name in names:
         bg = h["blocks"][name]
-        blocks[name] = (schema.read_csr(bg, "reference", bool), schema.read_csr(bg, "working", bool),
-                        schema.read_strings(bg, "bit_names"))
+        blocks[name] = (
+            schema.read_csr(bg, "reference", bool),
+            schema.read_csr(bg, "working", bool),
+            schema.read_strings(bg, "bit_names"),
+        )
     return schema.read_strings(h, "reference_ids"), schema.read_strings(h, "working_ids"), blocks

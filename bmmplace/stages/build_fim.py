@@ -8,6 +8,7 @@ are stored in the same rows, as the observations matched later by eq. 4.  The re
 views' poses (from ``features.h5``, NaN where unknown) go along as ``place_poses``: the
 calibration of train-em decides true places by them.
 """
+
 from __future__ import annotations
 
 import logging
@@ -16,9 +17,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from bmmplace import schema
+from bmmplace.errors import ConfigError
 from bmmplace.stages.binarise import read_blocks
 from bmmplace.stages.extract import read_poses
-from bmmplace.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -33,8 +34,11 @@ def select_blocks(available: list[str], wanted) -> list[str]:
     for w in wanted:
         hits = [b for b in available if b == w or b.split("/", 1)[0] == w]
         if not hits:
-            raise ConfigError(f"fim.blocks names {w!r}, which this run does not have", path="config",
-                              hint=f"available blocks: {', '.join(available) or 'none'}")
+            raise ConfigError(
+                f"fim.blocks names {w!r}, which this run does not have",
+                path="config",
+                hint=f"available blocks: {', '.join(available) or 'none'}",
+            )
         out += [h for h in hits if h not in out]
     return out
 
@@ -74,8 +78,12 @@ def run(ctx, prov: schema.Provenance) -> None:
     fim, work, sensor, ftype, fname, bnames = assemble(blocks, names, ctx.cfg["fim"]["drop_constant"])
     if fim.shape[0] == 0:
         from bmmplace.errors import DataError
-        raise DataError("the FIM has no informative feature rows (every bit is constant over the reference)",
-                        path=ctx.path("binarise"), hint="check the input data, or set fim.drop_constant=false")
+
+        raise DataError(
+            "the FIM has no informative feature rows (every bit is constant over the reference)",
+            path=ctx.path("binarise"),
+            hint="check the input data, or set fim.drop_constant=false",
+        )
 
     def fill(f):
         schema.write_csr(f, "fim", fim)
@@ -90,9 +98,14 @@ def run(ctx, prov: schema.Provenance) -> None:
         f.create_dataset("place_poses", data=place_poses)
 
     schema.write_artifact(ctx.path("build-fim"), "fim", prov, fill)
-    log.info("build-fim: %d features x %d places (%.2f%% ones), %d working views, blocks %s",
-             fim.shape[0], fim.shape[1], 100.0 * fim.nnz / max(1, fim.shape[0] * fim.shape[1]),
-             work.shape[1], ", ".join(names))
+    log.info(
+        "build-fim: %d features x %d places (%.2f%% ones), %d working views, blocks %s",
+        fim.shape[0],
+        fim.shape[1],
+        100.0 * fim.nnz / max(1, fim.shape[0] * fim.shape[1]),
+        work.shape[1],
+        ", ".join(names),
+    )
 
 
 def _poses_of(ids, seq_ids, seq_poses) -> np.ndarray:
@@ -107,9 +120,14 @@ def _poses_of(ids, seq_ids, seq_poses) -> np.ndarray:
 
 
 def read_fim(f) -> dict:
-    return {"fim": schema.read_csr(f, "fim", bool), "working": schema.read_csr(f, "working", bool),
-            "sensor": schema.read_strings(f, "sensor"), "feature_type": schema.read_strings(f, "feature_type"),
-            "feature_block": schema.read_strings(f, "feature_block"),
-            "block_names": schema.read_strings(f, "block_names"),
-            "place_ids": schema.read_strings(f, "place_ids"), "query_ids": schema.read_strings(f, "query_ids"),
-            "place_poses": f["place_poses"][()] if "place_poses" in f else None}
+    return {
+        "fim": schema.read_csr(f, "fim", bool),
+        "working": schema.read_csr(f, "working", bool),
+        "sensor": schema.read_strings(f, "sensor"),
+        "feature_type": schema.read_strings(f, "feature_type"),
+        "feature_block": schema.read_strings(f, "feature_block"),
+        "block_names": schema.read_strings(f, "block_names"),
+        "place_ids": schema.read_strings(f, "place_ids"),
+        "query_ids": schema.read_strings(f, "query_ids"),
+        "place_poses": f["place_poses"][()] if "place_poses" in f else None,
+    }

@@ -6,6 +6,7 @@ scan boundary, Hu-moment contour vectors, range histogram, polar occupancy) from
 ``laser.extract_laser_features``.  Nothing is binarised here, so the binarise stage can be
 re-tuned without re-extracting.
 """
+
 from __future__ import annotations
 
 import logging
@@ -76,8 +77,13 @@ def _camera_arrays(paths, cfg: dict, on_bad: str, progress: bool) -> dict:
     kp = np.concatenate(keypoints) if counts.sum() else np.zeros((0, 6), np.float32)
     desc = np.concatenate(descriptors) if counts.sum() else np.zeros((0, 128), np.float32)
     skipped = np.asarray([f"{p}: {r}" for p, r in res.skipped], dtype=object)
-    out = {"keypoints": kp.astype(np.float32), "descriptors": desc.astype(np.float32),
-           "feature_offsets": offsets, "ok": ok, "skipped": skipped}
+    out = {
+        "keypoints": kp.astype(np.float32),
+        "descriptors": desc.astype(np.float32),
+        "feature_offsets": offsets,
+        "ok": ok,
+        "skipped": skipped,
+    }
     if res.whole is not None:
         # Whole-image descriptors: zeros where a view has no frame (its ok is False: no bits).
         whole = np.zeros((len(paths), res.whole.shape[1]), np.float32)
@@ -90,8 +96,9 @@ def _laser_arrays(seq: Sequence, cfg: dict, start: int, stop: int, progress: boo
     from bmmplace.features.laser import extract_laser_features
 
     las = seq.laser
-    return extract_laser_features(las.ranges[start:stop], las.angles, las.max_range[start:stop],
-                                  cfg["extract"]["laser"], progress=progress)
+    return extract_laser_features(
+        las.ranges[start:stop], las.angles, las.max_range[start:stop], cfg["extract"]["laser"], progress=progress
+    )
 
 
 def run(ctx, prov: schema.Provenance) -> None:
@@ -109,18 +116,32 @@ def run(ctx, prov: schema.Provenance) -> None:
         cams = {}
         if use_vision:
             for name, paths in seq.cameras.items():
-                cams[name] = _chunked(ctx, checkpoints, f"{role}-{name}", len(paths),
-                                      lambda a, b, p=paths: _camera_arrays(p[a:b], cfg, on_bad, ctx.progress))
+                cams[name] = _chunked(
+                    ctx,
+                    checkpoints,
+                    f"{role}-{name}",
+                    len(paths),
+                    lambda a, b, p=paths: _camera_arrays(p[a:b], cfg, on_bad, ctx.progress),
+                )
                 skipped += [str(x) for x in cams[name]["skipped"]]
         las = None
         if use_laser and seq.laser is not None:
-            las = _chunked(ctx, checkpoints, f"{role}-laser", len(seq),
-                           lambda a, b, q=seq: _laser_arrays(q, cfg, a, b, ctx.progress))
+            las = _chunked(
+                ctx,
+                checkpoints,
+                f"{role}-laser",
+                len(seq),
+                lambda a, b, q=seq: _laser_arrays(q, cfg, a, b, ctx.progress),
+            )
         results[role] = (seq, cams, las)
     if not any(cams or las is not None for _, cams, las in results.values()):
         from bmmplace.errors import ConfigError
-        raise ConfigError("no sensor to extract: the dataset has no enabled camera or laser", path="config",
-                          hint="enable extract.vision or extract.laser for this dataset")
+
+        raise ConfigError(
+            "no sensor to extract: the dataset has no enabled camera or laser",
+            path="config",
+            hint="enable extract.vision or extract.laser for this dataset",
+        )
     for line in skipped:
         log.warning("skipped %s", line)
 
@@ -139,7 +160,9 @@ def run(ctx, prov: schema.Provenance) -> None:
                     kg.create_dataset("offsets", data=arr["feature_offsets"])
                 c.create_dataset("ok", data=arr["ok"])
                 if "whole" in arr:
-                    c.create_dataset("whole", data=arr["whole"], compression="gzip" if arr["whole"].size > 4096 else None)
+                    c.create_dataset(
+                        "whole", data=arr["whole"], compression="gzip" if arr["whole"].size > 4096 else None
+                    )
             if las is not None:
                 lg = g.create_group("laser")
                 lg.create_dataset("ranges", data=seq.laser.ranges.astype(np.float32), compression="gzip")
@@ -163,12 +186,18 @@ def run(ctx, prov: schema.Provenance) -> None:
     for stale in checkpoints.parent.glob("extract-*"):
         shutil.rmtree(stale, ignore_errors=True)
     n_ref, n_work = len(data.reference), len(data.working)
-    log.info("extract: %d reference and %d working views; cameras %s; laser %s; %d skipped",
-             n_ref, n_work, sorted(data.reference.cameras) or "none",
-             "yes" if data.reference.laser is not None and use_laser else "no", len(skipped))
+    log.info(
+        "extract: %d reference and %d working views; cameras %s; laser %s; %d skipped",
+        n_ref,
+        n_work,
+        sorted(data.reference.cameras) or "none",
+        "yes" if data.reference.laser is not None and use_laser else "no",
+        len(skipped),
+    )
 
 
 # --------------------------------------------------------------------------- readers
+
 
 def read_poses(f, role: str) -> tuple[list[str], np.ndarray]:
     """(view ids, poses (n × 3), NaN where unknown) of one sequence, without the features."""
@@ -178,15 +207,27 @@ def read_poses(f, role: str) -> tuple[list[str], np.ndarray]:
 def read_sequence(f, role: str) -> dict:
     """The parts of ``features.h5`` a later stage needs, for one sequence."""
     g = f[role]
-    out = {"ids": schema.read_strings(g, "ids"), "poses": g["poses"][()], "timestamps": g["timestamps"][()],
-           "cameras": {}, "laser": None}
+    out = {
+        "ids": schema.read_strings(g, "ids"),
+        "poses": g["poses"][()],
+        "timestamps": g["timestamps"][()],
+        "cameras": {},
+        "laser": None,
+    }
     if "camera" in g:
         for name in g["camera"]:
             c = g["camera"][name]
-            out["cameras"][name] = {"descriptors": schema.read_ragged(c, "descriptors"), "ok": c["ok"][()],
-                                    "whole": c["whole"][()] if "whole" in c else None}
+            out["cameras"][name] = {
+                "descriptors": schema.read_ragged(c, "descriptors"),
+                "ok": c["ok"][()],
+                "whole": c["whole"][()] if "whole" in c else None,
+            }
     if "laser" in g:
         lg = g["laser"]
-        out["laser"] = {"features": {k: lg["features"][k][()] for k in lg["features"]},
-                        "ranges": lg["ranges"][()], "max_range": lg["max_range"][()], "angles": lg["angles"][()]}
+        out["laser"] = {
+            "features": {k: lg["features"][k][()] for k in lg["features"]},
+            "ranges": lg["ranges"][()],
+            "max_range": lg["max_range"][()],
+            "angles": lg["angles"][()],
+        }
     return out

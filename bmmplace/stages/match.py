@@ -7,6 +7,7 @@ prior on time-ordered data and the uniform one otherwise (``resolve_prior``), re
 ``prior_used``.  Also stores the best place, its probability, and ``p_new``, the confidence that
 the view shows none of the reference places.
 """
+
 from __future__ import annotations
 
 import logging
@@ -55,12 +56,18 @@ def _read_prior_file(path, n_places: int) -> np.ndarray:
     try:
         values = np.loadtxt(path, delimiter=",", ndmin=1, dtype=np.float64)
     except (OSError, ValueError) as err:
-        raise DataError(f"cannot read the prior: {err}", path=path,
-                        hint="give one non-negative number per reference place, one per line") from err
+        raise DataError(
+            f"cannot read the prior: {err}",
+            path=path,
+            hint="give one non-negative number per reference place, one per line",
+        ) from err
     values = values.ravel()
     if values.shape[0] != n_places or not np.all(np.isfinite(values)) or np.any(values < 0) or values.sum() <= 0:
-        raise DataError(f"expected {n_places} non-negative weights (one per reference place), "
-                        f"found {values.shape[0]}", path=path, hint="one weight per reference place, in place order")
+        raise DataError(
+            f"expected {n_places} non-negative weights (one per reference place), found {values.shape[0]}",
+            path=path,
+            hint="one weight per reference place, in place order",
+        )
     return values / values.sum()
 
 
@@ -69,7 +76,7 @@ def run(ctx, prov: schema.Provenance) -> None:
         d = read_fim(f)
     with schema.open_artifact(ctx.path("train-em"), "model") as h:
         model, cal, Z, place_ids = read_model(h)
-    Xq = d["working"].T.tocsr()                  # queries × features
+    Xq = d["working"].T.tocsr()  # queries × features
     out = cal.match(model, Z, Xq, match_config(ctx.cfg, len(place_ids)))
     logp = np.asarray(out["log_posterior"], dtype=np.float64)
     best = np.argmax(logp, axis=1).astype(np.int64) if logp.shape[1] else np.zeros(len(logp), np.int64)
@@ -89,12 +96,22 @@ def run(ctx, prov: schema.Provenance) -> None:
                 g.create_dataset(f"extra/{key}", data=np.asarray(value))
 
     schema.write_artifact(ctx.path("match"), "matches", prov, fill)
-    log.info("match: %d working views against %d places (%s prior); median confidence %.3f",
-             len(best), len(place_ids), resolve_prior(ctx.cfg), float(np.median(conf)) if len(conf) else float("nan"))
+    log.info(
+        "match: %d working views against %d places (%s prior); median confidence %.3f",
+        len(best),
+        len(place_ids),
+        resolve_prior(ctx.cfg),
+        float(np.median(conf)) if len(conf) else float("nan"),
+    )
 
 
 def read_matches(g) -> dict:
-    return {"query_ids": schema.read_strings(g, "query_ids"), "place_ids": schema.read_strings(g, "place_ids"),
-            "log_posterior": g["log_posterior"][()], "best_place": g["best_place"][()],
-            "confidence": g["confidence"][()], "p_new": g["p_new"][()],
-            "prior_used": str(g.attrs.get("prior_used", ""))}
+    return {
+        "query_ids": schema.read_strings(g, "query_ids"),
+        "place_ids": schema.read_strings(g, "place_ids"),
+        "log_posterior": g["log_posterior"][()],
+        "best_place": g["best_place"][()],
+        "confidence": g["confidence"][()],
+        "p_new": g["p_new"][()],
+        "prior_used": str(g.attrs.get("prior_used", "")),
+    }

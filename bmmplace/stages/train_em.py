@@ -6,6 +6,7 @@ calibrated on them (``calibration.Calibration``: learnt block weights, new-place
 temperature; true places by the reference poses within ``evaluate.radius_m`` when the FIM has
 them).  The responsibilities Z of the reference views are stored with it: eq. 4 needs them.
 """
+
 from __future__ import annotations
 
 import logging
@@ -30,15 +31,16 @@ def fit_model(X, blocks, cfg: dict, place_poses=None):
     est_cfg, cal_cfg = split_config(cfg["model"])
     model = BernoulliMixture.from_config(est_cfg, seed=cfg["seed"])
     model.fit(X, blocks=blocks)
-    cal = Calibration.fit(model, X, **cal_cfg, place_poses=place_poses, radius_m=cfg["evaluate"]["radius_m"],
-                          seed=cfg["seed"])
+    cal = Calibration.fit(
+        model, X, **cal_cfg, place_poses=place_poses, radius_m=cfg["evaluate"]["radius_m"], seed=cfg["seed"]
+    )
     return model, cal, cal.responsibilities(model, X)
 
 
 def run(ctx, prov: schema.Provenance) -> None:
     with schema.open_artifact(ctx.path("build-fim"), "fim") as f:
         d = read_fim(f)
-    X = d["fim"].T.tocsr()                       # places × features
+    X = d["fim"].T.tocsr()  # places × features
     model, cal, Z = fit_model(X, np.asarray(d["feature_block"], dtype=object), ctx.cfg, d["place_poses"])
 
     def fill(h):
@@ -55,8 +57,14 @@ def run(ctx, prov: schema.Provenance) -> None:
         schema.write_strings(h, "feature_blocks", d["feature_block"])
 
     schema.write_artifact(ctx.path("train-em"), "model", prov, fill)
-    log.info("train-em: %d components, %d iterations, converged %s, lower bound %.4g, temperature %.3g",
-             len(model.weights_), model.n_iter_, model.converged_, model.lower_bound_, cal.temperature)
+    log.info(
+        "train-em: %d components, %d iterations, converged %s, lower bound %.4g, temperature %.3g",
+        len(model.weights_),
+        model.n_iter_,
+        model.converged_,
+        model.lower_bound_,
+        cal.temperature,
+    )
 
 
 def read_model(h):
@@ -67,12 +75,20 @@ def read_model(h):
 
     def arrays(name):
         if name not in h:
-            raise ArtifactError(f"model.h5 has no {name} group", path=h.filename,
-                                hint="it was written by an older version; rerun train-em")
+            raise ArtifactError(
+                f"model.h5 has no {name} group",
+                path=h.filename,
+                hint="it was written by an older version; rerun train-em",
+            )
         out = {}
         for key in h[name]:
             ds = h[name][key]
             out[key] = np.asarray(ds.asstr()[()], dtype=object) if ds.dtype.kind == "O" else ds[()]
         return out
-    return (BernoulliMixture.from_arrays(arrays("model")), Calibration.from_arrays(arrays("calibration")),
-            h["responsibilities"][()], schema.read_strings(h, "place_ids"))
+
+    return (
+        BernoulliMixture.from_arrays(arrays("model")),
+        Calibration.from_arrays(arrays("calibration")),
+        h["responsibilities"][()],
+        schema.read_strings(h, "place_ids"),
+    )
