@@ -14,7 +14,7 @@ from bmmplace.errors import ConfigError
 from bmmplace.evaluation.combinations import choose_queries, plan_subsets, read_combinations, subset_name
 from conftest import CAMPUS, INTEL
 
-LASER = ["laser/boundary", "laser/hu", "laser/lines", "laser/polar", "laser/ranges"]
+LASER = ["laser/boundary", "laser/d2", "laser/hu", "laser/lines", "laser/polar", "laser/ranges"]
 ALL = ["camera1/sift", "camera2/sift", *LASER]
 
 
@@ -310,7 +310,10 @@ def test_campus_one_camera(tmp_path):
         ]
     )
     rows = _csv(out)
+    # camera1 has two blocks: SIFT entries (Algorithm 1) and the whole-image HOG bits.
     assert [r["name"] for r in rows] == [
+        "camera1/sift",
+        "camera1/whole",
         "camera1",
         "cosine (camera1)",
         "jaccard (camera1)",

@@ -258,7 +258,9 @@ def test_convergence_warning_when_max_iter_is_reached():
 def test_views_init_keeps_one_component_per_view():
     rng = np.random.default_rng(0)
     X = (rng.random((30, 200)) < 0.05).astype(np.uint8)
-    m = BernoulliMixture("views", random_state=0).fit(X)
+    # noise none: these views are independent draws, so a channel estimated from consecutive
+    # views (fn ~ 0.95) would say the bits carry almost nothing; the init is what is tested here.
+    m = BernoulliMixture("views", noise="none", random_state=0).fit(X)
     assert m.weights_.size == 30
     assert np.array_equal(m.predict(X), np.arange(30))
 
@@ -525,14 +527,18 @@ def test_one_em_arithmetic_path_in_the_package():
 def test_estimated_false_positives_count_bits_that_appear_in_the_next_view():
     # Two blocks, worked out by hand over three views (consecutive pairs 0->1 and 1->2):
     # block a (2 bits): view bits [1,0], [1,1], [0,1]: set bits seen again 1+1 of 1+2 -> fn = 1/3;
-    #   unset bits set next time 1 (bit 1 in view 1) of 1+0 unset -> fp = 1.
+    #   unset bits set next time 1 (bit 1 in view 1) of 1+0 unset -> fp = 1, held to half the
+    #   block's density (4 of 6 bits set -> 1/3).
     # block b (3 bits): [0,0,0], [0,0,1], [0,0,1]: fn = 1 - 1/1 = 0 -> clipped to 0.01;
-    #   unset set next time: 1 of 3 (0->1) + 0 of 2 (1->2) -> fp = 1/5.
+    #   unset set next time: 1 of 3 (0->1) + 0 of 2 (1->2) -> fp = 1/5, held to half the
+    #   density (2 of 9 -> 1/9).
     X = sp.csr_matrix(np.array([[1, 0, 0, 0, 0], [1, 1, 0, 0, 1], [0, 1, 0, 0, 1]], np.uint8))
     ids = np.array([0, 0, 1, 1, 1])
     fp, fn = estimate_noise(X, ids, 2, false_positive=0.5)
     assert fn == pytest.approx([1 / 3, 0.01])
-    assert fp == pytest.approx([0.5, 1 / 5])  # block a capped by false_positive
+    assert fp == pytest.approx([1 / 3, 1 / 9])
+    fp, _ = estimate_noise(X, ids, 2, false_positive=0.1)
+    assert fp == pytest.approx([0.1, 0.1])  # and by false_positive
 
 
 def test_dense_bits_get_a_symmetric_channel():
@@ -544,3 +550,22 @@ def test_dense_bits_get_a_symmetric_channel():
     fp, fn = estimate_noise(X, np.zeros(400, np.int32), 1, false_positive=0.5)
     assert fp[0] == pytest.approx(fn[0], rel=0.1)
     assert 0.1 < fp[0] < 0.25
+
+
+def test_estimator_defaults_are_the_config_schemas():
+    # The Python API and the command line give the same model (issue: the estimator defaulted
+    # to other values than default.yaml).  weighting: the estimator's own is the fixed one; the
+    # schema's "learnt" is the calibration's (calibration.split_config).
+    import inspect
+
+    from bmmplace.config import Config
+    from bmmplace.model.em import EMMixture
+    from bmmplace.model.vb import VBMixture
+
+    schema = Config().model.model_dump()
+    for cls in (MixtureBase, EMMixture, VBMixture):
+        for name, p in inspect.signature(cls.__init__).parameters.items():
+            if name in schema and name != "weighting" and p.default is not inspect.Parameter.empty:
+                want = schema[name]
+                got = list(p.default) if isinstance(p.default, tuple) else p.default
+                assert got == want, (cls.__name__, name, got, want)

@@ -42,9 +42,15 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from bmmplace.config import Config
 from bmmplace.errors import ConfigError, DataError, NotFittedError
 
 log = logging.getLogger(__name__)
+
+# The estimators' defaults are the config schema's (``bmmplace.config``): the Python API and the
+# command line give the same model.  (``weighting`` is the estimator's fixed weighting only;
+# the schema's ``learnt`` is done by ``calibration``.)
+_DEFAULTS = Config().model
 
 __all__ = [
     "MixtureBase",
@@ -223,7 +229,10 @@ def estimate_noise(
         fp = (later - both) / zeros
     fn = np.where(seen > 0, fn, 0.5)
     fp = np.where(zeros > 0, fp, 1e-6)
-    fp = np.clip(fp, 1e-6, min(false_positive, fn_max))
+    # At most half of a view's bits may be spurious: in a sparse block (SIFT entries) a bit seen
+    # in the next view but not in this one is mostly a landmark come into sight, not noise.
+    dens = np.bincount(ids, weights=np.asarray(X.sum(axis=0)).ravel(), minlength=n_blocks) / np.maximum(width * n, 1)
+    fp = np.clip(np.minimum(fp, 0.5 * dens), 1e-6, min(false_positive, fn_max))
     return fp, np.clip(fn, 0.01, fn_max)
 
 
@@ -438,21 +447,21 @@ class MixtureBase:
 
     def __init__(
         self,
-        n_components="views",
+        n_components=_DEFAULTS.n_components,
         *,
-        max_iter=100,
-        tol=1e-4,
-        n_init=1,
-        init="auto",
-        mean_prior_strength=0.0,
+        max_iter=_DEFAULTS.max_iter,
+        tol=_DEFAULTS.tol,
+        n_init=_DEFAULTS.n_init,
+        init=_DEFAULTS.init,
+        mean_prior_strength=_DEFAULTS.mean_prior_strength,
         random_state=None,
-        noise="estimated",
-        false_positive=0.001,
-        false_negative=0.8,
+        noise=_DEFAULTS.noise,
+        false_positive=_DEFAULTS.false_positive,
+        false_negative=_DEFAULTS.false_negative,
         weighting="none",
-        resp_truncate=1e-7,
-        threads=0,
-        precision="auto",
+        resp_truncate=_DEFAULTS.resp_truncate,
+        threads=_DEFAULTS.threads,
+        precision=_DEFAULTS.precision,
         verbose=False,
     ):
         self.n_components = n_components

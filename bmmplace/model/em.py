@@ -25,10 +25,13 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from bmmplace.config import Config
 from bmmplace.errors import ConfigError
 from bmmplace.model.base import BLOCK_ELEMS, THETA_EPS, FitSetup, MixtureBase
 
 log = logging.getLogger(__name__)
+
+_DEFAULTS = Config().model  # the estimator's defaults are the config schema's
 
 __all__ = ["EMMixture", "EMRowConstants", "em_rows"]
 
@@ -144,7 +147,14 @@ class EMMixture(MixtureBase):
     method = "em"
     _own_arrays = ("beta_prior",)
 
-    def __init__(self, n_components="views", *, beta_prior=(1.01, 1.01), bic_range=(2, 64), **params):
+    def __init__(
+        self,
+        n_components=_DEFAULTS.n_components,
+        *,
+        beta_prior=tuple(_DEFAULTS.beta_prior),
+        bic_range=tuple(_DEFAULTS.bic_range),
+        **params,
+    ):
         super().__init__(n_components, **params)
         self.beta_prior = tuple(beta_prior)
         self.bic_range = tuple(bic_range)

@@ -23,19 +23,20 @@ import numpy as np
 import scipy.sparse as sp
 from tqdm import tqdm
 
+from bmmplace.config import Config
 from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
 __all__ = ["match_views", "place_log_scores", "sequence_prior_step", "sparse_z", "match_settings", "MATCH_DEFAULTS"]
 
+# The schema's defaults (``bmmplace.config``); ``auto`` is resolved by the match stage, so a
+# caller of this module that names no prior gets the uniform one.
 MATCH_DEFAULTS = {
+    **Config().match.model_dump(
+        include={"sequence_window", "sequence_floor", "new_place_prior", "z_floor", "chunk_size"}
+    ),
     "prior": "uniform",
-    "sequence_window": 2,
-    "sequence_floor": 0.01,
-    "new_place_prior": 0.1,
-    "z_floor": 1e-10,
-    "chunk_size": 256,
 }
 
 

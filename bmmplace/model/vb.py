@@ -21,10 +21,13 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.special import betaln, digamma, gammaln
 
+from bmmplace.config import Config
 from bmmplace.errors import ConfigError
 from bmmplace.model.base import THETA_EPS, FitSetup, MixtureBase
 
 log = logging.getLogger(__name__)
+
+_DEFAULTS = Config().model  # the estimator's defaults are the config schema's
 
 __all__ = ["VBMixture"]
 
@@ -50,11 +53,11 @@ class VBMixture(MixtureBase):
 
     def __init__(
         self,
-        n_components="views",
+        n_components=_DEFAULTS.n_components,
         *,
-        vb_beta_prior=(0.01, 0.01),
-        weight_concentration=None,
-        prune_threshold=0.01,
+        vb_beta_prior=tuple(_DEFAULTS.vb_beta_prior),
+        weight_concentration=_DEFAULTS.weight_concentration,
+        prune_threshold=_DEFAULTS.prune_threshold,
         **params,
     ):
         super().__init__(n_components, **params)
