@@ -1,0 +1,1 @@
+"""Scoring a run: ground truth, metrics, FIM baselines, raw-data peers, sensor combinations, report."""
