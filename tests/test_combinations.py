@@ -14,7 +14,9 @@ from bmmplace.errors import ConfigError
 from bmmplace.evaluation.combinations import choose_queries, plan_subsets, read_combinations, subset_name
 from conftest import CAMPUS, INTEL
 
-LASER = ["laser/boundary", "laser/d2", "laser/hu", "laser/lines", "laser/polar", "laser/ranges"]
+LASER = ["laser/boundary", "laser/hu", "laser/lines", "laser/polar", "laser/ranges"]
+# The blocks of the intel run below (polar on): the default laser blocks plus the D2 block.
+RUN_LASER = ["laser/boundary", "laser/d2", "laser/hu", "laser/lines", "laser/polar", "laser/ranges"]
 ALL = ["camera1/sift", "camera2/sift", *LASER]
 
 
@@ -124,12 +126,12 @@ def _csv(run):
 def test_table_has_one_row_per_subset_and_baseline(intel_run):
     rows = _csv(intel_run)
     fim_blocks = sorted({r["blocks"] for r in rows if r["method"] == "mixture"})
-    plan = plan_subsets(LASER)
+    plan = plan_subsets(RUN_LASER)
     assert [r["name"] for r in rows if r["method"] == "mixture"] == [s.name for s in plan]
     assert len(fim_blocks) == len(plan)
     base = [r for r in rows if r["method"] not in ("mixture", "peer")]
     assert [r["method"] for r in base] == ["cosine", "jaccard", "tfidf", "tfidf-l1"]
-    assert all(r["blocks"] == ";".join(LASER) for r in base)
+    assert all(r["blocks"] == ";".join(RUN_LASER) for r in base)
     # The raw-data peers of a laser log (evaluate.peers: null), after the FIM baselines, on no FIM rows.
     peer_rows = [r for r in rows if r["method"] == "peer"]
     assert [r["name"].split(" ")[0] for r in peer_rows] == ["scancontext", "range-hist", "d2", "seqslam"]
