@@ -467,10 +467,18 @@ def test_vb_keeps_one_component_per_view_with_the_sparse_prior():
 MODULES = sorted(p.stem for p in MODEL_DIR.glob("*.py") if p.stem != "__init__")
 
 
-@pytest.mark.parametrize("name", MODULES)
-def test_each_model_module_imports_alone(name):
-    res = subprocess.run([sys.executable, "-c", f"import bmmplace.model.{name}"], capture_output=True, text=True)
-    assert res.returncode == 0, res.stderr
+def test_each_model_module_imports_alone():
+    # One fresh interpreter per module (an import cycle shows only when a module is imported
+    # first), all started at once.
+    procs = {
+        name: subprocess.Popen(
+            [sys.executable, "-c", f"import bmmplace.model.{name}"], stderr=subprocess.PIPE, text=True
+        )
+        for name in MODULES
+    }
+    for name, proc in procs.items():
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, (name, err)
 
 
 def _model_imports(path: Path):

@@ -247,6 +247,7 @@ def test_prior_auto_follows_the_data():
         config.load(sets=["match.prior=sometimes"])
 
 
+@pytest.mark.slow  # a whole pipeline run
 def test_run_records_prior_and_peers(tmp_path):
     run = tmp_path / "intel"
     base = [

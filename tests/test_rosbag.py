@@ -90,6 +90,7 @@ def folder_run(tmp_path_factory):
 # --------------------------------------------------------------------------- bag = folder
 
 
+@pytest.mark.slow  # a whole pipeline run
 @pytest.mark.parametrize("ros", [1, 2])
 def test_a_run_on_the_bags_equals_the_run_on_the_folders(bags, folder_run, tmp_path, ros):
     lp_folder, m_folder = folder_run

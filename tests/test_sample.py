@@ -122,6 +122,7 @@ def test_walls_face_free_space():
             assert solid[j, i] == want_solid
 
 
+@pytest.mark.slow  # a whole pipeline run
 def test_laser_sees_corridor_walls_and_no_return_down_the_corridor():
     world = ms.build_world(np.random.default_rng(0))
     pose = np.array([15.0, 0.0, 0.0])  # mid south corridor, heading east
