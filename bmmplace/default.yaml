@@ -66,7 +66,7 @@ binarise:
   vision:
     enabled: true             # emit the <camera>/sift blocks (Algorithm 1 on the SIFT descriptors)
     match_distance: 250.0     # Algorithm 1: a descriptor matches an entry within this L2 distance
-    ratio: 0.8                # Lowe's ratio test: nearest / second-nearest distance must be below this
+    ratio: 0.9                # Lowe's ratio test: nearest / second-nearest distance must be below this (0.9: near-duplicate entries of one feature silence fewer matches; gardenspoint 0.725 -> 0.740, campus 0.8 -> 1.0, nordland-a 0.542 -> 0.540)
     min_views: 1              # drop entries seen in fewer reference views than this
     max_view_fraction: 1.0    # drop entries seen in more than this fraction of reference views (stop words)
     pca_dim: null             # project descriptors to this many PCA dimensions fitted on the reference (null = off)
