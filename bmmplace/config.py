@@ -174,7 +174,8 @@ class BinariseVision(Section):
     ratio: float = F(
         0.9,
         "Lowe's ratio test: nearest / second-nearest distance must be below this (0.9: near-duplicate entries "
-        "of one feature silence fewer matches; gardenspoint 0.725 -> 0.740, campus 0.8 -> 1.0, nordland-a 0.542 -> 0.540)",
+        "of one feature silence fewer matches; gardenspoint 0.725 -> 0.740, campus 0.8 -> 1.0, "
+        "nordland-a 0.542 -> 0.540)",
     )
     min_views: Int = F(1, "drop entries seen in fewer reference views than this")
     max_view_fraction: float = F(1.0, "drop entries seen in more than this fraction of reference views (stop words)")

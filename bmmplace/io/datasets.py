@@ -141,6 +141,20 @@ def load_dataset(cfg: dict) -> Dataset:
 # --------------------------------------------------------------------------- laser-log
 
 
+def split_index(n: int, split: float, path, unit: str, hint: str) -> int:
+    """How many of ``n`` views in time order form the reference when split at ``split``."""
+    if not 0.0 < split < 1.0:
+        raise ConfigError(
+            f"dataset.split must be between 0 and 1 (exclusive), not {split}",
+            path="config",
+            hint="e.g. --set dataset.split=0.5",
+        )
+    n_ref = int(round(split * n))
+    if n_ref < 1 or n_ref >= n:
+        raise DataError(f"{n} {unit} are too few to split at {split}", path=path, hint=hint)
+    return n_ref
+
+
 def _load_laser_log(d: dict) -> Dataset:
     from bmmplace.io.laserlog import read_laser_log
 
@@ -148,20 +162,7 @@ def _load_laser_log(d: dict) -> Dataset:
     logdata = read_laser_log(path, on_bad_input=d["on_bad_input"], flaser_max_range=d["_flaser_max_range"])
     n = len(logdata.ranges)
     keep = _select(n, d)
-    split = d["split"]
-    if not 0.0 < split < 1.0:
-        raise ConfigError(
-            f"dataset.split must be between 0 and 1 (exclusive), not {split}",
-            path="config",
-            hint="e.g. --set dataset.split=0.5",
-        )
-    n_ref = int(round(split * len(keep)))
-    if n_ref < 1 or n_ref >= len(keep):
-        raise DataError(
-            f"{len(keep)} scans are too few to split at {split}",
-            path=path,
-            hint="use a longer log or another dataset.split",
-        )
+    n_ref = split_index(len(keep), d["split"], path, "scans", "use a longer log or another dataset.split")
     ids = [str(i) for i in keep]
 
     def seq(sel: np.ndarray, id_list: list[str]) -> Sequence:

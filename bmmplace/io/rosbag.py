@@ -46,7 +46,7 @@ from tqdm import tqdm
 
 from bmmplace.errors import ConfigError, DataError
 from bmmplace.features.vision import IMAGE_EXTENSIONS, EncodedFrame
-from bmmplace.io.datasets import Dataset, LaserData, Sequence, _nearest, _select
+from bmmplace.io.datasets import Dataset, LaserData, Sequence, _nearest, _select, split_index
 
 log = logging.getLogger(__name__)
 
@@ -914,20 +914,13 @@ def load_rosbag(d: dict) -> Dataset:
     if split_one:
         tr = read_traversal(paths[0], d)
         keep = _select(len(tr.times), d)
-        split = d["split"]
-        if not 0.0 < split < 1.0:
-            raise ConfigError(
-                f"dataset.split must be between 0 and 1 (exclusive), not {split}",
-                path="config",
-                hint="e.g. --set dataset.split=0.5",
-            )
-        n_ref = int(round(split * len(keep)))
-        if n_ref < 1 or n_ref >= len(keep):
-            raise DataError(
-                f"{len(keep)} views are too few to split at {split}",
-                path=paths[0],
-                hint="use a longer bag, more views (view_every_m) or another dataset.split",
-            )
+        n_ref = split_index(
+            len(keep),
+            d["split"],
+            paths[0],
+            "views",
+            "use a longer bag, more views (view_every_m) or another dataset.split",
+        )
         ids = [str(i) for i in keep]
         parts = [tr.subset(keep[:n_ref]), tr.subset(keep[n_ref:])]
         seqs = [_sequence(parts[0], ids[:n_ref]), _sequence(parts[1], ids[n_ref:])]
