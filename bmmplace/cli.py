@@ -49,7 +49,7 @@ def _setup_logging(quiet: bool, verbose: bool) -> None:
 def _fail(err: BaseException, verbose: bool, code: int, message: str | None = None) -> None:
     if verbose:
         traceback.print_exception(err, file=sys.stderr)
-    msg = message if message is not None else (err.format() if isinstance(err, BmmError) else str(err))
+    msg = message if message is not None else (err.format(cli=True) if isinstance(err, BmmError) else str(err))
     click.echo(f"Error: {msg}", err=True)
     sys.exit(code)
 

@@ -27,7 +27,7 @@ from typing import Annotated, Any, Literal, Union
 import yaml
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
-from bmmplace.errors import ConfigError
+from bmmplace.errors import ConfigError, setting
 
 
 def _integral(value):
@@ -507,12 +507,12 @@ def _expected(ann) -> str:
 
 def _set_example(key: str, default) -> str:
     if isinstance(default, bool):
-        return f"e.g. --set {key}={'true' if default else 'false'}"
+        return f"e.g. {setting(key, 'true' if default else 'false')}"
     if isinstance(default, list):
-        return f"e.g. --set '{key}={json.dumps(default)}'"
+        return f"e.g. {setting(key, json.dumps(default))}"
     if default is None:
-        return f"e.g. --set {key}=null (see configs/default.yaml)"
-    return f"e.g. --set {key}={default}"
+        return f"e.g. {setting(key, 'null')} (see configs/default.yaml)"
+    return f"e.g. {setting(key, default)}"
 
 
 def _lookup(data, parts):
@@ -567,7 +567,7 @@ def _config_error(err: ValidationError, data: dict, path) -> ConfigError:
         return ConfigError(
             f"{dotted} must be one of {', '.join(options)}, not {value!r}",
             path=path,
-            hint=f"e.g. --set {dotted}={options[0]}",
+            hint=f"e.g. {setting(dotted, options[0])}",
         )
     words = [c for m in members if typing.get_origin(m) is Literal for c in typing.get_args(m)]
     if words:

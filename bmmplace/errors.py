@@ -4,6 +4,11 @@ The library raises these; only the CLI turns them into one ``Error: …`` line a
 code.  Every message names the file it is about, what is wrong, and how to fix it:
 ``<file>: <what is wrong> (<how to fix>)``.
 
+Hints name config keys, never command-line flags: ``setting(key, value)`` and ``rerun(stage)``
+put a marker in a hint that ``format()`` renders for library callers (``dataset.split: 0.5``,
+``redo the extract stage (force=True)``) and ``format(cli=True)`` as the flag a shell user types
+(``--set dataset.split=0.5``, ``rerun `bmmplace extract` with --force``).
+
 Exit codes (documented in the README):
     0  success
     1  a problem with the data, an artifact or the run (``DataError``, ``ArtifactError``,
@@ -14,10 +19,48 @@ Exit codes (documented in the README):
 
 from __future__ import annotations
 
+import re
+
 EXIT_OK = 0
 EXIT_DATA = 1
 EXIT_USAGE = 2
 EXIT_SKIPPED = 3
+
+
+_MARK = re.compile(r"\{(set|rerun|flag):([^{}]*)\}")
+
+
+def setting(key: str, value) -> str:
+    """A hint fragment suggesting ``key = value`` (rendered per audience by ``BmmError.format``)."""
+    return f"{{set:{key}={value}}}"
+
+
+def rerun(stage: str) -> str:
+    """A hint fragment suggesting to redo ``stage`` even though its artifact exists."""
+    return f"{{rerun:{stage}}}"
+
+
+def flag(name: str, library: str) -> str:
+    """A hint fragment naming CLI flag ``--name`` for the shell, ``library`` for API callers."""
+    return f"{{flag:{name}={library}}}"
+
+
+def render_hint(hint: str, *, cli: bool) -> str:
+    """Replace the markers of ``setting``/``rerun``/``flag`` by their library or CLI wording."""
+
+    def sub(m: re.Match) -> str:
+        kind, body = m.groups()
+        if kind == "rerun":
+            return f"rerun `bmmplace {body}` with --force" if cli else f"redo the {body} stage (force=True)"
+        name, _, value = body.partition("=")
+        if kind == "flag":
+            return f"--{name}" if cli else value
+        if not cli:
+            return f"{name}: {value}"
+        arg = f"{name}={value}"
+        return f"--set '{arg}'" if any(c in arg for c in " []{},'\"*?") else f"--set {arg}"
+
+    return _MARK.sub(sub, hint)
 
 
 class BmmError(Exception):
@@ -32,12 +75,13 @@ class BmmError(Exception):
         self.hint = hint
         super().__init__(self.format())
 
-    def format(self) -> str:
+    def format(self, *, cli: bool = False) -> str:
+        """``<file>: <what is wrong> (<how to fix>)``; ``cli`` words the fix as command-line flags."""
         where = ""
         if self.path is not None:
             where = self.path if self.line is None else f"{self.path}:{self.line}"
             where += ": "
-        hint = f" ({self.hint})" if self.hint else ""
+        hint = f" ({render_hint(self.hint, cli=cli)})" if self.hint else ""
         return f"{where}{self.message}{hint}"
 
 

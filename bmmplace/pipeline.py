@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bmmplace import schema
-from bmmplace.errors import ArtifactError, ConfigError, RunError
+from bmmplace.errors import ArtifactError, ConfigError, RunError, setting
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +100,7 @@ def raw_inputs(cfg: dict, stage: Stage) -> dict:
             raise ConfigError(
                 "match.prior is file but match.prior_file is not set",
                 path="config",
-                hint="e.g. --set match.prior_file=prior.csv",
+                hint=f"e.g. {setting('match.prior_file', 'prior.csv')}",
             )
         p = Path(cfg["match"]["prior_file"])
         if not p.is_file():

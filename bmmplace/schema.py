@@ -72,7 +72,7 @@ import scipy.sparse as sp
 
 from bmmplace import __version__
 from bmmplace.config import canonical_json, sha256_text
-from bmmplace.errors import ArtifactError, RunError
+from bmmplace.errors import ArtifactError, RunError, rerun
 
 SCHEMA_VERSION = 1
 
@@ -295,13 +295,13 @@ def open_artifact(path, kind: str) -> h5py.File:
             raise ArtifactError(
                 f"schema version {version} is newer than this bmmplace knows ({SCHEMA_VERSION})",
                 path=path,
-                hint=f"upgrade bmmplace, or rerun `bmmplace {info.stage}` with --force",
+                hint=f"upgrade bmmplace, or {rerun(info.stage)}",
             )
         if version != SCHEMA_VERSION:
             raise ArtifactError(
                 f"schema version {version} is stale (current {SCHEMA_VERSION})",
                 path=path,
-                hint=f"rerun `bmmplace {info.stage}` with --force",
+                hint=rerun(info.stage),
             )
     except BaseException:
         f.close()

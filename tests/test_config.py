@@ -140,3 +140,72 @@ def test_relative_paths_in_a_config_file_resolve_against_its_folder(tmp_path, mo
     assert cfg["dataset"]["ground_truth"] == str(tmp_path / "gt.csv")
     assert cfg["match"]["prior_file"] == str(tmp_path / "cfgs" / "prior.csv")
     assert cfg["dataset"]["working"] == "work"  # --set: as given, against the working directory
+
+
+def test_library_defaults_outside_the_model_are_the_config_schemas():
+    # The feature database and the readers take their keyword defaults from the schema; a
+    # restated literal drifts (FeatureDatabase kept ratio 0.8 after the schema moved to 0.9).
+    import inspect
+
+    from bmmplace.features.featuredb import FeatureDatabase
+    from bmmplace.features.vision import extract_sift
+    from bmmplace.io.laserlog import read_laser_log
+
+    cfg = config.Config()
+    vision = cfg.binarise.vision.model_dump()
+    params = inspect.signature(FeatureDatabase.__init__).parameters
+    checked = [n for n in params if n in vision]
+    assert len(checked) >= 9
+    for name in checked:
+        assert params[name].default == vision[name], name
+    assert inspect.signature(extract_sift).parameters["on_bad_input"].default == cfg.dataset.on_bad_input
+    p = inspect.signature(read_laser_log).parameters
+    assert p["on_bad_input"].default == cfg.dataset.on_bad_input
+    assert p["flaser_max_range"].default == cfg.extract.laser.flaser_max_range
+
+
+def test_library_hints_name_config_keys_and_the_cli_words_them_as_flags():
+    from bmmplace.errors import ConfigError, flag, rerun, setting
+
+    err = ConfigError(
+        "bad",
+        path="cfg.yaml",
+        hint=f"e.g. {setting('evaluate.peers', '[sad, bow]')}, {rerun('extract')}, or {flag('force', 'force=True')}",
+    )
+    assert str(err) == (
+        "cfg.yaml: bad (e.g. evaluate.peers: [sad, bow], redo the extract stage (force=True), or force=True)"
+    )
+    assert err.format(cli=True) == (
+        "cfg.yaml: bad (e.g. --set 'evaluate.peers=[sad, bow]', rerun `bmmplace extract` with --force, or --force)"
+    )
+    with pytest.raises(ConfigError) as exc:
+        config.validate({"model": {"max_iter": "many"}}, "c.yaml")
+    assert "--set" not in str(exc.value) and "model.max_iter: 100" in str(exc.value)
+    assert "--set model.max_iter=100" in exc.value.format(cli=True)
+
+
+def test_no_library_module_writes_a_command_line_flag_into_a_message():
+    # Flags are the CLI's words (cli.guarded renders setting()/rerun()/flag() markers); only
+    # the CLI, errors.render_hint (their CLI wording) and config.parse_set, which reports on a
+    # --set argument, may name them.
+    import ast
+
+    pkg = ROOT / "bmmplace"
+    offenders = []
+    for path in sorted(pkg.rglob("*.py")):
+        if path.name == "cli.py":
+            continue
+        tree = ast.parse(path.read_text())
+        allowed = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.FunctionDef) and node.name in ("parse_set", "render_hint"):
+                allowed |= {id(n) for n in ast.walk(node)}
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef, ast.Module)):
+                body = getattr(node, "body", [])
+                if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant):
+                    allowed.add(id(body[0].value))  # docstrings may describe the CLI
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in allowed:
+                if any(f in node.value for f in ("--set ", "--force", "--on-bad-input")):
+                    offenders.append(f"{path.relative_to(ROOT)}:{node.lineno}: {node.value!r}")
+    assert not offenders, offenders

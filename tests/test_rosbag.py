@@ -547,10 +547,10 @@ def test_no_pose_source_and_several_candidates(tmp_path, capsys):
     bag = _write(tmp_path / "two_lasers", 2, msgs)
     with pytest.raises(
         ConfigError,
-        match=r"2 LaserScan topics: /front_scan, /scan \(choose one with "
-        r"--set dataset.rosbag.laser_topic=/front_scan\)",
-    ):
+        match=r"2 LaserScan topics: /front_scan, /scan \(choose one with dataset.rosbag.laser_topic: /front_scan\)",
+    ) as exc:
         load_dataset(_cfg(f"dataset.path={bag}"))
+    assert exc.value.format(cli=True).endswith("(choose one with --set dataset.rosbag.laser_topic=/front_scan)")
     d = load_dataset(_cfg(f"dataset.path={bag}", "dataset.rosbag.laser_topic=/scan", "dataset.split=0.5"))
     assert len(d.reference) == 1 and d.reference.cameras == {}
 

@@ -62,8 +62,9 @@ def test_reader_refuses_wrong_kind_and_unknown_version(tmp_path):
         schema.open_artifact(path, "model")
     with h5py.File(path, "a") as f:
         f.attrs["schema_version"] = 0
-    with pytest.raises(ArtifactError, match="stale.*rerun `bmmplace train-em`"):
+    with pytest.raises(ArtifactError, match="stale.*redo the train-em stage") as exc:
         schema.open_artifact(path, "model")
+    assert exc.value.format(cli=True).endswith("(rerun `bmmplace train-em` with --force)")
     (tmp_path / "junk.h5").write_text("not hdf5")
     with pytest.raises(ArtifactError, match="not a readable HDF5 file"):
         schema.open_artifact(tmp_path / "junk.h5", "model")

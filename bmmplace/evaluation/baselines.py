@@ -29,7 +29,7 @@ import logging
 import numpy as np
 import scipy.sparse as sp
 
-from bmmplace.errors import ConfigError, DataError
+from bmmplace.errors import ConfigError, DataError, setting
 
 log = logging.getLogger(__name__)
 
@@ -152,7 +152,7 @@ def check_names(names) -> list[str]:
     if isinstance(names, str) or not isinstance(names, (list, tuple)):
         raise ConfigError(
             f"evaluate.baselines must be a list, not {names!r}",
-            hint=f"e.g. --set 'evaluate.baselines=[{', '.join(BASELINES)}]'",
+            hint=f"e.g. {setting('evaluate.baselines', '[' + ', '.join(BASELINES) + ']')}",
         )
     out = []
     for n in names:

@@ -56,7 +56,7 @@ import numpy as np
 from tqdm import tqdm
 
 from bmmplace import schema
-from bmmplace.errors import ConfigError
+from bmmplace.errors import ConfigError, setting
 from bmmplace.evaluation.baselines import baseline_scores, check_names
 
 log = logging.getLogger(__name__)
@@ -137,7 +137,7 @@ def _resolve_unit(unit, available: list[str]) -> tuple[str, ...]:
         raise ConfigError(
             f"evaluate.combination_blocks holds {unit!r}, not a block or sensor name",
             path="config",
-            hint="e.g. --set 'evaluate.combination_blocks=[camera1, laser/lines]'",
+            hint=f"e.g. {setting('evaluate.combination_blocks', '[camera1, laser/lines]')}",
         )
     out: list[str] = []
     for part in unit.split("+"):
@@ -194,7 +194,7 @@ def plan_subsets(available, spec=None, max_subsets: int = 64) -> list[Subset]:
             raise ConfigError(
                 f"evaluate.combination_blocks must be null or a non-empty list, not {spec!r}",
                 path="config",
-                hint="e.g. --set 'evaluate.combination_blocks=[camera1, laser]'",
+                hint=f"e.g. {setting('evaluate.combination_blocks', '[camera1, laser]')}",
             )
         units = [_resolve_unit(u, available) for u in spec]
         n = 2 ** len(units) - 1

@@ -32,7 +32,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from bmmplace.config import choices
-from bmmplace.errors import ConfigError, DataError
+from bmmplace.errors import ConfigError, DataError, setting
 
 log = logging.getLogger(__name__)
 
@@ -79,14 +79,14 @@ def truth_from_poses(
     if isinstance(radius_m, bool) or not isinstance(radius_m, (int, float)) or not radius_m > 0:
         raise ConfigError(
             f"evaluate.radius_m must be a positive number of metres, not {radius_m!r}",
-            hint="e.g. --set evaluate.radius_m=3.0",
+            hint=f"e.g. {setting('evaluate.radius_m', 3.0)}",
         )
     if heading_deg is not None and (
         isinstance(heading_deg, bool) or not isinstance(heading_deg, (int, float)) or heading_deg < 0
     ):
         raise ConfigError(
             f"evaluate.heading_deg must be null or a number of degrees >= 0, not {heading_deg!r}",
-            hint="e.g. --set evaluate.heading_deg=30",
+            hint=f"e.g. {setting('evaluate.heading_deg', 30)}",
         )
     if heading_unit not in ("rad", "deg"):
         raise ValueError(f"heading_unit must be 'rad' or 'deg', not {heading_unit!r}")
@@ -328,7 +328,8 @@ def build_truth(
     source = eval_cfg["truth"]
     if source not in SOURCES:
         raise ConfigError(
-            f"evaluate.truth must be one of {', '.join(SOURCES)}, not {source!r}", hint="e.g. --set evaluate.truth=auto"
+            f"evaluate.truth must be one of {', '.join(SOURCES)}, not {source!r}",
+            hint=f"e.g. {setting('evaluate.truth', 'auto')}",
         )
     have_poses = query_poses is not None and place_poses is not None
     have = {"csv": csv_path is not None, "poses": have_poses, "loops": loop_edges is not None}
@@ -347,7 +348,8 @@ def build_truth(
         }[source]
         raise ConfigError(
             f"evaluate.truth is {source}, but {what}",
-            hint="use --set evaluate.truth=auto" + (" or set dataset.ground_truth" if source == "csv" else ""),
+            hint=f"use {setting('evaluate.truth', 'auto')}"
+            + (" or set dataset.ground_truth" if source == "csv" else ""),
         )
     n_q, n_p = len(query_ids), len(place_ids)
     if source == "csv":

@@ -55,7 +55,7 @@ import numpy as np
 from scipy.spatial.distance import cdist
 from tqdm import tqdm
 
-from bmmplace.errors import ConfigError, DataError
+from bmmplace.errors import ConfigError, DataError, rerun, setting
 
 log = logging.getLogger(__name__)
 
@@ -436,7 +436,7 @@ def check_peers(names, available: list[str]) -> list[str]:
         raise ConfigError(
             f"evaluate.peers must be null or a list, not {names!r}",
             path="config",
-            hint=f"e.g. --set 'evaluate.peers=[{', '.join(available or PEERS)}]'",
+            hint=f"e.g. {setting('evaluate.peers', '[' + ', '.join(available or PEERS) + ']')}",
         )
     out = []
     for n in names:
@@ -541,7 +541,7 @@ def _peer(name: str, ref: dict, work: dict, seed: int) -> np.ndarray:
         if rl["range_hist"] is None:
             raise DataError(
                 "features.h5 has no range histogram (laser/features/range_hist)",
-                hint="rerun `bmmplace extract --force`",
+                hint=rerun("extract"),
             )
         return range_hist_scores(rl["range_hist"], wl["range_hist"])
     if name == "d2":

@@ -38,7 +38,7 @@ from matplotlib.ticker import MaxNLocator
 from tqdm import tqdm
 
 from bmmplace import schema
-from bmmplace.errors import ArtifactError
+from bmmplace.errors import ArtifactError, rerun
 
 log = logging.getLogger(__name__)
 
@@ -350,9 +350,7 @@ def _read_metrics(run_dir: Path) -> dict:
     try:
         return json.loads(p.read_text())
     except (OSError, ValueError) as err:
-        raise ArtifactError(
-            f"cannot read metrics.json: {err}", path=p, hint=f"rerun `bmmplace evaluate -o {run_dir} --force`"
-        ) from err
+        raise ArtifactError(f"cannot read metrics.json: {err}", path=p, hint=rerun("evaluate")) from err
 
 
 def _recorded_evaluate(metrics: dict) -> dict:

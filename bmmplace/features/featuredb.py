@@ -73,10 +73,12 @@ import numpy as np
 import scipy.sparse as sp
 from tqdm import tqdm
 
-from bmmplace.config import choices
+from bmmplace.config import Config, choices
 from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
+
+_VISION = Config().binarise.vision  # the database's defaults are the config schema's
 
 # Elements of one dense score matrix (block rows x entry columns): 2^21 float32 = 8 MiB.
 _CHUNK_ELEMENTS = 1 << 21
@@ -207,17 +209,17 @@ class FeatureDatabase:
 
     def __init__(
         self,
-        match_distance: float,
-        ratio: float = 0.8,
+        match_distance: float = _VISION.match_distance,
+        ratio: float = _VISION.ratio,
         *,
         seed: int = 0,
-        block_size: int = 4096,
-        noise: float = 0.0,
-        index: str = "auto",
-        auto_threshold: int = 200_000,
-        flann_trees: int = 4,
-        flann_checks: int = 64,
-        index_buffer: int = 16384,
+        block_size: int = _VISION.block_size,
+        noise: float = _VISION.noise,
+        index: str = _VISION.index,
+        auto_threshold: int = _VISION.auto_threshold,
+        flann_trees: int = _VISION.flann_trees,
+        flann_checks: int = _VISION.flann_checks,
+        index_buffer: int = _VISION.index_buffer,
     ):
         if (
             isinstance(match_distance, bool)
@@ -231,7 +233,8 @@ class FeatureDatabase:
             )
         if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not 0 < ratio <= 1:
             raise ConfigError(
-                f"ratio must be in (0, 1], not {ratio!r}", hint="e.g. ratio: 0.8 (1.0 disables Lowe's ratio test)"
+                f"ratio must be in (0, 1], not {ratio!r}",
+                hint=f"e.g. ratio: {_VISION.ratio} (1.0 disables Lowe's ratio test)",
             )
         if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not 0 <= noise < 0.05:
             raise ConfigError(

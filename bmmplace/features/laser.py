@@ -81,7 +81,7 @@ import math
 import numpy as np
 from tqdm import tqdm
 
-from bmmplace.errors import ConfigError, DataError
+from bmmplace.errors import ConfigError, DataError, rerun, setting
 
 log = logging.getLogger(__name__)
 
@@ -639,7 +639,7 @@ def _ranges_bits(features, cfg: dict, n: int):
         raise DataError(
             "the laser features have no soft range histogram (range_hist_soft): "
             "they were extracted by an older version",
-            hint="rerun the extract stage with --force, or set binarise.laser.ranges.soft=false",
+            hint=f"{rerun('extract')}, or {setting('binarise.laser.ranges.soft', 'false')}",
         )
     rh = np.asarray(features[key], np.float64).reshape(n, -1)
     shares = _thresholds(cfg, "ranges", "shares")

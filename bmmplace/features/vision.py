@@ -29,8 +29,8 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from bmmplace.config import choices
-from bmmplace.errors import ConfigError, DataError
+from bmmplace.config import Config, choices
+from bmmplace.errors import ConfigError, DataError, setting
 
 log = logging.getLogger(__name__)
 
@@ -227,13 +227,13 @@ def make_sift(cfg: dict):
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ConfigError(
             f"extract.vision.n_features must be a positive integer, not {n!r}",
-            hint="e.g. --set extract.vision.n_features=200",
+            hint=f"e.g. {setting('extract.vision.n_features', 200)}",
         )
     side = cfg["resize_max_side"]
     if side is not None and (isinstance(side, bool) or not isinstance(side, int) or side < 16):
         raise ConfigError(
             f"extract.vision.resize_max_side must be null or an integer >= 16, not {side!r}",
-            hint="e.g. --set extract.vision.resize_max_side=640",
+            hint=f"e.g. {setting('extract.vision.resize_max_side', 640)}",
         )
     return cv2.SIFT_create(
         nfeatures=n,
@@ -253,7 +253,9 @@ def _keypoint_array(kps, scale: float) -> np.ndarray:
     return out
 
 
-def extract_sift(paths, cfg: dict, *, on_bad_input: str = "fail", progress: bool = False) -> SiftResult:
+def extract_sift(
+    paths, cfg: dict, *, on_bad_input: str = Config().dataset.on_bad_input, progress: bool = False
+) -> SiftResult:
     """SIFT keypoints and descriptors of each frame in ``paths``, in order.
 
     ``cfg`` is the ``extract.vision`` section: ``n_features`` (keypoints kept per frame, the
@@ -269,7 +271,8 @@ def extract_sift(paths, cfg: dict, *, on_bad_input: str = "fail", progress: bool
     """
     if on_bad_input not in choices("dataset.on_bad_input"):
         raise ConfigError(
-            f"on_bad_input must be fail or skip, not {on_bad_input!r}", hint="e.g. --set dataset.on_bad_input=skip"
+            f"on_bad_input must be fail or skip, not {on_bad_input!r}",
+            hint=f"e.g. {setting('dataset.on_bad_input', 'skip')}",
         )
     paths = [p if p is None or isinstance(p, EncodedFrame) else Path(p) for p in paths]
     sift = make_sift(cfg)

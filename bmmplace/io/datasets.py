@@ -33,9 +33,11 @@ from pathlib import Path
 
 import numpy as np
 
-from bmmplace.errors import ConfigError, DataError
+from bmmplace.errors import ConfigError, DataError, flag, setting
 
 log = logging.getLogger(__name__)
+
+SKIP_FLAG = flag("on-bad-input skip", "dataset.on_bad_input: skip")
 
 
 @dataclass
@@ -85,7 +87,7 @@ def _require(cfg: dict, key: str, example: str):
     value = cfg[key]
     if value in (None, ""):
         raise ConfigError(
-            f"dataset.{key} is not set", path="config", hint=f"give it, e.g. --set dataset.{key}={example}"
+            f"dataset.{key} is not set", path="config", hint=f"give it, e.g. {setting('dataset.' + key, example)}"
         )
     return value
 
@@ -109,12 +111,14 @@ def _select(n: int, cfg: dict) -> np.ndarray:
             raise ConfigError(
                 "dataset.max_views must be at least 1",
                 path="config",
-                hint="e.g. --set dataset.max_views=200, or null for all",
+                hint=f"e.g. {setting('dataset.max_views', 200)}, or null for all",
             )
         idx = idx[: cfg["max_views"]]
     stride = cfg["stride"]
     if stride < 1:
-        raise ConfigError("dataset.stride must be at least 1", path="config", hint="e.g. --set dataset.stride=2")
+        raise ConfigError(
+            "dataset.stride must be at least 1", path="config", hint=f"e.g. {setting('dataset.stride', 2)}"
+        )
     return idx[::stride]
 
 
@@ -147,7 +151,7 @@ def split_index(n: int, split: float, path, unit: str, hint: str) -> int:
         raise ConfigError(
             f"dataset.split must be between 0 and 1 (exclusive), not {split}",
             path="config",
-            hint="e.g. --set dataset.split=0.5",
+            hint=f"e.g. {setting('dataset.split', 0.5)}",
         )
     n_ref = int(round(split * n))
     if n_ref < 1 or n_ref >= n:
@@ -215,7 +219,7 @@ def _check_scans(logdata, path: Path, on_bad: str) -> list[str]:
                 what,
                 path=path,
                 line=line,
-                hint="fix the log, or use --on-bad-input skip to keep the scan with those readings masked",
+                hint=f"fix the log, or use {SKIP_FLAG} to keep the scan with those readings masked",
             )
         out.append(f"{path}:{line}: {what} (kept, invalid readings masked)")
     return out

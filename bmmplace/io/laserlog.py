@@ -52,9 +52,12 @@ from pathlib import Path
 
 import numpy as np
 
-from bmmplace.errors import ConfigError, DataError
+from bmmplace.config import Config
+from bmmplace.errors import ConfigError, DataError, setting
 
 log = logging.getLogger(__name__)
+
+_DEFAULTS = Config()  # the reader's defaults are the config schema's
 
 LASER_KEYWORDS = ("FLASER", "ROBOTLASER1")
 VERTEX_KEYWORDS = ("VERTEX_SE2", "VERTEX2")
@@ -228,7 +231,12 @@ def _timestamp(tok, i) -> float:
         return math.nan
 
 
-def read_laser_log(path, *, on_bad_input: str = "fail", flaser_max_range: float = 81.0) -> LaserLog:
+def read_laser_log(
+    path,
+    *,
+    on_bad_input: str = _DEFAULTS.dataset.on_bad_input,
+    flaser_max_range: float = _DEFAULTS.extract.laser.flaser_max_range,
+) -> LaserLog:
     """Read a CARMEN / g2o laser log (plain or gzip) into a :class:`LaserLog`.
 
     Args:
@@ -244,7 +252,8 @@ def read_laser_log(path, *, on_bad_input: str = "fail", flaser_max_range: float 
     """
     if on_bad_input not in ("fail", "skip"):
         raise ConfigError(
-            f"on_bad_input must be fail or skip, not {on_bad_input!r}", hint="e.g. --set dataset.on_bad_input=skip"
+            f"on_bad_input must be fail or skip, not {on_bad_input!r}",
+            hint=f"e.g. {setting('dataset.on_bad_input', 'skip')}",
         )
     if not (isinstance(flaser_max_range, (int, float)) and math.isfinite(flaser_max_range) and flaser_max_range > 0):
         raise ConfigError(

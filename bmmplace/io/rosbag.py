@@ -44,11 +44,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from bmmplace.errors import ConfigError, DataError
+from bmmplace.errors import ConfigError, DataError, flag, setting
 from bmmplace.features.vision import IMAGE_EXTENSIONS, EncodedFrame
 from bmmplace.io.datasets import Dataset, LaserData, Sequence, _nearest, _select, split_index
 
 log = logging.getLogger(__name__)
+
+POSE_TOPIC = setting("dataset.rosbag.pose_topic", "TOPIC")
 
 LASER_TYPES = ("sensor_msgs/msg/LaserScan",)
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -294,7 +296,7 @@ def _check_topic(bag: _Bag, topic, key: str, types: tuple[str, ...]) -> str:
         raise ConfigError(
             f"dataset.rosbag.{key} must be a topic name, not {topic!r}",
             path="config",
-            hint=f"e.g. --set dataset.rosbag.{key}=/scan, or null to find it by type",
+            hint=f"e.g. {setting('dataset.rosbag.' + key, '/scan')}, or null to find it by type",
         )
     if topic not in bag.topics:
         raise ConfigError(
@@ -320,7 +322,7 @@ def _several(bag: _Bag, key: str, what: str, candidates: list[str]) -> ConfigErr
     return ConfigError(
         f"the bag has {len(candidates)} {what} topics: {', '.join(candidates)}",
         path=bag.path,
-        hint=f"choose one with --set dataset.rosbag.{key}={candidates[0]}",
+        hint=f"choose one with {setting('dataset.rosbag.' + key, candidates[0])}",
     )
 
 
@@ -352,7 +354,7 @@ def resolve_topics(bag: _Bag, rcfg: dict) -> Topics:
             raise ConfigError(
                 f"dataset.rosbag.camera_topics must be a list of topics, not {cams!r}",
                 path="config",
-                hint="e.g. --set 'dataset.rosbag.camera_topics=[/camera1/image_raw]'",
+                hint=f"e.g. {setting('dataset.rosbag.camera_topics', '[/camera1/image_raw]')}",
             )
         cams = [_check_topic(bag, c, "camera_topics", IMAGE_TYPES) for c in cams]
         if len(set(cams)) != len(cams):
@@ -373,7 +375,7 @@ def resolve_topics(bag: _Bag, rcfg: dict) -> Topics:
             raise DataError(
                 "no pose source: the bag has no Odometry, PoseStamped or PoseWithCovarianceStamped topic and no tf",
                 path=bag.path,
-                hint=f"record one, or name it with --set dataset.rosbag.pose_topic=TOPIC; the bag has: {bag.listing()}",
+                hint=f"record one, or name it with {POSE_TOPIC}; the bag has: {bag.listing()}",
             )
     elif pose == "tf":
         if not tf_topics:
@@ -439,7 +441,7 @@ def _tf_poses(edges: dict, static: set, frames, path) -> tuple[np.ndarray, np.nd
         raise ConfigError(
             f"dataset.rosbag.tf_frames must be two frame names, not {frames!r}",
             path="config",
-            hint="e.g. --set 'dataset.rosbag.tf_frames=[map, base_link]'",
+            hint=f"e.g. {setting('dataset.rosbag.tf_frames', '[map, base_link]')}",
         )
     root, target = (f.strip("/") for f in frames)
     known = sorted({f for e in edges for f in e})
@@ -610,7 +612,7 @@ def _rcfg(d: dict) -> dict:
             raise ConfigError(
                 f"dataset.rosbag.{key} must be a positive number or null, not {v!r}",
                 path="config",
-                hint=f"e.g. --set dataset.rosbag.{key}=0.5",
+                hint=f"e.g. {setting('dataset.rosbag.' + key, 0.5)}",
             )
     if r.get("view_every_m") is not None and r.get("view_every_s") is not None:
         raise ConfigError(
@@ -627,7 +629,7 @@ def _tolerance(d: dict) -> float:
         raise ConfigError(
             f"dataset.sync_tolerance_s must be a number of seconds >= 0, not {tol!r}",
             path="config",
-            hint="e.g. --set dataset.sync_tolerance_s=0.1",
+            hint=f"e.g. {setting('dataset.sync_tolerance_s', 0.1)}",
         )
     return float(tol)
 
@@ -792,7 +794,7 @@ def read_traversal(path, d: dict) -> Traversal:
                 raise DataError(
                     f"no pose source: the pose topic {topics.pose} has no messages",
                     path=path,
-                    hint="name another with --set dataset.rosbag.pose_topic=TOPIC, or tf",
+                    hint=f"name another with {POSE_TOPIC}, or tf",
                 )
             order = np.argsort(np.asarray(s.pose_t), kind="stable")
             times = np.asarray(s.pose_t, dtype=np.float64)[order]
@@ -809,7 +811,7 @@ def read_traversal(path, d: dict) -> Traversal:
                 raise DataError(
                     f"the laser topic {topics.laser} has no usable scans",
                     path=path,
-                    hint="name another with --set dataset.rosbag.laser_topic=TOPIC",
+                    hint=f"name another with {setting('dataset.rosbag.laser_topic', 'TOPIC')}",
                 )
             st = np.asarray(s.scan_t)
             pick = _pair(st, times, tol)
@@ -1033,7 +1035,7 @@ def _check_out(out: Path, force: bool) -> bool:
         raise ConfigError(
             "the output folder is not empty",
             path=out,
-            hint="give a new folder, or --force to replace what an earlier convert wrote",
+            hint=f"give a new folder, or {flag('force', 'force=True')} to replace what an earlier convert wrote",
         )
     return non_empty
 
