@@ -467,6 +467,7 @@ def test_vb_keeps_one_component_per_view_with_the_sparse_prior():
 MODULES = sorted(p.stem for p in MODEL_DIR.glob("*.py") if p.stem != "__init__")
 
 
+@pytest.mark.slow  # one fresh interpreter per module (13 s); the import graph itself is checked by parsing, fast
 def test_each_model_module_imports_alone():
     # One fresh interpreter per module (an import cycle shows only when a module is imported
     # first), all started at once.
