@@ -358,6 +358,18 @@ class Match(Section):
     prior_file: PathStr | None = F(None, "prior: file -> CSV of one weight per reference place, in place order")
     sequence_window: Int = F(2, "prior: sequence -> the filter moves the belief up to this many places either way")
     sequence_floor: float = F(0.01, "prior: sequence -> share of the prior spread uniformly, to recover when lost")
+    sequence_smoothing: bool = F(
+        True,
+        "prior: sequence -> forward-backward: each view's posterior given the whole working sequence (batch "
+        "runs; false = the forward filter, given the views so far, as online)",
+    )
+    sequence_outlier: float = F(
+        0.01,
+        "prior: sequence -> a view's place evidence is (1 - this) x its single-view posterior + this, so one "
+        "misleading view moves the belief by at most log(1/this) (0 = eq. 4's likelihood as is)",
+        ge=0,
+        lt=1,
+    )
     new_place_prior: float = F(
         0.1, "prior probability that a working view is a new place (background hypothesis of p_new)"
     )

@@ -146,6 +146,8 @@ match:
   prior_file: null            # prior: file -> CSV of one weight per reference place, in place order
   sequence_window: 2          # prior: sequence -> the filter moves the belief up to this many places either way
   sequence_floor: 0.01        # prior: sequence -> share of the prior spread uniformly, to recover when lost
+  sequence_smoothing: true    # prior: sequence -> forward-backward: each view's posterior given the whole working sequence (batch runs; false = the forward filter, given the views so far, as online)
+  sequence_outlier: 0.01      # prior: sequence -> a view's place evidence is (1 - this) x its single-view posterior + this, so one misleading view moves the belief by at most log(1/this) (0 = eq. 4's likelihood as is)
   new_place_prior: 0.1        # prior probability that a working view is a new place (background hypothesis of p_new)
   z_floor: 1.0e-10            # responsibilities z_ij below this are dropped from eq. 4's sum over components
   chunk_size: 256             # working views scored at a time (memory: chunk_size x nonzeros of Z)

@@ -172,3 +172,88 @@ def test_temperature_divides_the_place_scores_and_keeps_the_evidence():
     np.testing.assert_allclose(logsumexp(seq["log_posterior"], axis=1), 0.0, atol=1e-9)
     with pytest.raises(DataError, match="temperature"):
         match_views(m, Z, Q, {}, temperature=0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# The sequence prior: forward filter, forward-backward smoother, bounded evidence
+# --------------------------------------------------------------------------------------------
+
+
+def _transition(K, window, floor):
+    """T[i, j] = P(next place j | place i), read off sequence_prior_step one place at a time."""
+    from bmmplace.model.posterior import sequence_prior_step
+
+    return np.array([np.exp(sequence_prior_step(np.eye(K)[i], window, floor)) for i in range(K)])
+
+
+def _evidence(S, outlier):
+    P = np.exp(S - S.max(axis=1, keepdims=True))
+    P /= P.sum(axis=1, keepdims=True)
+    return (1 - outlier) * P + outlier
+
+
+def test_smoothed_sequence_posterior_is_the_exact_marginal_over_every_path():
+    # Brute force over all K^n place paths of a 5-place, 4-view chain (edges included, where
+    # the window is clipped and T is not symmetric) against the forward-backward smoother.
+    import itertools
+
+    from bmmplace.model.posterior import sequence_posteriors
+
+    rng = np.random.default_rng(3)
+    K, n, window, floor, eps = 5, 4, 1, 0.05, 0.1
+    S = rng.normal(0, 3, (n, K))
+    T = _transition(K, window, floor)
+    E = _evidence(S, eps)
+    marg = np.zeros((n, K))
+    for path in itertools.product(range(K), repeat=n):
+        p = (1 / K) * E[0, path[0]]
+        for q in range(1, n):
+            p *= T[path[q - 1], path[q]] * E[q, path[q]]
+        for q in range(n):
+            marg[q, path[q]] += p
+    marg /= marg.sum(axis=1, keepdims=True)
+    post, _ = sequence_posteriors(S, np.arange(n), window=window, floor=floor, outlier=eps, smoothing=True)
+    np.testing.assert_allclose(np.exp(post), marg, rtol=1e-10, atol=1e-14)
+    # The filter: the marginal over the paths of the views so far.
+    fwd, _ = sequence_posteriors(S, np.arange(n), window=window, floor=floor, outlier=eps, smoothing=False)
+    for q in range(n):
+        m = np.zeros(K)
+        for path in itertools.product(range(K), repeat=q + 1):
+            p = (1 / K) * E[0, path[0]]
+            for r in range(1, q + 1):
+                p *= T[path[r - 1], path[r]] * E[r, path[r]]
+            m[path[q]] += p
+        np.testing.assert_allclose(np.exp(fwd[q]), m / m.sum(), rtol=1e-10, atol=1e-14)
+
+
+def test_bounded_evidence_keeps_one_misleading_view_from_overruling_its_neighbours():
+    from bmmplace.model.posterior import sequence_posteriors
+
+    K, n = 40, 9
+    S = np.full((n, K), -50.0)
+    S[np.arange(n), 10 + np.arange(n)] = 0.0  # the robot moves one place a view
+    S[4] = -50.0
+    S[4, 30] = 500.0  # one view whose bits point far away with a huge likelihood ratio
+    kw = {"window": 2, "floor": 0.01, "smoothing": True}
+    plain, _ = sequence_posteriors(S, np.arange(n), outlier=0.0, **kw)
+    bounded, _ = sequence_posteriors(S, np.arange(n), outlier=0.01, **kw)
+    assert plain[4].argmax() == 30
+    assert bounded[4].argmax() == 14
+    assert np.array_equal(bounded.argmax(axis=1), 10 + np.arange(n))
+
+
+def test_match_views_sequence_settings_reach_the_posterior():
+    from bmmplace.model.posterior import sequence_posteriors
+
+    rng = np.random.default_rng(0)
+    X = sp.csr_matrix((rng.random((30, 60)) < 0.2).astype(np.uint8))
+    model = BernoulliMixture("views", random_state=0).fit(X)
+    Z = model.predict_proba(X)
+    Q = X[::-1]
+    for smoothing, outlier in ((True, 0.01), (False, 0.0), (True, 0.0)):
+        cfg = {"prior": "sequence", "sequence_smoothing": smoothing, "sequence_outlier": outlier}
+        out = match_views(model, Z, Q, cfg)
+        want, _ = sequence_posteriors(
+            out["log_likelihood"], np.arange(30), window=2, floor=0.01, outlier=outlier, smoothing=smoothing
+        )
+        np.testing.assert_allclose(out["log_posterior"], want, atol=1e-9)

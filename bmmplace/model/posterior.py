@@ -7,7 +7,9 @@ This module owns the place posterior
 computed in log space from a fitted mixture (through its public ``log_likelihood``) and the
 reference views' responsibilities Z (places × components), with the priors P(V = i) the paper
 allows for ("the prior probability of being at any state i"): uniform, given per place, or a
-sequence prior (a discrete Bayes filter along the reference sequence).
+sequence prior (a discrete Bayes filter along the reference sequence; by default smoothed
+forward-backward over the whole working sequence, with each view's evidence bounded by an
+outlier share so one misleading view cannot overrule its neighbours).
 
 What is fitted on top of the model — learnt block weights, a temperature, the new-place
 confidence ``p_new`` — lives in ``calibration``, which calls ``match_views`` with its block
@@ -28,13 +30,30 @@ from bmmplace.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["match_views", "place_log_scores", "sequence_prior_step", "sparse_z", "match_settings", "MATCH_DEFAULTS"]
+__all__ = [
+    "match_views",
+    "place_log_scores",
+    "sequence_backward_step",
+    "sequence_prior_step",
+    "sequence_posteriors",
+    "sparse_z",
+    "match_settings",
+    "MATCH_DEFAULTS",
+]
 
 # The schema's defaults (``bmmplace.config``); ``auto`` is resolved by the match stage, so a
 # caller of this module that names no prior gets the uniform one.
 MATCH_DEFAULTS = {
     **Config().match.model_dump(
-        include={"sequence_window", "sequence_floor", "new_place_prior", "z_floor", "chunk_size"}
+        include={
+            "sequence_window",
+            "sequence_floor",
+            "sequence_smoothing",
+            "sequence_outlier",
+            "new_place_prior",
+            "z_floor",
+            "chunk_size",
+        }
     ),
     "prior": "uniform",
 }
@@ -181,6 +200,69 @@ def sequence_prior_step(post: np.ndarray, window: int, floor: float) -> np.ndarr
         return np.log(pred)
 
 
+def sequence_backward_step(msg: np.ndarray, window: int, floor: float) -> np.ndarray:
+    """The backward message of ``sequence_prior_step``'s transition T (linear, normalised):
+    β(i) = Σ_j T(i → j)·msg_j with T(i → j) = (1 − floor)/width_i over |j − i| ≤ ``window``
+    plus floor/K, width_i being the number of places within the window of i."""
+    K = msg.size
+    lo = np.clip(np.arange(K) - window, 0, K)
+    hi = np.clip(np.arange(K) + window + 1, 0, K)
+    cs = np.concatenate([[0.0], np.cumsum(msg)])
+    out = (1.0 - floor) * (cs[hi] - cs[lo]) / (hi - lo) + floor * cs[-1] / K
+    return out / max(out.sum(), 1e-300)
+
+
+def sequence_posteriors(
+    S: np.ndarray, order, *, window: int, floor: float, outlier: float, smoothing: bool, progress: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """The sequence prior's place posteriors and the log prior each view was matched under.
+
+    ``S`` (n_q × K) are eq. 4's place scores, ``order`` the working views in time order.  The
+    hidden state is the place; the transition is ``sequence_prior_step`` (a symmetric spread
+    of ±``window`` places plus a uniform ``floor``).  A view's evidence is its single-view
+    posterior p_q(i) ∝ exp(S_qi) mixed with an outlier share, e_q(i) = (1 − ε)·p_q(i) + ε: a
+    view the model explains badly (a detector failure, an occlusion, a place it has never
+    seen) then scales the belief by at most (1 − ε + ε)/ε instead of by exp of thousands of
+    bits' log-likelihood differences (open problem 1, the noise of binary observations, at the
+    level of whole views).  ε = 0 is the plain filter of eq. 4's likelihoods.
+
+    ``smoothing``: forward-backward, P(V_q = i | every working view) — the answer a batch run
+    over a finished log wants; else the forward filter, P(V_q = i | views up to q).  Returns
+    (log posterior rows, forward log prior rows), both n_q × K.
+    """
+    n, K = S.shape
+    E = S - S.max(axis=1, keepdims=True)
+    if outlier > 0:
+        P = np.exp(E)
+        P /= P.sum(axis=1, keepdims=True)
+        with np.errstate(divide="ignore"):
+            E = np.log((1.0 - outlier) * P + outlier)
+    log_prior = np.empty_like(S)
+    log_post = np.empty_like(S)
+    lp = np.full(K, -np.log(K))
+    for q in tqdm(order, disable=not progress, desc="sequence filter", unit="view"):
+        log_prior[q] = lp
+        row = E[q] + lp
+        row -= row.max()
+        row -= np.log(np.exp(row).sum())
+        log_post[q] = row
+        lp = sequence_prior_step(np.exp(row), window, floor)
+    if smoothing:
+        # Backward messages β_q = T(e_{q+1} ∘ β_{q+1}), each normalised (the scale of β does
+        # not change the posterior).
+        lb = np.zeros(K)
+        for q in tqdm(order[::-1], disable=not progress, desc="sequence smoother", unit="view"):
+            row = E[q] + log_prior[q] + lb
+            row -= row.max()
+            row -= np.log(np.exp(row).sum())
+            log_post[q] = row
+            b = E[q] + lb
+            b = np.exp(b - b.max())
+            with np.errstate(divide="ignore"):
+                lb = np.log(sequence_backward_step(b / b.sum(), window, floor))
+    return log_post, log_prior
+
+
 def match_settings(match_cfg: dict) -> dict:
     """The ``match`` section with its defaults filled in, checked."""
     cfg = dict(MATCH_DEFAULTS)
@@ -193,6 +275,11 @@ def match_settings(match_cfg: dict) -> dict:
         raise ConfigError(
             f"match.sequence_floor must lie in [0, 1], not {cfg['sequence_floor']!r}",
             hint="e.g. match.sequence_floor 0.01",
+        )
+    if not (0.0 <= float(cfg["sequence_outlier"]) < 1.0):
+        raise ConfigError(
+            f"match.sequence_outlier must lie in [0, 1), not {cfg['sequence_outlier']!r}",
+            hint="e.g. match.sequence_outlier 0.01",
         )
     if int(cfg["sequence_window"]) < 0:
         raise ConfigError("match.sequence_window must be >= 0", hint="e.g. match.sequence_window 5")
@@ -273,22 +360,17 @@ def match_views(
                 f"query_order must be a permutation of the {nq} working views",
                 hint="pass each working view's index once, in time order",
             )
-        log_post = np.empty_like(S)
-        log_ref = np.empty(nq)
-        log_prior = np.empty_like(S) if tau != 1.0 else None
-        lp = np.full(K, -np.log(K))
-        w, fl = int(cfg["sequence_window"]), float(cfg["sequence_floor"])
-        for q in tqdm(order, disable=not progress, desc="sequence filter", unit="view"):
-            if log_prior is not None:
-                log_prior[q] = lp
-            row = St[q] + lp
-            mx = row.max()
-            norm = mx + np.log(np.exp(row - mx).sum())
-            row -= norm
-            log_post[q] = row
-            log_ref[q] = norm
-            lp = sequence_prior_step(np.exp(row), w, fl)
-    if tau != 1.0:
+        log_post, log_prior = sequence_posteriors(
+            St,
+            order,
+            window=int(cfg["sequence_window"]),
+            floor=float(cfg["sequence_floor"]),
+            outlier=float(cfg["sequence_outlier"]),
+            smoothing=bool(cfg["sequence_smoothing"]),
+            progress=progress,
+        )
+        log_ref = None
+    if log_ref is None or tau != 1.0:
         # The evidence in the model's own units (the new-place model compares against it).
         if log_prior is None:
             log_ref = _log_normalise(S)[1] - np.log(K)
