@@ -116,6 +116,12 @@ class ExtractVision(Section):
     enabled: bool = F(True, "extract SIFT from the cameras, when the dataset has any")
     n_features: Int = F(200, "SIFT keypoints kept per image (the paper uses 50-200)")
     resize_max_side: Int | None = F(None, "shrink images so the longer side is at most this (pixels; null = as is)")
+    upsample_below: Int | None = F(
+        320,
+        "double images whose longer side is below this before SIFT (Lowe 2004: the smallest scales need the "
+        "pixels; 64x32 frames: 12 -> 21 keypoints; null = never)",
+        ge=1,
+    )
     contrast_threshold: float = F(0.04, "OpenCV SIFT contrastThreshold: lower finds more, weaker keypoints")
     edge_threshold: float = F(10.0, "OpenCV SIFT edgeThreshold: larger keeps more edge-like keypoints")
     sigma: float = F(1.6, "OpenCV SIFT sigma of the first octave's Gaussian")

@@ -31,6 +31,7 @@ extract:
     enabled: true             # extract SIFT from the cameras, when the dataset has any
     n_features: 200           # SIFT keypoints kept per image (the paper uses 50-200)
     resize_max_side: null     # shrink images so the longer side is at most this (pixels; null = as is)
+    upsample_below: 320       # double images whose longer side is below this before SIFT (Lowe 2004: the smallest scales need the pixels; 64x32 frames: 12 -> 21 keypoints; null = never)
     contrast_threshold: 0.04  # OpenCV SIFT contrastThreshold: lower finds more, weaker keypoints
     edge_threshold: 10.0      # OpenCV SIFT edgeThreshold: larger keeps more edge-like keypoints
     sigma: 1.6                # OpenCV SIFT sigma of the first octave's Gaussian

@@ -167,3 +167,22 @@ def test_extract_sift_gives_whole_image_descriptors_for_every_frame(tmp_path):
     assert res.whole.shape == (2, 1260) and np.all(res.whole[0] == res.whole[1]) and res.whole.any()
     off = extract_sift([p], {**CFG, "whole_image": {**CFG["whole_image"], "enabled": False}})
     assert off.whole is None
+
+
+def test_small_frames_are_doubled_for_sift_and_keypoints_stay_in_original_pixels(tmp_path):
+    img = textured(6, size=(48, 96))
+    cv2.imwrite(str(tmp_path / "small.png"), img)
+    paths = [tmp_path / "small.png"]
+    plain = extract_sift(paths, dict(CFG, upsample_below=None))
+    doubled = extract_sift(paths, dict(CFG, upsample_below=320))
+    assert len(doubled.keypoints[0]) and not np.array_equal(doubled.keypoints[0][:, :2], plain.keypoints[0][:, :2])
+    # The same keypoints as OpenCV SIFT on the doubled frame, halved.
+    sift = cv2.SIFT_create(nfeatures=CFG["n_features"], contrastThreshold=CFG["contrast_threshold"])
+    kps, desc = sift.detectAndCompute(cv2.resize(img, None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR), None)
+    want = np.array(sorted((kp.pt[0] / 2, kp.pt[1] / 2) for kp in kps))
+    got = np.array(sorted(map(tuple, doubled.keypoints[0][:, :2].astype(np.float64))))
+    np.testing.assert_allclose(got, want, atol=1e-4)
+    assert got[:, 0].max() < 96 and got[:, 1].max() < 48
+    # At or above the threshold the frame is taken as it is.
+    same = extract_sift(paths, dict(CFG, upsample_below=96))
+    np.testing.assert_array_equal(same.descriptors[0], plain.descriptors[0])

@@ -278,6 +278,7 @@ def extract_sift(
     sift = make_sift(cfg)
     n_max = cfg["n_features"]
     side = cfg["resize_max_side"]
+    up = cfg.get("upsample_below")
     keypoints, descriptors, skipped = [], [], []
     ok = np.ones(len(paths), bool)
     empty_k = np.zeros((0, 6), np.float32)
@@ -303,7 +304,14 @@ def extract_sift(
             continue
         if whole is not None:
             whole[i] = whole_image_descriptor(image, *whole_cfg)
-        kps, desc = sift.detectAndCompute(image, None)
+        if up is not None and max(image.shape[:2]) < up:
+            # Small frames: SIFT on the doubled image (Lowe 2004, Sec. 3.3); keypoints are
+            # reported in the original image's pixels.
+            kps, desc = sift.detectAndCompute(cv2.resize(image, None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR), None)
+            kp_scale = 2.0 * scale
+        else:
+            kps, desc = sift.detectAndCompute(image, None)
+            kp_scale = scale
         if desc is None or not kps:
             keypoints.append(empty_k)
             descriptors.append(empty_d)
@@ -313,7 +321,7 @@ def extract_sift(
             keep.sort()
             kps = [kps[j] for j in keep]
             desc = desc[keep]
-        keypoints.append(_keypoint_array(kps, scale))
+        keypoints.append(_keypoint_array(kps, kp_scale))
         descriptors.append(np.ascontiguousarray(desc, dtype=np.float32))
     if skipped:
         log.warning("%d of %d frames skipped as unreadable", len(skipped), len(paths))
