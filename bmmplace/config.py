@@ -183,6 +183,12 @@ class BinariseVision(Section):
         "of one feature silence fewer matches; gardenspoint 0.725 -> 0.740, campus 0.8 -> 1.0, "
         "nordland-a 0.542 -> 0.540)",
     )
+    ratio_distinct: bool = F(
+        False,
+        "working views: the ratio test's second entry must be another feature; when the two nearest entries "
+        "lie within match_distance of each other (one feature recorded twice) the nearest matches (off: campus "
+        "1.0 -> 0.6, gardenspoint 0.740 -> 0.725, nordland-a 0.558 -> 0.554 with it on)",
+    )
     min_views: Int = F(1, "drop entries seen in fewer reference views than this")
     max_view_fraction: float = F(1.0, "drop entries seen in more than this fraction of reference views (stop words)")
     pca_dim: Int | None = F(

@@ -68,6 +68,7 @@ binarise:
     enabled: true             # emit the <camera>/sift blocks (Algorithm 1 on the SIFT descriptors)
     match_distance: 250.0     # Algorithm 1: a descriptor matches an entry within this L2 distance
     ratio: 0.9                # Lowe's ratio test: nearest / second-nearest distance must be below this (0.9: near-duplicate entries of one feature silence fewer matches; gardenspoint 0.725 -> 0.740, campus 0.8 -> 1.0, nordland-a 0.542 -> 0.540)
+    ratio_distinct: false     # working views: the ratio test's second entry must be another feature; when the two nearest entries lie within match_distance of each other (one feature recorded twice) the nearest matches (off: campus 1.0 -> 0.6, gardenspoint 0.740 -> 0.725, nordland-a 0.558 -> 0.554 with it on)
     min_views: 1              # drop entries seen in fewer reference views than this
     max_view_fraction: 1.0    # drop entries seen in more than this fraction of reference views (stop words)
     pca_dim: null             # project descriptors to this many PCA dimensions fitted on the reference (null = off)

@@ -288,3 +288,22 @@ def test_binarise_descriptors_with_flann_index_is_reproducible(real_sift):
     assert a.info["index"] == "flann" and a.database["index"] == b"flann"
     assert (a.reference != b.reference).nnz == 0 and (a.working != b.working).nnz == 0
     np.testing.assert_array_equal(a.database["entries"], b.database["entries"])
+
+
+def test_ratio_distinct_lets_a_near_duplicate_entry_not_silence_a_working_match():
+    # Frame 0 records one feature twice (e0, e1: 0.4 apart, one frame never matches itself),
+    # frame 1 two distinct features (e2, e3: 2.0 apart, more than match_distance).
+    frames = [np.array([[0.0, 0.0], [0.4, 0.0]]), np.array([[5.0, 0.0], [5.0, 2.0]])]
+    queries = np.array([[0.2, 0.5], [5.0, 1.0], [0.0, 0.05]])
+    plain = FeatureDatabase(1.5, 0.8)
+    plain.build(frames)
+    assert len(plain.entries_) == 4
+    # Equidistant from the two copies: Lowe's test rejects it; between two distinct features: too.
+    np.testing.assert_array_equal(plain.match(queries), [-1, -1, 0])
+    distinct = FeatureDatabase(1.5, 0.8, ratio_distinct=True)
+    distinct.build(frames)
+    np.testing.assert_array_equal(distinct.entries_, plain.entries_)  # the build is Algorithm 1 as is
+    ids = distinct.match(queries)
+    assert ids[0] in (0, 1) and ids[1] == -1 and ids[2] == 0
+    again = FeatureDatabase.from_arrays(distinct.to_arrays())
+    np.testing.assert_array_equal(again.match(queries), ids)

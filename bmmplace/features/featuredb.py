@@ -212,6 +212,7 @@ class FeatureDatabase:
         match_distance: float = _VISION.match_distance,
         ratio: float = _VISION.ratio,
         *,
+        ratio_distinct: bool = _VISION.ratio_distinct,
         seed: int = 0,
         block_size: int = _VISION.block_size,
         noise: float = _VISION.noise,
@@ -255,6 +256,7 @@ class FeatureDatabase:
                 )
         self.match_distance = float(match_distance)
         self.ratio = float(ratio)
+        self.ratio_distinct = bool(ratio_distinct)
         self.seed = int(seed)
         self.block_size = int(block_size)
         self.noise = float(noise)
@@ -524,6 +526,16 @@ class FeatureDatabase:
             hi = np.maximum(d1, d2)
             first = np.where(d1 <= d2, i1, i2)
             hit = self._decide(lo, hi) & (first >= 0)
+            if self.ratio_distinct and self.ratio < 1.0:
+                # A working descriptor close to an entry is not silenced by a near-duplicate
+                # of that entry (one feature recorded twice during the build): the ratio
+                # test only rejects a second candidate that is another feature.
+                second = np.where(d1 <= d2, i2, i1)
+                near = ~hit & (first >= 0) & (second >= 0) & (lo < self.match_distance**2)
+                if near.any():
+                    rows = np.flatnonzero(near)
+                    gap = _exact_sq(ent[first[rows]], ent, second[rows])
+                    hit[rows[gap < self.match_distance**2]] = True
             out[r0:r1][hit] = first[hit]
         return out
 
@@ -538,6 +550,7 @@ class FeatureDatabase:
             "center": self.center_,
             "match_distance": np.float64(self.match_distance),
             "ratio": np.float64(self.ratio),
+            "ratio_distinct": np.bool_(self.ratio_distinct),
             "seed": np.int64(self.seed),
             "block_size": np.int64(self.block_size),
             "noise": np.float64(self.noise),
@@ -568,6 +581,7 @@ class FeatureDatabase:
             db = cls(
                 float(opt("match_distance", None)),
                 float(opt("ratio", None)),
+                ratio_distinct=bool(opt("ratio_distinct", False)),
                 seed=int(opt("seed", 0)),
                 block_size=int(opt("block_size", 4096)),
                 noise=float(opt("noise", 0.0)),
@@ -666,6 +680,7 @@ def binarise_descriptors(
     db = FeatureDatabase(
         c["match_distance"],
         c["ratio"],
+        ratio_distinct=c["ratio_distinct"],
         seed=seed,
         block_size=c["block_size"],
         noise=c["noise"],
