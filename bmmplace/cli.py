@@ -129,7 +129,7 @@ def common_options(fn):
     return fn
 
 
-def _context(config_file, sets, out, force, quiet, on_bad_input=None):
+def _context(config_file, sets, out, force, quiet, on_bad_input=None, map_dir=None):
     from bmmplace.config import load
     from bmmplace.pipeline import Context
 
@@ -137,7 +137,22 @@ def _context(config_file, sets, out, force, quiet, on_bad_input=None):
         sets = (*sets, f"dataset.on_bad_input={on_bad_input}")
     cfg = load(config_file, sets)
     progress = not quiet and sys.stderr.isatty()
+    if map_dir is not None:
+        from bmmplace.maps import map_context
+
+        return map_context(cfg, map_dir, out, progress=progress, force=force)
     return Context(cfg=cfg, run_dir=Path(out), progress=progress, force=force)
+
+
+def _map_option(fn):
+    return click.option(
+        "--map",
+        "map_dir",
+        type=click.Path(file_okay=False),
+        default=None,
+        help="Match against this map (`bmmplace map build`): the reference side is the map's, "
+        "only the working sequence is read.",
+    )(fn)
 
 
 def _skipped_summary(ctx) -> int:
@@ -192,12 +207,13 @@ def _with_combinations(sets, combinations: bool):
 
 def _make_stage_command(name: str):
     @common_options
+    @_map_option
     @guarded
-    def command(config_file, out, sets, force, on_bad_input, quiet, verbose, combinations=False):
+    def command(config_file, out, sets, force, on_bad_input, quiet, verbose, map_dir, combinations=False):
         from bmmplace.pipeline import RunLock, run_stage
 
         _setup_logging(quiet, verbose)
-        ctx = _context(config_file, _with_combinations(sets, combinations), out, force, quiet, on_bad_input)
+        ctx = _context(config_file, _with_combinations(sets, combinations), out, force, quiet, on_bad_input, map_dir)
         with RunLock(ctx.run_dir):
             ran = run_stage(ctx, name)
         if not ran and not quiet:
@@ -219,24 +235,29 @@ for _name in STAGE_HELP:
 @cli.command("run")
 @common_options
 @_combinations_option
+@_map_option
 @guarded
-def run_cmd(config_file, out, sets, force, on_bad_input, quiet, verbose, combinations):
+def run_cmd(config_file, out, sets, force, on_bad_input, quiet, verbose, combinations, map_dir):
     """Run every stage in order, skipping each one that is up to date.
+
+    With --map, the working sequence alone is extracted, binarised and matched against the map.
 
     \b
     Example:
       bmmplace run -c configs/sample.yaml -o runs/sample
+      bmmplace run -c nightly.yaml --map maps/floor -o runs/night-2
     """
     from bmmplace.pipeline import STAGES, RunLock, run_all
 
     _setup_logging(quiet, verbose)
-    ctx = _context(config_file, _with_combinations(sets, combinations), out, force, quiet, on_bad_input)
+    ctx = _context(config_file, _with_combinations(sets, combinations), out, force, quiet, on_bad_input, map_dir)
     with RunLock(ctx.run_dir):
         run_all(ctx)
     if not quiet:
         for stage in STAGES:
             t = ctx.timings.get(stage.name)
-            click.echo(f"  {stage.name:<10} {'up to date' if t is None else f'{t:8.2f} s'}", err=True)
+            state = "the map's" if ctx.map_dir is not None and stage.name == "train-em" else "up to date"
+            click.echo(f"  {stage.name:<10} {state if t is None else f'{t:8.2f} s'}", err=True)
         metrics_path = ctx.path("evaluate")
         if metrics_path.exists():
             m = json.loads(metrics_path.read_text())
@@ -258,6 +279,91 @@ def run_cmd(config_file, out, sets, force, on_bad_input, quiet, verbose, combina
     code = _skipped_summary(ctx)
     if code:
         sys.exit(code)
+
+
+@cli.group("map")
+def map_group():
+    """Maps for nightly runs: build one from a reference, show it, grow it with a matched run.
+
+    \b
+    A cron job's night:
+      bmmplace run -c nightly.yaml --map maps/floor -o runs/$(date +%F)
+      bmmplace map extend maps/floor --from runs/$(date +%F) --new-only
+      bmmplace report runs/$(date +%F)
+    """
+
+
+@map_group.command("build")
+@click.option(
+    "-c", "--config", "config_file", type=click.Path(dir_okay=False), default=None, help="YAML config (its reference)."
+)
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Override a config key (dotted). Repeatable.")
+@click.option("-o", "--out", "out", type=click.Path(file_okay=False), required=True, help="The map directory.")
+@click.option("--force", is_flag=True, help="Rebuild a map that exists (as a new generation).")
+@click.option("-q", "--quiet", is_flag=True, help="Warnings and errors only; no progress bars.")
+@click.option("-v", "--verbose", is_flag=True, help="Debug logging; tracebacks on error.")
+@guarded
+def map_build_cmd(config_file, sets, out, force, quiet, verbose):
+    """Build a map from the config's reference sequence: extract, binarise, build-fim, train-em.
+
+    \b
+    Example:
+      bmmplace map build -c configs/laser-log.yaml --set dataset.path=LOG -o maps/killian
+    """
+    from bmmplace.config import load
+    from bmmplace.maps import build, info
+
+    _setup_logging(quiet, verbose)
+    cfg = load(config_file, sets)
+    build(cfg, out, progress=not quiet and sys.stderr.isatty(), force=force)
+    if not quiet:
+        click.echo(info(out))
+
+
+@map_group.command("info")
+@click.argument("map_dir", type=click.Path(file_okay=False))
+@click.option("-v", "--verbose", is_flag=True, help="Tracebacks on error.")
+@guarded
+def map_info_cmd(map_dir, verbose):
+    """Show a map's places, sensors, blocks, size, provenance and history."""
+    from bmmplace.maps import info
+
+    click.echo(info(map_dir))
+
+
+@map_group.command("extend")
+@click.argument("map_dir", type=click.Path(file_okay=False))
+@click.option(
+    "--from", "run_dir", type=click.Path(file_okay=False), required=True, help="A run made with `run --map MAP_DIR`."
+)
+@click.option("--new-only", is_flag=True, help="Add only the views whose p_new is at least map.new_place_threshold.")
+@click.option(
+    "-c", "--config", "config_file", type=click.Path(dir_okay=False), default=None, help="YAML config (its map keys)."
+)
+@click.option(
+    "--set", "sets", multiple=True, metavar="KEY=VALUE", help="Override a config key, e.g. map.keep_generations=3."
+)
+@click.option("-q", "--quiet", is_flag=True, help="Warnings and errors only; no progress bars.")
+@click.option("-v", "--verbose", is_flag=True, help="Debug logging; tracebacks on error.")
+@guarded
+def map_extend_cmd(map_dir, run_dir, new_only, config_file, sets, quiet, verbose):
+    """Add a matched run's working views to the map as new places (databases, FIM, warm-started model).
+
+    \b
+    Example:
+      bmmplace map extend maps/killian --from runs/night-2 --new-only
+    """
+    from bmmplace.config import load
+    from bmmplace.maps import extend
+
+    _setup_logging(quiet, verbose)
+    cfg = load(config_file, sets)
+    before = extend(map_dir, run_dir, new_only=new_only, cfg=cfg, progress=not quiet and sys.stderr.isatty())
+    if not quiet:
+        last = before["history"][-1]
+        click.echo(
+            f"{map_dir}: {before['places']} places ({before['generation']}; last: {last['action']} +{last['added']})"
+        )
 
 
 @cli.group("config")

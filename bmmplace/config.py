@@ -81,6 +81,11 @@ class Dataset(Section):
         None, "laser-log: the CARMEN FLASER / ROBOTLASER1 / g2o log, plain or .gz; rosbag: one bag to split"
     )
     split: float = F(0.5, "laser-log / rosbag path: fraction of scans (views), in time order, forming the reference")
+    split_end: float | None = F(
+        None,
+        "laser-log / rosbag path: the working sequence ends at this fraction of the views (null = the end); "
+        "with a map, split 0 makes the whole log the working sequence, and map build takes split 1 as all of it",
+    )
     stride: Int = F(1, "keep every n-th view of the input (1 = all)")
     max_views: Int | None = F(None, "keep only the first n views of the input, before the split (null = all)")
     reference: PathStr | None = F(None, "image-folders / sequences: folder of the reference sequence; rosbag: its bag")
@@ -400,6 +405,15 @@ class Evaluate(Section):
     )
 
 
+class Map(Section):
+    new_place_threshold: float = F(
+        0.5, "map extend --new-only: a working view joins the map when its p_new is at least this", ge=0, le=1
+    )
+    keep_generations: Int = F(
+        2, "map extend keeps this many generations (the newest and the ones before it, which runs link to)", ge=1
+    )
+
+
 class Config(Section):
     """bmmplace configuration: every key with its default.  A config file names only what it
     changes; an unknown key is an error.  Any key can be overridden on the command line with
@@ -414,6 +428,7 @@ class Config(Section):
     model: Model = Model()
     match: Match = Match()
     evaluate: Evaluate = Evaluate()
+    map: Map = Map()
 
 
 # --------------------------------------------------------------------------- defaults

@@ -9,6 +9,7 @@ dataset:
   kind: laser-log             # laser-log | image-folders | sequences | rosbag (see the README's layouts)
   path: null                  # laser-log: the CARMEN FLASER / ROBOTLASER1 / g2o log, plain or .gz; rosbag: one bag to split
   split: 0.5                  # laser-log / rosbag path: fraction of scans (views), in time order, forming the reference
+  split_end: null             # laser-log / rosbag path: the working sequence ends at this fraction of the views (null = the end); with a map, split 0 makes the whole log the working sequence, and map build takes split 1 as all of it
   stride: 1                   # keep every n-th view of the input (1 = all)
   max_views: null             # keep only the first n views of the input, before the split (null = all)
   reference: null             # image-folders / sequences: folder of the reference sequence; rosbag: its bag
@@ -164,3 +165,7 @@ evaluate:
   baselines_per_subset: false # also score the baselines on every subset of blocks
   peers: null                 # raw-data peers in metrics.json, the table and the PR plot: sad | bow | scancontext | range-hist | d2 | seqslam (null = every one the run's sensors allow; [] = none)
   report_queries: null        # working views (positions or ids) with a posterior panel in the report (null = three spread over the views with a true place)
+
+map:
+  new_place_threshold: 0.5    # map extend --new-only: a working view joins the map when its p_new is at least this
+  keep_generations: 2         # map extend keeps this many generations (the newest and the ones before it, which runs link to)

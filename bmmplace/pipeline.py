@@ -57,6 +57,10 @@ STAGE_BY_NAME = {s.name: s for s in STAGES}
 _EXTRACT_IGNORES = ("ground_truth", "ordered")
 
 
+# Stages whose artifact a run against a map takes from the map as it is (``maps``): the model.
+MAP_OWNED = ("train-em",)
+
+
 @dataclass
 class Context:
     cfg: dict
@@ -64,9 +68,19 @@ class Context:
     progress: bool = True
     force: bool = False
     timings: dict = field(default_factory=dict)
+    # A map generation's folder (``maps``): the reference side comes from its artifacts and only
+    # the working sequence is read; ``roles`` are the sequences this run extracts itself.
+    map_dir: Path | None = None
+    roles: tuple[str, ...] = ("reference", "working")
 
     def path(self, stage_name: str) -> Path:
+        if self.map_dir is not None and stage_name in MAP_OWNED:
+            return self.map_dir / STAGE_BY_NAME[stage_name].filename
         return self.run_dir / STAGE_BY_NAME[stage_name].filename
+
+    def map_path(self, stage_name: str) -> Path:
+        """The map's artifact of a stage (runs against a map only)."""
+        return Path(self.map_dir) / STAGE_BY_NAME[stage_name].filename
 
 
 def stage_config(cfg: dict, stage: Stage) -> dict:
@@ -81,13 +95,13 @@ def stage_config(cfg: dict, stage: Stage) -> dict:
     return out
 
 
-def raw_inputs(cfg: dict, stage: Stage) -> dict:
+def raw_inputs(cfg: dict, stage: Stage, roles: tuple[str, ...] = ("reference", "working")) -> dict:
     """Content hashes of the raw files a stage reads, as ``{"file:<path>": sha256}``."""
     from bmmplace.io.datasets import file_sha256, list_input_files
 
     files: list[Path] = []
     if stage.name == "extract":
-        files = list_input_files(cfg["dataset"])
+        files = list_input_files(cfg["dataset"], roles)
     elif stage.name == "evaluate" and cfg["dataset"]["ground_truth"]:
         p = Path(cfg["dataset"]["ground_truth"])
         if not p.is_file():
@@ -163,12 +177,26 @@ def provenance(ctx: Context, stage: Stage, *, check_upstream: bool = True) -> sc
         inputs[up_stage.filename] = key
         if check_upstream:
             check_fresh(ctx, up_stage)
-    inputs.update(raw_inputs(ctx.cfg, stage))
-    return schema.Provenance(config=stage_config(ctx.cfg, stage), inputs=inputs)
+    inputs.update(raw_inputs(ctx.cfg, stage, ctx.roles))
+    config = stage_config(ctx.cfg, stage)
+    if ctx.roles != ("reference", "working"):
+        config["roles"] = list(ctx.roles)
+    if ctx.map_dir is not None and stage.name in ("extract", "binarise", "build-fim"):
+        # The reference side of these artifacts is the map's (linked, see ``schema``).
+        p = ctx.map_path(stage.name)
+        key = artifact_key(p)
+        if key is None:
+            raise ArtifactError(
+                f"the map has no readable {stage.filename}", path=p, hint="rebuild it with `bmmplace map build`"
+            )
+        inputs[f"map:{stage.filename}"] = key
+    return schema.Provenance(config=config, inputs=inputs)
 
 
 def check_fresh(ctx: Context, stage: Stage) -> None:
     """Refuse an artifact whose own upstream artifacts changed after it was made."""
+    if ctx.map_dir is not None and stage.name in MAP_OWNED:
+        return  # the map's own artifact, checked with the map (``maps.open_map``)
     recorded = artifact_inputs(ctx.path(stage.name)) or {}
     for up in stage.upstream:
         up_stage = STAGE_BY_NAME[up]
@@ -197,6 +225,12 @@ def _module(stage: Stage):
 def run_stage(ctx: Context, name: str, *, check_upstream: bool = True) -> bool:
     """Run one stage unless up to date (or ``ctx.force``); returns True when it ran."""
     stage = STAGE_BY_NAME[name]
+    if ctx.map_dir is not None and name in MAP_OWNED:
+        raise ConfigError(
+            f"{name} is not run against a map: the model is the map's",
+            path=ctx.map_dir,
+            hint="run it without --map, or grow the map with `bmmplace map extend`",
+        )
     prov = provenance(ctx, stage, check_upstream=check_upstream)
     if not ctx.force and up_to_date(ctx, stage, prov):
         log.info("%-9s up to date (%s)", name, stage.filename)
@@ -214,6 +248,9 @@ def run_all(ctx: Context, until: str | None = None) -> list[str]:
     """All stages in order, each skipped when up to date; returns the names that ran."""
     ran = []
     for stage in STAGES:
+        if ctx.map_dir is not None and stage.name in MAP_OWNED:
+            ctx.timings[stage.name] = None  # the map's, never refitted by a run
+            continue
         # Upstream artifacts were just checked or rebuilt in this loop.
         if run_stage(ctx, stage.name, check_upstream=False):
             ran.append(stage.name)

@@ -55,6 +55,30 @@ matches.h5 (match)
     space; ``best_place`` int64 index into ``place_ids``; ``confidence`` float64 posterior of
     ``best_place``; ``p_new`` float64 confidence that the view is a place not in the reference.
 
+Runs against a map (``bmmplace run --map``)
+------------------------------------------
+The reference side of such a run is the map's and is never copied: in the run's features.h5
+``reference`` is an HDF5 external link to the map generation's ``features.h5:/reference``; in
+binary.h5 ``blocks/<sensor>/<type>/reference`` links to the map's, ``reference_ids`` is the map's
+place ids; in fim.h5 ``fim`` links to the map's FIM, whose ``feature_block`` and
+``feature_column`` (the bit's column within its block) give the rows the working views are
+stacked in.  There is no model.h5 in the run: match reads the map's.  A map's own features.h5
+has no ``working`` group, its binary.h5 no working blocks and its fim.h5 a working matrix of
+no columns; its binary.h5 also keeps, per database block, ``databases/<block>/reference_indptr``
+and ``reference_indices``: every reference view's entries before pruning (CSR), what
+``map extend`` needs to prune again over the grown map.
+
+Map directories (``bmmplace map build|info|extend``)
+----------------------------------------------------
+``MAP_DIR/map.json``      the manifest (``write_map_manifest``): ``bmmplace_map`` (``MAP_VERSION``),
+                          ``schema_version``, ``generation`` (the folder in use), ``places``,
+                          ``history`` (one entry per build or extend: what was added from where);
+                          replacing it is the one step that commits a build or an extend.
+``MAP_DIR/gen-NNNN/``     one generation: features.h5, binary.h5, fim.h5, model.h5 as above.
+                          A generation is never changed once the manifest names it, so a run's
+                          links stay valid while ``map.keep_generations`` keeps it.
+``MAP_DIR/.lock``         held by a build or an extend (``pipeline.RunLock``).
+
 Version history: 1 — first schema.
 """
 
@@ -307,6 +331,55 @@ def open_artifact(path, kind: str) -> h5py.File:
         f.close()
         raise
     return f
+
+
+# --------------------------------------------------------------------------- maps
+
+MAP_MANIFEST = "map.json"
+MAP_VERSION = 1
+MAP_ARTIFACTS = ("features.h5", "binary.h5", "fim.h5", "model.h5")
+
+
+def generation_name(number: int) -> str:
+    return f"gen-{number:04d}"
+
+
+def map_link(path, name: str) -> h5py.ExternalLink:
+    """A link to group or dataset ``name`` of the map artifact ``path`` (absolute: runs move less than maps)."""
+    return h5py.ExternalLink(str(Path(path).resolve()), "/" + name)
+
+
+def write_map_manifest(map_dir, manifest: dict) -> None:
+    """Commit a map: its manifest, written atomically (see the module docstring)."""
+    write_json_atomic(Path(map_dir) / MAP_MANIFEST, {"bmmplace_map": MAP_VERSION, **manifest})
+
+
+def read_map_manifest(map_dir) -> dict:
+    """A map's manifest, checked: a map of this version whose generation folder holds every artifact."""
+    map_dir = Path(map_dir)
+    path = map_dir / MAP_MANIFEST
+    hint = "give a folder written by `bmmplace map build`"
+    if not path.is_file():
+        raise ArtifactError(f"not a map: no {MAP_MANIFEST}", path=map_dir, hint=hint)
+    try:
+        manifest = json.loads(path.read_text())
+        version = int(manifest["bmmplace_map"])
+        schema_version = int(manifest["schema_version"])
+        gen = str(manifest["generation"])
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ArtifactError(f"unreadable map manifest ({err})", path=path, hint=hint) from err
+    if version != MAP_VERSION or schema_version != SCHEMA_VERSION:
+        raise ArtifactError(
+            f"map version {version} / schema {schema_version}, this bmmplace reads map {MAP_VERSION} / "
+            f"schema {SCHEMA_VERSION}",
+            path=path,
+            hint="rebuild the map with `bmmplace map build`",
+        )
+    for name in MAP_ARTIFACTS:
+        if not (map_dir / gen / name).is_file():
+            raise ArtifactError(f"the map's generation {gen} has no {name}", path=map_dir / gen, hint="rebuild the map")
+    manifest["path"] = map_dir / gen
+    return manifest
 
 
 # --------------------------------------------------------------------------- helpers

@@ -681,14 +681,8 @@ def binarise_descriptors(
     keep = (view_counts >= c["min_views"]) & (view_counts <= c["max_view_fraction"] * n_ref)
     kept = np.flatnonzero(keep)
 
-    sizes = [len(b) if b.size else 0 for b in work]
-    flat = [b for b in work if b.size]
-    all_ids = db.match(np.concatenate(flat)) if flat else np.zeros(0, np.int64)
-    bounds = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-    work_ids = [all_ids[bounds[i] : bounds[i + 1]] for i in range(len(work))]
-    work_bits = _bits(work_ids, n_entries)
-
-    ref_bits, work_bits = ref_bits[:, kept].tocsr(), work_bits[:, kept].tocsr()
+    full_ref = ref_bits
+    ref_bits = ref_bits[:, kept].tocsr()
     arrays = db.to_arrays()
     database = {
         "entries": arrays["entries"],
@@ -712,6 +706,10 @@ def binarise_descriptors(
     if pca is not None:
         database["pca_mean"] = pca.mean
         database["pca_components"] = pca.components
+    # Every reference view's entries before pruning: what continuing the database needs.
+    database["reference_indptr"] = full_ref.indptr.astype(np.int64)
+    database["reference_indices"] = full_ref.indices.astype(np.int64)
+    work_bits = match_descriptors(database, work, db=db, projected=True)
     info = {
         "n_entries": n_entries,
         "n_kept": int(len(kept)),
@@ -729,3 +727,108 @@ def binarise_descriptors(
         info,
     )
     return DescriptorBits(reference=ref_bits, working=work_bits, database=database, info=info)
+
+
+def _project(database: dict, batches) -> list[np.ndarray]:
+    """Descriptors in the database's space: projected on its PCA axes when it has them."""
+    from bmmplace.features.vision import PCA
+
+    out = [np.asarray(b) for b in batches]
+    k = int(np.asarray(database["pca_dim"]))
+    if k < 0:
+        return out
+    pca = PCA(
+        mean=np.asarray(database["pca_mean"]), components=np.asarray(database["pca_components"]), variance_kept=1.0
+    )
+    return [pca.transform(b) if b.size else np.zeros((0, k)) for b in out]
+
+
+def match_descriptors(database: dict, batches, *, db: FeatureDatabase | None = None, projected: bool = False):
+    """Presence bits (views × kept entries) of views matched against a stored database.
+
+    ``database`` is the ``database`` dict of ``binarise_descriptors`` (as binary.h5 stores it);
+    the working views of a run and of a run against a map both get their bits here, so the two
+    agree bit for bit.  ``projected``: the batches are already in the PCA space.
+    """
+    work = [np.asarray(b) for b in batches] if projected else _project(database, batches)
+    if db is None:
+        db = FeatureDatabase.from_arrays(database)
+    n_entries = len(np.asarray(database["entries"]))
+    sizes = [len(b) if b.size else 0 for b in work]
+    flat = [b for b in work if b.size]
+    all_ids = db.match(np.concatenate(flat)) if flat else np.zeros(0, np.int64)
+    bounds = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    work_ids = [all_ids[bounds[i] : bounds[i + 1]] for i in range(len(work))]
+    return _bits(work_ids, n_entries)[:, np.asarray(database["kept"], np.int64)].tocsr()
+
+
+def continue_database(database: dict, batches, *, progress: bool = False) -> tuple[dict, sp.csr_matrix]:
+    """Algorithm 1 continued: ``batches`` (new reference frames, in order) added to a stored database.
+
+    The stored entries are put first as one pseudo-frame — descriptors of one frame never match
+    each other, so each becomes its own entry again, in the same order — and the new frames then
+    run through the same build, each seeing every entry made before it: the database a build over
+    the old and the new frames together gives (up to ties of the float32 search and FLANN's
+    approximation).  The PCA axes, when any, stay those of the first build.  Pruning
+    (``min_views``, ``max_view_fraction``) is redone over all reference views.
+
+    Returns (the grown database, every reference view's bits over its kept entries, old views
+    first); an old view's entries are the ones its frame made or matched, as before.
+    """
+    db0 = FeatureDatabase.from_arrays(database)
+    old = np.asarray(database["entries"])
+    n_old_entries = len(old)
+    new = _project(database, batches)
+    new = [b.astype(old.dtype, copy=False) if b.size else np.zeros((0, old.shape[1]), old.dtype) for b in new]
+    db = FeatureDatabase(
+        db0.match_distance,
+        db0.ratio,
+        seed=db0.seed,
+        block_size=db0.block_size,
+        noise=db0.noise,
+        index=db0.index,
+        flann_trees=db0.flann_trees,
+        flann_checks=db0.flann_checks,
+        index_buffer=db0.index_buffer,
+    )
+    ids = db.build([old, *new], progress=progress)
+    if not np.array_equal(ids[0], np.arange(n_old_entries)):
+        raise DataError("the stored database's entries did not come back in order", hint="rebuild the map")
+    n_entries = len(db.entries_)
+    old_bits = sp.csr_matrix(
+        (
+            np.ones(len(database["reference_indices"]), bool),
+            np.asarray(database["reference_indices"], np.int64),
+            np.asarray(database["reference_indptr"], np.int64),
+        ),
+        shape=(len(database["reference_indptr"]) - 1, n_entries),
+    )
+    full = sp.vstack([old_bits, _bits(ids[1:], n_entries)], format="csr")
+    view_counts = np.asarray(full.sum(axis=0)).ravel().astype(np.int64)
+    n_ref = full.shape[0]
+    min_views = int(np.asarray(database["min_views"]))
+    max_fraction = float(np.asarray(database["max_view_fraction"]))
+    kept = np.flatnonzero((view_counts >= min_views) & (view_counts <= max_fraction * n_ref))
+    alias = np.asarray(db.alias_counts_, np.int64).copy()
+    alias[:n_old_entries] += np.asarray(database["alias_counts"], np.int64)
+    grown = dict(database)
+    grown.update(
+        {
+            "entries": db.entries_,
+            "alias_counts": alias,
+            "view_counts": view_counts,
+            "kept": kept.astype(np.int64),
+            "center": db.center_,
+            "index": np.bytes_(db.index_used_),
+            "reference_indptr": full.indptr.astype(np.int64),
+            "reference_indices": full.indices.astype(np.int64),
+        }
+    )
+    log.info(
+        "feature database continued: %d -> %d entries, %d kept, over %d reference views",
+        n_old_entries,
+        n_entries,
+        len(kept),
+        n_ref,
+    )
+    return grown, full[:, kept].tocsr()

@@ -386,11 +386,16 @@ def whole_image_bits(
     std = np.where(std > 1e-9, std, 1.0)
     thr = np.linspace(-z_max, z_max, levels) if levels > 1 else np.zeros(1)
 
-    def code(x, ok):
-        z = (x - mean) / std
-        bits = (z[:, :, None] >= thr[None, None, :]).reshape(len(x), -1)
-        bits[~np.asarray(ok, bool)] = False
-        return bits
-
+    db = {"mean": mean, "std": std, "thresholds": thr}
     names = [f"hog {d} z >= {t:g}" for d in range(ref.shape[1]) for t in thr]
-    return code(ref, ref_ok), code(work, work_ok), names, {"mean": mean, "std": std, "thresholds": thr}
+    return whole_image_code(ref, ref_ok, db), whole_image_code(work, work_ok, db), names, db
+
+
+def whole_image_code(x: np.ndarray, ok: np.ndarray, db: dict) -> np.ndarray:
+    """The thermometer bits of whole-image descriptors ``x`` on a block's stored scale ``db``."""
+    x = np.asarray(x, np.float64)
+    mean, std, thr = (np.asarray(db[k], np.float64) for k in ("mean", "std", "thresholds"))
+    z = (x - mean) / std
+    bits = (z[:, :, None] >= thr[None, None, :]).reshape(len(x), x.shape[1] * len(thr))
+    bits[~np.asarray(ok, bool)] = False
+    return bits

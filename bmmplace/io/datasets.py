@@ -19,6 +19,12 @@ Four layouts (see the README):
 ``rosbag``         a ROS1 ``.bag`` or ROS2 bag folder as reference and another as working, or
                    one bag split in time (``path`` and ``split``); read by ``io.rosbag``.
 
+A log split in time gives the reference ``[0, split)`` and the working sequence
+``[split, split_end)`` of its views (``split_end`` null: to the end).  ``roles`` says which of
+the two a command needs: a map is built from the reference alone (``split`` may then be 1, the
+whole log) and a nightly run against a map reads the working sequence alone (``split`` may be 0);
+the folder of a role not needed is not read, and its sequence is empty.
+
 Relative paths in a config file were resolved against its folder by ``config.load``; any
 other relative path is taken relative to the current directory.  Nothing here writes files.
 """
@@ -118,10 +124,19 @@ def _select(n: int, cfg: dict) -> np.ndarray:
     return idx[::stride]
 
 
-def load_dataset(cfg: dict) -> Dataset:
-    """Read the dataset described by the config's ``dataset`` section."""
+ROLES = ("reference", "working")
+
+
+def empty_sequence() -> Sequence:
+    """The sequence of a role a command does not read (see ``roles`` in the module docstring)."""
+    return Sequence(ids=[], poses=np.zeros((0, 3)), timestamps=np.zeros(0))
+
+
+def load_dataset(cfg: dict, roles: tuple[str, ...] = ROLES) -> Dataset:
+    """Read the dataset described by the config's ``dataset`` section (the sequences of ``roles``)."""
     d = dict(cfg["dataset"])
     d["_flaser_max_range"] = cfg["extract"]["laser"]["flaser_max_range"]
+    d["_roles"] = tuple(roles)
     kind = d["kind"]
     if kind == "laser-log":
         return _load_laser_log(d)
@@ -155,6 +170,35 @@ def split_index(n: int, split: float, path, unit: str, hint: str) -> int:
     return n_ref
 
 
+def split_range(n: int, d: dict, path, unit: str, hint: str) -> tuple[int, int]:
+    """``(n_ref, n_end)``: views ``[0, n_ref)`` are the reference, ``[n_ref, n_end)`` the working part.
+
+    ``dataset.split`` as ``split_index``, except that a reading of one role alone may take the
+    whole log for it (``split`` 1 for the reference of a map, 0 for the working log of a night);
+    ``dataset.split_end`` (null: the end) cuts the working part short, e.g. the middle third.
+    """
+    roles = d.get("_roles", ROLES)
+    split, end = d["split"], d.get("split_end")
+    if roles == ("reference",) and split == 1.0:
+        n_ref = n
+    elif roles == ("working",) and split == 0.0:
+        n_ref = 0
+    else:
+        n_ref = split_index(n, split, path, unit, hint)
+    if end is None:
+        return n_ref, n
+    if not split < end <= 1.0:
+        raise ConfigError(
+            f"dataset.split_end must lie above dataset.split ({split}) and at most 1, not {end}",
+            path="config",
+            hint="e.g. --set dataset.split_end=null (to the end of the log)",
+        )
+    n_end = int(round(end * n))
+    if "working" in roles and n_end <= n_ref:
+        raise DataError(f"{n} {unit} leave no working view between {split} and {end}", path=path, hint=hint)
+    return n_ref, n_end
+
+
 def _load_laser_log(d: dict) -> Dataset:
     from bmmplace.io.laserlog import read_laser_log
 
@@ -162,7 +206,7 @@ def _load_laser_log(d: dict) -> Dataset:
     logdata = read_laser_log(path, on_bad_input=d["on_bad_input"], flaser_max_range=d["_flaser_max_range"])
     n = len(logdata.ranges)
     keep = _select(n, d)
-    n_ref = split_index(len(keep), d["split"], path, "scans", "use a longer log or another dataset.split")
+    n_ref, n_end = split_range(len(keep), d, path, "scans", "use a longer log or another dataset.split")
     ids = [str(i) for i in keep]
 
     def seq(sel: np.ndarray, id_list: list[str]) -> Sequence:
@@ -174,7 +218,7 @@ def _load_laser_log(d: dict) -> Dataset:
         )
 
     ref = seq(keep[:n_ref], ids[:n_ref])
-    work = seq(keep[n_ref:], ids[n_ref:])
+    work = seq(keep[n_ref:n_end], ids[n_ref:n_end])
     edges = [(str(a), str(b)) for a, b in np.asarray(logdata.loop_edges).reshape(-1, 2)]
     skipped = [f"{path}:{line}: {reason}" for line, reason in logdata.skipped]
     skipped += _check_scans(logdata, path, d["on_bad_input"])
@@ -227,11 +271,14 @@ def _check_scans(logdata, path: Path, on_bad: str) -> list[str]:
 def _load_image_folders(d: dict) -> Dataset:
     from bmmplace.features.vision import list_images
 
-    ref_dir = _existing(_require(d, "reference", "DIR"), "reference", True)
-    work_dir = _existing(_require(d, "working", "DIR"), "working", True)
+    roles = d.get("_roles", ROLES)
     seqs = []
     files: list[Path] = []
-    for folder in (ref_dir, work_dir):
+    for role in ROLES:
+        if role not in roles:
+            seqs.append(empty_sequence())
+            continue
+        folder = _existing(_require(d, role, "DIR"), role, True)
         images = list_images(folder)
         images = [images[i] for i in _select(len(images), d)]
         n = len(images)
@@ -401,11 +448,16 @@ def _load_one_sequence(folder: Path, d: dict) -> tuple[Sequence, list[Path], lis
 
 
 def _load_sequences(d: dict) -> Dataset:
-    ref_dir = _existing(_require(d, "reference", "data_samples/floor/reference"), "reference", True)
-    work_dir = _existing(_require(d, "working", "data_samples/floor/working"), "working", True)
-    ref, f1, s1, u1 = _load_one_sequence(ref_dir, d)
-    work, f2, s2, u2 = _load_one_sequence(work_dir, d)
-    if set(ref.cameras) != set(work.cameras) or (ref.laser is None) != (work.laser is None):
+    roles = d.get("_roles", ROLES)
+    loaded = {}
+    for role in ROLES:
+        if role in roles:
+            folder = _existing(_require(d, role, f"data_samples/floor/{role}"), role, True)
+            loaded[role] = (folder, *_load_one_sequence(folder, d))
+        else:
+            loaded[role] = (None, empty_sequence(), [], [], {})
+    (_, ref, f1, s1, u1), (work_dir, work, f2, s2, u2) = loaded["reference"], loaded["working"]
+    if len(roles) == 2 and (set(ref.cameras) != set(work.cameras) or (ref.laser is None) != (work.laser is None)):
         raise DataError(
             f"the working sequence has sensors {sorted(work.cameras) + (['laser'] if work.laser else [])}"
             f" but the reference has {sorted(ref.cameras) + (['laser'] if ref.laser else [])}",
@@ -421,24 +473,25 @@ def _load_sequences(d: dict) -> Dataset:
     return Dataset("sequences", ref, work, files, [], s1 + s2, stats)
 
 
-def list_input_files(d: dict) -> list[Path]:
-    """The raw files a dataset config reads, without parsing them (for cache keys).
+def list_input_files(d: dict, roles: tuple[str, ...] = ROLES) -> list[Path]:
+    """The raw files a dataset config reads for ``roles``, without parsing them (for cache keys).
 
     Errors here are the same clear ones ``load_dataset`` gives for missing paths.
     """
     kind = d["kind"]
+    d = {**d, "_roles": tuple(roles)}
     files: list[Path] = []
     if kind == "laser-log":
         files.append(_existing(_require(d, "path", "../shared/datasets/laser/intel-corrected.log.gz"), "path", False))
     elif kind == "image-folders":
         from bmmplace.features.vision import list_images
 
-        for key in ("reference", "working"):
+        for key in roles:
             files.extend(list_images(_existing(_require(d, key, "DIR"), key, True)))
     elif kind == "sequences":
         from bmmplace.features.vision import IMAGE_EXTENSIONS
 
-        for key in ("reference", "working"):
+        for key in roles:
             folder = _existing(_require(d, key, "DIR"), key, True)
             files.append(folder / "poses.csv")
             for name in ("laser.log", "laser.log.gz"):

@@ -46,7 +46,7 @@ from tqdm import tqdm
 
 from bmmplace.errors import ConfigError, DataError
 from bmmplace.features.vision import IMAGE_EXTENSIONS, EncodedFrame
-from bmmplace.io.datasets import Dataset, LaserData, Sequence, _nearest, _select, split_index
+from bmmplace.io.datasets import Dataset, LaserData, Sequence, _nearest, _select, split_range
 
 log = logging.getLogger(__name__)
 
@@ -897,14 +897,15 @@ def bag_paths(d: dict) -> tuple[list[Path], bool]:
         )
     if one not in (None, ""):
         return [Path(str(one)).expanduser()], True
+    roles = d.get("_roles", ("reference", "working"))
     for key, v in zip(("reference", "working"), two):
-        if v in (None, ""):
+        if v in (None, "") and key in roles:
             raise ConfigError(
                 f"dataset.{key} is not set",
                 path="config",
                 hint="give dataset.reference and dataset.working (two bags), or dataset.path (one bag to split)",
             )
-    return [Path(str(v)).expanduser() for v in two], False
+    return [Path(str(v)).expanduser() for v, key in zip(two, ("reference", "working")) if key in roles], False
 
 
 def load_rosbag(d: dict) -> Dataset:
@@ -914,16 +915,16 @@ def load_rosbag(d: dict) -> Dataset:
     if split_one:
         tr = read_traversal(paths[0], d)
         keep = _select(len(tr.times), d)
-        n_ref = split_index(
+        n_ref, n_end = split_range(
             len(keep),
-            d["split"],
+            d,
             paths[0],
             "views",
             "use a longer bag, more views (view_every_m) or another dataset.split",
         )
         ids = [str(i) for i in keep]
-        parts = [tr.subset(keep[:n_ref]), tr.subset(keep[n_ref:])]
-        seqs = [_sequence(parts[0], ids[:n_ref]), _sequence(parts[1], ids[n_ref:])]
+        parts = [tr.subset(keep[:n_ref]), tr.subset(keep[n_ref:n_end])]
+        seqs = [_sequence(parts[0], ids[:n_ref]), _sequence(parts[1], ids[n_ref:n_end])]
         skipped = tr.skipped
     else:
         parts = []
@@ -932,6 +933,13 @@ def load_rosbag(d: dict) -> Dataset:
             keep = _select(len(tr.times), d)
             parts.append(tr.subset(keep))
         seqs = [_sequence(t, [str(i) for i in range(len(t.times))]) for t in parts]
+        if len(parts) == 1:  # one role alone (a map's reference, a night's working bag)
+            from bmmplace.io.datasets import empty_sequence
+
+            one = "reference" in d.get("_roles", ())
+            seqs = [seqs[0], empty_sequence()] if one else [empty_sequence(), seqs[0]]
+        read = list(parts)
+        parts = [parts[0], parts[0]] if len(parts) == 1 else parts
         ref, work = parts
         if set(ref.cameras) != set(work.cameras) or (ref.laser is None) != (work.laser is None):
 
@@ -943,15 +951,15 @@ def load_rosbag(d: dict) -> Dataset:
                 path=paths[1],
                 hint="name the same topics for both with dataset.rosbag",
             )
-        skipped = ref.skipped + work.skipped
+        skipped = [line for t in read for line in t.skipped]
     if d.get("ground_truth"):
         from bmmplace.io.datasets import _existing
 
         files.append(_existing(d["ground_truth"], "ground_truth", False))
-    n_pose = parts[0].n_pose_messages if split_one else sum(t.n_pose_messages for t in parts)
-    stats = {"n_pose_messages": int(n_pose)}
-    for sensor in parts[0].unpaired:
-        stats[f"n_unpaired_{sensor}"] = int(sum(t.unpaired.get(sensor, 0) for t in parts))
+    read = [parts[0]] if split_one else read
+    stats = {"n_pose_messages": int(sum(t.n_pose_messages for t in read))}
+    for sensor in read[0].unpaired:
+        stats[f"n_unpaired_{sensor}"] = int(sum(t.unpaired.get(sensor, 0) for t in read))
     return Dataset("rosbag", seqs[0], seqs[1], files, [], list(skipped), stats)
 
 

@@ -11,7 +11,8 @@ The paper's three ways of making bits (Fig. 1a):
 Every block can be switched off: ``binarise.vision.enabled`` (the camera SIFT blocks) and
 ``binarise.laser.<lines|boundary|ranges|polar|hu>.enabled``.
 Databases are built on the reference sequence only; working views are matched against them
-and never add entries.
+and never add entries.  A map's binary.h5 has the reference side alone (``work`` None); a run
+against a map binarises its working views with the map's databases (``map_blocks``).
 """
 
 from __future__ import annotations
@@ -34,7 +35,10 @@ def _database_block(ref_batches, work_batches, cfg, seed, progress):
 
 
 def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) -> dict:
-    """``{block: {"reference": csr, "working": csr, "bit_names": [...], "database": {...}}}``."""
+    """``{block: {"reference": csr, "working": csr, "bit_names": [...], "database": {...}}}``.
+
+    ``work`` None: the reference alone (a map); its ``working`` matrices have no rows.
+    """
     from bmmplace.features.laser import hu_vectors, laser_bits
 
     seed = cfg["seed"]
@@ -43,7 +47,7 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) 
     cameras = sorted(ref["cameras"]) if bcfg["vision"]["enabled"] else []
     for name in cameras:
         r = ref["cameras"][name]["descriptors"]
-        w = work["cameras"][name]["descriptors"]
+        w = work["cameras"][name]["descriptors"] if work is not None else []
         res = _database_block(r, w, bcfg["vision"], seed, progress)
         n_bits = res.reference.shape[1]
         blocks[f"{name}/sift"] = {
@@ -53,12 +57,14 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) 
             "database": res.database,
         }
         log.info("binarise: %s/sift %s", name, res.info)
-        rw, ww = ref["cameras"][name].get("whole"), work["cameras"][name].get("whole")
+        rw = ref["cameras"][name].get("whole")
+        wcam = work["cameras"][name] if work is not None else {"whole": rw[:0] if rw is not None else None, "ok": []}
+        ww = wcam.get("whole")
         if rw is not None and ww is not None and bcfg["vision"]["whole_image"]["enabled"]:
             from bmmplace.features.vision import whole_image_bits
 
             rb, wb, names, db = whole_image_bits(
-                rw, ww, ref["cameras"][name]["ok"], work["cameras"][name]["ok"], bcfg["vision"]["whole_image"]
+                rw, ww, ref["cameras"][name]["ok"], wcam["ok"], bcfg["vision"]["whole_image"]
             )
             blocks[f"{name}/whole"] = {
                 "reference": sp.csr_matrix(rb),
@@ -68,11 +74,11 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) 
             }
     if ref["laser"] is not None:
         rb = laser_bits(ref["laser"]["features"], bcfg["laser"])
-        wb = laser_bits(work["laser"]["features"], bcfg["laser"])
+        wb = laser_bits(work["laser"]["features"], bcfg["laser"]) if work is not None else None
         for block, (bits, names) in rb.items():
             blocks[block] = {
                 "reference": sp.csr_matrix(bits.astype(bool)),
-                "working": sp.csr_matrix(wb[block][0].astype(bool)),
+                "working": sp.csr_matrix(wb[block][0].astype(bool) if wb else np.zeros((0, bits.shape[1]), bool)),
                 "bit_names": list(names),
             }
         hu_cfg = bcfg["laser"]["hu"]
@@ -82,7 +88,7 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) 
             db_cfg = {key: v for key, v in hu_cfg.items() if key not in ("invariants", "enabled")}
             res = _database_block(
                 [h[:, :k] for h in hu_vectors(ref["laser"]["features"])],
-                [h[:, :k] for h in hu_vectors(work["laser"]["features"])],
+                [h[:, :k] for h in hu_vectors(work["laser"]["features"])] if work is not None else [],
                 db_cfg,
                 seed,
                 progress,
@@ -98,31 +104,86 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) 
     return dict(sorted(blocks.items()))
 
 
+def map_blocks(h, work: dict, cfg: dict) -> dict:
+    """Working bits of every block of a map's open binary.h5 ``h``, by the map's databases.
+
+    The same functions give a combined run its working bits (``featuredb.match_descriptors``,
+    ``vision.whole_image_code``, ``laser.laser_bits``), so the two agree bit for bit.
+    """
+    from bmmplace.errors import DataError
+    from bmmplace.features.featuredb import match_descriptors
+    from bmmplace.features.laser import hu_vectors, laser_bits
+    from bmmplace.features.vision import whole_image_code
+
+    blocks, laser = {}, None
+    for name in schema.read_strings(h, "block_names"):
+        sensor, kind = name.split("/", 1)
+        dg = h.get(f"databases/{name}")
+        db = {k: dg[k][()] for k in dg} if dg is not None else {}
+        have = work["laser"] is not None if sensor == "laser" else sensor in work["cameras"]
+        if not have:
+            raise DataError(
+                f"the working sequence has no {sensor}, which the map's block {name} needs",
+                path=h.filename,
+                hint="give a log with the map's sensors, or build a map without that sensor",
+            )
+        if sensor == "laser" and kind == "hu":
+            k = cfg["binarise"]["laser"]["hu"]["invariants"]
+            bits = match_descriptors(db, [v[:, :k] for v in hu_vectors(work["laser"]["features"])])
+        elif sensor == "laser":
+            if laser is None:
+                laser = laser_bits(work["laser"]["features"], cfg["binarise"]["laser"])
+            bits = laser[name][0]
+        elif kind == "whole":
+            cam = work["cameras"][sensor]
+            bits = whole_image_code(cam["whole"], cam["ok"], db)
+        else:
+            bits = match_descriptors(db, work["cameras"][sensor]["descriptors"])
+        blocks[name] = {
+            "reference": None,
+            "working": sp.csr_matrix(np.asarray(bits, bool) if not sp.issparse(bits) else bits.astype(bool)),
+            "bit_names": schema.read_strings(h["blocks"][name], "bit_names"),
+        }
+    return blocks
+
+
 def run(ctx, prov: schema.Provenance) -> None:
     with schema.open_artifact(ctx.path("extract"), "features") as f:
-        ref = read_sequence(f, "reference")
-        work = read_sequence(f, "working")
-    blocks = compute_blocks(ref, work, ctx.cfg, progress=ctx.progress)
+        ref = read_sequence(f, "reference") if ctx.map_dir is None else None
+        work = read_sequence(f, "working") if "working" in ctx.roles else None
+    ref_ids = ref["ids"] if ref is not None else None
+    if ctx.map_dir is not None:
+        with schema.open_artifact(ctx.map_path("binarise"), "binary") as h:
+            blocks = map_blocks(h, work, ctx.cfg)
+            ref_ids = schema.read_strings(h, "reference_ids")
+    else:
+        blocks = compute_blocks(ref, work, ctx.cfg, progress=ctx.progress)
+    map_build = ctx.roles == ("reference",)
 
     def fill(h):
-        schema.write_strings(h, "reference_ids", ref["ids"])
-        schema.write_strings(h, "working_ids", work["ids"])
+        schema.write_strings(h, "reference_ids", ref_ids)
+        schema.write_strings(h, "working_ids", work["ids"] if work is not None else [])
         schema.write_strings(h, "block_names", list(blocks))
         g = h.create_group("blocks")
         for name, b in blocks.items():
             bg = g.create_group(name)
-            schema.write_csr(bg, "reference", b["reference"])
-            schema.write_csr(bg, "working", b["working"])
+            if b["reference"] is None:  # a run against a map: the map's (schema)
+                bg["reference"] = schema.map_link(ctx.map_path("binarise"), f"blocks/{name}/reference")
+            else:
+                schema.write_csr(bg, "reference", b["reference"])
+            if not map_build:
+                schema.write_csr(bg, "working", b["working"])
             schema.write_strings(bg, "bit_names", b["bit_names"])
             if b.get("database"):
                 dg = h.create_group(f"databases/{name}")
                 for key, arr in b["database"].items():
-                    dg.create_dataset(key, data=np.asarray(arr))
+                    if map_build or not key.startswith("reference_"):  # unpruned bits: maps only
+                        dg.create_dataset(key, data=np.asarray(arr))
 
     schema.write_artifact(ctx.path("binarise"), "binary", prov, fill)
     for name, b in blocks.items():
-        nnz = b["reference"].nnz / max(1, b["reference"].shape[0])
-        log.info("binarise: %-16s %5d bits, %.1f set per reference view", name, b["reference"].shape[1], nnz)
+        m = b["reference"] if b["reference"] is not None else b["working"]
+        log.info("binarise: %-16s %5d bits, %.1f set per view", name, m.shape[1], m.nnz / max(1, m.shape[0]))
 
 
 def read_blocks(h) -> tuple[list[str], list[str], dict]:
@@ -131,9 +192,8 @@ def read_blocks(h) -> tuple[list[str], list[str], dict]:
     blocks = {}
     for name in names:
         bg = h["blocks"][name]
-        blocks[name] = (
-            schema.read_csr(bg, "reference", bool),
-            schema.read_csr(bg, "working", bool),
-            schema.read_strings(bg, "bit_names"),
-        )
+        bits = schema.read_strings(bg, "bit_names")
+        # A map's blocks have no working views (schema).
+        work = schema.read_csr(bg, "working", bool) if "working" in bg else sp.csr_matrix((0, len(bits)), dtype=bool)
+        blocks[name] = (schema.read_csr(bg, "reference", bool), work, bits)
     return schema.read_strings(h, "reference_ids"), schema.read_strings(h, "working_ids"), blocks

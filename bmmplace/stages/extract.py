@@ -103,7 +103,7 @@ def _laser_arrays(seq: Sequence, cfg: dict, start: int, stop: int, progress: boo
 
 def run(ctx, prov: schema.Provenance) -> None:
     cfg = ctx.cfg
-    data: Dataset = load_dataset(cfg)
+    data: Dataset = load_dataset(cfg, roles=ctx.roles)
     on_bad = cfg["dataset"]["on_bad_input"]
     use_vision = cfg["extract"]["vision"]["enabled"]
     use_laser = cfg["extract"]["laser"]["enabled"]
@@ -111,7 +111,7 @@ def run(ctx, prov: schema.Provenance) -> None:
     checkpoints.mkdir(parents=True, exist_ok=True)
     results = {}
     skipped = list(data.skipped)
-    for role in ROLES:
+    for role in ctx.roles:
         seq: Sequence = getattr(data, role)
         cams = {}
         if use_vision:
@@ -172,6 +172,8 @@ def run(ctx, prov: schema.Provenance) -> None:
                 for key, arr in las.items():
                     arr = np.asarray(arr)
                     fg.create_dataset(key, data=arr, compression="gzip" if arr.size > 4096 else None)
+        if ctx.map_dir is not None:  # a run against a map: its reference views, not copied (schema)
+            f["reference"] = schema.map_link(ctx.map_path("extract"), "reference")
         t = f.create_group("truth")
         edges = np.asarray(data.loop_edges, dtype=object).reshape(-1, 2)
         t.create_dataset("loop_edges", data=edges, dtype=schema.STR, shape=edges.shape)
@@ -190,8 +192,8 @@ def run(ctx, prov: schema.Provenance) -> None:
         "extract: %d reference and %d working views; cameras %s; laser %s; %d skipped",
         n_ref,
         n_work,
-        sorted(data.reference.cameras) or "none",
-        "yes" if data.reference.laser is not None and use_laser else "no",
+        sorted(getattr(data, ctx.roles[0]).cameras) or "none",
+        "yes" if getattr(data, ctx.roles[0]).laser is not None and use_laser else "no",
         len(skipped),
     )
 

@@ -19,9 +19,11 @@ from bmmplace.stages.build_fim import read_fim
 log = logging.getLogger(__name__)
 
 
-def fit_model(X, blocks, cfg: dict, place_poses=None):
+def fit_model(X, blocks, cfg: dict, place_poses=None, *, initial_resp=None):
     """The mixture of the ``model`` config fitted to places × features ``X`` and calibrated:
     (model, calibration, Z).  ``place_poses``: the reference poses (places × 3), or None.
+    ``initial_resp``: a starting Z (places × components) instead of the config's ``init`` — the
+    warm start of ``map extend`` from the components it already has.
 
     The one place a model is made from a config; ``combinations`` fits its subsets with it too.
     """
@@ -30,7 +32,7 @@ def fit_model(X, blocks, cfg: dict, place_poses=None):
 
     est_cfg, cal_cfg = split_config(cfg["model"])
     model = BernoulliMixture.from_config(est_cfg, seed=cfg["seed"])
-    model.fit(X, blocks=blocks)
+    model.fit(X, blocks=blocks, initial_resp=initial_resp)
     cal = Calibration.fit(
         model, X, **cal_cfg, place_poses=place_poses, radius_m=cfg["evaluate"]["radius_m"], seed=cfg["seed"]
     )
@@ -42,6 +44,11 @@ def run(ctx, prov: schema.Provenance) -> None:
         d = read_fim(f)
     X = d["fim"].T.tocsr()  # places × features
     model, cal, Z = fit_model(X, np.asarray(d["feature_block"], dtype=object), ctx.cfg, d["place_poses"])
+    write_model(ctx.path("train-em"), prov, model, cal, Z, d["place_ids"], d["feature_block"])
+
+
+def write_model(path, prov: schema.Provenance, model, cal, Z, place_ids, feature_blocks) -> None:
+    """model.h5 of a fitted, calibrated mixture (train-em, and the grown model of ``map extend``)."""
 
     def fill(h):
         for name, arrays in (("model", model.to_arrays()), ("calibration", cal.to_arrays())):
@@ -53,10 +60,10 @@ def run(ctx, prov: schema.Provenance) -> None:
                 else:
                     g.create_dataset(key, data=value)
         h.create_dataset("responsibilities", data=np.asarray(Z, dtype=np.float64))
-        schema.write_strings(h, "place_ids", d["place_ids"])
-        schema.write_strings(h, "feature_blocks", d["feature_block"])
+        schema.write_strings(h, "place_ids", place_ids)
+        schema.write_strings(h, "feature_blocks", feature_blocks)
 
-    schema.write_artifact(ctx.path("train-em"), "model", prov, fill)
+    schema.write_artifact(path, "model", prov, fill)
     log.info(
         "train-em: %d components, %d iterations, converged %s, lower bound %.4g, temperature %.3g",
         len(model.weights_),
