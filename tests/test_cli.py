@@ -28,7 +28,7 @@ def test_unknown_config_key(tmp_path):
     assert res.stderr.strip() == (
         f"Error: {cfg}: unknown key 'dataset.splitt' (known keys under dataset: "
         "ground_truth, kind, max_views, on_bad_input, ordered, path, reference, rosbag, split, "
-        "stride, sync_tolerance_s, working)"
+        "split_end, stride, sync_tolerance_s, working)"
     )
 
 
