@@ -409,6 +409,12 @@ class Map(Section):
     new_place_threshold: float = F(
         0.5, "map extend --new-only: a working view joins the map when its p_new is at least this", ge=0, le=1
     )
+    extend_max_iter: Int = F(
+        8,
+        "map extend: EM iterations at most from the warm start (the model's max_iter bounds it too); "
+        "the old places' components start converged",
+        ge=1,
+    )
     keep_generations: Int = F(
         2, "map extend keeps this many generations (the newest and the ones before it, which runs link to)", ge=1
     )

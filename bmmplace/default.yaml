@@ -168,4 +168,5 @@ evaluate:
 
 map:
   new_place_threshold: 0.5    # map extend --new-only: a working view joins the map when its p_new is at least this
+  extend_max_iter: 8          # map extend: EM iterations at most from the warm start (the model's max_iter bounds it too); the old places' components start converged
   keep_generations: 2         # map extend keeps this many generations (the newest and the ones before it, which runs link to)

@@ -12,7 +12,11 @@ directory whose manifest (``map.json``) names the generation in use (layout: ``s
   new) become new places: the feature databases are continued (Algorithm 1 over the new frames,
   ``featuredb.continue_database``), the FIM is stacked again over the grown blocks, the model is
   fitted from a warm start (the old components' responsibilities, one new component per new
-  place) and calibrated again (block weights, new-place model, noise channel re-estimated).
+  place) for at most ``map.extend_max_iter`` EM iterations, and calibrated again (block
+  weights, new-place model, noise channel re-estimated).  With one component per place the
+  views start of a refit is already close to the warm one; what the warm start buys is that a
+  few iterations suffice (``scripts/bench_maps.py`` measures recall and AUC-PR against a map
+  built from scratch).
   Everything is written into a new generation; only then is the manifest replaced, so an
   interrupted extend leaves the previous map as it was.
 
@@ -26,6 +30,7 @@ import json
 import logging
 import shutil
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -171,6 +176,9 @@ def build(cfg: dict, map_dir, *, progress: bool = True, force: bool = False) -> 
     ):
         raise ConfigError("not empty and not a map", path=map_dir, hint="give a new or empty folder as -o")
     with RunLock(map_dir):
+        if not (map_dir / schema.MAP_MANIFEST).exists():
+            for left in _generations(map_dir):  # what a killed build left: no manifest names it
+                shutil.rmtree(map_dir / schema.generation_name(left))
         number = (max(_generations(map_dir)) + 1) if _generations(map_dir) else 1
         gen_dir = _fresh_generation(map_dir, number)
         ctx = Context(cfg=cfg, run_dir=gen_dir, progress=progress, force=True, roles=("reference",))
@@ -196,7 +204,7 @@ def build(cfg: dict, map_dir, *, progress: bool = True, force: bool = False) -> 
             ],
         }
         schema.write_map_manifest(map_dir, manifest)
-        _prune(map_dir, number, 1)
+        _prune(map_dir, number, int(cfg["map"]["keep_generations"]))
     log.info("map: %d places in %s (%s)", counts["places"], map_dir, gen_dir.name)
     return manifest
 
@@ -377,13 +385,18 @@ def extend(map_dir, run_dir, *, new_only: bool = False, cfg: dict | None = None,
     from bmmplace.features.featuredb import continue_database
     from bmmplace.features.laser import hu_vectors, laser_bits
     from bmmplace.features.vision import whole_image_code
+    from bmmplace.model.base import ConvergenceWarning
     from bmmplace.model.calibration import split_config
     from bmmplace.model.mixture import BernoulliMixture
     from bmmplace.stages.build_fim import assemble, read_fim
     from bmmplace.stages.train_em import fit_model, read_model, write_model
 
     map_dir, run_dir = Path(map_dir), Path(run_dir)
-    map_cfg = (cfg or {}).get("map") or {"new_place_threshold": 0.5, "keep_generations": 2}
+    if cfg is None:
+        from bmmplace.config import load
+
+        cfg = load(None, [])
+    map_cfg = cfg["map"]
     with RunLock(map_dir):
         manifest = open_map(map_dir)
         old_dir: Path = manifest["path"]
@@ -413,7 +426,6 @@ def extend(map_dir, run_dir, *, new_only: bool = False, cfg: dict | None = None,
         t0 = time.perf_counter()
         with schema.open_artifact(run_features, "features") as f:
             work = _read_group(f["working"])
-            kind = f.attrs.get("dataset_kind", "")
         n_work = len(work["ids"])
         sel = _selected(run_dir, n_work, new_only, float(map_cfg["new_place_threshold"]))
         if len(sel) == 0:
@@ -428,7 +440,7 @@ def extend(map_dir, run_dir, *, new_only: bool = False, cfg: dict | None = None,
         # features.h5: the map's reference views, then the new ones.
         with schema.open_artifact(old_dir / "features.h5", "features") as f:
             ref = _read_group(f["reference"])
-            old_attrs = {k: v for k, v in f.attrs.items() if k.startswith("stat_")}
+            old_attrs = {k: v for k, v in f.attrs.items() if k.startswith("stat_") or k == "dataset_kind"}
             edges = f["truth/loop_edges"][()] if "truth" in f else np.zeros((0, 2), object)
         n_old = len(ref["ids"])
         new["ids"] = np.asarray(
@@ -447,9 +459,8 @@ def extend(map_dir, run_dir, *, new_only: bool = False, cfg: dict | None = None,
             e = np.asarray(edges, dtype=object).reshape(-1, 2)
             t.create_dataset("loop_edges", data=e, dtype=schema.STR, shape=e.shape)
             schema.write_strings(f, "skipped", [])
-            for k, v in old_attrs.items():
+            for k, v in old_attrs.items():  # the map's (its first build's) dataset kind and counts
                 f.attrs[k] = v
-            f.attrs["dataset_kind"] = kind
 
         feat_key = schema.write_artifact(gen_dir / "features.h5", "features", prov_of("features.h5", {}), fill_features)
 
@@ -543,9 +554,12 @@ def extend(map_dir, run_dir, *, new_only: bool = False, cfg: dict | None = None,
         with schema.open_artifact(old_dir / "model.h5", "model") as h:
             old_model, _cal, _z, _ids = read_model(h)
         R_old = old_model.predict_proba(old_fim["fim"].T.tocsr())
+        # A warm start, not a refit: at most map.extend_max_iter EM iterations (bench_maps.py
+        # measures what the cap costs against a map built from scratch).
+        iters = min(int(mcfg["model"]["max_iter"]), int(map_cfg["extend_max_iter"]))
         full_cfg = {
             "seed": mcfg["seed"],
-            "model": mcfg["model"],
+            "model": {**mcfg["model"], "max_iter": iters},
             "evaluate": {"radius_m": mcfg["evaluate"]["radius_m"]},
         }
         est_cfg, _ = split_config(mcfg["model"])
@@ -565,7 +579,11 @@ def extend(map_dir, run_dir, *, new_only: bool = False, cfg: dict | None = None,
             else:  # matched against an older generation: no posterior in these rows
                 R_new = np.full((len(sel), R_old.shape[1]), 1.0 / R_old.shape[1])
             R0 = np.vstack([R_old, R_new])
-        model, cal, Z = fit_model(X, np.asarray(bnames, dtype=object), full_cfg, poses, initial_resp=R0)
+        with warnings.catch_warnings():
+            # Stopping at the cap is the point of the warm start, not a failure to converge.
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            model, cal, Z = fit_model(X, np.asarray(bnames, dtype=object), full_cfg, poses, initial_resp=R0)
+        log.info("map: warm start, %d EM iterations (cap map.extend_max_iter %d)", model.n_iter_, iters)
         write_model(gen_dir / "model.h5", prov_of("model.h5", {"fim.h5": fim_key}), model, cal, Z, ids, bnames)
 
         seconds = round(time.perf_counter() - t0, 2)

@@ -57,6 +57,7 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default=str(ROOT / "configs" / "laser-log.yaml"))
     ap.add_argument("--out", default=str(ROOT / "bench_out" / "maps"))
     ap.add_argument("--set", dest="sets", action="append", default=[], help="extra config overrides")
+    ap.add_argument("--parts", default="nightly,growth", help="which figures: nightly, growth or both")
     args = ap.parse_args(argv)
     out = Path(args.out)
     shutil.rmtree(out, ignore_errors=True)
@@ -69,7 +70,16 @@ def main(argv=None) -> int:
         return [*base, *[x for e in extra for x in ("--set", e)]]
 
     print(f"log: {args.log}")
-    # ---- nightly: first half as a map, second half matched against it
+    parts = args.parts.split(",")
+    if "nightly" in parts:
+        nightly(out, sets)
+    if "growth" in parts:
+        growth(out, sets)
+    return 0
+
+
+def nightly(out: Path, sets) -> None:
+    """A map of the first half, the second half matched against it, against the combined run."""
     t_comb = bmm("run", *sets("dataset.split=0.5"), "-o", str(out / "combined"))
     t_build = bmm("map", "build", *sets("dataset.split=0.5"), "-o", str(out / "map-half"))
     t_night = bmm("run", *sets("dataset.split=0.5"), "--map", str(out / "map-half"), "-o", str(out / "night"))
@@ -82,7 +92,9 @@ def main(argv=None) -> int:
     print(f"  nightly / combined  {t_night / t_comb:8.2f}x  (target <= 0.5)")
     print(f"  max |log_posterior difference| {diff:.3g}  (target <= 1e-9)")
 
-    # ---- growth: a third, extended with the next third, matched with the last third
+
+def growth(out: Path, sets) -> None:
+    """A map of the first third extended with the second, against one built from the first two thirds."""
     third, two = "0.3333333333333333", "0.6666666666666666"
     bmm("map", "build", *sets(f"dataset.split={third}"), "-o", str(out / "map-grown"))
     bmm(
@@ -106,7 +118,6 @@ def main(argv=None) -> int:
         f"AUC-PR {mg['auc_pr'] - ms['auc_pr']:+.3f}  (target within 0.02)"
     )
     print(f"  extend {t_extend:.1f} s vs rebuild {t_rebuild:.1f} s: {t_extend / t_rebuild:.2f}x")
-    return 0
 
 
 if __name__ == "__main__":

@@ -365,7 +365,9 @@ def test_bags_and_folders_work_as_map_and_as_nightly_log(tmp_path):
     bag = ["-q", "-c", ROOT / "configs" / "rosbag.yaml", "--set", NO_PEERS, "--set", "evaluate.radius_m=1.0"]
     ok("map", "build", *bag, "--set", f"dataset.reference={bags[0]}", "-o", tmp_path / "bagmap")
     # The nightly config names tonight's bag alone.
-    ok("run", *bag, "--set", f"dataset.working={bags[1]}", "--map", tmp_path / "bagmap", "-o", tmp_path / "bagnight")
+    night = ["--set", f"dataset.working={bags[1]}", "--set", "evaluate.peers=[sad]"]  # SAD reads both bags' frames
+    ok("run", *bag, *night, "--map", tmp_path / "bagmap", "-o", tmp_path / "bagnight")
+    assert "sad" in json.dumps(metrics(tmp_path / "bagnight").get("baselines", {}))
     ok(
         "run",
         *bag,

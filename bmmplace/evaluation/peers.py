@@ -475,9 +475,16 @@ def load_peer_data(features_path, *, progress: bool = False, dataset_cfg: dict |
     from bmmplace.features.vision import read_gray
 
     out = {}
+    sources = {}  # per role, the config that read its frames (a map's own, for a linked reference)
     with schema.open_artifact(Path(features_path), "features") as f:
         for role in ("reference", "working"):
             g = f[role]
+            if g.file.filename != f.filename and dataset_cfg is not None:
+                import json
+
+                rec = json.loads(g.file.attrs.get("config_json", "{}"))
+                dataset = {**dataset_cfg["dataset"], **rec.get("dataset", {})}
+                sources[role] = {"dataset": dataset, "extract": rec.get("extract", dataset_cfg["extract"])}
             d = {"n": len(schema.read_strings(g, "ids")), "cameras": {}, "laser": None}
             if "camera" in g:
                 for name in sorted(g["camera"]):
@@ -504,10 +511,21 @@ def load_peer_data(features_path, *, progress: bool = False, dataset_cfg: dict |
         for p, ok in zip(c["files"], c["ok"])
         if ok
     ):
+        from bmmplace.errors import DataError
         from bmmplace.io.datasets import load_dataset
 
-        data = load_dataset(dataset_cfg)
-        frames = {role: getattr(data, role).cameras for role in out}
+        frames = {}
+        whole = load_dataset(dataset_cfg) if not sources else None  # one read of both roles
+        for role, d in out.items():
+            data = whole if whole is not None else load_dataset(sources.get(role, dataset_cfg), roles=(role,))
+            cameras = getattr(data, role).cameras
+            if any(len(cameras.get(n, ())) != len(c["files"]) for n, c in d["cameras"].items()):
+                raise DataError(
+                    f"the {role} frames inside a bag are no longer where the run read them (a grown map)",
+                    path=features_path,
+                    hint="leave the image peers out, e.g. --set 'evaluate.peers=[scancontext, d2]'",
+                )
+            frames[role] = cameras
     for role, d in out.items():
         for name, cam in d["cameras"].items():
             if frames is not None:
