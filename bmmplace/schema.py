@@ -43,7 +43,8 @@ fim.h5 (build-fim)
     ``fim``: sparse bool, features × places (rows = features, columns = reference views), stored
     as CSR (``data``, ``indices``, ``indptr``, ``shape``); ``working``: the working views in the
     same feature rows (features × queries); ``sensor``, ``feature_type``, ``feature_name``
-    str per row; ``place_ids``, ``query_ids``; ``block_names`` str; ``place_poses`` float64
+    str per row; ``feature_column`` int64 per row, the bit's column within its block of
+    binary.h5; ``place_ids``, ``query_ids``; ``block_names`` str; ``place_poses`` float64
     (places × 3) x, y, theta of the reference views from features.h5 (NaN when unknown).
 model.h5 (train-em)
     ``model/…`` the arrays of ``MixtureBase.to_arrays()`` (``method`` names the estimator);
