@@ -956,8 +956,9 @@ def load_rosbag(d: dict) -> Dataset:
         from bmmplace.io.datasets import _existing
 
         files.append(_existing(d["ground_truth"], "ground_truth", False))
-    read = [parts[0]] if split_one else read
-    stats = {"n_pose_messages": int(sum(t.n_pose_messages for t in read))}
+    read = parts if split_one else read  # the parts of one bag, or each bag read once
+    n_pose = parts[0].n_pose_messages if split_one else sum(t.n_pose_messages for t in read)
+    stats = {"n_pose_messages": int(n_pose)}
     for sensor in read[0].unpaired:
         stats[f"n_unpaired_{sensor}"] = int(sum(t.unpaired.get(sensor, 0) for t in read))
     return Dataset("rosbag", seqs[0], seqs[1], files, [], list(skipped), stats)
