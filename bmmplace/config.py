@@ -347,6 +347,12 @@ class Model(Section):
         "auto", "auto | float32 | float64 (auto: float64 while features x components <= 4e6)"
     )
     threads: Int = F(0, "threads for the sparse products (0 = all cores)")
+    storage: Literal["auto", "dense", "sparse"] = F(
+        "auto",
+        "auto | dense | sparse: Theta as features x components, or as stored entries plus one background "
+        "value per component and block (time and memory linear in the nonzeros; exact for method em with "
+        "mean_prior_strength 0; auto: sparse there when components > 64)",
+    )
 
 
 class Match(Section):

@@ -80,6 +80,7 @@ NOISE = ("estimated", "fixed", "none")
 WEIGHTING = ("none", "per-bit")
 INIT = ("auto", "views", "kmeans++", "random")
 PRECISION = ("auto", "float32", "float64")
+STORAGE = ("auto", "dense", "sparse")
 
 
 class ConvergenceWarning(UserWarning):
@@ -338,15 +339,221 @@ def add_stats(parts):
     return Nk, S
 
 
-class Chunks:
-    """A view matrix cut into row blocks (with each block's transpose) for threaded steps."""
+# --------------------------------------------------------------------------------------------
+# Sparse Θ: cost linear in the nonzeros (issue 12).  With the MAP M-step and a per-block prior
+# (mean_prior_strength 0), a feature that component j's statistics never touched (S_dj = 0 in
+# every iteration so far) has θ_dj = f(N_j, block): one background value per (component, block).
+# Θ is then the stored entries plus that background, and log P(x | Θ_j) of eq. 1 is
+#   c_j + Σ_b n_b(x)·Dbg_jb + Σ_{d ∈ x, stored} ΔD_dj,
+# a per-component constant, a per-block count term, and a sparse × sparse product.
+# --------------------------------------------------------------------------------------------
 
-    def __init__(self, X: sp.csr_matrix, n_threads: int, with_transpose: bool):
+
+@dataclass
+class SparseTheta:
+    """Θ (N × M) as stored entries ``T`` (feature-major CSR, float64) plus ``bg`` (M × B), the
+    value of every entry not stored, per component and block (``ids``: block of each feature)."""
+
+    T: sp.csr_matrix
+    bg: np.ndarray
+    ids: np.ndarray
+
+    def dense(self, dtype=np.float64) -> np.ndarray:
+        """Θ as a dense N × M array (only for sizes where that fits)."""
+        out = np.ascontiguousarray(self.bg[:, self.ids].T, dtype=dtype)
+        rows = np.repeat(np.arange(self.T.shape[0]), np.diff(self.T.indptr))
+        out[rows, self.T.indices] = self.T.data
+        return out
+
+    @classmethod
+    def from_dense(cls, theta_t: np.ndarray, ids: np.ndarray, n_blocks: int) -> SparseTheta:
+        """Θ with every entry stored and a background no entry uses (for tests and conversions)."""
+        N, M = theta_t.shape
+        T = sp.csr_matrix(np.asarray(theta_t, np.float64))
+        if T.nnz != N * M:  # θ ≥ THETA_EPS > 0: every entry is nonzero, none is dropped
+            raise DataError("theta holds zeros", hint="theta must lie in (0, 1)")
+        return cls(T=T, bg=np.full((M, n_blocks), 0.5), ids=np.asarray(ids, np.int32))
+
+
+@dataclass
+class SparseOperands:
+    """log P(x | Θ_j) = c_j + Σ_b n_b(x)·Dbg_jb + (x @ dD)_j for a ``SparseTheta``."""
+
+    dD: sp.csr_matrix  # N × M on the stored pattern: D_dj − Dbg_{j, block(d)}
+    Dbg: np.ndarray  # M × B: w_b (log p − log(1 − p)) of the background
+    c: np.ndarray  # M: Σ_d w_d log(1 − p_dj), float64
+
+    def constant_bound(self) -> tuple[float, np.ndarray]:
+        """(max_j c_j, max_j Dbg_jb per block): bounds the log-likelihood of a component that
+        shares no stored bit with a view (used with the log weights added to c)."""
+        return float(self.c.max()), self.Dbg.max(axis=0)
+
+
+def block_onehot(ids: np.ndarray, n_blocks: int) -> sp.csr_matrix:
+    """N × B indicator of each feature's block: X @ it counts a view's bits per block."""
+    N = ids.size
+    return sp.csr_matrix((np.ones(N), (np.arange(N), ids)), shape=(N, n_blocks))
+
+
+def sparse_operands(st: SparseTheta, fp_b, fn_b, w_b, noisy: bool) -> SparseOperands:
+    """The E-step operands of a sparse Θ through the channel and block weights (as
+    ``loglik_operands``; ``fp_b``, ``fn_b``, ``w_b`` are per block)."""
+    T, ids = st.T, st.ids
+    M, nb = st.bg.shape
+    fp_b, fn_b, w_b = (np.asarray(v, np.float64) for v in (fp_b, fn_b, w_b))
+    keep_b = 1.0 - fp_b - fn_b
+    rows = np.repeat(np.arange(T.shape[0]), np.diff(T.indptr))
+    cols = T.indices
+    bid = ids[rows]
+    p = fp_b[bid] + T.data * keep_b[bid] if noisy else T.data.copy()
+    lq = np.log1p(-p)
+    lp = np.log(p, out=p)
+    pbg = fp_b[None, :] + st.bg * keep_b[None, :] if noisy else st.bg.copy()
+    lqbg = np.log1p(-pbg)
+    Dbg = w_b[None, :] * (np.log(pbg) - lqbg)
+    wd = w_b[bid]
+    d = wd * (lp - lq)
+    d -= Dbg[cols, bid]
+    dD = sp.csr_matrix((d, cols.copy(), T.indptr.copy()), shape=T.shape)
+    cnt = np.bincount(cols * nb + bid, minlength=M * nb).reshape(M, nb)
+    width = np.bincount(ids, minlength=nb).astype(np.float64)
+    c = ((width[None, :] - cnt) * lqbg) @ w_b + np.bincount(cols, weights=wd * lq, minlength=M)
+    return SparseOperands(dD=dD, Dbg=Dbg, c=c)
+
+
+def sparse_log_joint(Xc: sp.csr_matrix, nk: np.ndarray, ops: SparseOperands, offset: np.ndarray):
+    """log α_j + log P(x_k | Θ_j) on the (view, component) pairs that share a stored bit.
+
+    Returns ``(C, L)``: ``C`` the n_c × M CSR pattern of those pairs (canonical) and ``L`` their
+    values in C's entry order; every other pair's value is the closed form
+    offset_j + nk_k · Dbg_j.  ``nk`` (n_c × B): the views' bits per block.
+    """
+    C = (Xc @ ops.dD).tocsr()
+    C.sum_duplicates()
+    r = np.repeat(np.arange(C.shape[0]), np.diff(C.indptr))
+    j = C.indices
+    L = C.data + offset[j]
+    if nk.shape[1] == 1:
+        L += nk[r, 0] * ops.Dbg[j, 0]
+    else:
+        L += np.einsum("ij,ij->i", nk[r], ops.Dbg[j])
+    return C, L
+
+
+# A component whose closed-form log joint lies this far below a view's best stored one
+# contributes less than e^-40 of the view's likelihood: below double precision's 1e-16.
+REMAINDER_GAP = 40.0
+
+
+def sparse_e_step_block(Xc: sp.csr_matrix, nk: np.ndarray, ops: SparseOperands, offset: np.ndarray):
+    """E-step of eq. 3 on a block of views with a sparse Θ.
+
+    Returns ``(resp, log_norm)``: responsibilities as n_c × M CSR on the pairs that share a
+    stored bit (and on every pair of the few views where a component sharing none could still
+    matter) and log Σ_j α_j P(x|Θ_j) per view.  The components that share no stored bit with a
+    view are bounded by max_j offset_j + nk · max_j Dbg_j; when that bound (times M) lies
+    ``REMAINDER_GAP`` nats below the view's best pair they are left out — exactly, to double
+    precision — else the view's whole row is computed in closed form.
+    """
+    n_c, M = Xc.shape[0], offset.size
+    C, L = sparse_log_joint(Xc, nk, ops, offset)
+    cnt = np.diff(C.indptr)
+    r = np.repeat(np.arange(n_c), cnt)
+    mx = np.full(n_c, -np.inf)
+    has = np.flatnonzero(cnt)
+    if has.size:
+        mx[has] = np.maximum.reduceat(L, C.indptr[:-1][has])
+    G, H = float(offset.max()), ops.Dbg.max(axis=0)
+    bound = G + nk @ H + np.log(M)
+    full = bound > mx - REMAINDER_GAP
+    E = np.exp(L - mx[r])
+    sm = np.zeros(n_c)
+    if has.size:
+        sm[has] = np.add.reduceat(E, C.indptr[:-1][has])
+    with np.errstate(divide="ignore"):
+        log_norm = np.log(sm) + mx
+    E /= sm[r]
+    rows_full = np.flatnonzero(full)
+    keep_pair = ~full[r]
+    out_r, out_c, out_v = [r[keep_pair]], [C.indices[keep_pair]], [E[keep_pair]]
+    step = max(1, BLOCK_ELEMS * 4 // max(M, 1))
+    for s in range(0, rows_full.size, step):
+        idx = rows_full[s : s + step]
+        Lf = offset[None, :] + nk[idx] @ ops.Dbg.T
+        Lf += C[idx].toarray()  # the pairs' stored-bit sums (C holds them without the constants)
+        m = Lf.max(axis=1, keepdims=True)
+        Lf -= m
+        np.maximum(Lf, -700.0, out=Lf)
+        np.exp(Lf, out=Lf)
+        tot = Lf.sum(axis=1, keepdims=True)
+        Lf /= tot
+        log_norm[idx] = (np.log(tot) + m).ravel()
+        rr, cc = np.nonzero(Lf)
+        out_r.append(idx[rr])
+        out_c.append(cc)
+        out_v.append(Lf[rr, cc])
+    rr, cc, vv = (np.concatenate(a) for a in (out_r, out_c, out_v))
+    R = sp.csr_matrix((vv, (rr, cc)), shape=(n_c, M))
+    return R, log_norm
+
+
+def sparse_stats_block(XTc: sp.csr_matrix, R: sp.csr_matrix, truncate: float):
+    """(N_j, S = Σ_k x_k z_kjᵀ as N × M CSR) from sparse responsibilities; the entries at or
+    below ``truncate`` count in N_j but are left out of S (as ``stats_block``)."""
+    M = R.shape[1]
+    Nk = np.bincount(R.indices, weights=R.data, minlength=M)
+    if truncate > 0 and R.nnz:
+        R = R.copy()
+        R.data[R.data <= truncate] = 0.0
+        R.eliminate_zeros()
+    S = (XTc @ R).tocsr()
+    S.sum_duplicates()
+    S.sort_indices()
+    return Nk, S
+
+
+def sparse_chunk_job(Xc, XTc, nk, ops, offset, truncate):
+    """One chunk's E-step and statistics: (Σ log norm, N_j, S).  Module-level, so a dask
+    worker can run it on its scattered chunk with the broadcast operands."""
+    R, ln = sparse_e_step_block(Xc, nk, ops, offset)
+    Nk, S = sparse_stats_block(XTc, R, truncate)
+    return float(ln.sum()), Nk, S
+
+
+def dense_chunk_job(Xc, XTc, nk, ops, offset, truncate):
+    """The dense path's chunk job (``e_step_block`` + ``stats_block``), for the same map-reduce."""
+    R, ln = e_step_block(Xc, ops, offset)
+    Nk, S = stats_block(XTc, R, truncate)
+    return float(ln.sum()), Nk, S
+
+
+def sparse_start_stats(XTc: sp.csr_matrix, R, truncate: float):
+    """Statistics of a starting Z (dense or sparse rows of one chunk)."""
+    R = sp.csr_matrix(R, dtype=np.float64)
+    R.eliminate_zeros()
+    return sparse_stats_block(XTc, R, truncate)
+
+
+class Chunks:
+    """A view matrix cut into row blocks (with each block's transpose) for threaded steps.
+
+    ``e_stats`` runs a chunk job (``sparse_chunk_job`` / ``dense_chunk_job``) on every block
+    with the iteration's operands; ``DaskChunks`` runs the same jobs on a dask cluster.
+    """
+
+    def __init__(self, X: sp.csr_matrix, n_threads: int, with_transpose: bool, ids=None, n_blocks: int = 1):
         n = X.shape[0]
         k = max(1, min(n_threads, n))
         edges = np.concatenate([[0], np.cumsum([len(a) for a in np.array_split(np.arange(n), k)])])  # as np.array_split
+        self.edges = edges
         self.blocks = [X[a:b] for a, b in zip(edges[:-1], edges[1:])]
         self.T = [b.T.tocsr() for b in self.blocks] if with_transpose else None
+        # Bits per block of every view: the count term of the sparse log-likelihood.
+        if ids is not None:
+            onehot = block_onehot(ids, n_blocks)
+            self.nk = [np.asarray((b @ onehot).toarray(), np.float64) for b in self.blocks]
+        else:
+            self.nk = [None] * len(self.blocks)
         self.n_threads = k
         self.pool = ThreadPoolExecutor(k) if k > 1 else None
 
@@ -355,17 +562,81 @@ class Chunks:
             return [fn(*a) for a in zip(*iters)]
         return list(self.pool.map(fn, *iters))
 
+    def split_rows(self, R):
+        """A view-row matrix (dense or sparse) cut at the blocks' edges."""
+        return [R[a:b] for a, b in zip(self.edges[:-1], self.edges[1:])]
+
+    def e_stats(self, job, ops, offset, truncate):
+        """``job(Xc, XTc, nk, ops, offset, truncate)`` on every block, results in block order."""
+        return self.map(lambda Xc, XTc, nk: job(Xc, XTc, nk, ops, offset, truncate), self.blocks, self.T, self.nk)
+
     def close(self):
         if self.pool is not None:
             self.pool.shutdown()
 
 
-def start_responsibilities(X: sp.csr_matrix, M: int, rng, kind: str, dt) -> np.ndarray:
+def _run_on_chunk(chunk, job, ops, offset, truncate):
+    Xc, XTc, nk = chunk
+    return job(Xc, XTc, nk, ops, offset, truncate)
+
+
+def _add_results(a, b):
+    """Two chunks' (Σ log norm, N_j, S) added: the reduce of the map-reduce."""
+    S = a[2] + b[2] if sp.issparse(a[2]) and sp.issparse(b[2]) else add_stats([(a[1], a[2]), (b[1], b[2])])[1]
+    return a[0] + b[0], a[1] + b[1], S
+
+
+class DaskChunks(Chunks):
+    """``Chunks`` whose E-step and statistics run as tasks on a dask.distributed ``Client``.
+
+    The view blocks (with their transposes and per-block counts) are scattered to the workers
+    once per fit; each iteration broadcasts its operands, runs one task per block (the E-step
+    on the workers) and adds the blocks' statistics pairwise on the workers (the reduce), so
+    the client receives one (Σ log norm, N_j, S) for the M-step.  The M-step's threaded row
+    passes stay local (``map``).
+    """
+
+    def __init__(self, X, client, n_threads, with_transpose, ids=None, n_blocks=1, n_chunks=None):
+        n_workers = max(1, len(client.scheduler_info().get("workers", {})))
+        super().__init__(X, n_chunks or 2 * n_workers, with_transpose, ids, n_blocks)
+        self.client = client
+        self.chunk_futures = client.scatter(list(zip(self.blocks, self.T, self.nk)))
+        k = max(1, min(n_threads, X.shape[0]))
+        if self.pool is not None:
+            self.pool.shutdown()
+        self.pool = ThreadPoolExecutor(k) if k > 1 else None
+        self.n_threads = k
+
+    def split_rows(self, R):
+        return super().split_rows(R)
+
+    def e_stats(self, job, ops, offset, truncate):
+        c = self.client
+        ops_f = c.scatter(ops, broadcast=True)
+        off_f = c.scatter(offset, broadcast=True)
+        parts = [c.submit(_run_on_chunk, ch, job, ops_f, off_f, truncate, pure=False) for ch in self.chunk_futures]
+        # Pairwise reduce on the workers, in block order (a fixed order: the sums are reproducible).
+        while len(parts) > 1:
+            nxt = [c.submit(_add_results, a, b, pure=False) for a, b in zip(parts[::2], parts[1::2])]
+            if len(parts) % 2:
+                nxt.append(parts[-1])
+            parts = nxt
+        out = parts[0].result()
+        del parts, ops_f, off_f
+        return [out]
+
+    def close(self):
+        super().close()
+        self.client.cancel(self.chunk_futures)
+
+
+def start_responsibilities(X: sp.csr_matrix, M: int, rng, kind: str, dt, *, sparse: bool = False):
     """A starting Z (views × M) of kind ``views`` (one component per view), ``random``, or
-    ``kmeans++`` (seeding on Hamming distance, then a hard assignment to the nearest seed)."""
+    ``kmeans++`` (seeding on Hamming distance, then a hard assignment to the nearest seed).
+    ``sparse``: the hard starts as CSR (the identity of ``views`` would be n² dense)."""
     n = X.shape[0]
     if kind == "views":
-        return np.eye(n, dtype=dt)
+        return sp.identity(n, dtype=dt, format="csr") if sparse else np.eye(n, dtype=dt)
     if kind == "random":
         R = rng.random((n, M)).astype(dt)
         return R / R.sum(axis=1, keepdims=True)
@@ -387,11 +658,12 @@ def start_responsibilities(X: sp.csr_matrix, M: int, rng, kind: str, dt) -> np.n
         closer = d < best
         best[closer] = d[closer]
         assign[closer] = j
+    # A seed is always its own nearest seed.
+    assign[seeds] = np.arange(M)
+    if sparse:
+        return sp.csr_matrix((np.ones(n, dtype=dt), (np.arange(n), assign)), shape=(n, M))
     R = np.zeros((n, M), dtype=dt)
     R[np.arange(n), assign] = 1.0
-    # A seed is always its own nearest seed.
-    R[seeds] = 0.0
-    R[seeds, np.arange(M)] = 1.0
     return R
 
 
@@ -410,6 +682,12 @@ class FitSetup:
     a: np.ndarray
     b: np.ndarray
     noisy: bool
+    # The sparse Θ path (``SparseTheta``): per-block channel, weights and block of each feature.
+    sparse: bool = False
+    ids: np.ndarray | None = None
+    fp_b: np.ndarray | None = None
+    fn_b: np.ndarray | None = None
+    w_b: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -435,7 +713,12 @@ class MixtureBase:
     weighting : "none" or "per-bit" (block weights of the fitted log-likelihood).
     resp_truncate : responsibilities below this are dropped from the M-step statistics.
     threads : worker threads for the sparse products (0 = all cores).
-    precision : "auto" (float64 while N·M ≤ 4·10⁶, else float32), "float32" or "float64".
+    precision : "auto" (float64 while N·M ≤ 4·10⁶, else float32), "float32" or "float64"
+        (the dense Θ's; the sparse Θ is float64).
+    storage : "auto", "dense" or "sparse": Θ as an N × M array, or as ``SparseTheta`` (stored
+        entries plus a background per component and block), where the cost of an iteration
+        and of eq. 4 grows with the nonzeros of the FIM and of Z.  The sparse form is exact
+        for MAP-EM with ``mean_prior_strength`` 0; ``auto`` takes it there when M > 64.
 
     Subclasses implement ``_beta_prior()``, ``_check_own_params()``, ``_new_state``,
     ``_step`` (M-step and the next E-step's operands), ``_set_components`` and
@@ -462,6 +745,7 @@ class MixtureBase:
         resp_truncate=_DEFAULTS.resp_truncate,
         threads=_DEFAULTS.threads,
         precision=_DEFAULTS.precision,
+        storage=_DEFAULTS.storage,
         verbose=False,
     ):
         self.n_components = n_components
@@ -478,6 +762,7 @@ class MixtureBase:
         self.resp_truncate = resp_truncate
         self.threads = threads
         self.precision = precision
+        self.storage = storage
         self.verbose = verbose
         self._ops = None
 
@@ -488,6 +773,7 @@ class MixtureBase:
             ("weighting", self.weighting, WEIGHTING),
             ("init", self.init, INIT),
             ("precision", self.precision, PRECISION),
+            ("storage", self.storage, STORAGE),
         ):
             if val not in allowed:
                 extra = (
@@ -500,6 +786,12 @@ class MixtureBase:
                     hint=f"set model.{key} to {allowed[0]}",
                 )
         self._check_own_params()
+        if self.storage == "sparse" and not self._sparse_exact():
+            raise ConfigError(
+                f"model.storage sparse is exact only for method em with mean_prior_strength 0 "
+                f"(here method {self.method}, mean_prior_strength {self.mean_prior_strength})",
+                hint="set model.storage to auto",
+            )
         if self.mean_prior_strength < 0:
             raise ConfigError("model.mean_prior_strength must be >= 0", hint="set model.mean_prior_strength to 0")
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
@@ -531,6 +823,16 @@ class MixtureBase:
     def _check_own_params(self) -> None:
         raise NotImplementedError
 
+    def _sparse_exact(self) -> bool:
+        """Whether this method's Θ has the sparse form (a background per component and block)."""
+        return False
+
+    def _sparse_for(self, M: int) -> bool:
+        if self.storage == "auto":
+            # Below ~64 components each one's views cover most features: dense Θ is cheaper.
+            return self._sparse_exact() and M > 64
+        return self.storage == "sparse"
+
     def _check_bic(self) -> None:
         raise ConfigError(
             f"model.n_components bic is a model selection for method em, not {self.method}",
@@ -538,11 +840,15 @@ class MixtureBase:
         )
 
     # ---------------------------------------------------------------- fitting
-    def fit(self, X, blocks=None, *, initial_resp=None):
+    def fit(self, X, blocks=None, *, initial_resp=None, client=None):
         """Fit on ``X`` (reference views × features, in sequence order); returns self.
 
         ``blocks``: one block label per feature column (e.g. ``laser/lines``), or None.
-        ``initial_resp``: an explicit starting Z (views × M), overriding ``init``.
+        ``initial_resp``: an explicit starting Z (views × M, dense or sparse), overriding ``init``.
+        ``client``: a ``dask.distributed.Client``; the E-step and the M-step statistics of each
+        chunk of views then run as tasks on its workers (map), their sums are formed there
+        (reduce) and the M-step runs here on the reduced statistics (``DaskChunks``).  The
+        result equals the local one up to the order of floating-point sums.
         Nothing on ``self`` changes until the best start is known.
         """
         X = as_binary_csr(X)
@@ -554,7 +860,8 @@ class MixtureBase:
         fp_b, fn_b = self._noise_rates(X, labels, of_feature)
         w_b = self._fit_block_weights(labels, of_feature, N)
         a, b = self._prior_from(feature_mean)
-        dt = self._choose_dtype(N, n if M == "bic" else M)
+        sparse = M != "bic" and self._sparse_for(M)
+        dt = np.dtype(np.float64) if sparse else self._choose_dtype(N, n if M == "bic" else M)
         setup = FitSetup(
             dtype=dt,
             fp=fp_b[of_feature],
@@ -563,9 +870,28 @@ class MixtureBase:
             a=a,
             b=b,
             noisy=bool(np.any(fp_b > 0) or np.any(fn_b > 0)),
+            sparse=sparse,
+            ids=of_feature,
+            fp_b=np.asarray(fp_b, float),
+            fn_b=np.asarray(fn_b, float),
+            w_b=np.asarray(w_b, float),
         )
         rng = np.random.default_rng(self.random_state)
-        chunks = Chunks(X.astype(dt), self.threads or os.cpu_count() or 1, with_transpose=True)
+        n_threads = self.threads or os.cpu_count() or 1
+        ids = of_feature if sparse else None
+        if client is not None:
+            chunks = DaskChunks(X.astype(dt), client, n_threads, True, ids, labels.size)
+        else:
+            chunks = Chunks(X.astype(dt), n_threads, with_transpose=True, ids=ids, n_blocks=labels.size)
+        log.info(
+            "fitting %s components on %d views × %d features: %s Θ, %d chunk(s)%s",
+            M,
+            n,
+            N,
+            "sparse" if sparse else f"dense {dt}",
+            len(chunks.blocks),
+            " on a dask cluster" if client is not None else "",
+        )
         selection = None
         try:
             if M == "bic":
@@ -596,6 +922,8 @@ class MixtureBase:
         self.iter_times_ = np.asarray(best["times"], float)  # seconds per M-step + E-step
         self.converged_ = bool(best["converged"])
         self.counts_ = np.asarray(best["params"]["Nk"], float)
+        for stale in ("_theta_t", "_sparse_theta"):
+            self.__dict__.pop(stale, None)
         self._set_components(best["params"], dt)
         self._ops = None
         if not self.converged_:
@@ -699,16 +1027,24 @@ class MixtureBase:
         """One start to convergence: a result dict; no attribute of ``self`` is touched."""
         n, N = X.shape
         if initial_resp is not None:
-            R = np.asarray(initial_resp, dtype=setup.dtype)
+            if sp.issparse(initial_resp):
+                R = sp.csr_matrix(initial_resp, dtype=setup.dtype)
+                if not setup.sparse:
+                    R = R.toarray()
+            else:
+                R = np.asarray(initial_resp, dtype=setup.dtype)
             if R.shape != (n, M):
                 raise DataError(
                     f"initial_resp has shape {R.shape}, expected {(n, M)}",
                     hint="give one row per view and one column per component",
                 )
         else:
-            R = start_responsibilities(X, M, rng, self._init_kind(M, n), setup.dtype)
-        Rs = np.array_split(R, chunks.n_threads) if chunks.n_threads > 1 else [R]
-        stats = add_stats(chunks.map(lambda T, r: stats_block(T, r, self.resp_truncate), chunks.T, Rs))
+            R = start_responsibilities(X, M, rng, self._init_kind(M, n), setup.dtype, sparse=setup.sparse)
+        Rs = chunks.split_rows(R)
+        if setup.sparse:
+            stats = add_stats(chunks.map(lambda T, r: sparse_start_stats(T, r, self.resp_truncate), chunks.T, Rs))
+        else:
+            stats = add_stats(chunks.map(lambda T, r: stats_block(T, r, self.resp_truncate), chunks.T, Rs))
         params = None
         lbs = []
         times = []
@@ -734,14 +1070,10 @@ class MixtureBase:
         ``ops`` = (D, c + log α or E[log α], the bound's terms outside the data likelihood).
         """
         D, offset, extra = ops
-
-        def job(Xc, XTc):
-            R, ln = e_step_block(Xc, D, offset)
-            return ln.sum(), stats_block(XTc, R, self.resp_truncate)
-
-        out = chunks.map(job, chunks.blocks, chunks.T)
+        job = sparse_chunk_job if isinstance(D, SparseOperands) else dense_chunk_job
+        out = chunks.e_stats(job, D, offset, self.resp_truncate)
         ll = float(sum(o[0] for o in out))
-        stats = add_stats([o[1] for o in out])
+        stats = add_stats([(o[1], o[2]) for o in out])
         return (ll + extra) / n, stats
 
     def _new_state(self, N, M, setup):
@@ -763,12 +1095,23 @@ class MixtureBase:
     # ---------------------------------------------------------------- fitted model
     @property
     def theta_(self) -> np.ndarray:
-        """Θ as M × N (a transposed view of the feature-major array)."""
+        """Θ as M × N (a transposed view of the feature-major array; a sparse Θ is expanded)."""
         self._check_fitted()
+        if self.sparse_theta_ is not None:
+            return self.sparse_theta_.dense().T
         return self._theta_t.T
 
+    @property
+    def sparse_theta_(self) -> SparseTheta | None:
+        """Θ as ``SparseTheta`` (stored entries and background) when fitted so, else None."""
+        return getattr(self, "_sparse_theta", None)
+
+    @property
+    def _theta_dtype(self):
+        return np.dtype(np.float64) if self.sparse_theta_ is not None else self._theta_t.dtype
+
     def _check_fitted(self):
-        if not hasattr(self, "_theta_t"):
+        if not (hasattr(self, "_theta_t") or hasattr(self, "_sparse_theta")):
             raise NotFittedError(
                 f"this {type(self).__name__} is not fitted yet",
                 hint="call fit(X) first, or load a fitted model with from_arrays",
@@ -797,10 +1140,30 @@ class MixtureBase:
         fp, fn = self.block_fp_[self.block_of_feature_], self.block_fn_[self.block_of_feature_]
         return loglik_operands(theta_t, fp, fn, self._block_weight_per_feature(block_weights), self._noisy)
 
+    def sparse_operands(self, block_weights=None) -> SparseOperands:
+        """The sparse log-likelihood operands of a sparse Θ (cached per block weights):
+        log P(x | Θ_j) = c_j + Σ_b n_b(x)·Dbg_jb + (x @ dD)_j."""
+        self._check_fitted()
+        if self.sparse_theta_ is None:
+            raise DataError("this model's Θ is dense", hint="fit with model.storage sparse")
+        return self._cached_ops(block_weights)[0]
+
+    def block_counts(self, X) -> np.ndarray:
+        """Bits of each view per block (n × B, float64), in ``block_labels_`` order."""
+        self._check_fitted()
+        X = as_binary_csr(X, n_features=self.n_features_in_)
+        return np.asarray((X @ block_onehot(self.block_of_feature_, self.block_labels_.size)).toarray(), np.float64)
+
     def _cached_ops(self, block_weights):
         key = None if block_weights is None else tuple(np.asarray(block_weights, float).tolist())
         if self._ops is None or self._ops[0] != key:
-            D, c = self._operands_for(self._theta_t, block_weights)
+            if self.sparse_theta_ is not None:
+                w = self.block_weights_ if block_weights is None else np.asarray(block_weights, float)
+                self._block_weight_per_feature(block_weights)  # checks the shape
+                D = sparse_operands(self.sparse_theta_, self.block_fp_, self.block_fn_, w, self._noisy)
+                c = D.c
+            else:
+                D, c = self._operands_for(self._theta_t, block_weights)
             with np.errstate(divide="ignore"):
                 self._ops = (key, D, c, c + np.log(self.weights_))
         return self._ops[1:]
@@ -815,6 +1178,8 @@ class MixtureBase:
         self._check_fitted()
         X = as_binary_csr(X, n_features=self.n_features_in_)
         D, c, off = self._cached_ops(block_weights)
+        if isinstance(D, SparseOperands):
+            return self._sparse_log_likelihood(X, D, off if mixing else c)
         out = np.empty((X.shape[0], D.shape[1]))
         step = 4096
         for s in range(0, X.shape[0], step):
@@ -822,11 +1187,29 @@ class MixtureBase:
         out += off if mixing else c
         return out
 
+    def _sparse_log_likelihood(self, X, ops: SparseOperands, offset):
+        """Eq. 1's terms from a sparse Θ: the closed form for every pair, plus the stored bits'
+        sparse product; a few hundred views at a time, so the temporaries stay small."""
+        n, M = X.shape[0], offset.size
+        out = np.empty((n, M))
+        onehot = block_onehot(self.block_of_feature_, self.block_labels_.size)
+        DbgT = np.ascontiguousarray(ops.Dbg.T)
+        step = max(1, (1 << 22) // max(M, 1))
+        for s in range(0, n, step):
+            Xc = X[s : s + step]
+            blk = out[s : s + step]
+            nk = np.asarray((Xc @ onehot).toarray(), np.float64)
+            np.matmul(nk, DbgT, out=blk)
+            blk += offset
+            C = (Xc @ ops.dD).tocoo()
+            blk[C.row, C.col] += C.data  # one entry per (view, component): C is summed
+        return out
+
     def theta_log_likelihood(self, X, theta, block_weights=None) -> np.ndarray:
         """log P(x | θ) for given Bernoulli vectors ``theta`` (N × k) through the model's channel."""
         self._check_fitted()
         X = as_binary_csr(X, n_features=self.n_features_in_)
-        th = np.asarray(theta, dtype=self._theta_t.dtype)
+        th = np.asarray(theta, dtype=self._theta_dtype)
         if th.ndim != 2 or th.shape[0] != self.n_features_in_:
             raise DataError(
                 f"theta must be (features × k) with {self.n_features_in_} features, got {th.shape}",
@@ -891,8 +1274,19 @@ class MixtureBase:
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Everything needed to restore the fitted model, as HDF5-storable arrays and scalars."""
         self._check_fitted()
+        st = self.sparse_theta_
+        if st is not None:
+            # The sparse Θ as CSR (feature-major) plus its background (M × B).
+            theta = {
+                "theta_data": st.T.data,
+                "theta_indices": st.T.indices,
+                "theta_indptr": st.T.indptr,
+                "theta_background": st.bg,
+            }
+        else:
+            theta = {"theta": np.ascontiguousarray(self.theta_, dtype=self._theta_t.dtype)}
         out = {
-            "theta": np.ascontiguousarray(self.theta_, dtype=self._theta_t.dtype),
+            **theta,
             "weights": np.asarray(self.weights_, float),
             "counts": np.asarray(self.counts_, float),
             "feature_mean": np.asarray(self.feature_mean_, float),
@@ -923,6 +1317,9 @@ class MixtureBase:
     def from_arrays(cls, arrays: dict):
         """Restore a model written by ``to_arrays`` (values may be h5py datasets or numpy)."""
         need = cls._FITTED + ("method", "noise", "weighting", "mean_prior_strength") + cls._own_arrays
+        sparse_keys = ("theta_data", "theta_indices", "theta_indptr", "theta_background")
+        if "theta" not in arrays and all(k in arrays for k in sparse_keys):
+            need = tuple(k for k in need if k != "theta") + sparse_keys
         missing = [k for k in need if k not in arrays]
         if missing:
             raise DataError(
@@ -946,17 +1343,33 @@ class MixtureBase:
             **opt,
             **own,
         )
-        theta_t = np.ascontiguousarray(np.asarray(g["theta"]).T)
-        if theta_t.dtype not in (np.float32, np.float64):
-            theta_t = theta_t.astype(np.float32)
-        m._theta_t = theta_t
-        m.weights_ = np.asarray(g["weights"], float)
-        m.counts_ = np.asarray(g["counts"], float)
-        m.n_features_in_ = theta_t.shape[0]
-        m.feature_mean_ = np.asarray(g["feature_mean"], float)
         labels = g["block_labels"]
         m.block_labels_ = np.array([x.decode() if isinstance(x, bytes) else str(x) for x in labels.ravel()])
         m.block_of_feature_ = np.asarray(g["block_of_feature"], np.int32)
+        m.weights_ = np.asarray(g["weights"], float)
+        m.counts_ = np.asarray(g["counts"], float)
+        if "theta" in g:
+            theta_t = np.ascontiguousarray(np.asarray(g["theta"]).T)
+            if theta_t.dtype not in (np.float32, np.float64):
+                theta_t = theta_t.astype(np.float32)
+            m._theta_t = theta_t
+            m.n_features_in_ = theta_t.shape[0]
+        else:
+            bg = np.asarray(g["theta_background"], np.float64)
+            indptr = np.asarray(g["theta_indptr"], np.int64)
+            nf = indptr.size - 1
+            if bg.ndim != 2 or bg.shape != (m.weights_.size, m.block_labels_.size) or nf != m.block_of_feature_.size:
+                raise DataError(
+                    "model arrays disagree: the sparse theta does not fit the weights and blocks",
+                    hint="the model file is corrupt; rerun train-em",
+                )
+            T = sp.csr_matrix(
+                (np.asarray(g["theta_data"], np.float64), np.asarray(g["theta_indices"]), indptr),
+                shape=(nf, bg.shape[0]),
+            )
+            m._sparse_theta = SparseTheta(T=T, bg=bg, ids=m.block_of_feature_)
+            m.n_features_in_ = nf
+        m.feature_mean_ = np.asarray(g["feature_mean"], float)
         m.block_fp_ = np.asarray(g["block_fp"], float)
         m.block_fn_ = np.asarray(g["block_fn"], float)
         m.block_weights_ = np.asarray(g["block_weights"], float)

@@ -14,6 +14,14 @@ The M-step and the next E-step's operands (D, c, the log prior) are one cache-bl
 Θ (``em_rows``), the only implementation of this arithmetic in the package; the test suite
 holds a plain float64 reference to check it against.  ``n_components="bic"`` fits every M on
 a grid and keeps the lowest BIC.
+
+With a sparse Θ (``base.SparseTheta``, issue 12) the same MAP and channel step (``em_theta``)
+runs on the stored entries and on the one background value per (component, block)
+(``sparse_m_step``): with ``mean_prior_strength`` 0 the prior is the same for every feature, so
+a feature with S_dj = 0 whose previous θ_dj was the background gets the new background.  With
+the channel, an entry stored once stays stored (its previous θ differs from the background),
+so the stored pattern is the union of the supports of S over the iterations; without it, the
+pattern is the support of the latest S.
 """
 
 from __future__ import annotations
@@ -27,13 +35,13 @@ import scipy.sparse as sp
 
 from bmmplace.config import Config
 from bmmplace.errors import ConfigError
-from bmmplace.model.base import BLOCK_ELEMS, THETA_EPS, FitSetup, MixtureBase
+from bmmplace.model.base import BLOCK_ELEMS, THETA_EPS, FitSetup, MixtureBase, SparseTheta, sparse_operands
 
 log = logging.getLogger(__name__)
 
 _DEFAULTS = Config().model  # the estimator's defaults are the config schema's
 
-__all__ = ["EMMixture", "EMRowConstants", "em_rows"]
+__all__ = ["EMMixture", "EMRowConstants", "em_rows", "em_theta", "sparse_m_step"]
 
 
 @dataclass(frozen=True)
@@ -124,6 +132,82 @@ def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
     return c, extra
 
 
+def em_theta(S, old, Nk, invden, am1, fp, fn, noisy: bool):
+    """θ = (T + a − 1)/(N_j + a + b − 2), clipped, elementwise on aligned 1-D or 2-D arrays
+    (the arithmetic of ``em_rows``): T = S, or with the channel step from the previous θ
+    ``old``, T = r0·N_j + (r1 − r0)·S."""
+    if noisy and old is not None:
+        keep = 1.0 - fp - fn
+        p1 = fp + old * keep  # p = P(x=1 | θ)
+        r1 = old * (1.0 - fn) / p1  # P(t=1 | x=1)
+        r0 = old * fn / (1.0 - p1)  # P(t=1 | x=0)
+        T = r0 * Nk + (r1 - r0) * S
+    else:
+        T = np.zeros(np.broadcast(S, Nk, fp).shape)
+        T += S
+    T += am1
+    T *= invden
+    return np.clip(T, THETA_EPS, 1 - THETA_EPS, out=T)
+
+
+def _keys(A: sp.csr_matrix) -> np.ndarray:
+    """row·M + column of each entry of a canonical CSR matrix (sorted: rows, then columns)."""
+    rows = np.repeat(np.arange(A.shape[0], dtype=np.int64), np.diff(A.indptr))
+    return rows * A.shape[1] + A.indices
+
+
+def sparse_m_step(Nk, S: sp.csr_matrix, prev: SparseTheta | None, setup: FitSetup, a0: float, b0: float):
+    """The M-step of a sparse Θ: (new ``SparseTheta``, its MAP objective's log prior).
+
+    ``S`` (N × M CSR) holds the observed counts; ``prev`` is the previous Θ (None at the start).
+    """
+    N, M = S.shape
+    ids, nb = setup.ids, setup.fp_b.size
+    fp_b, fn_b, w_b = setup.fp_b, setup.fn_b, setup.w_b
+    den = np.maximum(Nk + a0 + b0 - 2, 1e-12)
+    invden = 1.0 / den
+    noisy = setup.noisy and prev is not None
+    S = S.tocsr()
+    S.sum_duplicates()
+    S.sort_indices()
+    ks = _keys(S)
+    if noisy:
+        # The pattern keeps every entry stored before (channel step: see the module docs).
+        kp = _keys(prev.T)
+        keys = np.concatenate([kp, ks])
+        keys.sort(kind="stable")  # two sorted runs: a linear merge
+        if keys.size:
+            keys = keys[np.concatenate([[True], keys[1:] != keys[:-1]])]
+        rows, cols = keys // M, keys % M
+        bid = ids[rows]
+        old = prev.bg[cols, bid]
+        old[np.searchsorted(keys, kp)] = prev.T.data
+        Sv = np.zeros(keys.size)
+        Sv[np.searchsorted(keys, ks)] = S.data
+    else:
+        keys = ks
+        rows = np.repeat(np.arange(N, dtype=np.int64), np.diff(S.indptr))
+        cols = S.indices.astype(np.int64)
+        bid = ids[rows]
+        old, Sv = None, S.data
+    # a − 1 and b − 1 as the dense pass takes them (setup.a, setup.b: one value with s = 0).
+    a0m1, b0m1 = float((setup.a - 1)[0]), float((setup.b - 1)[0])
+    th = em_theta(Sv, old, Nk[cols], invden[cols], a0m1, fp_b[bid], fn_b[bid], noisy)
+    old_bg = prev.bg if noisy else None
+    bg = em_theta(0.0, old_bg, Nk[:, None], invden[:, None], a0m1, fp_b[None, :], fn_b[None, :], noisy)
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=N))]).astype(np.int64)
+    T = sp.csr_matrix((th, cols.astype(np.int32), indptr), shape=(N, M))
+    # The log prior Σ_dj w_d[(a−1) log θ_dj + (b−1) log(1 − θ_dj)]: stored entries plus the
+    # background of the (width_b − stored_jb) entries of each (component, block).
+    def lp(t):
+        return a0m1 * np.log(t) + b0m1 * np.log1p(-t)
+
+    cnt = np.bincount(cols * nb + bid, minlength=M * nb).reshape(M, nb)
+    width = np.bincount(ids, minlength=nb).astype(np.float64)
+    extra = float(np.dot(w_b[bid], lp(th)) + (((width[None, :] - cnt) * lp(bg)) @ w_b).sum())
+    return SparseTheta(T=T, bg=bg, ids=ids), extra
+
+
 class _Buffers:
     """Θ (two buffers, the previous and the next) and D, allocated once per EM start."""
 
@@ -185,8 +269,13 @@ class EMMixture(MixtureBase):
     def _point_estimate(self, T, n_j, a, b):
         return (T + a - 1) / (n_j + a + b - 2)  # the MAP
 
+    def _sparse_exact(self):
+        # The prior Beta(a + s·μ_d, b + s·(1 − μ_d)) differs per feature when s > 0: no
+        # background value per (component, block), so the dense path is the exact one there.
+        return self.mean_prior_strength == 0
+
     def _new_state(self, N, M, setup):
-        return _Buffers(N, M, setup.dtype)
+        return None if setup.sparse else _Buffers(N, M, setup.dtype)
 
     def _step(self, stats, params, state, chunks, setup: FitSetup):
         """EM's M-step and the next E-step's operands in one cache-blocked pass over Θ.
@@ -197,6 +286,8 @@ class EMMixture(MixtureBase):
         Returns (params, (D, c + log α, log prior)).
         """
         Nk, S = stats
+        if setup.sparse:
+            return self._sparse_step(Nk, S, params, setup)
         N, M = state.D.shape
         dt = setup.dtype
         th_prev = None if params is None else params["theta_t"]
@@ -232,8 +323,23 @@ class EMMixture(MixtureBase):
         params = {"theta_t": th_out, "log_weights": log_weights, "Nk": Nk}
         return params, (state.D, c + log_weights, extra)
 
+    def _sparse_step(self, Nk, S, params, setup: FitSetup):
+        """The M-step and next E-step operands with a sparse Θ (module docs)."""
+        a0, b0 = self.beta_prior
+        if not sp.issparse(S):
+            S = sp.csr_matrix(S)
+        st, extra = sparse_m_step(Nk, S, None if params is None else params["theta"], setup, a0, b0)
+        ops = sparse_operands(st, setup.fp_b, setup.fn_b, setup.w_b, setup.noisy)
+        wk = Nk + 10 * np.finfo(float).eps
+        log_weights = np.log(wk / wk.sum())
+        params = {"theta": st, "log_weights": log_weights, "Nk": Nk}
+        return params, (ops, ops.c + log_weights, extra)
+
     def _set_components(self, params, dt):
-        self._theta_t = np.ascontiguousarray(params["theta_t"], dtype=dt)
+        if "theta" in params:
+            self._sparse_theta = params["theta"]
+        else:
+            self._theta_t = np.ascontiguousarray(params["theta_t"], dtype=dt)
         self.weights_ = np.exp(params["log_weights"])
 
     def _select_n_components(self, X, chunks, rng, setup):
