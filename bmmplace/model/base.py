@@ -424,12 +424,11 @@ def sparse_operands(st: SparseTheta, fp_b, fn_b, w_b, noisy: bool) -> SparseOper
 def sparse_log_joint(Xc: sp.csr_matrix, nk: np.ndarray, ops: SparseOperands, offset: np.ndarray):
     """log α_j + log P(x_k | Θ_j) on the (view, component) pairs that share a stored bit.
 
-    Returns ``(C, L)``: ``C`` the n_c × M CSR pattern of those pairs (canonical) and ``L`` their
+    Returns ``(C, L)``: ``C`` the n_c × M CSR pattern of those pairs and ``L`` their
     values in C's entry order; every other pair's value is the closed form
     offset_j + nk_k · Dbg_j.  ``nk`` (n_c × B): the views' bits per block.
     """
-    C = (Xc @ ops.dD).tocsr()
-    C.sum_duplicates()
+    C = (Xc @ ops.dD).tocsr()  # a product's CSR: one entry per pair, unsorted within a row
     r = np.repeat(np.arange(C.shape[0]), np.diff(C.indptr))
     j = C.indices
     L = C.data + offset[j]
@@ -445,16 +444,46 @@ def sparse_log_joint(Xc: sp.csr_matrix, nk: np.ndarray, ops: SparseOperands, off
 REMAINDER_GAP = 40.0
 
 
+# Pairs below the view's best by more than this are left out of Z: e^-50 ≈ 2·10⁻²², far below
+# any responsibility ``resp_truncate`` keeps, and below double precision in N_j.
+RESP_GAP = 50.0
+
+# Pairs (view, component) held at once by a sparse E-step: the temporaries stay ~0.5 GB.
+PAIRS_PER_PASS = 1 << 22
+
+
 def sparse_e_step_block(Xc: sp.csr_matrix, nk: np.ndarray, ops: SparseOperands, offset: np.ndarray):
     """E-step of eq. 3 on a block of views with a sparse Θ.
 
-    Returns ``(resp, log_norm)``: responsibilities as n_c × M CSR on the pairs that share a
-    stored bit (and on every pair of the few views where a component sharing none could still
-    matter) and log Σ_j α_j P(x|Θ_j) per view.  The components that share no stored bit with a
-    view are bounded by max_j offset_j + nk · max_j Dbg_j; when that bound (times M) lies
-    ``REMAINDER_GAP`` nats below the view's best pair they are left out — exactly, to double
-    precision — else the view's whole row is computed in closed form.
+    Returns ``(resp, log_norm)``: responsibilities as n_c × M CSR and log Σ_j α_j P(x|Θ_j) per
+    view.  Only the pairs that share a stored bit are computed (``sparse_log_joint``), a
+    bounded number at a time.  The components that share none with a view are bounded by
+    max_j offset_j + nk · max_j Dbg_j; when that bound (times M) lies ``REMAINDER_GAP`` nats
+    below the view's best pair they are left out — exactly, to double precision — else the
+    view's whole row is computed in closed form.  Pairs more than ``RESP_GAP`` nats below
+    the view's best are dropped from ``resp`` (not from ``log_norm``).
     """
+    n_c, M = Xc.shape[0], offset.size
+    # Pairs each view can form: the sum of its bits' stored-entry counts (an upper bound).
+    per_view = Xc @ np.diff(ops.dD.indptr).astype(np.float64)
+    cum = np.cumsum(per_view)
+    log_norm = np.empty(n_c)
+    parts = []
+    s = 0
+    while s < n_c:
+        e = int(np.searchsorted(cum, (cum[s - 1] if s else 0.0) + PAIRS_PER_PASS, side="right"))
+        e = min(max(e, s + 1), n_c)
+        rr, cc, vv, ln = _sparse_e_rows(Xc[s:e], nk[s:e], ops, offset)
+        log_norm[s:e] = ln
+        parts.append((rr + s, cc, vv))
+        s = e
+    rr, cc, vv = (np.concatenate([p[i] for p in parts]) for i in range(3))
+    R = sp.csr_matrix((vv, (rr, cc)), shape=(n_c, M))
+    return R, log_norm
+
+
+def _sparse_e_rows(Xc, nk, ops, offset):
+    """``sparse_e_step_block`` on a few rows: (rows, columns, responsibilities, log norm)."""
     n_c, M = Xc.shape[0], offset.size
     C, L = sparse_log_joint(Xc, nk, ops, offset)
     cnt = np.diff(C.indptr)
@@ -466,16 +495,16 @@ def sparse_e_step_block(Xc: sp.csr_matrix, nk: np.ndarray, ops: SparseOperands, 
     G, H = float(offset.max()), ops.Dbg.max(axis=0)
     bound = G + nk @ H + np.log(M)
     full = bound > mx - REMAINDER_GAP
-    E = np.exp(L - mx[r])
+    L -= mx[r]
+    E = np.exp(L)
     sm = np.zeros(n_c)
     if has.size:
         sm[has] = np.add.reduceat(E, C.indptr[:-1][has])
     with np.errstate(divide="ignore"):
         log_norm = np.log(sm) + mx
-    E /= sm[r]
+    keep = (L > -RESP_GAP) & ~full[r]
+    out_r, out_c, out_v = [r[keep]], [C.indices[keep]], [E[keep] / sm[r[keep]]]
     rows_full = np.flatnonzero(full)
-    keep_pair = ~full[r]
-    out_r, out_c, out_v = [r[keep_pair]], [C.indices[keep_pair]], [E[keep_pair]]
     step = max(1, BLOCK_ELEMS * 4 // max(M, 1))
     for s in range(0, rows_full.size, step):
         idx = rows_full[s : s + step]
@@ -483,18 +512,18 @@ def sparse_e_step_block(Xc: sp.csr_matrix, nk: np.ndarray, ops: SparseOperands, 
         Lf += C[idx].toarray()  # the pairs' stored-bit sums (C holds them without the constants)
         m = Lf.max(axis=1, keepdims=True)
         Lf -= m
+        big = Lf > -RESP_GAP
         np.maximum(Lf, -700.0, out=Lf)
         np.exp(Lf, out=Lf)
         tot = Lf.sum(axis=1, keepdims=True)
         Lf /= tot
         log_norm[idx] = (np.log(tot) + m).ravel()
-        rr, cc = np.nonzero(Lf)
+        rr, cc = np.nonzero(big)
         out_r.append(idx[rr])
         out_c.append(cc)
         out_v.append(Lf[rr, cc])
     rr, cc, vv = (np.concatenate(a) for a in (out_r, out_c, out_v))
-    R = sp.csr_matrix((vv, (rr, cc)), shape=(n_c, M))
-    return R, log_norm
+    return rr, cc, vv, log_norm
 
 
 def sparse_stats_block(XTc: sp.csr_matrix, R: sp.csr_matrix, truncate: float):
@@ -1245,6 +1274,28 @@ class MixtureBase:
         L = self.log_likelihood(X, block_weights)
         L -= logsumexp_rows(L, axis=1)[:, None]
         return np.exp(L)
+
+    def predict_proba_sparse(self, X, block_weights=None) -> sp.csr_matrix:
+        """Responsibilities Z as CSR (n × M) without the pairs that are zero to double precision.
+
+        With a sparse Θ only the (view, component) pairs sharing a stored bit are computed
+        (``sparse_e_step_block``): memory linear in the nonzeros, where ``predict_proba``'s
+        n × M would not fit (e.g. one component per view for 10⁵ views).
+        """
+        self._check_fitted()
+        D, _, off = self._cached_ops(block_weights)
+        if not isinstance(D, SparseOperands):
+            Z = sp.csr_matrix(self.predict_proba(X, block_weights))
+            Z.eliminate_zeros()
+            return Z
+        X = as_binary_csr(X, n_features=self.n_features_in_)
+        onehot = block_onehot(self.block_of_feature_, self.block_labels_.size)
+        parts = []
+        for s in range(0, X.shape[0], 8192):
+            Xc = X[s : s + 8192]
+            nk = np.asarray((Xc @ onehot).toarray(), np.float64)
+            parts.append(sparse_e_step_block(Xc, nk, D, off)[0])
+        return sp.vstack(parts, format="csr")
 
     def predict(self, X, block_weights=None) -> np.ndarray:
         return np.argmax(self.log_likelihood(X, block_weights), axis=1)

@@ -1,0 +1,165 @@
+"""Benchmark of how EM and eq. 4 scale with the number of places (issue 12).
+
+A synthetic route FIM: 20,000 features, ~120 bits a view, each view keeping most of its
+predecessor's bits (the robot moves on, landmarks stay in sight for a few views).  For each
+N = 1,000 … 128,000 (doubling) a fresh process fits ``BernoulliMixture(n_components="views",
+max_iter=10, tol=0)`` and matches noisy re-observations of reference views against it (eq. 4,
+uniform prior), and reports seconds per EM iteration, its peak RSS (``ru_maxrss``) and
+matching queries per second.  The ratios against the 8,000-view row are the targets:
+
+  * time per iteration and peak RSS at 64,000 views ≤ 10× those at 8,000 (linear is 8×);
+  * 128,000 views in ≤ 8 GiB; matching ≥ 2,000 queries/s against 128,000 places.
+
+    .venv/bin/python scripts/bench_scale.py               # N = 1,000 … 128,000
+    .venv/bin/python scripts/bench_scale.py --quick       # N ≤ 8,000
+    .venv/bin/python scripts/bench_scale.py --max-n 32000
+    .venv/bin/python scripts/bench_scale.py --storage dense --max-n 8000   # the dense Θ, for reference
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+import warnings
+
+import numpy as np
+import scipy.sparse as sp
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+N_FEATURES = 20_000
+BITS = 120
+KEEP = 0.75  # share of a view's bits still seen in the next view
+
+
+def route_fim(n: int, seed: int = 0, n_features: int = N_FEATURES, bits: int = BITS) -> sp.csr_matrix:
+    """n views along a route: each keeps ``KEEP`` of its predecessor's bits and adds new ones."""
+    rng = np.random.default_rng(seed)
+    k = int(KEEP * bits)
+    cur = rng.choice(n_features, bits, replace=False)
+    rows, cols = [], []
+    for i in range(n):
+        if i:
+            cur = np.union1d(rng.choice(cur, k, replace=False), rng.integers(n_features, size=bits - k))
+        rows.append(np.full(cur.size, i, np.int64))
+        cols.append(cur)
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    return sp.csr_matrix((np.ones(r.size, np.float32), (r, c)), shape=(n, n_features))
+
+
+def queries(X: sp.csr_matrix, nq: int, seed: int = 1) -> tuple[sp.csr_matrix, np.ndarray]:
+    """Re-observations of random reference views: 30 % of the bits missed, 10 spurious bits."""
+    rng = np.random.default_rng(seed)
+    truth = rng.integers(X.shape[0], size=nq)
+    rows, cols = [], []
+    for q, i in enumerate(truth):
+        b = X.indices[X.indptr[i] : X.indptr[i + 1]]
+        b = np.union1d(b[rng.random(b.size) < 0.7], rng.integers(X.shape[1], size=10))
+        rows.append(np.full(b.size, q))
+        cols.append(b)
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    return sp.csr_matrix((np.ones(r.size, np.float32), (r, c)), shape=(nq, X.shape[1])), truth
+
+
+def child(n: int, storage: str, nq: int, iters: int) -> dict:
+    """One size, in this (fresh) process."""
+    from bmmplace.model.base import ConvergenceWarning
+    from bmmplace.model.mixture import BernoulliMixture
+    from bmmplace.model.posterior import match_views
+
+    X = route_fim(n)
+    m = BernoulliMixture("views", max_iter=iters, tol=0.0, storage=storage)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        m.fit(X)
+    t_fit = time.perf_counter() - t0
+    rss_fit = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB
+    # The reference views' responsibilities (one component per view: nearly the identity).
+    Z = m.predict_proba_sparse(X)
+    Q, truth = queries(X, nq)
+    match_views(m, Z, Q[:16], {"prior": "uniform"})  # warm the cached operands
+    batch = 256
+    t0 = time.perf_counter()
+    hits = 0
+    for s in range(0, nq, batch):
+        out = match_views(m, Z, Q[s : s + batch], {"prior": "uniform"})
+        hits += int(np.sum(np.abs(out["best_place"] - truth[s : s + batch]) <= 1))
+    t_match = time.perf_counter() - t0
+    st = m.sparse_theta_
+    return {
+        "n": n,
+        "storage": "sparse" if st is not None else "dense",
+        "s_per_iter": float(np.median(m.iter_times_[1:])),
+        "fit_s": t_fit,
+        "rss_fit_gib": rss_fit,
+        "rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+        "queries_per_s": nq / t_match,
+        "recall": hits / nq,
+        "theta_stored": int(st.T.nnz) if st is not None else int(n * X.shape[1]),
+        "fim_nnz": int(X.nnz),
+        "z_nnz": int(Z.nnz),
+        "lower_bound": float(m.lower_bound_),
+    }
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--max-n", type=int, default=128_000, help="largest number of views (doubling from 1,000)")
+    ap.add_argument("--quick", action="store_true", help="N ≤ 8,000")
+    ap.add_argument("--storage", default="auto", choices=("auto", "dense", "sparse"), help="model.storage")
+    ap.add_argument("--queries", type=int, default=2048, help="working views matched per size")
+    ap.add_argument("--iters", type=int, default=10, help="EM iterations (max_iter, tol 0)")
+    ap.add_argument("--child", type=int, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        print(json.dumps(child(args.child, args.storage, args.queries, args.iters)))
+        return
+    top = min(args.max_n, 8_000) if args.quick else args.max_n
+    sizes = []
+    n = 1_000
+    while n <= top:
+        sizes.append(n)
+        n *= 2
+    print(f"route FIM: {N_FEATURES} features, ~{BITS} bits a view, {KEEP:.0%} kept from view to view; ")
+    print(f"BernoulliMixture('views', max_iter={args.iters}, tol=0, storage={args.storage}); {os.cpu_count()} cores")
+    print(f"{'views N':>9} | {'s/iter':>8} | {'peak RSS':>9} | {'queries/s':>9} | {'recall':>6} | stored θ / FIM nnz")
+    rows = {}
+    for n in sizes:
+        cmd = [sys.executable, __file__, "--child", str(n), "--storage", args.storage]
+        cmd += ["--queries", str(args.queries), "--iters", str(args.iters)]
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            print(f"{n:>9} | failed: {res.stderr.strip().splitlines()[-1] if res.stderr.strip() else res.returncode}")
+            break
+        r = json.loads(res.stdout.strip().splitlines()[-1])
+        rows[n] = r
+        print(
+            f"{n:>9,} | {r['s_per_iter']:>8.3f} | {r['rss_gib']:>5.2f} GiB | {r['queries_per_s']:>9,.0f} | "
+            f"{r['recall']:>6.3f} | {r['theta_stored'] / r['fim_nnz']:.2f}",
+            flush=True,
+        )
+    print()
+    if 8_000 in rows and 64_000 in rows:
+        a, b = rows[8_000], rows[64_000]
+        print(
+            f"64k vs 8k: time per iteration {b['s_per_iter'] / a['s_per_iter']:.1f}x, peak RSS "
+            f"{b['rss_gib'] / a['rss_gib']:.1f}x (targets <= 10x; linear is 8x)"
+        )
+    if 128_000 in rows:
+        r = rows[128_000]
+        print(f"128k: peak RSS {r['rss_gib']:.2f} GiB (target <= 8 GiB); matching {r['queries_per_s']:,.0f} queries/s")
+        print("      (target >= 2,000)")
+    big = max(rows) if rows else None
+    if big:
+        r = rows[big]
+        print(f"largest ({big:,}): fit {r['fit_s']:.1f} s, peak RSS after the fit {r['rss_fit_gib']:.2f} GiB")
+
+
+if __name__ == "__main__":
+    main()
