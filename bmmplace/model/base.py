@@ -82,6 +82,10 @@ INIT = ("auto", "views", "kmeans++", "random")
 PRECISION = ("auto", "float32", "float64")
 STORAGE = ("auto", "dense", "sparse")
 
+# storage auto: a sparse Θ once the dense one would hold more elements than this (3 × 200 MB
+# in float32 for Θ, D and the previous Θ).
+SPARSE_AUTO_ELEMS = 50_000_000
+
 
 class ConvergenceWarning(UserWarning):
     """The best start stopped at ``max_iter`` before the lower bound settled within ``tol``."""
@@ -747,7 +751,8 @@ class MixtureBase:
     storage : "auto", "dense" or "sparse": Θ as an N × M array, or as ``SparseTheta`` (stored
         entries plus a background per component and block), where the cost of an iteration
         and of eq. 4 grows with the nonzeros of the FIM and of Z.  The sparse form is exact
-        for MAP-EM with ``mean_prior_strength`` 0; ``auto`` takes it there when M > 64.
+        for MAP-EM with ``mean_prior_strength`` 0; ``auto`` takes it there once N·M exceeds
+        ``SPARSE_AUTO_ELEMS`` (below that the dense gather is faster per pair).
 
     Subclasses implement ``_beta_prior()``, ``_check_own_params()``, ``_new_state``,
     ``_step`` (M-step and the next E-step's operands), ``_set_components`` and
@@ -856,10 +861,12 @@ class MixtureBase:
         """Whether this method's Θ has the sparse form (a background per component and block)."""
         return False
 
-    def _sparse_for(self, M: int) -> bool:
+    def _sparse_for(self, M: int, N: int) -> bool:
         if self.storage == "auto":
-            # Below ~64 components each one's views cover most features: dense Θ is cheaper.
-            return self._sparse_exact() and M > 64
+            # Time: with a fixed vocabulary the pairs (view, component) sharing a stored bit grow
+            # as Σ_d df_d² ≥ (n·bits)²/N, and the dense gather costs less per pair; memory: the
+            # dense Θ, its D and the previous Θ are 3·N·M numbers.  Sparse once those are large.
+            return self._sparse_exact() and N * M > SPARSE_AUTO_ELEMS
         return self.storage == "sparse"
 
     def _check_bic(self) -> None:
@@ -889,7 +896,7 @@ class MixtureBase:
         fp_b, fn_b = self._noise_rates(X, labels, of_feature)
         w_b = self._fit_block_weights(labels, of_feature, N)
         a, b = self._prior_from(feature_mean)
-        sparse = M != "bic" and self._sparse_for(M)
+        sparse = M != "bic" and self._sparse_for(M, N)
         dt = np.dtype(np.float64) if sparse else self._choose_dtype(N, n if M == "bic" else M)
         setup = FitSetup(
             dtype=dt,
