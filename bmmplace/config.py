@@ -351,7 +351,7 @@ class Model(Section):
         "auto",
         "auto | dense | sparse: Theta as features x components, or as stored entries plus one background "
         "value per component and block (time and memory linear in the nonzeros; exact for method em with "
-        "mean_prior_strength 0; auto: sparse there once features x components > 5e7)",
+        "mean_prior_strength 0; auto: sparse there when components > 64)",
     )
 
 

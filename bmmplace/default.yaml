@@ -140,7 +140,7 @@ model:
   resp_truncate: 1.0e-07      # responsibilities below this are left out of the M-step sums (sparse X.T @ Z)
   precision: auto             # auto | float32 | float64 (auto: float64 while features x components <= 4e6)
   threads: 0                  # threads for the sparse products (0 = all cores)
-  storage: auto               # auto | dense | sparse: Theta as features x components, or as stored entries plus one background value per component and block (time and memory linear in the nonzeros; exact for method em with mean_prior_strength 0; auto: sparse there once features x components > 5e7)
+  storage: auto               # auto | dense | sparse: Theta as features x components, or as stored entries plus one background value per component and block (time and memory linear in the nonzeros; exact for method em with mean_prior_strength 0; auto: sparse there when components > 64)
 
 match:
   prior: auto                 # auto | uniform | sequence | file: the prior P(V=i) of eq. 4 (auto = sequence on time-ordered data: laser logs, sequences, image folders with dataset.ordered; else uniform)

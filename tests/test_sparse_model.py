@@ -12,6 +12,7 @@ from scipy.special import logsumexp
 
 from bmmplace import BernoulliMixture
 from bmmplace.errors import ConfigError
+from bmmplace.model import base
 from bmmplace.model.base import ConvergenceWarning, SparseTheta, sparse_e_step_block, sparse_operands
 from bmmplace.model.posterior import match_views
 
@@ -54,8 +55,16 @@ CASES = {
 }
 
 
+@pytest.fixture(params=["dense D", "stored pairs"])
+def gather(request, monkeypatch):
+    """The sparse Θ's two E-steps: a dense D materialised each iteration, or the pairs."""
+    if request.param == "stored pairs":
+        monkeypatch.setattr(base, "GATHER_DENSE_ELEMS", 0)
+    return request.param
+
+
 @pytest.mark.parametrize("case", list(CASES))
-def test_sparse_theta_equals_the_dense_path(case):
+def test_sparse_theta_equals_the_dense_path(case, gather):
     X = route()
     dense = fit(X, BLOCKS, storage="dense", **CASES[case])
     sparse = fit(X, BLOCKS, storage="sparse", **CASES[case])
@@ -96,7 +105,7 @@ def reference_em(X, R0, iters, a, b, fp, fn):
     return np.array(lbs), theta
 
 
-def test_sparse_theta_equals_a_plain_reference_em():
+def test_sparse_theta_equals_a_plain_reference_em(gather):
     X = route(n=150)
     m = fit(X, noise="fixed", false_positive=0.003, false_negative=0.4, storage="sparse", resp_truncate=0.0)
     lbs, theta = reference_em(X, np.eye(150), 6, 1.01, 1.01, 0.003, 0.4)
@@ -105,7 +114,7 @@ def test_sparse_theta_equals_a_plain_reference_em():
     assert lbs[-1] > lbs[0]
 
 
-def test_views_with_almost_no_bits_take_the_closed_form_row():
+def test_views_with_almost_no_bits_take_the_closed_form_row(monkeypatch):
     # A view with one bit (or none) shares little with any stored pattern: the components that
     # share nothing are not negligible there, and the whole row comes from the closed form.
     X = route(n=120).tolil()
@@ -113,6 +122,7 @@ def test_views_with_almost_no_bits_take_the_closed_form_row():
     X[7, 5] = 1
     X[11, :] = 0
     X = X.tocsr()
+    monkeypatch.setattr(base, "GATHER_DENSE_ELEMS", 0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         dense = fit(X, storage="dense")
@@ -142,8 +152,10 @@ def test_sparse_operands_are_the_dense_likelihood():
     np.testing.assert_allclose(got, want, rtol=1e-12)
 
 
-def test_memory_follows_the_nonzeros_not_features_times_components():
-    # 300 views × 200,000 features: a dense Θ (and its D and previous Θ) would be 3 × 480 MB.
+def test_memory_follows_the_nonzeros_not_features_times_components(monkeypatch):
+    # 300 views × 200,000 features: a dense Θ (and its D and previous Θ) would be 3 × 480 MB;
+    # the E-step from the stored pairs (the path beyond GATHER_DENSE_ELEMS) needs neither.
+    monkeypatch.setattr(base, "GATHER_DENSE_ELEMS", 0)
     rng = np.random.default_rng(1)
     X = route(n=300, N=200_000, bits=80, seed=1)
     tracemalloc.start()
@@ -190,30 +202,34 @@ def test_sparse_storage_refuses_where_it_is_not_exact():
         fit(X, storage="sparse", method="vb")
     with pytest.raises(ConfigError, match="model.storage must be one of"):
         fit(X, storage="csr")
-    # auto: dense while Θ is small, sparse for MAP-EM when features × components is large, dense
-    # where the sparse form is not exact.
-    assert fit(X, max_iter=2).sparse_theta_ is None
-    assert BernoulliMixture("views")._sparse_for(1000, 100_000)
-    assert not BernoulliMixture("views")._sparse_for(1000, 20_000)
+    # auto: sparse for MAP-EM on many components, dense on few and where it is not exact.
+    assert fit(X, max_iter=2).sparse_theta_ is not None
+    assert not BernoulliMixture("views")._sparse_for(20, 100_000)
     assert not BernoulliMixture("views", mean_prior_strength=1.0)._sparse_for(1000, 100_000)
     assert not BernoulliMixture("views", method="vb")._sparse_for(1000, 100_000)
 
 
 @pytest.mark.slow
-def test_dask_engine_equals_the_local_fit():
+def test_dask_engine_equals_the_local_fit(monkeypatch):
     distributed = pytest.importorskip("distributed")
     X = route(n=300)
+    runs = [
+        ("sparse", 100_000_000, {}),  # sparse Θ, dense D broadcast each iteration
+        ("sparse", 0, {}),  # sparse Θ, E-step from the stored pairs
+        ("dense", 100_000_000, {"n_components": 12, "init": "kmeans++", "random_state": 0}),
+    ]
     with (
         distributed.LocalCluster(
             n_workers=2, processes=True, threads_per_worker=1, host="127.0.0.1", dashboard_address=None
         ) as cluster,
         distributed.Client(cluster) as client,
     ):
-        for storage, kw in (("sparse", {}), ("dense", {"n_components": 12, "init": "kmeans++", "random_state": 0})):
+        for storage, limit, kw in runs:
+            monkeypatch.setattr(base, "GATHER_DENSE_ELEMS", limit)
             local = fit(X, BLOCKS, storage=storage, **kw)
             remote = fit(X, BLOCKS, storage=storage, fit={"client": client}, **kw)
             np.testing.assert_allclose(remote.lower_bounds_, local.lower_bounds_, rtol=1e-9)
             np.testing.assert_allclose(remote.theta_, local.theta_, rtol=1e-9, atol=1e-12)
             np.testing.assert_allclose(remote.weights_, local.weights_, rtol=1e-9, atol=1e-15)
-        # The view blocks were released when the fit ended.
-        assert not client.who_has() or all(not v for v in client.who_has().values())
+        # The view blocks were released when the fits ended.
+        assert not any(client.who_has().values())

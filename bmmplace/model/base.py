@@ -82,9 +82,10 @@ INIT = ("auto", "views", "kmeans++", "random")
 PRECISION = ("auto", "float32", "float64")
 STORAGE = ("auto", "dense", "sparse")
 
-# storage auto: a sparse Θ once the dense one would hold more elements than this (3 × 200 MB
-# in float32 for Θ, D and the previous Θ).
-SPARSE_AUTO_ELEMS = 50_000_000
+# With a sparse Θ the E-step gathers from a dense D (N × M, materialised from the sparse
+# operands each iteration: one broadcast write and one scatter) while N·M is at most this; beyond
+# it, from the pairs (view, component) that share a stored bit (``sparse_e_step_block``).
+GATHER_DENSE_ELEMS = 100_000_000
 
 
 class ConvergenceWarning(UserWarning):
@@ -386,6 +387,15 @@ class SparseOperands:
     dD: sp.csr_matrix  # N × M on the stored pattern: D_dj − Dbg_{j, block(d)}
     Dbg: np.ndarray  # M × B: w_b (log p − log(1 − p)) of the background
     c: np.ndarray  # M: Σ_d w_d log(1 − p_dj), float64
+
+    def dense(self, ids: np.ndarray, dtype, out: np.ndarray | None = None) -> np.ndarray:
+        """D (N × M) with log P(x | Θ_j) = (x @ D)_j + c_j, as ``loglik_operands`` gives it."""
+        N, M = self.dD.shape
+        out = np.empty((N, M), dtype) if out is None else out
+        np.take(np.ascontiguousarray(self.Dbg.T, dtype=out.dtype), ids, axis=0, out=out)
+        rows = np.repeat(np.arange(N), np.diff(self.dD.indptr))
+        out[rows, self.dD.indices] += self.dD.data.astype(out.dtype)
+        return out
 
     def constant_bound(self) -> tuple[float, np.ndarray]:
         """(max_j c_j, max_j Dbg_jb per block): bounds the log-likelihood of a component that
@@ -717,6 +727,7 @@ class FitSetup:
     noisy: bool
     # The sparse Θ path (``SparseTheta``): per-block channel, weights and block of each feature.
     sparse: bool = False
+    gather_dense: bool = True  # the E-step gathers from a dense D (else from the stored pairs)
     ids: np.ndarray | None = None
     fp_b: np.ndarray | None = None
     fn_b: np.ndarray | None = None
@@ -751,8 +762,9 @@ class MixtureBase:
     storage : "auto", "dense" or "sparse": Θ as an N × M array, or as ``SparseTheta`` (stored
         entries plus a background per component and block), where the cost of an iteration
         and of eq. 4 grows with the nonzeros of the FIM and of Z.  The sparse form is exact
-        for MAP-EM with ``mean_prior_strength`` 0; ``auto`` takes it there once N·M exceeds
-        ``SPARSE_AUTO_ELEMS`` (below that the dense gather is faster per pair).
+        for MAP-EM with ``mean_prior_strength`` 0; ``auto`` takes it there when M > 64.  The
+        M-step then costs O(stored entries); the E-step gathers from a dense D while N·M ≤
+        ``GATHER_DENSE_ELEMS`` and from the pairs that share a stored bit beyond.
 
     Subclasses implement ``_beta_prior()``, ``_check_own_params()``, ``_new_state``,
     ``_step`` (M-step and the next E-step's operands), ``_set_components`` and
@@ -863,10 +875,8 @@ class MixtureBase:
 
     def _sparse_for(self, M: int, N: int) -> bool:
         if self.storage == "auto":
-            # Time: with a fixed vocabulary the pairs (view, component) sharing a stored bit grow
-            # as Σ_d df_d² ≥ (n·bits)²/N, and the dense gather costs less per pair; memory: the
-            # dense Θ, its D and the previous Θ are 3·N·M numbers.  Sparse once those are large.
-            return self._sparse_exact() and N * M > SPARSE_AUTO_ELEMS
+            # With few components each one's views cover most features: Θ is not sparse.
+            return self._sparse_exact() and M > 64
         return self.storage == "sparse"
 
     def _check_bic(self) -> None:
@@ -897,7 +907,9 @@ class MixtureBase:
         w_b = self._fit_block_weights(labels, of_feature, N)
         a, b = self._prior_from(feature_mean)
         sparse = M != "bic" and self._sparse_for(M, N)
-        dt = np.dtype(np.float64) if sparse else self._choose_dtype(N, n if M == "bic" else M)
+        gather_dense = not sparse or N * M <= GATHER_DENSE_ELEMS
+        # The dtype of X and of a dense D (a sparse Θ's own arithmetic is float64).
+        dt = self._choose_dtype(N, n if M == "bic" else M) if gather_dense else np.dtype(np.float64)
         setup = FitSetup(
             dtype=dt,
             fp=fp_b[of_feature],
@@ -907,6 +919,7 @@ class MixtureBase:
             b=b,
             noisy=bool(np.any(fp_b > 0) or np.any(fn_b > 0)),
             sparse=sparse,
+            gather_dense=gather_dense,
             ids=of_feature,
             fp_b=np.asarray(fp_b, float),
             fn_b=np.asarray(fn_b, float),
@@ -914,7 +927,7 @@ class MixtureBase:
         )
         rng = np.random.default_rng(self.random_state)
         n_threads = self.threads or os.cpu_count() or 1
-        ids = of_feature if sparse else None
+        ids = of_feature if sparse and not gather_dense else None
         if client is not None:
             chunks = DaskChunks(X.astype(dt), client, n_threads, True, ids, labels.size)
         else:
@@ -924,7 +937,7 @@ class MixtureBase:
             M,
             n,
             N,
-            "sparse" if sparse else f"dense {dt}",
+            ("sparse, pairs" if not gather_dense else f"sparse, dense {dt} D") if sparse else f"dense {dt}",
             len(chunks.blocks),
             " on a dask cluster" if client is not None else "",
         )

@@ -275,7 +275,9 @@ class EMMixture(MixtureBase):
         return self.mean_prior_strength == 0
 
     def _new_state(self, N, M, setup):
-        return None if setup.sparse else _Buffers(N, M, setup.dtype)
+        if setup.sparse:
+            return np.empty((N, M), setup.dtype) if setup.gather_dense else None  # D
+        return _Buffers(N, M, setup.dtype)
 
     def _step(self, stats, params, state, chunks, setup: FitSetup):
         """EM's M-step and the next E-step's operands in one cache-blocked pass over Θ.
@@ -287,7 +289,7 @@ class EMMixture(MixtureBase):
         """
         Nk, S = stats
         if setup.sparse:
-            return self._sparse_step(Nk, S, params, setup)
+            return self._sparse_step(Nk, S, params, state, setup)
         N, M = state.D.shape
         dt = setup.dtype
         th_prev = None if params is None else params["theta_t"]
@@ -323,8 +325,9 @@ class EMMixture(MixtureBase):
         params = {"theta_t": th_out, "log_weights": log_weights, "Nk": Nk}
         return params, (state.D, c + log_weights, extra)
 
-    def _sparse_step(self, Nk, S, params, setup: FitSetup):
-        """The M-step and next E-step operands with a sparse Θ (module docs)."""
+    def _sparse_step(self, Nk, S, params, state, setup: FitSetup):
+        """The M-step and next E-step operands with a sparse Θ (module docs); the operands are
+        a dense D (``state``) while N·M is small enough, else the sparse ones."""
         a0, b0 = self.beta_prior
         if not sp.issparse(S):
             S = sp.csr_matrix(S)
@@ -333,6 +336,8 @@ class EMMixture(MixtureBase):
         wk = Nk + 10 * np.finfo(float).eps
         log_weights = np.log(wk / wk.sum())
         params = {"theta": st, "log_weights": log_weights, "Nk": Nk}
+        if setup.gather_dense:
+            return params, (ops.dense(setup.ids, setup.dtype, out=state), ops.c + log_weights, extra)
         return params, (ops, ops.c + log_weights, extra)
 
     def _set_components(self, params, dt):
