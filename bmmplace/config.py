@@ -344,7 +344,9 @@ class Model(Section):
     prune_threshold: float = F(0.01, "vb: drop components explaining fewer expected views than this")
     resp_truncate: float = F(1.0e-07, "responsibilities below this are left out of the M-step sums (sparse X.T @ Z)")
     precision: Literal["auto", "float32", "float64"] = F(
-        "auto", "auto | float32 | float64 (auto: float64 while features x components <= 4e6)"
+        "auto",
+        "auto | float32 | float64 (auto: float64 while features x components <= 4e6; with a sparse Theta, "
+        "which is float64, the E-step's gather in float32)",
     )
     threads: Int = F(0, "threads for the sparse products (0 = all cores)")
     storage: Literal["auto", "dense", "sparse"] = F(

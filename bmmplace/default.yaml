@@ -138,7 +138,7 @@ model:
   weight_concentration: null  # vb: Dirichlet prior on alpha (null = 1/M); small values prune components
   prune_threshold: 0.01       # vb: drop components explaining fewer expected views than this
   resp_truncate: 1.0e-07      # responsibilities below this are left out of the M-step sums (sparse X.T @ Z)
-  precision: auto             # auto | float32 | float64 (auto: float64 while features x components <= 4e6)
+  precision: auto             # auto | float32 | float64 (auto: float64 while features x components <= 4e6; with a sparse Theta, which is float64, the E-step's gather in float32)
   threads: 0                  # threads for the sparse products (0 = all cores)
   storage: auto               # auto | dense | sparse: Theta as features x components, or as stored entries plus one background value per component and block (time and memory linear in the nonzeros; exact for method em with mean_prior_strength 0; auto: sparse there when components > 64)
 

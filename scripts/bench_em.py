@@ -97,9 +97,13 @@ def initial_resp(X, M, rng):
     return start_resp(X.astype(np.float32).tocsr(), M, np.random.default_rng(0), "kmeans++", np.float32)
 
 
+STORAGE = "auto"
+
+
 def fit_ours(X, R0, iters, precision="float32", threads=0):
     m = BernoulliMixture(
         R0.shape[1],
+        storage=STORAGE,
         noise="fixed",
         false_positive=FP,
         false_negative=FN,
@@ -203,7 +207,13 @@ def main():
     ap.add_argument("--quick", action="store_true", help="sizes divided by 5")
     ap.add_argument("--iters", type=int, default=4, help="EM iterations timed per implementation")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--small-only", action="store_true", help="only the small size (the stepmix comparison)")
+    ap.add_argument(
+        "--storage", default="auto", choices=("auto", "dense", "sparse"), help="model.storage of ours (default auto)"
+    )
     args = ap.parse_args()
+    global STORAGE
+    STORAGE = args.storage
     rng = np.random.default_rng(args.seed)
     div = 5 if args.quick else 1
     large = (10_000 // div, 50_000 // div, 250, 500 // div)
@@ -213,6 +223,9 @@ def main():
     # ---------------- large: ours vs the plain reference EM, gather bound, matching
     n, N, ones, M = large
     X, _, protos = synthetic_fim(n, N, ones, M, rng)
+    if args.small_only:
+        small_only(args, small, rng)
+        return
     print(f"\nlarge FIM: {n} places × {N} features, {X.nnz / n:.0f} ones per place, M = {M}")
     R0 = initial_resp(X, M, rng)
     ours, mem_ours = peak(lambda: fit_ours(X, R0, args.iters))
@@ -260,6 +273,11 @@ def main():
         f"{nq / tm:.0f} views/s (target >= 2000)"
     )
 
+    small_only(args, small, rng)
+
+
+def small_only(args, small, rng):
+    """The small size: ours at each precision and thread count, the reference EM, stepmix."""
     # ---------------- small: ours vs stepmix and the reference EM
     n, N, ones, M = small
     X, _, _ = synthetic_fim(n, N, ones, M, rng)
@@ -267,10 +285,15 @@ def main():
     R0 = initial_resp(X, M, rng)
     ref_lb, ref_t = reference_em(X, R0, args.iters)
     best = None
+    # What model.precision auto takes here (the E-step's gather; a sparse Θ itself is float64).
+    probe = BernoulliMixture(M, storage=STORAGE)
+    auto = probe._choose_dtype(N, M, probe._sparse_for(M, N))
     for prec in ("float32", "float64"):
         for t in (0, 1):
             m = fit_ours(X, R0, args.iters, precision=prec, threads=t)
             ti = float(np.median(m.iter_times_[1:]))
+            if prec == str(auto) and t == 0:
+                default = (ti, "sparse" if m.sparse_theta_ is not None else "dense")
             rel = float(np.max(np.abs(m.lower_bounds_ - ref_lb) / np.abs(ref_lb)))
             ok = rel <= 1e-6
             print(
@@ -284,6 +307,7 @@ def main():
     g1, gt = gather_bound(X, M)
     print(f"  sparse-gather bound X @ W (float32): {g1:.4f} s single-threaded, {gt:.4f} s threaded")
     t_small, prec, thr = best
+    print(f"  default precision here: {auto} (model.precision auto); Θ storage {default[1]}")
     print(
         f"  ours, fastest within 1e-6 of the reference: {t_small:.4f} s/iteration ({prec}, {thr} thread(s)), "
         f"{t_small / min(g1, gt):.2f}x the best gather"
@@ -298,7 +322,7 @@ def main():
         )
         print(
             f"  speed-up per iteration vs stepmix: {ts / t_small:.1f}x (fit-time based {tf / t_small:.1f}x; "
-            f"target >= 10x)"
+            f"target >= 10x); with the default precision ({auto}, all threads): {ts / default[0]:.1f}x"
         )
 
 

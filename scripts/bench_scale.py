@@ -14,6 +14,13 @@ matching queries per second.  The ratios against the 8,000-view row are the targ
     .venv/bin/python scripts/bench_scale.py --quick       # N ≤ 8,000
     .venv/bin/python scripts/bench_scale.py --max-n 32000
     .venv/bin/python scripts/bench_scale.py --storage dense --max-n 8000   # the dense Θ, for reference
+    .venv/bin/python scripts/bench_scale.py --probe 64000,128000   # one E-step pass, extrapolated
+
+``--probe`` sizes are too slow to fit here: with a fixed vocabulary the (view, component) pairs
+that share a stored bit grow as Σ_d df_d² ≥ (n·bits)²/N_features, i.e. quadratically.  A probe
+builds the model of the first M-step (the ``views`` start), times the E-step of eq. 3 on a
+sample of views and one batch of matching, and extrapolates the E-step to all n views; it
+reports the pairs per view and the peak RSS.
 """
 
 from __future__ import annotations
@@ -91,10 +98,13 @@ def child(n: int, storage: str, nq: int, iters: int) -> dict:
         out = match_views(m, Z, Q[s : s + batch], {"prior": "uniform"})
         hits += int(np.sum(np.abs(out["best_place"] - truth[s : s + batch]) <= 1))
     t_match = time.perf_counter() - t0
+    from bmmplace.model import base
+
     st = m.sparse_theta_
+    dense_d = st is None or n * X.shape[1] <= base.GATHER_DENSE_ELEMS
     return {
         "n": n,
-        "storage": "sparse" if st is not None else "dense",
+        "storage": ("sparse Θ, dense D" if dense_d else "sparse Θ, pairs") if st is not None else "dense",
         "s_per_iter": float(np.median(m.iter_times_[1:])),
         "fit_s": t_fit,
         "rss_fit_gib": rss_fit,
@@ -108,6 +118,52 @@ def child(n: int, storage: str, nq: int, iters: int) -> dict:
     }
 
 
+def probe(n: int, sample: int = 1000) -> dict:
+    """One E-step pass on ``sample`` of n views against the n-component model (see the docs)."""
+    from bmmplace.model.base import FitSetup, block_onehot, sparse_e_step_block, sparse_operands, sparse_start_stats
+    from bmmplace.model.em import sparse_m_step
+
+    X = route_fim(n).astype(np.float64)
+    N = X.shape[1]
+    ids = np.zeros(N, np.int32)
+    one = np.ones(1)
+    setup = FitSetup(
+        dtype=np.dtype(np.float64),
+        fp=np.full(N, 0.003),
+        fn=np.full(N, 0.25),
+        w=np.ones(N),
+        a=np.full(N, 1.01),
+        b=np.full(N, 1.01),
+        noisy=True,
+        sparse=True,
+        gather_dense=False,
+        ids=ids,
+        fp_b=0.003 * one,
+        fn_b=0.25 * one,
+        w_b=one,
+    )
+    t0 = time.perf_counter()
+    Nk, S = sparse_start_stats(X.T.tocsr(), sp.identity(n, format="csr"), 1e-7)
+    st, _ = sparse_m_step(Nk, S, None, setup, 1.01, 1.01)
+    ops = sparse_operands(st, setup.fp_b, setup.fn_b, setup.w_b, True)
+    t_m = time.perf_counter() - t0
+    off = ops.c + np.log(Nk / Nk.sum())
+    Xs = X[:sample]
+    nk = np.asarray((Xs @ block_onehot(ids, 1)).toarray())
+    pairs = float((Xs @ np.diff(ops.dD.indptr).astype(np.float64)).sum())
+    t0 = time.perf_counter()
+    sparse_e_step_block(Xs, nk, ops, off)
+    t_e = time.perf_counter() - t0
+    return {
+        "n": n,
+        "m_step_s": t_m,
+        "e_step_s_extrapolated": t_e * n / sample,
+        "pair_visits_per_view": pairs / sample,
+        "ns_per_pair": 1e9 * t_e / pairs,
+        "rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+    }
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--max-n", type=int, default=128_000, help="largest number of views (doubling from 1,000)")
@@ -116,7 +172,26 @@ def main():
     ap.add_argument("--queries", type=int, default=2048, help="working views matched per size")
     ap.add_argument("--iters", type=int, default=10, help="EM iterations (max_iter, tol 0)")
     ap.add_argument("--child", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--probe", help="comma-separated sizes: one E-step pass on a sample, extrapolated")
+    ap.add_argument("--probe-child", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.probe_child:
+        print(json.dumps(probe(args.probe_child)))
+        return
+    if args.probe:
+        print(f"{'views N':>9} | {'M-step s':>8} | {'E-step s (extrapolated)':>23} | pair visits/view | ns/pair | RSS")
+        for n in (int(v) for v in args.probe.split(",")):
+            res = subprocess.run([sys.executable, __file__, "--probe-child", str(n)], capture_output=True, text=True)
+            if res.returncode != 0:
+                print(f"{n:>9} | failed: {res.stderr.strip().splitlines()[-1:]}")
+                continue
+            r = json.loads(res.stdout.strip().splitlines()[-1])
+            print(
+                f"{n:>9,} | {r['m_step_s']:>8.2f} | {r['e_step_s_extrapolated']:>23.1f} | "
+                f"{r['pair_visits_per_view']:>16,.0f} | {r['ns_per_pair']:>7.0f} | {r['rss_gib']:.2f} GiB",
+                flush=True,
+            )
+        return
     if args.child:
         print(json.dumps(child(args.child, args.storage, args.queries, args.iters)))
         return
@@ -128,7 +203,10 @@ def main():
         n *= 2
     print(f"route FIM: {N_FEATURES} features, ~{BITS} bits a view, {KEEP:.0%} kept from view to view; ")
     print(f"BernoulliMixture('views', max_iter={args.iters}, tol=0, storage={args.storage}); {os.cpu_count()} cores")
-    print(f"{'views N':>9} | {'s/iter':>8} | {'peak RSS':>9} | {'queries/s':>9} | {'recall':>6} | stored θ / FIM nnz")
+    print(
+        f"{'views N':>9} | {'s/iter':>8} | {'peak RSS':>9} | {'queries/s':>9} | {'recall':>6} | "
+        "stored θ / FIM nnz | path"
+    )
     rows = {}
     for n in sizes:
         cmd = [sys.executable, __file__, "--child", str(n), "--storage", args.storage]
@@ -141,7 +219,7 @@ def main():
         rows[n] = r
         print(
             f"{n:>9,} | {r['s_per_iter']:>8.3f} | {r['rss_gib']:>5.2f} GiB | {r['queries_per_s']:>9,.0f} | "
-            f"{r['recall']:>6.3f} | {r['theta_stored'] / r['fim_nnz']:.2f}",
+            f"{r['recall']:>6.3f} | {r['theta_stored'] / r['fim_nnz']:>18.2f} | {r['storage']}",
             flush=True,
         )
     print()

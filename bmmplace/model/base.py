@@ -757,8 +757,9 @@ class MixtureBase:
     weighting : "none" or "per-bit" (block weights of the fitted log-likelihood).
     resp_truncate : responsibilities below this are dropped from the M-step statistics.
     threads : worker threads for the sparse products (0 = all cores).
-    precision : "auto" (float64 while N·M ≤ 4·10⁶, else float32), "float32" or "float64"
-        (the dense Θ's; the sparse Θ is float64).
+    precision : "auto" (float64 while N·M ≤ 4·10⁶, else float32), "float32" or "float64":
+        the dense Θ's.  A sparse Θ is float64; this is the precision of its dense D's gather
+        (auto: float32).
     storage : "auto", "dense" or "sparse": Θ as an N × M array, or as ``SparseTheta`` (stored
         entries plus a background per component and block), where the cost of an iteration
         and of eq. 4 grows with the nonzeros of the FIM and of Z.  The sparse form is exact
@@ -909,7 +910,7 @@ class MixtureBase:
         sparse = M != "bic" and self._sparse_for(M, N)
         gather_dense = not sparse or N * M <= GATHER_DENSE_ELEMS
         # The dtype of X and of a dense D (a sparse Θ's own arithmetic is float64).
-        dt = self._choose_dtype(N, n if M == "bic" else M) if gather_dense else np.dtype(np.float64)
+        dt = self._choose_dtype(N, n if M == "bic" else M, sparse) if gather_dense else np.dtype(np.float64)
         setup = FitSetup(
             dtype=dt,
             fp=fp_b[of_feature],
@@ -993,11 +994,15 @@ class MixtureBase:
     def _finish(self) -> None:
         """After the fitted attributes are set (VB prunes here)."""
 
-    def _choose_dtype(self, N, M):
+    def _choose_dtype(self, N, M, sparse: bool = False):
         if self.precision == "float32":
             return np.dtype(np.float32)
         if self.precision == "float64":
             return np.dtype(np.float64)
+        if sparse:
+            # A sparse Θ, its M-step and the bound's sums are float64 whatever this says; only
+            # the gather X @ D (and Z) is single precision, which halves its memory traffic.
+            return np.dtype(np.float32)
         # Double precision while Θ is small (the bound then rises to the last digit);
         # single precision halves the memory traffic of the sparse products on large FIMs.
         return np.dtype(np.float64 if N * M <= 4_000_000 else np.float32)
