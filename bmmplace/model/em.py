@@ -197,6 +197,7 @@ def sparse_m_step(Nk, S: sp.csr_matrix, prev: SparseTheta | None, setup: FitSetu
     bg = em_theta(0.0, old_bg, Nk[:, None], invden[:, None], a0m1, fp_b[None, :], fn_b[None, :], noisy)
     indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=N))]).astype(np.int64)
     T = sp.csr_matrix((th, cols.astype(np.int32), indptr), shape=(N, M))
+
     # The log prior Σ_dj w_d[(a−1) log θ_dj + (b−1) log(1 − θ_dj)]: stored entries plus the
     # background of the (width_b − stored_jb) entries of each (component, block).
     def lp(t):
