@@ -15,6 +15,7 @@ matching queries per second.  The ratios against the 8,000-view row are the targ
     .venv/bin/python scripts/bench_scale.py --max-n 32000
     .venv/bin/python scripts/bench_scale.py --storage dense --max-n 8000   # the dense Θ, for reference
     .venv/bin/python scripts/bench_scale.py --probe 64000,128000   # one E-step pass, extrapolated
+    .venv/bin/python scripts/bench_scale.py --dask 16000     # LocalCluster (2 workers) against local
 
 ``--probe`` sizes are too slow to fit here: with a fixed vocabulary the (view, component) pairs
 that share a stored bit grow as Σ_d df_d² ≥ (n·bits)²/N_features, i.e. quadratically.  A probe
@@ -164,6 +165,34 @@ def probe(n: int, sample: int = 1000) -> dict:
     }
 
 
+def dask_overhead(n: int, iters: int) -> None:
+    """The same fit locally and with a ``LocalCluster`` (2 worker processes): s/iteration."""
+    from distributed import Client, LocalCluster
+
+    from bmmplace.model.base import ConvergenceWarning
+    from bmmplace.model.mixture import BernoulliMixture
+
+    X = route_fim(n)
+    out = {}
+    with (
+        LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as cluster,
+        Client(cluster) as client,
+    ):
+        for name, kw in (("local", {}), ("dask LocalCluster, 2 workers", {"client": client})):
+            m = BernoulliMixture("views", max_iter=iters, tol=0.0)
+            t0 = time.perf_counter()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ConvergenceWarning)
+                m.fit(X, **kw)
+            out[name] = (m, time.perf_counter() - t0)
+    (a, ta), (b, tb) = out.values()
+    rel = float(np.max(np.abs(a.lower_bounds_ - b.lower_bounds_) / np.abs(a.lower_bounds_)))
+    for name, (m, t) in out.items():
+        print(f"  {name}: {np.median(m.iter_times_[1:]):.3f} s/iteration, whole fit {t:.1f} s")
+    ratio = np.median(b.iter_times_[1:]) / np.median(a.iter_times_[1:])
+    print(f"  dask / local per iteration: {ratio:.2f}x; lower bounds agree to {rel:.1e} (relative)")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--max-n", type=int, default=128_000, help="largest number of views (doubling from 1,000)")
@@ -174,7 +203,12 @@ def main():
     ap.add_argument("--child", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--probe", help="comma-separated sizes: one E-step pass on a sample, extrapolated")
     ap.add_argument("--probe-child", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--dask", type=int, help="views of a fit timed locally and on a LocalCluster")
     args = ap.parse_args()
+    if args.dask:
+        print(f"{args.dask:,} views, BernoulliMixture('views', max_iter={args.iters}, tol=0):")
+        dask_overhead(args.dask, args.iters)
+        return
     if args.probe_child:
         print(json.dumps(probe(args.probe_child)))
         return
