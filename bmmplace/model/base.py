@@ -26,6 +26,16 @@ Beyond the paper (each flagged where it is implemented):
 * **Sparse responsibilities**: responsibilities below ``resp_truncate`` are dropped in the
   M-step statistics (Neal & Hinton's sparse EM), so ``X.T @ Z`` becomes a sparse product.
 
+* **Sparse Θ** (``storage``, issue 12): for MAP-EM with a per-block prior, Θ as its stored
+  entries plus one background value per (component, block) (``SparseTheta``); the M-step
+  then costs O(stored entries), and eq. 1 is a per-component constant, a per-block count term
+  and a sparse × sparse product over the stored bits (``SparseOperands``,
+  ``sparse_e_step_block``), computed in bounded passes, with the exact closed form for the
+  components that share no stored bit with a view.
+* **Map-reduce over chunks of views**: the E-step and the M-step statistics of each chunk are
+  one job (``sparse_chunk_job`` / ``dense_chunk_job``) whose results add up; ``Chunks`` runs
+  the jobs on a thread pool, ``DaskChunks`` as tasks on a dask.distributed cluster.
+
 Array layout: Θ is kept feature-major (N × M) so the E-step's sparse product ``X @ D`` reads
 contiguous rows; ``theta_`` exposes the M × N view the paper uses.
 """
@@ -273,7 +283,9 @@ def loglik_operands(
 # --------------------------------------------------------------------------------------------
 
 
-def e_step_block(Xc: sp.csr_matrix, D: np.ndarray, offset: np.ndarray, want_resp: bool = True):
+def e_step_block(
+    Xc: sp.csr_matrix, D: np.ndarray, offset: np.ndarray, want_resp: bool = True, nk=None, DbgT=None
+):
     """E-step of eq. 3 on a block of views.
 
     Returns ``(resp, log_norm)``: responsibilities Z (n_c × M) and log Σ_j α_j P(x|Θ_j) per
@@ -296,6 +308,8 @@ def e_step_block(Xc: sp.csr_matrix, D: np.ndarray, offset: np.ndarray, want_resp
         L = out[s:e]
         L[...] = Xc[s:e] @ D  # sparse gather: the cost of an iteration
         L += off
+        if nk is not None:  # a sparse Θ's background: bits per block × its D (rank B)
+            L += (nk[s:e] @ DbgT).astype(L.dtype, copy=False)
         if not want_resp:
             continue
         mx = L.max(axis=1, keepdims=True)
@@ -388,11 +402,10 @@ class SparseOperands:
     Dbg: np.ndarray  # M × B: w_b (log p − log(1 − p)) of the background
     c: np.ndarray  # M: Σ_d w_d log(1 − p_dj), float64
 
-    def dense(self, ids: np.ndarray, dtype, out: np.ndarray | None = None) -> np.ndarray:
+    def dense(self, ids: np.ndarray, dtype) -> np.ndarray:
         """D (N × M) with log P(x | Θ_j) = (x @ D)_j + c_j, as ``loglik_operands`` gives it."""
         N, M = self.dD.shape
-        out = np.empty((N, M), dtype) if out is None else out
-        np.take(np.ascontiguousarray(self.Dbg.T, dtype=out.dtype), ids, axis=0, out=out)
+        out = np.ascontiguousarray(self.Dbg.T, dtype=dtype)[ids]
         rows = np.repeat(np.arange(N), np.diff(self.dD.indptr))
         out[rows, self.dD.indices] += self.dD.data.astype(out.dtype)
         return out
@@ -566,6 +579,22 @@ def sparse_chunk_job(Xc, XTc, nk, ops, offset, truncate):
 def dense_chunk_job(Xc, XTc, nk, ops, offset, truncate):
     """The dense path's chunk job (``e_step_block`` + ``stats_block``), for the same map-reduce."""
     R, ln = e_step_block(Xc, ops, offset)
+    Nk, S = stats_block(XTc, R, truncate)
+    return float(ln.sum()), Nk, S
+
+
+@dataclass
+class DeltaOperands:
+    """A sparse Θ's operands for the dense gather: ``dD`` dense (N × M, zero off the stored
+    pattern) and the background's ``DbgT`` (B × M); log P(x | Θ_j) − c_j = x @ dD + nk · Dbg_j."""
+
+    dD: np.ndarray
+    DbgT: np.ndarray
+
+
+def delta_chunk_job(Xc, XTc, nk, ops, offset, truncate):
+    """The chunk job of a sparse Θ gathered from a dense ``DeltaOperands.dD``."""
+    R, ln = e_step_block(Xc, ops.dD, offset, nk=nk, DbgT=ops.DbgT)
     Nk, S = stats_block(XTc, R, truncate)
     return float(ln.sum()), Nk, S
 
@@ -928,7 +957,7 @@ class MixtureBase:
         )
         rng = np.random.default_rng(self.random_state)
         n_threads = self.threads or os.cpu_count() or 1
-        ids = of_feature if sparse and not gather_dense else None
+        ids = of_feature if sparse else None
         if client is not None:
             chunks = DaskChunks(X.astype(dt), client, n_threads, True, ids, labels.size)
         else:
@@ -1124,7 +1153,13 @@ class MixtureBase:
         ``ops`` = (D, c + log α or E[log α], the bound's terms outside the data likelihood).
         """
         D, offset, extra = ops
-        job = sparse_chunk_job if isinstance(D, SparseOperands) else dense_chunk_job
+        job = (
+            sparse_chunk_job
+            if isinstance(D, SparseOperands)
+            else delta_chunk_job
+            if isinstance(D, DeltaOperands)
+            else dense_chunk_job
+        )
         out = chunks.e_stats(job, D, offset, self.resp_truncate)
         ll = float(sum(o[0] for o in out))
         stats = add_stats([(o[1], o[2]) for o in out])

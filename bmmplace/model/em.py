@@ -35,7 +35,15 @@ import scipy.sparse as sp
 
 from bmmplace.config import Config
 from bmmplace.errors import ConfigError
-from bmmplace.model.base import BLOCK_ELEMS, THETA_EPS, FitSetup, MixtureBase, SparseTheta, sparse_operands
+from bmmplace.model.base import (
+    BLOCK_ELEMS,
+    THETA_EPS,
+    DeltaOperands,
+    FitSetup,
+    MixtureBase,
+    SparseTheta,
+    sparse_operands,
+)
 
 log = logging.getLogger(__name__)
 
@@ -209,6 +217,23 @@ def sparse_m_step(Nk, S: sp.csr_matrix, prev: SparseTheta | None, setup: FitSetu
     return SparseTheta(T=T, bg=bg, ids=ids), extra
 
 
+class _DeltaBuffer:
+    """A sparse Θ's dD as a dense N × M array, zero off the stored pattern, updated in place:
+    each iteration clears the previous pattern and scatters the new entries (O(stored))."""
+
+    def __init__(self, N, M, dt):
+        self.dD = np.zeros((N, M), dt)
+        self.rows = self.cols = None
+
+    def update(self, dD: sp.csr_matrix) -> np.ndarray:
+        if self.rows is not None:
+            self.dD[self.rows, self.cols] = 0
+        self.rows = np.repeat(np.arange(dD.shape[0]), np.diff(dD.indptr))
+        self.cols = dD.indices.copy()
+        self.dD[self.rows, self.cols] = dD.data
+        return self.dD
+
+
 class _Buffers:
     """Θ (two buffers, the previous and the next) and D, allocated once per EM start."""
 
@@ -277,7 +302,8 @@ class EMMixture(MixtureBase):
 
     def _new_state(self, N, M, setup):
         if setup.sparse:
-            return np.empty((N, M), setup.dtype) if setup.gather_dense else None  # D
+            return _DeltaBuffer(N, M, setup.dtype) if setup.gather_dense else None
+
         return _Buffers(N, M, setup.dtype)
 
     def _step(self, stats, params, state, chunks, setup: FitSetup):
@@ -338,7 +364,8 @@ class EMMixture(MixtureBase):
         log_weights = np.log(wk / wk.sum())
         params = {"theta": st, "log_weights": log_weights, "Nk": Nk}
         if setup.gather_dense:
-            return params, (ops.dense(setup.ids, setup.dtype, out=state), ops.c + log_weights, extra)
+            dD = state.update(ops.dD)
+            return params, (DeltaOperands(dD=dD, DbgT=ops.Dbg.T.copy()), ops.c + log_weights, extra)
         return params, (ops, ops.c + log_weights, extra)
 
     def _set_components(self, params, dt):
