@@ -679,9 +679,6 @@ class DaskChunks(Chunks):
         self.pool = ThreadPoolExecutor(k) if k > 1 else None
         self.n_threads = k
 
-    def split_rows(self, R):
-        return super().split_rows(R)
-
     def e_stats(self, job, ops, offset, truncate):
         c = self.client
         ops_f = c.scatter(ops, broadcast=True)

@@ -4,8 +4,10 @@ This module owns the place posterior
 
     P(V = i | V_obs) ∝ Σ_j P(V = i) z_ij α_j P(V_obs | Θ_j)          (eq. 4)
 
-computed in log space from a fitted mixture (through its public ``log_likelihood``) and the
-reference views' responsibilities Z (places × components), with the priors P(V = i) the paper
+computed in log space from a fitted mixture (through its public ``log_likelihood``; with a
+sparse Θ that is the queries × the stored entries plus per-component and per-block constants,
+see ``base.SparseOperands``) and the reference views' responsibilities Z (places × components,
+dense or sparse, e.g. ``predict_proba_sparse``), with the priors P(V = i) the paper
 allows for ("the prior probability of being at any state i"): uniform, given per place, or a
 sequence prior (a discrete Bayes filter along the reference sequence).
 
