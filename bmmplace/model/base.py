@@ -283,9 +283,7 @@ def loglik_operands(
 # --------------------------------------------------------------------------------------------
 
 
-def e_step_block(
-    Xc: sp.csr_matrix, D: np.ndarray, offset: np.ndarray, want_resp: bool = True, nk=None, DbgT=None
-):
+def e_step_block(Xc: sp.csr_matrix, D: np.ndarray, offset: np.ndarray, want_resp: bool = True, nk=None, DbgT=None):
     """E-step of eq. 3 on a block of views.
 
     Returns ``(resp, log_norm)``: responsibilities Z (n_c × M) and log Σ_j α_j P(x|Θ_j) per
@@ -307,9 +305,10 @@ def e_step_block(
         e = min(s + step, n_c)
         L = out[s:e]
         L[...] = Xc[s:e] @ D  # sparse gather: the cost of an iteration
-        L += off
-        if nk is not None:  # a sparse Θ's background: bits per block × its D (rank B)
-            L += (nk[s:e] @ DbgT).astype(L.dtype, copy=False)
+        if nk is None:
+            L += off
+        else:  # a sparse Θ's background, bits per block × its D (rank B), summed in double
+            L += (nk[s:e] @ DbgT + offset).astype(L.dtype, copy=False)
         if not want_resp:
             continue
         mx = L.max(axis=1, keepdims=True)
