@@ -2,6 +2,7 @@
 reference EM, memory that follows the nonzeros, persistence, eq. 4 from it, and the dask
 engine's map-reduce of the E-step statistics on a real LocalCluster."""
 
+import time
 import tracemalloc
 import warnings
 
@@ -231,5 +232,8 @@ def test_dask_engine_equals_the_local_fit(monkeypatch):
             np.testing.assert_allclose(remote.lower_bounds_, local.lower_bounds_, rtol=1e-9)
             np.testing.assert_allclose(remote.theta_, local.theta_, rtol=1e-9, atol=1e-12)
             np.testing.assert_allclose(remote.weights_, local.weights_, rtol=1e-9, atol=1e-15)
-        # The view blocks were released when the fits ended.
+        # The view blocks are released when the fits end (the scheduler forgets them shortly).
+        deadline = time.monotonic() + 10
+        while any(client.who_has().values()) and time.monotonic() < deadline:
+            time.sleep(0.1)
         assert not any(client.who_has().values())

@@ -696,6 +696,7 @@ class DaskChunks(Chunks):
     def close(self):
         super().close()
         self.client.cancel(self.chunk_futures)
+        self.chunk_futures = []  # the last references: the workers drop the blocks
 
 
 def start_responsibilities(X: sp.csr_matrix, M: int, rng, kind: str, dt, *, sparse: bool = False):
