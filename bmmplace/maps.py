@@ -37,7 +37,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from bmmplace import schema
-from bmmplace.errors import ArtifactError, ConfigError
+from bmmplace.errors import ArtifactError, ConfigError, flag
 from bmmplace.pipeline import Context, RunLock, artifact_key, run_all
 
 log = logging.getLogger(__name__)
@@ -167,7 +167,9 @@ def build(cfg: dict, map_dir, *, progress: bool = True, force: bool = False) -> 
     map_dir = Path(map_dir)
     if (map_dir / schema.MAP_MANIFEST).exists() and not force:
         raise ConfigError(
-            "already a map", path=map_dir, hint="grow it with `bmmplace map extend`, or rebuild it with --force"
+            "already a map",
+            path=map_dir,
+            hint=f"grow it with `bmmplace map extend`, or rebuild it with {flag('force', 'force=True')}",
         )
     if (
         map_dir.exists()

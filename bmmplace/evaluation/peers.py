@@ -523,7 +523,7 @@ def load_peer_data(features_path, *, progress: bool = False, dataset_cfg: dict |
                 raise DataError(
                     f"the {role} frames inside a bag are no longer where the run read them (a grown map)",
                     path=features_path,
-                    hint="leave the image peers out, e.g. --set 'evaluate.peers=[scancontext, d2]'",
+                    hint=f"leave the image peers out, e.g. {setting('evaluate.peers', '[scancontext, d2]')}",
                 )
             frames[role] = cameras
     for role, d in out.items():

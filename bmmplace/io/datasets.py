@@ -195,7 +195,7 @@ def split_range(n: int, d: dict, path, unit: str, hint: str) -> tuple[int, int]:
         raise ConfigError(
             f"dataset.split_end must lie above dataset.split ({split}) and at most 1, not {end}",
             path="config",
-            hint="e.g. --set dataset.split_end=null (to the end of the log)",
+            hint=f"e.g. {setting('dataset.split_end', 'null')} (to the end of the log)",
         )
     n_end = int(round(end * n))
     if "working" in roles and n_end <= n_ref:
