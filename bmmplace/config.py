@@ -400,6 +400,20 @@ class Evaluate(Section):
     )
 
 
+class Parallel(Section):
+    # Not part of any stage's cache key: every engine and job count gives the same artifacts.
+    jobs: Int | None = F(
+        None, "worker processes for extraction, binarisation and the combination fits (null or 0 = all cores)", ge=0
+    )
+    engine: Literal["local", "dask"] = F(
+        "local", "local | dask: a process pool on this machine, or dask.distributed tasks (--engine)"
+    )
+    scheduler: str | None = F(
+        None, "engine dask: scheduler address, e.g. tcp://10.0.0.5:8786 (null = start a LocalCluster of jobs workers)"
+    )
+    chunk_size: Int = F(64, "views per task handed to a worker (smaller balances better, larger ships less)", ge=1)
+
+
 class Config(Section):
     """bmmplace configuration: every key with its default.  A config file names only what it
     changes; an unknown key is an error.  Any key can be overridden on the command line with
@@ -414,6 +428,7 @@ class Config(Section):
     model: Model = Model()
     match: Match = Match()
     evaluate: Evaluate = Evaluate()
+    parallel: Parallel = Parallel()
 
 
 # --------------------------------------------------------------------------- defaults

@@ -164,3 +164,9 @@ evaluate:
   baselines_per_subset: false # also score the baselines on every subset of blocks
   peers: null                 # raw-data peers in metrics.json, the table and the PR plot: sad | bow | scancontext | range-hist | d2 | seqslam (null = every one the run's sensors allow; [] = none)
   report_queries: null        # working views (positions or ids) with a posterior panel in the report (null = three spread over the views with a true place)
+
+parallel:
+  jobs: null                  # worker processes for extraction, binarisation and the combination fits (null or 0 = all cores)
+  engine: local               # local | dask: a process pool on this machine, or dask.distributed tasks (--engine)
+  scheduler: null             # engine dask: scheduler address, e.g. tcp://10.0.0.5:8786 (null = start a LocalCluster of jobs workers)
+  chunk_size: 64              # views per task handed to a worker (smaller balances better, larger ships less)

@@ -24,7 +24,10 @@ ROLES = ("reference", "working")
 
 
 def _merge_chunks(chunks: list[dict]) -> dict:
-    """Concatenate per-chunk arrays; ``*_offsets`` (CSR-style, n+1) are shifted and joined."""
+    """Concatenate per-chunk arrays; ``*_offsets`` (CSR-style, n+1) are shifted and joined.
+
+    ``*_edges`` (bin edges, the same for every chunk: they come from the config) are kept once.
+    """
     out = {}
     for key in chunks[0]:
         parts = [c[key] for c in chunks]
@@ -34,31 +37,51 @@ def _merge_chunks(chunks: list[dict]) -> dict:
                 merged.append(np.asarray(part[1:], np.int64) + base)
                 base += int(part[-1])
             out[key] = np.concatenate(merged)
+        elif key.endswith("_edges"):
+            out[key] = np.asarray(parts[0])
         else:
             out[key] = np.concatenate([np.asarray(p) for p in parts])
     return out
 
 
-def _chunked(ctx, checkpoint_dir: Path, name: str, n: int, compute) -> dict:
-    """``compute(start, stop) -> dict of arrays`` over views in chunks, each checkpointed.
+def _chunked(ctx, engine, checkpoint_dir: Path, name: str, n: int, task, job) -> dict:
+    """``task(job(start, stop)) -> dict of arrays`` over views in chunks, each checkpointed.
 
+    A checkpoint chunk holds ``extract.chunk_size`` views and is cut into tasks of
+    ``parallel.chunk_size`` views that ``engine`` runs in its workers (``bmmplace.parallel``);
+    results come back in view order, so the merged arrays are those of one pass over the views.
     A finished chunk is written atomically to ``checkpoint_dir``; a rerun of the same stage
     (same cache key) after a crash loads it instead of recomputing, so a crash at 90 % of a
-    long log redoes only the unfinished chunk.
+    long log redoes only the unfinished chunks.
     """
+    from bmmplace.parallel import chunk_bounds
+
     size = max(1, int(ctx.cfg["extract"]["chunk_size"]))
-    chunks = []
-    for start in range(0, max(n, 1), size):
-        stop = min(n, start + size)
-        path = checkpoint_dir / f"{name}-{start:08d}.h5"
-        arrays = schema.read_checkpoint(path)
-        if arrays is None:
-            arrays = compute(start, stop)
-            schema.write_checkpoint(path, arrays)
-        else:
+    bounds = chunk_bounds(n, size) or [(0, 0)]
+    done: dict[int, dict] = {}
+    todo: list[tuple[int, int, int]] = []  # (checkpoint chunk, task start, task stop)
+    for c, (start, stop) in enumerate(bounds):
+        arrays = schema.read_checkpoint(checkpoint_dir / f"{name}-{start:08d}.h5")
+        if arrays is not None:
             log.info("extract: %s views %d-%d from checkpoint", name, start, stop)
-        chunks.append(arrays)
-    return _merge_chunks(chunks)
+            done[c] = arrays
+            continue
+        todo += [(c, start + a, start + b) for a, b in chunk_bounds(stop - start, engine.chunk_size) or [(0, 0)]]
+    pending: list[dict] = []
+    results = engine.imap(task, [job(a, b) for _, a, b in todo], desc=f"extract {name}", progress=ctx.progress)
+    for k, ((c, _, _), arrays) in enumerate(zip(todo, results)):
+        pending.append(arrays)
+        if k + 1 == len(todo) or todo[k + 1][0] != c:
+            done[c] = _merge_chunks(pending)
+            schema.write_checkpoint(checkpoint_dir / f"{name}-{bounds[c][0]:08d}.h5", done[c])
+            pending = []
+    return _merge_chunks([done[c] for c in range(len(bounds))])
+
+
+def _camera_task(job) -> dict:
+    """Worker task: SIFT of a slice of one camera stream's frames."""
+    paths, cfg, on_bad = job
+    return _camera_arrays(paths, cfg, on_bad, False)
 
 
 def _camera_arrays(paths, cfg: dict, on_bad: str, progress: bool) -> dict:
@@ -92,16 +115,22 @@ def _camera_arrays(paths, cfg: dict, on_bad: str, progress: bool) -> dict:
     return out
 
 
-def _laser_arrays(seq: Sequence, cfg: dict, start: int, stop: int, progress: bool) -> dict:
+def _laser_task(job) -> dict:
+    """Worker task: laser features of a slice of scans."""
+    ranges, angles, max_range, cfg = job
     from bmmplace.features.laser import extract_laser_features
 
-    las = seq.laser
-    return extract_laser_features(
-        las.ranges[start:stop], las.angles, las.max_range[start:stop], cfg["extract"]["laser"], progress=progress
-    )
+    return extract_laser_features(ranges, angles, max_range, cfg["extract"]["laser"], progress=False)
 
 
 def run(ctx, prov: schema.Provenance) -> None:
+    from bmmplace.parallel import Engine
+
+    with Engine(ctx.cfg) as engine:
+        _run(ctx, prov, engine)
+
+
+def _run(ctx, prov: schema.Provenance, engine) -> None:
     cfg = ctx.cfg
     data: Dataset = load_dataset(cfg)
     on_bad = cfg["dataset"]["on_bad_input"]
@@ -118,20 +147,24 @@ def run(ctx, prov: schema.Provenance) -> None:
             for name, paths in seq.cameras.items():
                 cams[name] = _chunked(
                     ctx,
+                    engine,
                     checkpoints,
                     f"{role}-{name}",
                     len(paths),
-                    lambda a, b, p=paths: _camera_arrays(p[a:b], cfg, on_bad, ctx.progress),
+                    _camera_task,
+                    lambda a, b, p=paths: (p[a:b], cfg, on_bad),
                 )
                 skipped += [str(x) for x in cams[name]["skipped"]]
         las = None
         if use_laser and seq.laser is not None:
             las = _chunked(
                 ctx,
+                engine,
                 checkpoints,
                 f"{role}-laser",
                 len(seq),
-                lambda a, b, q=seq: _laser_arrays(q, cfg, a, b, ctx.progress),
+                _laser_task,
+                lambda a, b, q=seq.laser: (q.ranges[a:b], q.angles, q.max_range[a:b], cfg),
             )
         results[role] = (seq, cams, las)
     if not any(cams or las is not None for _, cams, las in results.values()):

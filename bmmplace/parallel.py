@@ -1,0 +1,287 @@
+"""Parallel and cluster execution: the one place that maps a function over chunks of views.
+
+The ``parallel`` config section chooses the engine:
+
+* ``local`` — a ``concurrent.futures.ProcessPoolExecutor`` of ``parallel.jobs`` workers
+  (null or 0 = every core this process may use), started with the ``spawn`` method so it is
+  safe whatever threads (BLAS, OpenCV, HDF5) the parent holds.  ``jobs: 1`` runs everything in
+  this process, with no pool at all; a map of a single item does too.
+* ``dask`` — tasks on a ``dask.distributed.Client``: connected to ``parallel.scheduler`` when
+  it is an address (a cluster started by ``dask scheduler``/``dask worker``, dask-jobqueue on
+  Slurm, dask-kubernetes…), else on a ``LocalCluster`` of ``jobs`` worker processes started
+  here and closed at the end.
+
+Results always come back in the order of the items, and each item is computed by the same
+function on the same inputs whichever engine runs it, so every artifact equals the one
+``jobs: 1`` writes, value for value (checked by ``tests/test_parallel.py``).  The engine is
+not part of any stage's cache key for that reason.
+
+Work functions must be importable module-level functions (they are pickled by reference).
+A ``shared`` argument (a feature database, the config) is sent once per map: scattered to
+every dask worker, or pickled with each pool task (maps are cut into a few tasks per worker,
+so that is a few copies).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import logging
+import multiprocessing
+import os
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+
+from tqdm import tqdm
+
+from bmmplace.errors import ConfigError, RunError
+
+log = logging.getLogger(__name__)
+
+ENGINES = ("local", "dask")
+
+
+def cpu_count() -> int:
+    """Cores this process may run on (the affinity mask, e.g. a Slurm or container limit)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def settings(cfg: dict) -> dict:
+    """The ``parallel`` section of a full config, checked: ``{"jobs", "engine", "scheduler", "chunk_size"}``.
+
+    ``jobs`` comes back resolved (null/0 = ``cpu_count()``).  The schema already refuses bad
+    types; this also guards library callers that pass hand-made dicts.
+    """
+    from bmmplace.config import section_defaults
+
+    p = section_defaults("parallel", (cfg or {}).get("parallel"))
+    jobs = p["jobs"]
+    if jobs is None:
+        jobs = 0
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 0:
+        raise ConfigError(
+            f"parallel.jobs must be null or an integer >= 0, not {jobs!r}",
+            path="config",
+            hint="e.g. --set parallel.jobs=4 (0 or null = all cores)",
+        )
+    if p["engine"] not in ENGINES:
+        raise ConfigError(
+            f"parallel.engine must be one of {', '.join(ENGINES)}, not {p['engine']!r}",
+            path="config",
+            hint="e.g. --set parallel.engine=dask",
+        )
+    scheduler = p["scheduler"]
+    if scheduler is not None and (not isinstance(scheduler, str) or not scheduler.strip()):
+        raise ConfigError(
+            f"parallel.scheduler must be null or a scheduler address, not {scheduler!r}",
+            path="config",
+            hint="e.g. --set parallel.scheduler=tcp://10.0.0.5:8786",
+        )
+    size = p["chunk_size"]
+    if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+        raise ConfigError(
+            f"parallel.chunk_size must be an integer >= 1, not {size!r}",
+            path="config",
+            hint="e.g. --set parallel.chunk_size=64",
+        )
+    return {"jobs": jobs or cpu_count(), "engine": p["engine"], "scheduler": scheduler, "chunk_size": size}
+
+
+def chunk_bounds(n: int, size: int) -> list[tuple[int, int]]:
+    """``[(start, stop), …]`` cutting ``range(n)`` into consecutive pieces of at most ``size``."""
+    size = max(1, int(size))
+    return [(a, min(n, a + size)) for a in range(0, n, size)]
+
+
+def split_even(n: int, parts: int, multiple: int = 1) -> list[tuple[int, int]]:
+    """``range(n)`` in at most ``parts`` consecutive pieces whose bounds are multiples of ``multiple``.
+
+    Used where a function itself works in blocks of ``multiple`` rows (the feature database's
+    matching): cutting only at its block bounds keeps every block, and so every floating-point
+    sum, exactly as one call over all rows makes it.
+    """
+    if n <= 0:
+        return []
+    multiple = max(1, int(multiple))
+    blocks = -(-n // multiple)
+    per = -(-blocks // max(1, parts))
+    return [(a * multiple, min(n, (a + per) * multiple)) for a in range(0, blocks, per)]
+
+
+def _call_shared(fn, shared, item):
+    return fn(item, shared)
+
+
+def _worker_init() -> None:
+    # One worker per core: OpenCV's own thread pool inside each worker would only oversubscribe.
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+    except ImportError:  # pragma: no cover - opencv is a dependency
+        pass
+
+
+class Engine:
+    """Maps functions over items with the configured engine; use as a context manager.
+
+    The pool or dask client is started on the first map that has more than one item and is
+    closed by ``close`` (or leaving the ``with`` block), so a stage that never needs it
+    starts nothing.
+    """
+
+    def __init__(self, cfg: dict):
+        s = settings(cfg)
+        self.jobs: int = s["jobs"]
+        self.engine: str = s["engine"]
+        self.scheduler: str | None = s["scheduler"]
+        self.chunk_size: int = s["chunk_size"]
+        self._pool: ProcessPoolExecutor | None = None
+        self._client = None
+        self._cluster = None
+
+    # -- lifetime -----------------------------------------------------------------------------
+    def __enter__(self) -> Engine:
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        self.close()
+        return False
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+        if self._cluster is not None:
+            self._cluster.close()
+            self._cluster = None
+
+    @property
+    def in_process(self) -> bool:
+        """True when maps run in this process (local engine with one job)."""
+        return self.engine == "local" and self.jobs == 1
+
+    @property
+    def workers(self) -> int:
+        """How many tasks run at once (for cutting work into a few tasks per worker)."""
+        if self.engine == "dask" and self._client is not None:
+            return max(1, len(self._client.scheduler_info().get("workers", {})) or self.jobs)
+        return self.jobs
+
+    def client(self):
+        """The ``dask.distributed.Client`` of the dask engine (started on first use), else None."""
+        if self.engine != "dask":
+            return None
+        if self._client is None:
+            self._client, self._cluster = _start_dask(self.scheduler, self.jobs)
+        return self._client
+
+    def _executor(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            log.debug("parallel: starting a pool of %d worker processes", self.jobs)
+            self._pool = ProcessPoolExecutor(
+                max_workers=self.jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init
+            )
+        return self._pool
+
+    # -- mapping ------------------------------------------------------------------------------
+    def imap(
+        self,
+        fn: Callable,
+        items: Iterable,
+        *,
+        shared=None,
+        desc: str | None = None,
+        progress: bool = False,
+    ) -> Iterator:
+        """``fn(item)`` (or ``fn(item, shared)`` when ``shared`` is given) for each item, yielded in order."""
+        items = list(items)
+        call = fn if shared is None else functools.partial(_call_shared, fn, shared)
+        bar = tqdm(total=len(items), desc=desc, unit="chunk", disable=not progress or len(items) < 2)
+        try:
+            if self.in_process or len(items) < 2:
+                for item in items:
+                    yield call(item)
+                    bar.update()
+                return
+            if self.engine == "dask":
+                client = self.client()
+                if shared is not None:
+                    [remote] = client.scatter([shared], broadcast=True, hash=False)
+                    futures = client.map(_call_shared, [fn] * len(items), [remote] * len(items), items, pure=False)
+                else:
+                    futures = client.map(fn, items, pure=False)
+                try:
+                    for fut in futures:
+                        yield fut.result()
+                        bar.update()
+                finally:
+                    client.cancel(futures)
+                return
+            futures = [self._executor().submit(call, item) for item in items]
+            try:
+                for fut in futures:
+                    try:
+                        result = fut.result()
+                    except BrokenProcessPool as err:
+                        raise RunError(
+                            "a worker process died (killed, or out of memory)",
+                            path="config",
+                            hint="rerun with fewer parallel.jobs (--jobs) or a smaller parallel.chunk_size",
+                        ) from err
+                    yield result
+                    bar.update()
+            finally:
+                for fut in futures:
+                    fut.cancel()
+        finally:
+            bar.close()
+
+    def map(self, fn: Callable, items: Iterable, **kwargs) -> list:
+        """``list(imap(...))``: every result, in the order of ``items``."""
+        return list(self.imap(fn, items, **kwargs))
+
+
+def _start_dask(scheduler: str | None, jobs: int):
+    """(client, cluster or None): connect to ``scheduler``, or start a LocalCluster of ``jobs`` processes."""
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError as err:  # pragma: no cover - dask and distributed are dependencies
+        raise ConfigError(
+            f"parallel.engine dask needs dask.distributed: {err}",
+            path="config",
+            hint="pip install 'dask[distributed]', or --engine local",
+        ) from err
+    if scheduler is None:
+        log.info("parallel: starting a dask LocalCluster of %d worker processes", jobs)
+        cluster = LocalCluster(
+            n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None, host="127.0.0.1"
+        )
+        return Client(cluster), cluster
+    log.info("parallel: connecting to the dask scheduler at %s", scheduler)
+    try:
+        client = Client(scheduler, timeout="10s")
+    except (OSError, TimeoutError, ValueError) as err:
+        raise RunError(
+            f"cannot reach the dask scheduler at {scheduler}: {type(err).__name__}: {err}".rstrip(": "),
+            path="config",
+            hint="start the scheduler and its workers, or fix parallel.scheduler (--scheduler); "
+            "leave it null for a LocalCluster",
+        ) from None
+    return client, None
+
+
+@contextlib.contextmanager
+def client_for(cfg: dict):
+    """``with client_for(cfg) as client``: the dask Client an estimator may run its E-step on
+    (``fit(..., client=client)``), or None for the local engine; a LocalCluster started for it
+    is closed on leaving the block."""
+    with Engine(cfg) as eng:
+        yield eng.client()
