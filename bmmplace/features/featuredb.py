@@ -503,7 +503,7 @@ class FeatureDatabase:
             )
         else:
             half = 0.5 * np.einsum("ij,ij->i", e32, e32)
-        step = max(256, _CHUNK_ELEMENTS // max(ne, 1))
+        step = self.match_rows_per_block()
         ent = np.asarray(self.entries_)
         for r0 in range(0, len(q), step):
             r1 = min(len(q), r0 + step)
@@ -523,6 +523,27 @@ class FeatureDatabase:
             hit = self._decide(lo, hi) & (first >= 0)
             out[r0:r1][hit] = first[hit]
         return out
+
+    def match_rows_per_block(self) -> int:
+        """Query rows ``match`` scores per block: a split of its queries at multiples of this
+        (``match_parallel``) gives every block, hence every float32 product, as one call does."""
+        return max(256, _CHUNK_ELEMENTS // max(len(self.entries_), 1))
+
+    def match_parallel(self, descriptors: np.ndarray, engine=None) -> np.ndarray:
+        """``match(descriptors)`` with the rows cut into one task per worker of ``engine``
+        (``bmmplace.parallel.Engine``; None = in this process), equal to ``match`` value for value.
+
+        The database is built in order (Algorithm 1 is sequential) but, once built, each query is
+        matched on its own, so chunks of queries are independent tasks.
+        """
+        q = np.asarray(descriptors)
+        if engine is None or engine.in_process or q.ndim != 2 or len(q) <= self.match_rows_per_block():
+            return self.match(q)
+        from bmmplace.parallel import split_even
+
+        parts = split_even(len(q), engine.workers, self.match_rows_per_block())
+        ids = engine.map(_match_task, [q[a:b] for a, b in parts], shared=self.to_arrays())
+        return np.concatenate(ids) if ids else np.zeros(0, np.int64)
 
     # -- storage ------------------------------------------------------------------------------
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -582,6 +603,11 @@ class FeatureDatabase:
         return db
 
 
+def _match_task(rows: np.ndarray, arrays: dict) -> np.ndarray:
+    """Worker task: the entries matched by ``rows`` in the database stored as ``arrays``."""
+    return FeatureDatabase.from_arrays(arrays).match(rows)
+
+
 def _top2_dense(s: np.ndarray):
     """Column indices of the two smallest entries per row of a score matrix (-1 if absent)."""
     n, m = s.shape
@@ -632,7 +658,7 @@ def _check_cfg(cfg: dict) -> dict:
 
 
 def binarise_descriptors(
-    ref_batches, work_batches, cfg: dict, *, seed: int = 0, progress: bool = False
+    ref_batches, work_batches, cfg: dict, *, seed: int = 0, progress: bool = False, engine=None
 ) -> DescriptorBits:
     """Presence bits of each view over the entries of the reference database (Algorithm 1).
 
@@ -642,7 +668,8 @@ def binarise_descriptors(
     ``flann_checks``, ``index_buffer`` (see ``FeatureDatabase``).  With ``pca_dim`` set, every descriptor is first
     projected on the PCA axes fitted on the reference descriptors; ``match_distance`` is then
     a distance in the projected space, where distances are at most the original ones (an
-    orthogonal projection) and nearly equal when most variance is kept.
+    orthogonal projection) and nearly equal when most variance is kept.  ``engine``
+    (``bmmplace.parallel.Engine``) matches the working descriptors in its workers.
     """
     from bmmplace.features.vision import PCA
 
@@ -683,7 +710,7 @@ def binarise_descriptors(
 
     sizes = [len(b) if b.size else 0 for b in work]
     flat = [b for b in work if b.size]
-    all_ids = db.match(np.concatenate(flat)) if flat else np.zeros(0, np.int64)
+    all_ids = db.match_parallel(np.concatenate(flat), engine) if flat else np.zeros(0, np.int64)
     bounds = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
     work_ids = [all_ids[bounds[i] : bounds[i + 1]] for i in range(len(work))]
     work_bits = _bits(work_ids, n_entries)

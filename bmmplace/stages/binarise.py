@@ -12,6 +12,11 @@ Every block can be switched off: ``binarise.vision.enabled`` (the camera SIFT bl
 ``binarise.laser.<lines|boundary|ranges|polar|hu>.enabled``.
 Databases are built on the reference sequence only; working views are matched against them
 and never add entries.
+
+Parallel (``bmmplace.parallel``): a database is built in view order (Algorithm 1 is
+sequential), then the working descriptors are matched against it in chunks on the workers;
+the laser blocks of Tables I and II are computed per chunk of views.  Every block equals the
+one-process result value for value.
 """
 
 from __future__ import annotations
@@ -27,15 +32,55 @@ from bmmplace.stages.extract import read_sequence
 log = logging.getLogger(__name__)
 
 
-def _database_block(ref_batches, work_batches, cfg, seed, progress):
+def _database_block(ref_batches, work_batches, cfg, seed, progress, engine=None):
     from bmmplace.features.featuredb import binarise_descriptors
 
-    return binarise_descriptors(ref_batches, work_batches, cfg, seed=seed, progress=progress)
+    return binarise_descriptors(ref_batches, work_batches, cfg, seed=seed, progress=progress, engine=engine)
 
 
-def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) -> dict:
-    """``{block: {"reference": csr, "working": csr, "bit_names": [...], "database": {...}}}``."""
-    from bmmplace.features.laser import hu_vectors, laser_bits
+def _slice_laser(features: dict, a: int, b: int) -> dict:
+    """Scans ``a:b`` of ``extract_laser_features`` output (ragged ``line_*``/``hu`` by their offsets)."""
+    out = {}
+    ragged = {"line_": features["line_offsets"], "hu": features["hu_offsets"]}
+    for key, arr in features.items():
+        arr = np.asarray(arr)
+        if key.endswith("_edges"):
+            out[key] = arr
+        elif key.endswith("_offsets"):
+            out[key] = arr[a : b + 1] - arr[a]
+        else:
+            off = next((o for prefix, o in ragged.items() if key.startswith(prefix)), None)
+            out[key] = arr[off[a] : off[b]] if off is not None else arr[a:b]
+    return out
+
+
+def _laser_bits_task(job) -> dict:
+    """Worker task: the Table I/II laser blocks of a slice of scans, as sparse rows."""
+    from bmmplace.features.laser import laser_bits
+
+    features, lcfg = job
+    return {k: (sp.csr_matrix(bits.astype(bool)), names) for k, (bits, names) in laser_bits(features, lcfg).items()}
+
+
+def _laser_blocks(features: dict, lcfg: dict, engine) -> dict:
+    """``{block: (csr (scans × bits), names)}`` of ``laser_bits``, per chunk of scans on ``engine``."""
+    from bmmplace.parallel import chunk_bounds
+
+    n = len(features["line_offsets"]) - 1
+    # A few tasks per worker: the bits of a scan are a handful of comparisons, so small tasks
+    # would be mostly pickling.
+    size = n if engine is None or engine.in_process else max(engine.chunk_size, -(-n // (4 * engine.workers)))
+    jobs = [(_slice_laser(features, a, b), lcfg) for a, b in chunk_bounds(n, size) or [(0, 0)]]
+    parts = engine.map(_laser_bits_task, jobs) if engine is not None else [_laser_bits_task(j) for j in jobs]
+    return {k: (sp.vstack([p[k][0] for p in parts], format="csr"), parts[0][k][1]) for k in parts[0]}
+
+
+def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False, engine=None) -> dict:
+    """``{block: {"reference": csr, "working": csr, "bit_names": [...], "database": {...}}}``.
+
+    ``engine`` (``bmmplace.parallel.Engine``, None = this process) runs the per-view parts.
+    """
+    from bmmplace.features.laser import hu_vectors
 
     seed = cfg["seed"]
     bcfg = cfg["binarise"]
@@ -44,7 +89,7 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) 
     for name in cameras:
         r = ref["cameras"][name]["descriptors"]
         w = work["cameras"][name]["descriptors"]
-        res = _database_block(r, w, bcfg["vision"], seed, progress)
+        res = _database_block(r, w, bcfg["vision"], seed, progress, engine)
         n_bits = res.reference.shape[1]
         blocks[f"{name}/sift"] = {
             "reference": res.reference,
@@ -67,14 +112,10 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) 
                 "database": db,
             }
     if ref["laser"] is not None:
-        rb = laser_bits(ref["laser"]["features"], bcfg["laser"])
-        wb = laser_bits(work["laser"]["features"], bcfg["laser"])
+        rb = _laser_blocks(ref["laser"]["features"], bcfg["laser"], engine)
+        wb = _laser_blocks(work["laser"]["features"], bcfg["laser"], engine)
         for block, (bits, names) in rb.items():
-            blocks[block] = {
-                "reference": sp.csr_matrix(bits.astype(bool)),
-                "working": sp.csr_matrix(wb[block][0].astype(bool)),
-                "bit_names": list(names),
-            }
+            blocks[block] = {"reference": bits, "working": wb[block][0], "bit_names": list(names)}
         hu_cfg = bcfg["laser"]["hu"]
         if hu_cfg["enabled"]:
             # Hu's first `invariants` (default.yaml: 4; h5-h7 flip sign on near-symmetric pieces).
@@ -86,6 +127,7 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) 
                 db_cfg,
                 seed,
                 progress,
+                engine,
             )
             n_bits = res.reference.shape[1]
             blocks["laser/hu"] = {
@@ -102,7 +144,10 @@ def run(ctx, prov: schema.Provenance) -> None:
     with schema.open_artifact(ctx.path("extract"), "features") as f:
         ref = read_sequence(f, "reference")
         work = read_sequence(f, "working")
-    blocks = compute_blocks(ref, work, ctx.cfg, progress=ctx.progress)
+    from bmmplace.parallel import Engine
+
+    with Engine(ctx.cfg) as engine:
+        blocks = compute_blocks(ref, work, ctx.cfg, progress=ctx.progress, engine=engine)
 
     def fill(h):
         schema.write_strings(h, "reference_ids", ref["ids"])
