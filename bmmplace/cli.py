@@ -129,6 +129,44 @@ def common_options(fn):
     return fn
 
 
+# Stages whose work the ``parallel`` section spreads over worker processes or a dask cluster.
+PARALLEL_STAGES = ("extract", "binarise", "train-em", "evaluate")
+
+
+def parallel_options(fn):
+    """``--jobs``, ``--engine``, ``--scheduler``: the ``parallel`` config keys (see ``bmmplace.parallel``)."""
+    fn = click.option(
+        "--scheduler",
+        "scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="Engine dask: the scheduler to use, e.g. tcp://10.0.0.5:8786 (default: start a LocalCluster). "
+        "Same as --set parallel.scheduler=….",
+    )(fn)
+    fn = click.option(
+        "--engine",
+        "engine",
+        type=click.Choice(["local", "dask"]),
+        default=None,
+        help="local: a process pool on this machine; dask: dask.distributed tasks. Same as --set parallel.engine=….",
+    )(fn)
+    fn = click.option(
+        "--jobs",
+        "jobs",
+        type=int,
+        default=None,
+        metavar="N",
+        help="Worker processes (0 = all cores, 1 = no pool; default: parallel.jobs, all cores). "
+        "Same as --set parallel.jobs=N.",
+    )(fn)
+    return fn
+
+
+def _with_parallel(sets, jobs=None, engine=None, scheduler=None):
+    given = (("jobs", jobs), ("engine", engine), ("scheduler", scheduler))
+    return (*sets, *(f"parallel.{k}={v}" for k, v in given if v is not None))
+
+
 def _context(config_file, sets, out, force, quiet, on_bad_input=None):
     from bmmplace.config import load
     from bmmplace.pipeline import Context
@@ -193,11 +231,12 @@ def _with_combinations(sets, combinations: bool):
 def _make_stage_command(name: str):
     @common_options
     @guarded
-    def command(config_file, out, sets, force, on_bad_input, quiet, verbose, combinations=False):
+    def command(config_file, out, sets, force, on_bad_input, quiet, verbose, combinations=False, **par):
         from bmmplace.pipeline import RunLock, run_stage
 
         _setup_logging(quiet, verbose)
-        ctx = _context(config_file, _with_combinations(sets, combinations), out, force, quiet, on_bad_input)
+        sets = _with_parallel(_with_combinations(sets, combinations), **par)
+        ctx = _context(config_file, sets, out, force, quiet, on_bad_input)
         with RunLock(ctx.run_dir):
             ran = run_stage(ctx, name)
         if not ran and not quiet:
@@ -208,6 +247,8 @@ def _make_stage_command(name: str):
 
     if name == "evaluate":
         command = _combinations_option(command)
+    if name in PARALLEL_STAGES:
+        command = parallel_options(command)
     command.__doc__ = STAGE_HELP[name]
     return cli.command(name, help=STAGE_HELP[name], short_help=STAGE_HELP[name].split(" (")[0])(command)
 
@@ -219,8 +260,9 @@ for _name in STAGE_HELP:
 @cli.command("run")
 @common_options
 @_combinations_option
+@parallel_options
 @guarded
-def run_cmd(config_file, out, sets, force, on_bad_input, quiet, verbose, combinations):
+def run_cmd(config_file, out, sets, force, on_bad_input, quiet, verbose, combinations, jobs, engine, scheduler):
     """Run every stage in order, skipping each one that is up to date.
 
     \b
@@ -230,7 +272,8 @@ def run_cmd(config_file, out, sets, force, on_bad_input, quiet, verbose, combina
     from bmmplace.pipeline import STAGES, RunLock, run_all
 
     _setup_logging(quiet, verbose)
-    ctx = _context(config_file, _with_combinations(sets, combinations), out, force, quiet, on_bad_input)
+    sets = _with_parallel(_with_combinations(sets, combinations), jobs, engine, scheduler)
+    ctx = _context(config_file, sets, out, force, quiet, on_bad_input)
     with RunLock(ctx.run_dir):
         run_all(ctx)
     if not quiet:

@@ -40,6 +40,8 @@ from bmmplace.errors import ConfigError, RunError
 log = logging.getLogger(__name__)
 
 ENGINES = ("local", "dask")
+# How long a dask scheduler given by address may take to answer before the run stops.
+CONNECT_TIMEOUT = "10s"
 
 
 def cpu_count() -> int:
@@ -267,7 +269,7 @@ def _start_dask(scheduler: str | None, jobs: int):
         return Client(cluster), cluster
     log.info("parallel: connecting to the dask scheduler at %s", scheduler)
     try:
-        client = Client(scheduler, timeout="10s")
+        client = Client(scheduler, timeout=CONNECT_TIMEOUT)
     except (OSError, TimeoutError, ValueError) as err:
         raise RunError(
             f"cannot reach the dask scheduler at {scheduler}: {type(err).__name__}: {err}".rstrip(": "),

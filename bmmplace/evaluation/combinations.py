@@ -312,6 +312,15 @@ def choose_queries(n_queries: int, truth=None, wanted=None, query_ids=None) -> l
 # --------------------------------------------------------------------------- the table
 
 
+def _fit_task(job, shared) -> tuple[np.ndarray, np.ndarray, float]:
+    """Worker task: ``_fit_and_match`` of one subset, with the seconds it took."""
+    X, Xq, blocks = job
+    cfg, mcfg, place_poses = shared
+    t0 = time.perf_counter()
+    logp, p_new = _fit_and_match(X, Xq, blocks, cfg, mcfg, place_poses)
+    return logp, p_new, time.perf_counter() - t0
+
+
 def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict | None = None) -> list[dict]:
     """Fit, match and score every subset and baseline; write the table files; return the rows.
 
@@ -383,32 +392,46 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict |
         return m, c, s, s.max(axis=1) if n_p else np.zeros(n_q)
 
     full = tuple(available)
-    for sub in tqdm(subsets, disable=not ctx.progress, desc="combinations", unit="subset"):
-        mask = np.isin(fblock, sub.blocks)
-        n_bits = int(mask.sum())
-        t0 = time.perf_counter()
-        if sub.blocks == full:
-            logp, p_new = run_match["log_posterior"], run_match["p_new"]
-            status = "from run"
-        else:
-            X = fim[mask].T.tocsr()
-            why = unfittable(X)
-            if why is not None:
-                log.warning("combination %s: not fitted: %s", sub.name, why)
-                add(
-                    _metrics_row(sub.name, "mixture", sub.blocks, n_bits, None, None, f"failed: {why}"),
-                    None,
-                    None,
-                    None,
-                    False,
-                )
-                continue
-            logp, p_new = _fit_and_match(X, work[mask].T.tocsr(), fblock[mask], cfg, mcfg, d["place_poses"])
-            status = "ok"
-        m, c, confidence = score_mixture(logp, p_new)
-        seconds = None if status == "from run" else round(time.perf_counter() - t0, 3)
-        add(_metrics_row(sub.name, "mixture", sub.blocks, n_bits, m, seconds, status), c, logp, confidence, True)
-        log.info("combination %-40s %5d bits  recall@1 %s", sub.name, n_bits, _fmt(m.get("recall_at_1")))
+    # The subsets' fits are independent: they run on the workers of ``parallel`` (each fit
+    # seeded by the run's seed alone, so the table is the same for any engine or job count)
+    # and come back in subset order.
+    masks = {sub.name: np.isin(fblock, sub.blocks) for sub in subsets}
+    why_not = {sub.name: unfittable(fim[masks[sub.name]].T.tocsr()) for sub in subsets if sub.blocks != full}
+    to_fit = [sub for sub in subsets if sub.blocks != full and why_not[sub.name] is None]
+    from bmmplace.parallel import Engine
+
+    with Engine(cfg) as engine:
+        fits = engine.imap(
+            _fit_task,
+            [(fim[masks[s.name]].T.tocsr(), work[masks[s.name]].T.tocsr(), fblock[masks[s.name]]) for s in to_fit],
+            shared=(cfg, mcfg, d["place_poses"]),
+        )
+        for sub in tqdm(subsets, disable=not ctx.progress, desc="combinations", unit="subset"):
+            n_bits = int(masks[sub.name].sum())
+            t0 = time.perf_counter()
+            fit_seconds = 0.0
+            if sub.blocks == full:
+                logp, p_new = run_match["log_posterior"], run_match["p_new"]
+                status = "from run"
+            else:
+                why = why_not[sub.name]
+                if why is not None:
+                    log.warning("combination %s: not fitted: %s", sub.name, why)
+                    add(
+                        _metrics_row(sub.name, "mixture", sub.blocks, n_bits, None, None, f"failed: {why}"),
+                        None,
+                        None,
+                        None,
+                        False,
+                    )
+                    continue
+                logp, p_new, fit_seconds = next(fits)
+                t0 = time.perf_counter()
+                status = "ok"
+            m, c, confidence = score_mixture(logp, p_new)
+            seconds = None if status == "from run" else round(fit_seconds + time.perf_counter() - t0, 3)
+            add(_metrics_row(sub.name, "mixture", sub.blocks, n_bits, m, seconds, status), c, logp, confidence, True)
+            log.info("combination %-40s %5d bits  recall@1 %s", sub.name, n_bits, _fmt(m.get("recall_at_1")))
 
     targets = [Subset(subset_name(full, available), full)]
     if ecfg["baselines_per_subset"]:

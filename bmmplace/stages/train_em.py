@@ -9,6 +9,7 @@ them).  The responsibilities Z of the reference views are stored with it: eq. 4 
 
 from __future__ import annotations
 
+import inspect
 import logging
 
 import numpy as np
@@ -19,9 +20,18 @@ from bmmplace.stages.build_fim import read_fim
 log = logging.getLogger(__name__)
 
 
-def fit_model(X, blocks, cfg: dict, place_poses=None):
+def _takes_client(fit) -> bool:
+    try:
+        return "client" in inspect.signature(fit).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def fit_model(X, blocks, cfg: dict, place_poses=None, *, engine=None):
     """The mixture of the ``model`` config fitted to places × features ``X`` and calibrated:
     (model, calibration, Z).  ``place_poses``: the reference poses (places × 3), or None.
+    ``engine``: a ``bmmplace.parallel.Engine``; with ``parallel.engine: dask`` its client runs
+    the estimator's E-step, when the estimator takes one.
 
     The one place a model is made from a config; ``combinations`` fits its subsets with it too.
     """
@@ -30,7 +40,15 @@ def fit_model(X, blocks, cfg: dict, place_poses=None):
 
     est_cfg, cal_cfg = split_config(cfg["model"])
     model = BernoulliMixture.from_config(est_cfg, seed=cfg["seed"])
-    model.fit(X, blocks=blocks)
+    fit_kwargs = {"blocks": blocks}
+    # ---- dask engine -> the estimator's E-step -------------------------------------------
+    # An estimator whose ``fit`` takes ``client`` (a dask.distributed Client) maps its E-step
+    # over chunks of places on it and reduces the sufficient statistics for the M-step.  The
+    # client is asked for (a LocalCluster started, or the scheduler dialled) only then.
+    if engine is not None and engine.engine == "dask" and _takes_client(model.fit):
+        fit_kwargs["client"] = engine.client()
+    # ---------------------------------------------------------------------------------------
+    model.fit(X, **fit_kwargs)
     cal = Calibration.fit(
         model, X, **cal_cfg, place_poses=place_poses, radius_m=cfg["evaluate"]["radius_m"], seed=cfg["seed"]
     )
@@ -40,8 +58,13 @@ def fit_model(X, blocks, cfg: dict, place_poses=None):
 def run(ctx, prov: schema.Provenance) -> None:
     with schema.open_artifact(ctx.path("build-fim"), "fim") as f:
         d = read_fim(f)
+    from bmmplace.parallel import Engine
+
     X = d["fim"].T.tocsr()  # places × features
-    model, cal, Z = fit_model(X, np.asarray(d["feature_block"], dtype=object), ctx.cfg, d["place_poses"])
+    with Engine(ctx.cfg) as engine:
+        model, cal, Z = fit_model(
+            X, np.asarray(d["feature_block"], dtype=object), ctx.cfg, d["place_poses"], engine=engine
+        )
 
     def fill(h):
         for name, arrays in (("model", model.to_arrays()), ("calibration", cal.to_arrays())):
