@@ -363,6 +363,58 @@ def write_ragged(group: h5py.Group, name: str, arrays, width: int, dtype) -> Non
     g.create_dataset("offsets", data=offsets)
 
 
+# Target bytes of one HDF5 chunk of a growable dataset: small enough that appending a few rows
+# compresses little at a time, large enough that gzip and the chunk index stay efficient.
+_CHUNK_BYTES = 1 << 18
+
+
+def append_rows(group: h5py.Group, name: str, rows, *, compression: str | None = "gzip") -> None:
+    """Append ``rows`` along axis 0 to ``group/name``, a chunked dataset growable in its first axis.
+
+    The first call creates it (dtype and trailing shape from ``rows``); later calls must match.
+    Stages that stream their views write each chunk of views this way, so the whole array is
+    never held at once.  Strings (dtype object or str) are stored as UTF-8 strings.
+    """
+    rows = np.asarray(rows)
+    is_str = rows.dtype.kind in "OU"
+    if is_str:
+        rows = np.asarray([str(v) for v in rows.ravel()], dtype=object)
+    if name not in group:
+        tail = rows.shape[1:]
+        if any(d == 0 for d in tail):  # zero-width rows hold nothing: only an empty sequence has them
+            group.create_dataset(name, data=rows)
+            return
+        row_bytes = max(1, int(np.prod(tail, dtype=np.int64)) * (8 if is_str else rows.dtype.itemsize))
+        chunk = (max(1, min(1 << 16, _CHUNK_BYTES // row_bytes)), *tail)
+        group.create_dataset(
+            name,
+            shape=(0, *tail),
+            maxshape=(None, *tail),
+            dtype=STR if is_str else rows.dtype,
+            chunks=chunk,
+            compression=None if is_str else compression,
+        )
+    ds = group[name]
+    n = ds.shape[0]
+    if len(rows):
+        ds.resize(n + len(rows), axis=0)
+        ds[n:] = rows
+
+
+def append_offsets(group: h5py.Group, name: str, offsets) -> None:
+    """Append one chunk's CSR-style ``offsets`` (its own, starting at 0) to ``group/name``.
+
+    The stored offsets stay those of the whole sequence: the chunk's are shifted by the last
+    stored one and its leading 0 dropped.
+    """
+    offsets = np.asarray(offsets, np.int64)
+    if name not in group:
+        append_rows(group, name, offsets, compression=None)
+        return
+    base = int(group[name][-1])
+    append_rows(group, name, offsets[1:] + base, compression=None)
+
+
 def read_ragged(group: h5py.Group, name: str) -> list[np.ndarray]:
     g = group[name]
     data = g["data"][()]

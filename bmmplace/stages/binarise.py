@@ -142,8 +142,8 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False, 
 
 def run(ctx, prov: schema.Provenance) -> None:
     with schema.open_artifact(ctx.path("extract"), "features") as f:
-        ref = read_sequence(f, "reference")
-        work = read_sequence(f, "working")
+        ref = read_sequence(f, "reference", ranges=False)
+        work = read_sequence(f, "working", ranges=False)
     from bmmplace.parallel import Engine
 
     with Engine(ctx.cfg) as engine:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from bmmplace import schema
-from bmmplace.io.datasets import Dataset, Sequence, load_dataset
+from bmmplace.io.datasets import Dataset, load_dataset
 
 log = logging.getLogger(__name__)
 
@@ -44,38 +44,48 @@ def _merge_chunks(chunks: list[dict]) -> dict:
     return out
 
 
-def _chunked(ctx, engine, checkpoint_dir: Path, name: str, n: int, task, job) -> dict:
-    """``task(job(start, stop)) -> dict of arrays`` over views in chunks, each checkpointed.
+def _chunks(ctx, engine, checkpoint_dir: Path, name: str, n: int, task, job):
+    """Yield, per checkpoint chunk in view order, ``task(job(start, stop))``'s dict of arrays.
 
     A checkpoint chunk holds ``extract.chunk_size`` views and is cut into tasks of
     ``parallel.chunk_size`` views that ``engine`` runs in its workers (``bmmplace.parallel``);
-    results come back in view order, so the merged arrays are those of one pass over the views.
+    results come back in view order, so the chunks are those of one pass over the views.
     A finished chunk is written atomically to ``checkpoint_dir``; a rerun of the same stage
     (same cache key) after a crash loads it instead of recomputing, so a crash at 90 % of a
-    long log redoes only the unfinished chunks.
+    long log redoes only the unfinished chunks.  Only the chunks not yet consumed and the
+    workers' results in flight are held: the caller streams each chunk into the artifact.
     """
     from bmmplace.parallel import chunk_bounds
 
     size = max(1, int(ctx.cfg["extract"]["chunk_size"]))
     bounds = chunk_bounds(n, size) or [(0, 0)]
-    done: dict[int, dict] = {}
     todo: list[tuple[int, int, int]] = []  # (checkpoint chunk, task start, task stop)
+    have: set[int] = set()
     for c, (start, stop) in enumerate(bounds):
-        arrays = schema.read_checkpoint(checkpoint_dir / f"{name}-{start:08d}.h5")
-        if arrays is not None:
-            log.info("extract: %s views %d-%d from checkpoint", name, start, stop)
-            done[c] = arrays
+        if (checkpoint_dir / f"{name}-{start:08d}.h5").exists():
+            have.add(c)
             continue
         todo += [(c, start + a, start + b) for a, b in chunk_bounds(stop - start, engine.chunk_size) or [(0, 0)]]
-    pending: list[dict] = []
     results = engine.imap(task, [job(a, b) for _, a, b in todo], desc=f"extract {name}", progress=ctx.progress)
-    for k, ((c, _, _), arrays) in enumerate(zip(todo, results)):
-        pending.append(arrays)
-        if k + 1 == len(todo) or todo[k + 1][0] != c:
-            done[c] = _merge_chunks(pending)
-            schema.write_checkpoint(checkpoint_dir / f"{name}-{bounds[c][0]:08d}.h5", done[c])
+    k = 0
+    for c, (start, stop) in enumerate(bounds):
+        path = checkpoint_dir / f"{name}-{start:08d}.h5"
+        arrays = schema.read_checkpoint(path) if c in have else None
+        if arrays is not None:
+            log.info("extract: %s views %d-%d from checkpoint", name, start, stop)
+            yield arrays
+            continue
+        if c in have:  # unreadable checkpoint (a crash while it was written): redo this chunk
+            todo_c = chunk_bounds(stop - start, engine.chunk_size) or [(0, 0)]
+            arrays = _merge_chunks([task(job(start + a, start + b)) for a, b in todo_c])
+        else:
             pending = []
-    return _merge_chunks([done[c] for c in range(len(bounds))])
+            while k < len(todo) and todo[k][0] == c:
+                pending.append(next(results))
+                k += 1
+            arrays = _merge_chunks(pending)
+        schema.write_checkpoint(path, arrays)
+        yield arrays
 
 
 def _camera_task(job) -> dict:
@@ -136,38 +146,8 @@ def _run(ctx, prov: schema.Provenance, engine) -> None:
     on_bad = cfg["dataset"]["on_bad_input"]
     use_vision = cfg["extract"]["vision"]["enabled"]
     use_laser = cfg["extract"]["laser"]["enabled"]
-    checkpoints = ctx.run_dir / ".partial" / f"extract-{prov.key('features')[:16]}"
-    checkpoints.mkdir(parents=True, exist_ok=True)
-    results = {}
-    skipped = list(data.skipped)
-    for role in ROLES:
-        seq: Sequence = getattr(data, role)
-        cams = {}
-        if use_vision:
-            for name, paths in seq.cameras.items():
-                cams[name] = _chunked(
-                    ctx,
-                    engine,
-                    checkpoints,
-                    f"{role}-{name}",
-                    len(paths),
-                    _camera_task,
-                    lambda a, b, p=paths: (p[a:b], cfg, on_bad),
-                )
-                skipped += [str(x) for x in cams[name]["skipped"]]
-        las = None
-        if use_laser and seq.laser is not None:
-            las = _chunked(
-                ctx,
-                engine,
-                checkpoints,
-                f"{role}-laser",
-                len(seq),
-                _laser_task,
-                lambda a, b, q=seq.laser: (q.ranges[a:b], q.angles, q.max_range[a:b], cfg),
-            )
-        results[role] = (seq, cams, las)
-    if not any(cams or las is not None for _, cams, las in results.values()):
+    seqs = {role: getattr(data, role) for role in ROLES}
+    if not any((use_vision and seq.cameras) or (use_laser and seq.laser is not None) for seq in seqs.values()):
         from bmmplace.errors import ConfigError
 
         raise ConfigError(
@@ -175,36 +155,68 @@ def _run(ctx, prov: schema.Provenance, engine) -> None:
             path="config",
             hint="enable extract.vision or extract.laser for this dataset",
         )
+    checkpoints = ctx.run_dir / ".partial" / f"extract-{prov.key('features')[:16]}"
+    checkpoints.mkdir(parents=True, exist_ok=True)
+    skipped = list(data.skipped)
     for line in skipped:
         log.warning("skipped %s", line)
 
+    def camera(c, role: str, name: str, paths) -> None:
+        # Each chunk of views goes into the file as it comes (HDF5 chunked, growable datasets):
+        # only one chunk of features is held, whatever the length of the sequence.
+        schema.write_strings(c, "files", ["" if p is None else str(p) for p in paths])
+        for arr in _chunks(
+            ctx, engine, checkpoints, f"{role}-{name}", len(paths), _camera_task, lambda a, b: (paths[a:b], cfg, on_bad)
+        ):
+            for key in ("keypoints", "descriptors"):
+                schema.append_rows(c, f"{key}/data", arr[key])
+                schema.append_offsets(c, f"{key}/offsets", arr["feature_offsets"])
+            schema.append_rows(c, "ok", arr["ok"], compression=None)
+            if "whole" in arr:
+                schema.append_rows(c, "whole", arr["whole"])
+            lines = [str(x) for x in arr["skipped"]]
+            for line in lines:
+                log.warning("skipped %s", line)
+            skipped.extend(lines)
+
+    def laser(lg, role: str, las) -> None:
+        lg.create_dataset("max_range", data=las.max_range.astype(np.float32))
+        lg.create_dataset("angles", data=np.asarray(las.angles, dtype=np.float64))
+        fg = lg.create_group("features")
+        for arr in _chunks(
+            ctx,
+            engine,
+            checkpoints,
+            f"{role}-laser",
+            len(las.ranges),
+            _laser_task,
+            lambda a, b: (las.ranges[a:b], las.angles, las.max_range[a:b], cfg),
+        ):
+            for key, value in arr.items():
+                if key.endswith("_offsets"):
+                    schema.append_offsets(fg, key, value)
+                elif key.endswith("_edges"):  # the config's bin edges: once
+                    if key not in fg:
+                        fg.create_dataset(key, data=np.asarray(value))
+                else:
+                    schema.append_rows(fg, key, value)
+        size = max(1, int(cfg["extract"]["chunk_size"]))
+        for a in range(0, len(las.ranges), size):
+            schema.append_rows(lg, "ranges", las.ranges[a : a + size].astype(np.float32))
+        if "ranges" not in lg:
+            lg.create_dataset("ranges", data=las.ranges.astype(np.float32))
+
     def fill(f):
-        for role, (seq, cams, las) in results.items():
+        for role, seq in seqs.items():
             g = f.create_group(role)
             schema.write_strings(g, "ids", seq.ids)
             g.create_dataset("poses", data=np.asarray(seq.poses, dtype=np.float64).reshape(-1, 3))
             g.create_dataset("timestamps", data=np.asarray(seq.timestamps, dtype=np.float64))
-            for name, arr in cams.items():
-                c = g.create_group(f"camera/{name}")
-                schema.write_strings(c, "files", ["" if p is None else str(p) for p in seq.cameras[name]])
-                for key in ("keypoints", "descriptors"):
-                    kg = c.create_group(key)
-                    kg.create_dataset("data", data=arr[key], compression="gzip" if arr[key].size > 4096 else None)
-                    kg.create_dataset("offsets", data=arr["feature_offsets"])
-                c.create_dataset("ok", data=arr["ok"])
-                if "whole" in arr:
-                    c.create_dataset(
-                        "whole", data=arr["whole"], compression="gzip" if arr["whole"].size > 4096 else None
-                    )
-            if las is not None:
-                lg = g.create_group("laser")
-                lg.create_dataset("ranges", data=seq.laser.ranges.astype(np.float32), compression="gzip")
-                lg.create_dataset("max_range", data=seq.laser.max_range.astype(np.float32))
-                lg.create_dataset("angles", data=np.asarray(seq.laser.angles, dtype=np.float64))
-                fg = lg.create_group("features")
-                for key, arr in las.items():
-                    arr = np.asarray(arr)
-                    fg.create_dataset(key, data=arr, compression="gzip" if arr.size > 4096 else None)
+            if use_vision:
+                for name, paths in seq.cameras.items():
+                    camera(g.create_group(f"camera/{name}"), role, name, paths)
+            if use_laser and seq.laser is not None:
+                laser(g.create_group("laser"), role, seq.laser)
         t = f.create_group("truth")
         edges = np.asarray(data.loop_edges, dtype=object).reshape(-1, 2)
         t.create_dataset("loop_edges", data=edges, dtype=schema.STR, shape=edges.shape)
@@ -237,8 +249,12 @@ def read_poses(f, role: str) -> tuple[list[str], np.ndarray]:
     return schema.read_strings(f[role], "ids"), f[role]["poses"][()]
 
 
-def read_sequence(f, role: str) -> dict:
-    """The parts of ``features.h5`` a later stage needs, for one sequence."""
+def read_sequence(f, role: str, *, ranges: bool = True) -> dict:
+    """The parts of ``features.h5`` a later stage needs, for one sequence.
+
+    ``ranges=False`` leaves out the raw laser ranges (``None``), the largest array of a long log,
+    for a stage that needs only the features.
+    """
     g = f[role]
     out = {
         "ids": schema.read_strings(g, "ids"),
@@ -259,7 +275,7 @@ def read_sequence(f, role: str) -> dict:
         lg = g["laser"]
         out["laser"] = {
             "features": {k: lg["features"][k][()] for k in lg["features"]},
-            "ranges": lg["ranges"][()],
+            "ranges": lg["ranges"][()] if ranges else None,
             "max_range": lg["max_range"][()],
             "angles": lg["angles"][()],
         }
