@@ -131,9 +131,9 @@ def _worker_init() -> None:
 class Engine:
     """Maps functions over items with the configured engine; use as a context manager.
 
-    The pool or dask client is started on the first map that has more than one item and is
+    The pool or LocalCluster is started on the first map that has more than one item and is
     closed by ``close`` (or leaving the ``with`` block), so a stage that never needs it
-    starts nothing.
+    starts nothing; a scheduler given by address is connected to when the engine is made.
     """
 
     def __init__(self, cfg: dict):
@@ -145,6 +145,10 @@ class Engine:
         self._pool: ProcessPoolExecutor | None = None
         self._client = None
         self._cluster = None
+        if self.engine == "dask" and self.scheduler is not None:
+            # A scheduler given by address is dialled at once: an unreachable one stops the
+            # stage before it reads any input, not after.
+            self.client()
 
     # -- lifetime -----------------------------------------------------------------------------
     def __enter__(self) -> Engine:

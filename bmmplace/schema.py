@@ -428,9 +428,10 @@ def write_csr(group: h5py.Group, name: str, matrix) -> None:
     m.sort_indices()
     g = group.create_group(name)
     g.attrs["format"] = "csr"
-    g.create_dataset("data", data=m.data.astype(np.uint8) if m.dtype == bool else m.data)
-    g.create_dataset("indices", data=m.indices.astype(np.int32))
-    g.create_dataset("indptr", data=m.indptr.astype(np.int64))
+    # Views and no-copy casts: a long log's matrices are not duplicated on their way into the file.
+    g.create_dataset("data", data=m.data.view(np.uint8) if m.dtype == bool else m.data)
+    g.create_dataset("indices", data=m.indices.astype(np.int32, copy=False))
+    g.create_dataset("indptr", data=m.indptr.astype(np.int64, copy=False))
     g.create_dataset("shape", data=np.asarray(m.shape, dtype=np.int64))
 
 

@@ -55,8 +55,9 @@ def assemble(blocks: dict, names: list[str], drop_constant: bool):
             # place a view is (e.g. Table II row 6, MaxDim/MinDim >= 1, is always true).
             keep = (counts > 0) & (counts < r.shape[0])
         idx = np.flatnonzero(keep)
-        ref_parts.append(r[:, idx])
-        work_parts.append(w[:, idx])
+        # Every row kept: the block itself, not a copy (memory on long logs).
+        ref_parts.append(r if len(idx) == r.shape[1] else r[:, idx])
+        work_parts.append(w if len(idx) == w.shape[1] else w[:, idx])
         s, t = (name.split("/", 1) + [""])[:2]
         sensor += [s] * len(idx)
         ftype += [t] * len(idx)
@@ -66,7 +67,8 @@ def assemble(blocks: dict, names: list[str], drop_constant: bool):
     n_work = next(iter(blocks.values()))[1].shape[0] if blocks else 0
     ref = sp.hstack(ref_parts, format="csr") if ref_parts else sp.csr_matrix((n_ref, 0), dtype=bool)
     work = sp.hstack(work_parts, format="csr") if work_parts else sp.csr_matrix((n_work, 0), dtype=bool)
-    return ref.T.tocsr().astype(bool), work.T.tocsr().astype(bool), sensor, ftype, fname, bnames
+    del ref_parts, work_parts
+    return ref.T.tocsr().astype(bool, copy=False), work.T.tocsr().astype(bool, copy=False), sensor, ftype, fname, bnames
 
 
 def run(ctx, prov: schema.Provenance) -> None:
@@ -76,6 +78,7 @@ def run(ctx, prov: schema.Provenance) -> None:
         place_poses = _poses_of(ref_ids, *read_poses(f, "reference"))
     names = select_blocks(list(blocks), ctx.cfg["fim"]["blocks"])
     fim, work, sensor, ftype, fname, bnames = assemble(blocks, names, ctx.cfg["fim"]["drop_constant"])
+    blocks.clear()  # the stacked copy is all that is written
     if fim.shape[0] == 0:
         from bmmplace.errors import DataError
 

@@ -1,0 +1,262 @@
+"""The parallel engine: every artifact of --jobs 2 and of a dask cluster equals --jobs 1's, value
+for value; bad parallel.* values and an unreachable scheduler are one Error: line."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from bmmplace import config, parallel, schema
+from bmmplace.cli import cli
+from bmmplace.errors import ConfigError
+from conftest import INTEL, SAMPLE, need
+
+STAGES = ("extract", "binarise", "build-fim")
+FILES = {"extract": "features.h5", "binarise": "binary.h5", "build-fim": "fim.h5"}
+
+
+def datasets(path: Path) -> dict:
+    out = {}
+    with h5py.File(path, "r") as f:
+
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset):
+                out[name] = obj.asstr()[()] if obj.dtype.kind == "O" else obj[()]
+
+        f.visititems(visit)
+        out["@attrs"] = {k: v for k, v in f.attrs.items() if k != "created"}
+    return out
+
+
+def assert_same(a: Path, b: Path, skip=()) -> None:
+    da, db = datasets(a), datasets(b)
+    assert sorted(da) == sorted(db)
+    assert da.pop("@attrs") == db.pop("@attrs")  # same config and inputs: the same cache key
+    for key in da:
+        if key.split("/")[-1] in skip:
+            continue
+        assert da[key].dtype == db[key].dtype, key
+        np.testing.assert_array_equal(da[key], db[key], err_msg=key)
+
+
+def run_stages(out: Path, args: list[str], stages=STAGES) -> None:
+    for stage in stages:
+        res = CliRunner().invoke(cli, [stage, "-q", *args, "-o", str(out)])
+        assert res.exit_code == 0, res.output
+
+
+def intel_args(n: int = 240) -> list[str]:
+    # Small chunks: many checkpoint chunks and many tasks, so the order of results matters.
+    return [
+        "-c",
+        "configs/laser-log.yaml",
+        "--set",
+        f"dataset.path={need(INTEL)}",
+        "--set",
+        f"dataset.max_views={n}",
+        "--set",
+        "extract.chunk_size=50",
+        "--set",
+        "parallel.chunk_size=16",
+        "--set",
+        "binarise.laser.polar.enabled=true",
+    ]
+
+
+# --------------------------------------------------------------------------- the engine
+
+
+def test_settings_resolve_all_cores_and_refuse_bad_values():
+    assert parallel.settings(config.defaults())["jobs"] == parallel.cpu_count()
+    assert parallel.settings({"parallel": {"jobs": 0}})["jobs"] == parallel.cpu_count()
+    assert parallel.settings({"parallel": {"jobs": 3}})["jobs"] == 3
+    with pytest.raises(ConfigError, match=r"parallel.jobs must be null or an integer >= 0, not -2"):
+        parallel.settings({"parallel": {"jobs": -2}})
+    with pytest.raises(ConfigError, match=r"parallel.engine must be one of local, dask, not 'ray'"):
+        parallel.settings({"parallel": {"engine": "ray"}})
+
+
+def test_chunk_bounds_and_split_even_cover_every_row_once():
+    assert parallel.chunk_bounds(10, 4) == [(0, 4), (4, 8), (8, 10)]
+    assert parallel.chunk_bounds(0, 4) == []
+    for n, parts, mult in ((1000, 2, 256), (5, 3, 1), (257, 2, 256), (4096, 7, 256)):
+        cuts = parallel.split_even(n, parts, mult)
+        assert len(cuts) <= parts
+        assert cuts[0][0] == 0 and cuts[-1][1] == n
+        assert all(a[1] == b[0] for a, b in zip(cuts, cuts[1:]))
+        assert all(a % mult == 0 for a, _ in cuts)  # cut only at the function's block bounds
+
+
+def test_pool_map_returns_results_in_item_order():
+    items = [np.arange(k, dtype=np.int64) for k in (50, 3, 20, 0, 7, 1)]
+    cfg = {"parallel": {"jobs": 2}}
+    with parallel.Engine(cfg) as eng:
+        got = eng.map(np.cumsum, items)
+        shared = eng.map(math.fsum, [[1.0, 2.0], [3.0]])
+    assert [g.tolist() for g in got] == [np.cumsum(i).tolist() for i in items]
+    assert shared == [3.0, 3.0]
+    with parallel.Engine({"parallel": {"jobs": 1}}) as eng:
+        assert eng.in_process and eng.map(np.cumsum, items[:2])[0].tolist() == np.cumsum(items[0]).tolist()
+
+
+def test_append_rows_in_chunks_equals_one_write(tmp_path):
+    rng = np.random.default_rng(0)
+    parts = [rng.random((k, 7)).astype(np.float32) for k in (5, 0, 300, 1)]
+    offsets = [np.array([0, 2, 5]), np.array([0]), np.array([0, 1, 1, 300]), np.array([0, 1])]
+    path = tmp_path / "a.h5"
+    with h5py.File(path, "w") as f:
+        for p, o in zip(parts, offsets):
+            schema.append_rows(f, "x/data", p)
+            schema.append_offsets(f, "x/offsets", o)
+        schema.append_rows(f, "names", np.asarray(["a", "bé"], dtype=object))
+    with h5py.File(path, "r") as f:
+        np.testing.assert_array_equal(f["x/data"][()], np.concatenate(parts))
+        np.testing.assert_array_equal(f["x/offsets"][()], [0, 2, 5, 6, 6, 305, 306])
+        assert f["x/data"].chunks is not None and f["x/data"].maxshape == (None, 7)
+        assert f["names"].asstr()[()].tolist() == ["a", "bé"]
+
+
+# --------------------------------------------------------------------------- artifacts
+
+
+def test_jobs_2_artifacts_equal_jobs_1_on_a_real_laser_log(tmp_path):
+    args = intel_args()
+    run_stages(tmp_path / "j1", [*args, "--set", "parallel.jobs=1"])
+    run_stages(tmp_path / "j2", [*args, "--set", "parallel.jobs=2"])
+    for name in FILES.values():
+        assert_same(tmp_path / "j1" / name, tmp_path / "j2" / name)
+    with h5py.File(tmp_path / "j2" / "features.h5") as f:
+        # Streamed in chunks of 50 scans: chunked datasets, and the bin edges once, not per chunk.
+        assert f["reference/laser/features/hu"].chunks is not None
+        assert f["reference/laser/features/polar_ring_edges"].shape == (
+            len(config.defaults()["extract"]["laser"]["polar_ring_edges"]),
+        )
+        assert f["reference/laser/features/line_offsets"].shape == (121,)
+
+
+@pytest.mark.slow
+def test_jobs_2_artifacts_equal_jobs_1_on_the_shipped_sample(tmp_path):
+    need(SAMPLE)
+    # Cameras (SIFT, whole-image HOG, the Algorithm 1 database) and laser together.
+    args = ["-c", "configs/sample.yaml", "--set", "parallel.chunk_size=8"]
+    run_stages(tmp_path / "j1", [*args, "--jobs", "1"])
+    run_stages(tmp_path / "j2", [*args, "--jobs", "2"])
+    for name in FILES.values():
+        assert_same(tmp_path / "j1" / name, tmp_path / "j2" / name)
+
+
+@pytest.mark.slow
+def test_combination_fits_on_workers_equal_one_process(tmp_path):
+    args = [*intel_args(160), "--combinations"]
+    for jobs in (1, 2):
+        res = CliRunner().invoke(cli, ["run", "-q", *args, "--jobs", str(jobs), "-o", str(tmp_path / f"j{jobs}")])
+        assert res.exit_code == 0, res.output
+    for name in ("model.h5", "matches.h5"):
+        assert_same(tmp_path / "j1" / name, tmp_path / "j2" / name)
+    # The table's figures and posteriors; its timing column is the only thing allowed to differ.
+    assert_same(tmp_path / "j1" / "combinations.h5", tmp_path / "j2" / "combinations.h5", skip=("seconds",))
+    rows1 = (tmp_path / "j1" / "combinations.md").read_text().count("\n")
+    assert rows1 > 5
+
+
+@pytest.mark.slow
+def test_dask_local_cluster_artifacts_equal_local_engine(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    args = intel_args(200)
+    run_stages(tmp_path / "local", [*args, "--jobs", "2"])
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+    ) as cluster:
+        run_stages(tmp_path / "dask", [*args, "--engine", "dask", "--scheduler", cluster.scheduler_address])
+        # The stages' tasks ran on the cluster: its scheduler saw the extraction's and the
+        # binarisation's task functions.
+        prefixes = set(cluster.scheduler.task_prefixes)
+        assert {"_laser_task", "_laser_bits_task"} <= prefixes, prefixes
+    for name in FILES.values():
+        assert_same(tmp_path / "local" / name, tmp_path / "dask" / name)
+
+
+# --------------------------------------------------------------------------- errors
+
+
+@pytest.mark.parametrize(
+    "option, message",
+    [
+        (["--jobs", "-1"], "Error: --set: parallel.jobs must be at least 0, not -1 (e.g. --set parallel.jobs=null"),
+        (
+            ["--set", "parallel.engine=spark"],
+            "Error: --set: parallel.engine must be one of local, dask, not 'spark' (e.g. --set parallel.engine=local)",
+        ),
+        (["--set", "parallel.chunk_size=0"], "Error: --set: parallel.chunk_size must be at least 1, not 0"),
+        (["--set", "parallel.jobs=two"], "Error: --set: parallel.jobs must be"),
+        (["--set", "parallel.workers=2"], "Error: --set: unknown key 'parallel.workers' (known keys under parallel: "),
+    ],
+)
+def test_bad_parallel_values_are_one_error_line(tmp_path, option, message):
+    res = CliRunner().invoke(cli, ["run", "-c", "configs/sample.yaml", *option, "-o", str(tmp_path / "run")])
+    assert res.exit_code == 2, res.output
+    assert res.stderr.strip().splitlines() == [res.stderr.strip()]
+    assert res.stderr.startswith(message), res.stderr
+
+
+def test_unreachable_scheduler_is_one_error_line(tmp_path, monkeypatch):
+    pytest.importorskip("distributed")
+    monkeypatch.setattr(parallel, "CONNECT_TIMEOUT", "1s")
+    args = intel_args(60)
+    res = CliRunner().invoke(
+        cli, ["extract", "-q", *args, "--engine", "dask", "--scheduler", "tcp://127.0.0.1:9", "-o", str(tmp_path)]
+    )
+    assert res.exit_code == 1, res.output
+    line = res.stderr.strip()
+    assert line.splitlines() == [line]
+    assert line.startswith("Error: config: cannot reach the dask scheduler at tcp://127.0.0.1:9: ")
+    assert line.endswith("leave it null for a LocalCluster)")
+    assert not (tmp_path / "features.h5").exists()
+
+
+# --------------------------------------------------------------------------- train-em hook
+
+
+def test_train_em_hands_the_dask_client_only_to_an_estimator_that_takes_one(monkeypatch):
+    from bmmplace.model.mixture import BernoulliMixture
+    from bmmplace.stages import train_em
+
+    seen = []
+    original = BernoulliMixture.from_config
+
+    def with_client(*a, **k):
+        model = original(*a, **k)
+        base = type(model)
+
+        class TakesClient(base):
+            def fit(self, X, blocks=None, client=None):
+                seen.append(client)
+                return base.fit(self, X, blocks=blocks)
+
+        model.__class__ = TakesClient
+        return model
+
+    class FakeEngine:
+        engine = "dask"
+
+        def client(self):
+            return "the-client"
+
+    rng = np.random.default_rng(0)
+    import scipy.sparse as sp
+
+    X = sp.csr_matrix(rng.random((12, 30)) < 0.3)
+    blocks = np.asarray(["laser/lines"] * 30, dtype=object)
+    cfg = config.defaults()
+    train_em.fit_model(X, blocks, cfg, engine=FakeEngine())  # today's estimator: no client argument
+    assert seen == []
+    monkeypatch.setattr(BernoulliMixture, "from_config", staticmethod(with_client))
+    train_em.fit_model(X, blocks, cfg, engine=FakeEngine())
+    FakeEngine.engine = "local"
+    train_em.fit_model(X, blocks, cfg, engine=FakeEngine())
+    assert seen == ["the-client", None]
