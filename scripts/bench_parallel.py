@@ -2,8 +2,9 @@
 
 Prints, each figure measured in this run against a reference measured in the same run:
   1. extraction speed: ``bmmplace extract --jobs 2`` vs ``--jobs 1`` on the same images (the
-     gardenspoint-day reference and query folders, 400 frames of 960 x 540; the shipped sample
-     when they are missing), each in a fresh process, best of ``--repeats``; target >= 1.7x;
+     first ``--frames`` of the gardenspoint-day reference and query folders, 200 frames of
+     960 x 540 by default; the shipped sample when they are missing), each in a fresh process,
+     best of ``--repeats``; target >= 1.7x;
   2. peak RSS of extract, binarise and build-fim, each stage in a fresh process, on a synthetic
      CARMEN log of ``--scans`` scans (default 100,000) and on one a tenth as long: the log is
      the first scans of a short real log (intel-corrected) repeated, each copy with range noise
@@ -12,7 +13,7 @@ Prints, each figure measured in this run against a reference measured in the sam
      long log against the growth of the arrays;
   3. the same on a folder of ``--images`` synthetic small frames (default 5,000, and a tenth).
 
-Usage: .venv/bin/python scripts/bench_parallel.py [--only speed|laser|images] [--repeats 1]
+Usage: .venv/bin/python scripts/bench_parallel.py [--only speed|laser|images] [--repeats 1] [--frames 100]
        [--scans 100000] [--images 5000] [--keep DIR]
 Data: ../shared/datasets (README there); nothing is written into the repository.
 """
@@ -72,12 +73,15 @@ def h5_array_bytes(path: Path) -> int:
 # --------------------------------------------------------------------------- 1. speed
 
 
-def bench_speed(tmp: Path, repeats: int) -> None:
+def bench_speed(tmp: Path, repeats: int, per_folder: int) -> None:
     if (GARDENS / "ref").is_dir():
-        sets = [f"--set=dataset.reference={GARDENS / 'ref'}", f"--set=dataset.working={GARDENS / 'query'}"]
+        sets = [
+            f"--set=dataset.reference={GARDENS / 'ref'}",
+            f"--set=dataset.working={GARDENS / 'query'}",
+            f"--set=dataset.max_views={per_folder}",
+        ]
         cfg = ROOT / "configs" / "image-folders.yaml"
-        n = len(list((GARDENS / "ref").iterdir())) + len(list((GARDENS / "query").iterdir()))
-        what = f"gardenspoint-day, {n} frames"
+        what = f"gardenspoint-day, {2 * per_folder} frames of 960 x 540"
     else:
         cfg, sets, what = ROOT / "configs" / "sample.yaml", [], "the shipped sample"
     print(f"\n1. extraction, {what}: --jobs 2 vs --jobs 1 (fresh process each, best of {repeats})")
@@ -212,6 +216,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", choices=["speed", "laser", "images"], default=None)
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--frames", type=int, default=100, help="speed: frames taken from each gardenspoint folder")
     ap.add_argument("--scans", type=int, default=100_000)
     ap.add_argument("--images", type=int, default=5_000)
     ap.add_argument("--keep", type=Path, default=None, help="work in this folder and keep it")
@@ -221,7 +226,7 @@ def main(argv=None) -> int:
     print(f"bench_parallel: {os.cpu_count()} cores, work folder {tmp}")
     try:
         if args.only in (None, "speed"):
-            bench_speed(tmp, args.repeats)
+            bench_speed(tmp, args.repeats, args.frames)
         if args.only in (None, "laser"):
             bench_laser(tmp, args.scans)
         if args.only in (None, "images"):
