@@ -118,7 +118,20 @@ def _call_shared(fn, shared, item):
     return fn(item, shared)
 
 
-def _worker_init() -> None:
+def _watch_parent(parent: int) -> None:
+    # A pool worker waits on its task queue forever; if the run is killed (kill -9, the OOM
+    # killer) nobody tells it, so it leaves as soon as its parent is gone.
+    import time
+
+    while os.getppid() == parent:
+        time.sleep(0.5)
+    os._exit(1)
+
+
+def _worker_init(parent: int) -> None:
+    import threading
+
+    threading.Thread(target=_watch_parent, args=(parent,), daemon=True, name="bmmplace-parent-watch").start()
     # One worker per core: OpenCV's own thread pool inside each worker would only oversubscribe.
     try:
         import cv2
@@ -193,7 +206,10 @@ class Engine:
         if self._pool is None:
             log.debug("parallel: starting a pool of %d worker processes", self.jobs)
             self._pool = ProcessPoolExecutor(
-                max_workers=self.jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init
+                max_workers=self.jobs,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_worker_init,
+                initargs=(os.getpid(),),
             )
         return self._pool
 

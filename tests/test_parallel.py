@@ -260,3 +260,47 @@ def test_train_em_hands_the_dask_client_only_to_an_estimator_that_takes_one(monk
     FakeEngine.engine = "local"
     train_em.fit_model(X, blocks, cfg, engine=FakeEngine())
     assert seen == ["the-client", None]
+
+
+ORPHAN_SCRIPT = """
+import sys, time
+from bmmplace.parallel import Engine
+eng = Engine({"parallel": {"jobs": 2}})
+pool = eng._executor()
+futures = [pool.submit(time.sleep, 60) for _ in range(2)]
+while len(pool._processes) < 2:
+    time.sleep(0.05)
+print(" ".join(str(p) for p in pool._processes), flush=True)
+futures[0].result()
+"""
+
+
+def test_pool_workers_leave_when_the_run_is_killed(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-c", ORPHAN_SCRIPT], stdout=subprocess.PIPE, text=True)
+    try:
+        pids = [int(p) for p in proc.stdout.readline().split()]
+        assert len(pids) == 2
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+
+    def alive(pid):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        try:  # a zombie of an exited worker counts as gone
+            return open(f"/proc/{pid}/stat").read().split()[2] != "Z"
+        except OSError:
+            return False
+
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and any(alive(p) for p in pids):
+        time.sleep(0.2)
+    assert not any(alive(p) for p in pids), "pool workers outlived the killed run"
