@@ -144,8 +144,8 @@ def test_jobs_2_artifacts_equal_jobs_1_on_the_shipped_sample(tmp_path):
     need(SAMPLE)
     # Cameras (SIFT, whole-image HOG, the Algorithm 1 database) and laser together.
     args = ["-c", "configs/sample.yaml", "--set", "parallel.chunk_size=8"]
-    run_stages(tmp_path / "j1", [*args, "--jobs", "1"])
-    run_stages(tmp_path / "j2", [*args, "--jobs", "2"])
+    run_stages(tmp_path / "j1", [*args, "--set", "parallel.jobs=1"])
+    run_stages(tmp_path / "j2", [*args, "--set", "parallel.jobs=2"])
     for name in FILES.values():
         assert_same(tmp_path / "j1" / name, tmp_path / "j2" / name)
 
@@ -168,15 +168,16 @@ def test_combination_fits_on_workers_equal_one_process(tmp_path):
 def test_dask_local_cluster_artifacts_equal_local_engine(tmp_path):
     distributed = pytest.importorskip("distributed")
     args = intel_args(200)
-    run_stages(tmp_path / "local", [*args, "--jobs", "2"])
+    run_stages(tmp_path / "local", [*args, "--set", "parallel.jobs=2"])
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
     ) as cluster:
-        run_stages(tmp_path / "dask", [*args, "--engine", "dask", "--scheduler", cluster.scheduler_address])
+        dask = ["--set", "parallel.engine=dask", "--set", f"parallel.scheduler={cluster.scheduler_address}"]
+        run_stages(tmp_path / "dask", [*args, *dask])
         # The stages' tasks ran on the cluster: its scheduler saw the extraction's and the
         # binarisation's task functions.
         prefixes = set(cluster.scheduler.task_prefixes)
-        assert {"_laser_task", "_laser_bits_task"} <= prefixes, prefixes
+        assert {"laser_task", "laser_bits_task"} <= prefixes, prefixes
     for name in FILES.values():
         assert_same(tmp_path / "local" / name, tmp_path / "dask" / name)
 
