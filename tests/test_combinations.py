@@ -373,7 +373,9 @@ def test_an_unexpected_error_in_a_subset_fit_propagates(tmp_path, monkeypatch):
     from bmmplace.pipeline import Context
 
     _tiny_run(tmp_path / "run")
-    ctx = Context(cfg=config.load(None, ["evaluate.baselines=[]"]), run_dir=tmp_path / "run", progress=False)
+    # parallel.jobs=1: the fits run in this process, where the patch below is seen.
+    cfg = config.load(None, ["evaluate.baselines=[]", "parallel.jobs=1"])
+    ctx = Context(cfg=cfg, run_dir=tmp_path / "run", progress=False)
 
     def broken(*args, **kwargs):
         raise FloatingPointError("overflow in the E-step")

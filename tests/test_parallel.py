@@ -305,3 +305,10 @@ def test_pool_workers_leave_when_the_run_is_killed(tmp_path):
     while time.monotonic() < deadline and any(alive(p) for p in pids):
         time.sleep(0.2)
     assert not any(alive(p) for p in pids), "pool workers outlived the killed run"
+
+
+def test_an_error_in_a_worker_reaches_the_caller_as_itself():
+    # A subset fit or a frame that fails in a worker process stops the stage with its own error.
+    with parallel.Engine({"parallel": {"jobs": 2}}) as eng:
+        with pytest.raises(ValueError, match="math domain error"):
+            eng.map(math.sqrt, [4.0, -1.0, 9.0])

@@ -422,7 +422,8 @@ def test_config_with_unknown_keys(tmp_path):
     code, err, c = config_error(tmp_path, "modell:\n  method: em\n")
     assert code == 2
     assert err == (
-        f"Error: {c}: unknown key 'modell' (known keys: binarise, dataset, evaluate, extract, fim, match, model, seed)"
+        f"Error: {c}: unknown key 'modell' (known keys: binarise, dataset, evaluate, extract, fim, match, model, "
+        "parallel, seed)"
     )
 
 
