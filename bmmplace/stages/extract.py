@@ -44,11 +44,20 @@ def _merge_chunks(chunks: list[dict]) -> dict:
     return out
 
 
+def _task_size(engine, n: int) -> int:
+    """Views per task: ``parallel.chunk_size``, or less so that a chunk of ``n`` views makes at
+    least four tasks per worker (100 frames in tasks of 64 would leave one of two workers idle
+    for a third of the time).  In one process, the whole chunk: one call, as before any pool."""
+    if engine.in_process:
+        return max(1, n)
+    return max(1, min(engine.chunk_size, -(-n // (4 * engine.workers))))
+
+
 def _chunks(ctx, engine, checkpoint_dir: Path, name: str, n: int, task, job):
     """Yield, per checkpoint chunk in view order, ``task(job(start, stop))``'s dict of arrays.
 
-    A checkpoint chunk holds ``extract.chunk_size`` views and is cut into tasks of
-    ``parallel.chunk_size`` views that ``engine`` runs in its workers (``bmmplace.parallel``);
+    A checkpoint chunk holds ``extract.chunk_size`` views and is cut into tasks of at most
+    ``parallel.chunk_size`` views (``_task_size``) that ``engine`` runs in its workers (``bmmplace.parallel``);
     results come back in view order, so the chunks are those of one pass over the views.
     A finished chunk is written atomically to ``checkpoint_dir``; a rerun of the same stage
     (same cache key) after a crash loads it instead of recomputing, so a crash at 90 % of a
@@ -65,7 +74,8 @@ def _chunks(ctx, engine, checkpoint_dir: Path, name: str, n: int, task, job):
         if (checkpoint_dir / f"{name}-{start:08d}.h5").exists():
             have.add(c)
             continue
-        todo += [(c, start + a, start + b) for a, b in chunk_bounds(stop - start, engine.chunk_size) or [(0, 0)]]
+        tasks = chunk_bounds(stop - start, _task_size(engine, stop - start)) or [(0, 0)]
+        todo += [(c, start + a, start + b) for a, b in tasks]
     results = engine.imap(task, [job(a, b) for _, a, b in todo], desc=f"extract {name}", progress=ctx.progress)
     k = 0
     for c, (start, stop) in enumerate(bounds):
@@ -76,7 +86,7 @@ def _chunks(ctx, engine, checkpoint_dir: Path, name: str, n: int, task, job):
             yield arrays
             continue
         if c in have:  # unreadable checkpoint (a crash while it was written): redo this chunk
-            todo_c = chunk_bounds(stop - start, engine.chunk_size) or [(0, 0)]
+            todo_c = chunk_bounds(stop - start, _task_size(engine, stop - start)) or [(0, 0)]
             arrays = _merge_chunks([task(job(start + a, start + b)) for a, b in todo_c])
         else:
             pending = []
