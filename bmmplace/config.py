@@ -411,7 +411,9 @@ class Parallel(Section):
     scheduler: str | None = F(
         None, "engine dask: scheduler address, e.g. tcp://10.0.0.5:8786 (null = start a LocalCluster of jobs workers)"
     )
-    chunk_size: Int = F(64, "views per task handed to a worker (smaller balances better, larger ships less)", ge=1)
+    chunk_size: Int = F(
+        64, "at most this many views per worker task (fewer where a chunk would give under 4 tasks a worker)", ge=1
+    )
 
 
 class Config(Section):

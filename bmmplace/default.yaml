@@ -169,4 +169,4 @@ parallel:
   jobs: null                  # worker processes for extraction, binarisation and the combination fits (null or 0 = all cores)
   engine: local               # local | dask: a process pool on this machine, or dask.distributed tasks (--engine)
   scheduler: null             # engine dask: scheduler address, e.g. tcp://10.0.0.5:8786 (null = start a LocalCluster of jobs workers)
-  chunk_size: 64              # views per task handed to a worker (smaller balances better, larger ships less)
+  chunk_size: 64              # at most this many views per worker task (fewer where a chunk would give under 4 tasks a worker)
