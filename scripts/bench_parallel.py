@@ -40,14 +40,19 @@ BIN = Path(sys.executable).parent / "bmmplace"
 STAGES = ("extract", "binarise", "build-fim")
 
 
+LAST_CPU = [0.0]  # CPU seconds (user + system, its worker processes included) of the last command
+
+
 def run_measured(args: list[str], env=None) -> tuple[float, float]:
-    """(wall seconds, peak RSS in MiB) of one command in a fresh process."""
+    """(wall seconds, peak RSS in MiB) of one command in a fresh process; its CPU time in LAST_CPU."""
     t0 = time.perf_counter()
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t0
     err = proc.stderr.read().decode(errors="replace")
     proc.stderr.close()
+    # wait4's usage includes the command's own waited-for children: the pool's workers.
+    LAST_CPU[0] = usage.ru_utime + usage.ru_stime
     code = os.waitstatus_to_exitcode(status)
     if code != 0:
         raise SystemExit(f"command failed ({code}): {' '.join(args)}\n{err[-2000:]}")
@@ -94,9 +99,14 @@ def bench_speed(tmp: Path, repeats: int, per_folder: int) -> None:
                 [str(BIN), "extract", "-q", "-c", str(cfg), *sets, "-o", str(out), f"--jobs={jobs}"]
             )
             times.append(wall)
+            cpu = LAST_CPU[0]
             shutil.rmtree(out, ignore_errors=True)
         best[jobs] = min(times)
-        print(f"   --jobs {jobs}: {best[jobs]:7.2f} s  (runs: {', '.join(f'{t:.2f}' for t in times)})")
+        load = os.getloadavg()[0]
+        print(
+            f"   --jobs {jobs}: {best[jobs]:7.2f} s  (runs: {', '.join(f'{t:.2f}' for t in times)}); "
+            f"last run {cpu:.1f} CPU s = {cpu / wall:.2f} cores busy; load average now {load:.2f}"
+        )
     print(f"   speed-up --jobs 2 / --jobs 1: {best[1] / best[2]:.2f}x  (target >= 1.7x)")
 
 
