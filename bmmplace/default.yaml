@@ -175,3 +175,9 @@ map:
   new_place_threshold: 0.5    # map extend --new-only: a working view joins the map when its p_new is at least this
   extend_max_iter: 8          # map extend: EM iterations at most from the warm start (the model's max_iter bounds it too); the old places' components start converged
   keep_generations: 2         # map extend keeps this many generations (the newest and the ones before it, which runs link to)
+
+parallel:
+  jobs: null                  # worker processes for extraction, binarisation and the combination fits (null or 0 = all cores)
+  engine: local               # local | dask: a process pool on this machine, or dask.distributed tasks (--engine)
+  scheduler: null             # engine dask: scheduler address, e.g. tcp://10.0.0.5:8786 (null = start a LocalCluster of jobs workers)
+  chunk_size: 64              # at most this many views per worker task (fewer where a chunk would give under 4 tasks a worker)

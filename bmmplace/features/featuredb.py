@@ -508,7 +508,7 @@ class FeatureDatabase:
             )
         else:
             half = 0.5 * np.einsum("ij,ij->i", e32, e32)
-        step = max(256, _CHUNK_ELEMENTS // max(ne, 1))
+        step = self.match_rows_per_block()
         ent = np.asarray(self.entries_)
         for r0 in range(0, len(q), step):
             r1 = min(len(q), r0 + step)
@@ -538,6 +538,27 @@ class FeatureDatabase:
                     hit[rows[gap < self.match_distance**2]] = True
             out[r0:r1][hit] = first[hit]
         return out
+
+    def match_rows_per_block(self) -> int:
+        """Query rows ``match`` scores per block: a split of its queries at multiples of this
+        (``match_parallel``) gives every block, hence every float32 product, as one call does."""
+        return max(256, _CHUNK_ELEMENTS // max(len(self.entries_), 1))
+
+    def match_parallel(self, descriptors: np.ndarray, engine=None) -> np.ndarray:
+        """``match(descriptors)`` with the rows cut into one task per worker of ``engine``
+        (``bmmplace.parallel.Engine``; None = in this process), equal to ``match`` value for value.
+
+        The database is built in order (Algorithm 1 is sequential) but, once built, each query is
+        matched on its own, so chunks of queries are independent tasks.
+        """
+        q = np.asarray(descriptors)
+        if engine is None or engine.in_process or q.ndim != 2 or len(q) <= self.match_rows_per_block():
+            return self.match(q)
+        from bmmplace.parallel import split_even
+
+        parts = split_even(len(q), engine.workers, self.match_rows_per_block())
+        ids = engine.map(_match_task, [q[a:b] for a, b in parts], shared=self.to_arrays())
+        return np.concatenate(ids) if ids else np.zeros(0, np.int64)
 
     # -- storage ------------------------------------------------------------------------------
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -599,6 +620,11 @@ class FeatureDatabase:
         return db
 
 
+def _match_task(rows: np.ndarray, arrays: dict) -> np.ndarray:
+    """Worker task: the entries matched by ``rows`` in the database stored as ``arrays``."""
+    return FeatureDatabase.from_arrays(arrays).match(rows)
+
+
 def _top2_dense(s: np.ndarray):
     """Column indices of the two smallest entries per row of a score matrix (-1 if absent)."""
     n, m = s.shape
@@ -649,7 +675,7 @@ def _check_cfg(cfg: dict) -> dict:
 
 
 def binarise_descriptors(
-    ref_batches, work_batches, cfg: dict, *, seed: int = 0, progress: bool = False
+    ref_batches, work_batches, cfg: dict, *, seed: int = 0, progress: bool = False, engine=None
 ) -> DescriptorBits:
     """Presence bits of each view over the entries of the reference database (Algorithm 1).
 
@@ -659,7 +685,8 @@ def binarise_descriptors(
     ``flann_checks``, ``index_buffer`` (see ``FeatureDatabase``).  With ``pca_dim`` set, every descriptor is first
     projected on the PCA axes fitted on the reference descriptors; ``match_distance`` is then
     a distance in the projected space, where distances are at most the original ones (an
-    orthogonal projection) and nearly equal when most variance is kept.
+    orthogonal projection) and nearly equal when most variance is kept.  ``engine``
+    (``bmmplace.parallel.Engine``) matches the working descriptors in its workers.
     """
     from bmmplace.features.vision import PCA
 
@@ -710,6 +737,7 @@ def binarise_descriptors(
         "center": arrays["center"],
         "match_distance": arrays["match_distance"],
         "ratio": arrays["ratio"],
+        "ratio_distinct": arrays["ratio_distinct"],
         "min_views": np.int64(c["min_views"]),
         "max_view_fraction": np.float64(c["max_view_fraction"]),
         "pca_dim": np.int64(-1 if pca is None else c["pca_dim"]),
@@ -727,7 +755,7 @@ def binarise_descriptors(
     # Every reference view's entries before pruning: what continuing the database needs.
     database["reference_indptr"] = full_ref.indptr.astype(np.int64)
     database["reference_indices"] = full_ref.indices.astype(np.int64)
-    work_bits = match_descriptors(database, work, db=db, projected=True)
+    work_bits = match_descriptors(database, work, db=db, projected=True, engine=engine)
     info = {
         "n_entries": n_entries,
         "n_kept": int(len(kept)),
@@ -761,12 +789,15 @@ def _project(database: dict, batches) -> list[np.ndarray]:
     return [pca.transform(b) if b.size else np.zeros((0, k)) for b in out]
 
 
-def match_descriptors(database: dict, batches, *, db: FeatureDatabase | None = None, projected: bool = False):
+def match_descriptors(
+    database: dict, batches, *, db: FeatureDatabase | None = None, projected: bool = False, engine=None
+):
     """Presence bits (views × kept entries) of views matched against a stored database.
 
     ``database`` is the ``database`` dict of ``binarise_descriptors`` (as binary.h5 stores it);
     the working views of a run and of a run against a map both get their bits here, so the two
-    agree bit for bit.  ``projected``: the batches are already in the PCA space.
+    agree bit for bit.  ``projected``: the batches are already in the PCA space.  ``engine``
+    (``bmmplace.parallel.Engine``) matches the descriptors in its workers.
     """
     work = [np.asarray(b) for b in batches] if projected else _project(database, batches)
     if db is None:
@@ -774,7 +805,7 @@ def match_descriptors(database: dict, batches, *, db: FeatureDatabase | None = N
     n_entries = len(np.asarray(database["entries"]))
     sizes = [len(b) if b.size else 0 for b in work]
     flat = [b for b in work if b.size]
-    all_ids = db.match(np.concatenate(flat)) if flat else np.zeros(0, np.int64)
+    all_ids = db.match_parallel(np.concatenate(flat), engine) if flat else np.zeros(0, np.int64)
     bounds = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
     work_ids = [all_ids[bounds[i] : bounds[i + 1]] for i in range(len(work))]
     return _bits(work_ids, n_entries)[:, np.asarray(database["kept"], np.int64)].tocsr()
@@ -801,6 +832,7 @@ def continue_database(database: dict, batches, *, progress: bool = False) -> tup
     db = FeatureDatabase(
         db0.match_distance,
         db0.ratio,
+        ratio_distinct=db0.ratio_distinct,
         seed=db0.seed,
         block_size=db0.block_size,
         noise=db0.noise,

@@ -13,6 +13,11 @@ Every block can be switched off: ``binarise.vision.enabled`` (the camera SIFT bl
 Databases are built on the reference sequence only; working views are matched against them
 and never add entries.  A map's binary.h5 has the reference side alone (``work`` None); a run
 against a map binarises its working views with the map's databases (``map_blocks``).
+
+Parallel (``bmmplace.parallel``): a database is built in view order (Algorithm 1 is
+sequential), then the working descriptors are matched against it in chunks on the workers;
+the laser blocks of Tables I and II are computed per chunk of views.  Every block equals the
+one-process result value for value.
 """
 
 from __future__ import annotations
@@ -28,18 +33,56 @@ from bmmplace.stages.extract import read_sequence
 log = logging.getLogger(__name__)
 
 
-def _database_block(ref_batches, work_batches, cfg, seed, progress):
+def _database_block(ref_batches, work_batches, cfg, seed, progress, engine=None):
     from bmmplace.features.featuredb import binarise_descriptors
 
-    return binarise_descriptors(ref_batches, work_batches, cfg, seed=seed, progress=progress)
+    return binarise_descriptors(ref_batches, work_batches, cfg, seed=seed, progress=progress, engine=engine)
 
 
-def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) -> dict:
+def _slice_laser(features: dict, a: int, b: int) -> dict:
+    """Scans ``a:b`` of ``extract_laser_features`` output (ragged ``line_*``/``hu`` by their offsets)."""
+    out = {}
+    ragged = {"line_": features["line_offsets"], "hu": features["hu_offsets"]}
+    for key, arr in features.items():
+        arr = np.asarray(arr)
+        if key.endswith("_edges"):
+            out[key] = arr
+        elif key.endswith("_offsets"):
+            out[key] = arr[a : b + 1] - arr[a]
+        else:
+            off = next((o for prefix, o in ragged.items() if key.startswith(prefix)), None)
+            out[key] = arr[off[a] : off[b]] if off is not None else arr[a:b]
+    return out
+
+
+def _laser_bits_task(job) -> dict:
+    """Worker task: the Table I/II laser blocks of a slice of scans, as sparse rows."""
+    from bmmplace.features.laser import laser_bits
+
+    features, lcfg = job
+    return {k: (sp.csr_matrix(bits.astype(bool)), names) for k, (bits, names) in laser_bits(features, lcfg).items()}
+
+
+def _laser_blocks(features: dict, lcfg: dict, engine) -> dict:
+    """``{block: (csr (scans × bits), names)}`` of ``laser_bits``, per chunk of scans on ``engine``."""
+    from bmmplace.parallel import chunk_bounds
+
+    n = len(features["line_offsets"]) - 1
+    # A few tasks per worker: the bits of a scan are a handful of comparisons, so small tasks
+    # would be mostly pickling.
+    size = n if engine is None or engine.in_process else max(engine.chunk_size, -(-n // (4 * engine.workers)))
+    jobs = [(_slice_laser(features, a, b), lcfg) for a, b in chunk_bounds(n, size) or [(0, 0)]]
+    parts = engine.map(_laser_bits_task, jobs) if engine is not None else [_laser_bits_task(j) for j in jobs]
+    return {k: (sp.vstack([p[k][0] for p in parts], format="csr"), parts[0][k][1]) for k in parts[0]}
+
+
+def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False, engine=None) -> dict:
     """``{block: {"reference": csr, "working": csr, "bit_names": [...], "database": {...}}}``.
 
     ``work`` None: the reference alone (a map); its ``working`` matrices have no rows.
+    ``engine`` (``bmmplace.parallel.Engine``, None = this process) runs the per-view parts.
     """
-    from bmmplace.features.laser import hu_vectors, laser_bits
+    from bmmplace.features.laser import hu_vectors
 
     seed = cfg["seed"]
     bcfg = cfg["binarise"]
@@ -48,7 +91,7 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) 
     for name in cameras:
         r = ref["cameras"][name]["descriptors"]
         w = work["cameras"][name]["descriptors"] if work is not None else []
-        res = _database_block(r, w, bcfg["vision"], seed, progress)
+        res = _database_block(r, w, bcfg["vision"], seed, progress, engine)
         n_bits = res.reference.shape[1]
         blocks[f"{name}/sift"] = {
             "reference": res.reference,
@@ -73,12 +116,12 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) 
                 "database": db,
             }
     if ref["laser"] is not None:
-        rb = laser_bits(ref["laser"]["features"], bcfg["laser"])
-        wb = laser_bits(work["laser"]["features"], bcfg["laser"]) if work is not None else None
+        rb = _laser_blocks(ref["laser"]["features"], bcfg["laser"], engine)
+        wb = _laser_blocks(work["laser"]["features"], bcfg["laser"], engine) if work is not None else None
         for block, (bits, names) in rb.items():
             blocks[block] = {
-                "reference": sp.csr_matrix(bits.astype(bool)),
-                "working": sp.csr_matrix(wb[block][0].astype(bool) if wb else np.zeros((0, bits.shape[1]), bool)),
+                "reference": bits,
+                "working": wb[block][0] if wb else sp.csr_matrix((0, bits.shape[1]), dtype=bool),
                 "bit_names": list(names),
             }
         hu_cfg = bcfg["laser"]["hu"]
@@ -92,6 +135,7 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False) 
                 db_cfg,
                 seed,
                 progress,
+                engine,
             )
             n_bits = res.reference.shape[1]
             blocks["laser/hu"] = {
@@ -149,15 +193,18 @@ def map_blocks(h, work: dict, cfg: dict) -> dict:
 
 def run(ctx, prov: schema.Provenance) -> None:
     with schema.open_artifact(ctx.path("extract"), "features") as f:
-        ref = read_sequence(f, "reference") if ctx.map_dir is None else None
-        work = read_sequence(f, "working") if "working" in ctx.roles else None
+        ref = read_sequence(f, "reference", ranges=False) if ctx.map_dir is None else None
+        work = read_sequence(f, "working", ranges=False) if "working" in ctx.roles else None
     ref_ids = ref["ids"] if ref is not None else None
     if ctx.map_dir is not None:
         with schema.open_artifact(ctx.map_path("binarise"), "binary") as h:
             blocks = map_blocks(h, work, ctx.cfg)
             ref_ids = schema.read_strings(h, "reference_ids")
     else:
-        blocks = compute_blocks(ref, work, ctx.cfg, progress=ctx.progress)
+        from bmmplace.parallel import Engine
+
+        with Engine(ctx.cfg) as engine:
+            blocks = compute_blocks(ref, work, ctx.cfg, progress=ctx.progress, engine=engine)
     map_build = ctx.roles == ("reference",)
 
     def fill(h):
