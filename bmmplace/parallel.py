@@ -35,7 +35,7 @@ from concurrent.futures.process import BrokenProcessPool
 
 from tqdm import tqdm
 
-from bmmplace.errors import ConfigError, RunError
+from bmmplace.errors import ConfigError, RunError, setting
 
 log = logging.getLogger(__name__)
 
@@ -68,27 +68,27 @@ def settings(cfg: dict) -> dict:
         raise ConfigError(
             f"parallel.jobs must be null or an integer >= 0, not {jobs!r}",
             path="config",
-            hint="e.g. --set parallel.jobs=4 (0 or null = all cores)",
+            hint=f"e.g. {setting('parallel.jobs', 4)} (0 or null = all cores)",
         )
     if p["engine"] not in ENGINES:
         raise ConfigError(
             f"parallel.engine must be one of {', '.join(ENGINES)}, not {p['engine']!r}",
             path="config",
-            hint="e.g. --set parallel.engine=dask",
+            hint=f"e.g. {setting('parallel.engine', 'dask')}",
         )
     scheduler = p["scheduler"]
     if scheduler is not None and (not isinstance(scheduler, str) or not scheduler.strip()):
         raise ConfigError(
             f"parallel.scheduler must be null or a scheduler address, not {scheduler!r}",
             path="config",
-            hint="e.g. --set parallel.scheduler=tcp://10.0.0.5:8786",
+            hint=f"e.g. {setting('parallel.scheduler', 'tcp://10.0.0.5:8786')}",
         )
     size = p["chunk_size"]
     if isinstance(size, bool) or not isinstance(size, int) or size < 1:
         raise ConfigError(
             f"parallel.chunk_size must be an integer >= 1, not {size!r}",
             path="config",
-            hint="e.g. --set parallel.chunk_size=64",
+            hint=f"e.g. {setting('parallel.chunk_size', 64)}",
         )
     return {"jobs": jobs or cpu_count(), "engine": p["engine"], "scheduler": scheduler, "chunk_size": size}
 
@@ -228,7 +228,9 @@ class Engine:
         call = fn if shared is None else functools.partial(_call_shared, fn, shared)
         bar = tqdm(total=len(items), desc=desc, unit="chunk", disable=not progress or len(items) < 2)
         try:
-            if self.in_process or len(items) < 2:
+            # A local pool costs about a second to start (spawned interpreters importing numpy
+            # and OpenCV): fewer than two tasks a worker run here, where they finish sooner.
+            if self.in_process or len(items) < 2 or (self.engine == "local" and len(items) < 2 * self.workers):
                 for item in items:
                     yield call(item)
                     bar.update()
@@ -256,7 +258,7 @@ class Engine:
                         raise RunError(
                             "a worker process died (killed, or out of memory)",
                             path="config",
-                            hint="rerun with fewer parallel.jobs (--jobs) or a smaller parallel.chunk_size",
+                            hint="rerun with fewer parallel.jobs or a smaller parallel.chunk_size",
                         ) from err
                     yield result
                     bar.update()
@@ -279,7 +281,7 @@ def _start_dask(scheduler: str | None, jobs: int):
         raise ConfigError(
             f"parallel.engine dask needs dask.distributed: {err}",
             path="config",
-            hint="pip install 'dask[distributed]', or --engine local",
+            hint=f"pip install 'dask[distributed]', or {setting('parallel.engine', 'local')}",
         ) from err
     if scheduler is None:
         log.info("parallel: starting a dask LocalCluster of %d worker processes", jobs)
@@ -294,8 +296,7 @@ def _start_dask(scheduler: str | None, jobs: int):
         raise RunError(
             f"cannot reach the dask scheduler at {scheduler}: {type(err).__name__}: {err}".rstrip(": "),
             path="config",
-            hint="start the scheduler and its workers, or fix parallel.scheduler (--scheduler); "
-            "leave it null for a LocalCluster",
+            hint="start the scheduler and its workers, or fix parallel.scheduler; leave it null for a LocalCluster",
         ) from None
     return client, None
 

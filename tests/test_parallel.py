@@ -230,17 +230,28 @@ def test_train_em_hands_the_dask_client_only_to_an_estimator_that_takes_one(monk
     seen = []
     original = BernoulliMixture.from_config
 
-    def with_client(*a, **k):
-        model = original(*a, **k)
-        base = type(model)
+    def estimator(takes_client):
+        def make(*a, **k):
+            model = original(*a, **k)
+            base = type(model)
 
-        class TakesClient(base):
-            def fit(self, X, blocks=None, client=None):
-                seen.append(client)
-                return base.fit(self, X, blocks=blocks)
+            if takes_client:
 
-        model.__class__ = TakesClient
-        return model
+                class Spy(base):
+                    def fit(self, X, blocks=None, initial_resp=None, client=None):
+                        seen.append(client)
+                        return base.fit(self, X, blocks=blocks, initial_resp=initial_resp)
+            else:
+
+                class Spy(base):
+                    def fit(self, X, blocks=None, initial_resp=None):
+                        seen.append("no client argument")
+                        return base.fit(self, X, blocks=blocks, initial_resp=initial_resp)
+
+            model.__class__ = Spy
+            return model
+
+        return staticmethod(make)
 
     class FakeEngine:
         engine = "dask"
@@ -254,13 +265,17 @@ def test_train_em_hands_the_dask_client_only_to_an_estimator_that_takes_one(monk
     X = sp.csr_matrix(rng.random((12, 30)) < 0.3)
     blocks = np.asarray(["laser/lines"] * 30, dtype=object)
     cfg = config.defaults()
-    train_em.fit_model(X, blocks, cfg, engine=FakeEngine())  # today's estimator: no client argument
-    assert seen == []
-    monkeypatch.setattr(BernoulliMixture, "from_config", staticmethod(with_client))
+    # The package's own estimator runs its E-step on a dask client.
+    from bmmplace.model.calibration import split_config
+
+    assert train_em._takes_client(original(split_config(cfg["model"])[0], seed=0).fit)
+    monkeypatch.setattr(BernoulliMixture, "from_config", estimator(False))
+    train_em.fit_model(X, blocks, cfg, engine=FakeEngine())
+    monkeypatch.setattr(BernoulliMixture, "from_config", estimator(True))
     train_em.fit_model(X, blocks, cfg, engine=FakeEngine())
     FakeEngine.engine = "local"
     train_em.fit_model(X, blocks, cfg, engine=FakeEngine())
-    assert seen == ["the-client", None]
+    assert seen == ["no client argument", "the-client", None]
 
 
 ORPHAN_SCRIPT = """
