@@ -370,7 +370,7 @@ class Model(Section):
         "auto",
         "auto | dense | sparse: Theta as features x components, or as stored entries plus one background "
         "value per component and block (time and memory linear in the nonzeros; exact for method em with "
-        "mean_prior_strength 0; auto: sparse there when components > 64)",
+        "mean_prior_strength 0; auto: sparse there when features x components > 25 million)",
     )
 
 

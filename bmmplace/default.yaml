@@ -143,7 +143,7 @@ model:
   resp_truncate: 1.0e-07      # responsibilities below this are left out of the M-step sums (sparse X.T @ Z)
   precision: auto             # auto | float32 | float64 (auto: float64 while features x components <= 4e6; with a sparse Theta, which is float64, the E-step's gather in float32)
   threads: 0                  # threads for the sparse products (0 = all cores)
-  storage: auto               # auto | dense | sparse: Theta as features x components, or as stored entries plus one background value per component and block (time and memory linear in the nonzeros; exact for method em with mean_prior_strength 0; auto: sparse there when components > 64)
+  storage: auto               # auto | dense | sparse: Theta as features x components, or as stored entries plus one background value per component and block (time and memory linear in the nonzeros; exact for method em with mean_prior_strength 0; auto: sparse there when features x components > 25 million)
 
 match:
   prior: auto                 # auto | uniform | sequence | file: the prior P(V=i) of eq. 4 (auto = sequence on time-ordered data: laser logs, sequences, image folders with dataset.ordered; else uniform)

@@ -203,8 +203,11 @@ def test_sparse_storage_refuses_where_it_is_not_exact():
         fit(X, storage="sparse", method="vb")
     with pytest.raises(ConfigError, match="model.storage must be one of"):
         fit(X, storage="csr")
-    # auto: sparse for MAP-EM on many components, dense on few and where it is not exact.
-    assert fit(X, max_iter=2).sparse_theta_ is not None
+    # auto: sparse for MAP-EM once the dense Θ is large, dense on small ones (where it is the
+    # faster) and on few components, and where the sparse form is not exact.
+    assert fit(X, max_iter=2).sparse_theta_ is None  # 80 components x 3,000 features
+    assert BernoulliMixture("views")._sparse_for(4000, 20_000)
+    assert not BernoulliMixture("views")._sparse_for(1936, 700)
     assert not BernoulliMixture("views")._sparse_for(20, 100_000)
     assert not BernoulliMixture("views", mean_prior_strength=1.0)._sparse_for(1000, 100_000)
     assert not BernoulliMixture("views", method="vb")._sparse_for(1000, 100_000)

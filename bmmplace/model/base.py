@@ -90,6 +90,7 @@ NOISE = ("estimated", "fixed", "none")
 WEIGHTING = ("none", "per-bit")
 INIT = ("auto", "views", "kmeans++", "random")
 PRECISION = ("auto", "float32", "float64")
+SPARSE_AUTO_ELEMENTS = 25_000_000  # storage auto: sparse Θ above this many dense elements (N × M)
 STORAGE = ("auto", "dense", "sparse")
 
 # With a sparse Θ the E-step gathers from a dense D (N × M, materialised from the sparse
@@ -902,8 +903,10 @@ class MixtureBase:
 
     def _sparse_for(self, M: int, N: int) -> bool:
         if self.storage == "auto":
-            # With few components each one's views cover most features: Θ is not sparse.
-            return self._sparse_exact() and M > 64
+            # The sparse form pays off once the dense Θ is large: dense was faster on killian
+            # (1,936 views × ~700 features: 27 s vs 38 s for train-em) and on the sample, sparse
+            # at 4,000 views × 20,000 features (4.4 vs 9.7 s an iteration, scripts/bench_scale.py).
+            return self._sparse_exact() and M > 64 and N * M > SPARSE_AUTO_ELEMENTS
         return self.storage == "sparse"
 
     def _check_bic(self) -> None:
