@@ -28,7 +28,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow" -n auto
+	$(BIN)/python -m pytest -q -m "not slow" -n auto --dist loadfile
 
 # ruff settings in pyproject.toml ([tool.ruff]); `make lint` changes nothing, it only checks.
 LINTED := bmmplace tests scripts

@@ -37,3 +37,17 @@ def intel():
 @pytest.fixture
 def campus():
     return need(CAMPUS)
+
+
+@pytest.fixture(autouse=True)
+def _one_process_in_the_fast_suite(request, monkeypatch):
+    """``make test-fast`` runs the stages in the test's process: a pool of spawned workers costs
+    about a second a stage, most of a small run.  ``test_parallel`` keeps its pools, and the full
+    suite (``make test``) runs every stage with the default engine."""
+    if "not slow" not in (request.config.getoption("markexpr") or "") or request.module.__name__.endswith(
+        "test_parallel"
+    ):
+        return
+    from bmmplace import parallel
+
+    monkeypatch.setattr(parallel.Engine, "in_process", property(lambda self: self.engine == "local"))

@@ -125,7 +125,7 @@ def test_append_rows_in_chunks_equals_one_write(tmp_path):
 
 
 def test_jobs_2_artifacts_equal_jobs_1_on_a_real_laser_log(tmp_path):
-    args = intel_args()
+    args = intel_args(120)  # 60 scans a sequence: two checkpoint chunks of 50, tasks of 16
     run_stages(tmp_path / "j1", [*args, "--set", "parallel.jobs=1"])
     run_stages(tmp_path / "j2", [*args, "--set", "parallel.jobs=2"])
     for name in FILES.values():
@@ -136,7 +136,7 @@ def test_jobs_2_artifacts_equal_jobs_1_on_a_real_laser_log(tmp_path):
         assert f["reference/laser/features/polar_ring_edges"].shape == (
             len(config.defaults()["extract"]["laser"]["polar_ring_edges"]),
         )
-        assert f["reference/laser/features/line_offsets"].shape == (121,)
+        assert f["reference/laser/features/line_offsets"].shape == (61,)
 
 
 @pytest.mark.slow
