@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import h5py
+import numpy as np
 import pytest
 from hypothesis import settings
 
@@ -21,6 +23,33 @@ ACES = SHARED / "laser" / "aces-corrected.log.gz"
 KILLIAN = SHARED / "laser" / "killian.g2o.gz"
 CAMPUS = SHARED / "images" / "campus"
 SAMPLE = ROOT / "data_samples" / "floor"
+
+
+def h5_datasets(path: Path) -> dict:
+    """Every dataset of an HDF5 file by its path, plus ``@attrs``: the root attributes but ``created``."""
+    out = {}
+    with h5py.File(path, "r") as f:
+
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset):
+                out[name] = obj.asstr()[()] if obj.dtype.kind == "O" else obj[()]
+
+        f.visititems(visit)
+        out["@attrs"] = {k: v for k, v in f.attrs.items() if k != "created"}
+    return out
+
+
+def assert_same_h5(a: Path, b: Path, skip=()) -> None:
+    """Two artifacts hold the same datasets, dtypes and values (and the same cache key and
+    provenance); datasets whose last name is in ``skip`` (e.g. timings) are not compared."""
+    da, db = h5_datasets(a), h5_datasets(b)
+    assert sorted(da) == sorted(db)
+    assert da.pop("@attrs") == db.pop("@attrs")  # same config and inputs: the same cache key
+    for key in da:
+        if key.split("/")[-1] in skip:
+            continue
+        assert da[key].dtype == db[key].dtype, key
+        np.testing.assert_array_equal(da[key], db[key], err_msg=key)
 
 
 def need(path: Path) -> Path:

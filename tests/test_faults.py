@@ -19,12 +19,11 @@ import sys
 import time
 from pathlib import Path
 
-import h5py
 import numpy as np
 import pytest
 
 from bmmplace import pipeline, schema
-from conftest import CAMPUS, KILLIAN, need
+from conftest import CAMPUS, KILLIAN, assert_same_h5, need
 
 ROOT = Path(__file__).resolve().parents[1]
 FILES = ["features.h5", "binary.h5", "fim.h5", "model.h5", "matches.h5", "metrics.json"]
@@ -88,27 +87,6 @@ def check_run_dir(run: Path) -> list[str]:
 def log_posterior(run: Path) -> np.ndarray:
     with schema.open_artifact(run / "matches.h5", "matches") as f:
         return f["log_posterior"][()]
-
-
-def datasets(path: Path) -> dict:
-    out = {}
-    with h5py.File(path, "r") as f:
-
-        def visit(name, obj):
-            if isinstance(obj, h5py.Dataset):
-                out[name] = obj.asstr()[()] if obj.dtype.kind == "O" else obj[()]
-
-        f.visititems(visit)
-        out["@attrs"] = {k: v for k, v in f.attrs.items() if k != "created"}
-    return out
-
-
-def assert_same_datasets(a: Path, b: Path) -> None:
-    da, db = datasets(a), datasets(b)
-    assert sorted(da) == sorted(db)
-    assert da.pop("@attrs") == db.pop("@attrs")
-    for key in da:
-        np.testing.assert_array_equal(da[key], db[key], err_msg=key)
 
 
 def run_until(args: list[str], stage: str, *, after: float = 0.0) -> subprocess.Popen:
@@ -197,7 +175,7 @@ def test_sigkill_during_extract_resumes_from_checkpoints(tmp_path):
     assert not list(run.glob(".partial/extract-*"))  # cleaned up once features.h5 is written
     res = subprocess.run(bmm(*args, "-q", "-o", str(whole)), cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
-    assert_same_datasets(run / "features.h5", whole / "features.h5")
+    assert_same_h5(run / "features.h5", whole / "features.h5")
 
 
 # --------------------------------------------------------------------------- concurrency

@@ -14,34 +14,10 @@ from click.testing import CliRunner
 from bmmplace import config, parallel, schema
 from bmmplace.cli import cli
 from bmmplace.errors import ConfigError
-from conftest import INTEL, SAMPLE, need
+from conftest import INTEL, SAMPLE, assert_same_h5, need
 
 STAGES = ("extract", "binarise", "build-fim")
 FILES = {"extract": "features.h5", "binarise": "binary.h5", "build-fim": "fim.h5"}
-
-
-def datasets(path: Path) -> dict:
-    out = {}
-    with h5py.File(path, "r") as f:
-
-        def visit(name, obj):
-            if isinstance(obj, h5py.Dataset):
-                out[name] = obj.asstr()[()] if obj.dtype.kind == "O" else obj[()]
-
-        f.visititems(visit)
-        out["@attrs"] = {k: v for k, v in f.attrs.items() if k != "created"}
-    return out
-
-
-def assert_same(a: Path, b: Path, skip=()) -> None:
-    da, db = datasets(a), datasets(b)
-    assert sorted(da) == sorted(db)
-    assert da.pop("@attrs") == db.pop("@attrs")  # same config and inputs: the same cache key
-    for key in da:
-        if key.split("/")[-1] in skip:
-            continue
-        assert da[key].dtype == db[key].dtype, key
-        np.testing.assert_array_equal(da[key], db[key], err_msg=key)
 
 
 def run_stages(out: Path, args: list[str], stages=STAGES) -> None:
@@ -129,7 +105,7 @@ def test_jobs_2_artifacts_equal_jobs_1_on_a_real_laser_log(tmp_path):
     run_stages(tmp_path / "j1", [*args, "--set", "parallel.jobs=1"])
     run_stages(tmp_path / "j2", [*args, "--set", "parallel.jobs=2"])
     for name in FILES.values():
-        assert_same(tmp_path / "j1" / name, tmp_path / "j2" / name)
+        assert_same_h5(tmp_path / "j1" / name, tmp_path / "j2" / name)
     with h5py.File(tmp_path / "j2" / "features.h5") as f:
         # Streamed in chunks of 50 scans: chunked datasets, and the bin edges once, not per chunk.
         assert f["reference/laser/features/hu"].chunks is not None
@@ -147,7 +123,7 @@ def test_jobs_2_artifacts_equal_jobs_1_on_the_shipped_sample(tmp_path):
     run_stages(tmp_path / "j1", [*args, "--set", "parallel.jobs=1"])
     run_stages(tmp_path / "j2", [*args, "--set", "parallel.jobs=2"])
     for name in FILES.values():
-        assert_same(tmp_path / "j1" / name, tmp_path / "j2" / name)
+        assert_same_h5(tmp_path / "j1" / name, tmp_path / "j2" / name)
 
 
 @pytest.mark.slow
@@ -157,9 +133,9 @@ def test_combination_fits_on_workers_equal_one_process(tmp_path):
         res = CliRunner().invoke(cli, ["run", "-q", *args, "--jobs", str(jobs), "-o", str(tmp_path / f"j{jobs}")])
         assert res.exit_code == 0, res.output
     for name in ("model.h5", "matches.h5"):
-        assert_same(tmp_path / "j1" / name, tmp_path / "j2" / name)
+        assert_same_h5(tmp_path / "j1" / name, tmp_path / "j2" / name)
     # The table's figures and posteriors; its timing column is the only thing allowed to differ.
-    assert_same(tmp_path / "j1" / "combinations.h5", tmp_path / "j2" / "combinations.h5", skip=("seconds",))
+    assert_same_h5(tmp_path / "j1" / "combinations.h5", tmp_path / "j2" / "combinations.h5", skip=("seconds",))
     rows1 = (tmp_path / "j1" / "combinations.md").read_text().count("\n")
     assert rows1 > 5
 
@@ -179,7 +155,7 @@ def test_dask_local_cluster_artifacts_equal_local_engine(tmp_path):
         prefixes = set(cluster.scheduler.task_prefixes)
         assert {"laser_task", "laser_bits_task"} <= prefixes, prefixes
     for name in FILES.values():
-        assert_same(tmp_path / "local" / name, tmp_path / "dask" / name)
+        assert_same_h5(tmp_path / "local" / name, tmp_path / "dask" / name)
 
 
 # --------------------------------------------------------------------------- errors
