@@ -372,6 +372,15 @@ class Model(Section):
         "value per component and block (time and memory linear in the nonzeros; exact for method em with "
         "mean_prior_strength 0; auto: sparse there when features x components > 25 million)",
     )
+    e_step: Literal["auto", "exact", "truncated"] = F(
+        "auto",
+        "auto | exact | truncated: with a sparse Theta, the E-step over every (view, component) pair that "
+        "shares a stored bit (quadratic in the views for a fixed vocabulary), or truncated to model.candidates "
+        "components per view found by an inverted index capped at model.postings components per feature "
+        "(linear; auto: truncated from 20,000 components on)",
+    )
+    candidates: Int = F(32, "truncated E-step: candidate components searched per view (plus its start component)")
+    postings: Int = F(32, "truncated E-step: components kept per feature in the capped inverted index")
 
 
 class Match(Section):

@@ -74,14 +74,14 @@ def queries(X: sp.csr_matrix, nq: int, seed: int = 1) -> tuple[sp.csr_matrix, np
     return sp.csr_matrix((np.ones(r.size, np.float32), (r, c)), shape=(nq, X.shape[1])), truth
 
 
-def child(n: int, storage: str, nq: int, iters: int) -> dict:
+def child(n: int, storage: str, nq: int, iters: int, e_step: str = "auto") -> dict:
     """One size, in this (fresh) process."""
     from bmmplace.model.base import ConvergenceWarning
     from bmmplace.model.mixture import BernoulliMixture
-    from bmmplace.model.posterior import match_views
+    from bmmplace.model.posterior import match_views, match_views_sparse
 
     X = route_fim(n)
-    m = BernoulliMixture("views", max_iter=iters, tol=0.0, storage=storage)
+    m = BernoulliMixture("views", max_iter=iters, tol=0.0, storage=storage, e_step=e_step)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
@@ -91,21 +91,25 @@ def child(n: int, storage: str, nq: int, iters: int) -> dict:
     # The reference views' responsibilities (one component per view: nearly the identity).
     Z = m.predict_proba_sparse(X)
     Q, truth = queries(X, nq)
-    match_views(m, Z, Q[:16], {"prior": "uniform"})  # warm the cached operands
+    # Eq. 4 by the capped candidate search where the fit searched so, else over every pair.
+    search = m.truncated_search()
+    match = match_views_sparse if search else match_views
+    match(m, Z, Q[:16], {"prior": "uniform"})  # warm the cached operands
     batch = 256
     t0 = time.perf_counter()
     hits = 0
     for s in range(0, nq, batch):
-        out = match_views(m, Z, Q[s : s + batch], {"prior": "uniform"})
+        out = match(m, Z, Q[s : s + batch], {"prior": "uniform"})
         hits += int(np.sum(np.abs(out["best_place"] - truth[s : s + batch]) <= 1))
     t_match = time.perf_counter() - t0
     from bmmplace.model import base
 
     st = m.sparse_theta_
     dense_d = st is None or n * X.shape[1] <= base.GATHER_DENSE_ELEMS
+    path = "sparse Θ, truncated" if search else ("sparse Θ, dense D" if dense_d else "sparse Θ, pairs")
     return {
         "n": n,
-        "storage": ("sparse Θ, dense D" if dense_d else "sparse Θ, pairs") if st is not None else "dense",
+        "storage": path if st is not None else "dense",
         "s_per_iter": float(np.median(m.iter_times_[1:])),
         "fit_s": t_fit,
         "rss_fit_gib": rss_fit,
@@ -198,6 +202,9 @@ def main():
     ap.add_argument("--max-n", type=int, default=128_000, help="largest number of views (doubling from 1,000)")
     ap.add_argument("--quick", action="store_true", help="N ≤ 8,000")
     ap.add_argument("--storage", default="auto", choices=("auto", "dense", "sparse"), help="model.storage")
+    ap.add_argument(
+        "--e-step", default="auto", choices=("auto", "exact", "truncated"), help="model.e_step (auto: truncated from 20k)"
+    )
     ap.add_argument("--queries", type=int, default=2048, help="working views matched per size")
     ap.add_argument("--iters", type=int, default=10, help="EM iterations (max_iter, tol 0)")
     ap.add_argument("--child", type=int, help=argparse.SUPPRESS)
@@ -227,7 +234,7 @@ def main():
             )
         return
     if args.child:
-        print(json.dumps(child(args.child, args.storage, args.queries, args.iters)))
+        print(json.dumps(child(args.child, args.storage, args.queries, args.iters, args.e_step)))
         return
     top = min(args.max_n, 8_000) if args.quick else args.max_n
     sizes = []
@@ -236,14 +243,17 @@ def main():
         sizes.append(n)
         n *= 2
     print(f"route FIM: {N_FEATURES} features, ~{BITS} bits a view, {KEEP:.0%} kept from view to view; ")
-    print(f"BernoulliMixture('views', max_iter={args.iters}, tol=0, storage={args.storage}); {os.cpu_count()} cores")
+    print(
+        f"BernoulliMixture('views', max_iter={args.iters}, tol=0, storage={args.storage}, e_step={args.e_step}); "
+        f"{os.cpu_count()} cores"
+    )
     print(
         f"{'views N':>9} | {'s/iter':>8} | {'peak RSS':>9} | {'queries/s':>9} | {'recall':>6} | "
         "stored θ / FIM nnz | path"
     )
     rows = {}
     for n in sizes:
-        cmd = [sys.executable, __file__, "--child", str(n), "--storage", args.storage]
+        cmd = [sys.executable, __file__, "--child", str(n), "--storage", args.storage, "--e-step", args.e_step]
         cmd += ["--queries", str(args.queries), "--iters", str(args.iters)]
         res = subprocess.run(cmd, capture_output=True, text=True)
         if res.returncode != 0:

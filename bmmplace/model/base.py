@@ -54,6 +54,13 @@ import scipy.sparse as sp
 
 from bmmplace.config import Config
 from bmmplace.errors import ConfigError, DataError, NotFittedError
+from bmmplace.model.truncated import (
+    TruncatedOperands,
+    candidate_sets,
+    capped_index,
+    pair_sums,
+    truncated_e_step_block,
+)
 
 log = logging.getLogger(__name__)
 
@@ -92,6 +99,10 @@ INIT = ("auto", "views", "kmeans++", "random")
 PRECISION = ("auto", "float32", "float64")
 SPARSE_AUTO_ELEMENTS = 25_000_000  # storage auto: sparse Θ above this many dense elements (N × M)
 STORAGE = ("auto", "dense", "sparse")
+E_STEP = ("auto", "exact", "truncated")
+# e_step auto: the truncated E-step (``truncated``) from this many components on, where the
+# exact one's pairs sharing a stored bit grow quadratically (scripts/bench_scale.py).
+TRUNCATE_AUTO_COMPONENTS = 20_000
 
 # With a sparse Θ the E-step gathers from a dense D (N × M, materialised from the sparse
 # operands each iteration: one broadcast write and one scatter) while N·M is at most this; beyond
@@ -599,6 +610,27 @@ def delta_chunk_job(Xc, XTc, nk, ops, offset, truncate):
     return float(ln.sum()), Nk, S
 
 
+def truncated_chunk_job(Xc, XTc, nk, ops, offset, truncate, cand):
+    """The chunk job of the truncated E-step (``truncated``): exact on each view's
+    candidate components ``cand``, zero elsewhere."""
+    R, ln = truncated_e_step_block(Xc, nk, ops, offset, cand)
+    Nk, S = sparse_stats_block(XTc, R, truncate)
+    return float(ln.sum()), Nk, S
+
+
+def _row_softmax(L: sp.csr_matrix, gap: float = RESP_GAP) -> sp.csr_matrix:
+    """exp(L − log Σ_row exp L) on a CSR pattern (every row non-empty), dropping entries more
+    than ``gap`` nats below their row's best."""
+    L = L.tocsr()
+    cnt = np.diff(L.indptr)
+    r = np.repeat(np.arange(L.shape[0]), cnt)
+    mx = np.maximum.reduceat(L.data, L.indptr[:-1]) if L.nnz else np.zeros(0)
+    E = np.exp(L.data - mx[r])
+    sm = np.add.reduceat(E, L.indptr[:-1]) if L.nnz else np.zeros(0)
+    keep = L.data - mx[r] > -gap
+    return sp.csr_matrix((E[keep] / sm[r[keep]], (r[keep], L.indices[keep])), shape=L.shape)
+
+
 def sparse_start_stats(XTc: sp.csr_matrix, R, truncate: float):
     """Statistics of a starting Z (dense or sparse rows of one chunk)."""
     R = sp.csr_matrix(R, dtype=np.float64)
@@ -628,6 +660,9 @@ class Chunks:
             self.nk = [None] * len(self.blocks)
         self.n_threads = k
         self.pool = ThreadPoolExecutor(k) if k > 1 else None
+        # The truncated E-step's per-block state: the start's rows and the candidate sets.
+        self.start = None
+        self.cand = None
 
     def map(self, fn, *iters):
         if self.pool is None:
@@ -638,8 +673,13 @@ class Chunks:
         """A view-row matrix (dense or sparse) cut at the blocks' edges."""
         return [R[a:b] for a, b in zip(self.edges[:-1], self.edges[1:])]
 
-    def e_stats(self, job, ops, offset, truncate):
-        """``job(Xc, XTc, nk, ops, offset, truncate)`` on every block, results in block order."""
+    def e_stats(self, job, ops, offset, truncate, extra=None):
+        """``job(Xc, XTc, nk, ops, offset, truncate[, extra_i])`` on every block, results in
+        block order (``extra``: one more argument per block, e.g. its candidate sets)."""
+        if extra is not None:
+            return self.map(
+                lambda Xc, XTc, nk, e: job(Xc, XTc, nk, ops, offset, truncate, e), self.blocks, self.T, self.nk, extra
+            )
         return self.map(lambda Xc, XTc, nk: job(Xc, XTc, nk, ops, offset, truncate), self.blocks, self.T, self.nk)
 
     def close(self):
@@ -647,9 +687,9 @@ class Chunks:
             self.pool.shutdown()
 
 
-def _run_on_chunk(chunk, job, ops, offset, truncate):
+def _run_on_chunk(chunk, job, ops, offset, truncate, *extra):
     Xc, XTc, nk = chunk
-    return job(Xc, XTc, nk, ops, offset, truncate)
+    return job(Xc, XTc, nk, ops, offset, truncate, *extra)
 
 
 def _add_results(a, b):
@@ -679,11 +719,20 @@ class DaskChunks(Chunks):
         self.pool = ThreadPoolExecutor(k) if k > 1 else None
         self.n_threads = k
 
-    def e_stats(self, job, ops, offset, truncate):
+    def e_stats(self, job, ops, offset, truncate, extra=None):
         c = self.client
         ops_f = c.scatter(ops, broadcast=True)
         off_f = c.scatter(offset, broadcast=True)
-        parts = [c.submit(_run_on_chunk, ch, job, ops_f, off_f, truncate, pure=False) for ch in self.chunk_futures]
+        if extra is None:
+            parts = [c.submit(_run_on_chunk, ch, job, ops_f, off_f, truncate, pure=False) for ch in self.chunk_futures]
+        else:
+            # The per-block extra (candidate sets) is fixed for a fit: scattered once.
+            if getattr(self, "_extra", (None, None))[0] is not extra:
+                self._extra = (extra, c.scatter(list(extra)))
+            parts = [
+                c.submit(_run_on_chunk, ch, job, ops_f, off_f, truncate, e, pure=False)
+                for ch, e in zip(self.chunk_futures, self._extra[1])
+            ]
         # Pairwise reduce on the workers, in block order (a fixed order: the sums are reproducible).
         while len(parts) > 1:
             nxt = [c.submit(_add_results, a, b, pure=False) for a, b in zip(parts[::2], parts[1::2])]
@@ -755,6 +804,7 @@ class FitSetup:
     # The sparse Θ path (``SparseTheta``): per-block channel, weights and block of each feature.
     sparse: bool = False
     gather_dense: bool = True  # the E-step gathers from a dense D (else from the stored pairs)
+    truncated: bool = False  # the truncated E-step on candidate components (``truncated``)
     ids: np.ndarray | None = None
     fp_b: np.ndarray | None = None
     fn_b: np.ndarray | None = None
@@ -793,6 +843,11 @@ class MixtureBase:
         for MAP-EM with ``mean_prior_strength`` 0; ``auto`` takes it there when M > 64.  The
         M-step then costs O(stored entries); the E-step gathers from a dense D while N·M ≤
         ``GATHER_DENSE_ELEMS`` and from the pairs that share a stored bit beyond.
+    e_step : "auto", "exact" or "truncated": with a sparse Θ, the E-step over every pair that
+        shares a stored bit, or the truncated one over ``candidates`` components per view,
+        found once per fit by an inverted index capped at ``postings`` components per
+        feature (``bmmplace.model.truncated``: linear in the views).  ``auto``: truncated
+        from ``TRUNCATE_AUTO_COMPONENTS`` components on.
 
     Subclasses implement ``_beta_prior()``, ``_check_own_params()``, ``_new_state``,
     ``_step`` (M-step and the next E-step's operands), ``_set_components`` and
@@ -820,6 +875,9 @@ class MixtureBase:
         threads=_DEFAULTS.threads,
         precision=_DEFAULTS.precision,
         storage=_DEFAULTS.storage,
+        e_step=_DEFAULTS.e_step,
+        candidates=_DEFAULTS.candidates,
+        postings=_DEFAULTS.postings,
         verbose=False,
     ):
         self.n_components = n_components
@@ -837,6 +895,9 @@ class MixtureBase:
         self.threads = threads
         self.precision = precision
         self.storage = storage
+        self.e_step = e_step
+        self.candidates = candidates
+        self.postings = postings
         self.verbose = verbose
         self._ops = None
 
@@ -848,6 +909,7 @@ class MixtureBase:
             ("init", self.init, INIT),
             ("precision", self.precision, PRECISION),
             ("storage", self.storage, STORAGE),
+            ("e_step", self.e_step, E_STEP),
         ):
             if val not in allowed:
                 extra = (
@@ -865,6 +927,15 @@ class MixtureBase:
                 f"model.storage sparse is exact only for method em with mean_prior_strength 0 "
                 f"(here method {self.method}, mean_prior_strength {self.mean_prior_strength})",
                 hint="set model.storage to auto",
+            )
+        for key in ("candidates", "postings"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ConfigError(f"model.{key} must be a positive integer, not {v!r}", hint=f"e.g. model.{key} 32")
+        if self.e_step == "truncated" and self.storage == "dense":
+            raise ConfigError(
+                "model.e_step truncated needs the sparse Θ, but model.storage is dense",
+                hint="set model.storage to auto or sparse",
             )
         if self.mean_prior_strength < 0:
             raise ConfigError("model.mean_prior_strength must be >= 0", hint="set model.mean_prior_strength to 0")
@@ -902,6 +973,8 @@ class MixtureBase:
         return False
 
     def _sparse_for(self, M: int, N: int) -> bool:
+        if self.storage == "auto" and self.e_step == "truncated":
+            return self._sparse_exact()  # the truncated E-step works on the sparse Θ only
         if self.storage == "auto":
             # The sparse form pays off once the dense Θ is large: dense was faster on killian
             # (1,936 views × ~700 features: 27 s vs 38 s for train-em) and on the sample, sparse
@@ -937,7 +1010,16 @@ class MixtureBase:
         w_b = self._fit_block_weights(labels, of_feature, N)
         a, b = self._prior_from(feature_mean)
         sparse = M != "bic" and self._sparse_for(M, N)
-        gather_dense = not sparse or N * M <= GATHER_DENSE_ELEMS
+        truncated = sparse and (
+            self.e_step == "truncated" or (self.e_step == "auto" and M >= TRUNCATE_AUTO_COMPONENTS)
+        )
+        if self.e_step == "truncated" and not sparse:
+            raise ConfigError(
+                f"model.e_step truncated needs the sparse Θ, which this fit does not use "
+                f"(method {self.method}, mean_prior_strength {self.mean_prior_strength}, storage {self.storage})",
+                hint="set model.e_step to auto, or model.storage to sparse",
+            )
+        gather_dense = (not sparse or N * M <= GATHER_DENSE_ELEMS) and not truncated
         # The dtype of X and of a dense D (a sparse Θ's own arithmetic is float64).
         dt = self._choose_dtype(N, n if M == "bic" else M, sparse) if gather_dense else np.dtype(np.float64)
         setup = FitSetup(
@@ -950,6 +1032,7 @@ class MixtureBase:
             noisy=bool(np.any(fp_b > 0) or np.any(fn_b > 0)),
             sparse=sparse,
             gather_dense=gather_dense,
+            truncated=truncated,
             ids=of_feature,
             fp_b=np.asarray(fp_b, float),
             fn_b=np.asarray(fn_b, float),
@@ -967,7 +1050,15 @@ class MixtureBase:
             M,
             n,
             N,
-            ("sparse, pairs" if not gather_dense else f"sparse, dense {dt} D") if sparse else f"dense {dt}",
+            (
+                f"sparse, truncated to {self.candidates} candidates"
+                if truncated
+                else "sparse, pairs"
+                if not gather_dense
+                else f"sparse, dense {dt} D"
+            )
+            if sparse
+            else f"dense {dt}",
             len(chunks.blocks),
             " on a dask cluster" if client is not None else "",
         )
@@ -1124,6 +1215,8 @@ class MixtureBase:
         else:
             R = start_responsibilities(X, M, rng, self._init_kind(M, n), setup.dtype, sparse=setup.sparse)
         Rs = chunks.split_rows(R)
+        if setup.truncated:
+            chunks.start, chunks.cand = Rs, None  # candidates are searched at the first E-step
         if setup.sparse:
             stats = add_stats(chunks.map(lambda T, r: sparse_start_stats(T, r, self.resp_truncate), chunks.T, Rs))
         else:
@@ -1153,6 +1246,21 @@ class MixtureBase:
         ``ops`` = (D, c + log α or E[log α], the bound's terms outside the data likelihood).
         """
         D, offset, extra = ops
+        if isinstance(D, TruncatedOperands):
+            if chunks.cand is None:
+                index = capped_index(D.ops.dD, int(self.postings))
+                k = int(self.candidates)
+                chunks.cand = chunks.map(
+                    lambda Xc, nk, z0: candidate_sets(Xc, nk, D.ops, offset, index, k, z0),
+                    chunks.blocks,
+                    chunks.nk,
+                    chunks.start,
+                )
+                per = np.mean([np.diff(c.indptr).mean() for c in chunks.cand])
+                log.info("truncated E-step: %.1f candidate components a view", per)
+            out = chunks.e_stats(truncated_chunk_job, D, offset, self.resp_truncate, chunks.cand)
+            ll = float(sum(o[0] for o in out))
+            return (ll + extra) / n, add_stats([(o[1], o[2]) for o in out])
         job = (
             sparse_chunk_job
             if isinstance(D, SparseOperands)
@@ -1335,12 +1443,58 @@ class MixtureBase:
         L -= logsumexp_rows(L, axis=1)[:, None]
         return np.exp(L)
 
+    def truncated_search(self) -> bool:
+        """Whether predictions search candidate components (``e_step`` truncated, or auto with
+        at least ``TRUNCATE_AUTO_COMPONENTS`` components) rather than visit every pair."""
+        self._check_fitted()
+        if self.sparse_theta_ is None:
+            return False
+        e = getattr(self, "e_step", "auto")
+        return e == "truncated" or (e == "auto" and self.weights_.size >= TRUNCATE_AUTO_COMPONENTS)
+
+    def _search_ops(self, block_weights):
+        """(SparseOperands, offset, capped index, TruncatedOperands) for the candidate search,
+        built once per block weights."""
+        D, _, off = self._cached_ops(block_weights)
+        if not isinstance(D, SparseOperands):
+            raise DataError("this model's Θ is dense: it has no candidate search", hint="fit with model.storage sparse")
+        cached = getattr(self, "_search", None)
+        if cached is None or cached[0] is not D:
+            self._search = (D, capped_index(D.dD, int(self.postings)), TruncatedOperands.of(D))
+        return D, off, self._search[1], self._search[2]
+
+    def candidate_log_likelihood(self, X, block_weights=None, *, mixing: bool = True) -> sp.csr_matrix:
+        """log α_j + log P(x | Θ_j) of each view on its ``candidates`` components found by the
+        capped inverted index (``truncated``), as n × M CSR; every other pair is left out.
+
+        The search and scoring cost O(bits × postings + candidates × stored entries) a view,
+        whatever M: eq. 4 against 10⁵ places (``posterior.match_views_sparse``).
+        """
+        self._check_fitted()
+        X = as_binary_csr(X, n_features=self.n_features_in_)
+        D, off, index, tops = self._search_ops(block_weights)
+        offset = off if mixing else D.c
+        onehot = block_onehot(self.block_of_feature_, self.block_labels_.size)
+        parts = []
+        for s in range(0, X.shape[0], 4096):
+            Xc = X[s : s + 4096]
+            nk = np.asarray((Xc @ onehot).toarray(), np.float64)
+            K = candidate_sets(Xc, nk, D, offset, index, int(self.candidates))
+            pr = np.repeat(np.arange(Xc.shape[0]), np.diff(K.indptr))
+            L = pair_sums(Xc, tops.dDT, pr, K.indices) + offset[K.indices]
+            L += np.einsum("ij,ij->i", nk[pr], D.Dbg[K.indices])
+            parts.append(sp.csr_matrix((L, K.indices, K.indptr), shape=K.shape))
+        if not parts:
+            return sp.csr_matrix((0, off.size))
+        return sp.vstack(parts, format="csr")
+
     def predict_proba_sparse(self, X, block_weights=None) -> sp.csr_matrix:
         """Responsibilities Z as CSR (n × M) without the pairs that are zero to double precision.
 
         With a sparse Θ only the (view, component) pairs sharing a stored bit are computed
         (``sparse_e_step_block``): memory linear in the nonzeros, where ``predict_proba``'s
-        n × M would not fit (e.g. one component per view for 10⁵ views).
+        n × M would not fit (e.g. one component per view for 10⁵ views).  Under the truncated
+        search (``truncated_search``) only each view's candidate components are, as in the fit.
         """
         self._check_fitted()
         D, _, off = self._cached_ops(block_weights)
@@ -1348,6 +1502,9 @@ class MixtureBase:
             Z = sp.csr_matrix(self.predict_proba(X, block_weights))
             Z.eliminate_zeros()
             return Z
+        if self.truncated_search():
+            L = self.candidate_log_likelihood(X, block_weights)
+            return _row_softmax(L)
         X = as_binary_csr(X, n_features=self.n_features_in_)
         onehot = block_onehot(self.block_of_feature_, self.block_labels_.size)
         parts = []
@@ -1419,6 +1576,10 @@ class MixtureBase:
             "max_iter": np.int64(self.max_iter),
             "tol": np.float64(self.tol),
             "resp_truncate": np.float64(self.resp_truncate),
+            # The search of predictions (``truncated_search``): kept so eq. 4 searches as the fit did.
+            "e_step": np.str_(self.e_step),
+            "candidates": np.int64(self.candidates),
+            "postings": np.int64(self.postings),
         }
         for key in self._own_arrays:
             out[key] = np.asarray(getattr(self, key), float)
@@ -1446,7 +1607,18 @@ class MixtureBase:
             return v.decode() if isinstance(v, bytes) else v
 
         own = {k: tuple(np.asarray(g[k], float)) for k in cls._own_arrays}
-        opt = {k: t(s(k)) for k, t in (("max_iter", int), ("tol", float), ("resp_truncate", float)) if k in g}
+        opt = {
+            k: t(s(k))
+            for k, t in (
+                ("max_iter", int),
+                ("tol", float),
+                ("resp_truncate", float),
+                ("e_step", str),
+                ("candidates", int),
+                ("postings", int),
+            )
+            if k in g
+        }
         m = cls(
             noise=str(s("noise")),
             weighting=str(s("weighting")),

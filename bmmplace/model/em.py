@@ -35,6 +35,7 @@ import scipy.sparse as sp
 
 from bmmplace.config import Config
 from bmmplace.errors import ConfigError
+from bmmplace.model.truncated import TruncatedOperands
 from bmmplace.model.base import (
     BLOCK_ELEMS,
     THETA_EPS,
@@ -363,6 +364,8 @@ class EMMixture(MixtureBase):
         wk = Nk + 10 * np.finfo(float).eps
         log_weights = np.log(wk / wk.sum())
         params = {"theta": st, "log_weights": log_weights, "Nk": Nk}
+        if setup.truncated:
+            return params, (TruncatedOperands.of(ops), ops.c + log_weights, extra)
         if setup.gather_dense:
             dD = state.update(ops.dD)
             return params, (DeltaOperands(dD=dD, DbgT=ops.Dbg.T.copy()), ops.c + log_weights, extra)

@@ -34,6 +34,8 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "match_views",
+    "match_views_sparse",
+    "sparse_place_log_scores",
     "place_log_scores",
     "sequence_backward_step",
     "sequence_prior_step",
@@ -151,6 +153,27 @@ def place_log_scores(Lc: np.ndarray, Z, *, z_floor: float = 1e-10, chunk_size: i
         if sub is not None:
             out[s : s + rows, multi] = _segment_lse(blk, sub)
     return out
+
+
+def sparse_place_log_scores(Lc: sp.csr_matrix, Zs: sp.csr_matrix, gap: float = 50.0) -> sp.csr_matrix:
+    """``place_log_scores`` on the candidate pairs of ``Lc`` (n_q × M CSR of log α_j + log
+    P(x_q | Θ_j), every row non-empty): log Σ_j z_ij exp(Lc[q, j]) for the places whose
+    components hold a candidate, as n_q × K CSR.  Terms more than ``gap`` nats below a query's
+    best candidate are left out (e^-50 of it)."""
+    Lc = Lc.tocsr()
+    nq = Lc.shape[0]
+    cnt = np.diff(Lc.indptr)
+    r = np.repeat(np.arange(nq), cnt)
+    mx = np.maximum.reduceat(Lc.data, Lc.indptr[:-1]) if Lc.nnz else np.zeros(nq)
+    d = Lc.data - mx[r]
+    keep = d > -gap
+    E = sp.csr_matrix((np.exp(d[keep]), (r[keep], Lc.indices[keep])), shape=Lc.shape)
+    P = (E @ Zs.T.tocsr()).tocsr()  # Σ_j z_ij exp(L_qj − max_q), one entry per touched place
+    P.sum_duplicates()
+    P.eliminate_zeros()
+    rows = np.repeat(np.arange(nq), np.diff(P.indptr))
+    P.data = np.log(P.data) + mx[rows]
+    return P
 
 
 def _segment_lse(blk: np.ndarray, sub: sp.csr_matrix) -> np.ndarray:
@@ -309,6 +332,90 @@ def _file_prior(weights, K: int) -> np.ndarray:
         raise DataError("prior weights must be finite, >= 0 and not all zero", hint="check the prior file")
     with np.errstate(divide="ignore"):
         return np.log(w / w.sum())
+
+
+def match_views_sparse(
+    model,
+    Z_ref,
+    X_query,
+    match_cfg: dict,
+    *,
+    block_weights=None,
+    temperature: float = 1.0,
+) -> dict:
+    """Eq. 4 against many places by the capped candidate search (``model.candidate_log_likelihood``).
+
+    Each working view is scored exactly on its candidate components only (the truncated
+    posterior of ``bmmplace.model.truncated``), so a query costs the same against 10³ or 10⁵
+    places.  Returns ``log_posterior`` as n_q × K CSR (the places with a candidate component;
+    every other place has posterior 0 under the truncation), ``best_place``, ``confidence`` and
+    ``log_evidence``.  Priors ``uniform`` and ``file``; the sequence prior needs the dense
+    ``match_views``.
+    """
+    cfg = match_settings(match_cfg)
+    tau = float(temperature)
+    if not (np.isfinite(tau) and tau > 0):
+        raise DataError(
+            f"the temperature must be a positive number, not {temperature!r}",
+            hint="the calibration is corrupt; rerun train-em",
+        )
+    if cfg["prior"] not in ("uniform", "file"):
+        raise ConfigError(
+            f"the candidate search of eq. 4 takes the uniform or the file prior, not {cfg['prior']}",
+            hint="set match.prior to uniform",
+        )
+    Zs = Z_ref if sp.issparse(Z_ref) and Z_ref.format == "csr" else sparse_z(Z_ref, float(cfg["z_floor"]))
+    K = Zs.shape[0]
+    L = model.candidate_log_likelihood(X_query, block_weights)
+    S = sparse_place_log_scores(L, Zs)
+    nq = S.shape[0]
+    rows = np.repeat(np.arange(nq), np.diff(S.indptr))
+    St = S.data / tau
+    lp = None
+    if cfg["prior"] == "file":
+        lp = _file_prior(cfg.get("prior_weights"), K)[S.indices]
+        St = St + lp
+    log_post_data, lse, best, conf = _csr_row_normalise(St, S.indptr, S.indices)
+    # The evidence in the model's own units (untempered), as ``match_views`` gives it.
+    if tau == 1.0:
+        log_ev = lse - (np.log(K) if lp is None else 0.0)
+    else:
+        log_ev = _csr_row_normalise(S.data if lp is None else S.data + lp, S.indptr, S.indices)[1]
+        log_ev -= np.log(K) if lp is None else 0.0
+    log_post = sp.csr_matrix((log_post_data, S.indices.copy(), S.indptr.copy()), shape=(nq, K))
+    return {"log_posterior": log_post, "best_place": best, "confidence": conf, "log_evidence": log_ev}
+
+
+def _csr_row_normalise(v, indptr, indices):
+    """Per CSR row of values ``v``: (v − logsumexp(row), the logsumexp, the column of the
+    row's largest value, exp of its normalised value); an empty row has logsumexp −inf,
+    place 0 and confidence 0."""
+    n = indptr.size - 1
+    cnt = np.diff(indptr)
+    has = np.flatnonzero(cnt)
+    lse = np.full(n, -np.inf)
+    best = np.zeros(n, np.int64)
+    conf = np.zeros(n)
+    if not has.size:
+        return v.copy(), lse, best, conf
+    starts = indptr[:-1][has]
+    rows = np.repeat(np.arange(n), cnt)
+    with np.errstate(invalid="ignore"):
+        mx = np.full(n, -np.inf)
+        mx[has] = np.maximum.reduceat(v, starts)
+        e = np.exp(v - mx[rows])
+    e[~np.isfinite(e)] = 0.0
+    sm = np.zeros(n)
+    sm[has] = np.add.reduceat(e, starts)
+    with np.errstate(divide="ignore"):
+        lse[has] = np.log(sm[has]) + mx[has]
+    out = v - lse[rows]
+    # The first entry of each row at the row's maximum.
+    at = np.flatnonzero(v == mx[rows])
+    first = np.unique(rows[at], return_index=True)[1]
+    best[rows[at[first]]] = indices[at[first]]
+    conf[has] = np.exp(mx[has] - lse[has])
+    return out, lse, best, conf
 
 
 def match_views(
