@@ -29,6 +29,7 @@ import functools
 import logging
 import multiprocessing
 import os
+import uuid
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -239,7 +240,14 @@ class Engine:
                 client = self.client()
                 if shared is not None:
                     [remote] = client.scatter([shared], broadcast=True, hash=False)
-                    futures = client.map(_call_shared, [fn] * len(items), [remote] * len(items), items, pure=False)
+                    # Keys named after the task's function (not the wrapper): the dashboard and
+                    # the scheduler's task prefixes say what runs.
+                    token = uuid.uuid4().hex
+                    name = getattr(fn, "__name__", "task").lstrip("_")
+                    keys = [f"{name}-{token}-{i}" for i in range(len(items))]
+                    futures = client.map(
+                        _call_shared, [fn] * len(items), [remote] * len(items), items, key=keys, pure=False
+                    )
                 else:
                     futures = client.map(fn, items, pure=False)
                 try:

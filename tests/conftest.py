@@ -39,9 +39,11 @@ def h5_datasets(path: Path) -> dict:
     return out
 
 
-def assert_same_h5(a: Path, b: Path, skip=()) -> None:
+def assert_same_h5(a: Path, b: Path, skip=(), rtol: float = 0.0) -> None:
     """Two artifacts hold the same datasets, dtypes and values (and the same cache key and
-    provenance); datasets whose last name is in ``skip`` (e.g. timings) are not compared."""
+    provenance); datasets whose last name is in ``skip`` (e.g. timings) are not compared;
+    ``rtol`` > 0 compares floating-point datasets to that relative tolerance (sums formed in
+    another order)."""
     da, db = h5_datasets(a), h5_datasets(b)
     assert sorted(da) == sorted(db)
     assert da.pop("@attrs") == db.pop("@attrs")  # same config and inputs: the same cache key
@@ -49,7 +51,10 @@ def assert_same_h5(a: Path, b: Path, skip=()) -> None:
         if key.split("/")[-1] in skip:
             continue
         assert da[key].dtype == db[key].dtype, key
-        np.testing.assert_array_equal(da[key], db[key], err_msg=key)
+        if rtol and da[key].dtype.kind == "f":
+            np.testing.assert_allclose(da[key], db[key], rtol=rtol, atol=rtol, err_msg=key)
+        else:
+            np.testing.assert_array_equal(da[key], db[key], err_msg=key)
 
 
 def need(path: Path) -> Path:

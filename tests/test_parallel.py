@@ -144,18 +144,22 @@ def test_combination_fits_on_workers_equal_one_process(tmp_path):
 def test_dask_local_cluster_artifacts_equal_local_engine(tmp_path):
     distributed = pytest.importorskip("distributed")
     args = intel_args(200)
-    run_stages(tmp_path / "local", [*args, "--set", "parallel.jobs=2"])
+    stages = (*STAGES, "train-em", "match")
+    run_stages(tmp_path / "local", [*args, "--set", "parallel.jobs=2"], stages)
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
     ) as cluster:
         dask = ["--set", "parallel.engine=dask", "--set", f"parallel.scheduler={cluster.scheduler_address}"]
-        run_stages(tmp_path / "dask", [*args, *dask])
-        # The stages' tasks ran on the cluster: its scheduler saw the extraction's and the
-        # binarisation's task functions.
+        run_stages(tmp_path / "dask", [*args, *dask], stages)
+        # The stages' tasks ran on the cluster: its scheduler saw the extraction's, the
+        # binarisation's and eq. 4's task functions.
         prefixes = set(cluster.scheduler.task_prefixes)
-        assert {"laser_task", "laser_bits_task"} <= prefixes, prefixes
+        assert {"laser_task", "laser_bits_task", "run_on_chunk", "score_task"} <= prefixes, prefixes
     for name in FILES.values():
         assert_same_h5(tmp_path / "local" / name, tmp_path / "dask" / name)
+    # The EM's statistics are summed on the workers in another order: equal to rounding.
+    for name in ("model.h5", "matches.h5"):
+        assert_same_h5(tmp_path / "local" / name, tmp_path / "dask" / name, rtol=1e-9)
 
 
 # --------------------------------------------------------------------------- errors

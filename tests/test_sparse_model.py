@@ -220,6 +220,7 @@ def test_dask_engine_equals_the_local_fit(monkeypatch):
     runs = [
         ("sparse", 100_000_000, {}),  # sparse Θ, dense D broadcast each iteration
         ("sparse", 0, {}),  # sparse Θ, E-step from the stored pairs
+        ("sparse", 0, {"e_step": "truncated", "candidates": 8}),  # the truncated E-step's candidates
         ("dense", 100_000_000, {"n_components": 12, "init": "kmeans++", "random_state": 0}),
     ]
     with (

@@ -38,7 +38,7 @@ from scipy.optimize import minimize, minimize_scalar
 
 from bmmplace.errors import ConfigError, DataError
 from bmmplace.model.base import logsumexp_rows
-from bmmplace.model.posterior import match_settings, match_views, place_log_scores, sparse_z
+from bmmplace.model.posterior import match_settings, match_views, place_log_scores, place_scores, sparse_z
 
 log = logging.getLogger(__name__)
 
@@ -349,9 +349,24 @@ class Calibration:
         theta = model.empty_view_theta()[:, None]
         return model.theta_log_likelihood(X, theta, self.block_weights).ravel()
 
-    def match(self, model, Z_ref, X_query, match_cfg: dict, *, query_order=None, progress: bool = False) -> dict:
-        """Eq. 4 under this calibration (``posterior.match_views``) plus ``p_new`` (n_q,)."""
+    def match(
+        self, model, Z_ref, X_query, match_cfg: dict, *, query_order=None, progress: bool = False, engine=None
+    ) -> dict:
+        """Eq. 4 under this calibration (``posterior.match_views``) plus ``p_new`` (n_q,).
+
+        ``engine`` (``bmmplace.parallel.Engine``): the place scores of each chunk of working
+        views are computed as one task on its workers (they are independent from view to view);
+        the prior, which may link the views along the sequence, is applied here after.
+        """
         cfg = match_settings(match_cfg)
+        scores = None
+        if engine is not None and not engine.in_process:
+            n = X_query.shape[0]
+            size = max(int(engine.chunk_size), -(-n // (4 * engine.workers)))
+            chunks = [X_query[s : s + size] for s in range(0, n, size)]
+            if len(chunks) >= 2:
+                shared = (model, Z_ref, cfg, self.block_weights)
+                scores = np.vstack(engine.map(_score_task, chunks, shared=shared, desc="eq. 4", progress=progress))
         out = match_views(
             model,
             Z_ref,
@@ -361,6 +376,7 @@ class Calibration:
             temperature=self.temperature,
             query_order=query_order,
             progress=progress,
+            scores=scores,
         )
         nq = out["log_posterior"].shape[0]
         pn = float(cfg["new_place_prior"])
@@ -410,3 +426,9 @@ class Calibration:
             learnt_objective=float(scalar("learnt_objective", np.nan)),
             learnt_objective_equal=float(scalar("learnt_objective_equal", np.nan)),
         )
+
+
+def _score_task(Xc, shared) -> np.ndarray:
+    """The place scores of one chunk of working views (a task of ``Calibration.match``)."""
+    model, Z_ref, cfg, block_weights = shared
+    return place_scores(model, Z_ref, Xc, cfg, block_weights=block_weights)

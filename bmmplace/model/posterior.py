@@ -35,6 +35,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "match_views",
     "match_views_sparse",
+    "place_scores",
     "sparse_place_log_scores",
     "place_log_scores",
     "sequence_backward_step",
@@ -334,6 +335,14 @@ def _file_prior(weights, K: int) -> np.ndarray:
         return np.log(w / w.sum())
 
 
+def place_scores(model, Z_ref, X_query, match_cfg: dict, *, block_weights=None) -> np.ndarray:
+    """log Σ_j z_ij α_j P(x_q | Θ_j) for every working view q and place i (n_q × K): eq. 4's
+    likelihood term, the costly part of matching, independent from one view to the next."""
+    cfg = match_settings(match_cfg)
+    Lc = model.log_likelihood(X_query, block_weights)
+    return place_log_scores(Lc, Z_ref, z_floor=float(cfg["z_floor"]), chunk_size=int(cfg["chunk_size"]))
+
+
 def match_views_sparse(
     model,
     Z_ref,
@@ -428,6 +437,7 @@ def match_views(
     temperature: float = 1.0,
     query_order=None,
     progress: bool = False,
+    scores=None,
 ) -> dict[str, np.ndarray]:
     """Eq. 4 for every working view.
 
@@ -439,7 +449,8 @@ def match_views(
     ``temperature`` τ: the place scores enter as exp(log-likelihood / τ) (τ = 1: eq. 4 as is).
     ``query_order``: the working views' indices in time order, for the sequence prior
     (default: the given order).  ``match_cfg["prior_weights"]``: one weight per place when
-    ``prior`` is ``file``.
+    ``prior`` is ``file``.  ``scores``: the place scores (``place_scores``) when already
+    computed, e.g. per chunk of working views on worker processes.
     """
     cfg = match_settings(match_cfg)
     tau = float(temperature)
@@ -448,9 +459,8 @@ def match_views(
             f"the temperature must be a positive number, not {temperature!r}",
             hint="the calibration is corrupt; rerun train-em",
         )
-    Lc = model.log_likelihood(X_query, block_weights)
-    nq = Lc.shape[0]
-    S = place_log_scores(Lc, Z_ref, z_floor=float(cfg["z_floor"]), chunk_size=int(cfg["chunk_size"]))
+    S = place_scores(model, Z_ref, X_query, cfg, block_weights=block_weights) if scores is None else scores
+    nq = S.shape[0]
     K = S.shape[1]
     St = S if tau == 1.0 else S / tau
     # log_ref: log Σ_i P(V=i) exp(St_i), the normaliser of eq. 4.

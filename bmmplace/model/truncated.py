@@ -139,12 +139,12 @@ def _candidate_rows(Xc, nk, ops, offset, index, k, start):
 
 def pair_sums(Xc: sp.csr_matrix, dDT: sp.csr_matrix, pr: np.ndarray, pc: np.ndarray) -> np.ndarray:
     """Σ_{d ∈ x_r} ΔD_dj for each pair (``pr[i]``, ``pc[i]``), ``pr`` ascending: each pair walks
-    its component's stored entries against a dense indicator of its view's bits."""
+    its component's stored entries (a row gather of ``dDT``) against a dense indicator of its
+    view's bits, a few hundred views at a time."""
     out = np.zeros(pr.size)
     n_c, F = Xc.shape
     if pr.size == 0:
         return out
-    lens_all = np.diff(dDT.indptr)
     bounds = np.searchsorted(pr, np.arange(0, n_c + PAIR_ROWS, PAIR_ROWS))
     for b, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:])):
         if lo == hi:
@@ -153,18 +153,13 @@ def pair_sums(Xc: sp.csr_matrix, dDT: sp.csr_matrix, pr: np.ndarray, pc: np.ndar
         sub = Xc[r0 : r0 + PAIR_ROWS]
         ind = np.zeros((sub.shape[0], F), dtype=bool)
         ind[np.repeat(np.arange(sub.shape[0]), np.diff(sub.indptr)), sub.indices] = True
-        ind = ind.ravel()
-        j = pc[lo:hi]
-        lens = lens_all[j]
-        tot = int(lens.sum())
-        if tot == 0:
-            continue
-        owner = np.repeat(np.arange(j.size), lens)
-        first = np.cumsum(lens) - lens
-        pos = np.arange(tot) - np.repeat(first - dDT.indptr[j], lens)
-        feat = dDT.indices[pos]
-        hit = ind[(pr[lo:hi] - r0)[owner] * F + feat]
-        out[lo:hi] = np.bincount(owner[hit], weights=dDT.data[pos[hit]], minlength=j.size)
+        P = dDT[pc[lo:hi]]  # the pairs' components, one CSR row each
+        lens = np.diff(P.indptr)
+        hit = ind.ravel()[np.repeat((pr[lo:hi] - r0) * F, lens) + P.indices]
+        v = np.append(np.where(hit, P.data, 0.0), 0.0)  # the 0 closes a trailing empty row
+        s = np.add.reduceat(v, P.indptr[:-1])
+        s[lens == 0] = 0.0  # reduceat gives an empty segment its next element
+        out[lo:hi] = s
     return out
 
 

@@ -77,7 +77,11 @@ def run(ctx, prov: schema.Provenance) -> None:
     with schema.open_artifact(ctx.path("train-em"), "model") as h:
         model, cal, Z, place_ids = read_model(h)
     Xq = d["working"].T.tocsr()  # queries × features
-    out = cal.match(model, Z, Xq, match_config(ctx.cfg, len(place_ids)))
+    from bmmplace.parallel import Engine
+
+    with Engine(ctx.cfg) as engine:
+        # Eq. 4's place scores per chunk of working views on the engine's workers.
+        out = cal.match(model, Z, Xq, match_config(ctx.cfg, len(place_ids)), progress=ctx.progress, engine=engine)
     logp = np.asarray(out["log_posterior"], dtype=np.float64)
     best = np.argmax(logp, axis=1).astype(np.int64) if logp.shape[1] else np.zeros(len(logp), np.int64)
     conf = np.exp(logp[np.arange(len(best)), best]) if logp.shape[1] else np.zeros(len(best))

@@ -1,0 +1,162 @@
+"""Tests of the truncated E-step and the capped candidate search (``model.e_step: truncated``,
+``bmmplace.model.truncated``) and of eq. 4 through it (``posterior.match_views_sparse``)."""
+
+import warnings
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from bmmplace import BernoulliMixture
+from bmmplace.errors import ConfigError
+from bmmplace.model import truncated as tr
+from bmmplace.model.base import ConvergenceWarning
+from bmmplace.model.posterior import match_views, match_views_sparse
+from tests.test_sparse_model import BLOCKS, route
+
+
+def fit(X, blocks=None, **kw):
+    kw = {"max_iter": 6, "tol": 0.0, "precision": "float64", "storage": "sparse", **kw}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        return BernoulliMixture(kw.pop("n_components", "views"), **kw).fit(X, blocks)
+
+
+def test_capped_index_keeps_each_features_loudest_positive_entries():
+    # Feature 0: five components, values 3, -1, 5, 2, 4 -> the two loudest are 2 (5) and 4 (4).
+    # Feature 1: one negative entry only -> nothing.  Feature 2: two entries, both kept.
+    dD = sp.csr_matrix(
+        np.array(
+            [
+                [3.0, -1.0, 5.0, 2.0, 4.0],
+                [0.0, -2.0, 0.0, 0.0, 0.0],
+                [0.0, 0.0, 0.5, 0.0, 1.5],
+            ]
+        )
+    )
+    A = tr.capped_index(dD, 2)
+    assert A.shape == dD.shape
+    assert sorted(A[0].indices) == [2, 4] and sorted(A[0].data) == [4.0, 5.0]
+    assert A[1].nnz == 0
+    assert sorted(A[2].indices) == [2, 4]
+
+
+def test_capped_index_ties_fall_on_no_particular_components():
+    # 400 features, each seen with value 1 in all 200 components: which 10 a feature keeps is
+    # the hash's choice; every component should be kept about 400 * 10 / 200 = 20 times, and
+    # the choice must differ between features (a per-component hash would keep the same 10).
+    dD = sp.csr_matrix(np.ones((400, 200)))
+    A = tr.capped_index(dD, 10)
+    assert np.all(np.diff(A.indptr) == 10)
+    per_comp = np.bincount(A.indices, minlength=200)
+    assert per_comp.max() <= 45 and per_comp.min() >= 5
+    assert len({tuple(sorted(A[i].indices)) for i in range(400)}) > 390
+
+
+def test_top_candidates_by_summed_index_score():
+    # Index: feature 0 -> comps 0 (1.0), 1 (2.0); feature 1 -> comp 1 (0.5), 2 (3.0);
+    # feature 2 -> comp 3 (0.1).  View {0, 1}: scores c0 1.0, c1 2.5, c2 3.0 -> top 2 = {1, 2}.
+    # View {2}: only c3.  View {}: no candidate.
+    index = sp.csr_matrix(np.array([[1.0, 2.0, 0, 0], [0, 0.5, 3.0, 0], [0, 0, 0, 0.1]]))
+    X = sp.csr_matrix(np.array([[1, 1, 0], [0, 0, 1], [0, 0, 0]], float))
+    K = tr.top_candidates(X, index, 2)
+    assert sorted(K[0].indices) == [1, 2]
+    assert list(K[1].indices) == [3]
+    assert K[2].nnz == 0
+
+
+def test_pair_sums_are_the_dot_products_of_view_and_component():
+    rng = np.random.default_rng(1)
+    X = sp.csr_matrix((rng.random((600, 50)) < 0.2).astype(float))
+    dD = sp.csr_matrix(np.where(rng.random((50, 30)) < 0.3, rng.normal(size=(50, 30)), 0.0))
+    pr = np.sort(rng.integers(600, size=5000))
+    pc = rng.integers(30, size=5000)
+    want = np.einsum("ij,ji->i", X.toarray()[pr], dD.toarray()[:, pc])
+    got = tr.pair_sums(X, dD.T.tocsr(), pr, pc)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("blocks", [None, BLOCKS])
+def test_truncated_with_every_component_a_candidate_is_the_exact_e_step(blocks):
+    X = route()
+    exact = fit(X, blocks, e_step="exact")
+    trunc = fit(X, blocks, e_step="truncated", candidates=X.shape[0], postings=10**6)
+    np.testing.assert_allclose(trunc.lower_bounds_, exact.lower_bounds_, rtol=1e-10)
+    np.testing.assert_allclose(trunc.weights_, exact.weights_, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(trunc.theta_, exact.theta_, rtol=1e-9, atol=1e-12)
+
+
+def test_truncated_fit_stays_close_to_the_exact_one_and_its_bound_rises():
+    X = route(n=600)
+    exact = fit(X, e_step="exact", max_iter=8)
+    trunc = fit(X, e_step="truncated", candidates=6, postings=8, max_iter=8)
+    # The truncated bound is a lower bound of the exact one's at the same Θ, rising every step.
+    assert np.all(np.diff(trunc.lower_bounds_) >= -1e-9)
+    rel = abs(trunc.lower_bound_ - exact.lower_bound_) / abs(exact.lower_bound_)
+    assert rel < 1e-3
+    Ze, Zt = exact.predict_proba_sparse(X), trunc.predict_proba_sparse(X)
+    same = np.asarray(Ze.argmax(axis=1)).ravel() == np.asarray(Zt.argmax(axis=1)).ravel()
+    assert same.mean() > 0.99
+    np.testing.assert_allclose(np.asarray(Zt.sum(axis=1)).ravel(), 1.0, rtol=1e-12)
+    assert np.diff(Zt.indptr).max() <= 6 + 1  # candidates (and the start component) only
+
+
+def test_e_step_auto_engages_from_many_components(monkeypatch):
+    from bmmplace.model import base
+
+    X = route(n=300)
+    monkeypatch.setattr(base, "TRUNCATE_AUTO_COMPONENTS", 10**6)
+    assert not fit(X, e_step="auto").truncated_search()
+    monkeypatch.setattr(base, "TRUNCATE_AUTO_COMPONENTS", 300)
+    m = fit(X, e_step="auto", candidates=4)
+    assert m.truncated_search()
+    assert np.diff(m.predict_proba_sparse(X).indptr).max() <= 5
+
+
+def test_eq4_by_the_search_equals_the_dense_eq4_on_its_places():
+    X = route(n=400)
+    m = fit(X, e_step="truncated", candidates=400, postings=10**6)
+    Z = m.predict_proba_sparse(X)
+    rng = np.random.default_rng(2)
+    Q = X[rng.integers(400, size=60)].tolil()
+    Q[:, rng.integers(X.shape[1], size=40)] = 1.0  # spurious bits
+    Q = sp.csr_matrix(Q)
+    weights = rng.random(400) + 0.1
+    for cfg, tau in (({"prior": "uniform"}, 1.0), ({"prior": "file", "prior_weights": weights}, 1.7)):
+        dense = match_views(m, Z, Q, cfg, temperature=tau)
+        sparse = match_views_sparse(m, Z, Q, cfg, temperature=tau)
+        np.testing.assert_array_equal(sparse["best_place"], dense["best_place"])
+        np.testing.assert_allclose(sparse["confidence"], dense["confidence"], rtol=1e-9)
+        np.testing.assert_allclose(sparse["log_evidence"], dense["log_evidence"], rtol=1e-9)
+        P = sparse["log_posterior"].tocoo()
+        np.testing.assert_allclose(P.data, dense["log_posterior"][P.row, P.col], rtol=1e-9, atol=1e-9)
+        # Each row is a distribution over the places it holds.
+        np.testing.assert_allclose(np.bincount(P.row, weights=np.exp(P.data), minlength=60), 1.0, rtol=1e-9)
+
+
+def test_eq4_by_the_search_finds_reobserved_views_of_a_long_route():
+    X = route(n=3000, N=3000, bits=60)
+    m = fit(X, e_step="truncated", max_iter=3)
+    Z = m.predict_proba_sparse(X)
+    rng = np.random.default_rng(5)
+    truth = rng.integers(3000, size=300)
+    Q = X[truth].tolil()
+    Q[np.arange(300), rng.integers(3000, size=300)] = 1.0
+    out = match_views_sparse(m, Z, sp.csr_matrix(Q), {"prior": "uniform"})
+    assert np.mean(np.abs(out["best_place"] - truth) <= 1) > 0.98
+    with pytest.raises(ConfigError, match="uniform or the file prior"):
+        match_views_sparse(m, Z, sp.csr_matrix(Q), {"prior": "sequence"})
+
+
+def test_truncated_settings_are_checked_and_kept_with_the_model():
+    X = route(n=120)
+    with pytest.raises(ConfigError, match="candidates must be a positive integer"):
+        fit(X, e_step="truncated", candidates=0)
+    with pytest.raises(ConfigError, match="needs the sparse"):
+        fit(X, e_step="truncated", storage="dense")
+    with pytest.raises(ConfigError, match="needs the sparse"):
+        fit(X, e_step="truncated", storage="auto", mean_prior_strength=1.0)
+    m = fit(X, e_step="truncated", candidates=5, postings=7, storage="auto")
+    back = BernoulliMixture.from_arrays(m.to_arrays())
+    assert (back.e_step, back.candidates, back.postings) == ("truncated", 5, 7)
+    np.testing.assert_allclose(back.predict_proba_sparse(X).toarray(), m.predict_proba_sparse(X).toarray())
