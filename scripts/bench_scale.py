@@ -203,7 +203,10 @@ def main():
     ap.add_argument("--quick", action="store_true", help="N ≤ 8,000")
     ap.add_argument("--storage", default="auto", choices=("auto", "dense", "sparse"), help="model.storage")
     ap.add_argument(
-        "--e-step", default="auto", choices=("auto", "exact", "truncated"), help="model.e_step (auto: truncated from 20k)"
+        "--e-step",
+        default="auto",
+        choices=("auto", "exact", "truncated"),
+        help="model.e_step (auto: truncated from 20k)",
     )
     ap.add_argument("--queries", type=int, default=2048, help="working views matched per size")
     ap.add_argument("--iters", type=int, default=10, help="EM iterations (max_iter, tol 0)")

@@ -6,13 +6,13 @@ import warnings
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from tests.test_sparse_model import BLOCKS, route
 
 from bmmplace import BernoulliMixture
 from bmmplace.errors import ConfigError
 from bmmplace.model import truncated as tr
 from bmmplace.model.base import ConvergenceWarning
 from bmmplace.model.posterior import match_views, match_views_sparse
-from tests.test_sparse_model import BLOCKS, route
 
 
 def fit(X, blocks=None, **kw):

@@ -35,7 +35,6 @@ import scipy.sparse as sp
 
 from bmmplace.config import Config
 from bmmplace.errors import ConfigError
-from bmmplace.model.truncated import TruncatedOperands
 from bmmplace.model.base import (
     BLOCK_ELEMS,
     THETA_EPS,
@@ -45,6 +44,7 @@ from bmmplace.model.base import (
     SparseTheta,
     sparse_operands,
 )
+from bmmplace.model.truncated import TruncatedOperands
 
 log = logging.getLogger(__name__)
 

@@ -378,7 +378,6 @@ def match_views_sparse(
     L = model.candidate_log_likelihood(X_query, block_weights)
     S = sparse_place_log_scores(L, Zs)
     nq = S.shape[0]
-    rows = np.repeat(np.arange(nq), np.diff(S.indptr))
     St = S.data / tau
     lp = None
     if cfg["prior"] == "file":
