@@ -1010,9 +1010,7 @@ class MixtureBase:
         w_b = self._fit_block_weights(labels, of_feature, N)
         a, b = self._prior_from(feature_mean)
         sparse = M != "bic" and self._sparse_for(M, N)
-        truncated = sparse and (
-            self.e_step == "truncated" or (self.e_step == "auto" and M >= TRUNCATE_AUTO_COMPONENTS)
-        )
+        truncated = sparse and (self.e_step == "truncated" or (self.e_step == "auto" and M >= TRUNCATE_AUTO_COMPONENTS))
         if self.e_step == "truncated" and not sparse:
             raise ConfigError(
                 f"model.e_step truncated needs the sparse Θ, which this fit does not use "
