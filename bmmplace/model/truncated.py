@@ -33,8 +33,9 @@ import scipy.sparse as sp
 # Responsibilities this far below a view's best candidate are dropped (as base.RESP_GAP).
 RESP_GAP = 50.0
 
-# Rows whose dense indicator is built at once by ``pair_sums`` (rows × features bytes).
-PAIR_ROWS = 256
+# Rows whose dense indicator is built at once by ``pair_sums`` (rows × features bytes): 64
+# keeps it in cache, where 256 rows ran 2.8× slower (8,000 route views × 20,000 features).
+PAIR_ROWS = 64
 
 
 @dataclass
