@@ -22,34 +22,40 @@ def fit(X, blocks=None, **kw):
         return BernoulliMixture(kw.pop("n_components", "views"), **kw).fit(X, blocks)
 
 
-def test_capped_index_keeps_each_features_loudest_positive_entries():
-    # Feature 0: five components, values 3, -1, 5, 2, 4 -> the two loudest are 2 (5) and 4 (4).
-    # Feature 1: one negative entry only -> nothing.  Feature 2: two entries, both kept.
+def test_capped_index_keeps_each_features_loudest_positive_impacts():
+    # 8 components.  Feature 0: five components, ΔD 3, -1, 5, 2, 4, idf log(8/5) -> the two
+    # loudest are components 2 and 4.  Feature 1: one negative entry -> nothing.  Feature 2:
+    # two entries, both kept, idf log(8/2).  Feature 3: stored by every component, idf 0 -> nothing.
     dD = sp.csr_matrix(
         np.array(
             [
-                [3.0, -1.0, 5.0, 2.0, 4.0],
-                [0.0, -2.0, 0.0, 0.0, 0.0],
-                [0.0, 0.0, 0.5, 0.0, 1.5],
+                [3.0, -1.0, 5.0, 2.0, 4.0, 0, 0, 0],
+                [0.0, -2.0, 0.0, 0.0, 0.0, 0, 0, 0],
+                [0.0, 0.0, 0.5, 0.0, 1.5, 0, 0, 0],
+                [9.0] * 8,
             ]
         )
     )
     A = tr.capped_index(dD, 2)
     assert A.shape == dD.shape
-    assert sorted(A[0].indices) == [2, 4] and sorted(A[0].data) == [4.0, 5.0]
+    assert sorted(A[0].indices) == [2, 4]
+    np.testing.assert_allclose(sorted(A[0].data), np.array([4.0, 5.0]) * np.log(8 / 5))
     assert A[1].nnz == 0
     assert sorted(A[2].indices) == [2, 4]
+    np.testing.assert_allclose(sorted(A[2].data), np.array([0.5, 1.5]) * np.log(4))
+    assert A[3].nnz == 0
 
 
 def test_capped_index_ties_fall_on_no_particular_components():
-    # 400 features, each seen with value 1 in all 200 components: which 10 a feature keeps is
-    # the hash's choice; every component should be kept about 400 * 10 / 200 = 20 times, and
+    # 400 features, each seen with value 1 in the first 100 of 200 components: which 10 a feature keeps is
+    # the hash's choice; every component should be kept about 400 * 10 / 100 = 40 times, and
     # the choice must differ between features (a per-component hash would keep the same 10).
-    dD = sp.csr_matrix(np.ones((400, 200)))
+    # (Each feature stored by 100 of the 200 components, so its idf is log 2 > 0.)
+    dD = sp.csr_matrix(np.tile(np.repeat([1.0, 0.0], 100), (400, 1)))
     A = tr.capped_index(dD, 10)
     assert np.all(np.diff(A.indptr) == 10)
-    per_comp = np.bincount(A.indices, minlength=200)
-    assert per_comp.max() <= 45 and per_comp.min() >= 5
+    per_comp = np.bincount(A.indices, minlength=200)[:100]
+    assert per_comp.max() <= 80 and per_comp.min() >= 10
     assert len({tuple(sorted(A[i].indices)) for i in range(400)}) > 390
 
 
@@ -111,6 +117,28 @@ def test_e_step_auto_engages_from_many_components(monkeypatch):
     m = fit(X, e_step="auto", candidates=4)
     assert m.truncated_search()
     assert np.diff(m.predict_proba_sparse(X).indptr).max() <= 5
+    assert m.search_recall_ >= base.SEARCH_RECALL_MIN
+    assert BernoulliMixture.from_arrays(m.to_arrays()).search_recall_ == m.search_recall_
+
+
+def test_dense_codes_defeat_the_index_and_auto_falls_back_to_every_pair(monkeypatch, caplog):
+    from bmmplace.model import base
+
+    # Half the bits of every view set at random: each bit is shared by half the places, so
+    # the capped index cannot tell them apart (as thermometer codes of laser histograms).
+    rng = np.random.default_rng(4)
+    X = sp.csr_matrix((rng.random((400, 300)) < 0.5).astype(float))
+    monkeypatch.setattr(base, "TRUNCATE_AUTO_COMPONENTS", 400)
+    with caplog.at_level("WARNING", logger="bmmplace.model.base"):
+        m = fit(X, e_step="auto", candidates=4, postings=4)
+    assert m.search_recall_ < base.SEARCH_RECALL_MIN
+    assert not m.truncated_search()
+    assert "eq. 4 visits every (view, component) pair instead" in caplog.text
+    exact = fit(X, e_step="exact")
+    np.testing.assert_allclose(m.predict_proba_sparse(X).toarray(), exact.predict_proba_sparse(X).toarray(), atol=1e-6)
+    with pytest.warns(UserWarning, match="raise model.candidates and model.postings"):
+        forced = fit(X, e_step="truncated", candidates=4, postings=4)
+    assert forced.truncated_search()
 
 
 def test_eq4_by_the_search_equals_the_dense_eq4_on_its_places():

@@ -103,6 +103,13 @@ E_STEP = ("auto", "exact", "truncated")
 # e_step auto: the truncated E-step (``truncated``) from this many components on, where the
 # exact one's pairs sharing a stored bit grow quadratically (scripts/bench_scale.py).
 TRUNCATE_AUTO_COMPONENTS = 20_000
+# The capped index must find the best component of this share of the reference views (checked
+# at the end of the fit, ``search_recall_``) for e_step auto to search by it in predictions;
+# bits shared by most places (e.g. dense thermometer codes) defeat it, and eq. 4 then visits
+# every pair.
+SEARCH_RECALL_MIN = 0.95
+# Reference views the check scores exactly (evenly spaced).
+SEARCH_CHECK_VIEWS = 512
 
 # With a sparse Θ the E-step gathers from a dense D (N × M, materialised from the sparse
 # operands each iteration: one broadcast write and one scatter) while N·M is at most this; beyond
@@ -1094,6 +1101,9 @@ class MixtureBase:
             self.__dict__.pop(stale, None)
         self._set_components(best["params"], dt)
         self._ops = None
+        self.search_recall_ = float("nan")
+        if sparse and (self.e_step == "truncated" or (self.e_step == "auto" and M >= TRUNCATE_AUTO_COMPONENTS)):
+            self.search_recall_ = self._search_check(X)
         if not self.converged_:
             last = abs(np.diff(self.lower_bounds_[-2:])).max() if len(self.lower_bounds_) > 1 else float("nan")
             warnings.warn(
@@ -1442,13 +1452,47 @@ class MixtureBase:
         return np.exp(L)
 
     def truncated_search(self) -> bool:
-        """Whether predictions search candidate components (``e_step`` truncated, or auto with
-        at least ``TRUNCATE_AUTO_COMPONENTS`` components) rather than visit every pair."""
+        """Whether predictions search candidate components rather than visit every pair:
+        ``e_step`` truncated, or auto with at least ``TRUNCATE_AUTO_COMPONENTS`` components
+        where the fit's check found the index reliable (``search_recall_``)."""
         self._check_fitted()
         if self.sparse_theta_ is None:
             return False
         e = getattr(self, "e_step", "auto")
-        return e == "truncated" or (e == "auto" and self.weights_.size >= TRUNCATE_AUTO_COMPONENTS)
+        if e == "truncated":
+            return True
+        recall = getattr(self, "search_recall_", float("nan"))
+        return e == "auto" and self.weights_.size >= TRUNCATE_AUTO_COMPONENTS and recall >= SEARCH_RECALL_MIN
+
+    def _search_check(self, X) -> float:
+        """The share of (evenly spaced) reference views whose best component under the exact
+        eq. 1 is among the candidates the capped index finds for them (their own start
+        component not added): how far the truncated search can be trusted on this data."""
+        n = X.shape[0]
+        idx = np.unique(np.linspace(0, n - 1, min(n, SEARCH_CHECK_VIEWS)).astype(np.int64))
+        Xs = as_binary_csr(X[idx], n_features=self.n_features_in_)
+        D, off, index, _ = self._search_ops(None)
+        nk = np.asarray((Xs @ block_onehot(self.block_of_feature_, self.block_labels_.size)).toarray(), np.float64)
+        R, _ = sparse_e_step_block(Xs, nk, D, off)
+        best = np.asarray(R.argmax(axis=1)).ravel()
+        K = candidate_sets(Xs, nk, D, off, index, int(self.candidates))
+        hit = np.array([best[i] in K.indices[K.indptr[i] : K.indptr[i + 1]] for i in range(idx.size)])
+        recall = float(hit.mean()) if hit.size else float("nan")
+        msg = (
+            f"the capped candidate search finds the best component of {recall:.1%} of {idx.size} reference views "
+            f"(model.candidates {self.candidates}, model.postings {self.postings})"
+        )
+        if recall >= SEARCH_RECALL_MIN:
+            log.info(msg)
+        elif self.e_step == "truncated":
+            warnings.warn(
+                f"{msg}: below {SEARCH_RECALL_MIN:.0%}, so eq. 4 will miss places; raise model.candidates and "
+                "model.postings, or set model.e_step to auto (bits most places share defeat the index)",
+                stacklevel=3,
+            )
+        else:
+            log.warning("%s: eq. 4 visits every (view, component) pair instead (slower, exact)", msg)
+        return recall
 
     def _search_ops(self, block_weights):
         """(SparseOperands, offset, capped index, TruncatedOperands) for the candidate search,
@@ -1576,6 +1620,7 @@ class MixtureBase:
             "resp_truncate": np.float64(self.resp_truncate),
             # The search of predictions (``truncated_search``): kept so eq. 4 searches as the fit did.
             "e_step": np.str_(self.e_step),
+            "search_recall": np.float64(getattr(self, "search_recall_", float("nan"))),
             "candidates": np.int64(self.candidates),
             "postings": np.int64(self.postings),
         }
@@ -1661,6 +1706,7 @@ class MixtureBase:
         m.n_views_ = int(s("n_views"))
         m.per_view_ = bool(s("per_view"))
         m.n_components = "views" if m.per_view_ else int(m.weights_.size)
+        m.search_recall_ = float(s("search_recall")) if "search_recall" in g else float("nan")
         if m.block_of_feature_.size != m.n_features_in_ or m.counts_.shape != m.weights_.shape:
             raise DataError(
                 "model arrays disagree: theta, block_of_feature, weights and counts do not fit together",

@@ -62,12 +62,19 @@ def _mix(z: np.ndarray) -> np.ndarray:
 
 
 def capped_index(dD: sp.csr_matrix, postings: int) -> sp.csr_matrix:
-    """Features × M CSR holding, for each feature, its ``postings`` largest positive ΔD entries
-    (ties broken by a hash of (feature, component)); the values are those ΔD."""
+    """Features × M CSR holding, for each feature, its ``postings`` largest positive impacts
+    (ties broken by a hash of (feature, component)).
+
+    The impact of feature d for component j is ΔD_dj · log(M / df_d), df_d the components
+    that store d: a bit that every place shows adds the same to every score and so says
+    nothing about which place it is (the idf of Sparck Jones, as FAB-MAP's and DBoW's
+    inverted files weight their words)."""
     F, M = dD.shape
-    rows = np.repeat(np.arange(F, dtype=np.int64), np.diff(dD.indptr))
-    pos = dD.data > 0
-    rows, cols, vals = rows[pos], dD.indices[pos].astype(np.int64), dD.data[pos]
+    df = np.diff(dD.indptr)
+    rows = np.repeat(np.arange(F, dtype=np.int64), df)
+    vals = dD.data * np.log(M / np.maximum(df, 1))[rows]
+    pos = vals > 0
+    rows, cols, vals = rows[pos], dD.indices[pos].astype(np.int64), vals[pos]
     counts = np.bincount(rows, minlength=F)
     if counts.size and counts.max() > postings:
         tie = _mix(rows.astype(np.uint64) << np.uint64(32) | cols.astype(np.uint64))
