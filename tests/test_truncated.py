@@ -121,7 +121,7 @@ def test_e_step_auto_engages_from_many_components(monkeypatch):
     assert BernoulliMixture.from_arrays(m.to_arrays()).search_recall_ == m.search_recall_
 
 
-def test_dense_codes_defeat_the_index_and_auto_falls_back_to_every_pair(monkeypatch, caplog):
+def test_dense_codes_defeat_the_index_and_take_the_low_rank_search(monkeypatch, caplog):
     from bmmplace.model import base
 
     # Half the bits of every view set at random: each bit is shared by half the places, so
@@ -129,16 +129,30 @@ def test_dense_codes_defeat_the_index_and_auto_falls_back_to_every_pair(monkeypa
     rng = np.random.default_rng(4)
     X = sp.csr_matrix((rng.random((400, 300)) < 0.5).astype(float))
     monkeypatch.setattr(base, "TRUNCATE_AUTO_COMPONENTS", 400)
+    with caplog.at_level("INFO", logger="bmmplace.model.base"):
+        m = fit(X, e_step="auto", candidates=4, postings=4)
+    assert "the index candidate search finds the best component of" in caplog.text
+    assert m.search_kind_ == "low-rank" and m.search_recall_ >= base.SEARCH_RECALL_MIN
+    assert m.truncated_search()
+    exact = fit(X, e_step="exact")
+    Zt, Ze = m.predict_proba_sparse(X), exact.predict_proba_sparse(X)
+    agree = np.asarray(Zt.argmax(axis=1)).ravel() == np.asarray(Ze.argmax(axis=1)).ravel()
+    assert agree.mean() > 0.99
+    Q = X[rng.integers(400, size=50)]
+    out = match_views_sparse(m, Zt, Q, {"prior": "uniform"})
+    want = match_views(exact, Ze, Q, {"prior": "uniform"})
+    assert np.mean(out["best_place"] == want["best_place"]) > 0.95
+    # Where neither search is good enough, auto visits every pair and a forced search warns.
+    monkeypatch.setattr(base, "SEARCH_RECALL_MIN", 1.01)
     with caplog.at_level("WARNING", logger="bmmplace.model.base"):
         m = fit(X, e_step="auto", candidates=4, postings=4)
-    assert m.search_recall_ < base.SEARCH_RECALL_MIN
-    assert not m.truncated_search()
+    assert m.search_kind_ == "exact" and not m.truncated_search()
     assert "eq. 4 visits every (view, component) pair instead" in caplog.text
-    exact = fit(X, e_step="exact")
-    np.testing.assert_allclose(m.predict_proba_sparse(X).toarray(), exact.predict_proba_sparse(X).toarray(), atol=1e-6)
-    with pytest.warns(UserWarning, match="raise model.candidates and model.postings"):
+    with pytest.warns(UserWarning, match="raise model.candidates"):
         forced = fit(X, e_step="truncated", candidates=4, postings=4)
-    assert forced.truncated_search()
+    assert forced.truncated_search() and forced.search_kind_ == "low-rank"
+    back = BernoulliMixture.from_arrays(forced.to_arrays())
+    assert back.search_kind_ == "low-rank"
 
 
 def test_eq4_by_the_search_equals_the_dense_eq4_on_its_places():

@@ -55,6 +55,7 @@ import scipy.sparse as sp
 from bmmplace.config import Config
 from bmmplace.errors import ConfigError, DataError, NotFittedError
 from bmmplace.model.truncated import (
+    LowRankSearch,
     TruncatedOperands,
     candidate_sets,
     capped_index,
@@ -103,13 +104,15 @@ E_STEP = ("auto", "exact", "truncated")
 # e_step auto: the truncated E-step (``truncated``) from this many components on, where the
 # exact one's pairs sharing a stored bit grow quadratically (scripts/bench_scale.py).
 TRUNCATE_AUTO_COMPONENTS = 20_000
-# The capped index must find the best component of this share of the reference views (checked
-# at the end of the fit, ``search_recall_``) for e_step auto to search by it in predictions;
-# bits shared by most places (e.g. dense thermometer codes) defeat it, and eq. 4 then visits
-# every pair.
+# The candidate search must find the best component of this share of the reference views
+# (checked at the end of the fit, ``search_recall_``) for e_step auto to search by it in
+# predictions: the capped index first; bits most places share (dense thermometer codes) defeat
+# it, and then the low-rank search; failing both, eq. 4 visits every pair.
 SEARCH_RECALL_MIN = 0.95
-# Reference views the check scores exactly (evenly spaced).
+# Reference views the check scores exactly (evenly spaced), each with this share of its bits
+# dropped at random, as a working view misses some.
 SEARCH_CHECK_VIEWS = 512
+SEARCH_CHECK_MISS = 0.3
 
 # With a sparse Θ the E-step gathers from a dense D (N × M, materialised from the sparse
 # operands each iteration: one broadcast write and one scatter) while N·M is at most this; beyond
@@ -1102,8 +1105,9 @@ class MixtureBase:
         self._set_components(best["params"], dt)
         self._ops = None
         self.search_recall_ = float("nan")
+        self.search_kind_ = "exact"
         if sparse and (self.e_step == "truncated" or (self.e_step == "auto" and M >= TRUNCATE_AUTO_COMPONENTS)):
-            self.search_recall_ = self._search_check(X)
+            self.search_kind_, self.search_recall_ = self._search_check(X)
         if not self.converged_:
             last = abs(np.diff(self.lower_bounds_[-2:])).max() if len(self.lower_bounds_) > 1 else float("nan")
             warnings.warn(
@@ -1454,56 +1458,82 @@ class MixtureBase:
     def truncated_search(self) -> bool:
         """Whether predictions search candidate components rather than visit every pair:
         ``e_step`` truncated, or auto with at least ``TRUNCATE_AUTO_COMPONENTS`` components
-        where the fit's check found the index reliable (``search_recall_``)."""
+        where the fit's check found a reliable search (``search_kind_``, ``search_recall_``)."""
         self._check_fitted()
         if self.sparse_theta_ is None:
             return False
         e = getattr(self, "e_step", "auto")
         if e == "truncated":
             return True
-        recall = getattr(self, "search_recall_", float("nan"))
-        return e == "auto" and self.weights_.size >= TRUNCATE_AUTO_COMPONENTS and recall >= SEARCH_RECALL_MIN
+        kind = getattr(self, "search_kind_", "exact")
+        return e == "auto" and self.weights_.size >= TRUNCATE_AUTO_COMPONENTS and kind != "exact"
 
-    def _search_check(self, X) -> float:
-        """The share of (evenly spaced) reference views whose best component under the exact
-        eq. 1 is among the candidates the capped index finds for them (their own start
-        component not added): how far the truncated search can be trusted on this data."""
+    def _search_check(self, X) -> tuple[str, float]:
+        """(search, recall): the share of (evenly spaced) reference views, a share of their bits
+        dropped, whose best component under the exact eq. 1 is among the candidates a search
+        finds for them, for the capped index and, where that falls short of
+        ``SEARCH_RECALL_MIN``, the low-rank search; the first that reaches it is chosen, else
+        ``exact`` (e_step auto) or the better one with a warning (e_step truncated)."""
         n = X.shape[0]
         idx = np.unique(np.linspace(0, n - 1, min(n, SEARCH_CHECK_VIEWS)).astype(np.int64))
-        Xs = as_binary_csr(X[idx], n_features=self.n_features_in_)
-        D, off, index, _ = self._search_ops(None)
+        Xs = as_binary_csr(X[idx], n_features=self.n_features_in_).copy()
+        # Re-observations rather than the views themselves, whose own component is too easy
+        # to find: each bit kept with probability 1 − SEARCH_CHECK_MISS (a fixed seed).
+        keep = np.random.default_rng(0).random(Xs.nnz) >= SEARCH_CHECK_MISS
+        Xs.data = keep.astype(Xs.data.dtype)
+        Xs.eliminate_zeros()
         nk = np.asarray((Xs @ block_onehot(self.block_of_feature_, self.block_labels_.size)).toarray(), np.float64)
-        R, _ = sparse_e_step_block(Xs, nk, D, off)
-        best = np.asarray(R.argmax(axis=1)).ravel()
-        K = candidate_sets(Xs, nk, D, off, index, int(self.candidates))
-        hit = np.array([best[i] in K.indices[K.indptr[i] : K.indptr[i + 1]] for i in range(idx.size)])
-        recall = float(hit.mean()) if hit.size else float("nan")
-        msg = (
-            f"the capped candidate search finds the best component of {recall:.1%} of {idx.size} reference views "
-            f"(model.candidates {self.candidates}, model.postings {self.postings})"
-        )
-        if recall >= SEARCH_RECALL_MIN:
-            log.info(msg)
-        elif self.e_step == "truncated":
-            warnings.warn(
-                f"{msg}: below {SEARCH_RECALL_MIN:.0%}, so eq. 4 will miss places; raise model.candidates and "
-                "model.postings, or set model.e_step to auto (bits most places share defeat the index)",
-                stacklevel=3,
+        tried = {}
+        best = None
+        for kind in ("index", "low-rank"):
+            self.search_kind_ = kind
+            D, off, search, _ = self._search_ops(None)
+            if best is None:
+                R, _ = sparse_e_step_block(Xs, nk, D, off)
+                best = np.asarray(R.argmax(axis=1)).ravel()
+            K = candidate_sets(Xs, nk, D, off, search, int(self.candidates))
+            hit = np.array([best[i] in K.indices[K.indptr[i] : K.indptr[i + 1]] for i in range(idx.size)])
+            tried[kind] = float(hit.mean()) if hit.size else 0.0
+            log.info(
+                "the %s candidate search finds the best component of %.1f%% of %d reference views",
+                kind,
+                100 * tried[kind],
+                idx.size,
             )
-        else:
-            log.warning("%s: eq. 4 visits every (view, component) pair instead (slower, exact)", msg)
-        return recall
+            if tried[kind] >= SEARCH_RECALL_MIN:
+                return kind, tried[kind]
+        kind = max(tried, key=tried.get)
+        msg = (
+            f"neither candidate search finds the best component of {SEARCH_RECALL_MIN:.0%} of {idx.size} "
+            f"reference views (capped index {tried['index']:.1%}, low rank {tried['low-rank']:.1%}; "
+            f"model.candidates {self.candidates}, model.postings {self.postings})"
+        )
+        if self.e_step == "truncated":
+            warnings.warn(
+                f"{msg}: eq. 4 will miss places; raise model.candidates, or set model.e_step to auto", stacklevel=3
+            )
+            self.search_kind_ = kind
+            return kind, tried[kind]
+        log.warning("%s: eq. 4 visits every (view, component) pair instead (slower, exact)", msg)
+        self.search_kind_ = "exact"
+        return "exact", tried[kind]
 
     def _search_ops(self, block_weights):
-        """(SparseOperands, offset, capped index, TruncatedOperands) for the candidate search,
-        built once per block weights."""
+        """(SparseOperands, offset, search, TruncatedOperands) for the candidate search —
+        the capped index (CSR) or a ``LowRankSearch``, after ``search_kind_`` — built once
+        per block weights."""
         D, _, off = self._cached_ops(block_weights)
         if not isinstance(D, SparseOperands):
             raise DataError("this model's Θ is dense: it has no candidate search", hint="fit with model.storage sparse")
+        kind = getattr(self, "search_kind_", "index")
         cached = getattr(self, "_search", None)
-        if cached is None or cached[0] is not D:
-            self._search = (D, capped_index(D.dD, int(self.postings)), TruncatedOperands.of(D))
-        return D, off, self._search[1], self._search[2]
+        if cached is None or cached[0] is not D or cached[1] != kind:
+            if kind == "low-rank":
+                search = LowRankSearch.build(D, self.block_of_feature_)
+            else:
+                search = capped_index(D.dD, int(self.postings))
+            self._search = (D, kind, search, TruncatedOperands.of(D))
+        return D, off, self._search[2], self._search[3]
 
     def candidate_log_likelihood(self, X, block_weights=None, *, mixing: bool = True) -> sp.csr_matrix:
         """log α_j + log P(x | Θ_j) of each view on its ``candidates`` components found by the
@@ -1621,6 +1651,7 @@ class MixtureBase:
             # The search of predictions (``truncated_search``): kept so eq. 4 searches as the fit did.
             "e_step": np.str_(self.e_step),
             "search_recall": np.float64(getattr(self, "search_recall_", float("nan"))),
+            "search_kind": np.str_(getattr(self, "search_kind_", "exact")),
             "candidates": np.int64(self.candidates),
             "postings": np.int64(self.postings),
         }
@@ -1707,6 +1738,7 @@ class MixtureBase:
         m.per_view_ = bool(s("per_view"))
         m.n_components = "views" if m.per_view_ else int(m.weights_.size)
         m.search_recall_ = float(s("search_recall")) if "search_recall" in g else float("nan")
+        m.search_kind_ = str(s("search_kind")) if "search_kind" in g else "exact"
         if m.block_of_feature_.size != m.n_features_in_ or m.counts_.shape != m.weights_.shape:
             raise DataError(
                 "model arrays disagree: theta, block_of_feature, weights and counts do not fit together",

@@ -129,7 +129,7 @@ def candidate_sets(Xc, nk, ops, offset, index, k: int, start=None) -> sp.csr_mat
 
 
 def _candidate_rows(Xc, nk, ops, offset, index, k, start):
-    K = top_candidates(Xc, index, k)
+    K = index.top(Xc, offset, k) if isinstance(index, LowRankSearch) else top_candidates(Xc, index, k)
     if start is not None:
         Z0 = sp.csr_matrix(start)
         Z0.eliminate_zeros()
@@ -143,6 +143,67 @@ def _candidate_rows(Xc, nk, ops, offset, index, k, start):
     K.data[:] = 1.0
     K.sort_indices()
     return K
+
+
+# Rank of the low-rank search, and the rows scored at once (rows × M doubles stay ~32 MB).
+LOW_RANK = 64
+LOW_RANK_ROWS = 32
+
+
+@dataclass
+class LowRankSearch:
+    """Candidate search for bits that most places share (dense codes such as the thermometer
+    bits of laser histograms), where a capped inverted index cannot tell places apart.
+
+    eq. 1's log joint is linear in the view, offset_j + x · A_j with A = the per-feature
+    log-odds (background plus ΔD); A − μ1ᵀ (μ its mean over components) is replaced by its
+    best rank-``LOW_RANK`` approximation U S Vᵀ (a randomized SVD, Halko, Martinsson & Tropp
+    2011, built from the sparse operands without forming A), so a view's approximate scores
+    against all M components cost rank × M, and its candidates are the top ones of those.
+    """
+
+    U: np.ndarray  # F × r
+    SVt: np.ndarray  # r × M
+    mu: np.ndarray  # F
+
+    @classmethod
+    def build(cls, ops, ids: np.ndarray, rank: int = LOW_RANK, seed: int = 0) -> LowRankSearch:
+        F, M = ops.dD.shape
+        B = ops.Dbg.shape[1]
+        onehot = sp.csr_matrix((np.ones(F), (np.arange(F), ids)), shape=(F, B))
+        dD = ops.dD.tocsr()
+        mu = np.asarray(dD.sum(axis=1)).ravel() / M + ops.Dbg.mean(axis=0)[ids]
+        DbgT = np.ascontiguousarray(ops.Dbg.T)  # B × M
+
+        def times(W):  # (A − μ1ᵀ) @ W for W (M × k)
+            return dD @ W + (DbgT @ W)[ids] - np.outer(mu, W.sum(axis=0))
+
+        def times_t(Q):  # (A − μ1ᵀ)ᵀ @ Q for Q (F × k)
+            return dD.T @ Q + DbgT.T @ (onehot.T @ Q) - np.outer(np.ones(M), mu @ Q)
+
+        k = min(rank + 10, F, M)
+        W = np.random.default_rng(seed).standard_normal((M, k))
+        Q, _ = np.linalg.qr(times(W))
+        Q, _ = np.linalg.qr(times(times_t(Q)))  # one power iteration: a faster-falling spectrum
+        Bt = times_t(Q)  # M × k: (Qᵀ (A − μ1ᵀ))ᵀ
+        Ub, S, Vt = np.linalg.svd(Bt.T, full_matrices=False)
+        r = min(rank, S.size)
+        return cls(U=Q @ Ub[:, :r], SVt=S[:r, None] * Vt[:r], mu=mu)
+
+    def top(self, Xc: sp.csr_matrix, offset: np.ndarray, k: int) -> sp.csr_matrix:
+        """The ``k`` components of largest approximate log joint for each view (n_c × M pattern)."""
+        n_c, M = Xc.shape[0], self.SVt.shape[1]
+        k = min(k, M)
+        XU = np.asarray(Xc @ self.U)
+        xm = np.asarray(Xc @ self.mu).ravel()
+        cols = np.empty((n_c, k), np.int64)
+        for s in range(0, n_c, LOW_RANK_ROWS):
+            L = XU[s : s + LOW_RANK_ROWS] @ self.SVt
+            L += offset
+            L += xm[s : s + LOW_RANK_ROWS, None]
+            cols[s : s + LOW_RANK_ROWS] = np.argpartition(-L, k - 1, axis=1)[:, :k]
+        rows = np.repeat(np.arange(n_c), k)
+        return sp.csr_matrix((np.ones(rows.size), (rows, cols.ravel())), shape=(n_c, M))
 
 
 def pair_sums(Xc: sp.csr_matrix, dDT: sp.csr_matrix, pr: np.ndarray, pc: np.ndarray) -> np.ndarray:
