@@ -106,7 +106,12 @@ def child(n: int, storage: str, nq: int, iters: int, e_step: str = "auto") -> di
 
     st = m.sparse_theta_
     dense_d = st is None or n * X.shape[1] <= base.GATHER_DENSE_ELEMS
-    path = "sparse Θ, truncated" if search else ("sparse Θ, dense D" if dense_d else "sparse Θ, pairs")
+    kind = getattr(m, "search_kind_", "exact")
+    path = (
+        f"sparse Θ, truncated, {kind} search {m.search_recall_:.3f}"
+        if search
+        else ("sparse Θ, dense D" if dense_d else "sparse Θ, pairs")
+    )
     return {
         "n": n,
         "storage": path if st is not None else "dense",
