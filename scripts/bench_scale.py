@@ -10,14 +10,18 @@ matching queries per second.  The ratios against the 8,000-view row are the targ
   * time per iteration and peak RSS at 64,000 views ≤ 10× those at 8,000 (linear is 8×);
   * 128,000 views in ≤ 8 GiB; matching ≥ 2,000 queries/s against 128,000 places.
 
-    .venv/bin/python scripts/bench_scale.py               # N = 1,000 … 128,000
+    .venv/bin/python scripts/bench_scale.py --e-step truncated   # the truncated E-step at every size
+    .venv/bin/python scripts/bench_scale.py               # N = 1,000 … 128,000 (e_step auto)
     .venv/bin/python scripts/bench_scale.py --quick       # N ≤ 8,000
     .venv/bin/python scripts/bench_scale.py --max-n 32000
     .venv/bin/python scripts/bench_scale.py --storage dense --max-n 8000   # the dense Θ, for reference
     .venv/bin/python scripts/bench_scale.py --probe 64000,128000   # one E-step pass, extrapolated
     .venv/bin/python scripts/bench_scale.py --dask 16000     # LocalCluster (2 workers) against local
 
-``--probe`` sizes are too slow to fit here: with a fixed vocabulary the (view, component) pairs
+With ``e_step auto`` (the default) fits of 20,000 components and more take the truncated E-step
+(``bmmplace.model.truncated``) and match by its candidate search; ``--e-step truncated`` takes it
+at every size, so the 64k / 8k ratio compares one algorithm.  ``--probe`` measures the exact
+E-step, whose sizes are too slow to fit here: with a fixed vocabulary the (view, component) pairs
 that share a stored bit grow as Σ_d df_d² ≥ (n·bits)²/N_features, i.e. quadratically.  A probe
 builds the model of the first M-step (the ``views`` start), times the E-step of eq. 3 on a
 sample of views and one batch of matching, and extrapolates the E-step to all n views; it
