@@ -98,6 +98,10 @@ STORAGE = ("auto", "dense", "sparse")
 # it, from the pairs (view, component) that share a stored bit (``sparse_e_step_block``).
 GATHER_DENSE_ELEMS = 100_000_000
 
+# The E-step's gather runs feature-major while a chunk's log joint (views × M) is at most this
+# many bytes (``gather_by_feature``): about the last-level cache of the machines measured.
+GATHER_BY_FEATURE_BYTES = 32 << 20
+
 
 class ConvergenceWarning(UserWarning):
     """The best start stopped at ``max_iter`` before the lower bound settled within ``tol``."""
@@ -284,18 +288,40 @@ def loglik_operands(
 # --------------------------------------------------------------------------------------------
 
 
-def e_step_block(Xc: sp.csr_matrix, D: np.ndarray, offset: np.ndarray, want_resp: bool = True, nk=None, DbgT=None):
+def gather_by_feature(n_views: int, n_features: int, M: int, itemsize: int) -> bool:
+    """Whether the E-step's gather X @ D runs feature by feature (over Xᵀ's rows) rather than
+    view by view.  The two add each view's terms in the same order (features ascending), so
+    they give the same bits; only the memory traffic differs.  View by view reads a row of D
+    per set bit from all of D; feature by feature reads D once, in order, and adds each row
+    into the rows of L (views × M) that have the bit: faster while L is the smaller and stays
+    in the last-level cache (measured on 2,000 × 20,000 bits, M = 200: 3.5x in float64, 3x
+    in float32 at 10,000 × 50,000, M = 500; slower than view by view when views outnumber
+    features, e.g. 968 views × 700 features)."""
+    return n_views < n_features and n_views * M * itemsize <= GATHER_BY_FEATURE_BYTES
+
+
+def e_step_block(
+    Xc: sp.csr_matrix, D: np.ndarray, offset: np.ndarray, want_resp: bool = True, nk=None, DbgT=None, XTc=None
+):
     """E-step of eq. 3 on a block of views.
 
     Returns ``(resp, log_norm)``: responsibilities Z (n_c × M) and log Σ_j α_j P(x|Θ_j) per
     view (float64).  ``offset`` is c + log α (M,).  With ``want_resp=False`` returns
-    ``(L, None)``, the log joint per component, instead.
+    ``(L, None)``, the log joint per component, instead.  ``XTc``: the block's transpose as
+    CSR (optional), for the feature-major gather (``gather_by_feature``).
 
-    The views are gathered and normalised a few hundred rows at a time, so each row block
-    of L is still in cache when it is exponentiated.
+    The views are normalised a few hundred rows at a time, so each row block of L is still
+    in cache when it is exponentiated (and, view-major, gathered just before).
     """
     n_c, M = Xc.shape[0], D.shape[1]
-    out = np.empty((n_c, M), dtype=np.result_type(D.dtype, np.float32))
+    dt = np.result_type(D.dtype, np.float32)
+    by_feature = XTc is not None and gather_by_feature(n_c, D.shape[0], M, dt.itemsize)
+    if by_feature:
+        out = XTc.T @ D  # the sparse gather, feature-major: the cost of an iteration
+        if out.dtype != dt:
+            out = out.astype(dt)
+    else:
+        out = np.empty((n_c, M), dtype=dt)
     off = offset.astype(out.dtype)
     log_norm = None if not want_resp else np.empty(n_c)
     step = max(16, BLOCK_ELEMS * 4 // max(M, 1))
@@ -305,7 +331,8 @@ def e_step_block(Xc: sp.csr_matrix, D: np.ndarray, offset: np.ndarray, want_resp
     for s in range(0, n_c, step):
         e = min(s + step, n_c)
         L = out[s:e]
-        L[...] = Xc[s:e] @ D  # sparse gather: the cost of an iteration
+        if not by_feature:
+            L[...] = Xc[s:e] @ D  # sparse gather, view-major
         if nk is None:
             L += off
         else:  # a sparse Θ's background, bits per block × its D (rank B), summed in double
@@ -578,7 +605,7 @@ def sparse_chunk_job(Xc, XTc, nk, ops, offset, truncate):
 
 def dense_chunk_job(Xc, XTc, nk, ops, offset, truncate):
     """The dense path's chunk job (``e_step_block`` + ``stats_block``), for the same map-reduce."""
-    R, ln = e_step_block(Xc, ops, offset)
+    R, ln = e_step_block(Xc, ops, offset, XTc=XTc)
     Nk, S = stats_block(XTc, R, truncate)
     return float(ln.sum()), Nk, S
 

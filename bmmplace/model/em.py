@@ -73,11 +73,72 @@ class EMRowConstants:
     invden: np.ndarray  # 1 / (N_j + a + b + s − 2) (M,)
 
 
+# Entries multiplied together before one logarithm (``_sum_log``): a logarithm costs ~10 times
+# a product (glibc's, in double), and the factors here are at least ~THETA_EPS (θ, 1 − θ, their
+# product, or 1 − p ≥ fn + THETA_EPS·(1 − fp − fn)), so 16 of them stay far above double
+# precision's underflow (1e-308) and 4 above single precision's (1e-38).  The products' rounding
+# (group − 1 of them) is that of the logarithms they replace.
+LOG_GROUP = {np.dtype(np.float64): 16, np.dtype(np.float32): 4}
+
+
+def _sum_log(a: np.ndarray, axis: int, group: int) -> np.ndarray:
+    """Σ log a along ``axis`` (0: one value per column, 1: one per row; float64), with one
+    logarithm for every ``group`` (a power of two) entries: the first half of the rows (or
+    columns) is multiplied by the second, and so on, before the logarithm.  ``a`` (k × M,
+    entries in (0, 1]) is overwritten."""
+    out = np.zeros(a.shape[1 - axis])
+
+    def part(lo, hi):
+        return a[lo:hi] if axis == 0 else a[:, lo:hi]
+
+    def add_log(x):
+        nonlocal out
+        out += np.log(x, out=x).sum(axis=axis, dtype=np.float64)
+
+    n = a.shape[axis]
+    while group > 1 and n > 1:
+        h = n // 2
+        if n % 2:  # the odd one out is a product of as many entries as the others: log it now
+            add_log(part(n - 1, n))
+        top = part(0, h)
+        top *= part(h, 2 * h)
+        n, group = h, group // 2
+    if n:
+        add_log(part(0, n))
+    return out
+
+
+def _weighted_sum_log(a: np.ndarray, wt: np.ndarray, group: int) -> float:
+    """Σ_d wt_d Σ_j log a_dj (``a`` is overwritten).  Rows of one weight (the usual case: one
+    prior, one weight a block) are multiplied together down the rows, whose slices are
+    contiguous; otherwise each row's columns are."""
+    if wt.size and np.all(wt == wt[0]):
+        return float(wt[0] * _sum_log(a, 0, group).sum())
+    return float(_sum_log(a, 1, group) @ wt)
+
+
+def _dense_rows(S: sp.csr_matrix, r: int, e: int, out: np.ndarray) -> np.ndarray:
+    """Rows r:e of the CSR ``S``, dense, written into ``out`` (e − r × M): the block is built
+    from S's arrays directly, which costs a third of scipy's row slicing with its checks."""
+    lo, hi = S.indptr[r], S.indptr[e]
+    blk = sp.csr_matrix((S.data[lo:hi], S.indices[lo:hi], S.indptr[r : e + 1] - lo), shape=out.shape)
+    if blk.dtype != out.dtype:
+        out[...] = blk.toarray()
+        return out
+    return blk.toarray(out=out)
+
+
 def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
     """Rows lo:hi of the fused EM pass (see ``EMMixture._step``).
 
     Writes the new Θ rows into ``th_out`` and their D rows into ``D_out``; returns this
     range's share of c_j = Σ_d w_d log(1 − p_dj) (float64, M) and of the log prior.
+
+    Per entry this takes one logarithm (D = w·log(p / (1 − p))) and a small share of one for
+    each of c and the log prior (``_sum_log``, ``LOG_GROUP``), where log p, log1p(−p) and
+    log θ(1 − θ) took three.  c is summed from 1 − p in double whatever Θ's dtype: in
+    single precision 1 − p would be rounded by up to 3·10⁻⁸, and every feature a component
+    never saw shares one p, so those roundings would add up in c_j instead of cancelling.
     """
     M = th_out.shape[1]
     step = max(1, BLOCK_ELEMS // max(M, 1))
@@ -85,17 +146,29 @@ def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
     extra = 0.0
     sparse_S = sp.issparse(S)
     Nk, invden = co.Nk[None, :], co.invden[None, :]
+    # Scratch rows reused by every row block of the range (no allocation inside the loop).
+    rows = min(step, max(hi - lo, 0))
+    buf_p = np.empty((rows, M), th_out.dtype)
+    buf_q = np.empty((rows, M), th_out.dtype)
+    buf_64 = buf_q if th_out.dtype == np.float64 else np.empty((rows, M), np.float64)
+    buf_s = np.empty((rows, M), th_out.dtype) if sparse_S and co.noisy and th_prev is not None else None
+    group = LOG_GROUP[th_out.dtype]
+    # c's factors 1 − p are at least fn + THETA_EPS·keep (halved for rounding): 16 of them
+    # multiplied stay normal in double unless the channel is extreme (fp near 1).
+    q_min = 0.5 * float(np.min(co.fn + THETA_EPS * co.keep, initial=1.0))
+    group_c = LOG_GROUP[np.dtype(np.float64)] if q_min ** LOG_GROUP[np.dtype(np.float64)] > 1e-300 else 1
     for r in range(lo, hi, step):
         e = min(r + step, hi)
-        Sb = S[r:e].toarray() if sparse_S else S[r:e]
+        k = e - r
         th = th_out[r:e]
         if co.noisy and th_prev is not None:
             # Channel step (open problem 1): T = r0·N_j + (r1 − r0)·S.
+            Sb = _dense_rows(S, r, e, buf_s[:k]) if sparse_S else S[r:e]
             old = th_prev[r:e]
             fnb = co.fn[r:e, None]
-            p1 = old * co.keep[r:e, None]
+            p1 = np.multiply(old, co.keep[r:e, None], out=buf_p[:k])
             p1 += co.fp[r:e, None]  # p = P(x=1 | θ)
-            r1 = old * co.one_m_fn[r:e, None]
+            r1 = np.multiply(old, co.one_m_fn[r:e, None], out=buf_q[:k])
             r1 /= p1  # r1 = P(t=1 | x=1)
             np.subtract(1, p1, out=p1)
             r0 = np.multiply(old, fnb, out=th)
@@ -104,39 +177,46 @@ def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
             r1 *= Sb
             r0 *= Nk
             r0 += r1
+        elif sparse_S:
+            _dense_rows(S, r, e, th)
         else:
-            th[...] = Sb
+            th[...] = S[r:e]
         th += co.am1[r:e, None]
         th *= invden
         np.clip(th, THETA_EPS, 1 - THETA_EPS, out=th)
         # Operands of the next E-step (base.loglik_operands) and the MAP objective's log prior.
         if co.noisy:
-            p = th * co.keep[r:e, None]
+            p = np.multiply(th, co.keep[r:e, None], out=buf_p[:k])
             p += co.fp[r:e, None]
         else:
-            p = th.copy()
-        q = np.negative(p)
-        np.log1p(q, out=q)
+            p = th
+        q = np.subtract(1, p, out=buf_q[:k])  # 1 − p
         Db = D_out[r:e]
-        np.log(p, out=Db)
-        Db -= q
+        np.divide(p, q, out=Db)
+        np.log(Db, out=Db)
+        q64 = q if q.dtype == np.float64 else np.subtract(1, p, out=buf_64[:k], dtype=np.float64)
         if co.unit_w:
-            c += q.sum(axis=0, dtype=np.float64)
+            c += _sum_log(q64, 0, group_c)
         else:
             Db *= co.w[r:e, None]
-            c += co.w64[r:e] @ q.astype(np.float64)
+            c += co.w64[r:e] @ np.log(q64, out=q64)
+        pa, pb = co.pa[r:e], co.pb[r:e]
         if co.symmetric:
-            # One logarithm: (a−1)·[log θ + log(1−θ)] = (a−1)·log(θ(1−θ)).
-            t = np.subtract(1, th, out=p)
+            # (a−1)·[log θ + log(1−θ)] = (a−1)·log(θ(1−θ)).
+            t = np.subtract(1, th, out=buf_q[:k])
             t *= th
-            np.log(t, out=t)
-            extra += float(t.sum(axis=1, dtype=np.float64) @ co.pa[r:e])
+            extra += _weighted_sum_log(t, pa, group)
         else:
-            lt = np.log(th, out=p)
-            extra += float(lt.sum(axis=1, dtype=np.float64) @ co.pa[r:e])
-            np.negative(th, out=lt)
-            np.log1p(lt, out=lt)
-            extra += float(lt.sum(axis=1, dtype=np.float64) @ co.pb[r:e])
+            lt = buf_q[:k]
+            lt[...] = th
+            extra += _weighted_sum_log(lt, pa, group)
+            if th.dtype == np.float64:
+                lt = np.subtract(1, th, out=lt)
+                extra += _weighted_sum_log(lt, pb, group)
+            else:  # 1 − θ in single precision would round away a small θ: log1p of each entry
+                np.negative(th, out=lt)
+                np.log1p(lt, out=lt)
+                extra += float(lt.sum(axis=1, dtype=np.float64) @ pb)
     return c, extra
 
 
