@@ -19,10 +19,11 @@ from bmmplace.model.base import (
     MixtureBase,
     e_step_block,
     estimate_noise,
+    gather_by_feature,
     loglik_operands,
     stats_block,
 )
-from bmmplace.model.em import EMMixture
+from bmmplace.model.em import EMMixture, EMRowConstants, em_rows
 from bmmplace.model.vb import VBMixture
 
 MODEL_DIR = Path(__file__).resolve().parents[1] / "bmmplace" / "model"
@@ -531,6 +532,122 @@ def test_one_em_arithmetic_path_in_the_package():
     src = "".join((MODEL_DIR / f"{m}.py").read_text() for m in MODULES)
     for gone in ("_theta_from_T", "_em_fused_step", "def _m_step", "def extend", 'co["'):
         assert gone not in src, gone
+
+
+def test_feature_major_gather_gives_the_bits_of_the_view_major_one():
+    # The E-step gathers X @ D through Xᵀ (feature by feature) when the chunk is small; both
+    # orders add each view's terms by ascending feature, so Z and the log norms are identical.
+    rng = np.random.default_rng(4)
+    X = sp.random(60, 500, density=0.05, format="csr", random_state=5)
+    X.data[:] = 1
+    assert gather_by_feature(60, 500, 7, 8) and not gather_by_feature(500, 60, 7, 8)
+    for dt in (np.float64, np.float32):
+        Xc = X.astype(dt)
+        XT = Xc.T.tocsr()
+        D = rng.normal(size=(500, 7)).astype(dt)
+        off = rng.normal(size=7)
+        R1, ln1 = e_step_block(Xc, D, off)
+        R2, ln2 = e_step_block(Xc, D, off, XTc=XT)
+        assert R2.dtype == dt
+        np.testing.assert_array_equal(R1, R2)
+        np.testing.assert_array_equal(ln1, ln2)
+        L1, _ = e_step_block(Xc, D, off, want_resp=False)
+        L2, _ = e_step_block(Xc, D, off, want_resp=False, XTc=XT)
+        np.testing.assert_array_equal(L1, L2)
+        tol = dict(rtol=1e-5, atol=1e-5) if dt == np.float32 else dict(rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(L1, Xc.toarray().astype(np.float64) @ D.astype(np.float64) + off, **tol)
+
+
+def _row_constants(dt, fp, fn, a, b, w, Nk, noisy):
+    den = Nk + a[0] + b[0] - 2
+    return EMRowConstants(
+        noisy=noisy,
+        unit_w=bool(np.all(w == 1.0)),
+        symmetric=bool(np.array_equal(a, b)),
+        fp=fp.astype(dt),
+        fn=fn.astype(dt),
+        keep=(1 - fp - fn).astype(dt),
+        one_m_fn=(1 - fn).astype(dt),
+        am1=(a - 1).astype(dt),
+        w=w.astype(dt),
+        w64=w,
+        pa=(a - 1) * w,
+        pb=(b - 1) * w,
+        Nk=Nk.astype(dt),
+        invden=(1 / den).astype(dt),
+    )
+
+
+@pytest.mark.parametrize("dt", [np.float64, np.float32])
+@pytest.mark.parametrize("case", ["channel, asymmetric prior, block weights", "no channel, symmetric prior"])
+def test_em_rows_matches_the_plain_m_step_and_operands(monkeypatch, dt, case):
+    # Small cache blocks, so em_rows runs over several row blocks and a partial last one, with
+    # row and column counts that are no multiple of its grouped products (one log per group).
+    import bmmplace.model.em as em
+
+    monkeypatch.setattr(em, "BLOCK_ELEMS", 70)
+    rng = np.random.default_rng(7)
+    N, M = 53, 7
+    blocks = rng.integers(2, size=N)
+    if case.startswith("channel"):
+        fp, fn = np.where(blocks, 0.01, 0.002), np.where(blocks, 0.3, 0.55)
+        a, b, w = np.full(N, 1.5), np.full(N, 1.2), np.where(blocks, 0.7, 1.9)
+        noisy = True
+    else:
+        fp, fn, a, b, w = np.zeros(N), np.zeros(N), np.full(N, 1.01), np.full(N, 1.01), np.ones(N)
+        noisy = False
+    Nk = rng.uniform(0.5, 20, M)
+    S = np.where(rng.random((N, M)) < 0.3, rng.uniform(0, 1, (N, M)) * Nk, 0.0)
+    old = rng.uniform(1e-6, 1 - 1e-6, (N, M))
+    old[:, 0] = 1e-6  # θ at its clip bounds: the products' smallest factors
+    old[:, 1] = 1 - 1e-6
+    co = _row_constants(dt, fp, fn, a, b, w, Nk, noisy)
+    for S_in in (S.astype(dt), sp.csr_matrix(S.astype(dt))):
+        th, D = np.empty((N, M), dt), np.empty((N, M), dt)
+        c, extra = em_rows(0, N, S_in, old.astype(dt), th, D, co)
+        # The plain float64 arithmetic (the module docs' formulas).
+        o = old.astype(dt).astype(np.float64)
+        if noisy:
+            p1 = fp[:, None] + o * (1 - fp - fn)[:, None]
+            r1, r0 = o * (1 - fn)[:, None] / p1, o * fn[:, None] / (1 - p1)
+            T = r0 * Nk + (r1 - r0) * S.astype(dt)
+        else:
+            T = S.astype(dt).astype(np.float64)
+        theta = np.clip((T + a[:, None] - 1) / (Nk + a[0] + b[0] - 2), 1e-6, 1 - 1e-6)
+        p = fp[:, None] + theta * (1 - fp - fn)[:, None] if noisy else theta
+        tol = dict(rtol=1e-12, atol=0) if dt == np.float64 else dict(rtol=2e-5, atol=1e-6)
+        np.testing.assert_allclose(th, theta, **tol)
+        np.testing.assert_allclose(D, w[:, None] * (np.log(p) - np.log1p(-p)), **tol)
+        # c and the prior from Θ as em_rows rounded it (single precision's own rounding aside).
+        t = th.astype(np.float64)
+        pt = (th * co.keep[:, None] + co.fp[:, None] if noisy else th).astype(np.float64)
+        np.testing.assert_allclose(c, w @ np.log1p(-pt), rtol=1e-12)
+        prior = np.sum(w[:, None] * ((a - 1)[:, None] * np.log(t) + (b - 1)[:, None] * np.log1p(-t)))
+        assert extra == pytest.approx(prior, rel=1e-12 if dt == np.float64 else 1e-6)
+        # A fitted model predicts with the very operands of its last E-step.
+        D2, c2 = loglik_operands(th, fp, fn, w, noisy)
+        np.testing.assert_array_equal(D2, D)
+        np.testing.assert_allclose(c2, c, rtol=1e-12)
+
+
+def test_single_precision_c_adds_no_rounding_of_one_minus_p():
+    # Every feature a component never saw shares one θ, hence one p: rounded in single
+    # precision, 1 − p would carry the same error thousands of times into c_j.  em_rows takes
+    # 1 − p in double, so c equals the double sum over the float32 p to ~1e-12.
+    N, M = 20000, 3
+    fp, fn = np.full(N, 0.001), np.full(N, 0.5)
+    a = b = np.full(N, 1.01)
+    w, Nk = np.ones(N), np.array([5.0, 12.0, 40.0])
+    co = _row_constants(np.float32, fp, fn, a, b, w, Nk, True)
+    S = np.zeros((N, M), np.float32)
+    old = np.full((N, M), 3e-4, np.float32)
+    th, D = np.empty((N, M), np.float32), np.empty((N, M), np.float32)
+    c, _ = em_rows(0, N, S, old, th, D, co)
+    p32 = (th * co.keep[:, None] + co.fp[:, None]).astype(np.float64)
+    ref = np.log1p(-p32).sum(axis=0)
+    np.testing.assert_allclose(c, ref, rtol=1e-12)
+    one_minus_p32 = (1 - p32.astype(np.float32)).astype(np.float64)
+    assert np.max(np.abs(np.log(one_minus_p32).sum(axis=0) - ref) / np.abs(ref)) > 1e-7  # what it avoids
 
 
 def test_estimated_false_positives_count_bits_that_appear_in_the_next_view():

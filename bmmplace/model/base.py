@@ -262,24 +262,30 @@ def loglik_operands(
 ) -> tuple[np.ndarray, np.ndarray]:
     """(D, c) with log P(x | Θ_j) = (x @ D)_j + c_j, through the channel and block weights.
 
-    ``theta_t`` is N × M; D = w·(log p − log(1 − p)) is N × M and c_j = Σ_d w_d log(1 − p_dj)
-    is float64 (summed in double: N can be 10⁵).  ``fp``, ``fn``, ``w`` are per feature.
+    ``theta_t`` is N × M; D = w·log(p / (1 − p)) is N × M in Θ's dtype and c_j = Σ_d w_d
+    log(1 − p_dj) is float64, from 1 − p in double (summed in double: N can be 10⁵).  ``fp``,
+    ``fn``, ``w`` are per feature.  The arithmetic of D is the fit's (``em.em_rows``), so
+    the operands a fitted model predicts with are those of its last E-step.
     """
+    dt = theta_t.dtype
     if noisy:
-        p = theta_t * (1.0 - fp - fn)[:, None].astype(theta_t.dtype)
-        p += fp[:, None].astype(theta_t.dtype)
+        p = theta_t * (1.0 - fp - fn)[:, None].astype(dt)
+        p += fp[:, None].astype(dt)
     else:
-        p = theta_t.copy()
-    q = np.negative(p)
-    np.log1p(q, out=q)  # log(1 − p)
-    np.log(p, out=p)  # log p
-    p -= q
-    if np.all(w == 1.0):
-        c = q.sum(axis=0, dtype=np.float64)
-    else:
-        p *= w.astype(theta_t.dtype)[:, None]
-        c = w.astype(np.float64) @ q.astype(np.float64, copy=False)
-    return p, c
+        p = theta_t
+    q = np.subtract(1, p)  # 1 − p
+    D = np.divide(p, q, out=q)
+    np.log(D, out=D)
+    unit = bool(np.all(w == 1.0))
+    if not unit:
+        D *= w.astype(dt)[:, None]
+    w64 = np.asarray(w, np.float64)
+    c = np.zeros(theta_t.shape[1])
+    step = max(1, BLOCK_ELEMS // max(theta_t.shape[1], 1))  # double temporaries of a few rows
+    for r in range(0, theta_t.shape[0], step):
+        lq = np.log(np.subtract(1, p[r : r + step], dtype=np.float64))
+        c += lq.sum(axis=0) if unit else w64[r : r + step] @ lq
+    return D, c
 
 
 # --------------------------------------------------------------------------------------------
