@@ -624,6 +624,12 @@ def test_em_rows_matches_the_plain_m_step_and_operands(monkeypatch, dt, case):
         np.testing.assert_allclose(c, w @ np.log1p(-pt), rtol=1e-12)
         prior = np.sum(w[:, None] * ((a - 1)[:, None] * np.log(t) + (b - 1)[:, None] * np.log1p(-t)))
         assert extra == pytest.approx(prior, rel=1e-12 if dt == np.float64 else 1e-6)
+        # In place (the fit's one Θ buffer): the same bits.
+        th_in, D_in = old.astype(dt), np.empty((N, M), dt)
+        c_in, extra_in = em_rows(0, N, S_in, th_in, th_in, D_in, co)
+        np.testing.assert_array_equal(th_in, th)
+        np.testing.assert_array_equal(D_in, D)
+        assert np.array_equal(c_in, c) and extra_in == extra
         # A fitted model predicts with the very operands of its last E-step.
         D2, c2 = loglik_operands(th, fp, fn, w, noisy)
         np.testing.assert_array_equal(D2, D)

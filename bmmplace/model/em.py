@@ -131,8 +131,8 @@ def _dense_rows(S: sp.csr_matrix, r: int, e: int, out: np.ndarray) -> np.ndarray
 def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
     """Rows lo:hi of the fused EM pass (see ``EMMixture._step``).
 
-    Writes the new Θ rows into ``th_out`` and their D rows into ``D_out``; returns this
-    range's share of c_j = Σ_d w_d log(1 − p_dj) (float64, M) and of the log prior.
+    Writes the new Θ rows into ``th_out`` (which may be ``th_prev`` itself: updated in place)
+    and their D rows into ``D_out``; returns this range's share of c_j = Σ_d w_d log(1 − p_dj) (float64, M) and of the log prior.
 
     Per entry this takes one logarithm (D = w·log(p / (1 − p))) and a small share of one for
     each of c and the log prior (``_sum_log``, ``LOG_GROUP``), where log p, log1p(−p) and
@@ -157,6 +157,15 @@ def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
     # multiplied stay normal in double unless the channel is extreme (fp near 1).
     q_min = 0.5 * float(np.min(co.fn + THETA_EPS * co.keep, initial=1.0))
     group_c = LOG_GROUP[np.dtype(np.float64)] if q_min ** LOG_GROUP[np.dtype(np.float64)] > 1e-300 else 1
+    # Per-feature constants holding one value over the range (one sensor block, one channel)
+    # are taken as scalars: numpy's loops over a stride-0 column cost ~2.5 times a scalar's.
+    uniform = hi > lo and all(
+        bool(np.all(v[lo:hi] == v[lo])) for v in (co.fp, co.fn, co.keep, co.one_m_fn, co.am1, co.w)
+    )
+
+    def col(v, r, e):
+        return v[lo] if uniform else v[r:e, None]
+
     for r in range(lo, hi, step):
         e = min(r + step, hi)
         k = e - r
@@ -165,13 +174,13 @@ def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
             # Channel step (open problem 1): T = r0·N_j + (r1 − r0)·S.
             Sb = _dense_rows(S, r, e, buf_s[:k]) if sparse_S else S[r:e]
             old = th_prev[r:e]
-            fnb = co.fn[r:e, None]
-            p1 = np.multiply(old, co.keep[r:e, None], out=buf_p[:k])
-            p1 += co.fp[r:e, None]  # p = P(x=1 | θ)
-            r1 = np.multiply(old, co.one_m_fn[r:e, None], out=buf_q[:k])
+            fnb = col(co.fn, r, e)
+            p1 = np.multiply(old, col(co.keep, r, e), out=buf_p[:k])
+            p1 += col(co.fp, r, e)  # p = P(x=1 | θ)
+            r1 = np.multiply(old, col(co.one_m_fn, r, e), out=buf_q[:k])
             r1 /= p1  # r1 = P(t=1 | x=1)
             np.subtract(1, p1, out=p1)
-            r0 = np.multiply(old, fnb, out=th)
+            r0 = np.multiply(old, fnb, out=th)  # old is not read after this: th may be old
             r0 /= p1  # r0 = P(t=1 | x=0)
             r1 -= r0
             r1 *= Sb
@@ -181,13 +190,13 @@ def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
             _dense_rows(S, r, e, th)
         else:
             th[...] = S[r:e]
-        th += co.am1[r:e, None]
+        th += col(co.am1, r, e)
         th *= invden
         np.clip(th, THETA_EPS, 1 - THETA_EPS, out=th)
         # Operands of the next E-step (base.loglik_operands) and the MAP objective's log prior.
         if co.noisy:
-            p = np.multiply(th, co.keep[r:e, None], out=buf_p[:k])
-            p += co.fp[r:e, None]
+            p = np.multiply(th, col(co.keep, r, e), out=buf_p[:k])
+            p += col(co.fp, r, e)
         else:
             p = th
         q = np.subtract(1, p, out=buf_q[:k])  # 1 − p
@@ -198,7 +207,7 @@ def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
         if co.unit_w:
             c += _sum_log(q64, 0, group_c)
         else:
-            Db *= co.w[r:e, None]
+            Db *= col(co.w, r, e)
             c += co.w64[r:e] @ np.log(q64, out=q64)
         pa, pb = co.pa[r:e], co.pb[r:e]
         if co.symmetric:
@@ -315,14 +324,13 @@ class _DeltaBuffer:
 
 
 class _Buffers:
-    """Θ (two buffers, the previous and the next) and D, allocated once per EM start."""
+    """Θ and D, allocated once per EM start.  One Θ buffer, updated in place: each row block of
+    ``em_rows`` reads its previous Θ before writing the new one over it, and a write into lines
+    just read costs no second trip to memory (a second buffer did, ~10 % of the pass)."""
 
     def __init__(self, N, M, dt):
-        self.theta = [np.empty((N, M), dt), np.empty((N, M), dt)]
+        self.theta = np.empty((N, M), dt)
         self.D = np.empty((N, M), dt)
-
-    def next_theta(self, prev):
-        return self.theta[1] if prev is self.theta[0] else self.theta[0]
 
 
 class EMMixture(MixtureBase):
@@ -400,7 +408,7 @@ class EMMixture(MixtureBase):
         N, M = state.D.shape
         dt = setup.dtype
         th_prev = None if params is None else params["theta_t"]
-        th_out = state.next_theta(th_prev)
+        th_out = state.theta  # the previous Θ (th_prev, if any) is overwritten row block by row block
         a, b, w, fp, fn = setup.a, setup.b, setup.w, setup.fp, setup.fn
         a0, b0 = self.beta_prior
         # a_d + b_d = a + b + s for every feature: the denominator is per component.
