@@ -602,9 +602,11 @@ def test_em_rows_matches_the_plain_m_step_and_operands(monkeypatch, dt, case):
     old[:, 0] = 1e-6  # θ at its clip bounds: the products' smallest factors
     old[:, 1] = 1 - 1e-6
     co = _row_constants(dt, fp, fn, a, b, w, Nk, noisy)
+    seen = []
     for S_in in (S.astype(dt), sp.csr_matrix(S.astype(dt))):
         th, D = np.empty((N, M), dt), np.empty((N, M), dt)
         c, extra = em_rows(0, N, S_in, old.astype(dt), th, D, co)
+        seen.append((th, D))
         # The plain float64 arithmetic (the module docs' formulas).
         o = old.astype(dt).astype(np.float64)
         if noisy:
@@ -634,6 +636,9 @@ def test_em_rows_matches_the_plain_m_step_and_operands(monkeypatch, dt, case):
         D2, c2 = loglik_operands(th, fp, fn, w, noisy)
         np.testing.assert_array_equal(D2, D)
         np.testing.assert_allclose(c2, c, rtol=1e-12)
+    # Sparse statistics (their stored entries only) give the bits of dense ones.
+    np.testing.assert_array_equal(seen[0][0], seen[1][0])
+    np.testing.assert_array_equal(seen[0][1], seen[1][1])
 
 
 def test_single_precision_c_adds_no_rounding_of_one_minus_p():

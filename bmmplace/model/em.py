@@ -117,6 +117,15 @@ def _weighted_sum_log(a: np.ndarray, wt: np.ndarray, group: int) -> float:
     return float(_sum_log(a, 1, group) @ wt)
 
 
+def _block_entries(S: sp.csr_matrix, r: int, e: int, M: int) -> tuple[np.ndarray, np.ndarray]:
+    """The stored entries of rows r:e of the CSR ``S``: (flat index into the (e − r) × M block,
+    value), in S's order (no index repeats in a canonical CSR)."""
+    lo, hi = S.indptr[r], S.indptr[e]
+    rows = np.repeat(np.arange(e - r, dtype=np.int64) * M, np.diff(S.indptr[r : e + 1]))
+    rows += S.indices[lo:hi]
+    return rows, S.data[lo:hi]
+
+
 def _dense_rows(S: sp.csr_matrix, r: int, e: int, out: np.ndarray) -> np.ndarray:
     """Rows r:e of the CSR ``S``, dense, written into ``out`` (e − r × M): the block is built
     from S's arrays directly, which costs a third of scipy's row slicing with its checks."""
@@ -132,7 +141,8 @@ def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
     """Rows lo:hi of the fused EM pass (see ``EMMixture._step``).
 
     Writes the new Θ rows into ``th_out`` (which may be ``th_prev`` itself: updated in place)
-    and their D rows into ``D_out``; returns this range's share of c_j = Σ_d w_d log(1 − p_dj) (float64, M) and of the log prior.
+    and their D rows into ``D_out``; returns this range's share of c_j = Σ_d w_d log(1 − p_dj)
+    (float64, M) and of the log prior.
 
     Per entry this takes one logarithm (D = w·log(p / (1 − p))) and a small share of one for
     each of c and the log prior (``_sum_log``, ``LOG_GROUP``), where log p, log1p(−p) and
@@ -151,7 +161,7 @@ def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
     buf_p = np.empty((rows, M), th_out.dtype)
     buf_q = np.empty((rows, M), th_out.dtype)
     buf_64 = buf_q if th_out.dtype == np.float64 else np.empty((rows, M), np.float64)
-    buf_s = np.empty((rows, M), th_out.dtype) if sparse_S and co.noisy and th_prev is not None else None
+    buf_q2 = np.empty((rows, M), th_out.dtype) if sparse_S and not th_out.flags.c_contiguous else None
     group = LOG_GROUP[th_out.dtype]
     # c's factors 1 − p are at least fn + THETA_EPS·keep (halved for rounding): 16 of them
     # multiplied stay normal in double unless the channel is extreme (fp near 1).
@@ -172,7 +182,6 @@ def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
         th = th_out[r:e]
         if co.noisy and th_prev is not None:
             # Channel step (open problem 1): T = r0·N_j + (r1 − r0)·S.
-            Sb = _dense_rows(S, r, e, buf_s[:k]) if sparse_S else S[r:e]
             old = th_prev[r:e]
             fnb = col(co.fn, r, e)
             p1 = np.multiply(old, col(co.keep, r, e), out=buf_p[:k])
@@ -182,10 +191,19 @@ def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
             np.subtract(1, p1, out=p1)
             r0 = np.multiply(old, fnb, out=th)  # old is not read after this: th may be old
             r0 /= p1  # r0 = P(t=1 | x=0)
-            r1 -= r0
-            r1 *= Sb
-            r0 *= Nk
-            r0 += r1
+            if sparse_S and th.flags.c_contiguous:
+                # (r1 − r0)·S on S's stored entries only (the rest adds 0): no dense copy of S.
+                flat, sv = _block_entries(S, r, e, M)
+                d = r1.reshape(-1)[flat]
+                d -= r0.reshape(-1)[flat]
+                d *= sv
+                r0 *= Nk
+                r0.reshape(-1)[flat] += d
+            else:
+                r1 -= r0
+                r1 *= _dense_rows(S, r, e, buf_q2[:k]) if sparse_S else S[r:e]
+                r0 *= Nk
+                r0 += r1
         elif sparse_S:
             _dense_rows(S, r, e, th)
         else:
