@@ -449,6 +449,7 @@ class EMMixture(MixtureBase):
         )
         if sp.issparse(S):
             S = S.tocsr()
+            S.sum_duplicates()  # em_rows adds S's stored entries by position: one entry each
         edges = np.linspace(0, N, chunks.n_threads + 1).astype(np.int64)
         parts = chunks.map(lambda lo, hi: em_rows(lo, hi, S, th_prev, th_out, state.D, co), edges[:-1], edges[1:])
         c = sum(p[0] for p in parts)
