@@ -343,8 +343,8 @@ class _DeltaBuffer:
 
 class _Buffers:
     """Θ and D, allocated once per EM start.  One Θ buffer, updated in place: each row block of
-    ``em_rows`` reads its previous Θ before writing the new one over it, and a write into lines
-    just read costs no second trip to memory (a second buffer did, ~10 % of the pass)."""
+    ``em_rows`` reads its previous Θ before writing the new one over it, so a second N × M
+    buffer is not needed (its memory, and the writes to lines not in cache: ~2 % of the pass)."""
 
     def __init__(self, N, M, dt):
         self.theta = np.empty((N, M), dt)
