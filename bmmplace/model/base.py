@@ -37,7 +37,9 @@ Beyond the paper (each flagged where it is implemented):
   the jobs on a thread pool, ``DaskChunks`` as tasks on a dask.distributed cluster.
 
 Array layout: Θ is kept feature-major (N × M) so the E-step's sparse product ``X @ D`` reads
-contiguous rows; ``theta_`` exposes the M × N view the paper uses.
+contiguous rows; ``theta_`` exposes the M × N view the paper uses.  The fit's E-step runs that
+product feature by feature (through each chunk's transpose, ``gather_by_feature``) while a
+chunk's views × M log joint stays in cache: D is then read once, in order.
 """
 
 from __future__ import annotations
