@@ -131,7 +131,7 @@ def _dense_rows(S: sp.csr_matrix, r: int, e: int, out: np.ndarray) -> np.ndarray
     from S's arrays directly, which costs a third of scipy's row slicing with its checks."""
     lo, hi = S.indptr[r], S.indptr[e]
     blk = sp.csr_matrix((S.data[lo:hi], S.indices[lo:hi], S.indptr[r : e + 1] - lo), shape=out.shape)
-    if blk.dtype != out.dtype:
+    if blk.dtype != out.dtype or not out.flags.c_contiguous:
         out[...] = blk.toarray()
         return out
     return blk.toarray(out=out)
