@@ -74,11 +74,82 @@ class EMRowConstants:
     invden: np.ndarray  # 1 / (N_j + a + b + s − 2) (M,)
 
 
+# Entries multiplied together before one logarithm (``_sum_log``): a logarithm costs ~10 times
+# a product (glibc's, in double), and the factors here are at least ~THETA_EPS (θ, 1 − θ, their
+# product, or 1 − p ≥ fn + THETA_EPS·(1 − fp − fn)), so 16 of them stay far above double
+# precision's underflow (1e-308) and 4 above single precision's (1e-38).  The products' rounding
+# (group − 1 of them) is that of the logarithms they replace.
+LOG_GROUP = {np.dtype(np.float64): 16, np.dtype(np.float32): 4}
+
+
+def _sum_log(a: np.ndarray, axis: int, group: int) -> np.ndarray:
+    """Σ log a along ``axis`` (0: one value per column, 1: one per row; float64), with one
+    logarithm for every ``group`` (a power of two) entries: the first half of the rows (or
+    columns) is multiplied by the second, and so on, before the logarithm.  ``a`` (k × M,
+    entries in (0, 1]) is overwritten."""
+    out = np.zeros(a.shape[1 - axis])
+
+    def part(lo, hi):
+        return a[lo:hi] if axis == 0 else a[:, lo:hi]
+
+    def add_log(x):
+        nonlocal out
+        out += np.log(x, out=x).sum(axis=axis, dtype=np.float64)
+
+    n = a.shape[axis]
+    while group > 1 and n > 1:
+        h = n // 2
+        if n % 2:  # the odd one out is a product of as many entries as the others: log it now
+            add_log(part(n - 1, n))
+        top = part(0, h)
+        top *= part(h, 2 * h)
+        n, group = h, group // 2
+    if n:
+        add_log(part(0, n))
+    return out
+
+
+def _weighted_sum_log(a: np.ndarray, wt: np.ndarray, group: int) -> float:
+    """Σ_d wt_d Σ_j log a_dj (``a`` is overwritten).  Rows of one weight (the usual case: one
+    prior, one weight a block) are multiplied together down the rows, whose slices are
+    contiguous; otherwise each row's columns are."""
+    if wt.size and np.all(wt == wt[0]):
+        return float(wt[0] * _sum_log(a, 0, group).sum())
+    return float(_sum_log(a, 1, group) @ wt)
+
+
+def _block_entries(S: sp.csr_matrix, r: int, e: int, M: int) -> tuple[np.ndarray, np.ndarray]:
+    """The stored entries of rows r:e of the CSR ``S``: (flat index into the (e − r) × M block,
+    value), in S's order (no index repeats in a canonical CSR)."""
+    lo, hi = S.indptr[r], S.indptr[e]
+    rows = np.repeat(np.arange(e - r, dtype=np.int64) * M, np.diff(S.indptr[r : e + 1]))
+    rows += S.indices[lo:hi]
+    return rows, S.data[lo:hi]
+
+
+def _dense_rows(S: sp.csr_matrix, r: int, e: int, out: np.ndarray) -> np.ndarray:
+    """Rows r:e of the CSR ``S``, dense, written into ``out`` (e − r × M): the block is built
+    from S's arrays directly, which costs a third of scipy's row slicing with its checks."""
+    lo, hi = S.indptr[r], S.indptr[e]
+    blk = sp.csr_matrix((S.data[lo:hi], S.indices[lo:hi], S.indptr[r : e + 1] - lo), shape=out.shape)
+    if blk.dtype != out.dtype or not out.flags.c_contiguous:
+        out[...] = blk.toarray()
+        return out
+    return blk.toarray(out=out)
+
+
 def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
     """Rows lo:hi of the fused EM pass (see ``EMMixture._step``).
 
-    Writes the new Θ rows into ``th_out`` and their D rows into ``D_out``; returns this
-    range's share of c_j = Σ_d w_d log(1 − p_dj) (float64, M) and of the log prior.
+    Writes the new Θ rows into ``th_out`` (which may be ``th_prev`` itself: updated in place)
+    and their D rows into ``D_out``; returns this range's share of c_j = Σ_d w_d log(1 − p_dj)
+    (float64, M) and of the log prior.
+
+    Per entry this takes one logarithm (D = w·log(p / (1 − p))) and a small share of one for
+    each of c and the log prior (``_sum_log``, ``LOG_GROUP``), where log p, log1p(−p) and
+    log θ(1 − θ) took three.  c is summed from 1 − p in double whatever Θ's dtype: in
+    single precision 1 − p would be rounded by up to 3·10⁻⁸, and every feature a component
+    never saw shares one p, so those roundings would add up in c_j instead of cancelling.
     """
     M = th_out.shape[1]
     step = max(1, BLOCK_ELEMS // max(M, 1))
@@ -86,58 +157,94 @@ def em_rows(lo, hi, S, th_prev, th_out, D_out, co: EMRowConstants):
     extra = 0.0
     sparse_S = sp.issparse(S)
     Nk, invden = co.Nk[None, :], co.invden[None, :]
+    # Scratch rows reused by every row block of the range (no allocation inside the loop).
+    rows = min(step, max(hi - lo, 0))
+    buf_p = np.empty((rows, M), th_out.dtype)
+    buf_q = np.empty((rows, M), th_out.dtype)
+    buf_64 = buf_q if th_out.dtype == np.float64 else np.empty((rows, M), np.float64)
+    buf_q2 = np.empty((rows, M), th_out.dtype) if sparse_S and not th_out.flags.c_contiguous else None
+    group = LOG_GROUP[th_out.dtype]
+    # c's factors 1 − p are at least fn + THETA_EPS·keep (halved for rounding): 16 of them
+    # multiplied stay normal in double unless the channel is extreme (fp near 1).
+    q_min = 0.5 * float(np.min(co.fn + THETA_EPS * co.keep, initial=1.0))
+    group_c = LOG_GROUP[np.dtype(np.float64)] if q_min ** LOG_GROUP[np.dtype(np.float64)] > 1e-300 else 1
+    # Per-feature constants holding one value over the range (one sensor block, one channel)
+    # are taken as scalars: numpy's loops over a stride-0 column cost ~2.5 times a scalar's.
+    uniform = hi > lo and all(
+        bool(np.all(v[lo:hi] == v[lo])) for v in (co.fp, co.fn, co.keep, co.one_m_fn, co.am1, co.w)
+    )
+
+    def col(v, r, e):
+        return v[lo] if uniform else v[r:e, None]
+
     for r in range(lo, hi, step):
         e = min(r + step, hi)
-        Sb = S[r:e].toarray() if sparse_S else S[r:e]
+        k = e - r
         th = th_out[r:e]
         if co.noisy and th_prev is not None:
             # Channel step (open problem 1): T = r0·N_j + (r1 − r0)·S.
             old = th_prev[r:e]
-            fnb = co.fn[r:e, None]
-            p1 = old * co.keep[r:e, None]
-            p1 += co.fp[r:e, None]  # p = P(x=1 | θ)
-            r1 = old * co.one_m_fn[r:e, None]
+            fnb = col(co.fn, r, e)
+            p1 = np.multiply(old, col(co.keep, r, e), out=buf_p[:k])
+            p1 += col(co.fp, r, e)  # p = P(x=1 | θ)
+            r1 = np.multiply(old, col(co.one_m_fn, r, e), out=buf_q[:k])
             r1 /= p1  # r1 = P(t=1 | x=1)
             np.subtract(1, p1, out=p1)
-            r0 = np.multiply(old, fnb, out=th)
+            r0 = np.multiply(old, fnb, out=th)  # old is not read after this: th may be old
             r0 /= p1  # r0 = P(t=1 | x=0)
-            r1 -= r0
-            r1 *= Sb
-            r0 *= Nk
-            r0 += r1
+            if sparse_S and th.flags.c_contiguous:
+                # (r1 − r0)·S on S's stored entries only (the rest adds 0): no dense copy of S.
+                flat, sv = _block_entries(S, r, e, M)
+                d = r1.reshape(-1)[flat]
+                d -= r0.reshape(-1)[flat]
+                d *= sv
+                r0 *= Nk
+                r0.reshape(-1)[flat] += d
+            else:
+                r1 -= r0
+                r1 *= _dense_rows(S, r, e, buf_q2[:k]) if sparse_S else S[r:e]
+                r0 *= Nk
+                r0 += r1
+        elif sparse_S:
+            _dense_rows(S, r, e, th)
         else:
-            th[...] = Sb
-        th += co.am1[r:e, None]
+            th[...] = S[r:e]
+        th += col(co.am1, r, e)
         th *= invden
         np.clip(th, THETA_EPS, 1 - THETA_EPS, out=th)
         # Operands of the next E-step (base.loglik_operands) and the MAP objective's log prior.
         if co.noisy:
-            p = th * co.keep[r:e, None]
-            p += co.fp[r:e, None]
+            p = np.multiply(th, col(co.keep, r, e), out=buf_p[:k])
+            p += col(co.fp, r, e)
         else:
-            p = th.copy()
-        q = np.negative(p)
-        np.log1p(q, out=q)
+            p = th
+        q = np.subtract(1, p, out=buf_q[:k])  # 1 − p
         Db = D_out[r:e]
-        np.log(p, out=Db)
-        Db -= q
+        np.divide(p, q, out=Db)
+        np.log(Db, out=Db)
+        q64 = q if q.dtype == np.float64 else np.subtract(1, p, out=buf_64[:k], dtype=np.float64)
         if co.unit_w:
-            c += q.sum(axis=0, dtype=np.float64)
+            c += _sum_log(q64, 0, group_c)
         else:
-            Db *= co.w[r:e, None]
-            c += co.w64[r:e] @ q.astype(np.float64)
+            Db *= col(co.w, r, e)
+            c += co.w64[r:e] @ np.log(q64, out=q64)
+        pa, pb = co.pa[r:e], co.pb[r:e]
         if co.symmetric:
-            # One logarithm: (a−1)·[log θ + log(1−θ)] = (a−1)·log(θ(1−θ)).
-            t = np.subtract(1, th, out=p)
+            # (a−1)·[log θ + log(1−θ)] = (a−1)·log(θ(1−θ)).
+            t = np.subtract(1, th, out=buf_q[:k])
             t *= th
-            np.log(t, out=t)
-            extra += float(t.sum(axis=1, dtype=np.float64) @ co.pa[r:e])
+            extra += _weighted_sum_log(t, pa, group)
         else:
-            lt = np.log(th, out=p)
-            extra += float(lt.sum(axis=1, dtype=np.float64) @ co.pa[r:e])
-            np.negative(th, out=lt)
-            np.log1p(lt, out=lt)
-            extra += float(lt.sum(axis=1, dtype=np.float64) @ co.pb[r:e])
+            lt = buf_q[:k]
+            lt[...] = th
+            extra += _weighted_sum_log(lt, pa, group)
+            if th.dtype == np.float64:
+                lt = np.subtract(1, th, out=lt)
+                extra += _weighted_sum_log(lt, pb, group)
+            else:  # 1 − θ in single precision would round away a small θ: log1p of each entry
+                np.negative(th, out=lt)
+                np.log1p(lt, out=lt)
+                extra += float(lt.sum(axis=1, dtype=np.float64) @ pb)
     return c, extra
 
 
@@ -236,14 +343,13 @@ class _DeltaBuffer:
 
 
 class _Buffers:
-    """Θ (two buffers, the previous and the next) and D, allocated once per EM start."""
+    """Θ and D, allocated once per EM start.  One Θ buffer, updated in place: each row block of
+    ``em_rows`` reads its previous Θ before writing the new one over it, so a second N × M
+    buffer is not needed (its memory, and the writes to lines not in cache: ~2 % of the pass)."""
 
     def __init__(self, N, M, dt):
-        self.theta = [np.empty((N, M), dt), np.empty((N, M), dt)]
+        self.theta = np.empty((N, M), dt)
         self.D = np.empty((N, M), dt)
-
-    def next_theta(self, prev):
-        return self.theta[1] if prev is self.theta[0] else self.theta[0]
 
 
 class EMMixture(MixtureBase):
@@ -321,7 +427,7 @@ class EMMixture(MixtureBase):
         N, M = state.D.shape
         dt = setup.dtype
         th_prev = None if params is None else params["theta_t"]
-        th_out = state.next_theta(th_prev)
+        th_out = state.theta  # the previous Θ (th_prev, if any) is overwritten row block by row block
         a, b, w, fp, fn = setup.a, setup.b, setup.w, setup.fp, setup.fn
         a0, b0 = self.beta_prior
         # a_d + b_d = a + b + s for every feature: the denominator is per component.
@@ -344,6 +450,7 @@ class EMMixture(MixtureBase):
         )
         if sp.issparse(S):
             S = S.tocsr()
+            S.sum_duplicates()  # em_rows adds S's stored entries by position: one entry each
         edges = np.linspace(0, N, chunks.n_threads + 1).astype(np.int64)
         parts = chunks.map(lambda lo, hi: em_rows(lo, hi, S, th_prev, th_out, state.D, co), edges[:-1], edges[1:])
         c = sum(p[0] for p in parts)
