@@ -508,9 +508,9 @@ def test_model_modules_have_no_import_cycle_and_read_no_private_names():
         assert ready, f"import cycle among {sorted(set(graph) - done)}"
         done |= set(ready)
         order += ready
-    # The layering the package documents: base below em / vb, mixture above them, posterior
-    # below calibration, calibration on top.
-    assert graph["base"] == set() and graph["posterior"] <= {"base"}
+    # The layering the package documents: truncated (arrays only) below base, base below
+    # em / vb, mixture above them, posterior below calibration, calibration on top.
+    assert graph["truncated"] == set() and graph["base"] == {"truncated"} and graph["posterior"] <= {"base"}
     assert {"em", "vb"} <= graph["mixture"] and "posterior" in graph["calibration"]
     # Above the estimators, nothing reaches into another object's private attributes.
     for name in ("posterior", "calibration"):

@@ -650,7 +650,7 @@ class DeltaOperands:
 
 def delta_chunk_job(Xc, XTc, nk, ops, offset, truncate):
     """The chunk job of a sparse Θ gathered from a dense ``DeltaOperands.dD``."""
-    R, ln = e_step_block(Xc, ops.dD, offset, nk=nk, DbgT=ops.DbgT)
+    R, ln = e_step_block(Xc, ops.dD, offset, nk=nk, DbgT=ops.DbgT, XTc=XTc)
     Nk, S = stats_block(XTc, R, truncate)
     return float(ln.sum()), Nk, S
 
