@@ -16,6 +16,18 @@ function on the same inputs whichever engine runs it, so every artifact equals t
 ``jobs: 1`` writes, value for value (checked by ``tests/test_parallel.py``).  The engine is
 not part of any stage's cache key for that reason.
 
+``--jobs N`` means N cores.  With one job the maps run in this process with OpenCV's own
+thread pool held to one thread (and BLAS's, when ``threadpoolctl`` is installed) for as long as
+the engine is open; pool workers start with ``OMP_NUM_THREADS``, ``OPENBLAS_NUM_THREADS`` and
+``MKL_NUM_THREADS`` at 1 and OpenCV at one thread, so N workers never run more than N busy
+threads.  Both also keep glibc's allocator from returning every large buffer to the kernel
+(``_tune_malloc``): SIFT allocates and frees image pyramids of several MiB per frame, and
+mapping them afresh each time cost as much system time (page faults) as the SIFT itself.
+
+A map's tasks are submitted when ``imap`` is called, not when its first result is read, so a
+stage can start all its maps before it writes the first result: the workers never wait on the
+parent's writing.
+
 Work functions must be importable module-level functions (they are pickled by reference).
 A ``shared`` argument (a feature database, the config) is sent once per map: scattered to
 every dask worker, or pickled with each pool task (maps are cut into a few tasks per worker,
@@ -114,6 +126,94 @@ def split_even(n: int, parts: int, multiple: int = 1) -> list[tuple[int, int]]:
     return [(a * multiple, min(n, (a + per) * multiple)) for a in range(0, blocks, per)]
 
 
+# Threads of the numeric libraries in a pool worker: read by OpenMP, OpenBLAS and MKL when they
+# load, so they are in the environment the worker is spawned with.
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+# glibc mallopt parameters: M_TRIM_THRESHOLD, M_MMAP_THRESHOLD.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD = 32 << 20  # glibc's largest dynamic threshold: a SIFT pyramid level of a 1080p frame is 8 MiB
+_TRIM_THRESHOLD = 64 << 20  # free memory kept at the heap's top before it is given back
+_malloc_tuned = False
+
+
+def _tune_malloc() -> None:
+    """Serve buffers up to 32 MiB from the heap and keep up to 64 MiB of it free (glibc only).
+
+    By default glibc maps a large buffer with mmap and unmaps it on free, and gives the top of
+    the heap back once 2x the last such buffer is free there; a SIFT frame allocates and frees
+    several pyramids of MiBs, so every frame faulted them in again: on 960 x 540 frames that
+    was as much system time as user time, and two workers faulting at once slowed each other.
+    Kept in the heap, the buffers are reused.  Larger arrays (a long log's) are still mapped on
+    their own and returned on free.  A no-op where there is no glibc ``mallopt``.
+    """
+    global _malloc_tuned
+    if _malloc_tuned:
+        return
+    _malloc_tuned = True
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # pragma: no cover - not glibc (musl, macOS)
+        return
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)
+    mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD)
+
+
+@contextlib.contextmanager
+def _spawn_env():
+    """``WORKER_ENV`` in ``os.environ`` while worker processes are spawned, then as it was."""
+    saved = {k: os.environ.get(k) for k in WORKER_ENV}
+    os.environ.update(WORKER_ENV)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+class _OneCore:
+    """Holds this process's compute threads to one while the engine runs maps in it.
+
+    OpenCV's pool (``cv2.setNumThreads``), and the BLAS and OpenMP pools through
+    ``threadpoolctl`` when it is installed (it is not a dependency; without it BLAS keeps its
+    threads, which extraction does not use).  ``release`` restores what was there.
+    """
+
+    def __init__(self):
+        self._cv2_threads = None
+        self._limits = None
+        try:
+            import cv2
+
+            self._cv2_threads = cv2.getNumThreads()
+            cv2.setNumThreads(1)
+        except ImportError:  # pragma: no cover - opencv is a dependency
+            pass
+        try:
+            from threadpoolctl import threadpool_limits
+        except ImportError:
+            pass
+        else:
+            self._limits = threadpool_limits(limits=1)
+        _tune_malloc()
+
+    def release(self) -> None:
+        if self._cv2_threads is not None:
+            import cv2
+
+            cv2.setNumThreads(self._cv2_threads)
+            self._cv2_threads = None
+        if self._limits is not None:
+            self._limits.restore_original_limits()
+            self._limits = None
+
+
 def _call_shared(fn, shared, item):
     return fn(item, shared)
 
@@ -139,6 +239,7 @@ def _worker_init(parent: int) -> None:
         cv2.setNumThreads(1)
     except ImportError:  # pragma: no cover - opencv is a dependency
         pass
+    _tune_malloc()
 
 
 class Engine:
@@ -158,6 +259,7 @@ class Engine:
         self._pool: ProcessPoolExecutor | None = None
         self._client = None
         self._cluster = None
+        self._one_core: _OneCore | None = None
         if self.engine == "dask" and self.scheduler is not None:
             # A scheduler given by address is dialled at once: an unreachable one stops the
             # stage before it reads any input, not after.
@@ -165,6 +267,8 @@ class Engine:
 
     # -- lifetime -----------------------------------------------------------------------------
     def __enter__(self) -> Engine:
+        if self.in_process and self._one_core is None:
+            self._one_core = _OneCore()  # --jobs 1: one core while the stage runs, released by close
         return self
 
     def __exit__(self, *exc) -> bool:
@@ -172,6 +276,9 @@ class Engine:
         return False
 
     def close(self) -> None:
+        if self._one_core is not None:
+            self._one_core.release()
+            self._one_core = None
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
@@ -211,7 +318,18 @@ class Engine:
                 initializer=_worker_init,
                 initargs=(os.getpid(),),
             )
+            # The pool spawns a worker per submit until it has ``jobs``: one no-op task each,
+            # now, so every worker is spawned with WORKER_ENV in its environment.
+            with _spawn_env():
+                for _ in range(self.jobs):
+                    self._pool.submit(os.getpid)
         return self._pool
+
+    def runs_here(self, n_items: int) -> bool:
+        """Whether a map of ``n_items`` runs in this process rather than on workers."""
+        # A local pool costs about a second to start (spawned interpreters importing numpy
+        # and OpenCV): fewer than two tasks a worker run here, where they finish sooner.
+        return self.in_process or n_items < 2 or (self.engine == "local" and n_items < 2 * self.workers)
 
     # -- mapping ------------------------------------------------------------------------------
     def imap(
@@ -223,34 +341,49 @@ class Engine:
         desc: str | None = None,
         progress: bool = False,
     ) -> Iterator:
-        """``fn(item)`` (or ``fn(item, shared)`` when ``shared`` is given) for each item, yielded in order."""
+        """``fn(item)`` (or ``fn(item, shared)`` when ``shared`` is given) for each item, yielded in order.
+
+        On workers, every item is submitted by this call, before the first result is read: a
+        caller may start several maps and then read them one after the other.  In this process
+        an item is computed when its result is read.
+        """
         items = list(items)
         call = fn if shared is None else functools.partial(_call_shared, fn, shared)
-        bar = tqdm(total=len(items), desc=desc, unit="chunk", disable=not progress or len(items) < 2)
+        if self.runs_here(len(items)):
+            return self._here(call, items, desc, progress)
+        if self.engine == "dask":
+            client = self.client()
+            if shared is not None:
+                [remote] = client.scatter([shared], broadcast=True, hash=False)
+                futures = client.map(_call_shared, [fn] * len(items), [remote] * len(items), items, pure=False)
+            else:
+                futures = client.map(fn, items, pure=False)
+            return self._dask_results(client, futures, desc, progress)
+        pool = self._executor()
+        return self._pool_results([pool.submit(call, item) for item in items], desc, progress)
+
+    @staticmethod
+    def _bar(n: int, desc, progress) -> tqdm:
+        return tqdm(total=n, desc=desc, unit="chunk", disable=not progress or n < 2)
+
+    def _here(self, call, items, desc, progress) -> Iterator:
+        with self._bar(len(items), desc, progress) as bar:
+            for item in items:
+                yield call(item)
+                bar.update()
+
+    def _dask_results(self, client, futures, desc, progress) -> Iterator:
         try:
-            # A local pool costs about a second to start (spawned interpreters importing numpy
-            # and OpenCV): fewer than two tasks a worker run here, where they finish sooner.
-            if self.in_process or len(items) < 2 or (self.engine == "local" and len(items) < 2 * self.workers):
-                for item in items:
-                    yield call(item)
+            with self._bar(len(futures), desc, progress) as bar:
+                for fut in futures:
+                    yield fut.result()
                     bar.update()
-                return
-            if self.engine == "dask":
-                client = self.client()
-                if shared is not None:
-                    [remote] = client.scatter([shared], broadcast=True, hash=False)
-                    futures = client.map(_call_shared, [fn] * len(items), [remote] * len(items), items, pure=False)
-                else:
-                    futures = client.map(fn, items, pure=False)
-                try:
-                    for fut in futures:
-                        yield fut.result()
-                        bar.update()
-                finally:
-                    client.cancel(futures)
-                return
-            futures = [self._executor().submit(call, item) for item in items]
-            try:
+        finally:
+            client.cancel(futures)
+
+    def _pool_results(self, futures, desc, progress) -> Iterator:
+        try:
+            with self._bar(len(futures), desc, progress) as bar:
                 for fut in futures:
                     try:
                         result = fut.result()
@@ -262,11 +395,9 @@ class Engine:
                         ) from err
                     yield result
                     bar.update()
-            finally:
-                for fut in futures:
-                    fut.cancel()
         finally:
-            bar.close()
+            for fut in futures:
+                fut.cancel()
 
     def map(self, fn: Callable, items: Iterable, **kwargs) -> list:
         """``list(imap(...))``: every result, in the order of ``items``."""
@@ -285,9 +416,10 @@ def _start_dask(scheduler: str | None, jobs: int):
         ) from err
     if scheduler is None:
         log.info("parallel: starting a dask LocalCluster of %d worker processes", jobs)
-        cluster = LocalCluster(
-            n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None, host="127.0.0.1"
-        )
+        with _spawn_env():  # one thread per worker process, as the local pool's
+            cluster = LocalCluster(
+                n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None, host="127.0.0.1"
+            )
         return Client(cluster), cluster
     log.info("parallel: connecting to the dask scheduler at %s", scheduler)
     try:

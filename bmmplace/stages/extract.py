@@ -17,6 +17,7 @@ import numpy as np
 
 from bmmplace import schema
 from bmmplace.io.datasets import Dataset, load_dataset
+from bmmplace.stages.extract_tasks import _camera_arrays, _camera_task, _laser_task  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -44,25 +45,32 @@ def _merge_chunks(chunks: list[dict]) -> dict:
     return out
 
 
+# Tasks a worker gets per checkpoint chunk, at least: all of a stage's tasks are queued at once,
+# so the only idle time is at the very end, while the last tasks finish; small last tasks keep
+# it short (with four, 100 frames a stream on two workers left one idle for ~0.7 s).
+TASKS_PER_WORKER = 8
+
+
 def _task_size(engine, n: int) -> int:
     """Views per task: ``parallel.chunk_size``, or less so that a chunk of ``n`` views makes at
-    least four tasks per worker (100 frames in tasks of 64 would leave one of two workers idle
-    for a third of the time).  In one process, the whole chunk: one call, as before any pool."""
+    least ``TASKS_PER_WORKER`` tasks per worker.  In one process, the whole chunk: one call."""
     if engine.in_process:
         return max(1, n)
-    return max(1, min(engine.chunk_size, -(-n // (4 * engine.workers))))
+    return max(1, min(engine.chunk_size, -(-n // (TASKS_PER_WORKER * engine.workers))))
 
 
 def _chunks(ctx, engine, checkpoint_dir: Path, name: str, n: int, task, job):
-    """Yield, per checkpoint chunk in view order, ``task(job(start, stop))``'s dict of arrays.
+    """An iterator over ``task(job(start, stop))``'s dicts of arrays, in view order; its tasks
+    are queued on ``engine`` by this call.
 
     A checkpoint chunk holds ``extract.chunk_size`` views and is cut into tasks of at most
-    ``parallel.chunk_size`` views (``_task_size``) that ``engine`` runs in its workers (``bmmplace.parallel``);
-    results come back in view order, so the chunks are those of one pass over the views.
-    A finished chunk is written atomically to ``checkpoint_dir``; a rerun of the same stage
-    (same cache key) after a crash loads it instead of recomputing, so a crash at 90 % of a
-    long log redoes only the unfinished chunks.  Only the chunks not yet consumed and the
-    workers' results in flight are held: the caller streams each chunk into the artifact.
+    ``parallel.chunk_size`` views (``_task_size``) that ``engine`` runs in its workers
+    (``bmmplace.parallel``); each task's result is yielded as it comes (the caller appends it to
+    the artifact), and a chunk loaded from a checkpoint is yielded whole.  A finished chunk is
+    written atomically to ``checkpoint_dir``; a rerun of the same stage (same cache key) after
+    a crash loads it instead of recomputing, so a crash at 90 % of a long log redoes only the
+    unfinished chunks.  Only the current chunk's results and the workers' results in flight are
+    held, whatever the length of the sequence.
     """
     from bmmplace.parallel import chunk_bounds
 
@@ -77,6 +85,12 @@ def _chunks(ctx, engine, checkpoint_dir: Path, name: str, n: int, task, job):
         tasks = chunk_bounds(stop - start, _task_size(engine, stop - start)) or [(0, 0)]
         todo += [(c, start + a, start + b) for a, b in tasks]
     results = engine.imap(task, [job(a, b) for _, a, b in todo], desc=f"extract {name}", progress=ctx.progress)
+    return _stream(engine, checkpoint_dir, name, bounds, have, todo, results, task, job)
+
+
+def _stream(engine, checkpoint_dir: Path, name: str, bounds, have, todo, results, task, job):
+    from bmmplace.parallel import chunk_bounds
+
     k = 0
     for c, (start, stop) in enumerate(bounds):
         path = checkpoint_dir / f"{name}-{start:08d}.h5"
@@ -88,59 +102,17 @@ def _chunks(ctx, engine, checkpoint_dir: Path, name: str, n: int, task, job):
         if c in have:  # unreadable checkpoint (a crash while it was written): redo this chunk
             todo_c = chunk_bounds(stop - start, _task_size(engine, stop - start)) or [(0, 0)]
             arrays = _merge_chunks([task(job(start + a, start + b)) for a, b in todo_c])
-        else:
-            pending = []
-            while k < len(todo) and todo[k][0] == c:
-                pending.append(next(results))
-                k += 1
-            arrays = _merge_chunks(pending)
-        schema.write_checkpoint(path, arrays)
-        yield arrays
-
-
-def _camera_task(job) -> dict:
-    """Worker task: SIFT of a slice of one camera stream's frames."""
-    paths, cfg, on_bad = job
-    return _camera_arrays(paths, cfg, on_bad, False)
-
-
-def _camera_arrays(paths, cfg: dict, on_bad: str, progress: bool) -> dict:
-    """SIFT of each view's frame; a view without a frame in sync (``None``) gets none and ok=False."""
-    from bmmplace.features.vision import extract_sift
-
-    have = [i for i, p in enumerate(paths) if p is not None]
-    res = extract_sift([paths[i] for i in have], cfg["extract"]["vision"], on_bad_input=on_bad, progress=progress)
-    keypoints = [np.zeros((0, 6), np.float32)] * len(paths)
-    descriptors = [np.zeros((0, 128), np.float32)] * len(paths)
-    ok = np.zeros(len(paths), bool)
-    for j, i in enumerate(have):
-        keypoints[i], descriptors[i], ok[i] = res.keypoints[j], res.descriptors[j], res.ok[j]
-    counts = np.array([len(d) for d in descriptors], dtype=np.int64)
-    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    kp = np.concatenate(keypoints) if counts.sum() else np.zeros((0, 6), np.float32)
-    desc = np.concatenate(descriptors) if counts.sum() else np.zeros((0, 128), np.float32)
-    skipped = np.asarray([f"{p}: {r}" for p, r in res.skipped], dtype=object)
-    out = {
-        "keypoints": kp.astype(np.float32),
-        "descriptors": desc.astype(np.float32),
-        "feature_offsets": offsets,
-        "ok": ok,
-        "skipped": skipped,
-    }
-    if res.whole is not None:
-        # Whole-image descriptors: zeros where a view has no frame (its ok is False: no bits).
-        whole = np.zeros((len(paths), res.whole.shape[1]), np.float32)
-        whole[have] = res.whole
-        out["whole"] = whole
-    return out
-
-
-def _laser_task(job) -> dict:
-    """Worker task: laser features of a slice of scans."""
-    ranges, angles, max_range, cfg = job
-    from bmmplace.features.laser import extract_laser_features
-
-    return extract_laser_features(ranges, angles, max_range, cfg["extract"]["laser"], progress=False)
+            schema.write_checkpoint(path, arrays)
+            yield arrays
+            continue
+        pending = []
+        while k < len(todo) and todo[k][0] == c:
+            part = next(results)
+            k += 1
+            pending.append(part)
+            yield part
+        schema.write_checkpoint(path, _merge_chunks(pending))
+        del pending
 
 
 def run(ctx, prov: schema.Provenance) -> None:
