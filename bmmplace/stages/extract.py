@@ -143,13 +143,38 @@ def _run(ctx, prov: schema.Provenance, engine) -> None:
     for line in skipped:
         log.warning("skipped %s", line)
 
+    # Every stream's tasks are queued before the first result is written, so the workers go on
+    # with the next stream (the working sequence, another camera) while this process writes.
+    streams = {}
+    for role, seq in seqs.items():
+        if use_vision:
+            for name, paths in seq.cameras.items():
+                streams[role, name] = _chunks(
+                    ctx,
+                    engine,
+                    checkpoints,
+                    f"{role}-{name}",
+                    len(paths),
+                    _camera_task,
+                    lambda a, b, paths=paths: (paths[a:b], cfg, on_bad),
+                )
+        if use_laser and seq.laser is not None:
+            las = seq.laser
+            streams[role, "laser"] = _chunks(
+                ctx,
+                engine,
+                checkpoints,
+                f"{role}-laser",
+                len(las.ranges),
+                _laser_task,
+                lambda a, b, las=las: (las.ranges[a:b], las.angles, las.max_range[a:b], cfg),
+            )
+
     def camera(c, role: str, name: str, paths) -> None:
-        # Each chunk of views goes into the file as it comes (HDF5 chunked, growable datasets):
+        # Each task's views go into the file as they come (HDF5 chunked, growable datasets):
         # only one chunk of features is held, whatever the length of the sequence.
         schema.write_strings(c, "files", ["" if p is None else str(p) for p in paths])
-        for arr in _chunks(
-            ctx, engine, checkpoints, f"{role}-{name}", len(paths), _camera_task, lambda a, b: (paths[a:b], cfg, on_bad)
-        ):
+        for arr in streams.pop((role, name)):
             for key in ("keypoints", "descriptors"):
                 schema.append_rows(c, f"{key}/data", arr[key])
                 schema.append_offsets(c, f"{key}/offsets", arr["feature_offsets"])
@@ -165,15 +190,7 @@ def _run(ctx, prov: schema.Provenance, engine) -> None:
         lg.create_dataset("max_range", data=las.max_range.astype(np.float32))
         lg.create_dataset("angles", data=np.asarray(las.angles, dtype=np.float64))
         fg = lg.create_group("features")
-        for arr in _chunks(
-            ctx,
-            engine,
-            checkpoints,
-            f"{role}-laser",
-            len(las.ranges),
-            _laser_task,
-            lambda a, b: (las.ranges[a:b], las.angles, las.max_range[a:b], cfg),
-        ):
+        for arr in streams.pop((role, "laser")):
             for key, value in arr.items():
                 if key.endswith("_offsets"):
                     schema.append_offsets(fg, key, value)
