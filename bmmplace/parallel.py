@@ -20,9 +20,10 @@ not part of any stage's cache key for that reason.
 thread pool held to one thread (and BLAS's, when ``threadpoolctl`` is installed) for as long as
 the engine is open; pool workers start with ``OMP_NUM_THREADS``, ``OPENBLAS_NUM_THREADS`` and
 ``MKL_NUM_THREADS`` at 1 and OpenCV at one thread, so N workers never run more than N busy
-threads.  Both also keep glibc's allocator from returning every large buffer to the kernel
-(``_tune_malloc``): SIFT allocates and frees image pyramids of several MiB per frame, and
-mapping them afresh each time cost as much system time (page faults) as the SIFT itself.
+threads.  A process that runs SIFT keeps glibc's allocator from returning every large buffer
+to the kernel (``tune_malloc``, called by the camera task): SIFT allocates and frees image
+pyramids of several MiB per frame, and mapping them afresh each time cost as much system time
+(page faults) as the SIFT itself.
 
 A map's tasks are submitted when ``imap`` is called, not when its first result is read, so a
 stage can start all its maps before it writes the first result: the workers never wait on the
@@ -136,7 +137,7 @@ _TRIM_THRESHOLD = 64 << 20  # free memory kept at the heap's top before it is gi
 _malloc_tuned = False
 
 
-def _tune_malloc() -> None:
+def tune_malloc() -> None:
     """Serve buffers up to 32 MiB from the heap and keep up to 64 MiB of it free (glibc only).
 
     By default glibc maps a large buffer with mmap and unmaps it on free, and gives the top of
@@ -144,7 +145,9 @@ def _tune_malloc() -> None:
     several pyramids of MiBs, so every frame faulted them in again: on 960 x 540 frames that
     was as much system time as user time, and two workers faulting at once slowed each other.
     Kept in the heap, the buffers are reused.  Larger arrays (a long log's) are still mapped on
-    their own and returned on free.  A no-op where there is no glibc ``mallopt``.
+    their own and returned on free.  Only for work that allocates such buffers over and over
+    (the heap then keeps up to 64 MiB it could give back); a no-op where there is no glibc
+    ``mallopt``.
     """
     global _malloc_tuned
     if _malloc_tuned:
@@ -201,7 +204,6 @@ class _OneCore:
             pass
         else:
             self._limits = threadpool_limits(limits=1)
-        _tune_malloc()
 
     def release(self) -> None:
         if self._cv2_threads is not None:
@@ -239,7 +241,6 @@ def _worker_init(parent: int) -> None:
         cv2.setNumThreads(1)
     except ImportError:  # pragma: no cover - opencv is a dependency
         pass
-    _tune_malloc()
 
 
 class Engine:

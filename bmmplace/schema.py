@@ -86,6 +86,7 @@ Version history: 1 — first schema.
 from __future__ import annotations
 
 import datetime as _dt
+import io
 import json
 import os
 from dataclasses import dataclass
@@ -205,7 +206,7 @@ def write_json_atomic(path, obj) -> None:
     replace_atomically(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode(), "file")
 
 
-def replace_atomically(path, data: bytes, what: str) -> None:
+def replace_atomically(path, data: bytes | memoryview, what: str) -> None:
     """``data`` into ``path.tmp``, fsync, rename over ``path``; a failure leaves ``path`` as it was.
 
     Any OSError (disk full, file too large, read-only folder) becomes one ``RunError``.
@@ -228,22 +229,23 @@ def replace_atomically(path, data: bytes, what: str) -> None:
         raise
 
 
-def _h5_image(fill) -> bytes:
+def _h5_image(fill) -> memoryview:
     """The bytes of an HDF5 file made by ``fill(h5file)``, built entirely in memory.
 
     HDF5 reports a failed write (disk full, file size limit) from wherever its caches happen to
     flush — sometimes as a RuntimeError from a destructor, sometimes by crashing the process —
-    so artifacts are never written through it: the file image is made with the ``core`` driver
-    and no backing store, and written out by ``_write_bytes``.  Peak memory is the artifact's
-    (compressed) size on top of the arrays the stage already holds.
+    so artifacts are never written through it: HDF5 writes the file into an ``io.BytesIO``,
+    whose buffer is handed, without a copy, to ``_write_bytes``.  Peak memory is the artifact's
+    (compressed) size on top of the arrays the stage holds; the ``core`` driver's
+    ``get_file_image`` would copy the image once more at the end, twice the artifact at once.
     """
-    with h5py.File(f"bmmplace-{os.getpid()}-{id(fill)}.h5", "w", driver="core", backing_store=False) as f:
+    buf = io.BytesIO()
+    with h5py.File(buf, "w") as f:
         fill(f)
-        f.flush()
-        return f.id.get_file_image()
+    return buf.getbuffer()
 
 
-def _write_bytes(path, data: bytes) -> None:
+def _write_bytes(path, data) -> None:
     """Write ``data`` to ``path`` and fsync it; raises OSError (e.g. EFBIG, ENOSPC, EROFS)."""
     with open(path, "wb") as fh:
         fh.write(data)

@@ -214,6 +214,10 @@ def _load_laser_log(d: dict) -> Dataset:
     ids = [str(i) for i in keep]
 
     def seq(sel: np.ndarray, id_list: list[str]) -> Sequence:
+        # Consecutive scans (no stride) as a slice: the ranges are a view of the log's, not a
+        # copy (the largest array of a long log).
+        if len(sel) and np.all(np.diff(sel) == 1):
+            sel = slice(int(sel[0]), int(sel[-1]) + 1)
         return Sequence(
             ids=id_list,
             poses=logdata.poses[sel].astype(np.float64),
@@ -235,6 +239,9 @@ def _load_laser_log(d: dict) -> Dataset:
     return Dataset("laser-log", ref, work, [path], edges, skipped, stats)
 
 
+_CHECK_BLOCK = 4096  # scans checked at a time
+
+
 def _check_scans(logdata, path: Path, on_bad: str) -> list[str]:
     """Scans with NaN/inf readings, or without a single valid return, under ``on_bad_input``.
 
@@ -244,17 +251,25 @@ def _check_scans(logdata, path: Path, on_bad: str) -> list[str]:
     lists it, so the run ends with exit code 3.  Zero and negative readings alone are not an
     error (some lasers write 0 for no return); they are counted as invalid.
     """
-    R = np.asarray(logdata.ranges, dtype=np.float64)
-    if R.size == 0:
+    ranges = np.asarray(logdata.ranges)
+    if ranges.size == 0:
         return []
-    mr = np.asarray(logdata.max_range, dtype=np.float64)[:, None]
-    finite = np.isfinite(R)
-    valid = finite & (np.where(finite, R, 0.0) > 0) & (np.where(finite, R, np.inf) < mr)
-    n_nonfinite = np.count_nonzero(~finite, axis=1)
+    max_range = np.asarray(logdata.max_range, dtype=np.float64)
+    # In blocks of scans: the float64 copy and masks of a whole long log would be several times
+    # the size of its ranges.
+    n_nonfinite = np.zeros(len(ranges), np.int64)
+    any_valid = np.zeros(len(ranges), bool)
+    for a in range(0, len(ranges), _CHECK_BLOCK):
+        R = np.asarray(ranges[a : a + _CHECK_BLOCK], dtype=np.float64)
+        mr = max_range[a : a + _CHECK_BLOCK, None]
+        finite = np.isfinite(R)
+        valid = finite & (np.where(finite, R, 0.0) > 0) & (np.where(finite, R, np.inf) < mr)
+        n_nonfinite[a : a + len(R)] = np.count_nonzero(~finite, axis=1)
+        any_valid[a : a + len(R)] = valid.any(axis=1)
     out = []
-    for i in np.flatnonzero((n_nonfinite > 0) | ~valid.any(axis=1)):
+    for i in np.flatnonzero((n_nonfinite > 0) | ~any_valid):
         line = int(logdata.line_numbers[i])
-        if not valid[i].any():
+        if not any_valid[i]:
             what = f"scan {i} has no valid return (every reading is no-return, zero, negative, NaN or inf)"
         else:
             what = f"scan {i} has {int(n_nonfinite[i])} NaN/inf readings"

@@ -41,6 +41,7 @@ order are counted (``n_unordered_timestamps``), never fatal: the order in the fi
 
 from __future__ import annotations
 
+import array
 import gzip
 import io
 import logging
@@ -231,6 +232,74 @@ def _timestamp(tok, i) -> float:
         return math.nan
 
 
+class _ScanStore:
+    """The scans read so far, growing with the log without holding a Python object per scan.
+
+    Ranges are parsed as float64 into a staging block of ``_STAGE`` scans; a full block has its
+    readings counted (invalid, no-return, empty scans: in float64, on the values as read) and
+    is appended, as float32, to an ``array.array``, which grows in place (``realloc``, a
+    ``mremap`` for large buffers: no copy) and becomes the final array without a copy
+    (``np.frombuffer``).  So reading a log holds its float32 ranges and one block, where lists
+    of per-scan float64 arrays stacked at the end held about five times as much.
+    """
+
+    _STAGE = 2048
+
+    def __init__(self, n_beams: int):
+        self.n_beams = n_beams
+        self.n = 0
+        self._block = np.empty((self._STAGE, n_beams), np.float64)
+        self._block_mr = np.empty(self._STAGE, np.float64)
+        self._k = 0  # scans in the staging block
+        self._ranges = array.array("f")
+        self._max_range = array.array("d")
+        self._poses = array.array("d")
+        self._stamps = array.array("d")
+        self._lines = array.array("q")
+        self.n_invalid = 0
+        self.n_no_return = 0
+        self.n_empty = 0
+
+    def add(self, r: np.ndarray, mr: float, pose: np.ndarray, ts: float, lineno: int) -> None:
+        self._block[self._k] = r
+        self._block_mr[self._k] = mr
+        self._k += 1
+        self.n += 1
+        self._max_range.append(mr)
+        self._poses.extend(pose.tolist())
+        self._stamps.append(ts)
+        self._lines.append(lineno)
+        if self._k == self._STAGE:
+            self._flush()
+
+    def _flush(self) -> None:
+        R, mr = self._block[: self._k], self._block_mr[: self._k]
+        finite = np.isfinite(R)
+        invalid = ~finite | (np.where(finite, R, 1.0) <= 0)
+        no_return = ~invalid & (R >= mr[:, None])
+        self.n_invalid += int(np.count_nonzero(invalid))
+        self.n_no_return += int(np.count_nonzero(no_return))
+        self.n_empty += int(np.count_nonzero(np.all(invalid | no_return, axis=1)))
+        self._ranges.frombytes(R.astype(np.float32).tobytes())
+        self._k = 0
+
+    def arrays(self):
+        """(ranges float32 (n, beams), max_range float64, poses (n, 3), timestamps, line numbers)."""
+        self._flush()
+        self._block = self._block_mr = None
+
+        def final(buf, dtype, shape):
+            return np.frombuffer(buf, dtype=dtype).reshape(shape) if len(buf) else np.zeros(shape, dtype)
+
+        return (
+            final(self._ranges, np.float32, (self.n, self.n_beams)),
+            final(self._max_range, np.float64, (self.n,)),
+            final(self._poses, np.float64, (self.n, 3)),
+            final(self._stamps, np.float64, (self.n,)),
+            final(self._lines, np.int64, (self.n,)),
+        )
+
+
 def read_laser_log(
     path,
     *,
@@ -264,7 +333,7 @@ def read_laser_log(
     if not p.exists():
         raise DataError("no such laser log", path=p, hint="check the path (dataset.path)")
 
-    ranges, poses, max_ranges, stamps, lines = [], [], [], [], []
+    store: _ScanStore | None = None
     angles = None
     fmt = None
     skipped: list[tuple[int, str]] = []
@@ -306,15 +375,13 @@ def read_laser_log(
                             raise _Bad(f"{key} has {len(ang)} beams, the log's first scan has {len(angles)}")
                         elif np.max(np.abs(ang - angles)) > _GEOMETRY_TOL:
                             raise _Bad(f"{key} beam angles differ from the log's first scan")
+                        if store is None:
+                            store = _ScanStore(len(angles))
                         if pending_vertex is not None:
-                            vertex_of_scan[pending_vertex[0]] = len(ranges)
+                            vertex_of_scan[pending_vertex[0]] = store.n
                             pose = pending_vertex[1]
                             pending_vertex = None
-                        ranges.append(r)
-                        poses.append(pose)
-                        max_ranges.append(mr)
-                        stamps.append(ts)
-                        lines.append(lineno)
+                        store.add(r, mr, pose, ts, lineno)
                     elif key in VERTEX_KEYWORDS:
                         if len(tok) < 5:
                             raise _Bad(f"{key} has {len(tok)} fields, needs 5 (id x y theta)")
@@ -337,7 +404,7 @@ def read_laser_log(
             f"cannot read the laser log: {err}", path=p, hint="the file may be truncated or not gzip; re-download it"
         ) from err
 
-    if not ranges:
+    if store is None:
         raise DataError(
             "no laser scans (FLASER or ROBOTLASER1 lines) in the file", path=p, hint="give a CARMEN or g2o laser log"
         )
@@ -350,30 +417,24 @@ def read_laser_log(
             missing = i if i not in vertex_of_scan else j
             bad(lineno, f"loop edge names vertex {missing}, which precedes no scan")
 
-    R = np.asarray(ranges, dtype=np.float64)
-    mr = np.asarray(max_ranges, dtype=np.float64)
-    finite = np.isfinite(R)
-    invalid = ~finite | (np.where(finite, R, 1.0) <= 0)
-    no_return = ~invalid & (R >= mr[:, None])
-    empty = np.all(invalid | no_return, axis=1)
-    ts = np.asarray(stamps, dtype=np.float64)
+    ranges, mr, poses, ts, lines = store.arrays()
     t_ok = ts[np.isfinite(ts)]
     n_unordered = int(np.count_nonzero(np.diff(t_ok) < 0))
 
     out = LaserLog(
         path=str(p),
-        ranges=R.astype(np.float32),
+        ranges=ranges,
         angles=np.asarray(angles, dtype=np.float64),
         max_range=mr.astype(np.float32),
-        poses=np.asarray(poses, dtype=np.float64).reshape(-1, 3),
+        poses=poses,
         timestamps=ts,
-        line_numbers=np.asarray(lines, dtype=np.int64),
+        line_numbers=lines,
         loop_edges=np.asarray(edges, dtype=np.int64).reshape(-1, 2),
-        n_invalid=int(np.count_nonzero(invalid)),
-        n_no_return=int(np.count_nonzero(no_return)),
+        n_invalid=store.n_invalid,
+        n_no_return=store.n_no_return,
         n_unordered_timestamps=n_unordered,
         skipped=skipped,
-        n_empty_scans=int(np.count_nonzero(empty)),
+        n_empty_scans=store.n_empty,
         format=fmt or "",
     )
     log.info(

@@ -39,19 +39,27 @@ def _database_block(ref_batches, work_batches, cfg, seed, progress, engine=None)
     return binarise_descriptors(ref_batches, work_batches, cfg, seed=seed, progress=progress, engine=engine)
 
 
-def _slice_laser(features: dict, a: int, b: int) -> dict:
-    """Scans ``a:b`` of ``extract_laser_features`` output (ragged ``line_*``/``hu`` by their offsets)."""
+def _slice_laser(features, a: int, b: int) -> dict:
+    """Scans ``a:b`` of ``extract_laser_features`` output (ragged ``line_*``/``hu`` by their offsets).
+
+    ``features`` is a dict of arrays or the open ``features`` group of ``features.h5``: from a
+    group only the slices are read, so a long log is binarised without loading its features.
+    """
+    spans = {}
+    for prefix, key in (("line_", "line_offsets"), ("hu", "hu_offsets")):
+        off = np.asarray(features[key][a : b + 1], np.int64)
+        spans[prefix] = (int(off[0]), int(off[-1]))
     out = {}
-    ragged = {"line_": features["line_offsets"], "hu": features["hu_offsets"]}
-    for key, arr in features.items():
-        arr = np.asarray(arr)
+    for key in features:
+        arr = features[key]
         if key.endswith("_edges"):
-            out[key] = arr
+            out[key] = np.asarray(arr[()])
         elif key.endswith("_offsets"):
-            out[key] = arr[a : b + 1] - arr[a]
+            off = np.asarray(arr[a : b + 1])
+            out[key] = off - off[0]
         else:
-            off = next((o for prefix, o in ragged.items() if key.startswith(prefix)), None)
-            out[key] = arr[off[a] : off[b]] if off is not None else arr[a:b]
+            span = next((s for prefix, s in spans.items() if key.startswith(prefix)), None)
+            out[key] = np.asarray(arr[span[0] : span[1]] if span is not None else arr[a:b])
     return out
 
 
@@ -63,17 +71,36 @@ def _laser_bits_task(job) -> dict:
     return {k: (sp.csr_matrix(bits.astype(bool)), names) for k, (bits, names) in laser_bits(features, lcfg).items()}
 
 
-def _laser_blocks(features: dict, lcfg: dict, engine) -> dict:
-    """``{block: (csr (scans × bits), names)}`` of ``laser_bits``, per chunk of scans on ``engine``."""
+# Scans binarised at a time in this process: the dense bits of a chunk stay a few MiB, and only
+# the sparse bits of the whole log are held.
+LOCAL_SCANS = 4096
+
+
+def _laser_blocks(features, lcfg: dict, engine) -> dict:
+    """``{block: (csr (scans × bits), names)}`` of ``laser_bits``, per chunk of scans on ``engine``.
+
+    ``features``: a dict of arrays or the open ``features`` group of ``features.h5`` (read a
+    chunk at a time).  Every scan's bits depend on that scan alone, so any chunking gives the
+    same blocks.
+    """
     from bmmplace.parallel import chunk_bounds
 
     n = len(features["line_offsets"]) - 1
-    # A few tasks per worker: the bits of a scan are a handful of comparisons, so small tasks
-    # would be mostly pickling.
-    size = n if engine is None or engine.in_process else max(engine.chunk_size, -(-n // (4 * engine.workers)))
-    jobs = [(_slice_laser(features, a, b), lcfg) for a, b in chunk_bounds(n, size) or [(0, 0)]]
-    parts = engine.map(_laser_bits_task, jobs) if engine is not None else [_laser_bits_task(j) for j in jobs]
-    return {k: (sp.vstack([p[k][0] for p in parts], format="csr"), parts[0][k][1]) for k in parts[0]}
+    if engine is None or engine.in_process:
+        bounds = chunk_bounds(n, LOCAL_SCANS) or [(0, 0)]
+        parts = [_laser_bits_task((_slice_laser(features, a, b), lcfg)) for a, b in bounds]
+    else:
+        # A few tasks per worker: the bits of a scan are a handful of comparisons, so small
+        # tasks would be mostly pickling.
+        size = max(engine.chunk_size, -(-n // (4 * engine.workers)))
+        jobs = [(_slice_laser(features, a, b), lcfg) for a, b in chunk_bounds(n, size) or [(0, 0)]]
+        parts = engine.map(_laser_bits_task, jobs)
+    out = {}
+    for k in parts[0]:
+        out[k] = (sp.vstack([p[k][0] for p in parts], format="csr"), parts[0][k][1])
+        for p in parts:  # each block's parts freed once it is stacked: one block's copy at a time
+            p[k] = None
+    return out
 
 
 def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False, engine=None) -> dict:
@@ -193,26 +220,37 @@ def map_blocks(h, work: dict, cfg: dict) -> dict:
 
 def run(ctx, prov: schema.Provenance) -> None:
     with schema.open_artifact(ctx.path("extract"), "features") as f:
-        ref = read_sequence(f, "reference", ranges=False) if ctx.map_dir is None else None
-        work = read_sequence(f, "working", ranges=False) if "working" in ctx.roles else None
-    ref_ids = ref["ids"] if ref is not None else None
-    if ctx.map_dir is not None:
-        with schema.open_artifact(ctx.map_path("binarise"), "binary") as h:
-            blocks = map_blocks(h, work, ctx.cfg)
-            ref_ids = schema.read_strings(h, "reference_ids")
-    else:
-        from bmmplace.parallel import Engine
+        if ctx.map_dir is not None:
+            work = read_sequence(f, "working", ranges=False)
+            with schema.open_artifact(ctx.map_path("binarise"), "binary") as h:
+                blocks = map_blocks(h, work, ctx.cfg)
+                ref_ids = schema.read_strings(h, "reference_ids")
+        else:
+            from bmmplace.parallel import Engine
 
-        with Engine(ctx.cfg) as engine:
-            blocks = compute_blocks(ref, work, ctx.cfg, progress=ctx.progress, engine=engine)
+            # The laser features stay in the file (lazy): the blocks read them a chunk at a time.
+            ref = read_sequence(f, "reference", ranges=False, lazy_laser=True)
+            work = read_sequence(f, "working", ranges=False, lazy_laser=True) if "working" in ctx.roles else None
+            ref_ids = ref["ids"]
+            with Engine(ctx.cfg) as engine:
+                blocks = compute_blocks(ref, work, ctx.cfg, progress=ctx.progress, engine=engine)
+            del ref
+    work_ids = work["ids"] if work is not None else []
+    del work
     map_build = ctx.roles == ("reference",)
+    summary = [(name, b["reference"] if b["reference"] is not None else b["working"]) for name, b in blocks.items()]
+    summary = [(name, m.shape[1], m.nnz / max(1, m.shape[0])) for name, m in summary]
+    names = list(blocks)
 
     def fill(h):
         schema.write_strings(h, "reference_ids", ref_ids)
-        schema.write_strings(h, "working_ids", work["ids"] if work is not None else [])
-        schema.write_strings(h, "block_names", list(blocks))
+        schema.write_strings(h, "working_ids", work_ids)
+        schema.write_strings(h, "block_names", names)
         g = h.create_group("blocks")
-        for name, b in blocks.items():
+        for name in names:
+            # Each block leaves memory once it is in the file: the file and the blocks not
+            # yet written are held, never both in full.
+            b = blocks.pop(name)
             bg = g.create_group(name)
             if b["reference"] is None:  # a run against a map: the map's (schema)
                 bg["reference"] = schema.map_link(ctx.map_path("binarise"), f"blocks/{name}/reference")
@@ -228,9 +266,8 @@ def run(ctx, prov: schema.Provenance) -> None:
                         dg.create_dataset(key, data=np.asarray(arr))
 
     schema.write_artifact(ctx.path("binarise"), "binary", prov, fill)
-    for name, b in blocks.items():
-        m = b["reference"] if b["reference"] is not None else b["working"]
-        log.info("binarise: %-16s %5d bits, %.1f set per view", name, m.shape[1], m.nnz / max(1, m.shape[0]))
+    for name, n_bits, per_view in summary:
+        log.info("binarise: %-16s %5d bits, %.1f set per view", name, n_bits, per_view)
 
 
 def read_blocks(h) -> tuple[list[str], list[str], dict]:

@@ -20,7 +20,6 @@ import scipy.sparse as sp
 
 from bmmplace import schema
 from bmmplace.errors import ConfigError
-from bmmplace.stages.binarise import read_blocks
 from bmmplace.stages.extract import read_poses
 
 log = logging.getLogger(__name__)
@@ -108,49 +107,173 @@ def map_working(map_fim, work_blocks: dict) -> sp.csr_matrix:
     return work.T.tocsr().astype(bool)
 
 
+# Stored entries of binary.h5 read at a time, and entries of the FIM built at a time (its rows
+# are made a group of columns of a block at once): what build-fim holds besides its artifact.
+READ_ENTRIES = 1 << 20
+BUILD_ENTRIES = 1 << 22
+
+
 def run(ctx, prov: schema.Provenance) -> None:
     if ctx.map_dir is not None:
         return _run_against_map(ctx, prov)
     with schema.open_artifact(ctx.path("binarise"), "binary") as h:
-        ref_ids, work_ids, blocks = read_blocks(h)
-    with schema.open_artifact(ctx.path("extract"), "features") as f:
-        place_poses = _poses_of(ref_ids, *read_poses(f, "reference"))
-    names = select_blocks(list(blocks), ctx.cfg["fim"]["blocks"])
-    fim, work, sensor, ftype, fname, bnames, columns = assemble(
-        blocks, names, ctx.cfg["fim"]["drop_constant"], with_columns=True
-    )
-    blocks.clear()  # the stacked copy is all that is written
-    if fim.shape[0] == 0:
-        from bmmplace.errors import DataError
+        ref_ids, work_ids = schema.read_strings(h, "reference_ids"), schema.read_strings(h, "working_ids")
+        with schema.open_artifact(ctx.path("extract"), "features") as f:
+            place_poses = _poses_of(ref_ids, *read_poses(f, "reference"))
+        names = select_blocks(schema.read_strings(h, "block_names"), ctx.cfg["fim"]["blocks"])
+        plan = _plan(h, names, ctx.cfg["fim"]["drop_constant"])
+        n_rows = sum(len(p["keep"]) for p in plan)
+        if n_rows == 0:
+            from bmmplace.errors import DataError
 
-        raise DataError(
-            "the FIM has no informative feature rows (every bit is constant over the reference)",
-            path=ctx.path("binarise"),
-            hint="check the input data, or set fim.drop_constant=false",
-        )
+            raise DataError(
+                "the FIM has no informative feature rows (every bit is constant over the reference)",
+                path=ctx.path("binarise"),
+                hint="check the input data, or set fim.drop_constant=false",
+            )
+        nnz = {role: sum(int(p[role].sum()) for p in plan) for role in ("reference", "working")}
 
-    def fill(f):
-        schema.write_csr(f, "fim", fim)
-        schema.write_csr(f, "working", work)
-        schema.write_strings(f, "sensor", sensor)
-        schema.write_strings(f, "feature_type", ftype)
-        schema.write_strings(f, "feature_name", fname)
-        schema.write_strings(f, "feature_block", bnames)
-        f.create_dataset("feature_column", data=columns)
-        schema.write_strings(f, "block_names", names)
-        schema.write_strings(f, "place_ids", ref_ids)
-        schema.write_strings(f, "query_ids", work_ids)
-        f.create_dataset("place_poses", data=place_poses)
+        def fill(f):
+            # The FIM and the working matrix are written straight from binary.h5, a group of
+            # rows at a time: neither the blocks nor the stacked matrices are ever held whole.
+            _write_transposed(f, "fim", h, plan, "reference", len(ref_ids))
+            _write_transposed(f, "working", h, plan, "working", len(work_ids))
+            labels = {"sensor": [], "feature_type": [], "feature_name": [], "feature_block": []}
+            for p in plan:
+                s, t = (p["name"].split("/", 1) + [""])[:2]
+                n = len(p["keep"])
+                labels["sensor"] += [s] * n
+                labels["feature_type"] += [t] * n
+                labels["feature_name"] += [p["bits"][i] for i in p["keep"]]
+                labels["feature_block"] += [p["name"]] * n
+            for key, values in labels.items():
+                schema.write_strings(f, key, values)
+            columns = [p["keep"] for p in plan]
+            f.create_dataset("feature_column", data=np.concatenate(columns).astype(np.int64))
+            schema.write_strings(f, "block_names", names)
+            schema.write_strings(f, "place_ids", ref_ids)
+            schema.write_strings(f, "query_ids", work_ids)
+            f.create_dataset("place_poses", data=place_poses)
 
-    schema.write_artifact(ctx.path("build-fim"), "fim", prov, fill)
+        schema.write_artifact(ctx.path("build-fim"), "fim", prov, fill)
     log.info(
         "build-fim: %d features x %d places (%.2f%% ones), %d working views, blocks %s",
-        fim.shape[0],
-        fim.shape[1],
-        100.0 * fim.nnz / max(1, fim.shape[0] * fim.shape[1]),
-        work.shape[1],
+        n_rows,
+        len(ref_ids),
+        100.0 * nnz["reference"] / max(1, n_rows * len(ref_ids)),
+        len(work_ids),
         ", ".join(names),
     )
+
+
+def _column_counts(g, n_cols: int, nonzero: bool = False) -> np.ndarray:
+    """Entries stored in each column of the CSR group ``g`` (``nonzero``: only true ones), read in pieces."""
+    counts = np.zeros(n_cols, np.int64)
+    n = int(g["indices"].shape[0])
+    for a in range(0, n, READ_ENTRIES):
+        idx = g["indices"][a : a + READ_ENTRIES]
+        if nonzero:
+            idx = idx[g["data"][a : a + READ_ENTRIES] != 0]
+        counts += np.bincount(idx, minlength=n_cols)
+    return counts
+
+
+def _plan(h, names: list[str], drop_constant: bool) -> list[dict]:
+    """Per block: its kept columns (``assemble``'s rule) and their entries in each sequence.
+
+    A block's ``reference``/``working`` entry is the number of stored entries of each kept
+    column: the lengths of the rows it becomes in the FIM and the working matrix.
+    """
+    plan = []
+    for name in names:
+        bg = h["blocks"][name]
+        bits = schema.read_strings(bg, "bit_names")
+        n_cols = len(bits)
+        ref = bg["reference"]
+        n_ref = int(ref["shape"][0])
+        keep = np.arange(n_cols)
+        if drop_constant and n_ref > 0:
+            # A row seen at no place, or at every place, carries no information about which
+            # place a view is (e.g. Table II row 6, MaxDim/MinDim >= 1, is always true).
+            seen = _column_counts(ref, n_cols, nonzero=True)
+            keep = np.flatnonzero((seen > 0) & (seen < n_ref))
+        entry = {"name": name, "bits": bits, "keep": keep, "n_cols": n_cols}
+        entry["reference"] = _column_counts(ref, n_cols)[keep]
+        # A map's blocks have no working views (schema).
+        entry["working"] = _column_counts(bg["working"], n_cols)[keep] if "working" in bg else np.zeros(len(keep), int)
+        plan.append(entry)
+    return plan
+
+
+def _write_transposed(f, name: str, h, plan: list[dict], role: str, n_views: int) -> None:
+    """``name`` in ``f``: the CSR (kept columns of every block, stacked) × views of ``role``.
+
+    The same matrix as ``assemble``'s (the blocks' columns selected and stacked, transposed,
+    as bool), built a group of its rows at a time: a group is consecutive kept columns of one
+    block with at most ``BUILD_ENTRIES`` entries, filled by one pass over the block's rows in
+    pieces, each entry placed after the entries of the earlier views in its column.
+    """
+    counts = np.concatenate([p[role] for p in plan]) if plan else np.zeros(0, np.int64)
+    indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    g = f.create_group(name)
+    g.attrs["format"] = "csr"
+    nnz = int(indptr[-1])
+    data_ds = g.create_dataset("data", shape=(nnz,), dtype=np.uint8)
+    indices_ds = g.create_dataset("indices", shape=(nnz,), dtype=np.int32)
+    g.create_dataset("indptr", data=indptr)
+    g.create_dataset("shape", data=np.asarray([len(counts), n_views], dtype=np.int64))
+    row0 = 0
+    for p in plan:
+        kept = len(p["keep"])
+        src = h["blocks"][p["name"]][role] if role in h["blocks"][p["name"]] else None
+        # Row of the FIM (within the block) of each column of the block; -1 for a dropped column.
+        row_of = np.full(p["n_cols"], -1, np.int64)
+        row_of[p["keep"]] = np.arange(kept)
+        a = 0
+        while a < kept:
+            # Consecutive rows whose entries fit the budget (at least one row).
+            start = indptr[row0 + a]
+            b = a + max(1, int(np.searchsorted(indptr[row0 + a + 1 : row0 + kept + 1] - start, BUILD_ENTRIES, "right")))
+            b = min(b, kept)
+            size = int(indptr[row0 + b] - start)
+            if size and src is not None:
+                out_idx = np.empty(size, np.int32)
+                out_data = np.empty(size, np.uint8)
+                cursor = indptr[row0 + a : row0 + b] - start  # next free slot of each row
+                _fill_rows(src, row_of, a, b, cursor, out_idx, out_data)
+                indices_ds[start : start + size] = out_idx
+                data_ds[start : start + size] = out_data
+            a = b
+        row0 += kept
+
+
+def _fill_rows(src, row_of, a: int, b: int, cursor, out_idx, out_data) -> None:
+    """Entries of rows ``a:b`` (block-relative) from the block's CSR group ``src`` (views × columns)."""
+    src_ptr = src["indptr"][()]
+    n_views = len(src_ptr) - 1
+    v0 = 0
+    while v0 < n_views:
+        # Views whose entries fit one read (at least one view).
+        v1 = int(np.searchsorted(src_ptr, src_ptr[v0] + READ_ENTRIES, "right")) - 1
+        v1 = min(n_views, max(v1, v0 + 1))
+        lo, hi = int(src_ptr[v0]), int(src_ptr[v1])
+        if hi > lo:
+            cols = src["indices"][lo:hi]
+            rows = row_of[cols]
+            sel = (rows >= a) & (rows < b)
+            if sel.any():
+                views = np.repeat(np.arange(v0, v1, dtype=np.int64), np.diff(src_ptr[v0 : v1 + 1]))[sel]
+                rows = rows[sel] - a
+                data = src["data"][lo:hi][sel]
+                # Stable by row: within a row, the views stay in increasing order.
+                order = np.argsort(rows, kind="stable")
+                rows, views, data = rows[order], views[order], data[order]
+                first = np.searchsorted(rows, rows, "left")  # index of the row's first entry here
+                slot = cursor[rows] + (np.arange(len(rows)) - first)
+                out_idx[slot] = views
+                out_data[slot] = data != 0
+                cursor += np.bincount(rows, minlength=len(cursor))
+        v0 = v1
 
 
 def _run_against_map(ctx, prov: schema.Provenance) -> None:

@@ -250,11 +250,13 @@ def read_poses(f, role: str) -> tuple[list[str], np.ndarray]:
     return schema.read_strings(f[role], "ids"), f[role]["poses"][()]
 
 
-def read_sequence(f, role: str, *, ranges: bool = True) -> dict:
+def read_sequence(f, role: str, *, ranges: bool = True, lazy_laser: bool = False) -> dict:
     """The parts of ``features.h5`` a later stage needs, for one sequence.
 
     ``ranges=False`` leaves out the raw laser ranges (``None``), the largest array of a long log,
-    for a stage that needs only the features.
+    for a stage that needs only the features.  ``lazy_laser=True`` gives the laser features as
+    the open HDF5 group (``f`` must stay open while they are used), for a stage that reads
+    them a chunk of scans at a time.
     """
     g = f[role]
     out = {
@@ -275,7 +277,7 @@ def read_sequence(f, role: str, *, ranges: bool = True) -> dict:
     if "laser" in g:
         lg = g["laser"]
         out["laser"] = {
-            "features": {k: lg["features"][k][()] for k in lg["features"]},
+            "features": lg["features"] if lazy_laser else {k: lg["features"][k][()] for k in lg["features"]},
             "ranges": lg["ranges"][()] if ranges else None,
             "max_range": lg["max_range"][()],
             "angles": lg["angles"][()],

@@ -12,6 +12,9 @@ import numpy as np
 
 def _camera_task(job) -> dict:
     """Worker task: SIFT of a slice of one camera stream's frames."""
+    from bmmplace.parallel import tune_malloc
+
+    tune_malloc()  # SIFT's pyramids reused from the heap, not faulted in per frame
     paths, cfg, on_bad = job
     return _camera_arrays(paths, cfg, on_bad, False)
 
