@@ -499,7 +499,14 @@ def read_ragged(group: h5py.Group, name: str) -> list[np.ndarray]:
 
 
 def write_csr(group: h5py.Group, name: str, matrix) -> None:
-    """A sparse matrix as ``name/{data,indices,indptr,shape}`` (CSR)."""
+    """A sparse matrix as ``name/{data,indices,indptr,shape}`` (CSR).
+
+    ``matrix`` may also be a list of CSR row blocks, the matrix being their vertical stack: they
+    are written one after the other into the same datasets and taken out of the list as they
+    go, so a long log's matrix is never held twice (stacked and in the file).
+    """
+    if isinstance(matrix, list):
+        return _write_csr_parts(group, name, matrix)
     m = sp.csr_matrix(matrix)
     m.sort_indices()
     g = group.create_group(name)
@@ -509,6 +516,30 @@ def write_csr(group: h5py.Group, name: str, matrix) -> None:
     g.create_dataset("indices", data=m.indices.astype(np.int32, copy=False))
     g.create_dataset("indptr", data=m.indptr.astype(np.int64, copy=False))
     g.create_dataset("shape", data=np.asarray(m.shape, dtype=np.int64))
+
+
+def _write_csr_parts(group: h5py.Group, name: str, parts: list) -> None:
+    n_rows = sum(p.shape[0] for p in parts)
+    n_cols = parts[0].shape[1] if parts else 0
+    nnz = sum(p.nnz for p in parts)
+    dtype = parts[0].dtype if parts else np.dtype(bool)
+    g = group.create_group(name)
+    g.attrs["format"] = "csr"
+    data = g.create_dataset("data", shape=(nnz,), dtype=np.uint8 if np.dtype(dtype).kind == "b" else dtype)
+    indices = g.create_dataset("indices", shape=(nnz,), dtype=np.int32)
+    indptr = np.zeros(n_rows + 1, np.int64)
+    row = at = 0
+    while parts:
+        m = sp.csr_matrix(parts.pop(0))
+        m.sort_indices()
+        k = m.nnz
+        data[at : at + k] = m.data.view(np.uint8) if m.dtype == bool else m.data
+        indices[at : at + k] = m.indices
+        indptr[row + 1 : row + 1 + m.shape[0]] = m.indptr[1:] + at
+        row += m.shape[0]
+        at += k
+    g.create_dataset("indptr", data=indptr)
+    g.create_dataset("shape", data=np.asarray((n_rows, n_cols), dtype=np.int64))
 
 
 def read_csr(group: h5py.Group, name: str, dtype=None) -> sp.csr_matrix:

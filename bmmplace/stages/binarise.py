@@ -76,12 +76,13 @@ def _laser_bits_task(job) -> dict:
 LOCAL_SCANS = 4096
 
 
-def _laser_blocks(features, lcfg: dict, engine) -> dict:
+def _laser_blocks(features, lcfg: dict, engine, stacked: bool = True) -> dict:
     """``{block: (csr (scans × bits), names)}`` of ``laser_bits``, per chunk of scans on ``engine``.
 
     ``features``: a dict of arrays or the open ``features`` group of ``features.h5`` (read a
     chunk at a time).  Every scan's bits depend on that scan alone, so any chunking gives the
-    same blocks.
+    same blocks.  ``stacked=False``: each matrix as its list of CSR row blocks, one per chunk
+    (``schema.write_csr`` writes such a list without stacking it).
     """
     from bmmplace.parallel import chunk_bounds
 
@@ -97,17 +98,21 @@ def _laser_blocks(features, lcfg: dict, engine) -> dict:
         parts = engine.map(_laser_bits_task, jobs)
     out = {}
     for k in parts[0]:
-        out[k] = (sp.vstack([p[k][0] for p in parts], format="csr"), parts[0][k][1])
+        rows = [p[k][0] for p in parts]
+        out[k] = (sp.vstack(rows, format="csr") if stacked else rows, parts[0][k][1])
         for p in parts:  # each block's parts freed once it is stacked: one block's copy at a time
             p[k] = None
     return out
 
 
-def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False, engine=None) -> dict:
+def compute_blocks(
+    ref: dict, work: dict, cfg: dict, *, progress: bool = False, engine=None, stacked: bool = True
+) -> dict:
     """``{block: {"reference": csr, "working": csr, "bit_names": [...], "database": {...}}}``.
 
     ``work`` None: the reference alone (a map); its ``working`` matrices have no rows.
     ``engine`` (``bmmplace.parallel.Engine``, None = this process) runs the per-view parts.
+    ``stacked=False``: the laser blocks' matrices as lists of CSR row blocks (see ``_laser_blocks``).
     """
     from bmmplace.features.laser import hu_vectors
 
@@ -143,12 +148,12 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False, 
                 "database": db,
             }
     if ref["laser"] is not None:
-        rb = _laser_blocks(ref["laser"]["features"], bcfg["laser"], engine)
-        wb = _laser_blocks(work["laser"]["features"], bcfg["laser"], engine) if work is not None else None
+        rb = _laser_blocks(ref["laser"]["features"], bcfg["laser"], engine, stacked)
+        wb = _laser_blocks(work["laser"]["features"], bcfg["laser"], engine, stacked) if work is not None else None
         for block, (bits, names) in rb.items():
             blocks[block] = {
                 "reference": bits,
-                "working": wb[block][0] if wb else sp.csr_matrix((0, bits.shape[1]), dtype=bool),
+                "working": wb[block][0] if wb else sp.csr_matrix((0, len(names)), dtype=bool),
                 "bit_names": list(names),
             }
         hu_cfg = bcfg["laser"]["hu"]
@@ -233,13 +238,13 @@ def run(ctx, prov: schema.Provenance) -> None:
             work = read_sequence(f, "working", ranges=False, lazy_laser=True) if "working" in ctx.roles else None
             ref_ids = ref["ids"]
             with Engine(ctx.cfg) as engine:
-                blocks = compute_blocks(ref, work, ctx.cfg, progress=ctx.progress, engine=engine)
+                blocks = compute_blocks(ref, work, ctx.cfg, progress=ctx.progress, engine=engine, stacked=False)
             del ref
     work_ids = work["ids"] if work is not None else []
     del work
     map_build = ctx.roles == ("reference",)
     summary = [(name, b["reference"] if b["reference"] is not None else b["working"]) for name, b in blocks.items()]
-    summary = [(name, m.shape[1], m.nnz / max(1, m.shape[0])) for name, m in summary]
+    summary = [(name, *_bits_per_view(m)) for name, m in summary]
     names = list(blocks)
 
     def fill(h):
@@ -268,6 +273,13 @@ def run(ctx, prov: schema.Provenance) -> None:
     schema.write_artifact(ctx.path("binarise"), "binary", prov, fill)
     for name, n_bits, per_view in summary:
         log.info("binarise: %-16s %5d bits, %.1f set per view", name, n_bits, per_view)
+
+
+def _bits_per_view(m) -> tuple[int, float]:
+    """(bits, mean set bits per view) of a CSR matrix or a list of its row blocks."""
+    parts = m if isinstance(m, list) else [m]
+    rows = sum(p.shape[0] for p in parts)
+    return parts[0].shape[1], sum(p.nnz for p in parts) / max(1, rows)
 
 
 def read_blocks(h) -> tuple[list[str], list[str], dict]:

@@ -109,8 +109,8 @@ def map_working(map_fim, work_blocks: dict) -> sp.csr_matrix:
 
 # Stored entries of binary.h5 read at a time, and entries of the FIM built at a time (its rows
 # are made a group of columns of a block at once): what build-fim holds besides its artifact.
-READ_ENTRIES = 1 << 20
-BUILD_ENTRIES = 1 << 22
+READ_ENTRIES = 1 << 18
+BUILD_ENTRIES = 1 << 21
 
 
 def run(ctx, prov: schema.Provenance) -> None:

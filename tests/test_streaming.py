@@ -1,0 +1,141 @@
+"""Stages that read and write in pieces (bounded memory on long logs) give the values of one
+whole-array pass: the laser log reader's staging blocks, binarise's chunks of laser features
+read from features.h5, and build-fim's row groups transposed straight from binary.h5."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import scipy.sparse as sp
+
+from bmmplace import config, schema
+from bmmplace.io import laserlog
+from bmmplace.stages import binarise, build_fim
+from conftest import INTEL, need
+
+
+def test_laser_log_read_in_small_staging_blocks_equals_one_block(monkeypatch):
+    whole = laserlog.read_laser_log(need(INTEL))
+    monkeypatch.setattr(laserlog._ScanStore, "_STAGE", 7)  # 910 scans: 130 blocks, the last one short
+    pieces = laserlog.read_laser_log(need(INTEL))
+    for key in ("ranges", "max_range", "poses", "timestamps", "line_numbers", "angles"):
+        a, b = getattr(whole, key), getattr(pieces, key)
+        assert a.dtype == b.dtype and a.shape == b.shape, key
+        np.testing.assert_array_equal(a, b, err_msg=key)
+    assert whole.ranges.dtype == np.float32 and whole.ranges.shape == (910, 180)
+    for key in ("n_invalid", "n_no_return", "n_empty_scans"):
+        assert getattr(whole, key) == getattr(pieces, key), key
+    assert whole.n_no_return > 0  # the Intel log's 81.83 m readings: the counts are exercised
+
+
+def test_laser_log_counts_follow_the_readings_across_blocks(tmp_path, monkeypatch):
+    monkeypatch.setattr(laserlog._ScanStore, "_STAGE", 2)
+    rows = [
+        [1.0, 2.0, 3.0],  # valid
+        [0.0, -1.0, 90.0],  # two invalid, one no-return: empty scan
+        ["nan", 5.0, 81.0],  # one invalid, one no-return (at the maximum), one valid
+        [4.0, 4.0, 4.0],
+        [82.0, 83.0, 0.0],  # empty again, alone in the last block
+    ]
+    lines = [f"FLASER 3 {' '.join(str(v) for v in r)} {i} 0 0 {i} 0 0 {i}.5 host 0" for i, r in enumerate(rows)]
+    (tmp_path / "a.log").write_text("\n".join(lines) + "\n")
+    log = laserlog.read_laser_log(tmp_path / "a.log", flaser_max_range=81.0)
+    assert (log.n_invalid, log.n_no_return, log.n_empty_scans) == (4, 4, 2)
+    assert log.ranges.shape == (5, 3) and np.isnan(log.ranges[2, 0])
+    np.testing.assert_array_equal(log.poses[:, 0], np.arange(5.0))
+    np.testing.assert_array_equal(log.timestamps, np.arange(5.0) + 0.5)
+    np.testing.assert_array_equal(log.line_numbers, np.arange(1, 6))
+
+
+def _features(n: int, seed: int = 0) -> dict:
+    from bmmplace.features.laser import extract_laser_features
+
+    log = laserlog.read_laser_log(need(INTEL))
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, log.n_scans, n)
+    cfg = config.defaults()["extract"]["laser"]
+    return extract_laser_features(log.ranges[idx], log.angles, log.max_range[idx], cfg)
+
+
+def test_binarise_reads_laser_features_from_the_file_in_chunks(tmp_path, monkeypatch):
+    feats = _features(90)
+    with h5py.File(tmp_path / "f.h5", "w") as f:
+        g = f.create_group("features")
+        for k, v in feats.items():
+            g.create_dataset(k, data=v)
+    lcfg = config.defaults()["binarise"]["laser"]
+    whole = binarise._laser_blocks(feats, lcfg, None)
+    monkeypatch.setattr(binarise, "LOCAL_SCANS", 13)  # 7 chunks, the last one short
+    with h5py.File(tmp_path / "f.h5", "r") as f:
+        lazy = binarise._laser_blocks(f["features"], lcfg, None)
+    assert list(lazy) == list(whole) and len(whole) >= 3
+    for k in whole:
+        assert lazy[k][1] == whole[k][1]
+        a, b = whole[k][0], lazy[k][0]
+        assert a.shape == b.shape == (90, len(whole[k][1]))
+        assert (a != b).nnz == 0 and a.nnz > 0, k
+
+
+def _binary_h5(path, rng, with_working=True):
+    """A binary.h5-like file: three blocks of random bits, one with constant columns."""
+    blocks = {}
+    with h5py.File(path, "w") as h:
+        names = ["camera1/sift", "laser/lines", "laser/ranges"]
+        schema.write_strings(h, "block_names", names)
+        for name, n_bits, p in zip(names, (40, 9, 25), (0.1, 0.5, 0.3)):
+            ref = rng.random((30, n_bits)) < p
+            ref[:, 0] = True  # seen at every place: dropped
+            ref[:, 1] = False  # seen at no place: dropped
+            work = rng.random((17, n_bits)) < p
+            bg = h.create_group(f"blocks/{name}")
+            schema.write_csr(bg, "reference", sp.csr_matrix(ref))
+            if with_working:
+                schema.write_csr(bg, "working", sp.csr_matrix(work))
+            bits = [f"{name} bit {i}" for i in range(n_bits)]
+            schema.write_strings(bg, "bit_names", bits)
+            w = sp.csr_matrix(work) if with_working else sp.csr_matrix((0, n_bits), dtype=bool)
+            blocks[name] = (sp.csr_matrix(ref), w, bits)
+    return names, blocks
+
+
+def test_build_fim_row_groups_from_the_file_equal_assemble(tmp_path, monkeypatch):
+    rng = np.random.default_rng(3)
+    for with_working in (True, False):  # a map's blocks have no working views
+        path = tmp_path / f"b{with_working}.h5"
+        names, blocks = _binary_h5(path, rng, with_working)
+        n_work = 17 if with_working else 0
+        for drop in (True, False):
+            fim, work, _s, _t, fname, bnames, columns = build_fim.assemble(blocks, names, drop, with_columns=True)
+            # Tiny budgets: many row groups per block and many reads per group.
+            monkeypatch.setattr(build_fim, "READ_ENTRIES", 11)
+            monkeypatch.setattr(build_fim, "BUILD_ENTRIES", 23)
+            with h5py.File(path, "r") as h, h5py.File(tmp_path / "fim.h5", "w") as f:
+                plan = build_fim._plan(h, names, drop)
+                build_fim._write_transposed(f, "fim", h, plan, "reference", 30)
+                build_fim._write_transposed(f, "working", h, plan, "working", n_work)
+                got_fim, got_work = schema.read_csr(f, "fim", bool), schema.read_csr(f, "working", bool)
+                assert f["fim/data"].dtype == np.uint8 and f["fim/indices"].dtype == np.int32
+            np.testing.assert_array_equal(np.concatenate([p["keep"] for p in plan]), columns)
+            assert [p["bits"][i] for p in plan for i in p["keep"]] == fname
+            assert [p["name"] for p in plan for _ in p["keep"]] == bnames
+            for got, want in ((got_fim, fim), (got_work, work)):
+                assert got.shape == want.shape
+                np.testing.assert_array_equal(got.indptr, want.indptr)
+                np.testing.assert_array_equal(got.indices, want.indices)
+            # The two constant columns of each block dropped (and any random column seen at no place).
+            assert fim.shape[0] <= 74 - 6 if drop else fim.shape[0] == 74
+
+
+def test_a_csr_written_from_its_row_blocks_equals_the_stacked_one(tmp_path):
+    rng = np.random.default_rng(1)
+    parts = [sp.csr_matrix(rng.random((k, 12)) < 0.3) for k in (5, 0, 9, 1)]
+    whole = sp.vstack(parts, format="csr")
+    rows = list(parts)
+    with h5py.File(tmp_path / "c.h5", "w") as f:
+        schema.write_csr(f, "stacked", whole)
+        schema.write_csr(f, "parts", rows)
+        assert rows == []  # taken out of the list as written
+        for key in ("data", "indices", "indptr", "shape"):
+            a, b = f["stacked"][key], f["parts"][key]
+            assert a.dtype == b.dtype and a.chunks == b.chunks, key
+            np.testing.assert_array_equal(a[()], b[()], err_msg=key)
