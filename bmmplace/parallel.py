@@ -165,6 +165,22 @@ def tune_malloc() -> None:
     mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD)
 
 
+def trim_heap() -> None:
+    """Give the heap's free memory back to the kernel (glibc ``malloc_trim``; a no-op elsewhere).
+
+    glibc keeps freed buffers below its (dynamic, up to 32 MiB) mmap threshold in the heap, and
+    after a large buffer is freed it keeps up to twice that free at the heap's top: a stage that
+    frees its blocks as it writes them would otherwise not get smaller.  Called between the
+    blocks of a stage that writes a long log's matrices, so peak memory follows what is held.
+    """
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):  # pragma: no cover - not glibc
+        pass
+
+
 @contextlib.contextmanager
 def _spawn_env():
     """``WORKER_ENV`` in ``os.environ`` while worker processes are spawned, then as it was."""

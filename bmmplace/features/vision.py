@@ -388,18 +388,22 @@ def whole_image_bits(
     laser histograms, ``features.laser.uniform_ladder``), so the mixture's likelihood ranks
     places as a whole-image L1 match would.  Unreadable frames get no bits.
     """
+    db, names = whole_image_scale(ref, ref_ok, cfg)
+    return whole_image_code(ref, ref_ok, db), whole_image_code(work, work_ok, db), names, db
+
+
+def whole_image_scale(ref: np.ndarray, ref_ok: np.ndarray, cfg: dict) -> tuple[dict, list[str]]:
+    """(the block's database: the reference's per-dimension mean and spread and the thresholds,
+    its bit names) of ``whole_image_bits``; ``whole_image_code`` then codes any frames on it."""
     levels, z_max = cfg["levels"], cfg["z_max"]
     ref = np.asarray(ref, np.float64)
-    work = np.asarray(work, np.float64)
     good = ref[np.asarray(ref_ok, bool)]
     mean = good.mean(axis=0) if len(good) else np.zeros(ref.shape[1])
     std = good.std(axis=0) if len(good) else np.ones(ref.shape[1])
     std = np.where(std > 1e-9, std, 1.0)
     thr = np.linspace(-z_max, z_max, levels) if levels > 1 else np.zeros(1)
-
     db = {"mean": mean, "std": std, "thresholds": thr}
-    names = [f"hog {d} z >= {t:g}" for d in range(ref.shape[1]) for t in thr]
-    return whole_image_code(ref, ref_ok, db), whole_image_code(work, work_ok, db), names, db
+    return db, [f"hog {d} z >= {t:g}" for d in range(ref.shape[1]) for t in thr]
 
 
 def whole_image_code(x: np.ndarray, ok: np.ndarray, db: dict) -> np.ndarray:

@@ -105,6 +105,24 @@ def _laser_blocks(features, lcfg: dict, engine, stacked: bool = True) -> dict:
     return out
 
 
+# Frames whose whole-image bits are made at a time: dense they are levels bytes per HOG value,
+# and a sparse matrix made from a dense one passes through int64 coordinates of every set bit.
+WHOLE_FRAMES = 512
+
+
+def _whole_rows(x, ok, db: dict, stacked: bool):
+    """``whole_image_code`` bits of frames ``x`` as CSR, made ``WHOLE_FRAMES`` frames at a time
+    (every frame's bits depend on that frame alone); ``stacked=False``: the list of row blocks."""
+    from bmmplace.features.vision import whole_image_code
+    from bmmplace.parallel import chunk_bounds
+
+    ok = np.asarray(ok, bool)
+    parts = [
+        sp.csr_matrix(whole_image_code(x[a:b], ok[a:b], db)) for a, b in chunk_bounds(len(x), WHOLE_FRAMES) or [(0, 0)]
+    ]
+    return sp.vstack(parts, format="csr") if stacked else parts
+
+
 def compute_blocks(
     ref: dict, work: dict, cfg: dict, *, progress: bool = False, engine=None, stacked: bool = True
 ) -> dict:
@@ -136,17 +154,12 @@ def compute_blocks(
         wcam = work["cameras"][name] if work is not None else {"whole": rw[:0] if rw is not None else None, "ok": []}
         ww = wcam.get("whole")
         if rw is not None and ww is not None and bcfg["vision"]["whole_image"]["enabled"]:
-            from bmmplace.features.vision import whole_image_bits
+            from bmmplace.features.vision import whole_image_scale
 
-            rb, wb, names, db = whole_image_bits(
-                rw, ww, ref["cameras"][name]["ok"], wcam["ok"], bcfg["vision"]["whole_image"]
-            )
-            blocks[f"{name}/whole"] = {
-                "reference": sp.csr_matrix(rb),
-                "working": sp.csr_matrix(wb),
-                "bit_names": names,
-                "database": db,
-            }
+            db, names = whole_image_scale(rw, ref["cameras"][name]["ok"], bcfg["vision"]["whole_image"])
+            rb = _whole_rows(rw, ref["cameras"][name]["ok"], db, stacked)
+            wb = _whole_rows(ww, wcam["ok"], db, stacked)
+            blocks[f"{name}/whole"] = {"reference": rb, "working": wb, "bit_names": names, "database": db}
     if ref["laser"] is not None:
         rb = _laser_blocks(ref["laser"]["features"], bcfg["laser"], engine, stacked)
         wb = _laser_blocks(work["laser"]["features"], bcfg["laser"], engine, stacked) if work is not None else None
@@ -247,6 +260,8 @@ def run(ctx, prov: schema.Provenance) -> None:
     summary = [(name, *_bits_per_view(m)) for name, m in summary]
     names = list(blocks)
 
+    from bmmplace.parallel import trim_heap
+
     def fill(h):
         schema.write_strings(h, "reference_ids", ref_ids)
         schema.write_strings(h, "working_ids", work_ids)
@@ -269,6 +284,8 @@ def run(ctx, prov: schema.Provenance) -> None:
                 for key, arr in b["database"].items():
                     if map_build or not key.startswith("reference_"):  # unpruned bits: maps only
                         dg.create_dataset(key, data=np.asarray(arr))
+            del b
+            trim_heap()
 
     schema.write_artifact(ctx.path("binarise"), "binary", prov, fill)
     for name, n_bits, per_view in summary:
