@@ -89,6 +89,7 @@ import datetime as _dt
 import io
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -491,11 +492,32 @@ def append_offsets(group: h5py.Group, name: str, offsets) -> None:
     append_rows(group, name, offsets[1:] + base, compression=None)
 
 
-def read_ragged(group: h5py.Group, name: str) -> list[np.ndarray]:
+class Ragged(Sequence):
+    """A ragged array as stored (``data`` rows, CSR-style ``offsets``): a sequence of the row
+    blocks ``data[offsets[i]:offsets[i+1]]`` (views), that also hands over ``data`` and
+    ``offsets`` themselves, so a consumer of all rows (a feature database) uses them without
+    stacking the blocks into a copy."""
+
+    def __init__(self, data: np.ndarray, offsets: np.ndarray):
+        self.data = data
+        self.offsets = np.asarray(offsets, np.int64)
+
+    def __len__(self) -> int:
+        return len(self.offsets) - 1
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[k] for k in range(*i.indices(len(self)))]
+        if i < 0:
+            i += len(self)
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        return self.data[self.offsets[i] : self.offsets[i + 1]]
+
+
+def read_ragged(group: h5py.Group, name: str) -> Ragged:
     g = group[name]
-    data = g["data"][()]
-    off = g["offsets"][()]
-    return [data[off[i] : off[i + 1]] for i in range(len(off) - 1)]
+    return Ragged(g["data"][()], g["offsets"][()])
 
 
 def write_csr(group: h5py.Group, name: str, matrix) -> None:

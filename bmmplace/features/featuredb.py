@@ -293,7 +293,17 @@ class FeatureDatabase:
 
     @staticmethod
     def _stack(batches) -> tuple[np.ndarray, np.ndarray, np.dtype]:
-        """All descriptors in one array of the batches' floating dtype (no float64 copy of SIFT)."""
+        """All descriptors in one array of the batches' floating dtype (no float64 copy of SIFT).
+
+        Batches stored as one array (``schema.Ragged``: ``data`` and ``offsets``) are that array:
+        no stacked copy of a long sequence's descriptors.
+        """
+        stored = _stored_rows(batches)
+        if stored is not None:
+            x, offsets = stored
+            if not np.all(np.isfinite(x)):
+                raise DataError("descriptors contain NaN or infinite values", hint="check the feature extraction")
+            return x, offsets, x.dtype
         arrays = [np.asarray(b) for b in batches]
         dims = {a.shape[1] for a in arrays if a.ndim == 2 and a.shape[0] > 0}
         for i, a in enumerate(arrays):
@@ -692,10 +702,12 @@ def binarise_descriptors(
 
     c = _check_cfg(cfg)
     t0 = time.perf_counter()
-    ref = [np.asarray(b) for b in ref_batches]
-    work = [np.asarray(b) for b in work_batches]
+    # Stored rows (schema.Ragged) stay as they are: the build and the match use their array.
+    ref = ref_batches if _stored_rows(ref_batches) is not None else [np.asarray(b) for b in ref_batches]
+    work = work_batches if _stored_rows(work_batches) is not None else [np.asarray(b) for b in work_batches]
     pca = None
     if c["pca_dim"] is not None:
+        ref, work = [np.asarray(b) for b in ref], [np.asarray(b) for b in work]
         stacked = [b for b in ref if b.size]
         if not stacked:
             raise DataError(
@@ -762,7 +774,7 @@ def binarise_descriptors(
         "n_pruned": int(n_entries - len(kept)),
         "n_reference_descriptors": int(sum(len(b) for b in ref)),
         "mean_bits_reference": float(ref_bits.sum(axis=1).mean()) if n_ref else 0.0,
-        "mean_bits_working": float(work_bits.sum(axis=1).mean()) if work else 0.0,
+        "mean_bits_working": float(work_bits.sum(axis=1).mean()) if len(work) else 0.0,
         "build_seconds": round(t_build, 3),
         "index": db.index_used_,
         "pca_variance_kept": None if pca is None else round(pca.variance_kept, 4),
@@ -773,6 +785,22 @@ def binarise_descriptors(
         info,
     )
     return DescriptorBits(reference=ref_bits, working=work_bits, database=database, info=info)
+
+
+def _stored_rows(batches):
+    """(rows, offsets) of batches that are one stored float array (``schema.Ragged``), else None.
+
+    Only when stacking the blocks would give that array itself: 2-d float rows (float32 and
+    float64 stay what they are, as ``_stack`` keeps them) and offsets that start at 0 and cover
+    every row.
+    """
+    data, offsets = getattr(batches, "data", None), getattr(batches, "offsets", None)
+    if not isinstance(data, np.ndarray) or offsets is None or data.ndim != 2:
+        return None
+    offsets = np.asarray(offsets, np.int64)
+    if data.dtype not in (np.float32, np.float64) or len(offsets) < 2 or offsets[0] != 0 or offsets[-1] != len(data):
+        return None
+    return data, offsets
 
 
 def _project(database: dict, batches) -> list[np.ndarray]:
@@ -799,14 +827,21 @@ def match_descriptors(
     agree bit for bit.  ``projected``: the batches are already in the PCA space.  ``engine``
     (``bmmplace.parallel.Engine``) matches the descriptors in its workers.
     """
-    work = [np.asarray(b) for b in batches] if projected else _project(database, batches)
+    stored = _stored_rows(batches) if projected or int(np.asarray(database["pca_dim"])) < 0 else None
     if db is None:
         db = FeatureDatabase.from_arrays(database)
     n_entries = len(np.asarray(database["entries"]))
-    sizes = [len(b) if b.size else 0 for b in work]
-    flat = [b for b in work if b.size]
-    all_ids = db.match_parallel(np.concatenate(flat), engine) if flat else np.zeros(0, np.int64)
-    bounds = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    if stored is not None:
+        # One stored array of every view's rows: matched as it is, without a stacked copy.
+        flat, bounds = stored
+        all_ids = db.match_parallel(flat, engine) if len(flat) else np.zeros(0, np.int64)
+        work = range(len(bounds) - 1)
+    else:
+        work = [np.asarray(b) for b in batches] if projected else _project(database, batches)
+        sizes = [len(b) if b.size else 0 for b in work]
+        flat = [b for b in work if b.size]
+        all_ids = db.match_parallel(np.concatenate(flat), engine) if flat else np.zeros(0, np.int64)
+        bounds = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
     work_ids = [all_ids[bounds[i] : bounds[i + 1]] for i in range(len(work))]
     return _bits(work_ids, n_entries)[:, np.asarray(database["kept"], np.int64)].tocsr()
 

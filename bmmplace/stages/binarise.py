@@ -107,7 +107,7 @@ def _laser_blocks(features, lcfg: dict, engine, stacked: bool = True) -> dict:
 
 # Frames whose whole-image bits are made at a time: dense they are levels bytes per HOG value,
 # and a sparse matrix made from a dense one passes through int64 coordinates of every set bit.
-WHOLE_FRAMES = 512
+WHOLE_FRAMES = 128
 
 
 def _whole_rows(x, ok, db: dict, stacked: bool):
