@@ -4,6 +4,8 @@ for value; bad parallel.* values and an unreachable scheduler are one Error: lin
 from __future__ import annotations
 
 import math
+import os
+import time
 from pathlib import Path
 
 import h5py
@@ -78,6 +80,54 @@ def test_pool_map_returns_results_in_item_order():
     assert shared == [3.0, 3.0]
     with parallel.Engine({"parallel": {"jobs": 1}}) as eng:
         assert eng.in_process and eng.map(np.cumsum, items[:2])[0].tolist() == np.cumsum(items[0]).tolist()
+
+
+def test_jobs_1_holds_opencv_to_one_thread_while_the_engine_is_open():
+    import cv2
+
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(2)
+    try:
+        with parallel.Engine({"parallel": {"jobs": 1}}) as eng:
+            assert eng.in_process and cv2.getNumThreads() == 1
+        assert cv2.getNumThreads() == 2  # given back when the stage ends
+        with parallel.Engine({"parallel": {"jobs": 2}}):
+            assert cv2.getNumThreads() == 2  # the pool's workers hold their own threads
+    finally:
+        cv2.setNumThreads(before)
+
+
+def _env_and_threads(name):
+    import cv2
+
+    return os.environ.get(name), cv2.getNumThreads()
+
+
+def test_pool_workers_start_with_one_thread_each_and_the_parent_keeps_its_environment(monkeypatch):
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "7")
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    with parallel.Engine({"parallel": {"jobs": 2}}) as eng:
+        got = eng.map(_env_and_threads, ["OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "HOME"])
+    assert got[:3] == [("1", 1)] * 3
+    assert got[3][0] == os.environ.get("HOME")
+    assert os.environ["OPENBLAS_NUM_THREADS"] == "7" and "OMP_NUM_THREADS" not in os.environ
+
+
+def _touch(path):
+    Path(path).write_text("done")
+    return path
+
+
+def test_a_pool_map_runs_before_its_results_are_read(tmp_path):
+    # Tasks are queued by imap itself: a stage can start every map, then write results in order.
+    paths = [tmp_path / f"t{i}" for i in range(6)]
+    with parallel.Engine({"parallel": {"jobs": 2}}) as eng:
+        results = eng.imap(_touch, [str(p) for p in paths])
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not all(p.exists() for p in paths):
+            time.sleep(0.05)
+        assert all(p.exists() for p in paths), "tasks waited for their results to be read"
+        assert list(results) == [str(p) for p in paths]
 
 
 def test_append_rows_in_chunks_equals_one_write(tmp_path):
