@@ -232,6 +232,15 @@ class _OneCore:
             self._limits = None
 
 
+def _warm_up(modules) -> int:
+    """A pool worker's first task: import the modules its tasks will come from."""
+    import importlib
+
+    for name in modules:
+        importlib.import_module(name)
+    return os.getpid()
+
+
 def _call_shared(fn, shared, item):
     return fn(item, shared)
 
@@ -326,7 +335,17 @@ class Engine:
             self._client, self._cluster = _start_dask(self.scheduler, self.jobs)
         return self._client
 
-    def _executor(self) -> ProcessPoolExecutor:
+    def start(self, *modules: str) -> None:
+        """Start the local pool now, its workers importing ``modules`` (where the tasks to come
+        are defined) while this process prepares the first map, e.g. reads the dataset.
+
+        Nothing for one job or the dask engine.  For a stage that will map enough items for the
+        pool (``imap`` runs fewer than two tasks a worker in this process, pool or not).
+        """
+        if self.engine == "local" and not self.in_process:
+            self._executor(modules)
+
+    def _executor(self, modules: tuple[str, ...] = ()) -> ProcessPoolExecutor:
         if self._pool is None:
             log.debug("parallel: starting a pool of %d worker processes", self.jobs)
             self._pool = ProcessPoolExecutor(
@@ -335,11 +354,11 @@ class Engine:
                 initializer=_worker_init,
                 initargs=(os.getpid(),),
             )
-            # The pool spawns a worker per submit until it has ``jobs``: one no-op task each,
+            # The pool spawns a worker per submit until it has ``jobs``: one warm-up task each,
             # now, so every worker is spawned with WORKER_ENV in its environment.
             with _spawn_env():
                 for _ in range(self.jobs):
-                    self._pool.submit(os.getpid)
+                    self._pool.submit(_warm_up, modules)
         return self._pool
 
     def runs_here(self, n_items: int) -> bool:

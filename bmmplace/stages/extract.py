@@ -122,8 +122,16 @@ def run(ctx, prov: schema.Provenance) -> None:
         _run(ctx, prov, engine)
 
 
+# What a pool worker of this stage imports: its tasks' module and the feature code they call.
+_WORKER_MODULES = ("bmmplace.stages.extract_tasks", "bmmplace.features.vision", "bmmplace.features.laser")
+
+
 def _run(ctx, prov: schema.Provenance, engine) -> None:
     cfg = ctx.cfg
+    # The workers start (and import) while the dataset is read, not after: every stream is cut
+    # into TASKS_PER_WORKER tasks a worker, so any but a toy dataset uses the pool (for a few
+    # views it then starts for nothing: about a second of the other cores).
+    engine.start(*_WORKER_MODULES)
     data: Dataset = load_dataset(cfg, roles=ctx.roles)
     on_bad = cfg["dataset"]["on_bad_input"]
     use_vision = cfg["extract"]["vision"]["enabled"]
