@@ -520,15 +520,16 @@ def read_ragged(group: h5py.Group, name: str) -> Ragged:
     return Ragged(g["data"][()], g["offsets"][()])
 
 
-def write_csr(group: h5py.Group, name: str, matrix) -> None:
+def write_csr(group: h5py.Group, name: str, matrix, *, after_part=None) -> None:
     """A sparse matrix as ``name/{data,indices,indptr,shape}`` (CSR).
 
     ``matrix`` may also be a list of CSR row blocks, the matrix being their vertical stack: they
     are written one after the other into the same datasets and taken out of the list as they
-    go, so a long log's matrix is never held twice (stacked and in the file).
+    go, so a long log's matrix is never held twice (stacked and in the file); ``after_part()``
+    is called once each is written and released (e.g. to give its memory back).
     """
     if isinstance(matrix, list):
-        return _write_csr_parts(group, name, matrix)
+        return _write_csr_parts(group, name, matrix, after_part)
     m = sp.csr_matrix(matrix)
     m.sort_indices()
     g = group.create_group(name)
@@ -540,7 +541,7 @@ def write_csr(group: h5py.Group, name: str, matrix) -> None:
     g.create_dataset("shape", data=np.asarray(m.shape, dtype=np.int64))
 
 
-def _write_csr_parts(group: h5py.Group, name: str, parts: list) -> None:
+def _write_csr_parts(group: h5py.Group, name: str, parts: list, after_part=None) -> None:
     n_rows = sum(p.shape[0] for p in parts)
     n_cols = parts[0].shape[1] if parts else 0
     nnz = sum(p.nnz for p in parts)
@@ -560,6 +561,9 @@ def _write_csr_parts(group: h5py.Group, name: str, parts: list) -> None:
         indptr[row + 1 : row + 1 + m.shape[0]] = m.indptr[1:] + at
         row += m.shape[0]
         at += k
+        del m
+        if after_part is not None:
+            after_part()
     g.create_dataset("indptr", data=indptr)
     g.create_dataset("shape", data=np.asarray((n_rows, n_cols), dtype=np.int64))
 

@@ -28,6 +28,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from bmmplace import schema
+from bmmplace.parallel import trim_heap
 from bmmplace.stages.extract import read_sequence
 
 log = logging.getLogger(__name__)
@@ -73,7 +74,7 @@ def _laser_bits_task(job) -> dict:
 
 # Scans binarised at a time in this process: the dense bits of a chunk stay a few MiB, and only
 # the sparse bits of the whole log are held.
-LOCAL_SCANS = 4096
+LOCAL_SCANS = 1024
 
 
 def _laser_blocks(features, lcfg: dict, engine, stacked: bool = True) -> dict:
@@ -102,6 +103,7 @@ def _laser_blocks(features, lcfg: dict, engine, stacked: bool = True) -> dict:
         out[k] = (sp.vstack(rows, format="csr") if stacked else rows, parts[0][k][1])
         for p in parts:  # each block's parts freed once it is stacked: one block's copy at a time
             p[k] = None
+    trim_heap()  # the chunks' dense bits and features, freed, given back
     return out
 
 
@@ -123,6 +125,13 @@ def _whole_rows(x, ok, db: dict, stacked: bool):
     return sp.vstack(parts, format="csr") if stacked else parts
 
 
+def _hu_rows(features, k: int) -> schema.Ragged:
+    """Every scan's Hu vectors, their first ``k`` invariants, as one array (``hu_vectors``'
+    pieces stacked): the database takes it as it is, without an array object per scan."""
+    hu = np.asarray(features["hu"], dtype=np.float32).reshape(-1, 7)
+    return schema.Ragged(np.ascontiguousarray(hu[:, :k]), np.asarray(features["hu_offsets"], np.int64))
+
+
 def compute_blocks(
     ref: dict, work: dict, cfg: dict, *, progress: bool = False, engine=None, stacked: bool = True
 ) -> dict:
@@ -132,7 +141,6 @@ def compute_blocks(
     ``engine`` (``bmmplace.parallel.Engine``, None = this process) runs the per-view parts.
     ``stacked=False``: the laser blocks' matrices as lists of CSR row blocks (see ``_laser_blocks``).
     """
-    from bmmplace.features.laser import hu_vectors
 
     seed = cfg["seed"]
     bcfg = cfg["binarise"]
@@ -175,8 +183,8 @@ def compute_blocks(
             k = hu_cfg["invariants"]
             db_cfg = {key: v for key, v in hu_cfg.items() if key not in ("invariants", "enabled")}
             res = _database_block(
-                [h[:, :k] for h in hu_vectors(ref["laser"]["features"])],
-                [h[:, :k] for h in hu_vectors(work["laser"]["features"])] if work is not None else [],
+                _hu_rows(ref["laser"]["features"], k),
+                _hu_rows(work["laser"]["features"], k) if work is not None else [],
                 db_cfg,
                 seed,
                 progress,
@@ -190,6 +198,8 @@ def compute_blocks(
                 "database": res.database,
             }
             log.info("binarise: laser/hu %s", res.info)
+            del res
+            trim_heap()
     return dict(sorted(blocks.items()))
 
 
@@ -260,8 +270,6 @@ def run(ctx, prov: schema.Provenance) -> None:
     summary = [(name, *_bits_per_view(m)) for name, m in summary]
     names = list(blocks)
 
-    from bmmplace.parallel import trim_heap
-
     def fill(h):
         schema.write_strings(h, "reference_ids", ref_ids)
         schema.write_strings(h, "working_ids", work_ids)
@@ -275,9 +283,9 @@ def run(ctx, prov: schema.Provenance) -> None:
             if b["reference"] is None:  # a run against a map: the map's (schema)
                 bg["reference"] = schema.map_link(ctx.map_path("binarise"), f"blocks/{name}/reference")
             else:
-                schema.write_csr(bg, "reference", b["reference"])
+                schema.write_csr(bg, "reference", b["reference"], after_part=trim_heap)
             if not map_build:
-                schema.write_csr(bg, "working", b["working"])
+                schema.write_csr(bg, "working", b["working"], after_part=trim_heap)
             schema.write_strings(bg, "bit_names", b["bit_names"])
             if b.get("database"):
                 dg = h.create_group(f"databases/{name}")
