@@ -515,9 +515,10 @@ class Ragged(Sequence):
         return self.data[self.offsets[i] : self.offsets[i + 1]]
 
 
-def read_ragged(group: h5py.Group, name: str) -> Ragged:
+def read_ragged(group: h5py.Group, name: str, *, lazy: bool = False) -> Ragged:
+    """``group/name`` as a ``Ragged``; ``lazy``: its rows left in the (open) file, read when used."""
     g = group[name]
-    return Ragged(g["data"][()], g["offsets"][()])
+    return Ragged(g["data"] if lazy else g["data"][()], g["offsets"][()])
 
 
 def write_csr(group: h5py.Group, name: str, matrix, *, after_part=None) -> None:

@@ -139,3 +139,36 @@ def test_a_csr_written_from_its_row_blocks_equals_the_stacked_one(tmp_path):
             a, b = f["stacked"][key], f["parts"][key]
             assert a.dtype == b.dtype and a.chunks == b.chunks, key
             np.testing.assert_array_equal(a[()], b[()], err_msg=key)
+
+
+def test_descriptors_left_in_the_file_give_the_bits_of_per_view_lists(tmp_path, monkeypatch):
+    from bmmplace.features import featuredb
+
+    # Match blocks of 256 rows (the least), for both reads: 750 working rows are 3 blocks.
+    monkeypatch.setattr(featuredb, "_CHUNK_ELEMENTS", 1)
+    rng = np.random.default_rng(5)
+    base = rng.random((40, 16)).astype(np.float32) * 10
+    views = [base[rng.integers(0, 40, k)] + rng.normal(0, 0.05, (k, 16)).astype(np.float32) for k in (3, 0, 7, 5)]
+    ref, work = views * 3, views[::-1] * 50  # 200 working views, 750 descriptors
+    cfg = {"match_distance": 1.0, "ratio": 0.9, "min_views": 1, "max_view_fraction": 1.0, "pca_dim": None}
+    want = featuredb.binarise_descriptors(ref, work, cfg)
+    with h5py.File(tmp_path / "d.h5", "w") as f:
+        for role, vs in (("ref", ref), ("work", work)):
+            schema.append_rows(f, f"{role}/data", np.concatenate(vs))
+            schema.append_offsets(f, f"{role}/offsets", np.concatenate([[0], np.cumsum([len(v) for v in vs])]))
+    # Pieces of one match block: 3 reads of the working rows.
+    monkeypatch.setattr(featuredb, "MATCH_PIECE_ROWS", 1)
+    calls = []
+    real = featuredb.FeatureDatabase.match_parallel
+    monkeypatch.setattr(
+        featuredb.FeatureDatabase, "match_parallel", lambda self, q, engine=None: calls.append(len(q)) or real(self, q)
+    )
+    with h5py.File(tmp_path / "d.h5", "r") as f:
+        r, w = schema.read_ragged(f, "ref", lazy=True), schema.read_ragged(f, "work", lazy=True)
+        assert isinstance(w.data, h5py.Dataset) and len(w) == 200
+        got = featuredb.binarise_descriptors(r, w, cfg)
+    assert calls == [256, 256, 238]
+    assert want.working.nnz > 0
+    for a, b in ((want.reference, got.reference), (want.working, got.working)):
+        assert a.shape == b.shape and (a != b).nnz == 0
+    np.testing.assert_array_equal(want.database["entries"], got.database["entries"])

@@ -301,6 +301,7 @@ class FeatureDatabase:
         stored = _stored_rows(batches)
         if stored is not None:
             x, offsets = stored
+            x = np.asarray(x[()]) if not isinstance(x, np.ndarray) else x  # rows still in the file: read
             if not np.all(np.isfinite(x)):
                 raise DataError("descriptors contain NaN or infinite values", hint="check the feature extraction")
             return x, offsets, x.dtype
@@ -772,7 +773,7 @@ def binarise_descriptors(
         "n_entries": n_entries,
         "n_kept": int(len(kept)),
         "n_pruned": int(n_entries - len(kept)),
-        "n_reference_descriptors": int(sum(len(b) for b in ref)),
+        "n_reference_descriptors": int(ref.offsets[-1] if hasattr(ref, "offsets") else sum(len(b) for b in ref)),
         "mean_bits_reference": float(ref_bits.sum(axis=1).mean()) if n_ref else 0.0,
         "mean_bits_working": float(work_bits.sum(axis=1).mean()) if len(work) else 0.0,
         "build_seconds": round(t_build, 3),
@@ -787,6 +788,11 @@ def binarise_descriptors(
     return DescriptorBits(reference=ref_bits, working=work_bits, database=database, info=info)
 
 
+# Working descriptors matched at a time when they are stored as one array (a multiple of the
+# match's own blocks): 32 MiB of SIFT.
+MATCH_PIECE_ROWS = 1 << 16
+
+
 def _stored_rows(batches):
     """(rows, offsets) of batches that are one stored float array (``schema.Ragged``), else None.
 
@@ -795,7 +801,8 @@ def _stored_rows(batches):
     every row.
     """
     data, offsets = getattr(batches, "data", None), getattr(batches, "offsets", None)
-    if not isinstance(data, np.ndarray) or offsets is None or data.ndim != 2:
+    # An array, or a dataset of an open file (h5py), read when used.
+    if offsets is None or not hasattr(data, "dtype") or len(getattr(data, "shape", ())) != 2:
         return None
     offsets = np.asarray(offsets, np.int64)
     if data.dtype not in (np.float32, np.float64) or len(offsets) < 2 or offsets[0] != 0 or offsets[-1] != len(data):
@@ -832,9 +839,14 @@ def match_descriptors(
         db = FeatureDatabase.from_arrays(database)
     n_entries = len(np.asarray(database["entries"]))
     if stored is not None:
-        # One stored array of every view's rows: matched as it is, without a stacked copy.
+        # One stored array of every view's rows: matched as it is, without a stacked copy, in
+        # pieces of whole match blocks (each piece's products are the ones of one call), read
+        # a piece at a time when the rows are still in the file.
         flat, bounds = stored
-        all_ids = db.match_parallel(flat, engine) if len(flat) else np.zeros(0, np.int64)
+        rows = db.match_rows_per_block()
+        piece = rows * max(1, MATCH_PIECE_ROWS // rows)
+        ids = [db.match_parallel(np.asarray(flat[a : a + piece]), engine) for a in range(0, len(flat), piece)]
+        all_ids = np.concatenate(ids) if ids else np.zeros(0, np.int64)
         work = range(len(bounds) - 1)
     else:
         work = [np.asarray(b) for b in batches] if projected else _project(database, batches)

@@ -257,8 +257,8 @@ def run(ctx, prov: schema.Provenance) -> None:
             from bmmplace.parallel import Engine
 
             # The laser features stay in the file (lazy): the blocks read them a chunk at a time.
-            ref = read_sequence(f, "reference", ranges=False, lazy_laser=True)
-            work = read_sequence(f, "working", ranges=False, lazy_laser=True) if "working" in ctx.roles else None
+            ref = read_sequence(f, "reference", ranges=False, lazy=True)
+            work = read_sequence(f, "working", ranges=False, lazy=True) if "working" in ctx.roles else None
             ref_ids = ref["ids"]
             with Engine(ctx.cfg) as engine:
                 blocks = compute_blocks(ref, work, ctx.cfg, progress=ctx.progress, engine=engine, stacked=False)

@@ -258,13 +258,13 @@ def read_poses(f, role: str) -> tuple[list[str], np.ndarray]:
     return schema.read_strings(f[role], "ids"), f[role]["poses"][()]
 
 
-def read_sequence(f, role: str, *, ranges: bool = True, lazy_laser: bool = False) -> dict:
+def read_sequence(f, role: str, *, ranges: bool = True, lazy: bool = False) -> dict:
     """The parts of ``features.h5`` a later stage needs, for one sequence.
 
     ``ranges=False`` leaves out the raw laser ranges (``None``), the largest array of a long log,
-    for a stage that needs only the features.  ``lazy_laser=True`` gives the laser features as
-    the open HDF5 group (``f`` must stay open while they are used), for a stage that reads
-    them a chunk of scans at a time.
+    for a stage that needs only the features.  ``lazy=True`` leaves the laser features (the open
+    HDF5 group) and the camera descriptors (a ``schema.Ragged`` over the open dataset) in the
+    file (``f`` must stay open while they are used), for a stage that reads them in pieces.
     """
     g = f[role]
     out = {
@@ -278,14 +278,14 @@ def read_sequence(f, role: str, *, ranges: bool = True, lazy_laser: bool = False
         for name in g["camera"]:
             c = g["camera"][name]
             out["cameras"][name] = {
-                "descriptors": schema.read_ragged(c, "descriptors"),
+                "descriptors": schema.read_ragged(c, "descriptors", lazy=lazy),
                 "ok": c["ok"][()],
                 "whole": c["whole"][()] if "whole" in c else None,
             }
     if "laser" in g:
         lg = g["laser"]
         out["laser"] = {
-            "features": lg["features"] if lazy_laser else {k: lg["features"][k][()] for k in lg["features"]},
+            "features": lg["features"] if lazy else {k: lg["features"][k][()] for k in lg["features"]},
             "ranges": lg["ranges"][()] if ranges else None,
             "max_range": lg["max_range"][()],
             "angles": lg["angles"][()],
