@@ -133,12 +133,15 @@ WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THRE
 # glibc mallopt parameters: M_TRIM_THRESHOLD, M_MMAP_THRESHOLD.
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 _MMAP_THRESHOLD = 32 << 20  # glibc's largest dynamic threshold: a SIFT pyramid level of a 1080p frame is 8 MiB
-_TRIM_THRESHOLD = 64 << 20  # free memory kept at the heap's top before it is given back
+# Free memory kept at the heap's top before it is given back: more than one frame's SIFT frees
+# at once (a 960 x 540 frame, doubled, makes ~100 MiB of pyramids; with 64 MiB every other
+# frame was faulted in afresh).  Memory the frame held anyway: the peak does not grow.
+_TRIM_THRESHOLD = 256 << 20
 _malloc_tuned = False
 
 
 def tune_malloc() -> None:
-    """Serve buffers up to 32 MiB from the heap and keep up to 64 MiB of it free (glibc only).
+    """Serve buffers up to 32 MiB from the heap and keep up to 256 MiB of it free (glibc only).
 
     By default glibc maps a large buffer with mmap and unmaps it on free, and gives the top of
     the heap back once 2x the last such buffer is free there; a SIFT frame allocates and frees
@@ -146,8 +149,7 @@ def tune_malloc() -> None:
     was as much system time as user time, and two workers faulting at once slowed each other.
     Kept in the heap, the buffers are reused.  Larger arrays (a long log's) are still mapped on
     their own and returned on free.  Only for work that allocates such buffers over and over
-    (the heap then keeps up to 64 MiB it could give back); a no-op where there is no glibc
-    ``mallopt``.
+    (the heap then keeps what it could give back); a no-op where there is no glibc ``mallopt``.
     """
     global _malloc_tuned
     if _malloc_tuned:
