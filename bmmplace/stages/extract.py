@@ -69,8 +69,8 @@ def _chunks(ctx, engine, checkpoint_dir: Path, name: str, n: int, task, job):
     the artifact), and a chunk loaded from a checkpoint is yielded whole.  A finished chunk is
     written atomically to ``checkpoint_dir``; a rerun of the same stage (same cache key) after
     a crash loads it instead of recomputing, so a crash at 90 % of a long log redoes only the
-    unfinished chunks.  Only the current chunk's results and the workers' results in flight are
-    held, whatever the length of the sequence.
+    unfinished chunks.  Only the current chunk's results and those the workers have finished
+    ahead of the writing are held, whatever the length of the sequence.
     """
     from bmmplace.parallel import chunk_bounds
 
