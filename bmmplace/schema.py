@@ -86,8 +86,10 @@ Version history: 1 — first schema.
 from __future__ import annotations
 
 import datetime as _dt
+import io
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -205,7 +207,7 @@ def write_json_atomic(path, obj) -> None:
     replace_atomically(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode(), "file")
 
 
-def replace_atomically(path, data: bytes, what: str) -> None:
+def replace_atomically(path, data: bytes | memoryview, what: str) -> None:
     """``data`` into ``path.tmp``, fsync, rename over ``path``; a failure leaves ``path`` as it was.
 
     Any OSError (disk full, file too large, read-only folder) becomes one ``RunError``.
@@ -228,22 +230,23 @@ def replace_atomically(path, data: bytes, what: str) -> None:
         raise
 
 
-def _h5_image(fill) -> bytes:
+def _h5_image(fill) -> memoryview:
     """The bytes of an HDF5 file made by ``fill(h5file)``, built entirely in memory.
 
     HDF5 reports a failed write (disk full, file size limit) from wherever its caches happen to
     flush — sometimes as a RuntimeError from a destructor, sometimes by crashing the process —
-    so artifacts are never written through it: the file image is made with the ``core`` driver
-    and no backing store, and written out by ``_write_bytes``.  Peak memory is the artifact's
-    (compressed) size on top of the arrays the stage already holds.
+    so artifacts are never written through it: HDF5 writes the file into an ``io.BytesIO``,
+    whose buffer is handed, without a copy, to ``_write_bytes``.  Peak memory is the artifact's
+    (compressed) size on top of the arrays the stage holds; the ``core`` driver's
+    ``get_file_image`` would copy the image once more at the end, twice the artifact at once.
     """
-    with h5py.File(f"bmmplace-{os.getpid()}-{id(fill)}.h5", "w", driver="core", backing_store=False) as f:
+    buf = io.BytesIO()
+    with h5py.File(buf, "w") as f:
         fill(f)
-        f.flush()
-        return f.id.get_file_image()
+    return buf.getbuffer()
 
 
-def _write_bytes(path, data: bytes) -> None:
+def _write_bytes(path, data) -> None:
     """Write ``data`` to ``path`` and fsync it; raises OSError (e.g. EFBIG, ENOSPC, EROFS)."""
     with open(path, "wb") as fh:
         fh.write(data)
@@ -489,15 +492,45 @@ def append_offsets(group: h5py.Group, name: str, offsets) -> None:
     append_rows(group, name, offsets[1:] + base, compression=None)
 
 
-def read_ragged(group: h5py.Group, name: str) -> list[np.ndarray]:
+class Ragged(Sequence):
+    """A ragged array as stored (``data`` rows, CSR-style ``offsets``): a sequence of the row
+    blocks ``data[offsets[i]:offsets[i+1]]`` (views), that also hands over ``data`` and
+    ``offsets`` themselves, so a consumer of all rows (a feature database) uses them without
+    stacking the blocks into a copy."""
+
+    def __init__(self, data: np.ndarray, offsets: np.ndarray):
+        self.data = data
+        self.offsets = np.asarray(offsets, np.int64)
+
+    def __len__(self) -> int:
+        return len(self.offsets) - 1
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[k] for k in range(*i.indices(len(self)))]
+        if i < 0:
+            i += len(self)
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        return self.data[self.offsets[i] : self.offsets[i + 1]]
+
+
+def read_ragged(group: h5py.Group, name: str, *, lazy: bool = False) -> Ragged:
+    """``group/name`` as a ``Ragged``; ``lazy``: its rows left in the (open) file, read when used."""
     g = group[name]
-    data = g["data"][()]
-    off = g["offsets"][()]
-    return [data[off[i] : off[i + 1]] for i in range(len(off) - 1)]
+    return Ragged(g["data"] if lazy else g["data"][()], g["offsets"][()])
 
 
-def write_csr(group: h5py.Group, name: str, matrix) -> None:
-    """A sparse matrix as ``name/{data,indices,indptr,shape}`` (CSR)."""
+def write_csr(group: h5py.Group, name: str, matrix, *, after_part=None) -> None:
+    """A sparse matrix as ``name/{data,indices,indptr,shape}`` (CSR).
+
+    ``matrix`` may also be a list of CSR row blocks, the matrix being their vertical stack: they
+    are written one after the other into the same datasets and taken out of the list as they
+    go, so a long log's matrix is never held twice (stacked and in the file); ``after_part()``
+    is called once each is written and released (e.g. to give its memory back).
+    """
+    if isinstance(matrix, list):
+        return _write_csr_parts(group, name, matrix, after_part)
     m = sp.csr_matrix(matrix)
     m.sort_indices()
     g = group.create_group(name)
@@ -507,6 +540,33 @@ def write_csr(group: h5py.Group, name: str, matrix) -> None:
     g.create_dataset("indices", data=m.indices.astype(np.int32, copy=False))
     g.create_dataset("indptr", data=m.indptr.astype(np.int64, copy=False))
     g.create_dataset("shape", data=np.asarray(m.shape, dtype=np.int64))
+
+
+def _write_csr_parts(group: h5py.Group, name: str, parts: list, after_part=None) -> None:
+    n_rows = sum(p.shape[0] for p in parts)
+    n_cols = parts[0].shape[1] if parts else 0
+    nnz = sum(p.nnz for p in parts)
+    dtype = parts[0].dtype if parts else np.dtype(bool)
+    g = group.create_group(name)
+    g.attrs["format"] = "csr"
+    data = g.create_dataset("data", shape=(nnz,), dtype=np.uint8 if np.dtype(dtype).kind == "b" else dtype)
+    indices = g.create_dataset("indices", shape=(nnz,), dtype=np.int32)
+    indptr = np.zeros(n_rows + 1, np.int64)
+    row = at = 0
+    while parts:
+        m = sp.csr_matrix(parts.pop(0))
+        m.sort_indices()
+        k = m.nnz
+        data[at : at + k] = m.data.view(np.uint8) if m.dtype == bool else m.data
+        indices[at : at + k] = m.indices
+        indptr[row + 1 : row + 1 + m.shape[0]] = m.indptr[1:] + at
+        row += m.shape[0]
+        at += k
+        del m
+        if after_part is not None:
+            after_part()
+    g.create_dataset("indptr", data=indptr)
+    g.create_dataset("shape", data=np.asarray((n_rows, n_cols), dtype=np.int64))
 
 
 def read_csr(group: h5py.Group, name: str, dtype=None) -> sp.csr_matrix:

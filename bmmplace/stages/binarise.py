@@ -28,6 +28,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from bmmplace import schema
+from bmmplace.parallel import trim_heap
 from bmmplace.stages.extract import read_sequence
 
 log = logging.getLogger(__name__)
@@ -39,19 +40,27 @@ def _database_block(ref_batches, work_batches, cfg, seed, progress, engine=None)
     return binarise_descriptors(ref_batches, work_batches, cfg, seed=seed, progress=progress, engine=engine)
 
 
-def _slice_laser(features: dict, a: int, b: int) -> dict:
-    """Scans ``a:b`` of ``extract_laser_features`` output (ragged ``line_*``/``hu`` by their offsets)."""
+def _slice_laser(features, a: int, b: int) -> dict:
+    """Scans ``a:b`` of ``extract_laser_features`` output (ragged ``line_*``/``hu`` by their offsets).
+
+    ``features`` is a dict of arrays or the open ``features`` group of ``features.h5``: from a
+    group only the slices are read, so a long log is binarised without loading its features.
+    """
+    spans = {}
+    for prefix, key in (("line_", "line_offsets"), ("hu", "hu_offsets")):
+        off = np.asarray(features[key][a : b + 1], np.int64)
+        spans[prefix] = (int(off[0]), int(off[-1]))
     out = {}
-    ragged = {"line_": features["line_offsets"], "hu": features["hu_offsets"]}
-    for key, arr in features.items():
-        arr = np.asarray(arr)
+    for key in features:
+        arr = features[key]
         if key.endswith("_edges"):
-            out[key] = arr
+            out[key] = np.asarray(arr[()])
         elif key.endswith("_offsets"):
-            out[key] = arr[a : b + 1] - arr[a]
+            off = np.asarray(arr[a : b + 1])
+            out[key] = off - off[0]
         else:
-            off = next((o for prefix, o in ragged.items() if key.startswith(prefix)), None)
-            out[key] = arr[off[a] : off[b]] if off is not None else arr[a:b]
+            span = next((s for prefix, s in spans.items() if key.startswith(prefix)), None)
+            out[key] = np.asarray(arr[span[0] : span[1]] if span is not None else arr[a:b])
     return out
 
 
@@ -63,26 +72,75 @@ def _laser_bits_task(job) -> dict:
     return {k: (sp.csr_matrix(bits.astype(bool)), names) for k, (bits, names) in laser_bits(features, lcfg).items()}
 
 
-def _laser_blocks(features: dict, lcfg: dict, engine) -> dict:
-    """``{block: (csr (scans × bits), names)}`` of ``laser_bits``, per chunk of scans on ``engine``."""
+# Scans binarised at a time in this process: the dense bits of a chunk stay a few MiB, and only
+# the sparse bits of the whole log are held.
+LOCAL_SCANS = 1024
+
+
+def _laser_blocks(features, lcfg: dict, engine, stacked: bool = True) -> dict:
+    """``{block: (csr (scans × bits), names)}`` of ``laser_bits``, per chunk of scans on ``engine``.
+
+    ``features``: a dict of arrays or the open ``features`` group of ``features.h5`` (read a
+    chunk at a time).  Every scan's bits depend on that scan alone, so any chunking gives the
+    same blocks.  ``stacked=False``: each matrix as its list of CSR row blocks, one per chunk
+    (``schema.write_csr`` writes such a list without stacking it).
+    """
     from bmmplace.parallel import chunk_bounds
 
     n = len(features["line_offsets"]) - 1
-    # A few tasks per worker: the bits of a scan are a handful of comparisons, so small tasks
-    # would be mostly pickling.
-    size = n if engine is None or engine.in_process else max(engine.chunk_size, -(-n // (4 * engine.workers)))
-    jobs = [(_slice_laser(features, a, b), lcfg) for a, b in chunk_bounds(n, size) or [(0, 0)]]
-    parts = engine.map(_laser_bits_task, jobs) if engine is not None else [_laser_bits_task(j) for j in jobs]
-    return {k: (sp.vstack([p[k][0] for p in parts], format="csr"), parts[0][k][1]) for k in parts[0]}
+    if engine is None or engine.in_process:
+        bounds = chunk_bounds(n, LOCAL_SCANS) or [(0, 0)]
+        parts = [_laser_bits_task((_slice_laser(features, a, b), lcfg)) for a, b in bounds]
+    else:
+        # A few tasks per worker: the bits of a scan are a handful of comparisons, so small
+        # tasks would be mostly pickling.
+        size = max(engine.chunk_size, -(-n // (4 * engine.workers)))
+        jobs = [(_slice_laser(features, a, b), lcfg) for a, b in chunk_bounds(n, size) or [(0, 0)]]
+        parts = engine.map(_laser_bits_task, jobs)
+    out = {}
+    for k in parts[0]:
+        rows = [p[k][0] for p in parts]
+        out[k] = (sp.vstack(rows, format="csr") if stacked else rows, parts[0][k][1])
+        for p in parts:  # each block's parts freed once it is stacked: one block's copy at a time
+            p[k] = None
+    trim_heap()  # the chunks' dense bits and features, freed, given back
+    return out
 
 
-def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False, engine=None) -> dict:
+# Frames whose whole-image bits are made at a time: dense they are levels bytes per HOG value,
+# and a sparse matrix made from a dense one passes through int64 coordinates of every set bit.
+WHOLE_FRAMES = 128
+
+
+def _whole_rows(x, ok, db: dict, stacked: bool):
+    """``whole_image_code`` bits of frames ``x`` as CSR, made ``WHOLE_FRAMES`` frames at a time
+    (every frame's bits depend on that frame alone); ``stacked=False``: the list of row blocks."""
+    from bmmplace.features.vision import whole_image_code
+    from bmmplace.parallel import chunk_bounds
+
+    ok = np.asarray(ok, bool)
+    parts = [
+        sp.csr_matrix(whole_image_code(x[a:b], ok[a:b], db)) for a, b in chunk_bounds(len(x), WHOLE_FRAMES) or [(0, 0)]
+    ]
+    return sp.vstack(parts, format="csr") if stacked else parts
+
+
+def _hu_rows(features, k: int) -> schema.Ragged:
+    """Every scan's Hu vectors, their first ``k`` invariants, as one array (``hu_vectors``'
+    pieces stacked): the database takes it as it is, without an array object per scan."""
+    hu = np.asarray(features["hu"], dtype=np.float32).reshape(-1, 7)
+    return schema.Ragged(np.ascontiguousarray(hu[:, :k]), np.asarray(features["hu_offsets"], np.int64))
+
+
+def compute_blocks(
+    ref: dict, work: dict, cfg: dict, *, progress: bool = False, engine=None, stacked: bool = True
+) -> dict:
     """``{block: {"reference": csr, "working": csr, "bit_names": [...], "database": {...}}}``.
 
     ``work`` None: the reference alone (a map); its ``working`` matrices have no rows.
     ``engine`` (``bmmplace.parallel.Engine``, None = this process) runs the per-view parts.
+    ``stacked=False``: the laser blocks' matrices as lists of CSR row blocks (see ``_laser_blocks``).
     """
-    from bmmplace.features.laser import hu_vectors
 
     seed = cfg["seed"]
     bcfg = cfg["binarise"]
@@ -104,24 +162,19 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False, 
         wcam = work["cameras"][name] if work is not None else {"whole": rw[:0] if rw is not None else None, "ok": []}
         ww = wcam.get("whole")
         if rw is not None and ww is not None and bcfg["vision"]["whole_image"]["enabled"]:
-            from bmmplace.features.vision import whole_image_bits
+            from bmmplace.features.vision import whole_image_scale
 
-            rb, wb, names, db = whole_image_bits(
-                rw, ww, ref["cameras"][name]["ok"], wcam["ok"], bcfg["vision"]["whole_image"]
-            )
-            blocks[f"{name}/whole"] = {
-                "reference": sp.csr_matrix(rb),
-                "working": sp.csr_matrix(wb),
-                "bit_names": names,
-                "database": db,
-            }
+            db, names = whole_image_scale(rw, ref["cameras"][name]["ok"], bcfg["vision"]["whole_image"])
+            rb = _whole_rows(rw, ref["cameras"][name]["ok"], db, stacked)
+            wb = _whole_rows(ww, wcam["ok"], db, stacked)
+            blocks[f"{name}/whole"] = {"reference": rb, "working": wb, "bit_names": names, "database": db}
     if ref["laser"] is not None:
-        rb = _laser_blocks(ref["laser"]["features"], bcfg["laser"], engine)
-        wb = _laser_blocks(work["laser"]["features"], bcfg["laser"], engine) if work is not None else None
+        rb = _laser_blocks(ref["laser"]["features"], bcfg["laser"], engine, stacked)
+        wb = _laser_blocks(work["laser"]["features"], bcfg["laser"], engine, stacked) if work is not None else None
         for block, (bits, names) in rb.items():
             blocks[block] = {
                 "reference": bits,
-                "working": wb[block][0] if wb else sp.csr_matrix((0, bits.shape[1]), dtype=bool),
+                "working": wb[block][0] if wb else sp.csr_matrix((0, len(names)), dtype=bool),
                 "bit_names": list(names),
             }
         hu_cfg = bcfg["laser"]["hu"]
@@ -130,8 +183,8 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False, 
             k = hu_cfg["invariants"]
             db_cfg = {key: v for key, v in hu_cfg.items() if key not in ("invariants", "enabled")}
             res = _database_block(
-                [h[:, :k] for h in hu_vectors(ref["laser"]["features"])],
-                [h[:, :k] for h in hu_vectors(work["laser"]["features"])] if work is not None else [],
+                _hu_rows(ref["laser"]["features"], k),
+                _hu_rows(work["laser"]["features"], k) if work is not None else [],
                 db_cfg,
                 seed,
                 progress,
@@ -145,6 +198,8 @@ def compute_blocks(ref: dict, work: dict, cfg: dict, *, progress: bool = False, 
                 "database": res.database,
             }
             log.info("binarise: laser/hu %s", res.info)
+            del res
+            trim_heap()
     return dict(sorted(blocks.items()))
 
 
@@ -193,44 +248,63 @@ def map_blocks(h, work: dict, cfg: dict) -> dict:
 
 def run(ctx, prov: schema.Provenance) -> None:
     with schema.open_artifact(ctx.path("extract"), "features") as f:
-        ref = read_sequence(f, "reference", ranges=False) if ctx.map_dir is None else None
-        work = read_sequence(f, "working", ranges=False) if "working" in ctx.roles else None
-    ref_ids = ref["ids"] if ref is not None else None
-    if ctx.map_dir is not None:
-        with schema.open_artifact(ctx.map_path("binarise"), "binary") as h:
-            blocks = map_blocks(h, work, ctx.cfg)
-            ref_ids = schema.read_strings(h, "reference_ids")
-    else:
-        from bmmplace.parallel import Engine
+        if ctx.map_dir is not None:
+            work = read_sequence(f, "working", ranges=False)
+            with schema.open_artifact(ctx.map_path("binarise"), "binary") as h:
+                blocks = map_blocks(h, work, ctx.cfg)
+                ref_ids = schema.read_strings(h, "reference_ids")
+        else:
+            from bmmplace.parallel import Engine
 
-        with Engine(ctx.cfg) as engine:
-            blocks = compute_blocks(ref, work, ctx.cfg, progress=ctx.progress, engine=engine)
+            # The laser features stay in the file (lazy): the blocks read them a chunk at a time.
+            ref = read_sequence(f, "reference", ranges=False, lazy=True)
+            work = read_sequence(f, "working", ranges=False, lazy=True) if "working" in ctx.roles else None
+            ref_ids = ref["ids"]
+            with Engine(ctx.cfg) as engine:
+                blocks = compute_blocks(ref, work, ctx.cfg, progress=ctx.progress, engine=engine, stacked=False)
+            del ref
+    work_ids = work["ids"] if work is not None else []
+    del work
     map_build = ctx.roles == ("reference",)
+    summary = [(name, b["reference"] if b["reference"] is not None else b["working"]) for name, b in blocks.items()]
+    summary = [(name, *_bits_per_view(m)) for name, m in summary]
+    names = list(blocks)
 
     def fill(h):
         schema.write_strings(h, "reference_ids", ref_ids)
-        schema.write_strings(h, "working_ids", work["ids"] if work is not None else [])
-        schema.write_strings(h, "block_names", list(blocks))
+        schema.write_strings(h, "working_ids", work_ids)
+        schema.write_strings(h, "block_names", names)
         g = h.create_group("blocks")
-        for name, b in blocks.items():
+        for name in names:
+            # Each block leaves memory once it is in the file: the file and the blocks not
+            # yet written are held, never both in full.
+            b = blocks.pop(name)
             bg = g.create_group(name)
             if b["reference"] is None:  # a run against a map: the map's (schema)
                 bg["reference"] = schema.map_link(ctx.map_path("binarise"), f"blocks/{name}/reference")
             else:
-                schema.write_csr(bg, "reference", b["reference"])
+                schema.write_csr(bg, "reference", b["reference"], after_part=trim_heap)
             if not map_build:
-                schema.write_csr(bg, "working", b["working"])
+                schema.write_csr(bg, "working", b["working"], after_part=trim_heap)
             schema.write_strings(bg, "bit_names", b["bit_names"])
             if b.get("database"):
                 dg = h.create_group(f"databases/{name}")
                 for key, arr in b["database"].items():
                     if map_build or not key.startswith("reference_"):  # unpruned bits: maps only
                         dg.create_dataset(key, data=np.asarray(arr))
+            del b
+            trim_heap()
 
     schema.write_artifact(ctx.path("binarise"), "binary", prov, fill)
-    for name, b in blocks.items():
-        m = b["reference"] if b["reference"] is not None else b["working"]
-        log.info("binarise: %-16s %5d bits, %.1f set per view", name, m.shape[1], m.nnz / max(1, m.shape[0]))
+    for name, n_bits, per_view in summary:
+        log.info("binarise: %-16s %5d bits, %.1f set per view", name, n_bits, per_view)
+
+
+def _bits_per_view(m) -> tuple[int, float]:
+    """(bits, mean set bits per view) of a CSR matrix or a list of its row blocks."""
+    parts = m if isinstance(m, list) else [m]
+    rows = sum(p.shape[0] for p in parts)
+    return parts[0].shape[1], sum(p.nnz for p in parts) / max(1, rows)
 
 
 def read_blocks(h) -> tuple[list[str], list[str], dict]:
