@@ -37,9 +37,13 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check $(LINTED)
 
 bench: $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[test,bench]'
 	$(BIN)/python scripts/bench_laser.py
 	$(BIN)/python scripts/bench_em.py
 	$(BIN)/python scripts/bench_vision.py
+	$(BIN)/python scripts/bench_scale.py --e-step truncated
+	$(BIN)/python scripts/bench_parallel.py
+	$(BIN)/python scripts/bench_maps.py
 
 sample: $(STAMP)
 	$(BIN)/python scripts/make_sample.py --out data_samples/floor
