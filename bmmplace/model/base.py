@@ -663,6 +663,14 @@ def truncated_chunk_job(Xc, XTc, nk, ops, offset, truncate, cand):
     return float(ln.sum()), Nk, S
 
 
+def truncated_shrink_job(Xc, XTc, nk, ops, offset, truncate, cand):
+    """``truncated_chunk_job`` that also returns the support of its responsibilities (the
+    pairs within ``RESP_GAP`` of each view's best), the next iteration's candidates."""
+    R, ln = truncated_e_step_block(Xc, nk, ops, offset, cand)
+    Nk, S = sparse_stats_block(XTc, R, truncate)
+    return float(ln.sum()), Nk, S, sp.csr_matrix((np.ones(R.nnz), R.indices, R.indptr), shape=R.shape)
+
+
 def _row_softmax(L: sp.csr_matrix, gap: float = RESP_GAP) -> sp.csr_matrix:
     """exp(L − log Σ_row exp L) on a CSR pattern (every row non-empty), dropping entries more
     than ``gap`` nats below their row's best."""
@@ -1305,7 +1313,15 @@ class MixtureBase:
                 )
                 per = np.mean([np.diff(c.indptr).mean() for c in chunks.cand])
                 log.info("truncated E-step: %.1f candidate components a view", per)
-            out = chunks.e_stats(truncated_chunk_job, D, offset, self.resp_truncate, chunks.cand)
+            if isinstance(chunks, DaskChunks):
+                out = chunks.e_stats(truncated_chunk_job, D, offset, self.resp_truncate, chunks.cand)
+            else:
+                # The candidates shrink to the support of the responsibilities: a component
+                # e^-50 below a view's best gives up less than 10^-21 of the view's likelihood,
+                # and the views seldom return to one they left (Lücke's truncated EM updates
+                # K_n only towards higher free energy; this drops only what is negligible).
+                out = chunks.e_stats(truncated_shrink_job, D, offset, self.resp_truncate, chunks.cand)
+                chunks.cand = [o[3] for o in out]
             ll = float(sum(o[0] for o in out))
             return (ll + extra) / n, add_stats([(o[1], o[2]) for o in out])
         job = (

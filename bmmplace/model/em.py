@@ -290,16 +290,22 @@ def sparse_m_step(Nk, S: sp.csr_matrix, prev: SparseTheta | None, setup: FitSetu
     if noisy:
         # The pattern keeps every entry stored before (channel step: see the module docs).
         kp = _keys(prev.T)
-        keys = np.concatenate([kp, ks])
-        keys.sort(kind="stable")  # two sorted runs: a linear merge
-        if keys.size:
-            keys = keys[np.concatenate([[True], keys[1:] != keys[:-1]])]
+        cat = np.concatenate([kp, ks])
+        # Two sorted runs: a stable argsort merges them in linear time, and each entry's place
+        # in the union follows from the merge (no binary searches over the union).
+        order = np.argsort(cat, kind="stable")
+        sk = cat[order]
+        new = np.ones(sk.size, dtype=bool)
+        new[1:] = sk[1:] != sk[:-1]
+        keys = sk[new]
+        pos = np.empty(cat.size, dtype=np.int64)
+        pos[order] = np.cumsum(new) - 1
         rows, cols = keys // M, keys % M
         bid = ids[rows]
         old = prev.bg[cols, bid]
-        old[np.searchsorted(keys, kp)] = prev.T.data
+        old[pos[: kp.size]] = prev.T.data
         Sv = np.zeros(keys.size)
-        Sv[np.searchsorted(keys, ks)] = S.data
+        Sv[pos[kp.size :]] = S.data
     else:
         keys = ks
         rows = np.repeat(np.arange(N, dtype=np.int64), np.diff(S.indptr))
