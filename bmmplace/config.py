@@ -380,7 +380,11 @@ class Model(Section):
         "(linear; auto: truncated from 20,000 components on)",
     )
     candidates: Int = F(32, "truncated E-step: candidate components searched per view (plus its start component)")
-    postings: Int = F(32, "truncated E-step: components kept per feature in the capped inverted index")
+    postings: Int = F(
+        64,
+        "truncated E-step: components kept per feature in the capped inverted index (32 found the best "
+        "component of 87 % of re-observed views at 128,000 route views, 64 of 98 %)",
+    )
 
 
 class Match(Section):

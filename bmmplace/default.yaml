@@ -146,7 +146,7 @@ model:
   storage: auto               # auto | dense | sparse: Theta as features x components, or as stored entries plus one background value per component and block (time and memory linear in the nonzeros; exact for method em with mean_prior_strength 0; auto: sparse there when features x components > 25 million)
   e_step: auto                # auto | exact | truncated: with a sparse Theta, the E-step over every (view, component) pair that shares a stored bit (quadratic in the views for a fixed vocabulary), or truncated to model.candidates components per view found by an inverted index capped at model.postings components per feature (linear; auto: truncated from 20,000 components on)
   candidates: 32              # truncated E-step: candidate components searched per view (plus its start component)
-  postings: 32                # truncated E-step: components kept per feature in the capped inverted index
+  postings: 64                # truncated E-step: components kept per feature in the capped inverted index (32 found the best component of 87 % of re-observed views at 128,000 route views, 64 of 98 %)
 
 match:
   prior: auto                 # auto | uniform | sequence | file: the prior P(V=i) of eq. 4 (auto = sequence on time-ordered data: laser logs, sequences, image folders with dataset.ordered; else uniform)
