@@ -202,3 +202,15 @@ def test_truncated_settings_are_checked_and_kept_with_the_model():
     back = BernoulliMixture.from_arrays(m.to_arrays())
     assert (back.e_step, back.candidates, back.postings) == ("truncated", 5, 7)
     np.testing.assert_allclose(back.predict_proba_sparse(X).toarray(), m.predict_proba_sparse(X).toarray())
+
+
+@pytest.mark.parametrize("match", [match_views, match_views_sparse])
+def test_a_corrupt_temperature_is_one_clear_error(match):
+    from bmmplace.errors import DataError
+
+    X = route(n=120)
+    m = fit(X, e_step="truncated", candidates=4)
+    Z = m.predict_proba_sparse(X)
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(DataError, match="the temperature must be a positive number"):
+            match(m, Z, X[:5], {"prior": "uniform"}, temperature=bad)

@@ -362,12 +362,7 @@ def match_views_sparse(
     ``match_views``.
     """
     cfg = match_settings(match_cfg)
-    tau = float(temperature)
-    if not (np.isfinite(tau) and tau > 0):
-        raise DataError(
-            f"the temperature must be a positive number, not {temperature!r}",
-            hint="the calibration is corrupt; rerun train-em",
-        )
+    tau = _temperature(temperature)
     if cfg["prior"] not in ("uniform", "file"):
         raise ConfigError(
             f"the candidate search of eq. 4 takes the uniform or the file prior, not {cfg['prior']}",
@@ -392,6 +387,17 @@ def match_views_sparse(
         log_ev -= np.log(K) if lp is None else 0.0
     log_post = sp.csr_matrix((log_post_data, S.indices.copy(), S.indptr.copy()), shape=(nq, K))
     return {"log_posterior": log_post, "best_place": best, "confidence": conf, "log_evidence": log_ev}
+
+
+def _temperature(temperature) -> float:
+    """τ of eq. 4's tempered scores, checked (a corrupt calibration is one clear error)."""
+    tau = float(temperature)
+    if not (np.isfinite(tau) and tau > 0):
+        raise DataError(
+            f"the temperature must be a positive number, not {temperature!r}",
+            hint="the calibration is corrupt; rerun train-em",
+        )
+    return tau
 
 
 def _csr_row_normalise(v, indptr, indices):
@@ -452,12 +458,7 @@ def match_views(
     computed, e.g. per chunk of working views on worker processes.
     """
     cfg = match_settings(match_cfg)
-    tau = float(temperature)
-    if not (np.isfinite(tau) and tau > 0):
-        raise DataError(
-            f"the temperature must be a positive number, not {temperature!r}",
-            hint="the calibration is corrupt; rerun train-em",
-        )
+    tau = _temperature(temperature)
     S = place_scores(model, Z_ref, X_query, cfg, block_weights=block_weights) if scores is None else scores
     nq = S.shape[0]
     K = S.shape[1]
