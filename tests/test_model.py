@@ -559,23 +559,7 @@ def test_feature_major_gather_gives_the_bits_of_the_view_major_one():
 
 
 def _row_constants(dt, fp, fn, a, b, w, Nk, noisy):
-    den = Nk + a[0] + b[0] - 2
-    return EMRowConstants(
-        noisy=noisy,
-        unit_w=bool(np.all(w == 1.0)),
-        symmetric=bool(np.array_equal(a, b)),
-        fp=fp.astype(dt),
-        fn=fn.astype(dt),
-        keep=(1 - fp - fn).astype(dt),
-        one_m_fn=(1 - fn).astype(dt),
-        am1=(a - 1).astype(dt),
-        w=w.astype(dt),
-        w64=w,
-        pa=(a - 1) * w,
-        pb=(b - 1) * w,
-        Nk=Nk.astype(dt),
-        invden=(1 / den).astype(dt),
-    )
+    return EMRowConstants.build(dt, fp, fn, a, b, w, Nk, Nk + a[0] + b[0] - 2, noisy)
 
 
 @pytest.mark.parametrize("dt", [np.float64, np.float32])

@@ -73,6 +73,27 @@ class EMRowConstants:
     Nk: np.ndarray  # N_j, expected views per component (M,)
     invden: np.ndarray  # 1 / (N_j + a + b + s − 2) (M,)
 
+    @classmethod
+    def build(cls, dt, fp, fn, a, b, w, Nk, den, noisy: bool) -> EMRowConstants:
+        """The constants from the per-feature channel, prior and weights and the per-component
+        N_j and denominator ``den`` (all float64), in dtype ``dt``."""
+        return cls(
+            noisy=noisy,
+            unit_w=bool(np.all(w == 1.0)),
+            symmetric=bool(np.array_equal(a, b)),
+            fp=fp.astype(dt),
+            fn=fn.astype(dt),
+            keep=(1.0 - fp - fn).astype(dt),
+            one_m_fn=(1.0 - fn).astype(dt),
+            am1=(a - 1).astype(dt),
+            w=w.astype(dt),
+            w64=w,
+            pa=(a - 1) * w,
+            pb=(b - 1) * w,
+            Nk=Nk.astype(dt),
+            invden=(1.0 / den).astype(dt),
+        )
+
 
 # Entries multiplied together before one logarithm (``_sum_log``): a logarithm costs ~10 times
 # a product (glibc's, in double), and the factors here are at least ~THETA_EPS (θ, 1 − θ, their
@@ -438,22 +459,7 @@ class EMMixture(MixtureBase):
         a0, b0 = self.beta_prior
         # a_d + b_d = a + b + s for every feature: the denominator is per component.
         den = np.maximum(Nk + a0 + b0 + self.mean_prior_strength - 2, 1e-12)
-        co = EMRowConstants(
-            noisy=setup.noisy,
-            unit_w=bool(np.all(w == 1.0)),
-            symmetric=bool(np.array_equal(a, b)),
-            fp=fp.astype(dt),
-            fn=fn.astype(dt),
-            keep=(1.0 - fp - fn).astype(dt),
-            one_m_fn=(1.0 - fn).astype(dt),
-            am1=(a - 1).astype(dt),
-            w=w.astype(dt),
-            w64=w,
-            pa=(a - 1) * w,
-            pb=(b - 1) * w,
-            Nk=Nk.astype(dt),
-            invden=(1.0 / den).astype(dt),
-        )
+        co = EMRowConstants.build(dt, fp, fn, a, b, w, Nk, den, setup.noisy)
         if sp.issparse(S):
             S = S.tocsr()
             S.sum_duplicates()  # em_rows adds S's stored entries by position: one entry each
