@@ -162,9 +162,16 @@ class ExtractLaser(Section):
     polar_ring_edges: list[float] = F(
         [0.0, 1.0, 2.0, 4.0, 8.0, 16.0], "laser/polar: ring starts (m); the last ring is open and holds no-returns"
     )
-    d2_bins: Int = F(40, "laser/d2: bins of the D2 shape distribution (distances between pairs of end points)", ge=1)
+    d2_bins: Int = F(
+        80,
+        "laser/d2: bins of the D2 shape distribution (distances between pairs of end points; 80 bins of "
+        "0.25 m against 40 of 0.5 m: recall@1 up on 8 of the 10 shared logs, e.g. killian 0.429 -> 0.453)",
+        ge=1,
+    )
     d2_max_range: float = F(20.0, "laser/d2: returns within this range (m) take part; the bins cover [0, this) m", gt=0)
-    d2_step: Int = F(2, "laser/d2: every n-th valid return is an end point (pairs grow as 1/n^2)", ge=1)
+    d2_step: Int = F(
+        1, "laser/d2: every n-th valid return is an end point (pairs grow as 1/n^2; 1 = every return)", ge=1
+    )
 
 
 class Extract(Section):
@@ -279,9 +286,9 @@ class LaserD2(Section):
         32, "laser/d2: uniform thermometer bits per bin (Hamming = L1 distance in steps of top/levels)", ge=1
     )
     top: float = F(
-        0.2,
-        "laser/d2: the highest threshold, a share of the end-point pairs (above the 99th percentile "
-        "on the shared logs)",
+        0.1,
+        "laser/d2: the highest threshold, a share of the end-point pairs (near the 99th percentile of "
+        "a 0.25 m bin on the shared logs; 64 levels instead of 32 lost on 7 of the 10)",
         gt=0,
     )
     scales: list[Int] = F([1], "laser/d2: bits for bins of k merged neighbours (thresholds times k)")
@@ -349,6 +356,13 @@ class Model(Section):
         "has no poses; else evaluate.radius_m)",
     )
     learn_max_views: Int = F(400, "learnt: reference views sampled for the leave-one-out weight search")
+    learn_pairs: Literal["neighbours", "revisits", "both", "auto"] = F(
+        "neighbours",
+        "learnt: neighbours = a reference view is matched against every other one; revisits = only against "
+        "views of another pass (by pose: the robot left the radius and came back), as a working view is; "
+        "both = each pseudo-query once each way; auto = revisits from 30 revisited views on, else neighbours "
+        "(revisits: orebro 0.425 -> 0.475, infinite-corridor 0.405 -> 0.437, but lower on 5 of the 10 logs)",
+    )
     temperature: Literal["learnt", "none"] = F(
         "none",
         "learnt | none: divide eq. 4's place scores by a temperature fitted on the reference (leave-one-out "

@@ -60,9 +60,9 @@ extract:
     hist_max_range: 20.0      # laser/ranges: the bins cover [0, this) m; farther returns count in no bin
     polar_sectors: 12         # laser/polar: bearing sectors over the field of view (15 deg for 180 deg)
     polar_ring_edges: [0.0, 1.0, 2.0, 4.0, 8.0, 16.0]  # laser/polar: ring starts (m); the last ring is open and holds no-returns
-    d2_bins: 40               # laser/d2: bins of the D2 shape distribution (distances between pairs of end points)
+    d2_bins: 80               # laser/d2: bins of the D2 shape distribution (distances between pairs of end points; 80 bins of 0.25 m against 40 of 0.5 m: recall@1 up on 8 of the 10 shared logs, e.g. killian 0.429 -> 0.453)
     d2_max_range: 20.0        # laser/d2: returns within this range (m) take part; the bins cover [0, this) m
-    d2_step: 2                # laser/d2: every n-th valid return is an end point (pairs grow as 1/n^2)
+    d2_step: 1                # laser/d2: every n-th valid return is an end point (pairs grow as 1/n^2; 1 = every return)
 
 binarise:
   vision:
@@ -102,7 +102,7 @@ binarise:
     d2:
       enabled: true                 # laser/d2: emit the block (heading-invariant shape of the room)
       levels: 32                    # laser/d2: uniform thermometer bits per bin (Hamming = L1 distance in steps of top/levels)
-      top: 0.2                      # laser/d2: the highest threshold, a share of the end-point pairs (above the 99th percentile on the shared logs)
+      top: 0.1                      # laser/d2: the highest threshold, a share of the end-point pairs (near the 99th percentile of a 0.25 m bin on the shared logs; 64 levels instead of 32 lost on 7 of the 10)
       scales: [1]                   # laser/d2: bits for bins of k merged neighbours (thresholds times k)
     polar:
       enabled: false                # laser/polar: emit the block (heading-bound bits; lowered the fused recall@1 on intel, aces, killian)
@@ -137,6 +137,7 @@ model:
   weighting: learnt           # none | per-bit | learnt: block weights on the log-likelihood (learnt: best or tied on intel, aces, killian, campus, sample)
   learn_window: 2             # learnt: a reference view's true places are those within this many views of it (when the reference has no poses; else evaluate.radius_m)
   learn_max_views: 400        # learnt: reference views sampled for the leave-one-out weight search
+  learn_pairs: neighbours     # learnt: neighbours = a reference view is matched against every other one; revisits = only against views of another pass (by pose: the robot left the radius and came back), as a working view is; both = each pseudo-query once each way; auto = revisits from 30 revisited views on, else neighbours (revisits: orebro 0.425 -> 0.475, infinite-corridor 0.405 -> 0.437, but lower on 5 of the 10 logs)
   temperature: none           # learnt | none: divide eq. 4's place scores by a temperature fitted on the reference (leave-one-out log loss of the best match); with weighting learnt it comes out near 1 (intel 0.94, killian 1.02, campus 1.06), with weighting none 3-4 and far better calibrated
   weight_concentration: null  # vb: Dirichlet prior on alpha (null = 1/M); small values prune components
   prune_threshold: 0.01       # vb: drop components explaining fewer expected views than this

@@ -101,14 +101,17 @@ def find_sets(shared: Path) -> list[dict]:
     return sets
 
 
-def run_set(s: dict, run_dir: Path, bmmplace: str) -> dict:
-    """The set's runs; returns {"uniform": metrics, "sequence": metrics or None, "seconds": ...}."""
+def run_set(s: dict, run_dir: Path, bmmplace: str, extra=(), single_only: bool = False) -> dict:
+    """The set's runs; returns {"uniform": metrics, "sequence": metrics or None, "seconds": ...}.
+
+    ``extra``: further ``--set`` overrides for every run; ``single_only``: no sequence-prior run.
+    """
     out = {"uniform": None, "sequence": None}
     t0 = time.perf_counter()
-    priors = ["uniform"] + (["sequence"] if s["ordered"] else [])
+    priors = ["uniform"] + (["sequence"] if s["ordered"] and not single_only else [])
     for prior in priors:
         cmd = [bmmplace, "run", "-q", "-c", s["config"], "-o", str(run_dir)]
-        for item in s["sets"] + [f"match.prior={prior}"]:
+        for item in s["sets"] + list(extra) + [f"match.prior={prior}"]:
             cmd += ["--set", item]
         t = time.perf_counter()
         proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
@@ -247,6 +250,10 @@ def main(argv=None) -> int:
     ap.add_argument("--shared", default="../shared/datasets", help="folder of the shared datasets")
     ap.add_argument("--out", default="runs", help="run folder: results/<set>/ and results.md, results.csv")
     ap.add_argument("--only", nargs="*", default=None, help="run only these sets (by name)")
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="config override for every run (repeatable)"
+    )
+    ap.add_argument("--single-only", action="store_true", help="single view only (no sequence-prior runs)")
     args = ap.parse_args(argv)
     shared = (ROOT / args.shared).resolve() if not Path(args.shared).is_absolute() else Path(args.shared)
     out = ROOT / args.out
@@ -260,7 +267,7 @@ def main(argv=None) -> int:
         print(f"results: no dataset found under {shared}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    results = {s["name"]: run_set(s, out / "results" / s["name"], bmmplace) for s in sets}
+    results = {s["name"]: run_set(s, out / "results" / s["name"], bmmplace, args.set, args.single_only) for s in sets}
     wall = time.perf_counter() - t0
     rows = table_rows(sets, results)
     out.mkdir(parents=True, exist_ok=True)

@@ -91,6 +91,38 @@ def test_reference_poses_decide_true_places_so_loops_inside_the_reference_count(
     assert Calibration.fit(m, X, place_poses=nan, radius_m=1.5, seed=0).truth == "window"
 
 
+def test_same_pass_and_revisits_by_hand():
+    # A corridor driven out (x = 0 … 10, views 0-10) and back (x = 10 … 0, views 11-21), radius 1.5.
+    x = np.concatenate([np.arange(11.0), np.arange(10.0, -1.0, -1.0)])
+    t = ReferenceTruth(22, window=2, place_poses=np.column_stack([x, 0 * x, 0 * x]), radius_m=1.5)
+    own = t.same_pass(np.array([0, 8, 9]))
+    assert np.flatnonzero(own[0]).tolist() == [0, 1]  # x = 0, 1; x = 2 is out of the radius
+    assert np.flatnonzero(own[1]).tolist() == [7, 8, 9]  # x = 7, 8, 9; x = 10 is out
+    assert np.flatnonzero(own[2]).tolist() == [8, 9, 10, 11, 12, 13]  # the turn stays within 1.5 of x = 9
+    rev = t.revisited()
+    # Every view but those at the turn (x = 9, 10, whose other views are their own pass).
+    assert np.flatnonzero(~rev).tolist() == [9, 10, 11, 12]
+    # Without poses no view is known to be revisited.
+    assert not ReferenceTruth(22, window=2).revisited().any()
+
+
+def test_learning_on_revisits_favours_the_block_that_finds_them():
+    # The time block is shared by consecutive views only; the place block also by the second lap.
+    # Matching each view only against the other lap leaves the time block nothing to find.
+    X, blocks, poses = loop_reference()
+    m = fit(X, blocks)
+    kw = dict(learn_weights=True, place_poses=poses, radius_m=1.5, seed=0)
+    w_nb = Calibration.fit(m, X, **kw).block_weights
+    w_rev = Calibration.fit(m, X, learn_pairs="revisits", **kw).block_weights
+    w_both = Calibration.fit(m, X, learn_pairs="both", **kw).block_weights
+    assert w_rev[0] / w_rev[1] > 2 * w_nb[0] / w_nb[1], (w_nb, w_rev)
+    assert w_rev[0] / w_rev[1] >= w_both[0] / w_both[1] >= w_nb[0] / w_nb[1], (w_nb, w_both, w_rev)
+    # auto: 80 revisited views (>= 30) learn as revisits; with poses unknown, as neighbours.
+    assert np.allclose(Calibration.fit(m, X, learn_pairs="auto", **kw).block_weights, w_rev)
+    w_auto = Calibration.fit(m, X, learn_weights=True, learn_pairs="auto", seed=0).block_weights
+    assert np.allclose(w_auto, Calibration.fit(m, X, learn_weights=True, seed=0).block_weights)
+
+
 def route(n_views=120, n_land=300, q=0.3, dup=20, seed=0):
     """A route seen twice in which every landmark fires ``dup`` identical bits (correlated
     features, as SIFT words of one object): the mixture counts each as independent evidence,
@@ -136,11 +168,13 @@ def test_split_config_and_bad_settings():
 
     est, cal = split_config(config.defaults()["model"])
     assert est["weighting"] == "none" and cal["learn_weights"] is True
-    assert set(cal) == {"learn_window", "learn_max_views", "temperature", "learn_weights"}
+    assert set(cal) == {"learn_window", "learn_max_views", "learn_pairs", "temperature", "learn_weights"}
     assert not set(cal) - {"learn_weights"} & set(est)
     X, _, poses = loop_reference()
     m = fit(X)
     with pytest.raises(ConfigError, match="model.temperature"):
         Calibration.fit(m, X, temperature="hot")
+    with pytest.raises(ConfigError, match="model.learn_pairs"):
+        Calibration.fit(m, X, learn_pairs="pairs")
     with pytest.raises(ConfigError, match="radius"):
         Calibration.fit(m, X, place_poses=poses, radius_m=None)

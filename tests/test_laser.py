@@ -404,7 +404,7 @@ def test_d2_is_invariant_to_heading_and_its_bits_measure_l1(cfg):
     F1 = extract_laser_features(R, ANGLES, [30.0], cfg[0])
     F2 = extract_laser_features(R, ANGLES + 1.1, [30.0], cfg[0])  # the robot turned
     np.testing.assert_allclose(F1["d2"], F2["d2"], atol=1e-6)
-    assert F1["d2"].sum() == pytest.approx(F1["d2"][0, :40].sum()) and F1["d2"].sum() <= 1 + 1e-9
+    assert F1["d2"].shape == (1, cfg[0]["d2_bins"]) and F1["d2"].sum() <= 1 + 1e-9
     # Uniform thermometer bits: Hamming distance = L1 distance of the histograms in steps.
     from bmmplace.features.laser import uniform_ladder
 

@@ -23,6 +23,10 @@ other reference places, as a working view is matched against all of them), all b
 True places of reference view k: the other reference views within ``radius_m`` (the
 evaluation's ``evaluate.radius_m``) when the reference poses are known — so a loop closed inside
 the reference counts as true — else the views within ``learn_window`` of k in the sequence.
+With ``learn_pairs: revisits`` the weights are learnt only on views the reference passes again
+(by pose), each matched against the other passes only: its own pass — the run of consecutive
+views around it within the radius — is left out, as a working view taken on another day has no
+view of its own pass among the places; ``both`` uses each such view once each way.
 
 This module sits above both the model and ``posterior`` and uses only their public names.
 """
@@ -45,8 +49,11 @@ log = logging.getLogger(__name__)
 __all__ = ["Calibration", "ReferenceTruth", "split_config", "KEYS"]
 
 # Keys of the ``model`` config section that belong to the calibration, not to the estimator.
-KEYS = ("learn_window", "learn_max_views", "temperature")
+KEYS = ("learn_window", "learn_max_views", "learn_pairs", "temperature")
 TEMPERATURES = ("learnt", "none")
+LEARN_PAIRS = ("neighbours", "revisits", "both", "auto")
+# learn_pairs auto: revisit pairs from this many revisited reference views on.
+MIN_REVISITED = 30
 
 
 def split_config(model_cfg: dict) -> tuple[dict, dict]:
@@ -101,6 +108,31 @@ class ReferenceTruth:
         geo = np.linalg.norm(self.xy[idx][:, None, :] - self.xy[None, :, :], axis=2)
         return (geo <= self.radius) & (d > 0)
 
+    def same_pass(self, idx) -> np.ndarray:
+        """(len(idx) × n) bool: the views of view idx[r]'s own pass — the run of consecutive views
+        around it that all lie within the radius of it (by pose), or within ``window`` views."""
+        d = self._dist(idx)
+        if self.xy is None:
+            return d <= self.window
+        out = np.zeros((len(idx), self.n), bool)
+        for r, k in enumerate(np.asarray(idx)):
+            near = np.linalg.norm(self.xy - self.xy[k], axis=1) <= self.radius
+            far = np.flatnonzero(~near)
+            lo = far[far < k]
+            hi = far[far > k]
+            out[r, (lo[-1] + 1 if lo.size else 0) : (hi[0] if hi.size else self.n)] = True
+        return out
+
+    def revisited(self, chunk: int = 512) -> np.ndarray:
+        """(n,) bool: views whose place the reference shows again on another pass (by pose)."""
+        if self.xy is None:
+            return np.zeros(self.n, bool)
+        out = np.zeros(self.n, bool)
+        for s in range(0, self.n, chunk):
+            idx = np.arange(s, min(s + chunk, self.n))
+            out[idx] = (self.true_places(idx) & ~self.same_pass(idx)).any(axis=1)
+        return out
+
     def unrelated_places(self, idx) -> np.ndarray | None:
         """(len(idx) × n) bool: the places a *new* pseudo-query for view idx[r] is matched against.
 
@@ -143,6 +175,7 @@ class Calibration:
         learn_weights: bool = False,
         learn_window: int = 2,
         learn_max_views: int = 400,
+        learn_pairs: str = "neighbours",
         temperature: str = "none",
         place_poses=None,
         radius_m=None,
@@ -158,6 +191,11 @@ class Calibration:
                 f"model.temperature must be one of {', '.join(TEMPERATURES)}, not {temperature!r}",
                 hint="set model.temperature to none",
             )
+        if learn_pairs not in LEARN_PAIRS:
+            raise ConfigError(
+                f"model.learn_pairs must be one of {', '.join(LEARN_PAIRS)}, not {learn_pairs!r}",
+                hint="set model.learn_pairs to neighbours",
+            )
         n = X.shape[0]
         truth = ReferenceTruth(n, window=learn_window, place_poses=place_poses, radius_m=radius_m)
         cal = cls.identity(model)
@@ -165,13 +203,25 @@ class Calibration:
         rng = np.random.default_rng(seed)
         idx = np.arange(n) if n <= learn_max_views else np.sort(rng.choice(n, learn_max_views, replace=False))
         if learn_weights:
-            cal._learn_weights(model, X, idx, truth)
+            widx, revisits = idx, np.zeros(idx.size, bool)
+            if learn_pairs in ("revisits", "auto", "both"):
+                rev = np.flatnonzero(truth.revisited())
+                if rev.size >= (1 if learn_pairs != "auto" else MIN_REVISITED):
+                    ridx = rev if rev.size <= learn_max_views else np.sort(rng.choice(rev, learn_max_views, replace=False))
+                    if learn_pairs == "both":
+                        widx = np.concatenate([idx, ridx])
+                        revisits = np.concatenate([revisits, np.ones(ridx.size, bool)])
+                    else:
+                        widx, revisits = ridx, np.ones(ridx.size, bool)
+                else:
+                    log.info("learnt weighting: %d reference views revisited; matching against neighbours", rev.size)
+            cal._learn_weights(model, X, widx, truth, revisits=revisits)
         S = cal._fit_new_place(model, X, idx, truth)
         if temperature == "learnt":
             cal._fit_temperature(S, idx, truth)
         return cal
 
-    def _learn_weights(self, model, X, idx, truth: ReferenceTruth) -> None:
+    def _learn_weights(self, model, X, idx, truth: ReferenceTruth, *, revisits=None) -> None:
         """Block weights that best match each reference view to its true places (module docs)."""
         nb = model.block_labels_.size
         n = X.shape[0]
@@ -196,6 +246,11 @@ class Calibration:
             Pb = [L[:, cols] for L in Lb]
         target = truth.true_places(idx)
         other = np.arange(n)[None, :] != idx[:, None]
+        if revisits is not None and np.any(revisits):
+            # A working view comes from another pass: its own pass is not among the candidates.
+            rv = np.asarray(revisits, bool)
+            other[rv] &= ~truth.same_pass(idx[rv])
+            target &= other
         has = target.any(axis=1)
         if not has.any():
             log.warning("learnt weighting: no reference view has a true place among the others; keeping equal weights")
