@@ -207,7 +207,9 @@ class Calibration:
             if learn_pairs in ("revisits", "auto", "both"):
                 rev = np.flatnonzero(truth.revisited())
                 if rev.size >= (1 if learn_pairs != "auto" else MIN_REVISITED):
-                    ridx = rev if rev.size <= learn_max_views else np.sort(rng.choice(rev, learn_max_views, replace=False))
+                    ridx = rev
+                    if rev.size > learn_max_views:
+                        ridx = np.sort(rng.choice(rev, learn_max_views, replace=False))
                     if learn_pairs == "both":
                         widx = np.concatenate([idx, ridx])
                         revisits = np.concatenate([revisits, np.ones(ridx.size, bool)])
