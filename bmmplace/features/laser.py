@@ -79,6 +79,7 @@ import logging
 import math
 
 import numpy as np
+from scipy.spatial.distance import pdist
 from tqdm import tqdm
 
 from bmmplace.errors import ConfigError, DataError, rerun, setting
@@ -444,16 +445,15 @@ def _d2_block(x, y, ret, r, cfg):
         keep = np.flatnonzero(ret[s] & (r[s] < top))[::step]
         if len(keep) < 2:
             continue
-        px, py = x[s, keep], y[s, keep]
-        iu, ju = np.triu_indices(len(keep), k=1)
-        u = np.hypot(px[iu] - px[ju], py[iu] - py[ju]) / width - 0.5
+        # pdist: every pair once, in C (with every return a 361-beam scan has 65,000 pairs).
+        u = pdist(np.column_stack([x[s, keep], y[s, keep]])) / width - 0.5
         lo = np.floor(u).astype(np.int64)
         frac = u - lo
-        h = np.zeros(bins)
-        for idx, wgt in ((lo, 1.0 - frac), (lo + 1, frac)):
-            ok = (idx >= 0) & (idx < bins)
-            h += np.bincount(idx[ok], weights=wgt[ok], minlength=bins)
-        out[s] = h / len(iu)
+        # Each distance splits between bins lo and lo + 1 (one side may fall off the ends).
+        # Index 0 and bins + 1 collect what falls off the ends (pairs up to 2 x d2_max_range apart).
+        h = np.bincount(np.minimum(lo + 1, bins + 1), weights=1.0 - frac, minlength=bins + 2)
+        h += np.bincount(np.minimum(lo + 2, bins + 1), weights=frac, minlength=bins + 2)
+        out[s] = h[1 : bins + 1] / len(u)
     return out
 
 
