@@ -409,6 +409,12 @@ class Match(Section):
     )
     prior_file: PathStr | None = F(None, "prior: file -> CSV of one weight per reference place, in place order")
     sequence_window: Int = F(2, "prior: sequence -> the filter moves the belief up to this many places either way")
+    sequence_radius_m: float | None = F(
+        2.0,
+        "prior: sequence -> ... and to every reference place within this many metres of it, by the reference "
+        "poses, so a place the reference passes twice is one state of the chain (laser logs: 8 of 10 up, e.g. "
+        "freiburg-101 0.700 -> 0.900, fhw 0.350 -> 0.401, none down; null or no poses = along the sequence only)",
+    )
     sequence_floor: float = F(0.01, "prior: sequence -> share of the prior spread uniformly, to recover when lost")
     sequence_smoothing: bool = F(
         True,

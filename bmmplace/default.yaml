@@ -153,6 +153,7 @@ match:
   prior: auto                 # auto | uniform | sequence | file: the prior P(V=i) of eq. 4 (auto = sequence on time-ordered data: laser logs, sequences, image folders with dataset.ordered; else uniform)
   prior_file: null            # prior: file -> CSV of one weight per reference place, in place order
   sequence_window: 2          # prior: sequence -> the filter moves the belief up to this many places either way
+  sequence_radius_m: 2.0      # prior: sequence -> ... and to every reference place within this many metres of it, by the reference poses, so a place the reference passes twice is one state of the chain (laser logs: 8 of 10 up, e.g. freiburg-101 0.700 -> 0.900, fhw 0.350 -> 0.401, none down; null or no poses = along the sequence only)
   sequence_floor: 0.01        # prior: sequence -> share of the prior spread uniformly, to recover when lost
   sequence_smoothing: true    # prior: sequence -> forward-backward: each view's posterior given the whole working sequence (batch runs; false = the forward filter, given the views so far, as online)
   sequence_outlier: 0.01      # prior: sequence -> a view's place evidence is (1 - this) x its single-view posterior + this, so one misleading view moves the belief by at most log(1/this) (0 = eq. 4's likelihood as is)

@@ -137,7 +137,7 @@ def evaluate_log(
             )
             continue
         model, cal, Z = fit_model(X, fblock, cfg, ref_poses)
-        out = cal.match(model, Z, Xq, match_config(cfg, X.shape[0]))
+        out = cal.match(model, Z, Xq, match_config(cfg, X.shape[0], ref_poses))
         lp = np.asarray(out["log_posterior"], np.float64)
         m = evaluate_matches(lp, truth, p_new=out["p_new"] if use_p_new else None, radius_m=radius)
         row(label, X.shape[1], m, *fair_recall_at_1(lp, truth), time.perf_counter() - t0)

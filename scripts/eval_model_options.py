@@ -101,7 +101,7 @@ def fit_match(cfg, X, Q, blocks, model_over, match_over, place_poses=None):
         warnings.simplefilter("ignore")
         m, cal, Z = fit_model(X, blocks, run_cfg, place_poses)
     t_fit = time.perf_counter() - t0
-    out = cal.match(m, Z, Q, match_config(run_cfg, X.shape[0]))
+    out = cal.match(m, Z, Q, match_config(run_cfg, X.shape[0], place_poses))
     return out, t_fit
 
 

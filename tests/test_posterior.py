@@ -263,3 +263,81 @@ def test_match_views_sequence_settings_reach_the_posterior():
             out["log_likelihood"], np.arange(30), window=2, floor=0.01, outlier=outlier, smoothing=smoothing
         )
         np.testing.assert_allclose(out["log_posterior"], want, atol=1e-9)
+
+
+def test_sequence_transition_by_the_reference_poses_by_hand():
+    from bmmplace.model.posterior import sequence_transition
+
+    # Places 0 and 3 are one spot passed twice (0.5 m apart); the others are 10 m apart.
+    poses = np.array([[0.0, 0, 0], [10, 0, 0], [20, 0, 0], [0.5, 0, 0], [30, 0, 0]])
+    T = sequence_transition(1, poses, 1.0).toarray()
+    want = np.array(
+        [
+            [1, 1, 0, 1, 0],  # its window (0, 1) and place 3 within 1 m
+            [1, 1, 1, 0, 0],
+            [0, 1, 1, 1, 0],
+            [1, 0, 1, 1, 1],  # its window (2, 3, 4) and place 0 within 1 m
+            [0, 0, 0, 1, 1],
+        ],
+        float,
+    )
+    np.testing.assert_allclose(T, want / want.sum(axis=1, keepdims=True))
+    # No radius, or a pose unknown: the plain window along the sequence (None).
+    assert sequence_transition(1, poses, None) is None
+    bad = poses.copy()
+    bad[2, 0] = np.nan
+    assert sequence_transition(1, bad, 1.0) is None and sequence_transition(1, None, 1.0) is None
+
+
+def test_sequence_posteriors_through_the_pose_transition_are_the_exact_marginals():
+    import itertools
+
+    from bmmplace.model.posterior import sequence_posteriors, sequence_transition
+
+    rng = np.random.default_rng(5)
+    poses = np.array([[0.0, 0, 0], [10, 0, 0], [20, 0, 0], [0.5, 0, 0], [30, 0, 0]])
+    K, n, floor, eps = 5, 4, 0.05, 0.1
+    T0 = sequence_transition(1, poses, 1.0)
+    T = (1 - floor) * T0.toarray() + floor / K
+    S = rng.normal(0, 3, (n, K))
+    E = _evidence(S, eps)
+    marg = np.zeros((n, K))
+    for path in itertools.product(range(K), repeat=n):
+        p = (1 / K) * E[0, path[0]]
+        for q in range(1, n):
+            p *= T[path[q - 1], path[q]] * E[q, path[q]]
+        for q in range(n):
+            marg[q, path[q]] += p
+    marg /= marg.sum(axis=1, keepdims=True)
+    kw = {"window": 1, "floor": floor, "outlier": eps, "transition": T0}
+    post, _ = sequence_posteriors(S, np.arange(n), smoothing=True, **kw)
+    np.testing.assert_allclose(np.exp(post), marg, rtol=1e-10, atol=1e-14)
+    # Poses too far apart to link anything: the transition is the window along the sequence.
+    far = sequence_transition(1, poses * 100, 1.0)
+    np.testing.assert_allclose(far.toarray(), _transition(K, 1, 0.0), atol=1e-15)
+    plain, _ = sequence_posteriors(S, np.arange(n), window=1, floor=floor, outlier=eps, smoothing=True)
+    linked, _ = sequence_posteriors(S, np.arange(n), smoothing=True, **{**kw, "transition": far})
+    np.testing.assert_allclose(linked, plain, atol=1e-12)
+
+
+def test_match_views_passes_the_reference_poses_to_the_sequence_prior():
+    from bmmplace.model.posterior import sequence_posteriors, sequence_transition
+
+    rng = np.random.default_rng(0)
+    X = sp.csr_matrix((rng.random((30, 60)) < 0.2).astype(np.uint8))
+    model = BernoulliMixture("views", random_state=0).fit(X)
+    Z = model.predict_proba(X)
+    # A reference that drives 15 places twice: place k and k + 15 are the same spot.
+    poses = np.column_stack([np.tile(np.arange(15.0) * 3, 2), np.zeros(30), np.zeros(30)])
+    cfg = {"prior": "sequence", "place_poses": poses, "sequence_radius_m": 1.0}
+    out = match_views(model, Z, X[::-1], cfg)
+    T = sequence_transition(2, poses, 1.0)
+    assert T[0, 15] > 0 and T[0, 5] == 0
+    want, _ = sequence_posteriors(
+        out["log_likelihood"], np.arange(30), window=2, floor=0.01, outlier=0.01, smoothing=True, transition=T
+    )
+    np.testing.assert_allclose(out["log_posterior"], want, atol=1e-9)
+    off = match_views(model, Z, X[::-1], {**cfg, "sequence_radius_m": None})
+    assert not np.allclose(off["log_posterior"], out["log_posterior"])
+    with pytest.raises(ConfigError, match="sequence_radius_m"):
+        match_views(model, Z, X, {**cfg, "sequence_radius_m": -1.0})

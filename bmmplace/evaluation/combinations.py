@@ -349,7 +349,7 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict |
     use_p_new = ecfg["use_p_new"]
     from bmmplace.stages.match import match_config
 
-    mcfg = match_config(cfg, n_p)
+    mcfg = match_config(cfg, n_p, d.get("place_poses"))
 
     keep_all = n_q * n_p <= FULL_POSTERIOR_LIMIT
     post_rows = (

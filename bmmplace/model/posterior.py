@@ -41,6 +41,7 @@ __all__ = [
     "sequence_backward_step",
     "sequence_prior_step",
     "sequence_posteriors",
+    "sequence_transition",
     "sparse_z",
     "match_settings",
     "MATCH_DEFAULTS",
@@ -52,6 +53,7 @@ MATCH_DEFAULTS = {
     **Config().match.model_dump(
         include={
             "sequence_window",
+            "sequence_radius_m",
             "sequence_floor",
             "sequence_smoothing",
             "sequence_outlier",
@@ -61,6 +63,7 @@ MATCH_DEFAULTS = {
         }
     ),
     "prior": "uniform",
+    "place_poses": None,
 }
 
 
@@ -238,8 +241,63 @@ def sequence_backward_step(msg: np.ndarray, window: int, floor: float) -> np.nda
     return out / max(out.sum(), 1e-300)
 
 
+def sequence_transition(window: int, place_poses=None, radius_m: float | None = None) -> sp.csr_matrix | None:
+    """The sequence prior's transition T(i → j) (K × K CSR, rows sum to 1) over the places within
+    ``window`` of i along the reference *or* within ``radius_m`` metres of it by the reference
+    poses, uniform over them; None (the plain window along the sequence, ``sequence_prior_step``)
+    without finite poses or a radius.
+
+    The reference poses turn the chain of reference views into a map: where the reference passes
+    a place twice (a loop inside the reference), the belief flows from one pass to the other as
+    the working view moves on, instead of only along the pass it happens to be on.
+    """
+    if radius_m is None or place_poses is None:
+        return None
+    P = np.asarray(place_poses, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] < 2 or not np.isfinite(P[:, :2]).all() or not radius_m > 0:
+        return None
+    from scipy.spatial import cKDTree
+
+    K = P.shape[0]
+    pairs = cKDTree(P[:, :2]).query_pairs(float(radius_m), output_type="ndarray")
+    d = np.arange(-int(window), int(window) + 1)
+    ii = np.repeat(np.arange(K), d.size)
+    jj = ii + np.tile(d, K)
+    ok = (jj >= 0) & (jj < K)
+    rows = np.concatenate([pairs[:, 0], pairs[:, 1], ii[ok]])
+    cols = np.concatenate([pairs[:, 1], pairs[:, 0], jj[ok]])
+    A = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(K, K))
+    A.data[:] = 1.0  # a pair found both ways counts once
+    deg = np.asarray(A.sum(axis=1)).ravel()
+    return sp.csr_matrix(sp.diags(1.0 / deg) @ A)
+
+
+def _transition_forward(post: np.ndarray, T: sp.csr_matrix, floor: float) -> np.ndarray:
+    """``sequence_prior_step`` through a transition matrix: Σ_i post_i T(i → j), then the floor."""
+    K = post.size
+    pred = T.T @ post
+    pred = (1.0 - floor) * pred / max(pred.sum(), 1e-300) + floor / K
+    with np.errstate(divide="ignore"):
+        return np.log(pred)
+
+
+def _transition_backward(msg: np.ndarray, T: sp.csr_matrix, floor: float) -> np.ndarray:
+    """``sequence_backward_step`` through a transition matrix: β(i) = Σ_j T'(i → j) msg_j."""
+    K = msg.size
+    out = (1.0 - floor) * (T @ msg) + floor * msg.sum() / K
+    return out / max(out.sum(), 1e-300)
+
+
 def sequence_posteriors(
-    S: np.ndarray, order, *, window: int, floor: float, outlier: float, smoothing: bool, progress: bool = False
+    S: np.ndarray,
+    order,
+    *,
+    window: int,
+    floor: float,
+    outlier: float,
+    smoothing: bool,
+    progress: bool = False,
+    transition: sp.csr_matrix | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The sequence prior's place posteriors and the log prior each view was matched under.
 
@@ -253,8 +311,9 @@ def sequence_posteriors(
     level of whole views).  ε = 0 is the plain filter of eq. 4's likelihoods.
 
     ``smoothing``: forward-backward, P(V_q = i | every working view) — the answer a batch run
-    over a finished log wants; else the forward filter, P(V_q = i | views up to q).  Returns
-    (log posterior rows, forward log prior rows), both n_q × K.
+    over a finished log wants; else the forward filter, P(V_q = i | views up to q).
+    ``transition``: a K × K row-stochastic T (``sequence_transition``) in place of the window
+    along the sequence.  Returns (log posterior rows, forward log prior rows), both n_q × K.
     """
     n, K = S.shape
     E = S - S.max(axis=1, keepdims=True)
@@ -272,7 +331,10 @@ def sequence_posteriors(
         row -= row.max()
         row -= np.log(np.exp(row).sum())
         log_post[q] = row
-        lp = sequence_prior_step(np.exp(row), window, floor)
+        if transition is None:
+            lp = sequence_prior_step(np.exp(row), window, floor)
+        else:
+            lp = _transition_forward(np.exp(row), transition, floor)
     if smoothing:
         # Backward messages β_q = T(e_{q+1} ∘ β_{q+1}), each normalised (the scale of β does
         # not change the posterior).
@@ -285,14 +347,23 @@ def sequence_posteriors(
             b = E[q] + lb
             b = np.exp(b - b.max())
             with np.errstate(divide="ignore"):
-                lb = np.log(sequence_backward_step(b / b.sum(), window, floor))
+                if transition is None:
+                    lb = np.log(sequence_backward_step(b / b.sum(), window, floor))
+                else:
+                    lb = np.log(_transition_backward(b / b.sum(), transition, floor))
     return log_post, log_prior
 
 
 def match_settings(match_cfg: dict) -> dict:
     """The ``match`` section with its defaults filled in, checked."""
     cfg = dict(MATCH_DEFAULTS)
-    cfg.update({k: v for k, v in (match_cfg or {}).items() if v is not None or k == "prior_weights"})
+    cfg.update(
+        {
+            k: v
+            for k, v in (match_cfg or {}).items()
+            if v is not None or k in ("prior_weights", "place_poses", "sequence_radius_m")
+        }
+    )
     if cfg["prior"] not in ("uniform", "sequence", "file"):
         raise ConfigError(
             f"match.prior must be uniform, sequence or file, not {cfg['prior']!r}", hint="set match.prior to uniform"
@@ -309,6 +380,11 @@ def match_settings(match_cfg: dict) -> dict:
         )
     if int(cfg["sequence_window"]) < 0:
         raise ConfigError("match.sequence_window must be >= 0", hint="e.g. match.sequence_window 5")
+    r = cfg.get("sequence_radius_m")
+    if r is not None and not float(r) > 0:
+        raise ConfigError(
+            f"match.sequence_radius_m must be > 0 or null, not {r!r}", hint="e.g. match.sequence_radius_m 2.0"
+        )
     if not (0.0 <= float(cfg["new_place_prior"]) < 1.0):
         raise ConfigError(
             f"match.new_place_prior must lie in [0, 1), not {cfg['new_place_prior']!r}",
@@ -487,6 +563,9 @@ def match_views(
             outlier=float(cfg["sequence_outlier"]),
             smoothing=bool(cfg["sequence_smoothing"]),
             progress=progress,
+            transition=sequence_transition(
+                int(cfg["sequence_window"]), cfg.get("place_poses"), cfg.get("sequence_radius_m")
+            ),
         )
         log_ref = None
     if log_ref is None or tau != 1.0:

@@ -43,10 +43,12 @@ def resolve_prior(cfg: dict) -> str:
     return prior
 
 
-def match_config(cfg: dict, n_places: int) -> dict:
-    """The ``match`` section as ``Calibration.match`` takes it (``auto`` resolved, a file prior read in)."""
+def match_config(cfg: dict, n_places: int, place_poses=None) -> dict:
+    """The ``match`` section as ``Calibration.match`` takes it (``auto`` resolved, a file prior
+    read in, the reference poses for the sequence prior's ``sequence_radius_m``)."""
     mcfg = dict(cfg["match"])
     mcfg["prior"] = resolve_prior(cfg)
+    mcfg["place_poses"] = place_poses
     if mcfg["prior"] == "file":
         mcfg["prior_weights"] = _read_prior_file(mcfg["prior_file"], n_places)
     return mcfg
@@ -81,7 +83,9 @@ def run(ctx, prov: schema.Provenance) -> None:
 
     with Engine(ctx.cfg) as engine:
         # Eq. 4's place scores per chunk of working views on the engine's workers.
-        out = cal.match(model, Z, Xq, match_config(ctx.cfg, len(place_ids)), progress=ctx.progress, engine=engine)
+        out = cal.match(
+            model, Z, Xq, match_config(ctx.cfg, len(place_ids), d["place_poses"]), progress=ctx.progress, engine=engine
+        )
     logp = np.asarray(out["log_posterior"], dtype=np.float64)
     best = np.argmax(logp, axis=1).astype(np.int64) if logp.shape[1] else np.zeros(len(logp), np.int64)
     conf = np.exp(logp[np.arange(len(best)), best]) if logp.shape[1] else np.zeros(len(best))
