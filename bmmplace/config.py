@@ -408,6 +408,19 @@ class Match(Section):
         "laser logs, sequences, image folders with dataset.ordered; else uniform)",
     )
     prior_file: PathStr | None = F(None, "prior: file -> CSV of one weight per reference place, in place order")
+    adapt_weights: bool = F(
+        True,
+        "time-ordered working views, prior uniform or file: refine the learnt block weights on the working log "
+        "itself, without labels, so that consecutive working views fall on places the sequence prior links "
+        "(window and sequence_radius_m); single view up on 6 of the 12 time-ordered sets, down on none (under "
+        "the sequence prior it lost on 3 of them, so that prior keeps the learnt weights)",
+    )
+    adapt_strength: float = F(
+        0.3,
+        "adapt_weights: penalty on the squared change of each log weight from the learnt one (0.1 won more "
+        "on orebro and killian but lost on edmonton, belgioioso, fhw; 1.0 lost on freiburg-101, orebro)",
+        ge=0,
+    )
     sequence_window: Int = F(2, "prior: sequence -> the filter moves the belief up to this many places either way")
     sequence_radius_m: float | None = F(
         2.0,

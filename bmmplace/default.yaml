@@ -152,6 +152,8 @@ model:
 match:
   prior: auto                 # auto | uniform | sequence | file: the prior P(V=i) of eq. 4 (auto = sequence on time-ordered data: laser logs, sequences, image folders with dataset.ordered; else uniform)
   prior_file: null            # prior: file -> CSV of one weight per reference place, in place order
+  adapt_weights: true         # time-ordered working views, prior uniform or file: refine the learnt block weights on the working log itself, without labels, so that consecutive working views fall on places the sequence prior links (window and sequence_radius_m); single view up on 6 of the 12 time-ordered sets, down on none (under the sequence prior it lost on 3 of them, so that prior keeps the learnt weights)
+  adapt_strength: 0.3         # adapt_weights: penalty on the squared change of each log weight from the learnt one (0.1 won more on orebro and killian but lost on edmonton, belgioioso, fhw; 1.0 lost on freiburg-101, orebro)
   sequence_window: 2          # prior: sequence -> the filter moves the belief up to this many places either way
   sequence_radius_m: 2.0      # prior: sequence -> ... and to every reference place within this many metres of it, by the reference poses, so a place the reference passes twice is one state of the chain (laser logs: 8 of 10 up, e.g. freiburg-101 0.700 -> 0.900, fhw 0.350 -> 0.401, none down; null or no poses = along the sequence only)
   sequence_floor: 0.01        # prior: sequence -> share of the prior spread uniformly, to recover when lost

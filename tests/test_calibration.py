@@ -178,3 +178,38 @@ def test_split_config_and_bad_settings():
         Calibration.fit(m, X, learn_pairs="pairs")
     with pytest.raises(ConfigError, match="radius"):
         Calibration.fit(m, X, place_poses=poses, radius_m=None)
+
+
+def test_weights_adapted_on_the_working_log_favour_the_block_that_still_holds():
+    # Reference: two laps of 40 places with a place block and a time block that drifts with
+    # the run; working log: a third lap on another day, whose time bits are drawn afresh.
+    # Nothing labels the working views, but consecutive ones should land on linked places.
+    X, blocks, poses = loop_reference(seed=1)
+    rng = np.random.default_rng(7)
+    world = landmarks(np.arange(40), 600, 4, 1.0, np.random.default_rng(1), 40)
+    Q = np.hstack([world & (rng.random((40, 600)) < 0.6), landmarks(np.arange(40), 600, 4, 0.6, rng, 40)])
+    Q = sp.csr_matrix(Q.astype(np.uint8))
+    m = fit(X, blocks)
+    # Weights learnt by the sequence window (as without poses): the time block looks good there.
+    cal = Calibration.fit(m, X, learn_weights=True, seed=0)
+    Z = cal.responsibilities(m, X)
+    base = {"prior": "uniform", "place_poses": poses, "sequence_radius_m": 1.5}
+    plain = cal.match(m, Z, Q, base)
+    adapted = cal.match(m, Z, Q, {**base, "ordered": True})
+    np.testing.assert_array_equal(plain["block_weights"], cal.block_weights)  # not time-ordered: as learnt
+    w0, w1 = cal.block_weights, adapted["block_weights"]
+    assert w1[0] / w1[1] > 1.5 * w0[0] / w0[1], (w0, w1)
+
+    def recall(out):
+        best = np.argmax(out["log_posterior"], axis=1) % 40
+        return np.mean(np.abs(best - np.arange(40)) <= 1)
+
+    assert recall(adapted) > recall(plain) + 0.5  # measured 0.10 -> 0.975
+    # The sequence prior keeps the learnt weights; so does adapt_weights off.
+    seq = cal.match(m, Z, Q, {**base, "ordered": True, "prior": "sequence"})
+    off = cal.match(m, Z, Q, {**base, "ordered": True, "adapt_weights": False})
+    np.testing.assert_array_equal(seq["block_weights"], cal.block_weights)
+    np.testing.assert_array_equal(off["block_weights"], cal.block_weights)
+    # A strength so large the weights cannot move: the learnt ones, to the optimiser's tolerance.
+    stiff = cal.match(m, Z, Q, {**base, "ordered": True, "adapt_strength": 1e6})
+    np.testing.assert_allclose(stiff["block_weights"], cal.block_weights, rtol=1e-3)

@@ -42,7 +42,14 @@ from scipy.optimize import minimize, minimize_scalar
 
 from bmmplace.errors import ConfigError, DataError
 from bmmplace.model.base import logsumexp_rows
-from bmmplace.model.posterior import match_settings, match_views, place_log_scores, place_scores, sparse_z
+from bmmplace.model.posterior import (
+    match_settings,
+    match_views,
+    place_log_scores,
+    place_scores,
+    sequence_links,
+    sparse_z,
+)
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +59,8 @@ __all__ = ["Calibration", "ReferenceTruth", "split_config", "KEYS"]
 KEYS = ("learn_window", "learn_max_views", "learn_pairs", "temperature")
 TEMPERATURES = ("learnt", "none")
 LEARN_PAIRS = ("neighbours", "revisits", "both", "auto")
+# adapt_weights: at most this many per-block working scores (views × places × blocks) are held.
+ADAPT_MAX_ELEMENTS = 30_000_000
 # learn_pairs auto: revisit pairs from this many revisited reference views on.
 MIN_REVISITED = 30
 
@@ -416,34 +425,126 @@ class Calibration:
         the prior, which may link the views along the sequence, is applied here after.
         """
         cfg = match_settings(match_cfg)
+        weights = np.asarray(self.block_weights, float)
+        # Single view only: under the sequence prior the adapted weights lost on three sets
+        # (infinite-corridor 0.701 -> 0.658, intel, nordland-a) and won on three.
+        if cfg.get("adapt_weights") and cfg.get("ordered") and cfg["prior"] != "sequence":
+            adapted = self.coherent_weights(model, Z_ref, X_query, cfg, query_order=query_order)
+            if adapted is not None:
+                weights = adapted
         scores = None
         if engine is not None and not engine.in_process:
             n = X_query.shape[0]
             size = max(int(engine.chunk_size), -(-n // (4 * engine.workers)))
             chunks = [X_query[s : s + size] for s in range(0, n, size)]
             if len(chunks) >= 2:
-                shared = (model, Z_ref, cfg, self.block_weights)
+                shared = (model, Z_ref, cfg, weights)
                 scores = np.vstack(engine.map(_score_task, chunks, shared=shared, desc="eq. 4", progress=progress))
         out = match_views(
             model,
             Z_ref,
             X_query,
             cfg,
-            block_weights=self.block_weights,
+            block_weights=weights,
             temperature=self.temperature,
             query_order=query_order,
             progress=progress,
             scores=scores,
         )
         nq = out["log_posterior"].shape[0]
+        out["block_weights"] = weights
         pn = float(cfg["new_place_prior"])
         if pn <= 0:
             out["p_new"] = np.zeros(nq)
             return out
-        bg = self.new_place_log_likelihood(model, X_query)
+        bg = model.theta_log_likelihood(X_query, model.empty_view_theta()[:, None], weights).ravel()
         logit = self.new_place_scale * (bg - out["log_evidence"]) + self.new_place_offset + np.log(pn) - np.log1p(-pn)
         out["p_new"] = 0.5 * (1 + np.tanh(0.5 * np.clip(logit, -700, 700)))  # stable sigmoid
         return out
+
+    def coherent_weights(self, model, Z_ref, X_query, match_cfg: dict, *, query_order=None) -> np.ndarray | None:
+        """Block weights refined on the time-ordered working views themselves (``adapt_weights``).
+
+        Reference views taken on the same pass as their neighbours flatter the blocks that change
+        with the robot's heading or the light; a working log taken on another day says which
+        blocks still hold, without labels: consecutive working views q, q+1 should fall on places
+        the sequence prior links.  With P_w(· | q) eq. 4's single-view posterior under weights w
+        and A the places the sequence prior links (``posterior.sequence_links``: the window along
+        the reference, and the places within ``sequence_radius_m`` by pose), the weights minimise
+
+            J(u) = −mean_q log Σ_ij P_w(i | q) A_ij P_w(j | q+1) + λ·‖u − u₀‖²,   w = exp(u),
+
+        u₀ the learnt (reference) log weights and λ = ``adapt_strength``.  The place scores are
+        linear in w for one component per place, so each block's (views × places) scores are
+        computed once and J with its exact gradient is a few passes over them.  Returns None
+        (keep the learnt weights) where that does not hold: fewer than two blocks or three views,
+        several components per place, or more than ``ADAPT_MAX_ELEMENTS`` scores.
+        """
+        cfg = match_settings(match_cfg)
+        nb = model.block_labels_.size
+        nq, K = X_query.shape[0], Z_ref.shape[0]
+        if nb < 2 or nq < 3 or K < 2:
+            return None
+        if nq * K * nb > ADAPT_MAX_ELEMENTS:
+            log.info(
+                "adapt_weights: %d views x %d places x %d blocks is too many scores; learnt weights kept", nq, K, nb
+            )
+            return None
+        Zs = sparse_z(Z_ref, 1e-10)
+        if np.any(np.diff(Zs.indptr) == 0):
+            log.info("adapt_weights: a place without a component; learnt weights kept")
+            return None
+        t0 = time.perf_counter()
+        order = np.arange(nq) if query_order is None else np.asarray(query_order, dtype=np.int64)
+        # Each place by its main component (the only one, with one component per place): the
+        # scores are then linear in the weights; the weights found serve eq. 4's full sum.
+        rows = np.repeat(np.arange(K), np.diff(Zs.indptr))
+        main = np.lexsort((-Zs.data, rows))[Zs.indptr[:-1]]  # each row's largest z
+        cols = Zs.indices[main]
+        const = np.log(model.weights_)[cols] + np.log(Zs.data[main])
+        Xo = X_query[order]
+        Pb = []
+        for b in range(nb):
+            w = np.zeros(nb)
+            w[b] = 1.0
+            Pb.append(model.log_likelihood(Xo, w, mixing=False)[:, cols])
+        A = sequence_links(K, int(cfg["sequence_window"]), cfg.get("place_poses"), cfg.get("sequence_radius_m"))
+        u0 = np.log(np.maximum(np.asarray(self.block_weights, float), 1e-300))
+        lam = float(cfg["adapt_strength"])
+
+        def objective(u):
+            wv = np.exp(u)
+            S = const + sum(a * L for a, L in zip(wv, Pb))
+            S -= S.max(axis=1, keepdims=True)
+            P = np.exp(S)
+            P /= P.sum(axis=1, keepdims=True)
+            nxt = np.asarray(A @ P[1:].T).T  # (A P_{q+1})_i
+            prv = np.asarray(A.T @ P[:-1].T).T  # (Aᵀ P_q)_j
+            c = np.maximum(np.einsum("qi,qi->q", P[:-1], nxt), 1e-300)
+            m = c.size
+            val = -float(np.mean(np.log(c))) + lam * float(np.sum((u - u0) ** 2))
+            # ∂c_q/∂S_q = P_q ∘ (A P_{q+1} − c_q), ∂c_q/∂S_{q+1} = P_{q+1} ∘ (Aᵀ P_q − c_q).
+            G = np.zeros_like(P)
+            G[:-1] -= P[:-1] * (nxt - c[:, None]) / (m * c[:, None])
+            G[1:] -= P[1:] * (prv - c[:, None]) / (m * c[:, None])
+            g = np.array([np.sum(G * L) for L in Pb]) * wv + 2 * lam * (u - u0)
+            return val, g
+
+        with np.errstate(under="ignore"):
+            bounds = [(a - np.log(16.0), a + np.log(16.0)) for a in u0]
+            res = minimize(objective, u0, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": 100})
+        if not np.isfinite(res.fun) or res.fun > objective(u0)[0]:
+            return None
+        wv = np.exp(res.x)
+        log.info(
+            "adapt_weights in %.2f s on %d working views: %s (coherence %.4f -> %.4f)",
+            time.perf_counter() - t0,
+            nq,
+            ", ".join(f"{lab}={w:.3g}" for lab, w in zip(model.block_labels_, wv)),
+            -objective(u0)[0],
+            -float(res.fun),
+        )
+        return wv
 
     # ------------------------------------------------------------------ persistence
     def to_arrays(self) -> dict[str, np.ndarray]:

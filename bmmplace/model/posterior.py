@@ -41,6 +41,7 @@ __all__ = [
     "sequence_backward_step",
     "sequence_prior_step",
     "sequence_posteriors",
+    "sequence_links",
     "sequence_transition",
     "sparse_z",
     "match_settings",
@@ -52,6 +53,8 @@ __all__ = [
 MATCH_DEFAULTS = {
     **Config().match.model_dump(
         include={
+            "adapt_weights",
+            "adapt_strength",
             "sequence_window",
             "sequence_radius_m",
             "sequence_floor",
@@ -64,6 +67,7 @@ MATCH_DEFAULTS = {
     ),
     "prior": "uniform",
     "place_poses": None,
+    "ordered": False,  # the working views come in time order (the match stage says so)
 }
 
 
@@ -256,10 +260,20 @@ def sequence_transition(window: int, place_poses=None, radius_m: float | None = 
     P = np.asarray(place_poses, dtype=np.float64)
     if P.ndim != 2 or P.shape[1] < 2 or not np.isfinite(P[:, :2]).all() or not radius_m > 0:
         return None
-    from scipy.spatial import cKDTree
+    A = sequence_links(P.shape[0], window, P, radius_m)
+    deg = np.asarray(A.sum(axis=1)).ravel()
+    return sp.csr_matrix(sp.diags(1.0 / deg) @ A)
 
-    K = P.shape[0]
-    pairs = cKDTree(P[:, :2]).query_pairs(float(radius_m), output_type="ndarray")
+
+def sequence_links(K: int, window: int, place_poses=None, radius_m: float | None = None) -> sp.csr_matrix:
+    """(K × K CSR of ones) the places the sequence prior links: within ``window`` along the
+    reference, and within ``radius_m`` metres by the reference poses when those are all known."""
+    pairs = np.zeros((0, 2), np.int64)
+    P = None if place_poses is None else np.asarray(place_poses, dtype=np.float64)
+    if radius_m is not None and P is not None and P.ndim == 2 and P.shape[1] >= 2 and np.isfinite(P[:, :2]).all():
+        from scipy.spatial import cKDTree
+
+        pairs = cKDTree(P[:, :2]).query_pairs(float(radius_m), output_type="ndarray")
     d = np.arange(-int(window), int(window) + 1)
     ii = np.repeat(np.arange(K), d.size)
     jj = ii + np.tile(d, K)
@@ -268,8 +282,7 @@ def sequence_transition(window: int, place_poses=None, radius_m: float | None = 
     cols = np.concatenate([pairs[:, 1], pairs[:, 0], jj[ok]])
     A = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(K, K))
     A.data[:] = 1.0  # a pair found both ways counts once
-    deg = np.asarray(A.sum(axis=1)).ravel()
-    return sp.csr_matrix(sp.diags(1.0 / deg) @ A)
+    return A
 
 
 def _transition_forward(post: np.ndarray, T: sp.csr_matrix, floor: float) -> np.ndarray:

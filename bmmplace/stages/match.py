@@ -45,10 +45,12 @@ def resolve_prior(cfg: dict) -> str:
 
 def match_config(cfg: dict, n_places: int, place_poses=None) -> dict:
     """The ``match`` section as ``Calibration.match`` takes it (``auto`` resolved, a file prior
-    read in, the reference poses for the sequence prior's ``sequence_radius_m``)."""
+    read in, the reference poses for the sequence prior's ``sequence_radius_m``, whether the
+    working views are time-ordered for ``adapt_weights``)."""
     mcfg = dict(cfg["match"])
     mcfg["prior"] = resolve_prior(cfg)
     mcfg["place_poses"] = place_poses
+    mcfg["ordered"] = time_ordered(cfg)
     if mcfg["prior"] == "file":
         mcfg["prior_weights"] = _read_prior_file(mcfg["prior_file"], n_places)
     return mcfg
