@@ -472,6 +472,14 @@ class SparseOperands:
         return float(self.c.max()), self.Dbg.max(axis=0)
 
 
+def feature_major(tops: TruncatedOperands) -> SparseOperands:
+    """The feature-major ``SparseOperands`` of component-major truncated operands (transposed
+    once: the fit builds its candidate index from them at the first E-step only)."""
+    if tops.ops is None:
+        tops.ops = SparseOperands(dD=tops.dDT.T.tocsr(), Dbg=tops.Dbg, c=tops.c)
+    return tops.ops
+
+
 def block_onehot(ids: np.ndarray, n_blocks: int) -> sp.csr_matrix:
     """N × B indicator of each feature's block: X @ it counts a view's bits per block."""
     N = ids.size
@@ -624,6 +632,23 @@ def sparse_stats_block(XTc: sp.csr_matrix, R: sp.csr_matrix, truncate: float):
     return Nk, S
 
 
+def sparse_stats_components(Xc: sp.csr_matrix, R: sp.csr_matrix, truncate: float):
+    """``sparse_stats_block`` component-major, the truncated fit's layout: (N_j, Sᵀ = Σ_k z_kj
+    x_k as M × N CSR, canonical) from the block's views ``Xc``.  Each entry is the same sum in
+    the same order (views ascending) as there; a row of Sᵀ holds the bits of the views a
+    component explains, so its accumulator is one of N and its sort a row's."""
+    M = R.shape[1]
+    Nk = np.bincount(R.indices, weights=R.data, minlength=M)
+    if truncate > 0 and R.nnz:
+        R = R.copy()
+        R.data[R.data <= truncate] = 0.0
+        R.eliminate_zeros()
+    ST = (R.T.tocsr() @ Xc).tocsr()
+    ST.sum_duplicates()
+    ST.sort_indices()
+    return Nk, ST
+
+
 def sparse_chunk_job(Xc, XTc, nk, ops, offset, truncate):
     """One chunk's E-step and statistics: (Σ log norm, N_j, S).  Module-level, so a dask
     worker can run it on its scattered chunk with the broadcast operands."""
@@ -657,9 +682,9 @@ def delta_chunk_job(Xc, XTc, nk, ops, offset, truncate):
 
 def truncated_chunk_job(Xc, XTc, nk, ops, offset, truncate, cand):
     """The chunk job of the truncated E-step (``truncated``): exact on each view's
-    candidate components ``cand``, zero elsewhere."""
+    candidate components ``cand``, zero elsewhere; Sᵀ component-major (``sparse_stats_components``)."""
     R, ln = truncated_e_step_block(Xc, nk, ops, offset, cand)
-    Nk, S = sparse_stats_block(XTc, R, truncate)
+    Nk, S = sparse_stats_components(Xc, R, truncate)
     return float(ln.sum()), Nk, S
 
 
@@ -667,7 +692,7 @@ def truncated_shrink_job(Xc, XTc, nk, ops, offset, truncate, cand):
     """``truncated_chunk_job`` that also returns the support of its responsibilities (the
     pairs within ``RESP_GAP`` of each view's best), the next iteration's candidates."""
     R, ln = truncated_e_step_block(Xc, nk, ops, offset, cand)
-    Nk, S = sparse_stats_block(XTc, R, truncate)
+    Nk, S = sparse_stats_components(Xc, R, truncate)
     return float(ln.sum()), Nk, S, sp.csr_matrix((np.ones(R.nnz), R.indices, R.indptr), shape=R.shape)
 
 
@@ -689,6 +714,13 @@ def sparse_start_stats(XTc: sp.csr_matrix, R, truncate: float):
     R = sp.csr_matrix(R, dtype=np.float64)
     R.eliminate_zeros()
     return sparse_stats_block(XTc, R, truncate)
+
+
+def sparse_start_stats_components(Xc: sp.csr_matrix, R, truncate: float):
+    """``sparse_start_stats`` component-major (``sparse_stats_components``) from the chunk's views."""
+    R = sp.csr_matrix(R, dtype=np.float64)
+    R.eliminate_zeros()
+    return sparse_stats_components(Xc, R, truncate)
 
 
 class Chunks:
@@ -1272,7 +1304,10 @@ class MixtureBase:
         Rs = chunks.split_rows(R)
         if setup.truncated:
             chunks.start, chunks.cand = Rs, None  # candidates are searched at the first E-step
-        if setup.sparse:
+        if setup.truncated:  # the statistics component-major (M × N), as its M-step takes them
+            tr = self.resp_truncate
+            stats = add_stats(chunks.map(lambda Xc, r: sparse_start_stats_components(Xc, r, tr), chunks.blocks, Rs))
+        elif setup.sparse:
             stats = add_stats(chunks.map(lambda T, r: sparse_start_stats(T, r, self.resp_truncate), chunks.T, Rs))
         else:
             stats = add_stats(chunks.map(lambda T, r: stats_block(T, r, self.resp_truncate), chunks.T, Rs))
@@ -1303,10 +1338,10 @@ class MixtureBase:
         D, offset, extra = ops
         if isinstance(D, TruncatedOperands):
             if chunks.cand is None:
-                index = capped_index(D.ops.dD, int(self.postings))
+                index = capped_index(feature_major(D).dD, int(self.postings))
                 k = int(self.candidates)
                 chunks.cand = chunks.map(
-                    lambda Xc, nk, z0: candidate_sets(Xc, nk, D.ops, offset, index, k, z0),
+                    lambda Xc, nk, z0: candidate_sets(Xc, nk, D, offset, index, k, z0),
                     chunks.blocks,
                     chunks.nk,
                     chunks.start,

@@ -50,7 +50,15 @@ log = logging.getLogger(__name__)
 
 _DEFAULTS = Config().model  # the estimator's defaults are the config schema's
 
-__all__ = ["EMMixture", "EMRowConstants", "em_rows", "em_theta", "sparse_m_step"]
+__all__ = [
+    "ComponentTheta",
+    "EMMixture",
+    "EMRowConstants",
+    "em_rows",
+    "em_theta",
+    "sparse_m_step",
+    "sparse_m_step_components",
+]
 
 
 @dataclass(frozen=True)
@@ -352,6 +360,146 @@ def sparse_m_step(Nk, S: sp.csr_matrix, prev: SparseTheta | None, setup: FitSetu
     return SparseTheta(T=T, bg=bg, ids=ids), extra
 
 
+# Stored entries of a component-major Θ processed at once by ``sparse_m_step_components``: the
+# dozen temporaries of a block (256 KiB each) stay in the 1 MiB L2 of the machines measured.
+M_STEP_ENTRIES = 1 << 15
+
+
+@dataclass
+class ComponentTheta:
+    """A sparse Θ held component-major, the truncated fit's layout: ``TT`` (M × N CSR, float64)
+    is ``SparseTheta.T`` transposed; ``bg`` (M × B) and ``ids`` as there."""
+
+    TT: sp.csr_matrix
+    bg: np.ndarray
+    ids: np.ndarray
+
+    def sparse_theta(self) -> SparseTheta:
+        """The feature-major ``SparseTheta`` (one transposition, once per fit)."""
+        return SparseTheta(T=self.TT.T.tocsr(), bg=self.bg, ids=self.ids)
+
+
+def _flagged(A: sp.csr_matrix, flag: int) -> sp.csr_matrix:
+    """A's pattern with every stored value ``flag`` (int8; A canonical)."""
+    return sp.csr_matrix((np.full(A.nnz, flag, np.int8), A.indices, A.indptr), shape=A.shape)
+
+
+def _row_blocks(indptr: np.ndarray, entries: int) -> np.ndarray:
+    """Row bounds (ascending, 0 … rows) cutting a CSR into blocks of about ``entries`` stored
+    entries (a row holding more is a block of its own)."""
+    rows = indptr.size - 1
+    cuts = np.searchsorted(indptr, np.arange(entries, int(indptr[-1]), entries), side="right") - 1
+    return np.unique(np.concatenate([[0], cuts, [rows]]))
+
+
+def sparse_m_step_components(Nk, ST: sp.csr_matrix, prev: ComponentTheta | None, setup: FitSetup, a0, b0):
+    """``sparse_m_step`` and the next E-step's operands (``base.sparse_operands``) in one pass
+    over a component-major Θ, the truncated E-step's layout (it walks each component's stored
+    entries): ``ST`` (M × N CSR) holds the observed counts Sᵀ.
+
+    Returns (``ComponentTheta``, the MAP objective's log prior, (ΔDᵀ as M × N CSR on Θ's
+    pattern, Dbg, c)), entry for entry the arithmetic of the two feature-major functions.  The
+    cost is linear in the stored entries: the pattern union with the previous Θ is one merge of
+    two canonical CSR patterns (no sort of keys), each component's row is contiguous (c, the
+    counts per block and the background are per-row sums and repeats, no scatter over M), and
+    the entries are taken ``M_STEP_ENTRIES`` at a time so their temporaries stay in cache.
+    """
+    M, N = ST.shape
+    ids, nb = setup.ids, setup.fp_b.size
+    fp_b, fn_b, w_b = setup.fp_b, setup.fn_b, setup.w_b
+    den = np.maximum(Nk + a0 + b0 - 2, 1e-12)
+    invden = 1.0 / den
+    noisy = setup.noisy and prev is not None  # the channel step of the M-step
+    chan = setup.noisy  # the channel of the operands
+    ST = ST.tocsr()
+    ST.sum_duplicates()
+    ST.sort_indices()
+    if noisy:
+        # The pattern keeps every entry stored before (channel step: see the module docs);
+        # flag 1: stored before, 2: observed now, 3: both.
+        U = _flagged(prev.TT, 1) + _flagged(ST, 2)
+        indices, indptr, flags = U.indices, U.indptr, U.data
+        prev_data = prev.TT.data
+    else:
+        indices, indptr, flags = ST.indices, ST.indptr, None
+    a0m1, b0m1 = float((setup.a - 1)[0]), float((setup.b - 1)[0])
+    old_bg = prev.bg if noisy else None
+    bg = em_theta(0.0, old_bg, Nk[:, None], invden[:, None], a0m1, fp_b[None, :], fn_b[None, :], noisy)
+    keep_b = 1.0 - fp_b - fn_b
+    pbg = fp_b[None, :] + bg * keep_b[None, :] if chan else bg.copy()
+    lqbg = np.log1p(-pbg)
+    Dbg = w_b[None, :] * (np.log(pbg) - lqbg)
+
+    def lp(t):
+        return a0m1 * np.log(t) + b0m1 * np.log1p(-t)
+
+    def lp_sum(t):  # Σ lp(t); with a = b one logarithm an entry: (a−1)·log(θ(1 − θ)) (as em_rows)
+        if a0m1 == b0m1:
+            u = np.subtract(1.0, t)
+            u *= t
+            return a0m1 * float(np.log(u, out=u).sum())
+        return float(lp(t).sum())
+
+    nnz = indices.size
+    th = np.empty(nnz)
+    dd = np.empty(nnz)
+    c_st = np.zeros(M)  # Σ over a component's stored entries of w_d log(1 − p_dj)
+    cnt = np.zeros((M, nb), np.int64)
+    extra = 0.0
+    one = nb == 1  # one block: its constants are scalars (no gathers)
+    per_row = np.diff(indptr)
+    if one:
+        cnt[:, 0] = per_row
+    p1 = p2 = 0  # read positions in the previous Θ's and in Sᵀ's entries
+    bounds = _row_blocks(indptr, M_STEP_ENTRIES)
+    for r0, r1 in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
+        lo, hi = int(indptr[r0]), int(indptr[r1])
+        if lo == hi:
+            continue
+        rc = per_row[r0:r1]
+        local = np.repeat(np.arange(r1 - r0), rc)
+        if one:
+            fpv, fnv, kv, wv = fp_b[0], fn_b[0], keep_b[0], w_b[0]
+            bid = None
+        else:
+            bid = ids[indices[lo:hi]]
+            fpv, fnv, kv, wv = fp_b[bid], fn_b[bid], keep_b[bid], w_b[bid]
+            cnt[r0:r1] = np.bincount(local * nb + bid, minlength=(r1 - r0) * nb).reshape(r1 - r0, nb)
+        nkv = np.repeat(Nk[r0:r1], rc)
+        idv = np.repeat(invden[r0:r1], rc)
+        if noisy:
+            fl = flags[lo:hi]
+            old = np.repeat(prev.bg[r0:r1, 0], rc) if one else prev.bg[local + r0, bid]
+            was = (fl & 1).astype(bool)
+            k = int(np.count_nonzero(was))
+            old[was] = prev_data[p1 : p1 + k]
+            p1 += k
+            now = fl >= 2
+            k = int(np.count_nonzero(now))
+            Sv = np.zeros(hi - lo)
+            Sv[now] = ST.data[p2 : p2 + k]
+            p2 += k
+        else:
+            old, Sv = None, ST.data[lo:hi]
+        t = th[lo:hi]
+        t[...] = em_theta(Sv, old, nkv, idv, a0m1, fpv, fnv, noisy)
+        extra += float(wv) * lp_sum(t) if one else float(np.dot(wv, lp(t)))
+        # The operands (base.sparse_operands) of the new entries.
+        p = fpv + t * kv if chan else t.copy()
+        lq = np.log1p(-p)
+        lpv = np.log(p, out=p)
+        d = dd[lo:hi]
+        np.multiply(wv, lpv - lq, out=d)
+        d -= np.repeat(Dbg[r0:r1, 0], rc) if one else Dbg[local + r0, bid]
+        c_st[r0:r1] += np.bincount(local, weights=wv * lq, minlength=r1 - r0)
+    width = np.bincount(ids, minlength=nb).astype(np.float64)
+    extra += float((((width[None, :] - cnt) * lp(bg)) @ w_b).sum())
+    c = ((width[None, :] - cnt) * lqbg) @ w_b + c_st
+    TT = sp.csr_matrix((th, indices, indptr), shape=(M, N))
+    dDT = sp.csr_matrix((dd, indices.copy(), indptr.copy()), shape=(M, N))
+    return ComponentTheta(TT=TT, bg=bg, ids=ids), extra, (dDT, Dbg, c)
+
+
 class _DeltaBuffer:
     """A sparse Θ's dD as a dense N × M array, zero off the stored pattern, updated in place:
     each iteration clears the previous pattern and scatters the new entries (O(stored))."""
@@ -478,20 +626,28 @@ class EMMixture(MixtureBase):
         a0, b0 = self.beta_prior
         if not sp.issparse(S):
             S = sp.csr_matrix(S)
+        if setup.truncated:
+            # Component-major (S is M × N): the truncated E-step walks each component's entries.
+            prev = None if params is None else params["theta"]
+            th, extra, (dDT, Dbg, c) = sparse_m_step_components(Nk, S, prev, setup, a0, b0)
+            wk = Nk + 10 * np.finfo(float).eps
+            log_weights = np.log(wk / wk.sum())
+            params = {"theta": th, "log_weights": log_weights, "Nk": Nk}
+            return params, (TruncatedOperands(dDT=dDT, Dbg=Dbg, c=c), c + log_weights, extra)
         st, extra = sparse_m_step(Nk, S, None if params is None else params["theta"], setup, a0, b0)
         ops = sparse_operands(st, setup.fp_b, setup.fn_b, setup.w_b, setup.noisy)
         wk = Nk + 10 * np.finfo(float).eps
         log_weights = np.log(wk / wk.sum())
         params = {"theta": st, "log_weights": log_weights, "Nk": Nk}
-        if setup.truncated:
-            return params, (TruncatedOperands.of(ops), ops.c + log_weights, extra)
         if setup.gather_dense:
             dD = state.update(ops.dD)
             return params, (DeltaOperands(dD=dD, DbgT=ops.Dbg.T.copy()), ops.c + log_weights, extra)
         return params, (ops, ops.c + log_weights, extra)
 
     def _set_components(self, params, dt):
-        if "theta" in params:
+        if isinstance(params.get("theta"), ComponentTheta):
+            self._sparse_theta = params["theta"].sparse_theta()
+        elif "theta" in params:
             self._sparse_theta = params["theta"]
         else:
             self._theta_t = np.ascontiguousarray(params["theta_t"], dtype=dt)

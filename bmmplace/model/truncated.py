@@ -40,15 +40,19 @@ PAIR_ROWS = 64
 
 @dataclass
 class TruncatedOperands:
-    """A sparse Θ's E-step operands (``base.SparseOperands``: ``dD``, ``Dbg``, ``c``) with the
-    component-major copy of ΔD (M × N CSR) the pairs are summed from."""
+    """A sparse Θ's E-step operands component-major: ΔDᵀ (M × N CSR), whose rows the pairs are
+    summed from, with ``Dbg`` and ``c`` as in ``base.SparseOperands``.  The fit's M-step writes
+    them so (``em.sparse_m_step_components``); ``ops``: the feature-major ``SparseOperands``
+    where they were built from one (predictions), else None (``base.feature_major`` builds it)."""
 
-    ops: object
     dDT: sp.csr_matrix
+    Dbg: np.ndarray
+    c: np.ndarray
+    ops: object = None
 
     @classmethod
     def of(cls, ops) -> TruncatedOperands:
-        return cls(ops=ops, dDT=ops.dD.T.tocsr())
+        return cls(dDT=ops.dD.T.tocsr(), Dbg=ops.Dbg, c=ops.c, ops=ops)
 
 
 def _mix(z: np.ndarray) -> np.ndarray:
@@ -235,16 +239,15 @@ def pair_sums(Xc: sp.csr_matrix, dDT: sp.csr_matrix, pr: np.ndarray, pc: np.ndar
 def truncated_e_step_block(Xc, nk, tops: TruncatedOperands, offset, cand: sp.csr_matrix):
     """The E-step of eq. 3 on a chunk of views, exact on each view's candidates ``cand`` and
     zero elsewhere: (responsibilities as n_c × M CSR, log Σ_{j ∈ K_n} α_j P(x_n | Θ_j))."""
-    ops = tops.ops
     n_c, M = cand.shape
     cnt = np.diff(cand.indptr)
     pr = np.repeat(np.arange(n_c), cnt)
     pc = cand.indices
     L = pair_sums(Xc, tops.dDT, pr, pc) + offset[pc]
     if nk.shape[1] == 1:
-        L += nk[pr, 0] * ops.Dbg[pc, 0]
+        L += nk[pr, 0] * tops.Dbg[pc, 0]
     else:
-        L += np.einsum("ij,ij->i", nk[pr], ops.Dbg[pc])
+        L += np.einsum("ij,ij->i", nk[pr], tops.Dbg[pc])
     starts = cand.indptr[:-1]
     mx = np.maximum.reduceat(L, starts)  # every view has a candidate (candidate_sets)
     L -= mx[pr]
