@@ -213,26 +213,36 @@ class LowRankSearch:
 def pair_sums(Xc: sp.csr_matrix, dDT: sp.csr_matrix, pr: np.ndarray, pc: np.ndarray) -> np.ndarray:
     """Σ_{d ∈ x_r} ΔD_dj for each pair (``pr[i]``, ``pc[i]``), ``pr`` ascending: each pair walks
     its component's stored entries (a row gather of ``dDT``) against a dense indicator of its
-    view's bits, a few hundred views at a time."""
+    view's bits, ``PAIR_ROWS`` views at a time.  The indicator is one flat buffer, set from the
+    block's bits and cleared by them again (not re-zeroed), and the gathers index the CSR arrays
+    directly (no scipy slicing per block)."""
     out = np.zeros(pr.size)
     n_c, F = Xc.shape
     if pr.size == 0:
         return out
-    bounds = np.searchsorted(pr, np.arange(0, n_c + PAIR_ROWS, PAIR_ROWS))
+    ind = np.zeros(PAIR_ROWS * F, dtype=bool)
+    xp, xi = Xc.indptr, Xc.indices
+    dp, di, dv = dDT.indptr, dDT.indices, dDT.data
+    bounds = np.searchsorted(pr, np.arange(0, n_c + PAIR_ROWS, PAIR_ROWS)).tolist()
     for b, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:])):
         if lo == hi:
             continue
         r0 = b * PAIR_ROWS
-        sub = Xc[r0 : r0 + PAIR_ROWS]
-        ind = np.zeros((sub.shape[0], F), dtype=bool)
-        ind[np.repeat(np.arange(sub.shape[0]), np.diff(sub.indptr)), sub.indices] = True
-        P = dDT[pc[lo:hi]]  # the pairs' components, one CSR row each
-        lens = np.diff(P.indptr)
-        hit = ind.ravel()[np.repeat((pr[lo:hi] - r0) * F, lens) + P.indices]
-        v = np.append(np.where(hit, P.data, 0.0), 0.0)  # the 0 closes a trailing empty row
-        s = np.add.reduceat(v, P.indptr[:-1])
+        r1 = min(r0 + PAIR_ROWS, n_c)
+        bits = np.repeat(np.arange(r1 - r0, dtype=np.int64) * F, np.diff(xp[r0 : r1 + 1]))
+        bits += xi[xp[r0] : xp[r1]]
+        ind[bits] = True
+        starts = dp[pc[lo:hi]].astype(np.int64)
+        lens = dp[pc[lo:hi] + 1] - starts  # the pairs' components' entries, one run each
+        seg = np.cumsum(lens) - lens  # where each pair's run starts among the gathered entries
+        pos = np.repeat(starts - seg, lens)
+        pos += np.arange(pos.size)
+        hit = ind[np.repeat((pr[lo:hi] - r0) * F, lens) + di[pos]]
+        v = np.append(np.where(hit, dv[pos], 0.0), 0.0)  # the 0 closes a trailing empty run
+        s = np.add.reduceat(v, seg)
         s[lens == 0] = 0.0  # reduceat gives an empty segment its next element
         out[lo:hi] = s
+        ind[bits] = False
     return out
 
 
