@@ -10,8 +10,9 @@ from tests.test_sparse_model import BLOCKS, route
 
 from bmmplace import BernoulliMixture
 from bmmplace.errors import ConfigError
+from bmmplace.model import em
 from bmmplace.model import truncated as tr
-from bmmplace.model.base import ConvergenceWarning
+from bmmplace.model.base import ConvergenceWarning, FitSetup, sparse_operands
 from bmmplace.model.posterior import match_views, match_views_sparse
 
 
@@ -80,6 +81,54 @@ def test_pair_sums_are_the_dot_products_of_view_and_component():
     want = np.einsum("ij,ji->i", X.toarray()[pr], dD.toarray()[:, pc])
     got = tr.pair_sums(X, dD.T.tocsr(), pr, pc)
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("noisy", [True, False])
+@pytest.mark.parametrize("prior", [(1.01, 1.01), (1.3, 1.05)])
+def test_component_major_m_step_is_the_feature_major_one(monkeypatch, noisy, prior):
+    """em.sparse_m_step_components (the truncated fit's M-step and operands, Θ as M × N) gives
+    the transpose of sparse_m_step + base.sparse_operands, over two steps (the stored pattern
+    grows with the channel), two blocks of their own channel and weight, several row blocks."""
+    monkeypatch.setattr(em, "M_STEP_ENTRIES", 97)
+    rng = np.random.default_rng(5)
+    N, M = 300, 40
+    ids = np.repeat(np.array([0, 1], np.int32), [120, 180])
+    fp_b, fn_b, w_b = np.array([0.01, 0.002]), np.array([0.3, 0.6]), np.array([1.5, 0.5])
+    a, b = prior
+    setup = FitSetup(
+        dtype=np.dtype(np.float64),
+        fp=fp_b[ids],
+        fn=fn_b[ids],
+        w=w_b[ids],
+        a=np.full(N, a),
+        b=np.full(N, b),
+        noisy=noisy,
+        sparse=True,
+        gather_dense=False,
+        truncated=True,
+        ids=ids,
+        fp_b=fp_b,
+        fn_b=fn_b,
+        w_b=w_b,
+    )
+    prev_f = prev_c = None
+    for _ in range(2):
+        S = sp.random(N, M, density=0.05, format="csr", random_state=rng) * 3.0
+        Nk = rng.random(M) * 5 + 0.5
+        st, extra = em.sparse_m_step(Nk, S, prev_f, setup, a, b)
+        ops = sparse_operands(st, fp_b, fn_b, w_b, noisy)
+        th, extra_c, (dDT, Dbg, c) = em.sparse_m_step_components(Nk, S.T.tocsr(), prev_c, setup, a, b)
+        T = th.sparse_theta().T
+        assert np.array_equal(T.indptr, st.T.indptr) and np.array_equal(T.indices, st.T.indices)
+        np.testing.assert_array_equal(T.data, st.T.data)
+        np.testing.assert_array_equal(th.bg, st.bg)
+        np.testing.assert_array_equal(dDT.T.toarray(), ops.dD.toarray())
+        np.testing.assert_array_equal(Dbg, ops.Dbg)
+        np.testing.assert_allclose(c, ops.c, rtol=1e-13)
+        assert extra_c == pytest.approx(extra, rel=1e-12)
+        prev_f, prev_c = st, th
+    if noisy:
+        assert T.nnz > S.nnz  # the second step kept the first one's pattern
 
 
 @pytest.mark.parametrize("blocks", [None, BLOCKS])

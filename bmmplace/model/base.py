@@ -39,7 +39,10 @@ Beyond the paper (each flagged where it is implemented):
 Array layout: Θ is kept feature-major (N × M) so the E-step's sparse product ``X @ D`` reads
 contiguous rows; ``theta_`` exposes the M × N view the paper uses.  The fit's E-step runs that
 product feature by feature (through each chunk's transpose, ``gather_by_feature``) while a
-chunk's views × M log joint stays in cache: D is then read once, in order.
+chunk's views × M log joint stays in cache: D is then read once, in order.  The truncated
+E-step sums each (view, candidate) pair over the component's stored entries, so its fit keeps
+Θ, its statistics (``sparse_stats_components``) and ΔD component-major (M × N) from the start
+to the end of the fit (``em.ComponentTheta``).
 """
 
 from __future__ import annotations

@@ -22,6 +22,13 @@ a feature with S_dj = 0 whose previous θ_dj was the background gets the new bac
 the channel, an entry stored once stays stored (its previous θ differs from the background),
 so the stored pattern is the union of the supports of S over the iterations; without it, the
 pattern is the support of the latest S.
+
+The truncated fit (``base.MixtureBase`` with ``e_step`` truncated) holds Θ component-major
+(``ComponentTheta``, M × N), the layout its E-step walks (each candidate component's stored
+entries): ``sparse_m_step_components`` runs the same arithmetic and the next E-step's operands
+in one pass linear in the stored entries, a cache-sized block of components at a time, with no
+sort and no transposition in the loop; the feature-major ``SparseTheta`` is built once, at the
+end of the fit.
 """
 
 from __future__ import annotations
