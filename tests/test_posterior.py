@@ -198,6 +198,21 @@ def _evidence(S, outlier):
     return (1 - outlier) * P + outlier
 
 
+def _brute_force_marginals(E, T):
+    """P(V_q = i | every view) by summing over all K^n place paths (uniform start)."""
+    import itertools
+
+    n, K = E.shape
+    marg = np.zeros((n, K))
+    for path in itertools.product(range(K), repeat=n):
+        p = (1 / K) * E[0, path[0]]
+        for q in range(1, n):
+            p *= T[path[q - 1], path[q]] * E[q, path[q]]
+        for q in range(n):
+            marg[q, path[q]] += p
+    return marg / marg.sum(axis=1, keepdims=True)
+
+
 def test_smoothed_sequence_posterior_is_the_exact_marginal_over_every_path():
     # Brute force over all K^n place paths of a 5-place, 4-view chain (edges included, where
     # the window is clipped and T is not symmetric) against the forward-backward smoother.
@@ -210,14 +225,7 @@ def test_smoothed_sequence_posterior_is_the_exact_marginal_over_every_path():
     S = rng.normal(0, 3, (n, K))
     T = _transition(K, window, floor)
     E = _evidence(S, eps)
-    marg = np.zeros((n, K))
-    for path in itertools.product(range(K), repeat=n):
-        p = (1 / K) * E[0, path[0]]
-        for q in range(1, n):
-            p *= T[path[q - 1], path[q]] * E[q, path[q]]
-        for q in range(n):
-            marg[q, path[q]] += p
-    marg /= marg.sum(axis=1, keepdims=True)
+    marg = _brute_force_marginals(E, T)
     post, _ = sequence_posteriors(S, np.arange(n), window=window, floor=floor, outlier=eps, smoothing=True)
     np.testing.assert_allclose(np.exp(post), marg, rtol=1e-10, atol=1e-14)
     # The filter: the marginal over the paths of the views so far.
@@ -290,7 +298,6 @@ def test_sequence_transition_by_the_reference_poses_by_hand():
 
 
 def test_sequence_posteriors_through_the_pose_transition_are_the_exact_marginals():
-    import itertools
 
     from bmmplace.model.posterior import sequence_posteriors, sequence_transition
 
@@ -301,14 +308,7 @@ def test_sequence_posteriors_through_the_pose_transition_are_the_exact_marginals
     T = (1 - floor) * T0.toarray() + floor / K
     S = rng.normal(0, 3, (n, K))
     E = _evidence(S, eps)
-    marg = np.zeros((n, K))
-    for path in itertools.product(range(K), repeat=n):
-        p = (1 / K) * E[0, path[0]]
-        for q in range(1, n):
-            p *= T[path[q - 1], path[q]] * E[q, path[q]]
-        for q in range(n):
-            marg[q, path[q]] += p
-    marg /= marg.sum(axis=1, keepdims=True)
+    marg = _brute_force_marginals(E, T)
     kw = {"window": 1, "floor": floor, "outlier": eps, "transition": T0}
     post, _ = sequence_posteriors(S, np.arange(n), smoothing=True, **kw)
     np.testing.assert_allclose(np.exp(post), marg, rtol=1e-10, atol=1e-14)

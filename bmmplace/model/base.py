@@ -620,15 +620,20 @@ def _sparse_e_rows(Xc, nk, ops, offset):
     return rr, cc, vv, log_norm
 
 
-def sparse_stats_block(XTc: sp.csr_matrix, R: sp.csr_matrix, truncate: float):
-    """(N_j, S = Σ_k x_k z_kjᵀ as N × M CSR) from sparse responsibilities; the entries at or
-    below ``truncate`` count in N_j but are left out of S (as ``stats_block``)."""
-    M = R.shape[1]
-    Nk = np.bincount(R.indices, weights=R.data, minlength=M)
+def _counts_and_kept(R: sp.csr_matrix, truncate: float):
+    """(N_j of every responsibility, R without the entries at or below ``truncate``)."""
+    Nk = np.bincount(R.indices, weights=R.data, minlength=R.shape[1])
     if truncate > 0 and R.nnz:
         R = R.copy()
         R.data[R.data <= truncate] = 0.0
         R.eliminate_zeros()
+    return Nk, R
+
+
+def sparse_stats_block(XTc: sp.csr_matrix, R: sp.csr_matrix, truncate: float):
+    """(N_j, S = Σ_k x_k z_kjᵀ as N × M CSR) from sparse responsibilities; the entries at or
+    below ``truncate`` count in N_j but are left out of S (as ``stats_block``)."""
+    Nk, R = _counts_and_kept(R, truncate)
     S = (XTc @ R).tocsr()
     S.sum_duplicates()
     S.sort_indices()
@@ -640,12 +645,7 @@ def sparse_stats_components(Xc: sp.csr_matrix, R: sp.csr_matrix, truncate: float
     x_k as M × N CSR, canonical) from the block's views ``Xc``.  Each entry is the same sum in
     the same order (views ascending) as there; a row of Sᵀ holds the bits of the views a
     component explains, so its accumulator is one of N and its sort a row's."""
-    M = R.shape[1]
-    Nk = np.bincount(R.indices, weights=R.data, minlength=M)
-    if truncate > 0 and R.nnz:
-        R = R.copy()
-        R.data[R.data <= truncate] = 0.0
-        R.eliminate_zeros()
+    Nk, R = _counts_and_kept(R, truncate)
     ST = (R.T.tocsr() @ Xc).tocsr()
     ST.sum_duplicates()
     ST.sort_indices()
