@@ -213,3 +213,33 @@ def test_weights_adapted_on_the_working_log_favour_the_block_that_still_holds():
     # A strength so large the weights cannot move: the learnt ones, to the optimiser's tolerance.
     stiff = cal.match(m, Z, Q, {**base, "ordered": True, "adapt_strength": 1e6})
     np.testing.assert_allclose(stiff["block_weights"], cal.block_weights, rtol=1e-3)
+
+
+def test_coherence_objective_gradient_matches_finite_differences():
+    from bmmplace.model.calibration import coherence_objective
+    from bmmplace.model.posterior import sequence_links
+
+    rng = np.random.default_rng(3)
+    n, K = 9, 7
+    Pb = [rng.normal(0, 4, (n, K)) for _ in range(3)]
+    const = rng.normal(0, 1, K)
+    A = sequence_links(K, 1, np.column_stack([np.arange(K) % 4 * 1.0, np.zeros(K)]), 0.5)  # 0~4, 1~5, 2~6
+    assert A[0, 4] == 1 and A[0, 2] == 0
+    u0 = rng.normal(0, 0.5, 3)
+    u = u0 + rng.normal(0, 0.3, 3)
+    val, g = coherence_objective(u, const, Pb, A, u0, 0.3)
+    num = np.zeros(3)
+    for b in range(3):
+        e = np.zeros(3)
+        e[b] = 1e-6
+        num[b] = (
+            coherence_objective(u + e, const, Pb, A, u0, 0.3)[0] - coherence_objective(u - e, const, Pb, A, u0, 0.3)[0]
+        ) / 2e-6
+    np.testing.assert_allclose(g, num, rtol=1e-5, atol=1e-8)
+    # At u0 with no penalty pulling, the value is the mean negative log link probability.
+    v0, _ = coherence_objective(u0, const, Pb, A, u0, 0.0)
+    S = const + sum(np.exp(a) * L for a, L in zip(u0, Pb))
+    P = np.exp(S - S.max(axis=1, keepdims=True))
+    P /= P.sum(axis=1, keepdims=True)
+    want = -np.mean([np.log(P[q] @ A.toarray() @ P[q + 1]) for q in range(n - 1)])
+    assert v0 == pytest.approx(want, rel=1e-12)

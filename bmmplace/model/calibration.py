@@ -157,6 +157,28 @@ class ReferenceTruth:
         return geo > self.radius
 
 
+def coherence_objective(u, const, Pb, A, u0, lam: float) -> tuple[float, np.ndarray]:
+    """(J, ∂J/∂u) of ``Calibration.coherent_weights``: J(u) = −mean_q log c_q + λ‖u − u₀‖² with
+    c_q = P_q · A P_{q+1}, P_q = softmax(const + Σ_b e^{u_b} Pb[b]_q) over places, rows of the
+    ``Pb`` (views × places, one per block) in time order and ``A`` the places linked (CSR)."""
+    wv = np.exp(u)
+    S = const + sum(a * L for a, L in zip(wv, Pb))
+    S -= S.max(axis=1, keepdims=True)
+    P = np.exp(S)
+    P /= P.sum(axis=1, keepdims=True)
+    nxt = np.asarray(A @ P[1:].T).T  # (A P_{q+1})_i
+    prv = np.asarray(A.T @ P[:-1].T).T  # (Aᵀ P_q)_j
+    c = np.maximum(np.einsum("qi,qi->q", P[:-1], nxt), 1e-300)
+    m = c.size
+    val = -float(np.mean(np.log(c))) + lam * float(np.sum((u - u0) ** 2))
+    # ∂c_q/∂S_q = P_q ∘ (A P_{q+1} − c_q), ∂c_q/∂S_{q+1} = P_{q+1} ∘ (Aᵀ P_q − c_q).
+    G = np.zeros_like(P)
+    G[:-1] -= P[:-1] * (nxt - c[:, None]) / (m * c[:, None])
+    G[1:] -= P[1:] * (prv - c[:, None]) / (m * c[:, None])
+    g = np.array([np.sum(G * L) for L in Pb]) * wv + 2 * lam * (u - u0)
+    return val, g
+
+
 @dataclass
 class Calibration:
     """Block weights, temperature and new-place model of a fitted mixture (see module docs)."""
@@ -476,9 +498,11 @@ class Calibration:
 
         u₀ the learnt (reference) log weights and λ = ``adapt_strength``.  The place scores are
         linear in w for one component per place, so each block's (views × places) scores are
-        computed once and J with its exact gradient is a few passes over them.  Returns None
-        (keep the learnt weights) where that does not hold: fewer than two blocks or three views,
-        several components per place, or more than ``ADAPT_MAX_ELEMENTS`` scores.
+        computed once and J with its exact gradient (``coherence_objective``) is a few passes over
+        them; a place of several components enters by its main one (largest z), and the weights
+        found serve eq. 4's full sum.  Returns None (keep the learnt weights) with fewer than two
+        blocks or three views, a place without a component, more than ``ADAPT_MAX_ELEMENTS``
+        scores, or no improvement of J.
         """
         cfg = match_settings(match_cfg)
         nb = model.block_labels_.size
@@ -496,8 +520,7 @@ class Calibration:
             return None
         t0 = time.perf_counter()
         order = np.arange(nq) if query_order is None else np.asarray(query_order, dtype=np.int64)
-        # Each place by its main component (the only one, with one component per place): the
-        # scores are then linear in the weights; the weights found serve eq. 4's full sum.
+        # Each place by its main component (the only one, with one component per place).
         rows = np.repeat(np.arange(K), np.diff(Zs.indptr))
         main = np.lexsort((-Zs.data, rows))[Zs.indptr[:-1]]  # each row's largest z
         cols = Zs.indices[main]
@@ -513,22 +536,7 @@ class Calibration:
         lam = float(cfg["adapt_strength"])
 
         def objective(u):
-            wv = np.exp(u)
-            S = const + sum(a * L for a, L in zip(wv, Pb))
-            S -= S.max(axis=1, keepdims=True)
-            P = np.exp(S)
-            P /= P.sum(axis=1, keepdims=True)
-            nxt = np.asarray(A @ P[1:].T).T  # (A P_{q+1})_i
-            prv = np.asarray(A.T @ P[:-1].T).T  # (Aᵀ P_q)_j
-            c = np.maximum(np.einsum("qi,qi->q", P[:-1], nxt), 1e-300)
-            m = c.size
-            val = -float(np.mean(np.log(c))) + lam * float(np.sum((u - u0) ** 2))
-            # ∂c_q/∂S_q = P_q ∘ (A P_{q+1} − c_q), ∂c_q/∂S_{q+1} = P_{q+1} ∘ (Aᵀ P_q − c_q).
-            G = np.zeros_like(P)
-            G[:-1] -= P[:-1] * (nxt - c[:, None]) / (m * c[:, None])
-            G[1:] -= P[1:] * (prv - c[:, None]) / (m * c[:, None])
-            g = np.array([np.sum(G * L) for L in Pb]) * wv + 2 * lam * (u - u0)
-            return val, g
+            return coherence_objective(u, const, Pb, A, u0, lam)
 
         with np.errstate(under="ignore"):
             bounds = [(a - np.log(16.0), a + np.log(16.0)) for a in u0]
