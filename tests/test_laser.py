@@ -398,6 +398,19 @@ def test_d2_histogram_of_three_points_by_hand(cfg):
     np.testing.assert_allclose(F["d2_edges"], np.linspace(0, 20, 41))
 
 
+def test_d2_pairs_off_either_end_of_the_bins_by_hand(cfg):
+    # Bins of 5 m over [0, 20).  Returns at (1, 0), (cos 60°, sin 60°) and (-19, 0): pair
+    # distances 1.0, 20.0 and 19.519.  1.0 lies below the first bin centre (2.5): 0.7 to bin 0,
+    # the rest off the low end; 20.0 is halfway from centre 17.5 to 22.5: 0.5 to bin 3, the rest
+    # off the high end; 19.519 gives bin 3 the share 1 - 0.4038.
+    ext = dict(cfg[0], d2_step=1, d2_bins=4, d2_max_range=20.0)
+    angles = np.array([0.0, np.pi / 3, np.pi])
+    F = extract_laser_features(np.array([[1.0, 1.0, 19.0]], np.float32), angles, [30.0], ext)
+    far = np.hypot(19.0 + 0.5, np.sin(np.pi / 3)) / 5 - 0.5 - 3
+    want = np.array([0.7, 0.0, 0.0, 0.5 + (1 - far)]) / 3
+    np.testing.assert_allclose(F["d2"][0], want, atol=1e-6)
+
+
 def test_d2_is_invariant_to_heading_and_its_bits_measure_l1(cfg):
     r = room() + np.random.default_rng(4).normal(0, 0.01, 180)
     R = np.atleast_2d(r).astype(np.float32)

@@ -73,3 +73,31 @@ def test_rows_take_the_best_single_view_peer_and_the_geometric_mean():
     md = r.markdown(rows, 60.0)
     # sqrt(1.5 * 0.5) = 0.866; one set with a sequence ratio.
     assert "**0.87×** (2 sets)" in md and "**2.00×** (1 set)" in md
+
+
+def test_run_set_passes_overrides_and_can_skip_the_sequence_run(tmp_path, monkeypatch):
+    import json
+
+    mod = _script()
+    calls = []
+
+    class Done:
+        returncode = 0
+        stderr = ""
+
+    def fake_run(cmd, **kw):
+        calls.append(cmd)
+        out = Path(cmd[cmd.index("-o") + 1])
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "metrics.json").write_text(json.dumps({"recall_at_1": 0.5}))
+        return Done()
+
+    monkeypatch.setattr(mod.subprocess, "run", fake_run)
+    s = {"name": "log", "config": "configs/laser-log.yaml", "sets": ["dataset.path=x"], "ordered": True}
+    r = mod.run_set(s, tmp_path / "log", "bmmplace", ["model.max_iter=3"])
+    assert "match.prior=uniform" in calls[0]
+    assert len(calls) == 2 and all("model.max_iter=3" in c for c in calls)
+    assert "match.prior=sequence" in calls[1] and r["sequence"] == {"recall_at_1": 0.5}
+    calls.clear()
+    r = mod.run_set(s, tmp_path / "log", "bmmplace", [], single_only=True)
+    assert len(calls) == 1 and "match.prior=uniform" in calls[0] and r["sequence"] is None

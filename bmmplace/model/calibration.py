@@ -157,6 +157,13 @@ class ReferenceTruth:
         return geo > self.radius
 
 
+def block_log_likelihoods(model, X) -> list[np.ndarray]:
+    """Each block's log P(x | Θ_j) alone (views × components, α left out): place scores are
+    linear in the block weights, so the weight searches combine these."""
+    nb = model.block_labels_.size
+    return [model.log_likelihood(X, np.eye(nb)[b], mixing=False) for b in range(nb)]
+
+
 def coherence_objective(u, const, Pb, A, u0, lam: float) -> tuple[float, np.ndarray]:
     """(J, ∂J/∂u) of ``Calibration.coherent_weights``: J(u) = −mean_q log c_q + λ‖u − u₀‖² with
     c_q = P_q · A P_{q+1}, P_q = softmax(const + Σ_b e^{u_b} Pb[b]_q) over places, rows of the
@@ -267,11 +274,7 @@ class Calibration:
         Zs = sparse_z(model.predict_proba(X, ones), 1e-10)
         one = bool(np.all(np.diff(Zs.indptr) == 1))
         logw = np.log(model.weights_)
-        Lb = []
-        for b in range(nb):
-            w = np.zeros(nb)
-            w[b] = 1.0
-            Lb.append(model.log_likelihood(X[idx], w, mixing=False))
+        Lb = block_log_likelihoods(model, X[idx])
         if one:
             # One component per place: eq. 4's place score is that component's (α, z folded in).
             cols = Zs.indices
@@ -526,11 +529,7 @@ class Calibration:
         cols = Zs.indices[main]
         const = np.log(model.weights_)[cols] + np.log(Zs.data[main])
         Xo = X_query[order]
-        Pb = []
-        for b in range(nb):
-            w = np.zeros(nb)
-            w[b] = 1.0
-            Pb.append(model.log_likelihood(Xo, w, mixing=False)[:, cols])
+        Pb = [L[:, cols] for L in block_log_likelihoods(model, Xo)]
         A = sequence_links(K, int(cfg["sequence_window"]), cfg.get("place_poses"), cfg.get("sequence_radius_m"))
         u0 = np.log(np.maximum(np.asarray(self.block_weights, float), 1e-300))
         lam = float(cfg["adapt_strength"])
