@@ -172,6 +172,17 @@ class ExtractLaser(Section):
     d2_step: Int = F(
         1, "laser/d2: every n-th valid return is an end point (pairs grow as 1/n^2; 1 = every return)", ge=1
     )
+    pair_angle_bins: Int = F(
+        6,
+        "laser/pairs: bins of the angle (0-90 deg) between a pair of D2's end points and the wall's tangent at "
+        "each end, times d2_bins distance bins (0 = no pair histogram)",
+        ge=0,
+    )
+    pair_tangent_gap: float = F(
+        0.5,
+        "laser/pairs: an end point's tangent joins its two neighbouring end points when both lie this close (m)",
+        gt=0,
+    )
 
 
 class Extract(Section):
@@ -294,11 +305,26 @@ class LaserD2(Section):
     scales: list[Int] = F([1], "laser/d2: bits for bins of k merged neighbours (thresholds times k)")
 
 
+class LaserPairs(Section):
+    enabled: bool = F(
+        True, "laser/pairs: emit the block (pair distances by their angle to the walls, heading-invariant)"
+    )
+    levels: Int = F(
+        32, "laser/pairs: uniform thermometer bits per cell (Hamming = L1 distance in steps of top/levels)", ge=1
+    )
+    top: float = F(
+        0.02,
+        "laser/pairs: the highest threshold, a share of the pairs' ends (near the 99th percentile of a cell)",
+        gt=0,
+    )
+
+
 class BinariseLaser(Section):
     lines: LaserLines = LaserLines()
     boundary: LaserBoundary = LaserBoundary()
     ranges: LaserRanges = LaserRanges()
     d2: LaserD2 = LaserD2()
+    pairs: LaserPairs = LaserPairs()
     polar: LaserPolar = LaserPolar()
     hu: LaserHu = LaserHu()
 

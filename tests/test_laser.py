@@ -310,10 +310,11 @@ def test_real_log_features_shapes(cfg):
     L = read_laser_log(DATA / "intel-corrected.log.gz")
     F = extract_laser_features(L.ranges, L.angles, L.max_range, cfg[0])
     B = laser_bits(F, cfg[1])
-    assert set(B) == {"laser/lines", "laser/boundary", "laser/ranges", "laser/d2"}  # polar is off by default
+    default = {"laser/lines", "laser/boundary", "laser/ranges", "laser/d2", "laser/pairs"}
+    assert set(B) == default  # polar is off by default
     cfg[1]["polar"]["enabled"] = True
     B = laser_bits(F, cfg[1])
-    assert set(B) == {"laser/lines", "laser/boundary", "laser/ranges", "laser/d2", "laser/polar"}
+    assert set(B) == default | {"laser/polar"}
     assert all(b.shape[0] == 910 and b.dtype == bool and b.shape[1] == len(n) for b, n in B.values())
     assert len(hu_vectors(F)) == 910
     assert 0.5 < len(F["line_distance"]) / 910 < 5
@@ -359,8 +360,8 @@ def test_polar_is_off_and_every_block_can_be_switched_off(cfg):
     # The schema's defaults (default.yaml: polar off) are the library's: no block is on by a
     # default of its own.
     F = feats(room(), cfg[0])
-    assert set(laser_bits(F, cfg[1])) == {"laser/lines", "laser/boundary", "laser/ranges", "laser/d2"}
-    for block in ("lines", "boundary", "ranges", "d2"):
+    assert set(laser_bits(F, cfg[1])) == {"laser/lines", "laser/boundary", "laser/ranges", "laser/d2", "laser/pairs"}
+    for block in ("lines", "boundary", "ranges", "d2", "pairs"):
         off = config.section_defaults("binarise.laser", {block: {"enabled": False}})
         assert f"laser/{block}" not in laser_bits(F, off)
     on = config.section_defaults("binarise.laser", {"polar": {"enabled": True}})
@@ -372,9 +373,9 @@ def test_hu_and_the_camera_blocks_switch_off_from_the_config(cfg):
 
     seq = {"cameras": {}, "laser": {"features": feats(np.stack([room(), room()]), cfg[0])}}
     blocks = compute_blocks(seq, seq, config.load(None, []))
-    assert set(blocks) == {"laser/boundary", "laser/hu", "laser/lines", "laser/ranges", "laser/d2"}
+    assert set(blocks) == {"laser/boundary", "laser/hu", "laser/lines", "laser/ranges", "laser/d2", "laser/pairs"}
     off = config.load(None, ["binarise.laser.hu.enabled=false", "binarise.laser.lines.enabled=false"])
-    assert set(compute_blocks(seq, seq, off)) == {"laser/boundary", "laser/ranges", "laser/d2"}
+    assert set(compute_blocks(seq, seq, off)) == {"laser/boundary", "laser/ranges", "laser/d2", "laser/pairs"}
     # Hu's first `invariants` (the schema's 4) are what the database matches on.
     db = compute_blocks(seq, seq, config.load(None, []))["laser/hu"]["database"]
     assert np.asarray(db["entries"]).shape[1] == config.Config().binarise.laser.hu.invariants == 4
@@ -409,6 +410,58 @@ def test_d2_pairs_off_either_end_of_the_bins_by_hand(cfg):
     far = np.hypot(19.0 + 0.5, np.sin(np.pi / 3)) / 5 - 0.5 - 3
     want = np.array([0.7, 0.0, 0.0, 0.5 + (1 - far)]) / 3
     np.testing.assert_allclose(F["d2"][0], want, atol=1e-6)
+
+
+def test_pair_angles_of_three_points_on_a_wall_by_hand(cfg):
+    # Returns at (1, -0.1), (1, 0), (1, 0.1): a wall along y.  Only the middle one has a tangent
+    # (the two others lack a neighbour on one side), along the wall.  Pairs (0, 1) and (1, 2),
+    # 0.1 m long, lie along the wall: their middle ends fall in angle bin 0 (0-15 deg); pair
+    # (0, 2) has no end with a tangent.  0.1 m lies below the first centre (0.125 m of 0.25 m
+    # bins): 0.9 of each end to bin 0, the rest off the low end.  Shares over the 2 ends.
+    ext = dict(cfg[0], d2_step=1, d2_bins=80, d2_max_range=20.0, pair_angle_bins=6)
+    angles = np.arctan2([-0.1, 0.0, 0.1], 1.0)
+    F = extract_laser_features(np.hypot(1.0, [[-0.1, 0.0, 0.1]]).astype(np.float32), angles, [30.0], ext)
+    want = np.zeros((6, 80))
+    want[0, 0] = 2 * 0.9
+    assert F["pairs"].shape == (1, 6 * 80)
+    np.testing.assert_allclose(F["pairs"][0].reshape(6, 80), want / 2, atol=1e-6)
+    # A fourth return across the room at (-1, 0): the pair from the middle of the wall to it, 2 m
+    # long, is perpendicular to the wall (angle bin 5, 75-90 deg); 2.0 m lies halfway between
+    # centres 1.875 and 2.125: 0.5 to bins 7 and 8.  The far return and the last on the wall
+    # (whose next return is 2 m away, past pair_tangent_gap) have no tangent: 3 ends in all.
+    angles = np.array([*angles, np.pi])
+    ranges = np.array([[*np.hypot(1.0, [-0.1, 0.0, 0.1]), 1.0]], np.float32)
+    F = extract_laser_features(ranges, angles, [30.0], ext)
+    want[5, 7] = want[5, 8] = 0.5
+    np.testing.assert_allclose(F["pairs"][0].reshape(6, 80), want / 3, atol=1e-6)
+    # A gap longer than pair_tangent_gap: the middle return's neighbours lie on other surfaces.
+    F = extract_laser_features(ranges, angles, [30.0], dict(ext, pair_tangent_gap=0.05))
+    assert not F["pairs"].any() and F["d2"].any()
+    assert extract_laser_features(ranges, angles, [30.0], dict(ext, pair_angle_bins=0))["pairs"].shape == (1, 0)
+
+
+def test_pairs_are_invariant_to_heading_and_their_bits_measure_l1(cfg):
+    r = room() + np.random.default_rng(5).normal(0, 0.01, 180)
+    R = np.atleast_2d(r).astype(np.float32)
+    F1 = extract_laser_features(R, ANGLES, [30.0], cfg[0])
+    F2 = extract_laser_features(R, ANGLES - 2.3, [30.0], cfg[0])  # the robot turned
+    np.testing.assert_allclose(F1["pairs"], F2["pairs"], atol=1e-6)
+    assert F1["pairs"].sum() == pytest.approx(1.0, abs=0.02)  # a few distances fall off the bins
+    # Most pairs of a rectangular room lie along a wall or across it (the first and the last
+    # angle bins), few at 30-60 degrees.
+    by_angle = F1["pairs"][0].reshape(cfg[0]["pair_angle_bins"], -1).sum(axis=1)
+    assert by_angle[0] + by_angle[-1] > 2 * by_angle[2:4].sum()
+    levels, top = cfg[1]["pairs"]["levels"], cfg[1]["pairs"]["top"]
+    F3 = feats(cast([("x", 6.0), ("x", -3.0), ("y", 2.5), ("y", -1.0)]), cfg[0])
+    b1, names = laser_bits(F1, cfg[1])["laser/pairs"]
+    b3 = laser_bits(F3, cfg[1])["laser/pairs"][0]
+    assert b1.shape == (1, len(names)) == (1, F1["pairs"].shape[1] * levels)
+    assert names[0] == f"pairs 0-15 deg 0-0.25 m >= {100 * top / levels:g} %"
+    step = top / levels
+    q1 = np.minimum(np.floor(F1["pairs"][0] / step + 1e-12), levels)
+    q3 = np.minimum(np.floor(F3["pairs"][0] / step + 1e-12), levels)
+    assert int(np.sum(b1[0] != b3[0])) == int(np.abs(q1 - q3).sum()) > 0
+    assert "laser/pairs" not in laser_bits(F1, {**cfg[1], "pairs": {**cfg[1]["pairs"], "enabled": False}})
 
 
 def test_d2_is_invariant_to_heading_and_its_bits_measure_l1(cfg):

@@ -59,6 +59,15 @@ blocks of bits (:func:`laser_bits`, config section ``binarise.laser``):
     where it stands, so a place revisited from the other direction keeps its bits.  Each bin
     becomes a *uniform* thermometer code (``levels`` equal steps up to ``top``), whose Hamming
     distance is the histograms' L1 distance: the mixture then ranks places by it.
+``laser/pairs`` (beyond the paper)
+    The pair distances of D2 split by angle: every pair of end points counts, at each of its
+    two ends, in the bin of its distance and of the angle (0-90°, ``pair_angle_bins`` bins)
+    between the pair's line and the wall's tangent at that end — the 2-D form of the
+    surflet-pair relation histograms of Wahl et al. (2003).  The tangent joins the end point's
+    neighbours in beam order and is unknown at a depth jump (a step over ``pair_tangent_gap``).
+    Distance and angle both ignore the robot's position and heading, and the angle separates
+    pairs across a corridor from pairs along one of its walls, which D2 counts alike.  Bits: a
+    uniform thermometer code per cell, as D2's (``binarise.laser.pairs``).
 ``laser/polar`` (beyond the paper)
     A coarse polar occupancy grid: ``polar_sectors`` bearing sectors × rings between
     ``polar_ring_edges`` (the last ring is open and also takes the no-returns).  A cell's value is
@@ -427,34 +436,88 @@ def _polar_block(r, angles, ret, no_ret, cfg):
     return (g / beams[None, :, None]).reshape(S, n_sec * n_ring)
 
 
-def _d2_block(x, y, ret, r, cfg):
-    """D2 shape distribution (Osada et al. 2002) of a block of scans, soft-binned, as shares.
+def _tangent_angles(px, py, gap: float) -> np.ndarray:
+    """Undirected tangent direction (radians in [0, pi)) at each end point, NaN where unknown.
 
-    The distances between every pair of the scan's end points (every ``d2_step``-th valid return
-    within ``d2_max_range``) are histogrammed in ``d2_bins`` bins over [0, ``d2_max_range``).
-    A pair distance depends only on where the walls are, not on where the robot stands or which
-    way it faces, so a room revisited from the other direction gives the same histogram (the
-    range histogram and the polar grid change with the robot's position and heading).  Each
-    distance is split linearly between its two nearest bin centres, as the soft range histogram.
+    From the end point before to the one after it, in beam order; unknown at the first and the
+    last and where either step is longer than ``gap`` (a depth jump: the two neighbours lie on
+    different surfaces).
+    """
+    t = np.full(len(px), np.nan)
+    if len(px) < 3:
+        return t
+    step = np.hypot(np.diff(px), np.diff(py))
+    ok = (step[:-1] <= gap) & (step[1:] <= gap)
+    t[1:-1] = np.where(ok, np.arctan2(py[2:] - py[:-2], px[2:] - px[:-2]) % np.pi, np.nan)
+    return t
+
+
+def _soft_index(u: np.ndarray, bins: int):
+    """Linear split of positions ``u`` (in bins, centre-relative) between two neighbouring bins.
+
+    Returns ``(lo, hi, w_lo, w_hi)`` as indices into ``bins + 2`` slots, slot 0 and ``bins + 1``
+    collecting what falls off either end (pairs up to 2 x d2_max_range apart).
+    """
+    lo = np.floor(u).astype(np.int64)
+    frac = u - lo
+    return np.minimum(lo + 1, bins + 1), np.minimum(lo + 2, bins + 1), 1.0 - frac, frac
+
+
+def _d2_block(x, y, ret, r, cfg):
+    """D2 shape distribution and pair-angle histogram of a block of scans, soft-binned, as shares.
+
+    D2 (Osada et al. 2002): the distances between every pair of the scan's end points (every
+    ``d2_step``-th valid return within ``d2_max_range``) are histogrammed in ``d2_bins`` bins
+    over [0, ``d2_max_range``).  A pair distance depends only on where the walls are, not on
+    where the robot stands or which way it faces, so a room revisited from the other direction
+    gives the same histogram (the range histogram and the polar grid change with the robot's
+    position and heading).  Each distance is split linearly between its two nearest bin centres,
+    as the soft range histogram.
+
+    Pairs (with ``pair_angle_bins`` > 0): the same distances, each counted at both ends of the
+    pair in the bin of the angle between the pair's line and the wall's tangent there (0-90°
+    in ``pair_angle_bins`` equal bins) — the 2-D form of the surflet-pair relation histograms
+    of Wahl et al. (2003).  Both the distance and the angle are unchanged by the robot's
+    position and heading, and the angle tells apart what D2 mixes: pairs across a corridor
+    (perpendicular to both walls) from pairs along one wall (parallel to it).  An end point
+    whose tangent is unknown (at a depth jump) leaves its end of the pair out.
     """
     bins, top, step = cfg["d2_bins"], cfg["d2_max_range"], cfg["d2_step"]
+    n_ang, gap = cfg["pair_angle_bins"], cfg["pair_tangent_gap"]
     S = r.shape[0]
     width = top / bins
     out = np.zeros((S, bins))
+    pairs = np.zeros((S, n_ang * bins))
     for s in range(S):
         keep = np.flatnonzero(ret[s] & (r[s] < top))[::step]
         if len(keep) < 2:
             continue
-        # pdist: every pair once, in C (with every return a 361-beam scan has 65,000 pairs).
-        u = pdist(np.column_stack([x[s, keep], y[s, keep]])) / width - 0.5
-        lo = np.floor(u).astype(np.int64)
-        frac = u - lo
-        # Each distance splits between bins lo and lo + 1 (one side may fall off the ends).
-        # Index 0 and bins + 1 collect what falls off the ends (pairs up to 2 x d2_max_range apart).
-        h = np.bincount(np.minimum(lo + 1, bins + 1), weights=1.0 - frac, minlength=bins + 2)
-        h += np.bincount(np.minimum(lo + 2, bins + 1), weights=frac, minlength=bins + 2)
-        out[s] = h[1 : bins + 1] / len(u)
-    return out
+        px, py = x[s, keep], y[s, keep]
+        # pdist: every pair once, in C (with every return a 361-beam scan has 65,000 pairs),
+        # in the order of np.triu_indices(len(keep), 1).
+        dist = pdist(np.column_stack([px, py]))
+        lo, hi, w_lo, w_hi = _soft_index(dist / width - 0.5, bins)
+        h = np.bincount(lo, weights=w_lo, minlength=bins + 2)
+        h += np.bincount(hi, weights=w_hi, minlength=bins + 2)
+        out[s] = h[1 : bins + 1] / len(dist)
+        if n_ang == 0:
+            continue
+        t = _tangent_angles(px, py, gap)
+        i, j = np.triu_indices(len(keep), 1)
+        line = np.arctan2(py[j] - py[i], px[j] - px[i]) % np.pi
+        hp = np.zeros(n_ang * (bins + 2))
+        ends = 0
+        for tangent in (t[i], t[j]):
+            beta = np.abs(line - tangent)
+            beta = np.minimum(beta, np.pi - beta)  # the angle between two undirected lines, 0-90°
+            known = np.isfinite(beta)
+            a = np.minimum((beta[known] * (2 * n_ang / np.pi)).astype(np.int64), n_ang - 1) * (bins + 2)
+            hp += np.bincount(a + lo[known], weights=w_lo[known], minlength=len(hp))
+            hp += np.bincount(a + hi[known], weights=w_hi[known], minlength=len(hp))
+            ends += int(known.sum())
+        if ends:
+            pairs[s] = hp.reshape(n_ang, bins + 2)[:, 1 : bins + 1].ravel() / ends
+    return out, pairs
 
 
 # ---------------------------------------------------------------------------------------------
@@ -481,6 +544,8 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
         two nearest bin centres;
         ``polar`` (n, polar_sectors * rings) share of each sector's beams per ring, sector-major;
         ``d2`` (n, d2_bins) the soft D2 shape distribution, share of end-point pairs per distance bin;
+        ``pairs`` (n, pair_angle_bins * d2_bins) the pair-angle histogram, angle-major: share of
+        the pairs' ends per (angle to the tangent, distance) bin;
         ``range_hist_edges`` (hist_bins+1,), ``d2_edges`` (d2_bins+1,) and ``polar_ring_edges``
         (rings,), the bin edges in
         metres, so that :func:`laser_bits` can name the bits.
@@ -494,7 +559,7 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
     S = R.shape[0]
     MR = np.broadcast_to(np.asarray(max_range, dtype=np.float64), (S,))
     cosA, sinA = np.cos(A), np.sin(A)
-    parts = {k: [] for k in ("ls", "ld", "ll", "la", "bd", "hs", "hu", "rh", "rs", "po", "d2")}
+    parts = {k: [] for k in ("ls", "ld", "ll", "la", "bd", "hs", "hu", "rh", "rs", "po", "d2", "pa")}
     for lo in tqdm(range(0, max(S, 1), _CHUNK), disable=not progress, desc="laser", unit="block"):
         hi = min(lo + _CHUNK, S)
         if hi <= lo:
@@ -514,7 +579,9 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
         parts["rh"].append(hard)
         parts["rs"].append(soft)
         parts["po"].append(_polar_block(r, A, ret, no_ret, cfg))
-        parts["d2"].append(_d2_block(x, y, ret, r, cfg))
+        d2, pa = _d2_block(x, y, ret, r, cfg)
+        parts["d2"].append(d2)
+        parts["pa"].append(pa)
 
     def cat(key, shape):
         return np.concatenate(parts[key]) if parts[key] else np.zeros(shape)
@@ -536,6 +603,7 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
         "range_hist_soft": cat("rs", (0, cfg["hist_bins"])).astype(np.float32),
         "polar": cat("po", (0, 0)).astype(np.float32),
         "d2": cat("d2", (0, cfg["d2_bins"])).astype(np.float32),
+        "pairs": cat("pa", (0, cfg["pair_angle_bins"] * cfg["d2_bins"])).astype(np.float32),
         "range_hist_edges": np.linspace(0.0, cfg["hist_max_range"], cfg["hist_bins"] + 1),
         "d2_edges": np.linspace(0.0, cfg["d2_max_range"], cfg["d2_bins"] + 1),
         "polar_ring_edges": np.asarray(cfg["polar_ring_edges"], np.float64),
@@ -569,7 +637,7 @@ def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np
 
     Returns ``{block: (bool (n_scans, n_bits), bit names)}`` for each block whose
     ``binarise.laser.<block>.enabled`` is true: ``laser/lines`` (Table I), ``laser/boundary``
-    (Table II), ``laser/ranges``, ``laser/d2`` and ``laser/polar`` (off by default).
+    (Table II), ``laser/ranges``, ``laser/d2``, ``laser/pairs`` and ``laser/polar`` (off by default).
     """
     off = np.asarray(features["line_offsets"], np.int64)
     n = len(off) - 1
@@ -582,6 +650,8 @@ def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np
         out["laser/ranges"] = _ranges_bits(features, cfg, n)
     if cfg["d2"]["enabled"] and "d2" in features:
         out["laser/d2"] = _d2_bits(features, cfg, n)
+    if cfg["pairs"]["enabled"] and "pairs" in features and np.shape(features["pairs"])[-1] > 0:
+        out["laser/pairs"] = _pairs_bits(features, cfg, n)
     if cfg["polar"]["enabled"]:
         out["laser/polar"] = _polar_bits(features, cfg, n)
     return out
@@ -690,6 +760,25 @@ def _d2_bits(features, cfg: dict, n: int):
     edges = np.asarray(features.get("d2_edges", np.arange(d2.shape[1] + 1)), np.float64)
     dcfg = cfg["d2"]
     return _ladder_bits(d2, edges, uniform_ladder(dcfg["levels"], dcfg["top"]), dcfg["scales"], "d2")
+
+
+def _pairs_bits(features, cfg: dict, n: int):
+    # pair-angle histogram: a uniform thermometer code per (angle, distance) cell, as D2's
+    edges = np.asarray(features["d2_edges"], np.float64)
+    pairs = np.asarray(features["pairs"], np.float64).reshape(n, -1)
+    n_ang = pairs.shape[1] // (len(edges) - 1)
+    pcfg = cfg["pairs"]
+    shares = uniform_ladder(pcfg["levels"], pcfg["top"])
+    bits = (pairs[:, :, None] >= np.asarray(shares)[None, None, :]).reshape(n, -1)
+    width = 90.0 / n_ang
+    names = [
+        f"pairs {_fmt(a * width)}-{_fmt((a + 1) * width)} deg "
+        f"{_fmt(edges[b])}-{_fmt(edges[b + 1])} m >= {_fmt(100 * t)} %"
+        for a in range(n_ang)
+        for b in range(len(edges) - 1)
+        for t in shares
+    ]
+    return bits, names
 
 
 def _polar_bits(features, cfg: dict, n: int):
