@@ -522,51 +522,123 @@ def read_ragged(group: h5py.Group, name: str, *, lazy: bool = False) -> Ragged:
 
 
 def write_csr(group: h5py.Group, name: str, matrix, *, after_part=None) -> None:
-    """A sparse matrix as ``name/{data,indices,indptr,shape}`` (CSR).
+    """A sparse matrix as ``name/{data,indices,indptr,shape}`` (CSR), written by ``CsrWriter``.
 
     ``matrix`` may also be a list of CSR row blocks, the matrix being their vertical stack: they
     are written one after the other into the same datasets and taken out of the list as they
     go, so a long log's matrix is never held twice (stacked and in the file); ``after_part()``
     is called once each is written and released (e.g. to give its memory back).
     """
-    if isinstance(matrix, list):
-        return _write_csr_parts(group, name, matrix, after_part)
-    m = sp.csr_matrix(matrix)
-    m.sort_indices()
-    g = group.create_group(name)
-    g.attrs["format"] = "csr"
-    # Views and no-copy casts: a long log's matrices are not duplicated on their way into the file.
-    g.create_dataset("data", data=m.data.view(np.uint8) if m.dtype == bool else m.data)
-    g.create_dataset("indices", data=m.indices.astype(np.int32, copy=False))
-    g.create_dataset("indptr", data=m.indptr.astype(np.int64, copy=False))
-    g.create_dataset("shape", data=np.asarray(m.shape, dtype=np.int64))
-
-
-def _write_csr_parts(group: h5py.Group, name: str, parts: list, after_part=None) -> None:
-    n_rows = sum(p.shape[0] for p in parts)
-    n_cols = parts[0].shape[1] if parts else 0
-    nnz = sum(p.nnz for p in parts)
-    dtype = parts[0].dtype if parts else np.dtype(bool)
-    g = group.create_group(name)
-    g.attrs["format"] = "csr"
-    data = g.create_dataset("data", shape=(nnz,), dtype=np.uint8 if np.dtype(dtype).kind == "b" else dtype)
-    indices = g.create_dataset("indices", shape=(nnz,), dtype=np.int32)
-    indptr = np.zeros(n_rows + 1, np.int64)
-    row = at = 0
+    if not isinstance(matrix, list):
+        m = sp.csr_matrix(matrix)
+        w = CsrWriter(group, name, m.shape[1], m.dtype)
+        w.append(m)
+        w.close()
+        return
+    parts = matrix
+    w = CsrWriter(group, name, parts[0].shape[1] if parts else 0, parts[0].dtype if parts else bool)
     while parts:
-        m = sp.csr_matrix(parts.pop(0))
-        m.sort_indices()
-        k = m.nnz
-        data[at : at + k] = m.data.view(np.uint8) if m.dtype == bool else m.data
-        indices[at : at + k] = m.indices
-        indptr[row + 1 : row + 1 + m.shape[0]] = m.indptr[1:] + at
-        row += m.shape[0]
-        at += k
-        del m
+        w.append(parts.pop(0))
         if after_part is not None:
             after_part()
-    g.create_dataset("indptr", data=indptr)
-    g.create_dataset("shape", data=np.asarray((n_rows, n_cols), dtype=np.int64))
+    w.close()
+
+
+# Elements of one HDF5 chunk of a CSR matrix's ``data`` and ``indices``, and its gzip level.  A
+# bool matrix's ``data`` is all ones and its (shuffled) ``indices`` are runs of close columns:
+# level 1 already takes a laser block to a tenth of its bytes, at a few hundred MB/s.
+CSR_CHUNK = 1 << 16
+CSR_GZIP = 1
+
+
+class CsrWriter:
+    """A sparse matrix (CSR) written into ``group/name`` a block of rows at a time.
+
+    ``append`` takes the next rows (a CSR matrix of ``n_cols`` columns), ``append_entries``
+    the next rows as their entries and lengths; ``close`` writes ``indptr`` and ``shape``.  The
+    stage that makes a long log's matrix a chunk of views at a time writes each chunk as it is
+    made, so the matrix is held only in the file.  ``data`` (bool stored as uint8) and
+    ``indices`` (int32) are chunked and compressed (gzip, indices shuffled): a matrix in an
+    artifact's in-memory image (``write_artifact``) takes its compressed size, not its arrays'.
+    Entries are written in whole HDF5 chunks, the tail kept until the next rows or ``close``,
+    so no chunk is compressed twice.
+    """
+
+    def __init__(self, group: h5py.Group, name: str, n_cols: int, dtype=bool):
+        self._g = group.create_group(name)
+        self._g.attrs["format"] = "csr"
+        self._bool = np.dtype(dtype).kind == "b"
+        self._n_cols = int(n_cols)
+        self._data = _ChunkedVector(self._g, "data", np.uint8 if self._bool else np.dtype(dtype))
+        self._indices = _ChunkedVector(self._g, "indices", np.int32)
+        self._lengths: list[np.ndarray] = []
+        self._nnz = 0
+
+    def append(self, rows) -> None:
+        m = sp.csr_matrix(rows)
+        if m.shape[1] != self._n_cols:
+            raise ValueError(f"rows of {m.shape[1]} columns appended to a CSR matrix of {self._n_cols}")
+        m.sort_indices()
+        self.append_entries(m.indices, m.data, np.diff(m.indptr))
+
+    def append_entries(self, indices, data, lengths) -> None:
+        """Rows given as their entries in row order (``indices``, ``data``) and their ``lengths``."""
+        lengths = np.asarray(lengths, np.int64)
+        if int(lengths.sum()) != len(indices) or len(indices) != len(data):
+            raise ValueError("row lengths do not add up to the entries appended")
+        data = np.asarray(data)
+        self._data.append(data.view(np.uint8) if self._bool and data.dtype == bool else data)
+        self._indices.append(indices)
+        self._lengths.append(lengths)
+        self._nnz += len(indices)
+
+    def close(self) -> None:
+        self._data.close()
+        self._indices.close()
+        lengths = np.concatenate(self._lengths) if self._lengths else np.zeros(0, np.int64)
+        indptr = np.zeros(len(lengths) + 1, np.int64)
+        np.cumsum(lengths, out=indptr[1:])
+        self._g.create_dataset("indptr", data=indptr)
+        self._g.create_dataset("shape", data=np.asarray((len(lengths), self._n_cols), dtype=np.int64))
+        self._lengths = []
+
+
+class _ChunkedVector:
+    """A 1-D chunked, compressed dataset grown by appends, each HDF5 chunk written once and whole."""
+
+    def __init__(self, group: h5py.Group, name: str, dtype):
+        self.dtype = np.dtype(dtype)
+        self._ds = group.create_dataset(
+            name,
+            shape=(0,),
+            maxshape=(None,),
+            dtype=self.dtype,
+            chunks=(CSR_CHUNK,),
+            compression="gzip",
+            compression_opts=CSR_GZIP,
+            shuffle=self.dtype.itemsize > 1,
+        )
+        self._tail = np.zeros(0, self.dtype)
+
+    def append(self, values) -> None:
+        values = np.asarray(values).astype(self.dtype, copy=False)
+        if len(self._tail):
+            values = np.concatenate([self._tail, values])
+        whole = len(values) // CSR_CHUNK * CSR_CHUNK
+        if whole:
+            self._write(values[:whole])
+        # A copy: the tail must not keep the caller's (large) array alive.
+        self._tail = values[whole:].copy()
+
+    def close(self) -> None:
+        if len(self._tail):
+            self._write(self._tail)
+        self._tail = np.zeros(0, self.dtype)
+
+    def _write(self, values: np.ndarray) -> None:
+        n = self._ds.shape[0]
+        self._ds.resize((n + len(values),))
+        self._ds[n:] = values
 
 
 def read_csr(group: h5py.Group, name: str, dtype=None) -> sp.csr_matrix:

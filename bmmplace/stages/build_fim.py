@@ -215,13 +215,9 @@ def _write_transposed(f, name: str, h, plan: list[dict], role: str, n_views: int
     """
     counts = np.concatenate([p[role] for p in plan]) if plan else np.zeros(0, np.int64)
     indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    g = f.create_group(name)
-    g.attrs["format"] = "csr"
-    nnz = int(indptr[-1])
-    data_ds = g.create_dataset("data", shape=(nnz,), dtype=np.uint8)
-    indices_ds = g.create_dataset("indices", shape=(nnz,), dtype=np.int32)
-    g.create_dataset("indptr", data=indptr)
-    g.create_dataset("shape", data=np.asarray([len(counts), n_views], dtype=np.int64))
+    # The row groups are made in row order: each is appended to the (compressed) datasets as
+    # it is made, so the artifact's image holds the matrix compressed and no group twice.
+    out = schema.CsrWriter(f, name, n_views)
     row0 = 0
     for p in plan:
         kept = len(p["keep"])
@@ -236,15 +232,16 @@ def _write_transposed(f, name: str, h, plan: list[dict], role: str, n_views: int
             b = a + max(1, int(np.searchsorted(indptr[row0 + a + 1 : row0 + kept + 1] - start, BUILD_ENTRIES, "right")))
             b = min(b, kept)
             size = int(indptr[row0 + b] - start)
+            out_idx = np.empty(size, np.int32)
+            out_data = np.empty(size, np.uint8)
             if size and src is not None:
-                out_idx = np.empty(size, np.int32)
-                out_data = np.empty(size, np.uint8)
                 cursor = indptr[row0 + a : row0 + b] - start  # next free slot of each row
                 _fill_rows(src, row_of, a, b, cursor, out_idx, out_data)
-                indices_ds[start : start + size] = out_idx
-                data_ds[start : start + size] = out_data
+            out.append_entries(out_idx, out_data, counts[row0 + a : row0 + b])
+            del out_idx, out_data
             a = b
         row0 += kept
+    out.close()
 
 
 def _fill_rows(src, row_of, a: int, b: int, cursor, out_idx, out_data) -> None:
