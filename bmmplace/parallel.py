@@ -37,8 +37,10 @@ so that is a few copies).
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import functools
+import itertools
 import logging
 import multiprocessing
 import os
@@ -54,6 +56,7 @@ from bmmplace.errors import ConfigError, RunError, setting
 log = logging.getLogger(__name__)
 
 ENGINES = ("local", "dask")
+_END = object()  # the end of a map's items
 # How long a dask scheduler given by address may take to answer before the run stops.
 CONNECT_TIMEOUT = "10s"
 
@@ -379,71 +382,92 @@ class Engine:
         shared=None,
         desc: str | None = None,
         progress: bool = False,
+        ahead: int | None = None,
     ) -> Iterator:
         """``fn(item)`` (or ``fn(item, shared)`` when ``shared`` is given) for each item, yielded in order.
 
         On workers, every item is submitted by this call, before the first result is read: a
         caller may start several maps and then read them one after the other.  In this process
         an item is computed when its result is read.
+
+        ``ahead``: on workers, at most this many items submitted and not yet read; ``items``
+        (a sequence: its length decides where the map runs) is then taken one item at a time,
+        the next each time a result is read, so a map whose items or results are large holds
+        a few of them at once rather than all.  A result is let go once it has been yielded.
         """
-        items = list(items)
+        if ahead is None:
+            items = list(items)
+        n = len(items)
         call = fn if shared is None else functools.partial(_call_shared, fn, shared)
-        if self.runs_here(len(items)):
-            return self._here(call, items, desc, progress)
+        if self.runs_here(n):
+            return self._here(call, items, n, desc, progress)
+        client = None
         if self.engine == "dask":
             client = self.client()
+            # Keys named after the task's function (not the wrapper): the dashboard and the
+            # scheduler's task prefixes say what runs.
+            prefix = f"{getattr(fn, '__name__', 'task').lstrip('_')}-{uuid.uuid4().hex}"
+            number = itertools.count()
             if shared is not None:
                 [remote] = client.scatter([shared], broadcast=True, hash=False)
-                # Keys named after the task's function (not the wrapper): the dashboard and the
-                # scheduler's task prefixes say what runs.
-                token = uuid.uuid4().hex
-                name = getattr(fn, "__name__", "task").lstrip("_")
-                keys = [f"{name}-{token}-{i}" for i in range(len(items))]
-                futures = client.map(
-                    _call_shared, [fn] * len(items), [remote] * len(items), items, key=keys, pure=False
-                )
+
+                def submit(item):
+                    return client.submit(_call_shared, fn, remote, item, key=f"{prefix}-{next(number)}", pure=False)
             else:
-                futures = client.map(fn, items, pure=False)
-            return self._dask_results(client, futures, desc, progress)
-        pool = self._executor()
-        return self._pool_results([pool.submit(call, item) for item in items], desc, progress)
+
+                def submit(item):
+                    return client.submit(fn, item, key=f"{prefix}-{next(number)}", pure=False)
+        else:
+            pool = self._executor()
+
+            def submit(item):
+                return pool.submit(call, item)
+
+        rest = iter(items)
+        window = collections.deque(submit(item) for item in itertools.islice(rest, max(1, ahead or n)))
+        return self._in_order(window, rest, submit, client, n, desc, progress)
 
     @staticmethod
     def _bar(n: int, desc, progress) -> tqdm:
         return tqdm(total=n, desc=desc, unit="chunk", disable=not progress or n < 2)
 
-    def _here(self, call, items, desc, progress) -> Iterator:
-        with self._bar(len(items), desc, progress) as bar:
+    def _here(self, call, items, n, desc, progress) -> Iterator:
+        with self._bar(n, desc, progress) as bar:
             for item in items:
                 yield call(item)
                 bar.update()
 
-    def _dask_results(self, client, futures, desc, progress) -> Iterator:
+    def _in_order(self, window, rest, submit, client, n, desc, progress) -> Iterator:
+        """The results of the submitted ``window``, in order, each read one submitting the next of ``rest``."""
         try:
-            with self._bar(len(futures), desc, progress) as bar:
-                for fut in futures:
-                    yield fut.result()
-                    bar.update()
-        finally:
-            client.cancel(futures)
-
-    def _pool_results(self, futures, desc, progress) -> Iterator:
-        try:
-            with self._bar(len(futures), desc, progress) as bar:
-                for fut in futures:
-                    try:
+            with self._bar(n, desc, progress) as bar:
+                while window:
+                    fut = window.popleft()
+                    if client is not None:
                         result = fut.result()
-                    except BrokenProcessPool as err:
-                        raise RunError(
-                            "a worker process died (killed, or out of memory)",
-                            path="config",
-                            hint="rerun with fewer parallel.jobs or a smaller parallel.chunk_size",
-                        ) from err
+                    else:
+                        try:
+                            result = fut.result()
+                        except BrokenProcessPool as err:
+                            raise RunError(
+                                "a worker process died (killed, or out of memory)",
+                                path="config",
+                                hint="rerun with fewer parallel.jobs or a smaller parallel.chunk_size",
+                            ) from err
+                    # Out of the window, the future (and so its result) is the caller's alone.
+                    del fut
+                    item = next(rest, _END)
+                    if item is not _END:
+                        window.append(submit(item))
                     yield result
+                    del result
                     bar.update()
         finally:
-            for fut in futures:
-                fut.cancel()
+            if client is not None:
+                client.cancel(list(window))
+            else:
+                for fut in window:
+                    fut.cancel()
 
     def map(self, fn: Callable, items: Iterable, **kwargs) -> list:
         """``list(imap(...))``: every result, in the order of ``items``."""

@@ -130,6 +130,37 @@ def test_a_pool_map_runs_before_its_results_are_read(tmp_path):
         assert list(results) == [str(p) for p in paths]
 
 
+class _Items:
+    """A sequence that records which of its items were taken (a map's lazily read inputs)."""
+
+    def __init__(self, n):
+        self.n, self.taken = n, []
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, i):
+        if i >= self.n:
+            raise IndexError(i)
+        self.taken.append(i)
+        return np.arange(i + 1, dtype=np.int64)
+
+
+def test_a_pool_map_with_ahead_takes_its_items_as_results_are_read():
+    items = _Items(7)
+    with parallel.Engine({"parallel": {"jobs": 2}}) as eng:
+        results = eng.imap(np.cumsum, items, ahead=2)
+        assert items.taken == [0, 1]  # the first two submitted by imap itself
+        got = [next(results).tolist()]
+        assert items.taken == [0, 1, 2]  # one more for each result read
+        got += [r.tolist() for r in results]
+    assert got == [np.cumsum(np.arange(i + 1)).tolist() for i in range(7)]
+    with parallel.Engine({"parallel": {"jobs": 1}}) as eng:  # in this process: each when read
+        items = _Items(3)
+        results = eng.imap(np.cumsum, items, ahead=2)
+        assert items.taken == [] and len(list(results)) == 3 and items.taken == [0, 1, 2]
+
+
 def test_append_rows_in_chunks_equals_one_write(tmp_path):
     rng = np.random.default_rng(0)
     parts = [rng.random((k, 7)).astype(np.float32) for k in (5, 0, 300, 1)]
