@@ -1,11 +1,13 @@
 """Stages that read and write in pieces (bounded memory on long logs) give the values of one
 whole-array pass: the laser log reader's staging blocks, binarise's chunks of laser features
-read from features.h5, and build-fim's row groups transposed straight from binary.h5."""
+read from features.h5 and its laser blocks written a chunk at a time, build-fim's row groups
+transposed straight from binary.h5, and sparse matrices appended a block of rows at a time."""
 
 from __future__ import annotations
 
 import h5py
 import numpy as np
+import pytest
 import scipy.sparse as sp
 
 from bmmplace import config, schema
@@ -76,6 +78,38 @@ def test_binarise_reads_laser_features_from_the_file_in_chunks(tmp_path, monkeyp
         assert (a != b).nnz == 0 and a.nnz > 0, k
 
 
+def test_laser_blocks_written_a_chunk_at_a_time_equal_the_stacked_blocks(tmp_path, monkeypatch):
+    # binarise's streamed writer against what it replaced: every block stacked, then written whole.
+    feats = _features(90, seed=1)
+    with h5py.File(tmp_path / "f.h5", "w") as f:
+        g = f.create_group("features")
+        for k, v in feats.items():
+            g.create_dataset(k, data=v)
+    lcfg = config.defaults()["binarise"]["laser"]
+    lcfg["polar"]["enabled"] = True
+    whole = binarise._laser_blocks(feats, lcfg, None)
+    with h5py.File(tmp_path / "stacked.h5", "w") as h:
+        for block, (m, _names) in whole.items():
+            schema.write_csr(h.require_group(block), "reference", m)
+    # 7 chunks of scans, the last one short, and HDF5 chunks of 50 entries: the chunks of
+    # scans end inside HDF5 chunks.
+    monkeypatch.setattr(binarise, "LOCAL_SCANS", 13)
+    monkeypatch.setattr(schema, "CSR_CHUNK", 50)
+    with h5py.File(tmp_path / "f.h5", "r") as f, h5py.File(tmp_path / "streamed.h5", "w") as h:
+        written = binarise.write_laser_blocks(h, "reference", f["features"], lcfg)
+    assert list(written) == list(whole) and len(whole) >= 5
+    for block, (names, views, nnz) in written.items():
+        assert names == whole[block][1] and views == 90 and nnz == whole[block][0].nnz > 0, block
+    with h5py.File(tmp_path / "stacked.h5") as a, h5py.File(tmp_path / "streamed.h5") as b:
+        for block in whole:
+            for key in ("data", "indices", "indptr", "shape"):
+                x, y = a[f"{block}/reference/{key}"], b[f"{block}/reference/{key}"]
+                assert x.dtype == y.dtype and x.shape == y.shape, (block, key)
+                np.testing.assert_array_equal(x[()], y[()], err_msg=f"{block}/{key}")
+            got = schema.read_csr(b[block], "reference", bool)
+            assert got.shape == whole[block][0].shape and (got != whole[block][0]).nnz == 0
+
+
 def _binary_h5(path, rng, with_working=True):
     """A binary.h5-like file: three blocks of random bits, one with constant columns."""
     blocks = {}
@@ -126,19 +160,33 @@ def test_build_fim_row_groups_from_the_file_equal_assemble(tmp_path, monkeypatch
             assert fim.shape[0] <= 74 - 6 if drop else fim.shape[0] == 74
 
 
-def test_a_csr_written_from_its_row_blocks_equals_the_stacked_one(tmp_path):
+def test_a_csr_written_from_its_row_blocks_equals_the_stacked_one(tmp_path, monkeypatch):
     rng = np.random.default_rng(1)
     parts = [sp.csr_matrix(rng.random((k, 12)) < 0.3) for k in (5, 0, 9, 1)]
     whole = sp.vstack(parts, format="csr")
     rows = list(parts)
+    monkeypatch.setattr(schema, "CSR_CHUNK", 4)  # parts of 0 to 41 entries across chunks of 4
     with h5py.File(tmp_path / "c.h5", "w") as f:
         schema.write_csr(f, "stacked", whole)
         schema.write_csr(f, "parts", rows)
         assert rows == []  # taken out of the list as written
-        for key in ("data", "indices", "indptr", "shape"):
-            a, b = f["stacked"][key], f["parts"][key]
-            assert a.dtype == b.dtype and a.chunks == b.chunks, key
-            np.testing.assert_array_equal(a[()], b[()], err_msg=key)
+        w = schema.CsrWriter(f, "entries", 12)
+        for p in parts:
+            p = sp.csr_matrix(p)
+            w.append_entries(p.indices, p.data.view(np.uint8), np.diff(p.indptr))
+        w.close()
+        schema.write_csr(f, "empty", sp.csr_matrix((0, 12), dtype=bool))
+        for name in ("parts", "entries"):
+            for key in ("data", "indices", "indptr", "shape"):
+                a, b = f["stacked"][key], f[name][key]
+                assert a.dtype == b.dtype and a.chunks == b.chunks, key
+                np.testing.assert_array_equal(a[()], b[()], err_msg=key)
+        # Compressed in the file; read back as the matrix.
+        assert f["stacked/indices"].compression == "gzip" and f["stacked/indices"].shuffle
+        assert (schema.read_csr(f, "stacked", bool) != whole).nnz == 0
+        assert schema.read_csr(f, "empty", bool).shape == (0, 12)
+        with pytest.raises(ValueError, match="columns"):
+            schema.CsrWriter(f, "bad", 5).append(whole)
 
 
 def test_descriptors_left_in_the_file_give_the_bits_of_per_view_lists(tmp_path, monkeypatch):

@@ -23,6 +23,7 @@ one-process result value for value.
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -72,31 +73,58 @@ def _laser_bits_task(job) -> dict:
     return {k: (sp.csr_matrix(bits.astype(bool)), names) for k, (bits, names) in laser_bits(features, lcfg).items()}
 
 
-# Scans binarised at a time in this process: the dense bits of a chunk stay a few MiB, and only
-# the sparse bits of the whole log are held.
+# Scans binarised at a time in this process: the dense bits of a chunk stay a few MiB.
 LOCAL_SCANS = 1024
+# Scans of a worker task at most, and tasks on the workers ahead of the one written: the parent
+# holds the inputs and results of a few tasks, whatever the log's length.
+WORKER_SCANS = 4096
+TASKS_AHEAD_PER_WORKER = 2
 
 
-def _laser_blocks(features, lcfg: dict, engine, stacked: bool = True) -> dict:
-    """``{block: (csr (scans × bits), names)}`` of ``laser_bits``, per chunk of scans on ``engine``.
+class _LaserJobs(Sequence):
+    """The tasks of ``laser_chunks`` on workers, each chunk's features read when it is sent."""
+
+    def __init__(self, features, bounds: list[tuple[int, int]], lcfg: dict):
+        self.features, self.bounds, self.lcfg = features, bounds, lcfg
+
+    def __len__(self) -> int:
+        return len(self.bounds)
+
+    def __getitem__(self, i):
+        a, b = self.bounds[i]
+        return _slice_laser(self.features, a, b), self.lcfg
+
+
+def laser_chunks(features, lcfg: dict, engine=None) -> Iterator[dict]:
+    """``{block: (csr (scans × bits), names)}`` of ``laser_bits`` for each chunk of scans, in order.
 
     ``features``: a dict of arrays or the open ``features`` group of ``features.h5`` (read a
     chunk at a time).  Every scan's bits depend on that scan alone, so any chunking gives the
-    same blocks.  ``stacked=False``: each matrix as its list of CSR row blocks, one per chunk
-    (``schema.write_csr`` writes such a list without stacking it).
+    same blocks; stacked, the chunks are the blocks of the whole sequence.  A log of no scans
+    gives one chunk of no rows (the blocks' names).  On ``engine``'s workers a few chunks are
+    in flight at once (``Engine.imap(ahead=…)``).
     """
     from bmmplace.parallel import chunk_bounds
 
     n = len(features["line_offsets"]) - 1
     if engine is None or engine.in_process:
-        bounds = chunk_bounds(n, LOCAL_SCANS) or [(0, 0)]
-        parts = [_laser_bits_task((_slice_laser(features, a, b), lcfg)) for a, b in bounds]
-    else:
-        # A few tasks per worker: the bits of a scan are a handful of comparisons, so small
-        # tasks would be mostly pickling.
-        size = max(engine.chunk_size, -(-n // (4 * engine.workers)))
-        jobs = [(_slice_laser(features, a, b), lcfg) for a, b in chunk_bounds(n, size) or [(0, 0)]]
-        parts = engine.map(_laser_bits_task, jobs)
+        for a, b in chunk_bounds(n, LOCAL_SCANS) or [(0, 0)]:
+            yield _laser_bits_task((_slice_laser(features, a, b), lcfg))
+        return
+    # A few tasks per worker: the bits of a scan are a handful of comparisons, so small tasks
+    # would be mostly pickling.
+    size = max(engine.chunk_size, min(WORKER_SCANS, -(-n // (4 * engine.workers))))
+    jobs = _LaserJobs(features, chunk_bounds(n, size) or [(0, 0)], lcfg)
+    yield from engine.imap(_laser_bits_task, jobs, ahead=TASKS_AHEAD_PER_WORKER * engine.workers)
+
+
+def _laser_blocks(features, lcfg: dict, engine, stacked: bool = True) -> dict:
+    """``{block: (csr (scans × bits), names)}`` of ``laser_bits`` over the whole sequence.
+
+    ``stacked=False``: each matrix as its list of CSR row blocks, one per chunk of
+    ``laser_chunks`` (``schema.write_csr`` writes such a list without stacking it).
+    """
+    parts = list(laser_chunks(features, lcfg, engine))
     out = {}
     for k in parts[0]:
         rows = [p[k][0] for p in parts]
@@ -105,6 +133,33 @@ def _laser_blocks(features, lcfg: dict, engine, stacked: bool = True) -> dict:
             p[k] = None
     trim_heap()  # the chunks' dense bits and features, freed, given back
     return out
+
+
+def write_laser_blocks(blocks_group, role: str, features, lcfg: dict, engine=None) -> dict:
+    """The ``laser_bits`` blocks of one sequence into ``blocks_group/<block>/<role>``, a chunk of
+    scans at a time (``laser_chunks``, each chunk's rows appended by ``schema.CsrWriter``).
+
+    The blocks are held only in the file, never whole in memory; the datasets equal those
+    ``schema.write_csr`` writes of ``_laser_blocks``' stacked matrices.  Returns
+    ``{block: (bit names, views, set bits)}``.
+    """
+    writers, names, counts = {}, {}, {}
+    for chunk in laser_chunks(features, lcfg, engine):
+        for block, (rows, bits) in chunk.items():
+            if block not in writers:
+                bg = blocks_group.require_group(block)
+                writers[block] = schema.CsrWriter(bg, role, len(bits), bool)
+                names[block], counts[block] = list(bits), [0, 0]
+            writers[block].append(rows)
+            counts[block][0] += rows.shape[0]
+            counts[block][1] += rows.nnz
+        chunk = rows = None  # this chunk's rows are in the file: not held while the next is made
+        # The chunk's buffers sit in the heap below the file's (longer-lived) new pieces: given
+        # back now, or the heap keeps the garbage of every chunk.
+        trim_heap()
+    for w in writers.values():
+        w.close()
+    return {block: (names[block], *counts[block]) for block in writers}
 
 
 # Frames whose whole-image bits are made at a time: dense they are levels bytes per HOG value,
@@ -133,13 +188,23 @@ def _hu_rows(features, k: int) -> schema.Ragged:
 
 
 def compute_blocks(
-    ref: dict, work: dict, cfg: dict, *, progress: bool = False, engine=None, stacked: bool = True
+    ref: dict,
+    work: dict,
+    cfg: dict,
+    *,
+    progress: bool = False,
+    engine=None,
+    stacked: bool = True,
+    laser_tables: bool = True,
 ) -> dict:
     """``{block: {"reference": csr, "working": csr, "bit_names": [...], "database": {...}}}``.
 
     ``work`` None: the reference alone (a map); its ``working`` matrices have no rows.
     ``engine`` (``bmmplace.parallel.Engine``, None = this process) runs the per-view parts.
-    ``stacked=False``: the laser blocks' matrices as lists of CSR row blocks (see ``_laser_blocks``).
+    ``stacked=False``: the laser and whole-image blocks' matrices as lists of CSR row blocks
+    (see ``_laser_blocks``).  ``laser_tables=False``: the ``laser_bits`` blocks (Tables I and II,
+    ranges, d2, polar) left out, for a caller that writes them a chunk at a time
+    (``write_laser_blocks``); ``laser/hu`` is made either way.
     """
 
     seed = cfg["seed"]
@@ -168,7 +233,7 @@ def compute_blocks(
             rb = _whole_rows(rw, ref["cameras"][name]["ok"], db, stacked)
             wb = _whole_rows(ww, wcam["ok"], db, stacked)
             blocks[f"{name}/whole"] = {"reference": rb, "working": wb, "bit_names": names, "database": db}
-    if ref["laser"] is not None:
+    if ref["laser"] is not None and laser_tables:
         rb = _laser_blocks(ref["laser"]["features"], bcfg["laser"], engine, stacked)
         wb = _laser_blocks(work["laser"]["features"], bcfg["laser"], engine, stacked) if work is not None else None
         for block, (bits, names) in rb.items():
@@ -177,6 +242,7 @@ def compute_blocks(
                 "working": wb[block][0] if wb else sp.csr_matrix((0, len(names)), dtype=bool),
                 "bit_names": list(names),
             }
+    if ref["laser"] is not None:
         hu_cfg = bcfg["laser"]["hu"]
         if hu_cfg["enabled"]:
             # Hu's first `invariants` (default.yaml: 4; h5-h7 flip sign on near-symmetric pieces).
@@ -247,34 +313,48 @@ def map_blocks(h, work: dict, cfg: dict) -> dict:
 
 
 def run(ctx, prov: schema.Provenance) -> None:
+    map_build = ctx.roles == ("reference",)
     with schema.open_artifact(ctx.path("extract"), "features") as f:
         if ctx.map_dir is not None:
             work = read_sequence(f, "working", ranges=False)
             with schema.open_artifact(ctx.map_path("binarise"), "binary") as h:
                 blocks = map_blocks(h, work, ctx.cfg)
                 ref_ids = schema.read_strings(h, "reference_ids")
-        else:
-            from bmmplace.parallel import Engine
+            _write(ctx, prov, blocks, ref_ids, work["ids"], map_build)
+            return
+        from bmmplace.parallel import Engine
 
-            # The laser features stay in the file (lazy): the blocks read them a chunk at a time.
-            ref = read_sequence(f, "reference", ranges=False, lazy=True)
-            work = read_sequence(f, "working", ranges=False, lazy=True) if "working" in ctx.roles else None
-            ref_ids = ref["ids"]
-            with Engine(ctx.cfg) as engine:
-                blocks = compute_blocks(ref, work, ctx.cfg, progress=ctx.progress, engine=engine, stacked=False)
-            del ref
-    work_ids = work["ids"] if work is not None else []
-    del work
-    map_build = ctx.roles == ("reference",)
+        # The laser features stay in the file (lazy): the blocks read them a chunk at a time.
+        ref = read_sequence(f, "reference", ranges=False, lazy=True)
+        work = read_sequence(f, "working", ranges=False, lazy=True) if "working" in ctx.roles else None
+        with Engine(ctx.cfg) as engine:
+            # The laser_bits blocks are made while the artifact is written, each chunk of scans
+            # going into the file as it is made: the other blocks first, then those.
+            blocks = compute_blocks(
+                ref, work, ctx.cfg, progress=ctx.progress, engine=engine, stacked=False, laser_tables=False
+            )
+            streamed = {}
+            if ref["laser"] is not None:
+                streamed["reference"] = ref["laser"]["features"]
+                if not map_build:
+                    streamed["working"] = work["laser"]["features"]
+            ref_ids, work_ids = ref["ids"], work["ids"] if work is not None else []
+            del ref, work  # the camera parts: not held while the artifact is written
+            _write(ctx, prov, blocks, ref_ids, work_ids, map_build, streamed, engine)
+
+
+def _write(ctx, prov, blocks: dict, ref_ids, work_ids, map_build: bool, streamed=None, engine=None) -> None:
+    """binary.h5 of ``blocks`` (``compute_blocks`` / ``map_blocks``), and the ``laser_bits``
+    blocks of the sequences' laser features ``streamed`` (``{role: features}``) as they are made."""
     summary = [(name, b["reference"] if b["reference"] is not None else b["working"]) for name, b in blocks.items()]
-    summary = [(name, *_bits_per_view(m)) for name, m in summary]
-    names = list(blocks)
+    summary = {name: _bits_per_view(m) for name, m in summary}
+    lcfg = ctx.cfg["binarise"]["laser"]
 
     def fill(h):
         schema.write_strings(h, "reference_ids", ref_ids)
         schema.write_strings(h, "working_ids", work_ids)
-        schema.write_strings(h, "block_names", names)
         g = h.create_group("blocks")
+        names = list(blocks)
         for name in names:
             # Each block leaves memory once it is in the file: the file and the blocks not
             # yet written are held, never both in full.
@@ -294,9 +374,18 @@ def run(ctx, prov: schema.Provenance) -> None:
                         dg.create_dataset(key, data=np.asarray(arr))
             del b
             trim_heap()
+        for role, features in (streamed or {}).items():
+            written = write_laser_blocks(g, role, features, lcfg, engine)
+            for name, (bits, views, nnz) in written.items():
+                if role == "reference":
+                    schema.write_strings(g[name], "bit_names", bits)
+                    summary[name] = (len(bits), nnz / max(1, views))
+                    names.append(name)
+        names.sort()  # the blocks in the order of their labels, as compute_blocks gives them
+        schema.write_strings(h, "block_names", names)
 
     schema.write_artifact(ctx.path("binarise"), "binary", prov, fill)
-    for name, n_bits, per_view in summary:
+    for name, (n_bits, per_view) in sorted(summary.items()):
         log.info("binarise: %-16s %5d bits, %.1f set per view", name, n_bits, per_view)
 
 
