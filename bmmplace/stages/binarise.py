@@ -273,11 +273,12 @@ def map_blocks(h, work: dict, cfg: dict) -> dict:
     """Working bits of every block of a map's open binary.h5 ``h``, by the map's databases.
 
     The same functions give a combined run its working bits (``featuredb.match_descriptors``,
-    ``vision.whole_image_code``, ``laser.laser_bits``), so the two agree bit for bit.
+    ``vision.whole_image_code``, ``laser.laser_bits`` by ``laser_chunks``), so the two agree bit
+    for bit.
     """
     from bmmplace.errors import DataError
     from bmmplace.features.featuredb import match_descriptors
-    from bmmplace.features.laser import hu_vectors, laser_bits
+    from bmmplace.features.laser import hu_vectors
     from bmmplace.features.vision import whole_image_code
 
     blocks, laser = {}, None
@@ -297,7 +298,9 @@ def map_blocks(h, work: dict, cfg: dict) -> dict:
             bits = match_descriptors(db, [v[:, :k] for v in hu_vectors(work["laser"]["features"])])
         elif sensor == "laser":
             if laser is None:
-                laser = laser_bits(work["laser"]["features"], cfg["binarise"]["laser"])
+                # A chunk of scans at a time, as a combined run: the dense bits of a long log
+                # (thousands of d2 bits a scan) are never made whole.
+                laser = _laser_blocks(work["laser"]["features"], cfg["binarise"]["laser"], None)
             bits = laser[name][0]
         elif kind == "whole":
             cam = work["cameras"][sensor]
