@@ -34,6 +34,9 @@ features.h5 (extract)
     ``skipped`` str (s,) one line per skipped frame or log line; root attributes ``stat_<name>``
     the dataset's counts, e.g. ``stat_unsynced_working_camera1``: views with no frame of that
     sensor within ``dataset.sync_tolerance_s``.
+Sparse matrices (``write_csr``, ``CsrWriter``) are CSR groups ``data`` (uint8 for bool),
+``indices`` (int32), ``indptr`` (int64), ``shape``; ``data`` and ``indices`` chunked and
+gzip-compressed (``indices`` shuffled), so they can be appended a block of rows at a time.
 binary.h5 (binarise)
     ``blocks/<sensor>/<type>/reference`` and ``…/working``: sparse bool (views × bits);
     ``…/bit_names`` str (bits,); ``block_names`` str: the block labels in order;

@@ -16,8 +16,13 @@ against a map binarises its working views with the map's databases (``map_blocks
 
 Parallel (``bmmplace.parallel``): a database is built in view order (Algorithm 1 is
 sequential), then the working descriptors are matched against it in chunks on the workers;
-the laser blocks of Tables I and II are computed per chunk of views.  Every block equals the
-one-process result value for value.
+the laser blocks of Tables I and II (``laser.laser_bits``) are computed per chunk of views.
+Every block equals the one-process result value for value.
+
+Memory on long logs: the ``laser_bits`` blocks (laser/d2 alone is most of a laser log's
+binary.h5) are made while the artifact is written, each chunk of scans appended to the file
+as it is made (``write_laser_blocks``), after the other blocks have gone into it; so the
+stage holds its artifact (compressed) and a few chunks, not the blocks and the artifact.
 """
 
 from __future__ import annotations

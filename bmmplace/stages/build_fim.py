@@ -9,6 +9,10 @@ views' poses (from ``features.h5``, NaN where unknown) go along as ``place_poses
 calibration of train-em decides true places by them.  Each row also records its column within
 its block (``feature_column``), so the working views of a run against a map are stacked in the
 map's rows without recomputing the map's FIM (``map_working``).
+
+Memory on long logs: the FIM and the working matrix are transposed from binary.h5 a group of
+rows at a time (``_write_transposed``), each group appended to the artifact (compressed) as it
+is made, so the stage holds neither the blocks nor the whole matrices.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import scipy.sparse as sp
 
 from bmmplace import schema
 from bmmplace.errors import ConfigError
+from bmmplace.parallel import trim_heap
 from bmmplace.stages.extract import read_poses
 
 log = logging.getLogger(__name__)
@@ -109,8 +114,10 @@ def map_working(map_fim, work_blocks: dict) -> sp.csr_matrix:
 
 # Stored entries of binary.h5 read at a time, and entries of the FIM built at a time (its rows
 # are made a group of columns of a block at once): what build-fim holds besides its artifact.
+# Each group is one pass over its block's (compressed) entries: on 100,000 scans 4 Mi entries a
+# group took 5.9 s and 195 MiB, 2 Mi 7.6 s and 184 MiB.
 READ_ENTRIES = 1 << 18
-BUILD_ENTRIES = 1 << 21
+BUILD_ENTRIES = 1 << 22
 
 
 def run(ctx, prov: schema.Provenance) -> None:
@@ -239,6 +246,8 @@ def _write_transposed(f, name: str, h, plan: list[dict], role: str, n_views: int
                 _fill_rows(src, row_of, a, b, cursor, out_idx, out_data)
             out.append_entries(out_idx, out_data, counts[row0 + a : row0 + b])
             del out_idx, out_data
+            # The group's buffers, freed below the image's newer pieces, given back.
+            trim_heap()
             a = b
         row0 += kept
     out.close()
