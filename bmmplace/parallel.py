@@ -27,7 +27,8 @@ pyramids of several MiB per frame, and mapping them afresh each time cost as muc
 
 A map's tasks are submitted when ``imap`` is called, not when its first result is read, so a
 stage can start all its maps before it writes the first result: the workers never wait on the
-parent's writing.
+parent's writing.  A map of large items or results (``imap(ahead=k)``) submits its first ``k``
+and then one more as each result is read, so the parent holds a few of them, not all.
 
 Work functions must be importable module-level functions (they are pickled by reference).
 A ``shared`` argument (a feature database, the config) is sent once per map: scattered to

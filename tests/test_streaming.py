@@ -110,6 +110,32 @@ def test_laser_blocks_written_a_chunk_at_a_time_equal_the_stacked_blocks(tmp_pat
             assert got.shape == whole[block][0].shape and (got != whole[block][0]).nnz == 0
 
 
+def test_binarise_stage_writes_the_blocks_compute_blocks_stacks(tmp_path, monkeypatch):
+    # The stage (laser blocks streamed into the artifact) against the blocks made whole.
+    from click.testing import CliRunner
+
+    from bmmplace.cli import cli
+    from bmmplace.stages.extract import read_sequence
+
+    monkeypatch.setattr(binarise, "LOCAL_SCANS", 16)
+    args = ["-c", "configs/laser-log.yaml", "--set", f"dataset.path={need(INTEL)}", "--set", "dataset.max_views=150"]
+    for stage in ("extract", "binarise"):
+        res = CliRunner().invoke(cli, [stage, "-q", *args, "-o", str(tmp_path)])
+        assert res.exit_code == 0, res.output
+    cfg = config.load("configs/laser-log.yaml", [f"dataset.path={INTEL}", "dataset.max_views=150"])
+    with h5py.File(tmp_path / "features.h5") as f:
+        ref, work = read_sequence(f, "reference", ranges=False), read_sequence(f, "working", ranges=False)
+    want = binarise.compute_blocks(ref, work, cfg)
+    with h5py.File(tmp_path / "binary.h5") as h:
+        ref_ids, work_ids, got = binarise.read_blocks(h)
+    assert ref_ids == ref["ids"] and work_ids == work["ids"]
+    assert list(got) == list(want) and {"laser/d2", "laser/hu", "laser/lines"} <= set(want)
+    for name, (r, w, bits) in got.items():
+        assert bits == want[name]["bit_names"], name
+        for a, b in ((r, want[name]["reference"]), (w, want[name]["working"])):
+            assert a.shape == b.shape and (a != b).nnz == 0, name
+
+
 def _binary_h5(path, rng, with_working=True):
     """A binary.h5-like file: three blocks of random bits, one with constant columns."""
     blocks = {}
