@@ -82,7 +82,7 @@ def _laser_bits_task(job) -> dict:
 LOCAL_SCANS = 1024
 # Scans of a worker task at most, and tasks on the workers ahead of the one written: the parent
 # holds the inputs and results of a few tasks, whatever the log's length.
-WORKER_SCANS = 4096
+WORKER_SCANS = 2048
 TASKS_AHEAD_PER_WORKER = 2
 
 
