@@ -452,6 +452,13 @@ def _tangent_angles(px, py, gap: float) -> np.ndarray:
     return t
 
 
+def _pairs_of(m: int, cache: dict):
+    """``np.triu_indices(m, 1)`` — pdist's pair order — kept per ``m`` for a block of scans."""
+    if m not in cache:
+        cache[m] = np.triu_indices(m, 1)
+    return cache[m]
+
+
 def _soft_index(u: np.ndarray, bins: int):
     """Linear split of positions ``u`` (in bins, centre-relative) between two neighbouring bins.
 
@@ -488,6 +495,10 @@ def _d2_block(x, y, ret, r, cfg):
     width = top / bins
     out = np.zeros((S, bins))
     pairs = np.zeros((S, n_ang * bins))
+    # cos of the angle-bin edges 90°·k/n_ang, k = n_ang - 1 … 1, ascending: an angle of
+    # cosine c lies in bin n_ang - 1 - (the edges below c).
+    edges_cos = np.cos(np.pi / 2 * np.arange(n_ang - 1, 0, -1) / max(n_ang, 1))
+    triu: dict = {}
     for s in range(S):
         keep = np.flatnonzero(ret[s] & (r[s] < top))[::step]
         if len(keep) < 2:
@@ -503,20 +514,29 @@ def _d2_block(x, y, ret, r, cfg):
         if n_ang == 0:
             continue
         t = _tangent_angles(px, py, gap)
-        i, j = np.triu_indices(len(keep), 1)
-        line = np.arctan2(py[j] - py[i], px[j] - px[i]) % np.pi
-        hp = np.zeros(n_ang * (bins + 2))
-        ends = 0
-        for tangent in (t[i], t[j]):
-            beta = np.abs(line - tangent)
-            beta = np.minimum(beta, np.pi - beta)  # the angle between two undirected lines, 0-90°
-            known = np.isfinite(beta)
-            a = np.minimum((beta[known] * (2 * n_ang / np.pi)).astype(np.int64), n_ang - 1) * (bins + 2)
-            hp += np.bincount(a + lo[known], weights=w_lo[known], minlength=len(hp))
-            hp += np.bincount(a + hi[known], weights=w_hi[known], minlength=len(hp))
-            ends += int(known.sum())
+        i, j = _pairs_of(len(keep), triu)
+        dx, dy = px[j] - px[i], py[j] - py[i]
+        # |cos| of the angle between the pair's line and each end's tangent, binned by the
+        # cosines of the bin edges (no arctan per pair); an unknown tangent (NaN) or a
+        # repeated point (distance 0) goes to the extra bin n_ang, which is dropped.
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ct, st = np.cos(t), np.sin(t)
+            cos_i = np.abs(ct[i] * dx + st[i] * dy) / dist
+            cos_j = np.abs(ct[j] * dx + st[j] * dy) / dist
+        cells = []
+        for c in (cos_i, cos_j):
+            a = (n_ang - 1) - np.searchsorted(edges_cos, c, side="left")
+            a[~np.isfinite(c)] = n_ang
+            cells.append(a * (bins + 2))
+        a = np.concatenate(cells)
+        hp = np.bincount(
+            np.concatenate([a + np.tile(lo, 2), a + np.tile(hi, 2)]),
+            weights=np.concatenate([np.tile(w_lo, 2), np.tile(w_hi, 2)]),
+            minlength=(n_ang + 1) * (bins + 2),
+        )
+        ends = int(np.count_nonzero(a < n_ang * (bins + 2)))
         if ends:
-            pairs[s] = hp.reshape(n_ang, bins + 2)[:, 1 : bins + 1].ravel() / ends
+            pairs[s] = hp[: n_ang * (bins + 2)].reshape(n_ang, bins + 2)[:, 1 : bins + 1].ravel() / ends
     return out, pairs
 
 
