@@ -5,6 +5,8 @@ transposed straight from binary.h5, and sparse matrices appended a block of rows
 
 from __future__ import annotations
 
+import functools
+
 import h5py
 import numpy as np
 import pytest
@@ -137,7 +139,8 @@ def test_binarise_stage_writes_the_blocks_compute_blocks_stacks(tmp_path, monkey
 
 
 def _binary_h5(path, rng, with_working=True):
-    """A binary.h5-like file: three blocks of random bits, one with constant columns."""
+    """A binary.h5-like file: three blocks of random bits, one with constant columns, and a few
+    stored zeros (kept as stored ``False`` entries, as ``assemble`` keeps them)."""
     blocks = {}
     with h5py.File(path, "w") as h:
         names = ["camera1/sift", "laser/lines", "laser/ranges"]
@@ -147,18 +150,50 @@ def _binary_h5(path, rng, with_working=True):
             ref[:, 0] = True  # seen at every place: dropped
             ref[:, 1] = False  # seen at no place: dropped
             work = rng.random((17, n_bits)) < p
+            ref, work = sp.csr_matrix(ref), sp.csr_matrix(work)
+            for m in (ref, work):  # not in the constant columns
+                m.data[(rng.random(m.nnz) < 0.05) & (m.indices >= 2)] = False
             bg = h.create_group(f"blocks/{name}")
-            schema.write_csr(bg, "reference", sp.csr_matrix(ref))
+            schema.write_csr(bg, "reference", ref)
             if with_working:
-                schema.write_csr(bg, "working", sp.csr_matrix(work))
+                schema.write_csr(bg, "working", work)
             bits = [f"{name} bit {i}" for i in range(n_bits)]
             schema.write_strings(bg, "bit_names", bits)
-            w = sp.csr_matrix(work) if with_working else sp.csr_matrix((0, n_bits), dtype=bool)
-            blocks[name] = (sp.csr_matrix(ref), w, bits)
+            w = work if with_working else sp.csr_matrix((0, n_bits), dtype=bool)
+            blocks[name] = (ref, w, bits)
     return names, blocks
 
 
-def test_build_fim_row_groups_from_the_file_equal_assemble(tmp_path, monkeypatch):
+def _scratch_files(monkeypatch, write=None) -> list:
+    """The scratch files build-fim makes from now on (to see them used, and closed); their
+    ``write(buf)`` made ``write(their write, buf)``."""
+    made = []
+    make = build_fim.tempfile.TemporaryFile
+
+    def record(*args, **kwargs):
+        fh = make(*args, **kwargs)
+        if write is not None:
+            fh.write = functools.partial(write, fh.write)
+        made.append(fh)
+        return fh
+
+    monkeypatch.setattr(build_fim.tempfile, "TemporaryFile", record)
+    return made
+
+
+# (READ_ENTRIES, BUILD_ENTRIES): the stage's budgets (one row group a block, filled as the block
+# is read); many groups a block (through the scratch file) and many reads a group; every row
+# over the budget (a group a row).
+BUDGETS = {"default": (None, None), "tiny": (11, 23), "row-per-group": (5, 1)}
+
+
+@pytest.mark.parametrize("budget", list(BUDGETS))
+def test_build_fim_row_groups_from_the_file_equal_assemble(tmp_path, monkeypatch, budget):
+    read, build = BUDGETS[budget]
+    if read is not None:
+        monkeypatch.setattr(build_fim, "READ_ENTRIES", read)
+        monkeypatch.setattr(build_fim, "BUILD_ENTRIES", build)
+    scratch = _scratch_files(monkeypatch)
     rng = np.random.default_rng(3)
     for with_working in (True, False):  # a map's blocks have no working views
         path = tmp_path / f"b{with_working}.h5"
@@ -166,24 +201,96 @@ def test_build_fim_row_groups_from_the_file_equal_assemble(tmp_path, monkeypatch
         n_work = 17 if with_working else 0
         for drop in (True, False):
             fim, work, _s, _t, fname, bnames, columns = build_fim.assemble(blocks, names, drop, with_columns=True)
-            # Tiny budgets: many row groups per block and many reads per group.
-            monkeypatch.setattr(build_fim, "READ_ENTRIES", 11)
-            monkeypatch.setattr(build_fim, "BUILD_ENTRIES", 23)
             with h5py.File(path, "r") as h, h5py.File(tmp_path / "fim.h5", "w") as f:
                 plan = build_fim._plan(h, names, drop)
-                build_fim._write_transposed(f, "fim", h, plan, "reference", 30)
-                build_fim._write_transposed(f, "working", h, plan, "working", n_work)
+                build_fim._write_transposed(f, "fim", h, plan, "reference", 30, tmp_path / "fim.h5")
+                build_fim._write_transposed(f, "working", h, plan, "working", n_work, tmp_path / "fim.h5")
                 got_fim, got_work = schema.read_csr(f, "fim", bool), schema.read_csr(f, "working", bool)
                 assert f["fim/data"].dtype == np.uint8 and f["fim/indices"].dtype == np.int32
             np.testing.assert_array_equal(np.concatenate([p["keep"] for p in plan]), columns)
             assert [p["bits"][i] for p in plan for i in p["keep"]] == fname
             assert [p["name"] for p in plan for _ in p["keep"]] == bnames
             for got, want in ((got_fim, fim), (got_work, work)):
-                assert got.shape == want.shape
+                assert got.shape == want.shape and got.dtype == want.dtype
                 np.testing.assert_array_equal(got.indptr, want.indptr)
                 np.testing.assert_array_equal(got.indices, want.indices)
+                np.testing.assert_array_equal(got.data, want.data)
+            assert not fim.data.all()  # the stored zeros went through
             # The two constant columns of each block dropped (and any random column seen at no place).
             assert fim.shape[0] <= 74 - 6 if drop else fim.shape[0] == 74
+    # A block of one row group is filled as it is read; longer ones go through a scratch file,
+    # closed (and so gone: it has no name) once the block is written.
+    assert bool(scratch) == (budget != "default")
+    assert all(fh.closed for fh in scratch)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bFalse.h5", "bTrue.h5", "fim.h5"]
+
+
+def _binarised_run(tmp_path) -> tuple[list[str], object]:
+    """A laser-log run of 200 Intel scans through binarise; the build-fim arguments."""
+    from click.testing import CliRunner
+
+    from bmmplace.cli import cli
+
+    run = tmp_path / "run"
+    args = ["-c", "configs/laser-log.yaml", "--set", f"dataset.path={need(INTEL)}"]
+    args += ["--set", "dataset.max_views=200", "-o", str(run), "-q"]
+    for stage in ("extract", "binarise"):
+        res = CliRunner().invoke(cli, [stage, *args])
+        assert res.exit_code == 0, res.output
+    return ["build-fim", *args], run
+
+
+def test_build_fim_through_its_scratch_file_writes_the_same_artifact(tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    from bmmplace.cli import cli
+    from conftest import assert_same_h5
+
+    args, run = _binarised_run(tmp_path)
+    assert CliRunner().invoke(cli, args).exit_code == 0
+    whole = tmp_path / "fim-default.h5"
+    (run / "fim.h5").rename(whole)
+    monkeypatch.setattr(build_fim, "READ_ENTRIES", 1000)
+    monkeypatch.setattr(build_fim, "BUILD_ENTRIES", 3000)
+    # Writes of at most 7 bytes (as on a nearly full disk): each piece is written in parts.
+    scratch = _scratch_files(monkeypatch, write=lambda write, buf: write(buf[:7]))
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 0, res.output
+    assert len(scratch) > 1 and all(fh.closed for fh in scratch)  # the blocks went through scratch files
+    assert_same_h5(run / "fim.h5", whole)
+
+
+@pytest.mark.parametrize("fault", ["disk-full", "interrupt"])
+def test_a_scratch_file_that_cannot_be_written_is_one_error_line(tmp_path, monkeypatch, fault):
+    import errno
+
+    from click.testing import CliRunner
+
+    from bmmplace.cli import cli
+
+    args, run = _binarised_run(tmp_path)
+    before = sorted(p.name for p in run.iterdir())
+    monkeypatch.setattr(build_fim, "BUILD_ENTRIES", 3000)
+
+    def fail(_write, _buf):
+        if fault == "interrupt":
+            raise KeyboardInterrupt
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    scratch = _scratch_files(monkeypatch, write=fail)
+    res = CliRunner().invoke(cli, args)
+    if fault == "interrupt":
+        assert res.exit_code == 130
+        assert res.stderr.strip() == "Error: interrupted (finished artifacts are kept; rerun to resume)"
+    else:
+        assert res.exit_code == 1
+        assert res.stderr.strip() == (
+            f"Error: {run / 'fim.h5'}: cannot write build-fim's scratch file: No space left on device "
+            "(check free disk space and that the run directory is writable)"
+        )
+    assert len(scratch) == 1 and scratch[0].closed
+    # No artifact, no temporary file, nothing else left behind.
+    assert sorted(p.name for p in run.iterdir()) == before and "fim.h5" not in before
 
 
 def test_a_csr_written_from_its_row_blocks_equals_the_stacked_one(tmp_path, monkeypatch):

@@ -10,20 +10,26 @@ calibration of train-em decides true places by them.  Each row also records its 
 its block (``feature_column``), so the working views of a run against a map are stacked in the
 map's rows without recomputing the map's FIM (``map_working``).
 
-Memory on long logs: the FIM and the working matrix are transposed from binary.h5 a group of
-rows at a time (``_write_transposed``), each group appended to the artifact (compressed) as it
-is made, so the stage holds neither the blocks nor the whole matrices.
+Memory and time on long logs: the FIM and the working matrix are transposed from binary.h5 a
+group of rows at a time (``_write_transposed``), each group appended to the artifact
+(compressed) as it is made, so the stage holds neither the blocks nor the whole matrices.
+Each block is read once: a block of several groups has its entries sorted into the groups'
+regions of an unnamed scratch file in the run directory (``_Regions``) as it is read, and each
+group is filled from its region, so the stage's time is linear in the log's length.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 
 from bmmplace import schema
-from bmmplace.errors import ConfigError
+from bmmplace.errors import ConfigError, RunError
 from bmmplace.parallel import trim_heap
 from bmmplace.stages.extract import read_poses
 
@@ -114,8 +120,6 @@ def map_working(map_fim, work_blocks: dict) -> sp.csr_matrix:
 
 # Stored entries of binary.h5 read at a time, and entries of the FIM built at a time (its rows
 # are made a group of columns of a block at once): what build-fim holds besides its artifact.
-# Each group is one pass over its block's (compressed) entries: on 100,000 scans 4 Mi entries a
-# group took 5.9 s and 195 MiB, 2 Mi 7.6 s and 184 MiB.
 READ_ENTRIES = 1 << 18
 BUILD_ENTRIES = 1 << 22
 
@@ -143,8 +147,8 @@ def run(ctx, prov: schema.Provenance) -> None:
         def fill(f):
             # The FIM and the working matrix are written straight from binary.h5, a group of
             # rows at a time: neither the blocks nor the stacked matrices are ever held whole.
-            _write_transposed(f, "fim", h, plan, "reference", len(ref_ids))
-            _write_transposed(f, "working", h, plan, "working", len(work_ids))
+            _write_transposed(f, "fim", h, plan, "reference", len(ref_ids), ctx.path("build-fim"))
+            _write_transposed(f, "working", h, plan, "working", len(work_ids), ctx.path("build-fim"))
             labels = {"sensor": [], "feature_type": [], "feature_name": [], "feature_block": []}
             for p in plan:
                 s, t = (p["name"].split("/", 1) + [""])[:2]
@@ -212,49 +216,64 @@ def _plan(h, names: list[str], drop_constant: bool) -> list[dict]:
     return plan
 
 
-def _write_transposed(f, name: str, h, plan: list[dict], role: str, n_views: int) -> None:
+def _write_transposed(f, name: str, h, plan: list[dict], role: str, n_views: int, artifact) -> None:
     """``name`` in ``f``: the CSR (kept columns of every block, stacked) × views of ``role``.
 
     The same matrix as ``assemble``'s (the blocks' columns selected and stacked, transposed,
     as bool), built a group of its rows at a time: a group is consecutive kept columns of one
-    block with at most ``BUILD_ENTRIES`` entries, filled by one pass over the block's rows in
-    pieces, each entry placed after the entries of the earlier views in its column.
+    block with at most ``BUILD_ENTRIES`` entries.  Each block is read once, in view order and
+    in pieces (``_pieces``).  A block of one group is filled straight from the pieces; a longer
+    one's entries are first distributed to their groups' regions of a scratch file, then each
+    group is read back and filled: every entry is placed after the entries of the earlier
+    views in its row, so the pieces' view order is the rows' order.
     """
     counts = np.concatenate([p[role] for p in plan]) if plan else np.zeros(0, np.int64)
-    indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     # The row groups are made in row order: each is appended to the (compressed) datasets as
     # it is made, so the artifact's image holds the matrix compressed and no group twice.
     out = schema.CsrWriter(f, name, n_views)
     row0 = 0
     for p in plan:
         kept = len(p["keep"])
-        src = h["blocks"][p["name"]][role] if role in h["blocks"][p["name"]] else None
-        # Row of the FIM (within the block) of each column of the block; -1 for a dropped column.
-        row_of = np.full(p["n_cols"], -1, np.int64)
-        row_of[p["keep"]] = np.arange(kept)
-        a = 0
-        while a < kept:
-            # Consecutive rows whose entries fit the budget (at least one row).
-            start = indptr[row0 + a]
-            b = a + max(1, int(np.searchsorted(indptr[row0 + a + 1 : row0 + kept + 1] - start, BUILD_ENTRIES, "right")))
-            b = min(b, kept)
-            size = int(indptr[row0 + b] - start)
-            out_idx = np.empty(size, np.int32)
-            out_data = np.empty(size, np.uint8)
-            if size and src is not None:
-                cursor = indptr[row0 + a : row0 + b] - start  # next free slot of each row
-                _fill_rows(src, row_of, a, b, cursor, out_idx, out_data)
-            out.append_entries(out_idx, out_data, counts[row0 + a : row0 + b])
-            del out_idx, out_data
-            # The group's buffers, freed below the image's newer pieces, given back.
-            trim_heap()
-            a = b
+        lengths = counts[row0 : row0 + kept]
         row0 += kept
+        src = h["blocks"][p["name"]][role] if role in h["blocks"][p["name"]] else None
+        if src is None or not lengths.any():
+            out.append_entries(np.zeros(0, np.int32), np.zeros(0, np.uint8), lengths)
+            continue
+        bounds = _row_groups(lengths)
+        # Group of each column of the block, and its row within the group; -1 for a dropped column.
+        group_of = np.full(p["n_cols"], -1, np.int64)
+        row_in_group = np.full(p["n_cols"], -1, np.int64)
+        group_of[p["keep"]] = np.repeat(np.arange(len(bounds) - 1), np.diff(bounds))
+        row_in_group[p["keep"]] = np.arange(kept) - np.repeat(bounds[:-1], np.diff(bounds))
+        if len(bounds) == 2:
+            _append_group(out, lengths, _pieces(src, group_of, row_in_group))
+        else:
+            sizes = np.add.reduceat(lengths, bounds[:-1])
+            with _Regions(artifact, sizes) as regions:
+                for groups, rows, views, bits in _pieces(src, group_of, row_in_group):
+                    regions.append(groups, rows, views, bits)
+                for g, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
+                    _append_group(out, lengths[a:b], regions.read(g))
     out.close()
 
 
-def _fill_rows(src, row_of, a: int, b: int, cursor, out_idx, out_data) -> None:
-    """Entries of rows ``a:b`` (block-relative) from the block's CSR group ``src`` (views × columns)."""
+def _row_groups(lengths: np.ndarray) -> np.ndarray:
+    """Bounds of the row groups of one block: consecutive rows of at most ``BUILD_ENTRIES``
+    entries in all (at least one row each)."""
+    ends = np.cumsum(lengths)
+    bounds = [0]
+    while bounds[-1] < len(lengths):
+        a = bounds[-1]
+        start = ends[a - 1] if a else 0
+        b = a + max(1, int(np.searchsorted(ends[a:] - start, BUILD_ENTRIES, "right")))
+        bounds.append(min(b, len(lengths)))
+    return np.asarray(bounds, np.int64)
+
+
+def _pieces(src, group_of, row_in_group):
+    """The entries of the block's CSR group ``src`` (views × columns) that are FIM rows, read once
+    in view order, at most ``READ_ENTRIES`` at a time: (group, row within it, view, bit) arrays."""
     src_ptr = src["indptr"][()]
     n_views = len(src_ptr) - 1
     v0 = 0
@@ -265,21 +284,107 @@ def _fill_rows(src, row_of, a: int, b: int, cursor, out_idx, out_data) -> None:
         lo, hi = int(src_ptr[v0]), int(src_ptr[v1])
         if hi > lo:
             cols = src["indices"][lo:hi]
-            rows = row_of[cols]
-            sel = (rows >= a) & (rows < b)
+            sel = group_of[cols] >= 0
             if sel.any():
-                views = np.repeat(np.arange(v0, v1, dtype=np.int64), np.diff(src_ptr[v0 : v1 + 1]))[sel]
-                rows = rows[sel] - a
-                data = src["data"][lo:hi][sel]
-                # Stable by row: within a row, the views stay in increasing order.
-                order = np.argsort(rows, kind="stable")
-                rows, views, data = rows[order], views[order], data[order]
-                first = np.searchsorted(rows, rows, "left")  # index of the row's first entry here
-                slot = cursor[rows] + (np.arange(len(rows)) - first)
-                out_idx[slot] = views
-                out_data[slot] = data != 0
-                cursor += np.bincount(rows, minlength=len(cursor))
+                views = np.repeat(np.arange(v0, v1, dtype=np.int32), np.diff(src_ptr[v0 : v1 + 1]))[sel]
+                cols = cols[sel]
+                bits = src["data"][lo:hi][sel] != 0
+                yield group_of[cols], row_in_group[cols], views, bits
         v0 = v1
+
+
+def _append_group(out, lengths: np.ndarray, pieces) -> None:
+    """One row group (rows of ``lengths``) into ``out``, from its entries in view order."""
+    size = int(lengths.sum())
+    out_idx = np.empty(size, np.int32)
+    out_data = np.empty(size, np.uint8)
+    cursor = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)  # next free slot of each row
+    for _groups, rows, views, bits in pieces:
+        # Stable by row: within a row, the views stay in increasing order.
+        order = np.argsort(rows, kind="stable")
+        rows, views, bits = rows[order], views[order], bits[order]
+        first = np.searchsorted(rows, rows, "left")  # index of the row's first entry here
+        slot = cursor[rows] + (np.arange(len(rows)) - first)
+        out_idx[slot] = views
+        out_data[slot] = bits
+        cursor += np.bincount(rows, minlength=len(cursor))
+    out.append_entries(out_idx, out_data, lengths)
+    del out_idx, out_data
+    # The group's buffers, freed below the image's newer pieces, given back.
+    trim_heap()
+
+
+class _Regions:
+    """A scratch file of one block's entries, a region for each row group (sizes known ahead).
+
+    Each piece of the block is distributed to the groups' regions as it is read, and each group
+    is then read back alone: one pass over the block however many groups it has.  The file is
+    made in the folder of the artifact, not the system's temporary folder (often a small
+    tmpfs, i.e. memory), and has no name there (``tempfile.TemporaryFile``: ``O_TMPFILE`` or
+    unlinked at once), so no exit, not even a kill, leaves it behind.  A failure to write it
+    (a full disk) is one ``RunError`` naming the artifact.
+    """
+
+    RECORD = np.dtype([("row", "<i4"), ("view", "<i4"), ("bit", "u1")])
+
+    def __init__(self, artifact, sizes: np.ndarray):
+        self._artifact = Path(artifact)
+        self._sizes = np.asarray(sizes, np.int64)
+        self._start = np.concatenate([[0], np.cumsum(self._sizes)[:-1]]).astype(np.int64)
+        self._filled = np.zeros(len(self._sizes), np.int64)
+        try:
+            self._fh = tempfile.TemporaryFile(dir=self._artifact.parent, prefix=".build-fim-", buffering=0)
+        except OSError as err:
+            raise self._error("write", err) from err
+
+    def __enter__(self) -> _Regions:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._fh.close()
+
+    def append(self, groups, rows, views, bits) -> None:
+        """Entries (in view order) after the ones already in their groups' regions."""
+        order = np.argsort(groups, kind="stable")
+        rec = np.empty(len(order), self.RECORD)
+        rec["row"], rec["view"], rec["bit"] = rows[order], views[order], bits[order]
+        per_group = np.bincount(groups, minlength=len(self._sizes))
+        at = 0
+        for g in np.flatnonzero(per_group):
+            n = int(per_group[g])
+            self._io("write", rec[at : at + n], self._start[g] + self._filled[g])
+            self._filled[g] += n
+            at += n
+
+    def read(self, g: int):
+        """Group ``g``'s entries, in the order appended, ``READ_ENTRIES`` at a time (as ``_pieces``)."""
+        assert self._filled[g] == self._sizes[g], "a group's region read before it was filled"
+        for a in range(0, int(self._sizes[g]), READ_ENTRIES):
+            rec = np.empty(min(READ_ENTRIES, int(self._sizes[g]) - a), self.RECORD)
+            self._io("read", rec, self._start[g] + a)
+            yield None, rec["row"], rec["view"], rec["bit"]
+
+    def _io(self, what: str, rec: np.ndarray, entry: int) -> None:
+        # An unbuffered file's write and readinto may move fewer bytes than asked (a signal, a
+        # nearly full disk).
+        buf = memoryview(rec.view(np.uint8))
+        move = self._fh.write if what == "write" else self._fh.readinto
+        try:
+            self._fh.seek(int(entry) * self.RECORD.itemsize)
+            while len(buf):
+                n = move(buf)
+                if not n:
+                    raise OSError(errno.EIO, "scratch file ended early")
+                buf = buf[n:]
+        except OSError as err:
+            raise self._error(what, err) from err
+
+    def _error(self, what: str, err: OSError) -> RunError:
+        return RunError(
+            f"cannot {what} build-fim's scratch file: {err.strerror or err}",
+            path=self._artifact,
+            hint="check free disk space and that the run directory is writable",
+        )
 
 
 def _run_against_map(ctx, prov: schema.Provenance) -> None:
