@@ -222,10 +222,10 @@ def _write_transposed(f, name: str, h, plan: list[dict], role: str, n_views: int
     The same matrix as ``assemble``'s (the blocks' columns selected and stacked, transposed,
     as bool), built a group of its rows at a time: a group is consecutive kept columns of one
     block with at most ``BUILD_ENTRIES`` entries.  Each block is read once, in view order and
-    in pieces (``_pieces``).  A block of one group is filled straight from the pieces; a longer
-    one's entries are first distributed to their groups' regions of a scratch file, then each
-    group is read back and filled: every entry is placed after the entries of the earlier
-    views in its row, so the pieces' view order is the rows' order.
+    in pieces (``_placed``), each entry given its place in the block's rows (after the entries
+    of the earlier views in its row).  A block of one group is filled straight from the pieces;
+    a longer one's entries go to their groups' regions of a scratch file (``_Regions``) as they
+    are read, and each group is then filled from its region.
     """
     counts = np.concatenate([p[role] for p in plan]) if plan else np.zeros(0, np.int64)
     # The row groups are made in row order: each is appended to the (compressed) datasets as
@@ -241,20 +241,24 @@ def _write_transposed(f, name: str, h, plan: list[dict], role: str, n_views: int
             out.append_entries(np.zeros(0, np.int32), np.zeros(0, np.uint8), lengths)
             continue
         bounds = _row_groups(lengths)
-        # Group of each column of the block, and its row within the group; -1 for a dropped column.
-        group_of = np.full(p["n_cols"], -1, np.int64)
-        row_in_group = np.full(p["n_cols"], -1, np.int64)
-        group_of[p["keep"]] = np.repeat(np.arange(len(bounds) - 1), np.diff(bounds))
-        row_in_group[p["keep"]] = np.arange(kept) - np.repeat(bounds[:-1], np.diff(bounds))
+        # Row of the FIM (within the block) of each column of the block; -1 for a dropped column.
+        row_of = np.full(p["n_cols"], -1, np.int64)
+        row_of[p["keep"]] = np.arange(kept)
+        pieces = _placed(src, row_of, lengths)
         if len(bounds) == 2:
-            _append_group(out, lengths, _pieces(src, group_of, row_in_group))
-        else:
-            sizes = np.add.reduceat(lengths, bounds[:-1])
-            with _Regions(artifact, sizes) as regions:
-                for groups, rows, views, bits in _pieces(src, group_of, row_in_group):
-                    regions.append(groups, rows, views, bits)
-                for g, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
-                    _append_group(out, lengths[a:b], regions.read(g))
+            _append_group(out, lengths, pieces)
+            continue
+        # First entry (within the block) of each group, and the end.
+        firsts = np.concatenate([[0], np.cumsum(lengths)])[bounds]
+        with _Regions(artifact, np.diff(firsts)) as regions:
+            for at, views, bits in pieces:
+                # ``at`` increases: the piece's entries of each group are one run.
+                cut = np.searchsorted(at, firsts)
+                for g in np.flatnonzero(np.diff(cut)):
+                    a, b = cut[g], cut[g + 1]
+                    regions.append(g, at[a:b] - firsts[g], views[a:b], bits[a:b])
+            for g in range(len(bounds) - 1):
+                _append_group(out, lengths[bounds[g] : bounds[g + 1]], regions.read(g))
     out.close()
 
 
@@ -271,9 +275,17 @@ def _row_groups(lengths: np.ndarray) -> np.ndarray:
     return np.asarray(bounds, np.int64)
 
 
-def _pieces(src, group_of, row_in_group):
+def _placed(src, row_of, lengths):
     """The entries of the block's CSR group ``src`` (views × columns) that are FIM rows, read once
-    in view order, at most ``READ_ENTRIES`` at a time: (group, row within it, view, bit) arrays."""
+    in view order, at most ``READ_ENTRIES`` at a time: (place, view, bit) arrays, by place.
+
+    An entry's place is its index in the block's rows (of ``lengths`` entries) stacked: after
+    its row's entries of the earlier views, so the views increase along each row.
+    """
+    cursor = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)  # next free place of each row
+    # The rows as the smallest unsigned type: numpy's stable sort of keys of 16 bits or less (up
+    # to 65,536 rows a block) is a radix sort, linear, and this sort is the stage's inner loop.
+    key_type = np.min_scalar_type(max(len(lengths) - 1, 0))
     src_ptr = src["indptr"][()]
     n_views = len(src_ptr) - 1
     v0 = 0
@@ -283,31 +295,32 @@ def _pieces(src, group_of, row_in_group):
         v1 = min(n_views, max(v1, v0 + 1))
         lo, hi = int(src_ptr[v0]), int(src_ptr[v1])
         if hi > lo:
-            cols = src["indices"][lo:hi]
-            sel = group_of[cols] >= 0
+            rows = row_of[src["indices"][lo:hi]]
+            sel = rows >= 0
             if sel.any():
                 views = np.repeat(np.arange(v0, v1, dtype=np.int32), np.diff(src_ptr[v0 : v1 + 1]))[sel]
-                cols = cols[sel]
                 bits = src["data"][lo:hi][sel] != 0
-                yield group_of[cols], row_in_group[cols], views, bits
+                rows = rows[sel]
+                # Stable by row: within a row, the views stay in increasing order.
+                order = np.argsort(rows.astype(key_type), kind="stable")
+                rows, views, bits = rows[order], views[order], bits[order]
+                # Runs of one row: the k-th entry of a run goes k places after its row's cursor.
+                starts = np.flatnonzero(np.concatenate([[True], rows[1:] != rows[:-1]]))
+                runs = np.diff(np.append(starts, len(rows)))
+                at = np.arange(len(rows)) - np.repeat(starts - cursor[rows[starts]], runs)
+                cursor[rows[starts]] += runs
+                yield at, views, bits
         v0 = v1
 
 
 def _append_group(out, lengths: np.ndarray, pieces) -> None:
-    """One row group (rows of ``lengths``) into ``out``, from its entries in view order."""
+    """One row group (rows of ``lengths``) into ``out``, from its entries and their places in it."""
     size = int(lengths.sum())
     out_idx = np.empty(size, np.int32)
     out_data = np.empty(size, np.uint8)
-    cursor = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)  # next free slot of each row
-    for _groups, rows, views, bits in pieces:
-        # Stable by row: within a row, the views stay in increasing order.
-        order = np.argsort(rows, kind="stable")
-        rows, views, bits = rows[order], views[order], bits[order]
-        first = np.searchsorted(rows, rows, "left")  # index of the row's first entry here
-        slot = cursor[rows] + (np.arange(len(rows)) - first)
-        out_idx[slot] = views
-        out_data[slot] = bits
-        cursor += np.bincount(rows, minlength=len(cursor))
+    for at, views, bits in pieces:
+        out_idx[at] = views
+        out_data[at] = bits
     out.append_entries(out_idx, out_data, lengths)
     del out_idx, out_data
     # The group's buffers, freed below the image's newer pieces, given back.
@@ -325,7 +338,8 @@ class _Regions:
     (a full disk) is one ``RunError`` naming the artifact.
     """
 
-    RECORD = np.dtype([("row", "<i4"), ("view", "<i4"), ("bit", "u1")])
+    # An entry: its place in its group, its view, its bit.
+    RECORD = np.dtype([("at", "<i4"), ("view", "<i4"), ("bit", "u1")])
 
     def __init__(self, artifact, sizes: np.ndarray):
         self._artifact = Path(artifact)
@@ -343,26 +357,20 @@ class _Regions:
     def __exit__(self, *exc) -> None:
         self._fh.close()
 
-    def append(self, groups, rows, views, bits) -> None:
-        """Entries (in view order) after the ones already in their groups' regions."""
-        order = np.argsort(groups, kind="stable")
-        rec = np.empty(len(order), self.RECORD)
-        rec["row"], rec["view"], rec["bit"] = rows[order], views[order], bits[order]
-        per_group = np.bincount(groups, minlength=len(self._sizes))
-        at = 0
-        for g in np.flatnonzero(per_group):
-            n = int(per_group[g])
-            self._io("write", rec[at : at + n], self._start[g] + self._filled[g])
-            self._filled[g] += n
-            at += n
+    def append(self, g: int, at, views, bits) -> None:
+        """Entries of group ``g`` after the ones already in its region."""
+        rec = np.empty(len(at), self.RECORD)
+        rec["at"], rec["view"], rec["bit"] = at, views, bits
+        self._io("write", rec, self._start[g] + self._filled[g])
+        self._filled[g] += len(rec)
 
     def read(self, g: int):
-        """Group ``g``'s entries, in the order appended, ``READ_ENTRIES`` at a time (as ``_pieces``)."""
+        """Group ``g``'s entries, ``READ_ENTRIES`` at a time (as ``_placed``, places in the group)."""
         assert self._filled[g] == self._sizes[g], "a group's region read before it was filled"
         for a in range(0, int(self._sizes[g]), READ_ENTRIES):
             rec = np.empty(min(READ_ENTRIES, int(self._sizes[g]) - a), self.RECORD)
             self._io("read", rec, self._start[g] + a)
-            yield None, rec["row"], rec["view"], rec["bit"]
+            yield rec["at"], rec["view"], rec["bit"]
 
     def _io(self, what: str, rec: np.ndarray, entry: int) -> None:
         # An unbuffered file's write and readinto may move fewer bytes than asked (a signal, a
