@@ -177,16 +177,18 @@ def run(ctx, prov: schema.Provenance) -> None:
     )
 
 
-def _column_counts(g, n_cols: int, nonzero: bool = False) -> np.ndarray:
-    """Entries stored in each column of the CSR group ``g`` (``nonzero``: only true ones), read in pieces."""
+def _column_counts(g, n_cols: int, true_ones: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    """Entries stored in each column of the CSR group ``g``, read in pieces, and (``true_ones``,
+    from the same reads) the true ones among them."""
     counts = np.zeros(n_cols, np.int64)
+    ones = np.zeros(n_cols, np.int64) if true_ones else None
     n = int(g["indices"].shape[0])
     for a in range(0, n, READ_ENTRIES):
         idx = g["indices"][a : a + READ_ENTRIES]
-        if nonzero:
-            idx = idx[g["data"][a : a + READ_ENTRIES] != 0]
         counts += np.bincount(idx, minlength=n_cols)
-    return counts
+        if true_ones:
+            ones += np.bincount(idx[g["data"][a : a + READ_ENTRIES] != 0], minlength=n_cols)
+    return counts, ones
 
 
 def _plan(h, names: list[str], drop_constant: bool) -> list[dict]:
@@ -202,16 +204,18 @@ def _plan(h, names: list[str], drop_constant: bool) -> list[dict]:
         n_cols = len(bits)
         ref = bg["reference"]
         n_ref = int(ref["shape"][0])
+        drop = drop_constant and n_ref > 0
+        stored, seen = _column_counts(ref, n_cols, true_ones=drop)
         keep = np.arange(n_cols)
-        if drop_constant and n_ref > 0:
+        if drop:
             # A row seen at no place, or at every place, carries no information about which
             # place a view is (e.g. Table II row 6, MaxDim/MinDim >= 1, is always true).
-            seen = _column_counts(ref, n_cols, nonzero=True)
             keep = np.flatnonzero((seen > 0) & (seen < n_ref))
         entry = {"name": name, "bits": bits, "keep": keep, "n_cols": n_cols}
-        entry["reference"] = _column_counts(ref, n_cols)[keep]
+        entry["reference"] = stored[keep]
         # A map's blocks have no working views (schema).
-        entry["working"] = _column_counts(bg["working"], n_cols)[keep] if "working" in bg else np.zeros(len(keep), int)
+        work = _column_counts(bg["working"], n_cols)[0] if "working" in bg else np.zeros(n_cols, int)
+        entry["working"] = work[keep]
         plan.append(entry)
     return plan
 
