@@ -10,20 +10,26 @@ calibration of train-em decides true places by them.  Each row also records its 
 its block (``feature_column``), so the working views of a run against a map are stacked in the
 map's rows without recomputing the map's FIM (``map_working``).
 
-Memory on long logs: the FIM and the working matrix are transposed from binary.h5 a group of
-rows at a time (``_write_transposed``), each group appended to the artifact (compressed) as it
-is made, so the stage holds neither the blocks nor the whole matrices.
+Memory and time on long logs: the FIM and the working matrix are transposed from binary.h5 a
+group of rows at a time (``_write_transposed``), each group appended to the artifact
+(compressed) as it is made, so the stage holds neither the blocks nor the whole matrices.
+Each block is transposed in one pass: a block of several groups has its entries sent to the
+groups' regions of an unnamed scratch file in the run directory (``_Regions``) as it is read,
+and each group is filled from its region, so the stage's time is linear in the log's length.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 
 from bmmplace import schema
-from bmmplace.errors import ConfigError
+from bmmplace.errors import ConfigError, RunError
 from bmmplace.parallel import trim_heap
 from bmmplace.stages.extract import read_poses
 
@@ -114,8 +120,7 @@ def map_working(map_fim, work_blocks: dict) -> sp.csr_matrix:
 
 # Stored entries of binary.h5 read at a time, and entries of the FIM built at a time (its rows
 # are made a group of columns of a block at once): what build-fim holds besides its artifact.
-# Each group is one pass over its block's (compressed) entries: on 100,000 scans 4 Mi entries a
-# group took 5.9 s and 195 MiB, 2 Mi 7.6 s and 184 MiB.
+# On 100,000 scans (laser/pairs 67 M entries a sequence, 16 groups) the stage peaked at 255 MiB.
 READ_ENTRIES = 1 << 18
 BUILD_ENTRIES = 1 << 22
 
@@ -143,8 +148,8 @@ def run(ctx, prov: schema.Provenance) -> None:
         def fill(f):
             # The FIM and the working matrix are written straight from binary.h5, a group of
             # rows at a time: neither the blocks nor the stacked matrices are ever held whole.
-            _write_transposed(f, "fim", h, plan, "reference", len(ref_ids))
-            _write_transposed(f, "working", h, plan, "working", len(work_ids))
+            _write_transposed(f, "fim", h, plan, "reference", len(ref_ids), ctx.path("build-fim"))
+            _write_transposed(f, "working", h, plan, "working", len(work_ids), ctx.path("build-fim"))
             labels = {"sensor": [], "feature_type": [], "feature_name": [], "feature_block": []}
             for p in plan:
                 s, t = (p["name"].split("/", 1) + [""])[:2]
@@ -173,16 +178,18 @@ def run(ctx, prov: schema.Provenance) -> None:
     )
 
 
-def _column_counts(g, n_cols: int, nonzero: bool = False) -> np.ndarray:
-    """Entries stored in each column of the CSR group ``g`` (``nonzero``: only true ones), read in pieces."""
+def _column_counts(g, n_cols: int, true_ones: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    """Entries stored in each column of the CSR group ``g``, read in pieces, and (``true_ones``,
+    from the same reads) the true ones among them."""
     counts = np.zeros(n_cols, np.int64)
+    ones = np.zeros(n_cols, np.int64) if true_ones else None
     n = int(g["indices"].shape[0])
     for a in range(0, n, READ_ENTRIES):
         idx = g["indices"][a : a + READ_ENTRIES]
-        if nonzero:
-            idx = idx[g["data"][a : a + READ_ENTRIES] != 0]
         counts += np.bincount(idx, minlength=n_cols)
-    return counts
+        if true_ones:
+            ones += np.bincount(idx[g["data"][a : a + READ_ENTRIES] != 0], minlength=n_cols)
+    return counts, ones
 
 
 def _plan(h, names: list[str], drop_constant: bool) -> list[dict]:
@@ -198,63 +205,92 @@ def _plan(h, names: list[str], drop_constant: bool) -> list[dict]:
         n_cols = len(bits)
         ref = bg["reference"]
         n_ref = int(ref["shape"][0])
+        drop = drop_constant and n_ref > 0
+        stored, seen = _column_counts(ref, n_cols, true_ones=drop)
         keep = np.arange(n_cols)
-        if drop_constant and n_ref > 0:
+        if drop:
             # A row seen at no place, or at every place, carries no information about which
             # place a view is (e.g. Table II row 6, MaxDim/MinDim >= 1, is always true).
-            seen = _column_counts(ref, n_cols, nonzero=True)
             keep = np.flatnonzero((seen > 0) & (seen < n_ref))
         entry = {"name": name, "bits": bits, "keep": keep, "n_cols": n_cols}
-        entry["reference"] = _column_counts(ref, n_cols)[keep]
+        entry["reference"] = stored[keep]
         # A map's blocks have no working views (schema).
-        entry["working"] = _column_counts(bg["working"], n_cols)[keep] if "working" in bg else np.zeros(len(keep), int)
+        work = _column_counts(bg["working"], n_cols)[0] if "working" in bg else np.zeros(n_cols, int)
+        entry["working"] = work[keep]
         plan.append(entry)
     return plan
 
 
-def _write_transposed(f, name: str, h, plan: list[dict], role: str, n_views: int) -> None:
+def _write_transposed(f, name: str, h, plan: list[dict], role: str, n_views: int, artifact) -> None:
     """``name`` in ``f``: the CSR (kept columns of every block, stacked) × views of ``role``.
 
     The same matrix as ``assemble``'s (the blocks' columns selected and stacked, transposed,
     as bool), built a group of its rows at a time: a group is consecutive kept columns of one
-    block with at most ``BUILD_ENTRIES`` entries, filled by one pass over the block's rows in
-    pieces, each entry placed after the entries of the earlier views in its column.
+    block with at most ``BUILD_ENTRIES`` entries.  Each block is read once, in view order and
+    in pieces (``_placed``), each entry given its place in the block's rows (after the entries
+    of the earlier views in its row).  A block of one group is filled straight from the pieces;
+    a longer one's entries go to their groups' regions of a scratch file (``_Regions``) as they
+    are read, and each group is then filled from its region.
     """
     counts = np.concatenate([p[role] for p in plan]) if plan else np.zeros(0, np.int64)
-    indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     # The row groups are made in row order: each is appended to the (compressed) datasets as
     # it is made, so the artifact's image holds the matrix compressed and no group twice.
     out = schema.CsrWriter(f, name, n_views)
     row0 = 0
     for p in plan:
         kept = len(p["keep"])
+        lengths = counts[row0 : row0 + kept]
+        row0 += kept
         src = h["blocks"][p["name"]][role] if role in h["blocks"][p["name"]] else None
+        if src is None or not lengths.any():
+            out.append_entries(np.zeros(0, np.int32), np.zeros(0, np.uint8), lengths)
+            continue
+        bounds = _row_groups(lengths)
         # Row of the FIM (within the block) of each column of the block; -1 for a dropped column.
         row_of = np.full(p["n_cols"], -1, np.int64)
         row_of[p["keep"]] = np.arange(kept)
-        a = 0
-        while a < kept:
-            # Consecutive rows whose entries fit the budget (at least one row).
-            start = indptr[row0 + a]
-            b = a + max(1, int(np.searchsorted(indptr[row0 + a + 1 : row0 + kept + 1] - start, BUILD_ENTRIES, "right")))
-            b = min(b, kept)
-            size = int(indptr[row0 + b] - start)
-            out_idx = np.empty(size, np.int32)
-            out_data = np.empty(size, np.uint8)
-            if size and src is not None:
-                cursor = indptr[row0 + a : row0 + b] - start  # next free slot of each row
-                _fill_rows(src, row_of, a, b, cursor, out_idx, out_data)
-            out.append_entries(out_idx, out_data, counts[row0 + a : row0 + b])
-            del out_idx, out_data
-            # The group's buffers, freed below the image's newer pieces, given back.
-            trim_heap()
-            a = b
-        row0 += kept
+        pieces = _placed(src, row_of, lengths)
+        if len(bounds) == 2:
+            _append_group(out, lengths, pieces)
+            continue
+        # First entry (within the block) of each group, and the end.
+        firsts = np.concatenate([[0], np.cumsum(lengths)])[bounds]
+        with _Regions(artifact, np.diff(firsts)) as regions:
+            for at, views, bits in pieces:
+                # ``at`` increases: the piece's entries of each group are one run.
+                cut = np.searchsorted(at, firsts)
+                for g in np.flatnonzero(np.diff(cut)):
+                    a, b = cut[g], cut[g + 1]
+                    regions.append(g, at[a:b] - firsts[g], views[a:b], bits[a:b])
+            for g in range(len(bounds) - 1):
+                _append_group(out, lengths[bounds[g] : bounds[g + 1]], regions.read(g))
     out.close()
 
 
-def _fill_rows(src, row_of, a: int, b: int, cursor, out_idx, out_data) -> None:
-    """Entries of rows ``a:b`` (block-relative) from the block's CSR group ``src`` (views × columns)."""
+def _row_groups(lengths: np.ndarray) -> np.ndarray:
+    """Bounds of the row groups of one block: consecutive rows of at most ``BUILD_ENTRIES``
+    entries in all (at least one row each)."""
+    ends = np.cumsum(lengths)
+    bounds = [0]
+    while bounds[-1] < len(lengths):
+        a = bounds[-1]
+        start = ends[a - 1] if a else 0
+        b = a + max(1, int(np.searchsorted(ends[a:] - start, BUILD_ENTRIES, "right")))
+        bounds.append(min(b, len(lengths)))
+    return np.asarray(bounds, np.int64)
+
+
+def _placed(src, row_of, lengths):
+    """The entries of the block's CSR group ``src`` (views × columns) that are FIM rows, read once
+    in view order, at most ``READ_ENTRIES`` at a time: (place, view, bit) arrays, by place.
+
+    An entry's place is its index in the block's rows (of ``lengths`` entries) stacked: after
+    its row's entries of the earlier views, so the views increase along each row.
+    """
+    cursor = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)  # next free place of each row
+    # The rows as the smallest unsigned type: numpy's stable sort of keys of 16 bits or less (up
+    # to 65,536 rows a block) is a radix sort, linear, and this sort is the stage's inner loop.
+    key_type = np.min_scalar_type(max(len(lengths) - 1, 0))
     src_ptr = src["indptr"][()]
     n_views = len(src_ptr) - 1
     v0 = 0
@@ -264,22 +300,104 @@ def _fill_rows(src, row_of, a: int, b: int, cursor, out_idx, out_data) -> None:
         v1 = min(n_views, max(v1, v0 + 1))
         lo, hi = int(src_ptr[v0]), int(src_ptr[v1])
         if hi > lo:
-            cols = src["indices"][lo:hi]
-            rows = row_of[cols]
-            sel = (rows >= a) & (rows < b)
+            rows = row_of[src["indices"][lo:hi]]
+            sel = rows >= 0
             if sel.any():
-                views = np.repeat(np.arange(v0, v1, dtype=np.int64), np.diff(src_ptr[v0 : v1 + 1]))[sel]
-                rows = rows[sel] - a
-                data = src["data"][lo:hi][sel]
+                views = np.repeat(np.arange(v0, v1, dtype=np.int32), np.diff(src_ptr[v0 : v1 + 1]))[sel]
+                bits = src["data"][lo:hi][sel] != 0
+                rows = rows[sel]
                 # Stable by row: within a row, the views stay in increasing order.
-                order = np.argsort(rows, kind="stable")
-                rows, views, data = rows[order], views[order], data[order]
-                first = np.searchsorted(rows, rows, "left")  # index of the row's first entry here
-                slot = cursor[rows] + (np.arange(len(rows)) - first)
-                out_idx[slot] = views
-                out_data[slot] = data != 0
-                cursor += np.bincount(rows, minlength=len(cursor))
+                order = np.argsort(rows.astype(key_type), kind="stable")
+                rows, views, bits = rows[order], views[order], bits[order]
+                # Runs of one row: the k-th entry of a run goes k places after its row's cursor.
+                starts = np.flatnonzero(np.concatenate([[True], rows[1:] != rows[:-1]]))
+                runs = np.diff(np.append(starts, len(rows)))
+                at = np.arange(len(rows)) - np.repeat(starts - cursor[rows[starts]], runs)
+                cursor[rows[starts]] += runs
+                yield at, views, bits
         v0 = v1
+
+
+def _append_group(out, lengths: np.ndarray, pieces) -> None:
+    """One row group (rows of ``lengths``) into ``out``, from its entries and their places in it."""
+    size = int(lengths.sum())
+    out_idx = np.empty(size, np.int32)
+    out_data = np.empty(size, np.uint8)
+    for at, views, bits in pieces:
+        out_idx[at] = views
+        out_data[at] = bits
+    out.append_entries(out_idx, out_data, lengths)
+    del out_idx, out_data
+    # The group's buffers, freed below the image's newer pieces, given back.
+    trim_heap()
+
+
+class _Regions:
+    """A scratch file of one block's entries, a region for each row group (sizes known ahead).
+
+    Each piece of the block is distributed to the groups' regions as it is read, and each group
+    is then read back alone: one pass over the block however many groups it has.  The file is
+    made in the folder of the artifact, not the system's temporary folder (often a small
+    tmpfs, i.e. memory), and has no name there (``tempfile.TemporaryFile``: ``O_TMPFILE`` or
+    unlinked at once), so no exit, not even a kill, leaves it behind.  A failure to write it
+    (a full disk) is one ``RunError`` naming the artifact.
+    """
+
+    # An entry: its place in its group, its view, its bit.
+    RECORD = np.dtype([("at", "<i4"), ("view", "<i4"), ("bit", "u1")])
+
+    def __init__(self, artifact, sizes: np.ndarray):
+        self._artifact = Path(artifact)
+        self._sizes = np.asarray(sizes, np.int64)
+        self._start = np.concatenate([[0], np.cumsum(self._sizes)[:-1]]).astype(np.int64)
+        self._filled = np.zeros(len(self._sizes), np.int64)
+        try:
+            self._fh = tempfile.TemporaryFile(dir=self._artifact.parent, prefix=".build-fim-", buffering=0)
+        except OSError as err:
+            raise self._error("write", err) from err
+
+    def __enter__(self) -> _Regions:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._fh.close()
+
+    def append(self, g: int, at, views, bits) -> None:
+        """Entries of group ``g`` after the ones already in its region."""
+        rec = np.empty(len(at), self.RECORD)
+        rec["at"], rec["view"], rec["bit"] = at, views, bits
+        self._io("write", rec, self._start[g] + self._filled[g])
+        self._filled[g] += len(rec)
+
+    def read(self, g: int):
+        """Group ``g``'s entries, ``READ_ENTRIES`` at a time (as ``_placed``, places in the group)."""
+        assert self._filled[g] == self._sizes[g], "a group's region read before it was filled"
+        for a in range(0, int(self._sizes[g]), READ_ENTRIES):
+            rec = np.empty(min(READ_ENTRIES, int(self._sizes[g]) - a), self.RECORD)
+            self._io("read", rec, self._start[g] + a)
+            yield rec["at"], rec["view"], rec["bit"]
+
+    def _io(self, what: str, rec: np.ndarray, entry: int) -> None:
+        # An unbuffered file's write and readinto may move fewer bytes than asked (a signal, a
+        # nearly full disk).
+        buf = memoryview(rec.view(np.uint8))
+        move = self._fh.write if what == "write" else self._fh.readinto
+        try:
+            self._fh.seek(int(entry) * self.RECORD.itemsize)
+            while len(buf):
+                n = move(buf)
+                if not n:
+                    raise OSError(errno.EIO, "scratch file ended early")
+                buf = buf[n:]
+        except OSError as err:
+            raise self._error(what, err) from err
+
+    def _error(self, what: str, err: OSError) -> RunError:
+        return RunError(
+            f"cannot {what} build-fim's scratch file: {err.strerror or err}",
+            path=self._artifact,
+            hint="check free disk space and that the run directory is writable",
+        )
 
 
 def _run_against_map(ctx, prov: schema.Provenance) -> None:
