@@ -92,7 +92,7 @@ import datetime as _dt
 import io
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -524,27 +524,42 @@ def read_ragged(group: h5py.Group, name: str, *, lazy: bool = False) -> Ragged:
     return Ragged(g["data"] if lazy else g["data"][()], g["offsets"][()])
 
 
-def write_csr(group: h5py.Group, name: str, matrix, *, after_part=None) -> None:
+def write_csr(group: h5py.Group, name: str, matrix, *, after_part=None) -> tuple[int, int]:
     """A sparse matrix as ``name/{data,indices,indptr,shape}`` (CSR), written by ``CsrWriter``.
 
     ``matrix`` may also be a list of CSR row blocks, the matrix being their vertical stack: they
     are written one after the other into the same datasets and taken out of the list as they
-    go, so a long log's matrix is never held twice (stacked and in the file); ``after_part()``
-    is called once each is written and released (e.g. to give its memory back).
+    go, so a long log's matrix is never held twice (stacked and in the file); or an iterator of
+    such blocks (a generator making each as it is asked for), so the matrix is held only in the
+    file.  An empty list or iterator is a matrix of no rows and no columns.  ``after_part()``
+    is called once each block is written and released (e.g. to give its memory back).
+    Returns (rows, stored entries) of the matrix written.
     """
-    if not isinstance(matrix, list):
+    if not isinstance(matrix, (list, Iterator)):
         m = sp.csr_matrix(matrix)
         w = CsrWriter(group, name, m.shape[1], m.dtype)
         w.append(m)
         w.close()
-        return
-    parts = matrix
-    w = CsrWriter(group, name, parts[0].shape[1] if parts else 0, parts[0].dtype if parts else bool)
-    while parts:
-        w.append(parts.pop(0))
+        return m.shape[0], m.nnz
+    parts = _taken(matrix) if isinstance(matrix, list) else matrix
+    part = next(parts, None)
+    w = CsrWriter(group, name, part.shape[1] if part is not None else 0, part.dtype if part is not None else bool)
+    rows = nnz = 0
+    while part is not None:
+        w.append(part)
+        rows, nnz = rows + part.shape[0], nnz + part.nnz
+        part = None  # released before the next block is made
         if after_part is not None:
             after_part()
+        part = next(parts, None)
     w.close()
+    return rows, nnz
+
+
+def _taken(parts: list) -> Iterator:
+    """The items of ``parts``, each taken out of the list as it is handed over."""
+    while parts:
+        yield parts.pop(0)
 
 
 # Elements of one HDF5 chunk of a CSR matrix's ``data`` and ``indices``, and its gzip level.  A

@@ -194,15 +194,27 @@ def test_a_csr_written_from_its_row_blocks_equals_the_stacked_one(tmp_path, monk
     monkeypatch.setattr(schema, "CSR_CHUNK", 4)  # parts of 0 to 41 entries across chunks of 4
     with h5py.File(tmp_path / "c.h5", "w") as f:
         schema.write_csr(f, "stacked", whole)
-        schema.write_csr(f, "parts", rows)
+        assert schema.write_csr(f, "parts", rows) == (15, whole.nnz)
         assert rows == []  # taken out of the list as written
+        made = []
+
+        def blocks():  # each block made when the writer asks for it
+            for p in parts:
+                made.append(p.shape[0])
+                yield p
+
+        it = blocks()
+        assert schema.write_csr(f, "made", it) == (15, whole.nnz) and made == [5, 0, 9, 1]
+        assert next(it, None) is None
         w = schema.CsrWriter(f, "entries", 12)
         for p in parts:
             p = sp.csr_matrix(p)
             w.append_entries(p.indices, p.data.view(np.uint8), np.diff(p.indptr))
         w.close()
         schema.write_csr(f, "empty", sp.csr_matrix((0, 12), dtype=bool))
-        for name in ("parts", "entries"):
+        assert schema.write_csr(f, "none", iter([])) == (0, 0)
+        assert schema.read_csr(f, "none", bool).shape == (0, 0)
+        for name in ("parts", "made", "entries"):
             for key in ("data", "indices", "indptr", "shape"):
                 a, b = f["stacked"][key], f[name][key]
                 assert a.dtype == b.dtype and a.chunks == b.chunks, key
