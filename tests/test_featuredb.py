@@ -307,3 +307,52 @@ def test_ratio_distinct_lets_a_near_duplicate_entry_not_silence_a_working_match(
     assert ids[0] in (0, 1) and ids[1] == -1 and ids[2] == 0
     again = FeatureDatabase.from_arrays(distinct.to_arrays())
     np.testing.assert_array_equal(again.match(queries), ids)
+
+
+@pytest.mark.parametrize(
+    "dtype, kw",
+    [
+        (np.float32, {"index_buffer": 50, "block_size": 40}),  # 16-d: exact KD-tree levels
+        (np.float32, {"index": "flann", "index_buffer": 50, "block_size": 40}),
+        (np.float64, {"noise": 0.004, "block_size": 1}),
+    ],
+)
+def test_build_reads_rows_stored_in_the_file_a_block_at_a_time(tmp_path, dtype, kw):
+    # The descriptors as binarise hands them over (a Ragged over the open features.h5 dataset)
+    # give the database of the frames in memory, without being read into one array.
+    import h5py
+
+    from bmmplace import schema
+
+    frames = [f.astype(dtype) for f in clustered_frames(3, n_frames=40)]
+    frames[5] = frames[5][:0]  # a frame without descriptors
+    want = FeatureDatabase(1.5, 0.8, seed=3, **kw)
+    want_ids = want.build(frames)
+    with h5py.File(tmp_path / "f.h5", "w") as f:
+        schema.write_ragged(f, "descriptors", frames, 16, dtype)
+    with h5py.File(tmp_path / "f.h5", "r") as f:
+        stored = schema.read_ragged(f, "descriptors", lazy=True)
+        assert not isinstance(stored.data, np.ndarray)
+        got = FeatureDatabase(1.5, 0.8, seed=3, **kw)
+        got_ids = got.build(stored)
+    assert got.entries_.dtype == want.entries_.dtype == dtype and got.entries_.flags.owndata
+    np.testing.assert_array_equal(got.entries_, want.entries_)
+    np.testing.assert_array_equal(got.alias_counts_, want.alias_counts_)
+    np.testing.assert_array_equal(got.center_, want.center_)
+    assert len(got_ids) == len(want_ids) == 40
+    for a, b in zip(got_ids, want_ids):
+        np.testing.assert_array_equal(a, b)
+    assert 0 < len(want.entries_) < sum(len(f) for f in frames)  # some descriptors matched
+
+
+def test_stored_rows_with_nan_are_a_data_error(tmp_path):
+    import h5py
+
+    from bmmplace import schema
+
+    frames = clustered_frames(4, n_frames=5)
+    frames[3][2, 7] = np.nan
+    with h5py.File(tmp_path / "f.h5", "w") as f:
+        schema.write_ragged(f, "descriptors", frames, 16, np.float32)
+    with h5py.File(tmp_path / "f.h5", "r") as f, pytest.raises(DataError, match="NaN"):
+        FeatureDatabase(1.5, 0.8).build(schema.read_ragged(f, "descriptors", lazy=True))

@@ -54,7 +54,11 @@ descriptors.  How the entries before the block are searched is ``index``:
   exact.
 
 Memory: descriptors are kept once, in their own float dtype (float32 for SIFT, no float64
-copy); entries are written into a reserved store that grows with the entries.
+copy); entries are written into a reserved store that grows with the entries (each in its own
+dtype and as its centred float32 point).  Descriptors still in the file (an h5py dataset, as
+binarise passes them) are read whole once for their mean and then a block at a time, so the
+build holds its entries, not every descriptor; the working descriptors are read and matched a
+piece at a time (``MATCH_PIECE_ROWS``) beside the final entries and their centred copy.
 
 Binarisation (``binarise_descriptors``): a reference view's bit for an entry is 1 when one of
 its descriptors created or matched that entry during the build; a working view's bit is 1 when
@@ -75,6 +79,7 @@ from tqdm import tqdm
 
 from bmmplace.config import Config, choices
 from bmmplace.errors import ConfigError, DataError
+from bmmplace.parallel import trim_heap
 
 log = logging.getLogger(__name__)
 
@@ -295,15 +300,15 @@ class FeatureDatabase:
     def _stack(batches) -> tuple[np.ndarray, np.ndarray, np.dtype]:
         """All descriptors in one array of the batches' floating dtype (no float64 copy of SIFT).
 
-        Batches stored as one array (``schema.Ragged``: ``data`` and ``offsets``) are that array:
-        no stacked copy of a long sequence's descriptors.
+        Batches stored as one array (``schema.Ragged``: ``data`` and ``offsets``) are that array
+        (an h5py dataset when still in the file): no stacked copy of a long sequence's
+        descriptors.
         """
         stored = _stored_rows(batches)
         if stored is not None:
+            # Rows still in the file (an h5py dataset) stay there: the build reads them a block
+            # at a time (``build``).
             x, offsets = stored
-            x = np.asarray(x[()]) if not isinstance(x, np.ndarray) else x  # rows still in the file: read
-            if not np.all(np.isfinite(x)):
-                raise DataError("descriptors contain NaN or infinite values", hint="check the feature extraction")
             return x, offsets, x.dtype
         arrays = [np.asarray(b) for b in batches]
         dims = {a.shape[1] for a in arrays if a.ndim == 2 and a.shape[0] > 0}
@@ -326,9 +331,29 @@ class FeatureDatabase:
         sizes = np.array([a.shape[0] if a.size else 0 for a in arrays], np.int64)
         parts = [a.reshape(-1, d) for a in arrays if a.size]
         x = np.concatenate(parts).astype(dtype, copy=False) if parts else np.zeros((0, d), dtype)
+        return x, np.concatenate([[0], np.cumsum(sizes)]), dtype
+
+    def _center_and_scale(self, x) -> tuple[np.ndarray, float]:
+        """(mean descriptor in float64, the noise's standard deviation or 0) of all rows ``x``,
+        which must be finite.
+
+        Rows still in the file are read whole for this and let go: the build then reads them a
+        block at a time, so they are not held beside the growing entry store.
+        """
+        n, d = x.shape
+        if not isinstance(x, np.ndarray):
+            x = np.asarray(x[()])
         if not np.all(np.isfinite(x)):
             raise DataError("descriptors contain NaN or infinite values", hint="check the feature extraction")
-        return x, np.concatenate([[0], np.cumsum(sizes)]), dtype
+        center = x.mean(axis=0, dtype=np.float64) if n else np.zeros(d)
+        scale = 0.0
+        if self.noise > 0 and n:
+            sq = sum(
+                float(np.einsum("ij,ij->", x[i : i + 65536], x[i : i + 65536], dtype=np.float64))
+                for i in range(0, n, 65536)
+            )
+            scale = self.noise * float(np.sqrt(sq / n / max(d, 1)))
+        return center, scale
 
     # -- Algorithm 1 -----------------------------------------------------------------------
     def build(self, batches: list[np.ndarray], *, progress: bool = False) -> list[np.ndarray]:
@@ -339,44 +364,40 @@ class FeatureDatabase:
         """
         x, offsets, dtype = self._stack(batches)
         n, d = x.shape
+        center, scale = self._center_and_scale(x)
         index = self.resolve_index(n, d)
         kind = self._level_kind(index, d)
         self.index_used_ = index
-        center = x.mean(axis=0, dtype=np.float64) if n else np.zeros(d)
         self.center_ = center
         c32 = center.astype(np.float32)
         rng = np.random.default_rng(self.seed)
-        scale = 0.0
-        if self.noise > 0 and n:
-            sq = sum(
-                float(np.einsum("ij,ij->", x[i : i + 65536], x[i : i + 65536], dtype=np.float64))
-                for i in range(0, n, 65536)
-            )
-            scale = self.noise * float(np.sqrt(sq / n / max(d, 1)))
 
         # Entry store, in id order.  np.empty only reserves address space: pages are touched
-        # as entries are written, so memory grows with the entries, not with n.
+        # as entries are written, so memory grows with the entries, not with n.  The entries
+        # are kept in their own dtype (``ent_x``, what ``entries_`` becomes) besides their
+        # centred float32 points, so the descriptors themselves are needed only a block at a
+        # time: rows still in the file are read as their block comes.
+        ent_x = np.empty((n, d), dtype)  # the descriptor that created each entry
         ent32 = np.empty((n, d), np.float32)  # centred indexed point of each entry
         half = np.empty(n, np.float32)  # |p|^2 / 2 of each, for the score
-        ent_rows = np.empty(n, np.int64)  # descriptor index of the creator
         ent_noise = np.empty((n, d), np.float64) if scale > 0 else None
         levels: list[_Level] = []
 
-        def exact_sq(qrows: np.ndarray, cand: np.ndarray) -> np.ndarray:
-            """Float64 squared distance of descriptors ``qrows`` to entries ``cand`` (k, c)."""
+        def exact_sq(q: np.ndarray, cand: np.ndarray) -> np.ndarray:
+            """Float64 squared distance of descriptors ``q`` (k, d) to entries ``cand`` (k, c)."""
             out = np.full(cand.shape, np.inf)
             ok = cand >= 0
             if ok.any():
-                qq = np.broadcast_to(qrows[:, None], cand.shape)[ok]
+                qq = np.broadcast_to(np.arange(len(q))[:, None], cand.shape)[ok]
                 e = cand[ok]
-                diff = x[qq].astype(np.float64) - x[ent_rows[e]].astype(np.float64)
+                diff = q[qq].astype(np.float64) - ent_x[e].astype(np.float64)
                 if ent_noise is not None:
                     diff -= ent_noise[e]
                 out[ok] = np.einsum("ij,ij->i", diff, diff)
             return out
 
         def points64(lo: int, hi: int) -> np.ndarray:
-            p = x[ent_rows[lo:hi]].astype(np.float64) - center
+            p = ent_x[lo:hi].astype(np.float64) - center
             return p + ent_noise[lo:hi] if ent_noise is not None else p
 
         entry_of = np.full(n, -1, np.int64)
@@ -391,7 +412,8 @@ class FeatureDatabase:
                 f1 += 1
             r0, r1 = int(offsets[f0]), int(offsets[f1])
             frozen = n_ent
-            qb = x[r0:r1].astype(np.float32) - c32  # centring keeps float32 scores accurate
+            xb = np.asarray(x[r0:r1])  # the block's descriptors (read now when still in the file)
+            qb = xb.astype(np.float32) - c32  # centring keeps float32 scores accurate
             if scale > 0:
                 nb = rng.normal(0.0, scale, size=qb.shape)
                 pb = (qb + nb).astype(np.float32)
@@ -405,11 +427,11 @@ class FeatureDatabase:
                 i1, _, i2, _ = _top2(qb, ent32[buf_lo:frozen], half[buf_lo:frozen])
                 cand.append(np.stack([np.where(i1 >= 0, i1 + buf_lo, -1), np.where(i2 >= 0, i2 + buf_lo, -1)], axis=1))
             if levels:
-                q64 = x[r0:r1].astype(np.float64) - center if kind == "kdtree" else None
+                q64 = xb.astype(np.float64) - center if kind == "kdtree" else None
                 cand.extend(lv.query(qb, q64) for lv in levels)
             if cand:
                 fc = np.concatenate(cand, axis=1)
-                fd = exact_sq(np.arange(r0, r1), fc)
+                fd = exact_sq(xb, fc)
                 o = np.argsort(fd, axis=1, kind="stable")[:, :2]
                 rr = np.arange(r1 - r0)[:, None]
                 fc, fd = fc[rr, o], fd[rr, o]
@@ -432,7 +454,7 @@ class FeatureDatabase:
                     li1, li2 = _top2_dense(s)
                     l_c = np.stack([li1 + frozen, np.where(li2 >= 0, li2 + frozen, -1)], axis=1)
                     c_rows = np.concatenate([c_rows, l_c], axis=1)
-                    c_d = np.concatenate([c_d, exact_sq(qrows, l_c)], axis=1)
+                    c_d = np.concatenate([c_d, exact_sq(xb[a:b], l_c)], axis=1)
                 order = np.argsort(c_d, axis=1, kind="stable")[:, :2]
                 rr = np.arange(k)
                 d1, d2 = c_d[rr, order[:, 0]], c_d[rr, order[:, 1]]
@@ -445,7 +467,7 @@ class FeatureDatabase:
                 p = pb[fresh - r0]
                 ent32[n_ent : n_ent + nf] = p
                 half[n_ent : n_ent + nf] = 0.5 * np.einsum("ij,ij->i", p, p)
-                ent_rows[n_ent : n_ent + nf] = fresh
+                ent_x[n_ent : n_ent + nf] = xb[fresh - r0]
                 if ent_noise is not None:
                     ent_noise[n_ent : n_ent + nf] = nb[fresh - r0]
                 n_ent += nf
@@ -462,8 +484,11 @@ class FeatureDatabase:
                     levels.append(self._level(kind, low.lo, top.hi, ent32, points64))
             f0 = f1
         bar.close()
-        rows = ent_rows[:n_ent]
-        self.entries_ = x[rows].astype(dtype)
+        # The index and the centred points go before the entries are copied out of their
+        # store: at most two copies of the entries are held at once.
+        levels = ent32 = half = ent_noise = None
+        self.entries_ = ent_x[:n_ent].copy()
+        ent_x = None
         counts = np.bincount(entry_of, minlength=n_ent) if n else np.zeros(0, np.int64)
         self.alias_counts_ = (counts - 1).astype(np.int64)
         log.info("feature database (%s index): %d descriptors in %d frames -> %d entries", index, n, n_frames, n_ent)
@@ -510,7 +535,8 @@ class FeatureDatabase:
         if kind == "flann" and ne <= self.index_buffer:
             kind = None  # as in the build, a buffer this small is scanned exactly
         c32 = self.center_.astype(np.float32)
-        e32 = (self.entries_.astype(np.float32) - c32).astype(np.float32)
+        # One float32 copy of the entries, centred (float32 entries are not copied first).
+        e32 = self.entries_.astype(np.float32, copy=False) - c32
         e64 = None
         if kind is not None:
             e64 = self.entries_.astype(np.float64) - self.center_ if kind == "kdtree" else None
@@ -731,6 +757,9 @@ def binarise_descriptors(
         index_buffer=c["index_buffer"],
     )
     ref_ids = db.build(ref, progress=progress)
+    # The build's freed block buffers sit in the heap (glibc keeps up to twice its mmap
+    # threshold free at the top): given back, or the working views' match holds them too.
+    trim_heap()
     t_build = time.perf_counter() - t0
     n_entries = len(db.entries_)
     ref_bits = _bits(ref_ids, n_entries)
@@ -789,8 +818,8 @@ def binarise_descriptors(
 
 
 # Working descriptors matched at a time when they are stored as one array (a multiple of the
-# match's own blocks): 32 MiB of SIFT.
-MATCH_PIECE_ROWS = 1 << 16
+# match's own blocks): 8 MiB of SIFT, held beside the entries and their centred float32 copy.
+MATCH_PIECE_ROWS = 1 << 14
 
 
 def _stored_rows(batches):
@@ -845,7 +874,10 @@ def match_descriptors(
         flat, bounds = stored
         rows = db.match_rows_per_block()
         piece = rows * max(1, MATCH_PIECE_ROWS // rows)
-        ids = [db.match_parallel(np.asarray(flat[a : a + piece]), engine) for a in range(0, len(flat), piece)]
+        ids = []
+        for a in range(0, len(flat), piece):
+            ids.append(db.match_parallel(np.asarray(flat[a : a + piece]), engine))
+            trim_heap()  # the piece's score blocks, freed, given back before the next is read
         all_ids = np.concatenate(ids) if ids else np.zeros(0, np.int64)
         work = range(len(bounds) - 1)
     else:
