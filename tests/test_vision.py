@@ -186,3 +186,33 @@ def test_small_frames_are_doubled_for_sift_and_keypoints_stay_in_original_pixels
     # At or above the threshold the frame is taken as it is.
     same = extract_sift(paths, dict(CFG, upsample_below=96))
     np.testing.assert_array_equal(same.descriptors[0], plain.descriptors[0])
+
+
+@pytest.mark.parametrize("columns", [1, 2, 5, 128])  # 1: taken as 2; 5 of 11: a last one merged
+@pytest.mark.parametrize("width", [1, 11, 1260])
+def test_whole_image_scale_a_few_columns_at_a_time_equals_the_whole_reference(monkeypatch, tmp_path, columns, width):
+    # The scale made SCALE_COLUMNS HOG dimensions at a time (the reference read from the open
+    # features.h5) is the one of the whole float64 reference, to the last bit.
+    import h5py
+
+    from bmmplace.features import vision
+
+    rng = np.random.default_rng(width)
+    ref = (rng.gamma(2.0, size=(300, width)) * rng.random(width) * 1e3).astype(np.float32)
+    ok = rng.random(300) > 0.1
+    x = ref.astype(np.float64)[ok]
+    std = x.std(axis=0)
+    want = {"mean": x.mean(axis=0), "std": np.where(std > 1e-9, std, 1.0)}
+    monkeypatch.setattr(vision, "SCALE_COLUMNS", columns)
+    cfg = {"levels": 6, "z_max": 1.5}
+    with h5py.File(tmp_path / "f.h5", "w") as f:
+        f["whole"] = ref
+    with h5py.File(tmp_path / "f.h5", "r") as f:
+        for got, _names in (vision.whole_image_scale(ref, ok, cfg), vision.whole_image_scale(f["whole"], ok, cfg)):
+            for key in ("mean", "std"):
+                assert got[key].dtype == np.float64
+                np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+    all_ok, _ = vision.whole_image_scale(ref, np.ones(300, bool), cfg)
+    np.testing.assert_array_equal(all_ok["mean"], ref.astype(np.float64).mean(axis=0))
+    none_ok, _ = vision.whole_image_scale(ref, np.zeros(300, bool), cfg)
+    assert not none_ok["mean"].any() and (none_ok["std"] == 1).all()

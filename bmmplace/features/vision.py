@@ -392,14 +392,35 @@ def whole_image_bits(
     return whole_image_code(ref, ref_ok, db), whole_image_code(work, work_ok, db), names, db
 
 
-def whole_image_scale(ref: np.ndarray, ref_ok: np.ndarray, cfg: dict) -> tuple[dict, list[str]]:
+# HOG dimensions whose float64 mean and spread are taken at a time by ``whole_image_scale``.
+SCALE_COLUMNS = 128
+
+
+def whole_image_scale(ref, ref_ok: np.ndarray, cfg: dict) -> tuple[dict, list[str]]:
     """(the block's database: the reference's per-dimension mean and spread and the thresholds,
-    its bit names) of ``whole_image_bits``; ``whole_image_code`` then codes any frames on it."""
+    its bit names) of ``whole_image_bits``; ``whole_image_code`` then codes any frames on it.
+
+    ``ref``: an array, or a dataset of an open file (read here).  The float64 values are made
+    ``SCALE_COLUMNS`` dimensions at a time, not for the whole reference at once: each
+    dimension's mean and spread are its own column's reduction, the same numbers either way.
+    """
     levels, z_max = cfg["levels"], cfg["z_max"]
-    ref = np.asarray(ref, np.float64)
-    good = ref[np.asarray(ref_ok, bool)]
-    mean = good.mean(axis=0) if len(good) else np.zeros(ref.shape[1])
-    std = good.std(axis=0) if len(good) else np.ones(ref.shape[1])
+    ref = np.asarray(ref)
+    ok = np.asarray(ref_ok, bool)
+    good = ref if ok.all() else ref[ok]
+    n, d = len(good), ref.shape[1]
+    mean, std = np.zeros(d), np.ones(d)
+    if n:
+        # No slice of a single column: numpy reduces an (n, 1) array along its rows pairwise,
+        # but a column of a wider array in row order, which can differ in the last bit.
+        step = max(2, SCALE_COLUMNS)
+        bounds = [(a, min(d, a + step)) for a in range(0, d, step)]
+        if len(bounds) > 1 and bounds[-1][1] - bounds[-1][0] == 1:
+            bounds[-2:] = [(bounds[-2][0], d)]
+        for a, b in bounds:
+            cols = good[:, a:b].astype(np.float64)
+            mean[a:b] = cols.mean(axis=0)
+            std[a:b] = cols.std(axis=0)
     std = np.where(std > 1e-9, std, 1.0)
     thr = np.linspace(-z_max, z_max, levels) if levels > 1 else np.zeros(1)
     db = {"mean": mean, "std": std, "thresholds": thr}
