@@ -13,7 +13,7 @@ import scipy.sparse as sp
 from bmmplace import config, schema
 from bmmplace.io import laserlog
 from bmmplace.stages import binarise, build_fim
-from conftest import INTEL, need
+from conftest import INTEL, SAMPLE, need
 
 
 def test_laser_log_read_in_small_staging_blocks_equals_one_block(monkeypatch):
@@ -134,6 +134,44 @@ def test_binarise_stage_writes_the_blocks_compute_blocks_stacks(tmp_path, monkey
         assert bits == want[name]["bit_names"], name
         for a, b in ((r, want[name]["reference"]), (w, want[name]["working"])):
             assert a.shape == b.shape and (a != b).nnz == 0, name
+
+
+def test_binarise_stage_streams_the_camera_blocks_compute_blocks_stacks(tmp_path, monkeypatch):
+    # Two cameras and a laser: the SIFT databases built from descriptors read a block at a time
+    # from features.h5, the whole-image blocks coded a few frames at a time as they are written.
+    from click.testing import CliRunner
+
+    from bmmplace.cli import cli
+    from bmmplace.features import vision
+    from bmmplace.stages.extract import read_sequence
+
+    need(SAMPLE)
+    monkeypatch.setattr(binarise, "WHOLE_FRAMES", 7)
+    monkeypatch.setattr(vision, "SCALE_COLUMNS", 100)
+    monkeypatch.setattr(schema, "CSR_CHUNK", 1000)
+    args = ["-c", "configs/sample.yaml", "--set", "dataset.max_views=40", "--set", "binarise.vision.block_size=300"]
+    for stage in ("extract", "binarise"):
+        res = CliRunner().invoke(cli, [stage, "-q", *args, "-o", str(tmp_path)])
+        assert res.exit_code == 0, res.output
+    cfg = config.load("configs/sample.yaml", ["dataset.max_views=40", "binarise.vision.block_size=300"])
+    with h5py.File(tmp_path / "features.h5") as f:
+        ref, work = read_sequence(f, "reference", ranges=False), read_sequence(f, "working", ranges=False)
+        assert isinstance(read_sequence(f, "reference", lazy=True)["cameras"]["camera1"]["whole"], h5py.Dataset)
+    want = binarise.compute_blocks(ref, work, cfg)
+    assert {"camera1/sift", "camera1/whole", "camera2/sift", "camera2/whole", "laser/hu"} <= set(want)
+    with h5py.File(tmp_path / "binary.h5") as h:
+        ref_ids, work_ids, got = binarise.read_blocks(h)
+        for name in want:
+            for key, arr in want[name].get("database", {}).items():
+                if not key.startswith("reference_"):
+                    np.testing.assert_array_equal(h[f"databases/{name}/{key}"][()], arr, err_msg=f"{name} {key}")
+    assert ref_ids == ref["ids"] and work_ids == work["ids"] and len(ref_ids) == 40
+    assert list(got) == list(want)
+    for name, (r, w, bits) in got.items():
+        assert bits == want[name]["bit_names"], name
+        for a, b in ((r, want[name]["reference"]), (w, want[name]["working"])):
+            assert a.shape == b.shape and (a != b).nnz == 0, name
+    assert got["camera1/whole"][0].nnz > 0 and got["camera1/sift"][1].nnz > 0
 
 
 def _binary_h5(path, rng, with_working=True):

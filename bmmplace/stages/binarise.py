@@ -23,6 +23,10 @@ Memory on long logs: the ``laser_bits`` blocks (laser/d2 alone is most of a lase
 binary.h5) are made while the artifact is written, each chunk of scans appended to the file
 as it is made (``write_laser_blocks``), after the other blocks have gone into it; so the
 stage holds its artifact (compressed) and a few chunks, not the blocks and the artifact.
+On long image folders the camera blocks follow the same rule: the SIFT databases read the
+descriptors from features.h5 a block of frames at a time (``featuredb``), and the
+``<camera>/whole`` bits (most of an image folder's binary.h5) are coded from the HOG
+descriptors in the file a few frames at a time as the artifact is written (``_whole_chunks``).
 """
 
 from __future__ import annotations
@@ -172,17 +176,25 @@ def write_laser_blocks(blocks_group, role: str, features, lcfg: dict, engine=Non
 WHOLE_FRAMES = 128
 
 
-def _whole_rows(x, ok, db: dict, stacked: bool):
-    """``whole_image_code`` bits of frames ``x`` as CSR, made ``WHOLE_FRAMES`` frames at a time
-    (every frame's bits depend on that frame alone); ``stacked=False``: the list of row blocks."""
+def _whole_chunks(x, ok, db: dict) -> Iterator[sp.csr_matrix]:
+    """``whole_image_code`` bits of frames ``x`` as CSR row blocks of ``WHOLE_FRAMES`` frames,
+    each made when it is asked for (every frame's bits depend on that frame alone).
+
+    ``x``: an array, or the dataset of the open features.h5, read a block of frames at a time.
+    """
     from bmmplace.features.vision import whole_image_code
     from bmmplace.parallel import chunk_bounds
 
     ok = np.asarray(ok, bool)
-    parts = [
-        sp.csr_matrix(whole_image_code(x[a:b], ok[a:b], db)) for a, b in chunk_bounds(len(x), WHOLE_FRAMES) or [(0, 0)]
-    ]
-    return sp.vstack(parts, format="csr") if stacked else parts
+    for a, b in chunk_bounds(len(x), WHOLE_FRAMES) or [(0, 0)]:
+        yield sp.csr_matrix(whole_image_code(np.asarray(x[a:b]), ok[a:b], db))
+
+
+def _whole_rows(x, ok, db: dict, stacked: bool):
+    """``whole_image_code`` bits of frames ``x`` as CSR (``_whole_chunks`` stacked);
+    ``stacked=False``: the iterator of row blocks, made as they are written."""
+    parts = _whole_chunks(x, ok, db)
+    return sp.vstack(list(parts), format="csr") if stacked else parts
 
 
 def _hu_rows(features, k: int) -> schema.Ragged:
@@ -206,8 +218,11 @@ def compute_blocks(
 
     ``work`` None: the reference alone (a map); its ``working`` matrices have no rows.
     ``engine`` (``bmmplace.parallel.Engine``, None = this process) runs the per-view parts.
-    ``stacked=False``: the laser and whole-image blocks' matrices as lists of CSR row blocks
-    (see ``_laser_blocks``).  ``laser_tables=False``: the ``laser_bits`` blocks (Tables I and II,
+    ``stacked=False``: the laser blocks' matrices as lists of CSR row blocks (see
+    ``_laser_blocks``), the whole-image blocks' as iterators of them, each block of frames
+    read and coded when the iterator is asked for it (``_whole_chunks``; the frames' features
+    must still be readable then), so ``schema.write_csr`` writes them as they are made.
+    ``laser_tables=False``: the ``laser_bits`` blocks (Tables I and II,
     ranges, d2, polar) left out, for a caller that writes them a chunk at a time
     (``write_laser_blocks``); ``laser/hu`` is made either way.
     """
@@ -235,6 +250,7 @@ def compute_blocks(
             from bmmplace.features.vision import whole_image_scale
 
             db, names = whole_image_scale(rw, ref["cameras"][name]["ok"], bcfg["vision"]["whole_image"])
+            trim_heap()  # the reference's HOG values read for the scale, freed, given back
             rb = _whole_rows(rw, ref["cameras"][name]["ok"], db, stacked)
             wb = _whole_rows(ww, wcam["ok"], db, stacked)
             blocks[f"{name}/whole"] = {"reference": rb, "working": wb, "bit_names": names, "database": db}
@@ -278,13 +294,12 @@ def map_blocks(h, work: dict, cfg: dict) -> dict:
     """Working bits of every block of a map's open binary.h5 ``h``, by the map's databases.
 
     The same functions give a combined run its working bits (``featuredb.match_descriptors``,
-    ``vision.whole_image_code``, ``laser.laser_bits`` by ``laser_chunks``), so the two agree bit
-    for bit.
+    ``vision.whole_image_code`` by ``_whole_chunks``, ``laser.laser_bits`` by ``laser_chunks``),
+    so the two agree bit for bit.
     """
     from bmmplace.errors import DataError
     from bmmplace.features.featuredb import match_descriptors
     from bmmplace.features.laser import hu_vectors
-    from bmmplace.features.vision import whole_image_code
 
     blocks, laser = {}, None
     for name in schema.read_strings(h, "block_names"):
@@ -309,7 +324,7 @@ def map_blocks(h, work: dict, cfg: dict) -> dict:
             bits = laser[name][0]
         elif kind == "whole":
             cam = work["cameras"][sensor]
-            bits = whole_image_code(cam["whole"], cam["ok"], db)
+            bits = _whole_rows(cam["whole"], cam["ok"], db, stacked=True)  # a few frames' dense bits at a time
         else:
             bits = match_descriptors(db, work["cameras"][sensor]["descriptors"])
         blocks[name] = {
@@ -354,8 +369,7 @@ def run(ctx, prov: schema.Provenance) -> None:
 def _write(ctx, prov, blocks: dict, ref_ids, work_ids, map_build: bool, streamed=None, engine=None) -> None:
     """binary.h5 of ``blocks`` (``compute_blocks`` / ``map_blocks``), and the ``laser_bits``
     blocks of the sequences' laser features ``streamed`` (``{role: features}``) as they are made."""
-    summary = [(name, b["reference"] if b["reference"] is not None else b["working"]) for name, b in blocks.items()]
-    summary = {name: _bits_per_view(m) for name, m in summary}
+    summary = {}  # block: (bits, mean set bits per view) of its reference side, else its working
     lcfg = ctx.cfg["binarise"]["laser"]
 
     def fill(h):
@@ -368,12 +382,16 @@ def _write(ctx, prov, blocks: dict, ref_ids, work_ids, map_build: bool, streamed
             # yet written are held, never both in full.
             b = blocks.pop(name)
             bg = g.create_group(name)
+            counted = None  # (views, set bits) of the side the summary gives
             if b["reference"] is None:  # a run against a map: the map's (schema)
                 bg["reference"] = schema.map_link(ctx.map_path("binarise"), f"blocks/{name}/reference")
             else:
-                schema.write_csr(bg, "reference", b["reference"], after_part=trim_heap)
+                counted = schema.write_csr(bg, "reference", b["reference"], after_part=trim_heap)
             if not map_build:
-                schema.write_csr(bg, "working", b["working"], after_part=trim_heap)
+                work_counts = schema.write_csr(bg, "working", b["working"], after_part=trim_heap)
+                counted = work_counts if counted is None else counted
+            views, nnz = counted
+            summary[name] = (len(b["bit_names"]), nnz / max(1, views))
             schema.write_strings(bg, "bit_names", b["bit_names"])
             if b.get("database"):
                 dg = h.create_group(f"databases/{name}")
@@ -395,13 +413,6 @@ def _write(ctx, prov, blocks: dict, ref_ids, work_ids, map_build: bool, streamed
     schema.write_artifact(ctx.path("binarise"), "binary", prov, fill)
     for name, (n_bits, per_view) in sorted(summary.items()):
         log.info("binarise: %-16s %5d bits, %.1f set per view", name, n_bits, per_view)
-
-
-def _bits_per_view(m) -> tuple[int, float]:
-    """(bits, mean set bits per view) of a CSR matrix or a list of its row blocks."""
-    parts = m if isinstance(m, list) else [m]
-    rows = sum(p.shape[0] for p in parts)
-    return parts[0].shape[1], sum(p.nnz for p in parts) / max(1, rows)
 
 
 def read_blocks(h) -> tuple[list[str], list[str], dict]:

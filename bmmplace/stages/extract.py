@@ -263,8 +263,9 @@ def read_sequence(f, role: str, *, ranges: bool = True, lazy: bool = False) -> d
 
     ``ranges=False`` leaves out the raw laser ranges (``None``), the largest array of a long log,
     for a stage that needs only the features.  ``lazy=True`` leaves the laser features (the open
-    HDF5 group) and the camera descriptors (a ``schema.Ragged`` over the open dataset) in the
-    file (``f`` must stay open while they are used), for a stage that reads them in pieces.
+    HDF5 group), the camera descriptors (a ``schema.Ragged`` over the open dataset) and the
+    whole-image descriptors (the open dataset) in the file (``f`` must stay open while they are
+    used), for a stage that reads them in pieces.
     """
     g = f[role]
     out = {
@@ -280,7 +281,7 @@ def read_sequence(f, role: str, *, ranges: bool = True, lazy: bool = False) -> d
             out["cameras"][name] = {
                 "descriptors": schema.read_ragged(c, "descriptors", lazy=lazy),
                 "ok": c["ok"][()],
-                "whole": c["whole"][()] if "whole" in c else None,
+                "whole": (c["whole"] if lazy else c["whole"][()]) if "whole" in c else None,
             }
     if "laser" in g:
         lg = g["laser"]
