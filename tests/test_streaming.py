@@ -165,6 +165,9 @@ def test_binarise_stage_streams_the_camera_blocks_compute_blocks_stacks(tmp_path
             for key, arr in want[name].get("database", {}).items():
                 if not key.startswith("reference_"):
                     np.testing.assert_array_equal(h[f"databases/{name}/{key}"][()], arr, err_msg=f"{name} {key}")
+        # A SIFT database's entries compressed in the artifact, its parameters stored plain.
+        assert h["databases/camera1/sift/entries"].compression == "gzip"
+        assert h["databases/camera1/sift/match_distance"].compression is None
     assert ref_ids == ref["ids"] and work_ids == work["ids"] and len(ref_ids) == 40
     assert list(got) == list(want)
     for name, (r, w, bits) in got.items():

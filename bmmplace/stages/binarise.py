@@ -222,9 +222,9 @@ def compute_blocks(
     ``_laser_blocks``), the whole-image blocks' as iterators of them, each block of frames
     read and coded when the iterator is asked for it (``_whole_chunks``; the frames' features
     must still be readable then), so ``schema.write_csr`` writes them as they are made.
-    ``laser_tables=False``: the ``laser_bits`` blocks (Tables I and II,
-    ranges, d2, polar) left out, for a caller that writes them a chunk at a time
-    (``write_laser_blocks``); ``laser/hu`` is made either way.
+    ``laser_tables=False``: the ``laser_bits`` blocks (Tables I and II, ranges, d2, polar) left
+    out, for a caller that writes them a chunk at a time (``write_laser_blocks``); ``laser/hu``
+    is made either way.
     """
 
     seed = cfg["seed"]
@@ -366,6 +366,10 @@ def run(ctx, prov: schema.Provenance) -> None:
             _write(ctx, prov, blocks, ref_ids, work_ids, map_build, streamed, engine)
 
 
+# Elements up to which a database array is stored as it is (scalars, a block's few scales).
+DATABASE_PLAIN_ELEMENTS = 4096
+
+
 def _write(ctx, prov, blocks: dict, ref_ids, work_ids, map_build: bool, streamed=None, engine=None) -> None:
     """binary.h5 of ``blocks`` (``compute_blocks`` / ``map_blocks``), and the ``laser_bits``
     blocks of the sequences' laser features ``streamed`` (``{role: features}``) as they are made."""
@@ -393,12 +397,24 @@ def _write(ctx, prov, blocks: dict, ref_ids, work_ids, map_build: bool, streamed
             views, nnz = counted
             summary[name] = (len(b["bit_names"]), nnz / max(1, views))
             schema.write_strings(bg, "bit_names", b["bit_names"])
-            if b.get("database"):
-                dg = h.create_group(f"databases/{name}")
-                for key, arr in b["database"].items():
-                    if map_build or not key.startswith("reference_"):  # unpruned bits: maps only
-                        dg.create_dataset(key, data=np.asarray(arr))
-            del b
+            database = b.get("database") or {}
+            dg = h.create_group(f"databases/{name}") if database else None
+            for key in list(database):
+                # Each array leaves the block once it is in the file; the larger ones (a SIFT
+                # database's entries: whole numbers in float32) compressed, so the file's
+                # in-memory image does not hold a second full copy of them.
+                arr = np.asarray(database.pop(key))
+                if map_build or not key.startswith("reference_"):  # unpruned bits: maps only
+                    big = arr.size > DATABASE_PLAIN_ELEMENTS
+                    dg.create_dataset(
+                        key,
+                        data=arr,
+                        compression="gzip" if big else None,
+                        compression_opts=schema.CSR_GZIP if big else None,
+                        shuffle=big and arr.dtype.itemsize > 1,
+                    )
+                del arr
+            del b, database
             trim_heap()
         for role, features in (streamed or {}).items():
             written = write_laser_blocks(g, role, features, lcfg, engine)
