@@ -15,7 +15,7 @@ import scipy.sparse as sp
 from bmmplace import config, schema
 from bmmplace.io import laserlog
 from bmmplace.stages import binarise, build_fim
-from conftest import INTEL, need
+from conftest import INTEL, SAMPLE, need
 
 
 def test_laser_log_read_in_small_staging_blocks_equals_one_block(monkeypatch):
@@ -136,6 +136,47 @@ def test_binarise_stage_writes_the_blocks_compute_blocks_stacks(tmp_path, monkey
         assert bits == want[name]["bit_names"], name
         for a, b in ((r, want[name]["reference"]), (w, want[name]["working"])):
             assert a.shape == b.shape and (a != b).nnz == 0, name
+
+
+def test_binarise_stage_streams_the_camera_blocks_compute_blocks_stacks(tmp_path, monkeypatch):
+    # Two cameras and a laser: the SIFT databases built from descriptors read a block at a time
+    # from features.h5, the whole-image blocks coded a few frames at a time as they are written.
+    from click.testing import CliRunner
+
+    from bmmplace.cli import cli
+    from bmmplace.features import vision
+    from bmmplace.stages.extract import read_sequence
+
+    need(SAMPLE)
+    monkeypatch.setattr(binarise, "WHOLE_FRAMES", 7)
+    monkeypatch.setattr(vision, "SCALE_COLUMNS", 100)
+    monkeypatch.setattr(schema, "CSR_CHUNK", 1000)
+    args = ["-c", "configs/sample.yaml", "--set", "dataset.max_views=40", "--set", "binarise.vision.block_size=300"]
+    for stage in ("extract", "binarise"):
+        res = CliRunner().invoke(cli, [stage, "-q", *args, "-o", str(tmp_path)])
+        assert res.exit_code == 0, res.output
+    cfg = config.load("configs/sample.yaml", ["dataset.max_views=40", "binarise.vision.block_size=300"])
+    with h5py.File(tmp_path / "features.h5") as f:
+        ref, work = read_sequence(f, "reference", ranges=False), read_sequence(f, "working", ranges=False)
+        assert isinstance(read_sequence(f, "reference", lazy=True)["cameras"]["camera1"]["whole"], h5py.Dataset)
+    want = binarise.compute_blocks(ref, work, cfg)
+    assert {"camera1/sift", "camera1/whole", "camera2/sift", "camera2/whole", "laser/hu"} <= set(want)
+    with h5py.File(tmp_path / "binary.h5") as h:
+        ref_ids, work_ids, got = binarise.read_blocks(h)
+        for name in want:
+            for key, arr in want[name].get("database", {}).items():
+                if not key.startswith("reference_"):
+                    np.testing.assert_array_equal(h[f"databases/{name}/{key}"][()], arr, err_msg=f"{name} {key}")
+        # A SIFT database's entries compressed in the artifact, its parameters stored plain.
+        assert h["databases/camera1/sift/entries"].compression == "gzip"
+        assert h["databases/camera1/sift/match_distance"].compression is None
+    assert ref_ids == ref["ids"] and work_ids == work["ids"] and len(ref_ids) == 40
+    assert list(got) == list(want)
+    for name, (r, w, bits) in got.items():
+        assert bits == want[name]["bit_names"], name
+        for a, b in ((r, want[name]["reference"]), (w, want[name]["working"])):
+            assert a.shape == b.shape and (a != b).nnz == 0, name
+    assert got["camera1/whole"][0].nnz > 0 and got["camera1/sift"][1].nnz > 0
 
 
 def _binary_h5(path, rng, with_working=True):
@@ -301,15 +342,27 @@ def test_a_csr_written_from_its_row_blocks_equals_the_stacked_one(tmp_path, monk
     monkeypatch.setattr(schema, "CSR_CHUNK", 4)  # parts of 0 to 41 entries across chunks of 4
     with h5py.File(tmp_path / "c.h5", "w") as f:
         schema.write_csr(f, "stacked", whole)
-        schema.write_csr(f, "parts", rows)
+        assert schema.write_csr(f, "parts", rows) == (15, whole.nnz)
         assert rows == []  # taken out of the list as written
+        made = []
+
+        def blocks():  # each block made when the writer asks for it
+            for p in parts:
+                made.append(p.shape[0])
+                yield p
+
+        it = blocks()
+        assert schema.write_csr(f, "made", it) == (15, whole.nnz) and made == [5, 0, 9, 1]
+        assert next(it, None) is None
         w = schema.CsrWriter(f, "entries", 12)
         for p in parts:
             p = sp.csr_matrix(p)
             w.append_entries(p.indices, p.data.view(np.uint8), np.diff(p.indptr))
         w.close()
         schema.write_csr(f, "empty", sp.csr_matrix((0, 12), dtype=bool))
-        for name in ("parts", "entries"):
+        assert schema.write_csr(f, "none", iter([])) == (0, 0)
+        assert schema.read_csr(f, "none", bool).shape == (0, 0)
+        for name in ("parts", "made", "entries"):
             for key in ("data", "indices", "indptr", "shape"):
                 a, b = f["stacked"][key], f[name][key]
                 assert a.dtype == b.dtype and a.chunks == b.chunks, key
