@@ -84,6 +84,7 @@ greedy fusion of short segments into lines walks the segments in Python.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 
@@ -452,11 +453,12 @@ def _tangent_angles(px, py, gap: float) -> np.ndarray:
     return t
 
 
-def _pairs_of(m: int, cache: dict):
-    """``np.triu_indices(m, 1)`` — pdist's pair order — kept per ``m`` for a block of scans."""
-    if m not in cache:
-        cache[m] = np.triu_indices(m, 1)
-    return cache[m]
+@functools.lru_cache(maxsize=32)
+def _pair_indices(m: int):
+    """``np.triu_indices(m, 1)`` as int32 (pdist's pair order), kept for the last 32 sizes: a
+    scan's neighbours in the log have about as many end points (at most 16 MiB for 361 beams)."""
+    i, j = np.triu_indices(m, 1)
+    return i.astype(np.int32), j.astype(np.int32)
 
 
 def _soft_index(u: np.ndarray, bins: int):
@@ -498,7 +500,6 @@ def _d2_block(x, y, ret, r, cfg):
     # cos of the angle-bin edges 90°·k/n_ang, k = n_ang - 1 … 1, ascending: an angle of
     # cosine c lies in bin n_ang - 1 - (the edges below c).
     edges_cos = np.cos(np.pi / 2 * np.arange(n_ang - 1, 0, -1) / max(n_ang, 1))
-    triu: dict = {}
     for s in range(S):
         keep = np.flatnonzero(ret[s] & (r[s] < top))[::step]
         if len(keep) < 2:
@@ -514,7 +515,7 @@ def _d2_block(x, y, ret, r, cfg):
         if n_ang == 0:
             continue
         t = _tangent_angles(px, py, gap)
-        i, j = _pairs_of(len(keep), triu)
+        i, j = _pair_indices(len(keep))
         dx, dy = px[j] - px[i], py[j] - py[i]
         # |cos| of the angle between the pair's line and each end's tangent, binned by the
         # cosines of the bin edges (no arctan per pair); an unknown tangent (NaN) or a
