@@ -437,7 +437,10 @@ def test_pair_angles_of_three_points_on_a_wall_by_hand(cfg):
     # A gap longer than pair_tangent_gap: the middle return's neighbours lie on other surfaces.
     F = extract_laser_features(ranges, angles, [30.0], dict(ext, pair_tangent_gap=0.05))
     assert not F["pairs"].any() and F["d2"].any()
-    assert extract_laser_features(ranges, angles, [30.0], dict(ext, pair_angle_bins=0))["pairs"].shape == (1, 0)
+    F0 = extract_laser_features(ranges, angles, [30.0], dict(ext, pair_angle_bins=0))
+    assert F0["pairs"].shape == (1, 0)
+    # No pair histogram extracted: no block, whatever binarise.laser.pairs.enabled says.
+    assert "laser/pairs" not in laser_bits(F0, cfg[1]) and "laser/d2" in laser_bits(F0, cfg[1])
 
 
 def test_pairs_are_invariant_to_heading_and_their_bits_measure_l1(cfg):
