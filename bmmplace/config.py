@@ -366,10 +366,17 @@ class Model(Section):
         "estimated", "estimated | fixed | none: detector channel per block, P(x=1|theta) = fp + theta*(1-fp-fn)"
     )
     false_positive: float = F(
-        0.5, "channel p(seen | absent); estimated: an upper bound on the share of unset bits set in the next view"
+        0.5, "channel p(seen | absent); estimated: an upper bound on the share of unset bits set noise_lag views later"
     )
     false_negative: float = F(
-        0.8, "fixed: channel p(missed | present); estimated: 1 - share of bits seen again in the next view"
+        0.8, "fixed: channel p(missed | present); estimated: 1 - share of bits seen again noise_lag views later"
+    )
+    noise_lag: Int = F(
+        3,
+        "estimated: the rates come from reference views this many apart in the sequence, as a working view "
+        "is a few metres and a day from its place's reference view (against 1, the next view: with the sequence "
+        "prior freiburg-101 0.750 -> 0.850, nordland-a 0.758 -> 0.782, belgioioso 0.469 -> 0.490, killian "
+        "0.694 -> 0.704; single view within a query or two; 5 lost gardenspoint-day 0.765 -> 0.745)",
     )
     weighting: Literal["none", "per-bit", "learnt"] = F(
         "learnt",
@@ -382,9 +389,13 @@ class Model(Section):
         "has no poses; else evaluate.radius_m)",
     )
     learn_max_views: Int = F(400, "learnt: reference views sampled for the leave-one-out weight search")
-    learn_pairs: Literal["neighbours", "revisits", "both", "auto"] = F(
-        "neighbours",
-        "learnt: neighbours = a reference view is matched against every other one; revisits = only against "
+    learn_pairs: Literal["neighbours", "apart", "revisits", "both", "auto"] = F(
+        "apart",
+        "learnt: neighbours = a reference view is matched against every other one; apart = only against the "
+        "views more than learn_window views away in the sequence, its true places those within the radius by "
+        "pose (a working view is never the scan taken a moment after; without poses, or with fewer than 10 such "
+        "views, neighbours; apart against neighbours: mixture below cosine NN on 3 sets instead of 6, e.g. "
+        "aces 0.600 -> 0.640, killian 0.502 -> 0.511); revisits = only against "
         "views of another pass (by pose: the robot left the radius and came back), as a working view is; "
         "both = each pseudo-query once each way; auto = revisits from 30 revisited views on, else neighbours "
         "(revisits: orebro 0.425 -> 0.475, infinite-corridor 0.405 -> 0.437, but lower on 5 of the 10 logs)",
@@ -454,6 +465,20 @@ class Match(Section):
         "poses, so a place the reference passes twice is one state of the chain (laser logs: 8 of 10 up, e.g. "
         "freiburg-101 0.700 -> 0.900, fhw 0.350 -> 0.401, none down; null or no poses = along the sequence only)",
     )
+    sequence_motion: Literal["auto", "window", "directed"] = F(
+        "auto",
+        "prior: sequence -> window = the belief spreads up to sequence_window places either way (and over "
+        "sequence_radius_m); directed = the state is the place and the direction the working views run along "
+        "the reference, moving 0 to sequence_window places that way (a route seen again in either direction); "
+        "auto = directed when the reference has no poses, else window (images: gardenspoint-day 0.855 -> 0.900, "
+        "nordland-a 0.706 -> 0.758; on the laser logs' maps, with the radius links, mixed)",
+    )
+    sequence_turn: float = F(
+        0.05,
+        "prior: sequence, directed -> share of the belief that turns round at each view (0.01-0.05 alike)",
+        ge=0,
+        le=1,
+    )
     sequence_floor: float = F(0.01, "prior: sequence -> share of the prior spread uniformly, to recover when lost")
     sequence_smoothing: bool = F(
         True,
@@ -466,6 +491,13 @@ class Match(Section):
         "misleading view moves the belief by at most log(1/this) (0 = eq. 4's likelihood as is)",
         ge=0,
         lt=1,
+    )
+    confidence_radius_m: float | None = F(
+        3.0,
+        "a match's confidence: the posterior mass of the reference places within this many metres of the best "
+        "one, by the reference poses — the probability that the working view was taken near the reported place "
+        "(AUC-PR on the laser logs, e.g. aces 0.381 -> 0.458, killian 0.291 -> 0.309); null or no poses = the "
+        "best place's own posterior",
     )
     new_place_prior: float = F(
         0.1, "prior probability that a working view is a new place (background hypothesis of p_new)"

@@ -123,6 +123,44 @@ def test_learning_on_revisits_favours_the_block_that_finds_them():
     assert np.allclose(w_auto, Calibration.fit(m, X, learn_weights=True, seed=0).block_weights)
 
 
+def test_apart_views_by_hand():
+    x = np.array([0.0, 0.5, 1.0, 1.5, 5.0, 5.5])
+    t = ReferenceTruth(6, window=2, place_poses=np.column_stack([x, 0 * x, 0 * x]), radius_m=1.5)
+    # A true place more than 2 views away: views 0 and 3, 1.5 m apart; view 4's only one is next to it.
+    assert t.apart().tolist() == [True, False, False, True, False, False]
+    assert not ReferenceTruth(6, window=2).apart().any()
+    # Against every pair by brute force, on a random walk that crosses itself.
+    rng = np.random.default_rng(3)
+    xy = np.cumsum(rng.normal(0, 1, (300, 2)), axis=0)
+    t = ReferenceTruth(300, window=2, place_poses=np.column_stack([xy, 0 * xy[:, 0]]), radius_m=3.0)
+    idx = np.arange(300)
+    want = (t.true_places(idx) & (np.abs(idx[:, None] - idx[None, :]) > 2)).any(axis=1)
+    assert 0 < want.sum() < 300 and np.array_equal(t.apart(), want)
+
+
+def test_learning_on_views_apart_favours_the_block_that_holds_over_metres():
+    # A corridor of 120 views 0.5 m apart.  The place block's landmarks are seen over 6 views
+    # (3 m); the time block's bits are shared by a view and the next only (a scan and the next
+    # one, a moment later).  Next to each other both find the true place; 3 views (1.5 m) apart
+    # only the place block does.
+    rng = np.random.default_rng(4)
+    n = 120
+    place = landmarks(np.arange(n), 400, 6, 0.5, rng, n)
+    time_ = landmarks(np.arange(n), 800, 2, 0.9, rng, n)
+    X = sp.csr_matrix(np.hstack([place, time_]).astype(np.uint8))
+    blocks = np.array(["place"] * 400 + ["time"] * 800)
+    poses = np.column_stack([np.arange(n) * 0.5, np.zeros(n), np.zeros(n)])
+    m = fit(X, blocks)
+    kw = dict(learn_weights=True, place_poses=poses, radius_m=1.5, seed=0)
+    w_nb = Calibration.fit(m, X, **kw).block_weights
+    w_apart = Calibration.fit(m, X, learn_pairs="apart", **kw).block_weights
+    assert list(m.block_labels_) == ["place", "time"]
+    assert w_apart[0] / w_apart[1] > 2 * w_nb[0] / w_nb[1], (w_nb, w_apart)
+    # Without poses there are no views known to be apart: the neighbours' weights.
+    w0 = Calibration.fit(m, X, learn_weights=True, learn_pairs="apart", seed=0).block_weights
+    assert np.allclose(w0, Calibration.fit(m, X, learn_weights=True, seed=0).block_weights)
+
+
 def route(n_views=120, n_land=300, q=0.3, dup=20, seed=0):
     """A route seen twice in which every landmark fires ``dup`` identical bits (correlated
     features, as SIFT words of one object): the mixture counts each as independent evidence,
@@ -189,7 +227,8 @@ def test_weights_adapted_on_the_working_log_favour_the_block_that_still_holds():
     world = landmarks(np.arange(40), 600, 4, 1.0, np.random.default_rng(1), 40)
     Q = np.hstack([world & (rng.random((40, 600)) < 0.6), landmarks(np.arange(40), 600, 4, 0.6, rng, 40)])
     Q = sp.csr_matrix(Q.astype(np.uint8))
-    m = fit(X, blocks)
+    # The channel from consecutive views (noise_lag 1), which the time block's bits survive.
+    m = fit(X, blocks, noise_lag=1)
     # Weights learnt by the sequence window (as without poses): the time block looks good there.
     cal = Calibration.fit(m, X, learn_weights=True, seed=0)
     Z = cal.responsibilities(m, X)
@@ -205,6 +244,12 @@ def test_weights_adapted_on_the_working_log_favour_the_block_that_still_holds():
         return np.mean(np.abs(best - np.arange(40)) <= 1)
 
     assert recall(adapted) > recall(plain) + 0.5  # measured 0.10 -> 0.975
+    # Measured 3 views apart (the default), the time block's bits, which last 4 views, flip
+    # far more often: its channel is noisier and the plain match is already better (0.725).
+    m3 = fit(X, blocks)
+    assert m3.noise_lag == 3 and m3.block_fn_[1] > m.block_fn_[1] + 0.2, (m.block_fn_, m3.block_fn_)
+    cal3 = Calibration.fit(m3, X, learn_weights=True, seed=0)
+    assert recall(cal3.match(m3, cal3.responsibilities(m3, X), Q, base)) > recall(plain) + 0.3
     # The sequence prior keeps the learnt weights; so does adapt_weights off.
     seq = cal.match(m, Z, Q, {**base, "ordered": True, "prior": "sequence"})
     off = cal.match(m, Z, Q, {**base, "ordered": True, "adapt_weights": False})

@@ -56,11 +56,15 @@ def test_intel_slice(tmp_path):
         np.testing.assert_allclose(np.exp(logp).sum(axis=1), 1.0, rtol=1e-6)
         assert f["query_ids"].asstr()[0] == "150"
         best = f["best_place"][()]
-        np.testing.assert_allclose(f["confidence"][()], np.exp(logp[np.arange(150), best]))
+        conf = f["confidence"][()]
     with schema.open_artifact(run / "fim.h5", "fim") as f:
         assert set(f["sensor"].asstr()[()]) == {"laser"}
         assert {"lines", "boundary", "hu", "ranges"} <= set(f["feature_type"].asstr()[()])
         place_poses = f["place_poses"][()]
+    # The confidence: the posterior mass of the places within 3 m of the best one.
+    near = np.linalg.norm(place_poses[best][:, None, :2] - place_poses[None, :, :2], axis=2) <= 3.0
+    np.testing.assert_allclose(conf, (np.exp(logp) * near).sum(axis=1), rtol=1e-9)
+    assert np.all(conf >= np.exp(logp[np.arange(150), best]) - 1e-12)
     with schema.open_artifact(run / "features.h5", "features") as f:
         np.testing.assert_array_equal(place_poses, f["reference/poses"][()])  # the reference poses
     with schema.open_artifact(run / "model.h5", "model") as f:

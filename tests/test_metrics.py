@@ -301,3 +301,34 @@ def test_tie_fair_recall_counts_ties_at_the_top_as_chance():
     m = evaluate_scores(scores, truth)
     assert m["recall_at_1"] == pytest.approx(2 / 3)  # the stable order's lucky hit on query 0
     assert m["recall_at_1_tie_fair"] == pytest.approx(fair)
+
+
+def test_confidence_is_the_posterior_mass_near_the_best_place():
+    from bmmplace.model.posterior import place_neighbourhood
+
+    # Places 0 and 1 are 1 m apart, 2 and 3 too; the two pairs 10 m apart.
+    poses = np.array([[0.0, 0, 0], [1, 0, 0], [10, 0, 0], [11, 0, 0]])
+    lp = np.log(np.array([[0.4, 0.3, 0.2, 0.1], [0.1, 0.2, 0.45, 0.25]]))
+    near = place_neighbourhood(poses, 1.5)
+    assert near.toarray().astype(int).tolist() == [[1, 1, 0, 0], [1, 1, 0, 0], [0, 0, 1, 1], [0, 0, 1, 1]]
+    np.testing.assert_allclose(posterior_confidence(lp, near=near), [0.7, 0.7])
+    np.testing.assert_allclose(posterior_confidence(lp), [0.4, 0.45])  # the best place alone
+    np.testing.assert_allclose(posterior_confidence(lp, p_new=[0.5, 0.0], near=near), [0.35, 0.7])
+    # A pose unknown, or no radius: no neighbourhood.
+    bad = poses.copy()
+    bad[1, 0] = np.nan
+    assert place_neighbourhood(bad, 1.5) is None and place_neighbourhood(poses, None) is None
+    # evaluate_matches scores the views by it.
+    truth = np.array([[True, True, False, False], [False, False, True, True]])
+    m = evaluate_matches(lp, truth, near=near)
+    assert m["mean_confidence_correct"] == pytest.approx(0.7)
+    # Over blocks of rows (2,500 views, 300 places scattered over 50 m): the mass within 3 m.
+    rng = np.random.default_rng(0)
+    K = 300
+    poses = np.column_stack([rng.uniform(0, 50, K), rng.uniform(0, 50, K), np.zeros(K)])
+    lp = rng.normal(0, 3, (2500, K))
+    lp -= np.log(np.exp(lp).sum(axis=1, keepdims=True))
+    best = lp.argmax(axis=1)
+    within = np.linalg.norm(poses[best][:, None, :2] - poses[None, :, :2], axis=2) <= 3.0
+    got = posterior_confidence(lp, near=place_neighbourhood(poses, 3.0))
+    np.testing.assert_allclose(got, (np.exp(lp) * within).sum(axis=1), rtol=1e-12, atol=1e-15)

@@ -690,3 +690,27 @@ def test_estimator_defaults_are_the_config_schemas():
                 want = schema[name]
                 got = list(p.default) if isinstance(p.default, tuple) else p.default
                 assert got == want, (cls.__name__, name, got, want)
+
+
+def test_noise_rates_from_views_a_lag_apart_by_hand():
+    # One block of 2 bits: the first lit in views 0-1, the second in views 2-3.
+    X = sp.csr_matrix(np.array([[1, 0], [1, 0], [0, 1], [0, 1]], np.uint8))
+    ids = np.zeros(2, np.int32)
+    # Lag 1: of the 3 bits set in views 0-2, 2 are seen again in the next view (fn 1/3); of the
+    # 3 unset, 1 is set in the next view (fp 1/3, held to half the block's density, 0.25).
+    fp, fn = estimate_noise(X, ids, 1, false_positive=0.5)
+    np.testing.assert_allclose([fp[0], fn[0]], [0.25, 1 / 3])
+    # Lag 2: no bit of views 0-1 is seen in views 2-3 (fn 1, held to 0.95).
+    fp, fn = estimate_noise(X, ids, 1, false_positive=0.5, lag=2)
+    np.testing.assert_allclose([fp[0], fn[0]], [0.25, 0.95])
+    # A lag beyond the views is held to n - 1: view 0 against view 3.
+    np.testing.assert_allclose(estimate_noise(X, ids, 1, false_positive=0.5, lag=9)[1], [0.95])
+    # The estimator passes model.noise_lag on, and checks it.
+    rng = np.random.default_rng(0)
+    Y = sp.csr_matrix((rng.random((40, 30)) < 0.3).astype(np.uint8))
+    for lag in (1, 3):
+        m = BernoulliMixture("views", noise_lag=lag, random_state=0).fit(Y)
+        want = estimate_noise(Y, np.zeros(30, np.int32), 1, false_positive=1.0, lag=lag)[1]
+        np.testing.assert_allclose(m.block_fn_, want)
+    with pytest.raises(ConfigError, match="noise_lag"):
+        BernoulliMixture("views", noise_lag=0).fit(Y)

@@ -265,7 +265,12 @@ def test_match_views_sequence_settings_reach_the_posterior():
     Z = model.predict_proba(X)
     Q = X[::-1]
     for smoothing, outlier in ((True, 0.01), (False, 0.0), (True, 0.0)):
-        cfg = {"prior": "sequence", "sequence_smoothing": smoothing, "sequence_outlier": outlier}
+        cfg = {
+            "prior": "sequence",
+            "sequence_smoothing": smoothing,
+            "sequence_outlier": outlier,
+            "sequence_motion": "window",
+        }
         out = match_views(model, Z, Q, cfg)
         want, _ = sequence_posteriors(
             out["log_likelihood"], np.arange(30), window=2, floor=0.01, outlier=outlier, smoothing=smoothing
@@ -341,3 +346,99 @@ def test_match_views_passes_the_reference_poses_to_the_sequence_prior():
     assert not np.allclose(off["log_posterior"], out["log_posterior"])
     with pytest.raises(ConfigError, match="sequence_radius_m"):
         match_views(model, Z, X, {**cfg, "sequence_radius_m": -1.0})
+
+
+def test_directed_chain_moves_by_hand():
+    from bmmplace.model.posterior import directed_backward_step, directed_prior_step
+
+    K = 5
+    post = np.zeros((2, K))
+    post[0, 1] = 1.0  # running up the reference, at place 1
+    # No turning: places 1 and 2 ahead, half each; nothing runs down.
+    p = np.exp(directed_prior_step(post, 1, 0.0, 0.0))
+    np.testing.assert_allclose(p, [[0, 0.5, 0.5, 0, 0], [0, 0, 0, 0, 0]], atol=1e-15)
+    # A fifth turns round: it runs down to places 1 and 0.
+    p = np.exp(directed_prior_step(post, 1, 0.0, 0.2))
+    np.testing.assert_allclose(p, [[0, 0.4, 0.4, 0, 0], [0.1, 0.1, 0, 0, 0]], atol=1e-15)
+    # At the last place running up, it can only stay; the floor spreads over all 2K states.
+    end = np.zeros((2, K))
+    end[0, 4] = 1.0
+    p = np.exp(directed_prior_step(end, 2, 0.1, 0.0))
+    want = np.full((2, K), 0.1 / 10)
+    want[0, 4] += 0.9
+    np.testing.assert_allclose(p, want, atol=1e-15)
+    # The backward step is T·m for the T the forward step applies (read off state by state).
+    rng = np.random.default_rng(1)
+    window, floor, turn = 2, 0.05, 0.1
+    T = np.array(
+        [np.exp(directed_prior_step(np.eye(2 * K)[s].reshape(2, K), window, floor, turn)).ravel() for s in range(2 * K)]
+    )
+    np.testing.assert_allclose(T.sum(axis=1), 1.0)
+    m = rng.random((2, K))
+    m /= m.sum()
+    want = T @ m.ravel()
+    np.testing.assert_allclose(directed_backward_step(m, window, floor, turn).ravel(), want / want.sum(), rtol=1e-12)
+
+
+def test_directed_posteriors_are_the_exact_marginals_over_direction_and_place():
+    from bmmplace.model.posterior import directed_prior_step, sequence_posteriors
+
+    rng = np.random.default_rng(7)
+    K, n, window, floor, eps, turn = 3, 4, 1, 0.05, 0.1, 0.2
+    S = rng.normal(0, 3, (n, K))
+    T = np.array(
+        [np.exp(directed_prior_step(np.eye(2 * K)[s].reshape(2, K), window, floor, turn)).ravel() for s in range(2 * K)]
+    )
+    E = _evidence(S, eps)
+    marg = _brute_force_marginals(np.hstack([E, E]), T)
+    post, prior = sequence_posteriors(
+        S, np.arange(n), window=window, floor=floor, outlier=eps, smoothing=True, turn=turn
+    )
+    np.testing.assert_allclose(np.exp(post), marg[:, :K] + marg[:, K:], rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(np.exp(prior).sum(axis=1), 1.0)
+    # The filter of the first view is eq. 4 under a uniform prior.
+    fwd, _ = sequence_posteriors(S, np.arange(n), window=window, floor=floor, outlier=eps, smoothing=False, turn=turn)
+    np.testing.assert_allclose(np.exp(fwd[0]), E[0] / E[0].sum(), rtol=1e-12)
+
+
+def test_directed_chain_follows_the_way_the_views_run():
+    from bmmplace.model.posterior import sequence_posteriors
+
+    # The working views run down places 20, 19, ... 14; at the sixth view (place 15) its bits
+    # point equally to place 15 (ahead) and place 17 (behind, where it has been).
+    K, n = 30, 7
+    S = np.full((n, K), -40.0)
+    S[np.arange(n), 20 - np.arange(n)] = 0.0
+    S[5, 17] = 0.0
+    kw = {"window": 2, "floor": 0.01, "outlier": 0.01, "smoothing": False}
+    window, _ = sequence_posteriors(S, np.arange(n), **kw)
+    directed, _ = sequence_posteriors(S, np.arange(n), turn=0.05, **kw)
+    assert window[5, 15] == pytest.approx(window[5, 17], abs=0.05)  # the symmetric spread cannot tell
+    assert directed[5].argmax() == 15 and np.exp(directed[5, 15]) > 0.9
+
+
+def test_match_views_runs_the_directed_chain_on_a_reference_without_poses():
+    from bmmplace.model.posterior import directed_motion, sequence_posteriors
+
+    rng = np.random.default_rng(0)
+    X = sp.csr_matrix((rng.random((30, 60)) < 0.2).astype(np.uint8))
+    model = BernoulliMixture("views", random_state=0).fit(X)
+    Z = model.predict_proba(X)
+    out = match_views(model, Z, X[::-1], {"prior": "sequence"})
+    want, _ = sequence_posteriors(
+        out["log_likelihood"], np.arange(30), window=2, floor=0.01, outlier=0.01, smoothing=True, turn=0.05
+    )
+    np.testing.assert_allclose(out["log_posterior"], want, atol=1e-9)
+    poses = np.column_stack([np.arange(30.0), np.zeros(30), np.zeros(30)])
+    from bmmplace.model.posterior import sequence_transition
+
+    cfg = {"sequence_window": 2, "place_poses": poses}
+    assert directed_motion(cfg, sequence_transition(2, poses, None))  # no radius: a route
+    T = sequence_transition(2, poses, 2.0)
+    assert T is not None and not directed_motion(cfg, T)  # poses and a radius: a map
+    assert directed_motion({**cfg, "sequence_motion": "directed"}, T)
+    assert not directed_motion({**cfg, "sequence_motion": "window"}, None)
+    with pytest.raises(ConfigError, match="sequence_motion"):
+        match_views(model, Z, X, {"prior": "sequence", "sequence_motion": "forward"})
+    with pytest.raises(ConfigError, match="sequence_turn"):
+        match_views(model, Z, X, {"prior": "sequence", "sequence_turn": 1.5})

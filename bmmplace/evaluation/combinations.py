@@ -330,6 +330,7 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict |
     the raw-data peers already scored (``peers.run_peers``), one row each (method ``peer``).
     """
     from bmmplace.evaluation.metrics import evaluate_matches, evaluate_scores
+    from bmmplace.model.posterior import place_neighbourhood
     from bmmplace.stages.build_fim import read_fim
     from bmmplace.stages.match import read_matches
 
@@ -350,6 +351,7 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict |
     from bmmplace.stages.match import match_config
 
     mcfg = match_config(cfg, n_p, d.get("place_poses"))
+    near = place_neighbourhood(d.get("place_poses"), cfg["match"].get("confidence_radius_m"))
 
     keep_all = n_q * n_p <= FULL_POSTERIOR_LIMIT
     post_rows = (
@@ -383,8 +385,8 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict |
         from bmmplace.evaluation.metrics import posterior_confidence
 
         pn = p_new if use_p_new else None
-        m, c = evaluate_matches(logp, truth, p_new=pn, radius_m=radius, ks=ks, return_curve=True)
-        return m, c, posterior_confidence(logp, pn)
+        m, c = evaluate_matches(logp, truth, p_new=pn, near=near, radius_m=radius, ks=ks, return_curve=True)
+        return m, c, posterior_confidence(logp, pn, near)
 
     def score_baseline(name, R, Q):
         s = baseline_scores(name, R, Q)

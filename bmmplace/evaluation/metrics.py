@@ -144,14 +144,29 @@ def scores_to_log_posterior(scores, temperature: float = 1.0) -> np.ndarray:
     return np.where(np.isnan(out), -np.inf, out)
 
 
-def posterior_confidence(log_posterior, p_new=None) -> np.ndarray:
-    """Posterior of the best place of each query (eq. 4, rows renormalised), × (1 − p_new)."""
+def posterior_confidence(log_posterior, p_new=None, near=None) -> np.ndarray:
+    """Posterior of the best place of each query (eq. 4, rows renormalised), × (1 − p_new).
+
+    ``near`` (K × K sparse, ``posterior.place_neighbourhood``): the posterior mass of the
+    places near the best one instead — the probability that the working view was taken within
+    ``match.confidence_radius_m`` of the reported place, which is what a match being right means
+    (the mass of a place's neighbours along the reference would otherwise count against it).
+    """
     lp = _scores(log_posterior)
     if lp.shape[1] == 0:
         conf = np.zeros(len(lp))
     else:
         with np.errstate(invalid="ignore"):
-            conf = np.exp(lp.max(axis=1) - logsumexp(lp, axis=1))
+            if near is None:
+                conf = np.exp(lp.max(axis=1) - logsumexp(lp, axis=1))
+            else:
+                conf = np.empty(len(lp))
+                for s in range(0, len(lp), 1024):  # a block of rows at a time: no second n × K copy
+                    blk = lp[s : s + 1024]
+                    P = np.exp(blk - logsumexp(blk, axis=1, keepdims=True))
+                    best = np.argmax(np.where(np.isnan(blk), -np.inf, blk), axis=1)
+                    c = np.asarray(near[best].multiply(np.nan_to_num(P)).sum(axis=1)).ravel()
+                    conf[s : s + 1024] = np.where(np.isnan(P).all(axis=1), np.nan, np.minimum(c, 1.0))
         conf = np.where(np.isnan(conf), 0.0, conf)  # a row of all -inf: no evidence at all
     return _apply_p_new(conf, p_new)
 
@@ -319,7 +334,15 @@ def _given_confidence(confidence, n_q: int) -> np.ndarray:
 
 
 def evaluate_matches(
-    log_posterior, truth, *, confidence=None, p_new=None, radius_m=None, ks=DEFAULT_KS, return_curve: bool = False
+    log_posterior,
+    truth,
+    *,
+    confidence=None,
+    p_new=None,
+    near=None,
+    radius_m=None,
+    ks=DEFAULT_KS,
+    return_curve: bool = False,
 ):
     """All figures of a match (eq. 4 log posterior) against ``truth``, as a JSON-ready dict.
 
@@ -327,12 +350,12 @@ def evaluate_matches(
     ``recall_at_100_precision``, ``n_queries``, ``n_queries_with_match``, ``n_places``,
     ``radius_m``, ``n_correct_at_1``, ``n_new_places``, ``mean_confidence_correct``,
     ``mean_confidence_wrong``, ``scores`` (``"log_posterior"``).  Undefined figures are None.
-    ``confidence`` overrides the default (best-place posterior × (1 − p_new) when
-    ``p_new`` is given).  With ``return_curve`` returns ``(dict, curve)`` for ``write_pr_csv``.
+    ``confidence`` overrides the default (best-place posterior, or with ``near`` the mass near
+    it, × (1 − p_new) when ``p_new`` is given).  With ``return_curve`` returns ``(dict, curve)`` for ``write_pr_csv``.
     """
     lp = _scores(log_posterior)
     if confidence is None:
-        conf = posterior_confidence(lp, p_new)
+        conf = posterior_confidence(lp, p_new, near)
     else:
         conf = _apply_p_new(_given_confidence(confidence, lp.shape[0]), p_new)
     return _evaluate(lp, truth, conf, radius_m=radius_m, ks=ks, return_curve=return_curve, kind="log_posterior")

@@ -535,6 +535,7 @@ def write_report(run_dir, *, queries=None, progress: bool = False) -> Path:
         _, c = evaluate_matches(
             m["log_posterior"],
             truth,
+            confidence=m["confidence"],
             p_new=m["p_new"] if _recorded_evaluate(metrics)["use_p_new"] else None,
             return_curve=True,
         )

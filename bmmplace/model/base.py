@@ -247,13 +247,21 @@ def logsumexp_rows(a: np.ndarray, axis: int) -> np.ndarray:
 
 
 def estimate_noise(
-    X: sp.csr_matrix, ids: np.ndarray, n_blocks: int, *, false_positive: float, fn_max: float = 0.95
+    X: sp.csr_matrix,
+    ids: np.ndarray,
+    n_blocks: int,
+    *,
+    false_positive: float,
+    fn_max: float = 0.95,
+    lag: int = 1,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per-block (fp, fn) from consecutive reference views.
+    """Per-block (fp, fn) from reference views ``lag`` apart in the sequence.
 
-    A bit set in view k and seen again in view k+1 was detected twice; the share of set bits
+    A bit set in view k and seen again in view k+lag was detected twice; the share of set bits
     *not* seen again estimates the false-negative rate, and the share of unset bits that are
-    set in view k+1 the false-positive rate (both upper bounds: the robot also moves).  The
+    set in view k+lag the false-positive rate (both upper bounds: the robot also moves).  A
+    lag of a few views measures the noise a working view meets, a few metres and a moment away
+    from the reference view of its place, not the next scan's, which repeats nearly every bit.  The
     two are estimated alike because a block of dense bits (thermometer codes of a histogram or
     a whole image) flips as readily one way as the other: there an fp held near 0 would make a
     bit the working view has and the place lacks cost log(1/fp) nats, far more than the
@@ -266,11 +274,12 @@ def estimate_noise(
         dens = np.bincount(ids, weights=np.asarray(X.sum(axis=0)).ravel(), minlength=n_blocks)
         fp = np.clip(0.1 * dens / np.maximum(width * n, 1), 1e-6, false_positive)
         return fp, np.full(n_blocks, 0.5)
-    A, B = X[:-1], X[1:]
+    lag = max(1, min(int(lag), n - 1))
+    A, B = X[:-lag], X[lag:]
     seen = np.bincount(ids, weights=np.asarray(A.sum(axis=0)).ravel(), minlength=n_blocks)
     both = np.bincount(ids, weights=np.asarray(A.multiply(B).sum(axis=0)).ravel(), minlength=n_blocks)
     later = np.bincount(ids, weights=np.asarray(B.sum(axis=0)).ravel(), minlength=n_blocks)
-    zeros = width * (n - 1) - seen
+    zeros = width * (n - lag) - seen
     with np.errstate(invalid="ignore", divide="ignore"):
         fn = 1.0 - both / seen
         fp = (later - both) / zeros
@@ -916,7 +925,7 @@ class MixtureBase:
     n_init : random starts (the best bound is kept); one for the ``views`` start.
     init : "auto" (``views`` when M = views, else ``kmeans++``), "views", "kmeans++", "random".
     mean_prior_strength : s ≥ 0, pseudo-views drawn from the mean view (see module docs).
-    noise : "estimated" (fn per block from consecutive reference views), "fixed", or "none".
+    noise : "estimated" (fp, fn per block from reference views ``noise_lag`` apart), "fixed", or "none".
     false_positive, false_negative : channel rates for ``fixed`` (scalars or {block: rate});
         ``false_positive`` also bounds the estimate for ``estimated``.
     weighting : "none" or "per-bit" (block weights of the fitted log-likelihood).
@@ -958,6 +967,7 @@ class MixtureBase:
         noise=_DEFAULTS.noise,
         false_positive=_DEFAULTS.false_positive,
         false_negative=_DEFAULTS.false_negative,
+        noise_lag=_DEFAULTS.noise_lag,
         weighting="none",
         resp_truncate=_DEFAULTS.resp_truncate,
         threads=_DEFAULTS.threads,
@@ -978,6 +988,7 @@ class MixtureBase:
         self.noise = noise
         self.false_positive = false_positive
         self.false_negative = false_negative
+        self.noise_lag = noise_lag
         self.weighting = weighting
         self.resp_truncate = resp_truncate
         self.threads = threads
@@ -1016,7 +1027,7 @@ class MixtureBase:
                 f"(here method {self.method}, mean_prior_strength {self.mean_prior_strength})",
                 hint="set model.storage to auto",
             )
-        for key in ("candidates", "postings"):
+        for key in ("candidates", "postings", "noise_lag"):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ConfigError(f"model.{key} must be a positive integer, not {v!r}", hint=f"e.g. model.{key} 32")
@@ -1238,7 +1249,7 @@ class MixtureBase:
             fn = self._per_block(self.false_negative, "false_negative", labels)
         else:
             fp0 = self._per_block(self.false_positive, "false_positive", labels)
-            fp, fn = estimate_noise(X, ids, nb, false_positive=1.0)
+            fp, fn = estimate_noise(X, ids, nb, false_positive=1.0, lag=self.noise_lag)
             fp = np.minimum(fp, fp0)
             fp = np.minimum(fp, np.maximum(1.0 - fn - 1e-3, 1e-6))  # keep fp + fn < 1
         if np.any(fp < 0) or np.any(fn < 0) or np.any(fp + fn >= 1):

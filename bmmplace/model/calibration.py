@@ -26,7 +26,11 @@ the reference counts as true — else the views within ``learn_window`` of k in 
 With ``learn_pairs: revisits`` the weights are learnt only on views the reference passes again
 (by pose), each matched against the other passes only: its own pass — the run of consecutive
 views around it within the radius — is left out, as a working view taken on another day has no
-view of its own pass among the places; ``both`` uses each such view once each way.
+view of its own pass among the places; ``both`` uses each such view once each way.  With
+``learn_pairs: apart`` (the default) a view is matched only against the views more than
+``learn_window`` views away from it in the sequence, its true places those within the radius
+by pose: matched against every other view, its true place is nearly always the scan taken a
+moment before or after, which every block finds, while a working view is never that scan.
 
 This module sits above both the model and ``posterior`` and uses only their public names.
 """
@@ -58,11 +62,13 @@ __all__ = ["Calibration", "ReferenceTruth", "split_config", "KEYS"]
 # Keys of the ``model`` config section that belong to the calibration, not to the estimator.
 KEYS = ("learn_window", "learn_max_views", "learn_pairs", "temperature")
 TEMPERATURES = ("learnt", "none")
-LEARN_PAIRS = ("neighbours", "revisits", "both", "auto")
+LEARN_PAIRS = ("neighbours", "apart", "revisits", "both", "auto")
 # adapt_weights: at most this many per-block working scores (views × places × blocks) are held.
 ADAPT_MAX_ELEMENTS = 30_000_000
 # learn_pairs auto: revisit pairs from this many revisited reference views on.
 MIN_REVISITED = 30
+# learn_pairs apart: pseudo-queries with a true place more than learn_window views away, at least.
+MIN_APART = 10
 
 
 def split_config(model_cfg: dict) -> tuple[dict, dict]:
@@ -140,6 +146,20 @@ class ReferenceTruth:
         for s in range(0, self.n, chunk):
             idx = np.arange(s, min(s + chunk, self.n))
             out[idx] = (self.true_places(idx) & ~self.same_pass(idx)).any(axis=1)
+        return out
+
+    def apart(self) -> np.ndarray:
+        """(n,) bool: views with a true place (by pose) more than ``window`` views away from them;
+        none without poses, where the true places are the window itself.  From the pairs within
+        the radius (a KD-tree), so a day of logging costs its pairs, not views²."""
+        out = np.zeros(self.n, bool)
+        if self.xy is None:
+            return out
+        from scipy.spatial import cKDTree
+
+        pairs = cKDTree(self.xy).query_pairs(self.radius, output_type="ndarray")
+        far = pairs[np.abs(pairs[:, 0] - pairs[:, 1]) > self.window]
+        out[far.ravel()] = True
         return out
 
     def unrelated_places(self, idx) -> np.ndarray | None:
@@ -241,7 +261,21 @@ class Calibration:
         rng = np.random.default_rng(seed)
         idx = np.arange(n) if n <= learn_max_views else np.sort(rng.choice(n, learn_max_views, replace=False))
         if learn_weights:
-            widx, revisits = idx, np.zeros(idx.size, bool)
+            widx, revisits, gap = idx, np.zeros(idx.size, bool), 0
+            if learn_pairs == "apart":
+                apart = np.flatnonzero(truth.apart())
+                if apart.size >= MIN_APART:
+                    gap = truth.window
+                    widx = apart
+                    if apart.size > learn_max_views:
+                        widx = np.sort(rng.choice(apart, learn_max_views, replace=False))
+                else:
+                    log.info(
+                        "learnt weighting: %d reference views have a true place more than %d views away (by pose); "
+                        "matching against neighbours",
+                        apart.size,
+                        truth.window,
+                    )
             if learn_pairs in ("revisits", "auto", "both"):
                 rev = np.flatnonzero(truth.revisited())
                 if rev.size >= (1 if learn_pairs != "auto" else MIN_REVISITED):
@@ -255,13 +289,13 @@ class Calibration:
                         widx, revisits = ridx, np.ones(ridx.size, bool)
                 else:
                     log.info("learnt weighting: %d reference views revisited; matching against neighbours", rev.size)
-            cal._learn_weights(model, X, widx, truth, revisits=revisits)
+            cal._learn_weights(model, X, widx, truth, revisits=revisits, gap=gap)
         S = cal._fit_new_place(model, X, idx, truth)
         if temperature == "learnt":
             cal._fit_temperature(S, idx, truth)
         return cal
 
-    def _learn_weights(self, model, X, idx, truth: ReferenceTruth, *, revisits=None) -> None:
+    def _learn_weights(self, model, X, idx, truth: ReferenceTruth, *, revisits=None, gap: int = 0) -> None:
         """Block weights that best match each reference view to its true places (module docs)."""
         nb = model.block_labels_.size
         n = X.shape[0]
@@ -286,6 +320,10 @@ class Calibration:
             # A working view comes from another pass: its own pass is not among the candidates.
             rv = np.asarray(revisits, bool)
             other[rv] &= ~truth.same_pass(idx[rv])
+            target &= other
+        if gap > 0:
+            # learn_pairs apart: the views next to k in the sequence are left out of its candidates.
+            other &= truth._dist(idx) > gap
             target &= other
         has = target.any(axis=1)
         if not has.any():

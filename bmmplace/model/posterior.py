@@ -38,6 +38,10 @@ __all__ = [
     "place_scores",
     "sparse_place_log_scores",
     "place_log_scores",
+    "place_neighbourhood",
+    "directed_backward_step",
+    "directed_prior_step",
+    "directed_motion",
     "sequence_backward_step",
     "sequence_prior_step",
     "sequence_posteriors",
@@ -57,6 +61,9 @@ MATCH_DEFAULTS = {
             "adapt_strength",
             "sequence_window",
             "sequence_radius_m",
+            "sequence_motion",
+            "sequence_turn",
+            "confidence_radius_m",
             "sequence_floor",
             "sequence_smoothing",
             "sequence_outlier",
@@ -245,6 +252,62 @@ def sequence_backward_step(msg: np.ndarray, window: int, floor: float) -> np.nda
     return out / max(out.sum(), 1e-300)
 
 
+def place_neighbourhood(place_poses, radius_m: float | None) -> sp.csr_matrix | None:
+    """(K × K CSR of ones) each place and the places within ``radius_m`` metres of it by the
+    reference poses — whose posterior mass a match's confidence sums (``match.confidence_radius_m``);
+    None without a radius or with a pose unknown (the confidence is the best place's alone)."""
+    if radius_m is None or place_poses is None:
+        return None
+    P = np.asarray(place_poses, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] < 2 or not np.isfinite(P[:, :2]).all():
+        return None
+    return sequence_links(P.shape[0], 0, P, float(radius_m))
+
+
+def _band_widths(K: int, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Number of places a move up (i → i … i + w) and a move down (i → i − w … i) can reach."""
+    i = np.arange(K)
+    return np.minimum(window, K - 1 - i) + 1, np.minimum(window, i) + 1
+
+
+def directed_prior_step(post: np.ndarray, window: int, floor: float, turn: float) -> np.ndarray:
+    """The predict step of the directed chain (``match.sequence_motion: directed``).
+
+    ``post`` (2 × K, sums to 1): the belief over (direction, place), row 0 running up the
+    reference sequence, row 1 down it.  A state keeps its direction with probability 1 − ``turn``
+    and moves 0 … ``window`` places that way, uniformly (fewer near the ends); with ``turn`` it
+    turns round and moves the other way.  Then the uniform ``floor`` over the 2K states.
+    Returns the log prior (2 × K).
+    """
+    K = post.shape[1]
+    wf, wb = _band_widths(K, window)
+    up = (1.0 - turn) * post[0] + turn * post[1]
+    down = (1.0 - turn) * post[1] + turn * post[0]
+    j = np.arange(K)
+    cf = np.concatenate([[0.0], np.cumsum(up / wf)])
+    cb = np.concatenate([[0.0], np.cumsum(down / wb)])
+    # Mass reaching j running up: from i in [j − w, j]; running down: from i in [j, j + w].
+    pred = np.stack([cf[j + 1] - cf[np.maximum(j - window, 0)], cb[np.minimum(j + window, K - 1) + 1] - cb[j]])
+    pred = (1.0 - floor) * pred / max(pred.sum(), 1e-300) + floor / (2 * K)
+    with np.errstate(divide="ignore"):
+        return np.log(pred)
+
+
+def directed_backward_step(msg: np.ndarray, window: int, floor: float, turn: float) -> np.ndarray:
+    """The backward message of ``directed_prior_step``'s transition T (2 × K, normalised):
+    β(s) = Σ_s' T(s → s')·msg(s')."""
+    K = msg.shape[1]
+    wf, wb = _band_widths(K, window)
+    i = np.arange(K)
+    cf = np.concatenate([[0.0], np.cumsum(msg[0])])
+    cb = np.concatenate([[0.0], np.cumsum(msg[1])])
+    up = (cf[np.minimum(i + window, K - 1) + 1] - cf[i]) / wf  # running up from i
+    down = (cb[i + 1] - cb[np.maximum(i - window, 0)]) / wb  # running down from i
+    out = np.stack([(1.0 - turn) * up + turn * down, (1.0 - turn) * down + turn * up])
+    out = (1.0 - floor) * out + floor * msg.sum() / (2 * K)
+    return out / max(out.sum(), 1e-300)
+
+
 def sequence_transition(window: int, place_poses=None, radius_m: float | None = None) -> sp.csr_matrix | None:
     """The sequence prior's transition T(i → j) (K × K CSR, rows sum to 1) over the places within
     ``window`` of i along the reference *or* within ``radius_m`` metres of it by the reference
@@ -311,6 +374,7 @@ def sequence_posteriors(
     smoothing: bool,
     progress: bool = False,
     transition: sp.csr_matrix | None = None,
+    turn: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The sequence prior's place posteriors and the log prior each view was matched under.
 
@@ -326,15 +390,14 @@ def sequence_posteriors(
     ``smoothing``: forward-backward, P(V_q = i | every working view) — the answer a batch run
     over a finished log wants; else the forward filter, P(V_q = i | views up to q).
     ``transition``: a K × K row-stochastic T (``sequence_transition``) in place of the window
-    along the sequence.  Returns (log posterior rows, forward log prior rows), both n_q × K.
+    along the sequence.  ``turn``: the directed chain instead (``directed_prior_step``), whose
+    state is the place and the direction the working views run along the reference.  Returns
+    (log posterior rows, forward log prior rows), both n_q × K.
     """
+    if turn is not None:
+        return _directed_posteriors(S, order, window, floor, outlier, smoothing, float(turn), progress)
     n, K = S.shape
-    E = S - S.max(axis=1, keepdims=True)
-    if outlier > 0:
-        P = np.exp(E)
-        P /= P.sum(axis=1, keepdims=True)
-        with np.errstate(divide="ignore"):
-            E = np.log((1.0 - outlier) * P + outlier)
+    E = _view_evidence(S, outlier)
     log_prior = np.empty_like(S)
     log_post = np.empty_like(S)
     lp = np.full(K, -np.log(K))
@@ -367,6 +430,55 @@ def sequence_posteriors(
     return log_post, log_prior
 
 
+def _view_evidence(S: np.ndarray, outlier: float) -> np.ndarray:
+    """log e_q(i): eq. 4's scores, each row shifted to max 0, mixed with the outlier share."""
+    E = S - S.max(axis=1, keepdims=True)
+    if outlier > 0:
+        P = np.exp(E)
+        P /= P.sum(axis=1, keepdims=True)
+        with np.errstate(divide="ignore"):
+            E = np.log((1.0 - outlier) * P + outlier)
+    return E
+
+
+def _normalised_log(a: np.ndarray) -> np.ndarray:
+    a = a - a.max()
+    return a - np.log(np.exp(a).sum())
+
+
+def _directed_posteriors(S, order, window: int, floor: float, outlier: float, smoothing: bool, turn: float, progress):
+    """``sequence_posteriors`` on the directed chain: states (direction, place), a place's
+    evidence shared by both directions; a place's posterior and prior sum the two."""
+    n, K = S.shape
+    E = _view_evidence(S, outlier)
+    log_prior2 = np.empty((n, 2, K))
+    log_post = np.empty_like(S)
+    lp = np.full((2, K), -np.log(2 * K))
+    for q in tqdm(order, disable=not progress, desc="sequence filter", unit="view"):
+        log_prior2[q] = lp
+        row = _normalised_log(E[q][None, :] + lp)
+        log_post[q] = np.logaddexp(row[0], row[1])
+        lp = directed_prior_step(np.exp(row), window, floor, turn)
+    if smoothing:
+        lb = np.zeros((2, K))
+        for q in tqdm(order[::-1], disable=not progress, desc="sequence smoother", unit="view"):
+            row = _normalised_log(E[q][None, :] + log_prior2[q] + lb)
+            log_post[q] = np.logaddexp(row[0], row[1])
+            b = E[q][None, :] + lb
+            b = np.exp(b - b.max())
+            with np.errstate(divide="ignore"):
+                lb = np.log(directed_backward_step(b / b.sum(), window, floor, turn))
+    return log_post, np.logaddexp(log_prior2[:, 0], log_prior2[:, 1])
+
+
+def directed_motion(cfg: dict, transition: sp.csr_matrix | None) -> bool:
+    """Whether the sequence prior runs the directed chain: ``sequence_motion`` directed, or auto
+    without the reference poses and radius that make the reference a map (``transition``, the
+    config's ``sequence_transition``, is None: a route, then)."""
+    motion = cfg.get("sequence_motion", "auto")
+    return motion == "directed" or (motion == "auto" and transition is None)
+
+
 def match_settings(match_cfg: dict) -> dict:
     """The ``match`` section with its defaults filled in, checked."""
     cfg = dict(MATCH_DEFAULTS)
@@ -374,7 +486,7 @@ def match_settings(match_cfg: dict) -> dict:
         {
             k: v
             for k, v in (match_cfg or {}).items()
-            if v is not None or k in ("prior_weights", "place_poses", "sequence_radius_m")
+            if v is not None or k in ("prior_weights", "place_poses", "sequence_radius_m", "confidence_radius_m")
         }
     )
     if cfg["prior"] not in ("uniform", "sequence", "file"):
@@ -391,8 +503,23 @@ def match_settings(match_cfg: dict) -> dict:
             f"match.sequence_outlier must lie in [0, 1), not {cfg['sequence_outlier']!r}",
             hint="e.g. match.sequence_outlier 0.01",
         )
+    if cfg["sequence_motion"] not in ("auto", "window", "directed"):
+        raise ConfigError(
+            f"match.sequence_motion must be auto, window or directed, not {cfg['sequence_motion']!r}",
+            hint="set match.sequence_motion to auto",
+        )
+    if not (0.0 <= float(cfg["sequence_turn"]) <= 1.0):
+        raise ConfigError(
+            f"match.sequence_turn must lie in [0, 1], not {cfg['sequence_turn']!r}",
+            hint="e.g. match.sequence_turn 0.05",
+        )
     if int(cfg["sequence_window"]) < 0:
         raise ConfigError("match.sequence_window must be >= 0", hint="e.g. match.sequence_window 5")
+    r = cfg.get("confidence_radius_m")
+    if r is not None and not float(r) > 0:
+        raise ConfigError(
+            f"match.confidence_radius_m must be > 0 or null, not {r!r}", hint="e.g. match.confidence_radius_m 3.0"
+        )
     r = cfg.get("sequence_radius_m")
     if r is not None and not float(r) > 0:
         raise ConfigError(
@@ -568,6 +695,8 @@ def match_views(
                 f"query_order must be a permutation of the {nq} working views",
                 hint="pass each working view's index once, in time order",
             )
+        T = sequence_transition(int(cfg["sequence_window"]), cfg.get("place_poses"), cfg.get("sequence_radius_m"))
+        directed = directed_motion(cfg, T)
         log_post, log_prior = sequence_posteriors(
             St,
             order,
@@ -576,9 +705,8 @@ def match_views(
             outlier=float(cfg["sequence_outlier"]),
             smoothing=bool(cfg["sequence_smoothing"]),
             progress=progress,
-            transition=sequence_transition(
-                int(cfg["sequence_window"]), cfg.get("place_poses"), cfg.get("sequence_radius_m")
-            ),
+            transition=None if directed else T,
+            turn=float(cfg["sequence_turn"]) if directed else None,
         )
         log_ref = None
     if log_ref is None or tau != 1.0:

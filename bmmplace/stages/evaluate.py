@@ -99,6 +99,7 @@ def run(ctx, prov: schema.Provenance) -> None:
     metrics, curve = evaluate_matches(
         m["log_posterior"],
         truth,
+        confidence=m["confidence"],
         p_new=m["p_new"] if ecfg["use_p_new"] else None,
         radius_m=ecfg["radius_m"] if source.startswith("poses") else None,
         ks=tuple(ecfg["recall_ks"]),

@@ -4,8 +4,9 @@ For every working view, eq. 4: P(V=i | V_obs) ∝ Σ_j P(V=i) z_ij α_j P(V_obs 
 log space, with the prior P(V=i) uniform, read from a file, or carried along the sequence
 (``posterior.match_views`` under the model's calibration); ``match.prior: auto`` is the sequence
 prior on time-ordered data and the uniform one otherwise (``resolve_prior``), recorded as
-``prior_used``.  Also stores the best place, its probability, and ``p_new``, the confidence that
-the view shows none of the reference places.
+``prior_used``.  Also stores the best place, the match's confidence (the posterior mass within
+``match.confidence_radius_m`` of it by the reference poses, else its own posterior), and
+``p_new``, the confidence that the view shows none of the reference places.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ import numpy as np
 
 from bmmplace import schema
 from bmmplace.errors import DataError
+from bmmplace.evaluation.metrics import posterior_confidence
+from bmmplace.model.posterior import place_neighbourhood
 from bmmplace.stages.build_fim import read_fim
 from bmmplace.stages.train_em import read_model
 
@@ -90,7 +93,8 @@ def run(ctx, prov: schema.Provenance) -> None:
         )
     logp = np.asarray(out["log_posterior"], dtype=np.float64)
     best = np.argmax(logp, axis=1).astype(np.int64) if logp.shape[1] else np.zeros(len(logp), np.int64)
-    conf = np.exp(logp[np.arange(len(best)), best]) if logp.shape[1] else np.zeros(len(best))
+    near = place_neighbourhood(d["place_poses"], ctx.cfg["match"].get("confidence_radius_m"))
+    conf = posterior_confidence(logp, near=near)
     p_new = np.asarray(out.get("p_new", np.zeros(len(best))), dtype=np.float64)
 
     def fill(g):
