@@ -479,6 +479,20 @@ class Match(Section):
         ge=0,
         le=1,
     )
+    sequence_learn_iter: Int = F(
+        10,
+        "prior: sequence, directed, smoothing -> Baum-Welch passes re-estimating the chain's shares of a move of "
+        "0 to sequence_window places and of sequence_turn on the working views themselves, as the two logs' "
+        "speeds and frame rates fix them (nordland-a 0.782 -> 0.942, gardenspoint-day 0.900 alike; 0 = the "
+        "uniform moves; on the laser logs' maps the learnt window lost, so it is the directed chain's only)",
+        ge=0,
+    )
+    sequence_learn_strength: float = F(
+        0.1,
+        "prior: sequence_learn_iter -> Dirichlet prior of this many pseudo-transitions per working view at the "
+        "uniform moves and sequence_turn, so a short or ambiguous log stays near them (0 = Baum-Welch as is)",
+        ge=0,
+    )
     sequence_floor: float = F(0.01, "prior: sequence -> share of the prior spread uniformly, to recover when lost")
     sequence_smoothing: bool = F(
         True,

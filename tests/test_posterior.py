@@ -425,10 +425,19 @@ def test_match_views_runs_the_directed_chain_on_a_reference_without_poses():
     model = BernoulliMixture("views", random_state=0).fit(X)
     Z = model.predict_proba(X)
     out = match_views(model, Z, X[::-1], {"prior": "sequence"})
-    want, _ = sequence_posteriors(
-        out["log_likelihood"], np.arange(30), window=2, floor=0.01, outlier=0.01, smoothing=True, turn=0.05
-    )
+    kw = {"window": 2, "floor": 0.01, "outlier": 0.01, "smoothing": True, "turn": 0.05}
+    want, _ = sequence_posteriors(out["log_likelihood"], np.arange(30), learn=(10, 0.1), **kw)
     np.testing.assert_allclose(out["log_posterior"], want, atol=1e-9)
+    # The shares it learnt are kept with the matches; 0 passes = the uniform moves.
+    assert out["sequence_moves"].shape == (3,) and out["sequence_moves"].sum() == pytest.approx(1.0)
+    fixed = match_views(model, Z, X[::-1], {"prior": "sequence", "sequence_learn_iter": 0})
+    plain, _ = sequence_posteriors(fixed["log_likelihood"], np.arange(30), **kw)
+    np.testing.assert_allclose(fixed["log_posterior"], plain, atol=1e-9)
+    np.testing.assert_allclose(fixed["sequence_moves"], [1 / 3] * 3)
+    assert fixed["sequence_turn"] == 0.05
+    for key in ("sequence_learn_iter", "sequence_learn_strength"):
+        with pytest.raises(ConfigError, match=key):
+            match_views(model, Z, X, {"prior": "sequence", key: -1})
     poses = np.column_stack([np.arange(30.0), np.zeros(30), np.zeros(30)])
     from bmmplace.model.posterior import sequence_transition
 
@@ -442,3 +451,119 @@ def test_match_views_runs_the_directed_chain_on_a_reference_without_poses():
         match_views(model, Z, X, {"prior": "sequence", "sequence_motion": "forward"})
     with pytest.raises(ConfigError, match="sequence_turn"):
         match_views(model, Z, X, {"prior": "sequence", "sequence_turn": 1.5})
+
+
+def test_directed_chain_with_move_shares_by_hand():
+    from bmmplace.model.posterior import directed_backward_step, directed_prior_step
+
+    K, moves = 5, [0.1, 0.2, 0.7]
+    post = np.zeros((2, K))
+    post[0, 1] = 1.0  # running up, at place 1: 0, 1 or 2 places on
+    p = np.exp(directed_prior_step(post, 2, 0.0, 0.0, moves))
+    np.testing.assert_allclose(p, [[0, 0.1, 0.2, 0.7, 0], [0] * 5], atol=1e-15)
+    # At place 3 running up only the moves of 0 and 1 stay on the reference: they share it.
+    post = np.zeros((2, K))
+    post[0, 3] = 1.0
+    p = np.exp(directed_prior_step(post, 2, 0.0, 0.0, moves))
+    np.testing.assert_allclose(p, [[0, 0, 0, 1 / 3, 2 / 3], [0] * 5], atol=1e-15)
+    # Turning round at place 1: down to place 1 or 0, 1:2.
+    p = np.exp(directed_prior_step(post * 0 + np.eye(2 * K)[1].reshape(2, K), 2, 0.0, 1.0, moves))
+    np.testing.assert_allclose(p, [[0] * 5, [2 / 3, 1 / 3, 0, 0, 0]], atol=1e-15)
+    # Uniform shares are the plain directed chain.
+    rng = np.random.default_rng(3)
+    m = rng.random((2, K))
+    m /= m.sum()
+    np.testing.assert_allclose(directed_prior_step(m, 2, 0.05, 0.1, [1, 1, 1]), directed_prior_step(m, 2, 0.05, 0.1))
+    T = np.array(
+        [np.exp(directed_prior_step(np.eye(2 * K)[s].reshape(2, K), 2, 0.05, 0.1, moves)).ravel() for s in range(2 * K)]
+    )
+    want = T @ m.ravel()
+    np.testing.assert_allclose(directed_backward_step(m, 2, 0.05, 0.1, moves).ravel(), want / want.sum(), rtol=1e-12)
+    with pytest.raises(ValueError, match="moves"):
+        directed_prior_step(m, 2, 0.05, 0.1, [0.5, 0.5])
+
+
+def _typed_transitions(K, moves, floor, turn):
+    """The directed chain's transition split by what each step did: {("keep"|"turn", k) or
+    "floor": 2K × 2K}, written out state by state."""
+    moves = np.asarray(moves, float)
+    out = {("keep", k): np.zeros((2 * K, 2 * K)) for k in range(len(moves))}
+    out.update({("turn", k): np.zeros((2 * K, 2 * K)) for k in range(len(moves))})
+    for d in (0, 1):
+        for i in range(K):
+            for how, d2 in (("keep", d), ("turn", 1 - d)):
+                step = 1 if d2 == 0 else -1
+                ok = [k for k in range(len(moves)) if 0 <= i + step * k < K]
+                reach = moves[ok].sum()
+                share = (1 - turn) if how == "keep" else turn
+                for k in ok:
+                    out[(how, k)][d * K + i, d2 * K + i + step * k] = (1 - floor) * share * moves[k] / reach
+    out["floor"] = np.full((2 * K, 2 * K), floor / (2 * K))
+    return out
+
+
+def test_baum_welch_counts_are_the_expected_transitions_over_every_path():
+    import itertools
+
+    from bmmplace.model import posterior
+
+    rng = np.random.default_rng(11)
+    K, n, floor, turn, moves = 3, 4, 0.05, 0.2, [0.3, 0.7]
+    S = rng.normal(0, 2, (n, K))
+    typed = _typed_transitions(K, moves, floor, turn)
+    T = sum(typed.values())
+    np.testing.assert_allclose(
+        T,
+        [
+            np.exp(posterior.directed_prior_step(np.eye(2 * K)[s].reshape(2, K), 1, floor, turn, moves)).ravel()
+            for s in range(2 * K)
+        ],
+        atol=1e-14,
+    )
+    E = posterior._view_evidence(S, 0.1)
+    e = np.exp(np.hstack([E, E]))
+    want = {key: 0.0 for key in typed}
+    total = 0.0
+    for path in itertools.product(range(2 * K), repeat=n):
+        w = e[0, path[0]] / (2 * K)
+        for q in range(1, n):
+            w *= T[path[q - 1], path[q]] * e[q, path[q]]
+        total += w
+        for q in range(1, n):
+            for key, Tk in typed.items():
+                want[key] += w * Tk[path[q - 1], path[q]] / T[path[q - 1], path[q]]
+    _, _, counts, turned = posterior._directed_pass(E, np.arange(n), 1, floor, turn, moves, True, False, count=True)
+    for k in range(2):
+        assert counts[k] == pytest.approx((want[("keep", k)] + want[("turn", k)]) / total, rel=1e-10)
+    assert turned == pytest.approx(sum(want[("turn", k)] for k in range(2)) / total, rel=1e-10)
+    assert counts.sum() + want["floor"] / total == pytest.approx(n - 1, rel=1e-10)
+
+
+def test_learnt_moves_find_the_working_speed():
+    from bmmplace.model.posterior import sequence_posteriors
+
+    # The working views advance two reference places per view; every fourth view's bits also
+    # point at a place elsewhere as strongly.
+    rng = np.random.default_rng(5)
+    K, n = 80, 36
+    S = np.full((n, K), -30.0)
+    S[np.arange(n), 2 * np.arange(n)] = 0.0
+    S[np.arange(0, n, 4), rng.integers(0, K, n // 4 + (n % 4 > 0))] = 0.0
+    kw = {"window": 3, "floor": 0.01, "outlier": 0.01, "smoothing": True, "turn": 0.05}
+    info: dict = {}
+    learnt, _ = sequence_posteriors(S, np.arange(n), learn=(10, 0.1), info=info, **kw)
+    assert info["sequence_moves"].argmax() == 2 and info["sequence_moves"][2] > 0.8
+    assert info["sequence_turn"] < 0.05
+    assert np.array_equal(learnt.argmax(axis=1), 2 * np.arange(n))
+    uniform, _ = sequence_posteriors(S, np.arange(n), **kw)
+    truth = np.exp(learnt[np.arange(n), 2 * np.arange(n)])
+    assert truth.min() > np.exp(uniform[np.arange(n), 2 * np.arange(n)]).min()
+    # A strong prior holds the shares at the uniform moves and the configured turn.
+    held: dict = {}
+    sequence_posteriors(S, np.arange(n), learn=(10, 1e6), info=held, **kw)
+    np.testing.assert_allclose(held["sequence_moves"], 0.25, atol=1e-4)
+    assert held["sequence_turn"] == pytest.approx(0.05, abs=1e-4)
+    # The forward filter (online) learns nothing from views still to come.
+    online: dict = {}
+    sequence_posteriors(S, np.arange(n), learn=(10, 0.1), info=online, **{**kw, "smoothing": False})
+    np.testing.assert_allclose(online["sequence_moves"], 0.25)

@@ -63,6 +63,8 @@ MATCH_DEFAULTS = {
             "sequence_radius_m",
             "sequence_motion",
             "sequence_turn",
+            "sequence_learn_iter",
+            "sequence_learn_strength",
             "confidence_radius_m",
             "sequence_floor",
             "sequence_smoothing",
@@ -264,48 +266,101 @@ def place_neighbourhood(place_poses, radius_m: float | None) -> sp.csr_matrix | 
     return sequence_links(P.shape[0], 0, P, float(radius_m))
 
 
-def _band_widths(K: int, window: int) -> tuple[np.ndarray, np.ndarray]:
-    """Number of places a move up (i → i … i + w) and a move down (i → i − w … i) can reach."""
+def _moves(window: int, moves=None) -> np.ndarray:
+    """The shares of a move of 0 … ``window`` places per view (uniform when not given)."""
+    if moves is None:
+        return np.full(int(window) + 1, 1.0 / (int(window) + 1))
+    m = np.asarray(moves, dtype=np.float64).ravel()
+    if m.size != int(window) + 1 or not np.all(np.isfinite(m)) or np.any(m < 0) or m.sum() <= 0:
+        raise ValueError(f"moves must be {int(window) + 1} non-negative shares, not {moves!r}")
+    return m / m.sum()
+
+
+def _move_reach(K: int, moves: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Share of the moves that stay on the reference from each place, running up and down: a
+    move past an end is not taken, the others share its mass (the chain loses no belief)."""
+    cs = np.cumsum(moves)
     i = np.arange(K)
-    return np.minimum(window, K - 1 - i) + 1, np.minimum(window, i) + 1
+    W = moves.size - 1
+    return cs[np.minimum(W, K - 1 - i)], cs[np.minimum(W, i)]
 
 
-def directed_prior_step(post: np.ndarray, window: int, floor: float, turn: float) -> np.ndarray:
+def _shifted(x: np.ndarray, k: int) -> np.ndarray:
+    """y[j] = x[j − k], zero where j − k falls off the sequence."""
+    if k == 0:
+        return x
+    y = np.zeros_like(x)
+    if k > 0:
+        y[k:] = x[:-k]
+    else:
+        y[:k] = x[-k:]
+    return y
+
+
+def directed_prior_step(post: np.ndarray, window: int, floor: float, turn: float, moves=None) -> np.ndarray:
     """The predict step of the directed chain (``match.sequence_motion: directed``).
 
     ``post`` (2 × K, sums to 1): the belief over (direction, place), row 0 running up the
     reference sequence, row 1 down it.  A state keeps its direction with probability 1 − ``turn``
-    and moves 0 … ``window`` places that way, uniformly (fewer near the ends); with ``turn`` it
-    turns round and moves the other way.  Then the uniform ``floor`` over the 2K states.
-    Returns the log prior (2 × K).
+    and moves k = 0 … ``window`` places that way with share ``moves[k]`` (uniform when None;
+    learnt from the working views by ``learn_directed_moves``), the moves past an end left out;
+    with ``turn`` it turns round and moves the other way.  Then the uniform ``floor`` over the
+    2K states.  Returns the log prior (2 × K).
     """
     K = post.shape[1]
-    wf, wb = _band_widths(K, window)
-    up = (1.0 - turn) * post[0] + turn * post[1]
-    down = (1.0 - turn) * post[1] + turn * post[0]
-    j = np.arange(K)
-    cf = np.concatenate([[0.0], np.cumsum(up / wf)])
-    cb = np.concatenate([[0.0], np.cumsum(down / wb)])
-    # Mass reaching j running up: from i in [j − w, j]; running down: from i in [j, j + w].
-    pred = np.stack([cf[j + 1] - cf[np.maximum(j - window, 0)], cb[np.minimum(j + window, K - 1) + 1] - cb[j]])
+    m = _moves(window, moves)
+    reach_up, reach_down = _move_reach(K, m)
+    up = ((1.0 - turn) * post[0] + turn * post[1]) / reach_up
+    down = ((1.0 - turn) * post[1] + turn * post[0]) / reach_down
+    pred = np.zeros((2, K))
+    for k, share in enumerate(m):
+        pred[0] += share * _shifted(up, k)
+        pred[1] += share * _shifted(down, -k)
     pred = (1.0 - floor) * pred / max(pred.sum(), 1e-300) + floor / (2 * K)
     with np.errstate(divide="ignore"):
         return np.log(pred)
 
 
-def directed_backward_step(msg: np.ndarray, window: int, floor: float, turn: float) -> np.ndarray:
+def _directed_pulls(msg: np.ndarray, m: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per move k: (share_k · msg running up from i, share_k · msg running down from i), each
+    over the moves that stay on the reference from i."""
+    K = msg.shape[1]
+    reach_up, reach_down = _move_reach(K, m)
+    return [
+        (share * _shifted(msg[0], -k) / reach_up, share * _shifted(msg[1], k) / reach_down) for k, share in enumerate(m)
+    ]
+
+
+def directed_backward_step(msg: np.ndarray, window: int, floor: float, turn: float, moves=None) -> np.ndarray:
     """The backward message of ``directed_prior_step``'s transition T (2 × K, normalised):
     β(s) = Σ_s' T(s → s')·msg(s')."""
     K = msg.shape[1]
-    wf, wb = _band_widths(K, window)
-    i = np.arange(K)
-    cf = np.concatenate([[0.0], np.cumsum(msg[0])])
-    cb = np.concatenate([[0.0], np.cumsum(msg[1])])
-    up = (cf[np.minimum(i + window, K - 1) + 1] - cf[i]) / wf  # running up from i
-    down = (cb[i + 1] - cb[np.maximum(i - window, 0)]) / wb  # running down from i
+    pulls = _directed_pulls(msg, _moves(window, moves))
+    up = sum(u for u, _ in pulls)  # running up from i
+    down = sum(d for _, d in pulls)  # running down from i
     out = np.stack([(1.0 - turn) * up + turn * down, (1.0 - turn) * down + turn * up])
     out = (1.0 - floor) * out + floor * msg.sum() / (2 * K)
     return out / max(out.sum(), 1e-300)
+
+
+def directed_move_counts(post: np.ndarray, msg: np.ndarray, prior_next: np.ndarray, floor: float, turn: float, moves):
+    """Baum–Welch's expected transitions between two consecutive working views.
+
+    ``post`` (2 × K): the smoothed belief's forward part at view q (the filter's posterior),
+    ``msg`` (2 × K): view q+1's evidence times its backward message, ``prior_next`` (2 × K,
+    linear): the predicted prior of view q+1.  Returns (expected moves of k = 0 … window
+    places, expected turns), the share of P(s_q, s_q+1 | every view) that took each; the
+    ``floor``'s jumps are counted in neither.
+    """
+    z = max(float((prior_next * msg).sum()), 1e-300)
+    counts = np.zeros(len(moves))
+    turned = 0.0
+    for k, (u, d) in enumerate(_directed_pulls(msg, np.asarray(moves, dtype=np.float64))):
+        keep = (1.0 - turn) * (post[0] @ u + post[1] @ d)
+        flip = turn * (post[1] @ u + post[0] @ d)
+        counts[k] = (1.0 - floor) * (keep + flip) / z
+        turned += (1.0 - floor) * flip / z
+    return counts, turned
 
 
 def sequence_transition(window: int, place_poses=None, radius_m: float | None = None) -> sp.csr_matrix | None:
@@ -375,6 +430,8 @@ def sequence_posteriors(
     progress: bool = False,
     transition: sp.csr_matrix | None = None,
     turn: float | None = None,
+    learn: tuple[int, float] | None = None,
+    info: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The sequence prior's place posteriors and the log prior each view was matched under.
 
@@ -391,11 +448,13 @@ def sequence_posteriors(
     over a finished log wants; else the forward filter, P(V_q = i | views up to q).
     ``transition``: a K × K row-stochastic T (``sequence_transition``) in place of the window
     along the sequence.  ``turn``: the directed chain instead (``directed_prior_step``), whose
-    state is the place and the direction the working views run along the reference.  Returns
-    (log posterior rows, forward log prior rows), both n_q × K.
+    state is the place and the direction the working views run along the reference.  ``learn``
+    (directed, smoothing): (iterations, strength) of ``learn_directed_moves``, the chain's move
+    and turn shares re-estimated on the working views; ``info`` receives the shares used.
+    Returns (log posterior rows, forward log prior rows), both n_q × K.
     """
     if turn is not None:
-        return _directed_posteriors(S, order, window, floor, outlier, smoothing, float(turn), progress)
+        return _directed_posteriors(S, order, window, floor, outlier, smoothing, float(turn), progress, learn, info)
     n, K = S.shape
     E = _view_evidence(S, outlier)
     log_prior = np.empty_like(S)
@@ -446,29 +505,87 @@ def _normalised_log(a: np.ndarray) -> np.ndarray:
     return a - np.log(np.exp(a).sum())
 
 
-def _directed_posteriors(S, order, window: int, floor: float, outlier: float, smoothing: bool, turn: float, progress):
-    """``sequence_posteriors`` on the directed chain: states (direction, place), a place's
-    evidence shared by both directions; a place's posterior and prior sum the two."""
-    n, K = S.shape
-    E = _view_evidence(S, outlier)
+def _directed_pass(E, order, window, floor, turn, moves, smoothing, progress, count: bool = False):
+    """One forward(-backward) pass of the directed chain; with ``count`` also Baum–Welch's
+    expected moves and turns summed over the sequence (``directed_move_counts``)."""
+    n, K = E.shape
     log_prior2 = np.empty((n, 2, K))
-    log_post = np.empty_like(S)
+    log_post = np.empty_like(E)
+    filt = np.empty((n, 2, K)) if count else None
     lp = np.full((2, K), -np.log(2 * K))
     for q in tqdm(order, disable=not progress, desc="sequence filter", unit="view"):
         log_prior2[q] = lp
         row = _normalised_log(E[q][None, :] + lp)
         log_post[q] = np.logaddexp(row[0], row[1])
-        lp = directed_prior_step(np.exp(row), window, floor, turn)
+        if count:
+            filt[q] = np.exp(row)
+        lp = directed_prior_step(np.exp(row), window, floor, turn, moves)
+    counts, turned = np.zeros(window + 1), 0.0
     if smoothing:
         lb = np.zeros((2, K))
-        for q in tqdm(order[::-1], disable=not progress, desc="sequence smoother", unit="view"):
+        for pos in tqdm(range(n - 1, -1, -1), disable=not progress, desc="sequence smoother", unit="view"):
+            q = order[pos]
             row = _normalised_log(E[q][None, :] + log_prior2[q] + lb)
             log_post[q] = np.logaddexp(row[0], row[1])
             b = E[q][None, :] + lb
             b = np.exp(b - b.max())
+            b /= b.sum()
+            if count and pos > 0:
+                c, t = directed_move_counts(filt[order[pos - 1]], b, np.exp(log_prior2[q]), floor, turn, moves)
+                counts += c
+                turned += t
             with np.errstate(divide="ignore"):
-                lb = np.log(directed_backward_step(b / b.sum(), window, floor, turn))
-    return log_post, np.logaddexp(log_prior2[:, 0], log_prior2[:, 1])
+                lb = np.log(directed_backward_step(b, window, floor, turn, moves))
+    return log_post, np.logaddexp(log_prior2[:, 0], log_prior2[:, 1]), counts, turned
+
+
+def learn_directed_moves(
+    E, order, window: int, floor: float, turn: float, *, iterations: int, strength: float, progress=False
+):
+    """The directed chain's move shares and turn share, re-estimated by Baum–Welch (EM) on the
+    working views themselves (``match.sequence_learn_iter``): how many places of the reference
+    the working views advance per view is the ratio of the two logs' speeds and frame rates,
+    which no default knows.  ``strength`` s: a Dirichlet prior of s·(n − 1) pseudo-transitions
+    at the uniform moves and the configured ``turn``, so a short or ambiguous log stays near
+    them.  Returns (moves, turn)."""
+    n = len(order)
+    m0 = _moves(window)
+    moves, t = m0.copy(), float(turn)
+    pseudo = float(strength) * max(n - 1, 0)
+    for _ in tqdm(range(int(iterations)), disable=not progress, desc="sequence moves (Baum-Welch)", unit="pass"):
+        _, _, counts, turned = _directed_pass(E, order, window, floor, t, moves, True, False, count=True)
+        total = counts.sum()
+        if not total + pseudo > 0:
+            break
+        moves = (counts + pseudo * m0) / (total + pseudo)
+        t = float((turned + pseudo * turn) / (total + pseudo))
+    return moves, t
+
+
+def _directed_posteriors(
+    S, order, window: int, floor: float, outlier: float, smoothing: bool, turn: float, progress, learn=None, info=None
+):
+    """``sequence_posteriors`` on the directed chain: states (direction, place), a place's
+    evidence shared by both directions; a place's posterior and prior sum the two.  ``learn``:
+    (iterations, strength) of ``learn_directed_moves`` (smoothing only: it reads the whole
+    working sequence); the moves and turn used go into ``info``."""
+    E = _view_evidence(S, outlier)
+    moves, t = None, turn
+    if learn is not None and smoothing and int(learn[0]) > 0 and len(order) > 1:
+        moves, t = learn_directed_moves(
+            E, order, window, floor, turn, iterations=int(learn[0]), strength=float(learn[1]), progress=progress
+        )
+        log.info(
+            "sequence prior: moves of 0..%d places learnt from the working views %s, turn %.3f",
+            window,
+            np.array2string(moves, precision=3),
+            t,
+        )
+    if info is not None:
+        info["sequence_moves"] = _moves(window, moves)
+        info["sequence_turn"] = np.float64(t)
+    log_post, log_prior, _, _ = _directed_pass(E, order, window, floor, t, moves, smoothing, progress)
+    return log_post, log_prior
 
 
 def directed_motion(cfg: dict, transition: sp.csr_matrix | None) -> bool:
@@ -512,6 +629,16 @@ def match_settings(match_cfg: dict) -> dict:
         raise ConfigError(
             f"match.sequence_turn must lie in [0, 1], not {cfg['sequence_turn']!r}",
             hint="e.g. match.sequence_turn 0.05",
+        )
+    if int(cfg["sequence_learn_iter"]) < 0:
+        raise ConfigError(
+            f"match.sequence_learn_iter must be >= 0, not {cfg['sequence_learn_iter']!r}",
+            hint="e.g. match.sequence_learn_iter 10 (0 = the uniform moves)",
+        )
+    if not float(cfg["sequence_learn_strength"]) >= 0:
+        raise ConfigError(
+            f"match.sequence_learn_strength must be >= 0, not {cfg['sequence_learn_strength']!r}",
+            hint="e.g. match.sequence_learn_strength 0.1",
         )
     if int(cfg["sequence_window"]) < 0:
         raise ConfigError("match.sequence_window must be >= 0", hint="e.g. match.sequence_window 5")
@@ -679,6 +806,7 @@ def match_views(
     nq = S.shape[0]
     K = S.shape[1]
     St = S if tau == 1.0 else S / tau
+    extra: dict = {}  # what the sequence prior learnt on the working views (its move shares)
     # log_ref: log Σ_i P(V=i) exp(St_i), the normaliser of eq. 4.
     if cfg["prior"] == "uniform":
         log_post, log_ref = _log_normalise(St)
@@ -697,6 +825,7 @@ def match_views(
             )
         T = sequence_transition(int(cfg["sequence_window"]), cfg.get("place_poses"), cfg.get("sequence_radius_m"))
         directed = directed_motion(cfg, T)
+        info: dict = {}
         log_post, log_prior = sequence_posteriors(
             St,
             order,
@@ -707,7 +836,10 @@ def match_views(
             progress=progress,
             transition=None if directed else T,
             turn=float(cfg["sequence_turn"]) if directed else None,
+            learn=(int(cfg["sequence_learn_iter"]), float(cfg["sequence_learn_strength"])),
+            info=info,
         )
+        extra.update(info)
         log_ref = None
     if log_ref is None or tau != 1.0:
         # The evidence in the model's own units (the new-place model compares against it).
@@ -722,4 +854,5 @@ def match_views(
         "log_evidence": log_ref,
         "best_place": best.astype(np.int64),
         "confidence": np.exp(log_post[np.arange(nq), best]),
+        **extra,
     }
