@@ -487,6 +487,14 @@ class Match(Section):
         "uniform moves; on the laser logs' maps the learnt window lost, so it is the directed chain's only)",
         ge=0,
     )
+    sequence_window_max: Int = F(
+        8,
+        "prior: sequence_learn_iter -> the directed chain also tries the windows 1, 2, 3, 4, 6, 8, ... up to this "
+        "and keeps the one whose learnt chain explains the working views best (BIC), so a working log at another "
+        "frame rate than the reference is followed (every third nordland-a frame: 0.06 -> 1.00; 0 = "
+        "sequence_window only)",
+        ge=0,
+    )
     sequence_learn_strength: float = F(
         0.1,
         "prior: sequence_learn_iter -> Dirichlet prior of this many pseudo-transitions per working view at the "
@@ -499,12 +507,13 @@ class Match(Section):
         "prior: sequence -> forward-backward: each view's posterior given the whole working sequence (batch "
         "runs; false = the forward filter, given the views so far, as online)",
     )
-    sequence_outlier: float = F(
-        0.01,
+    sequence_outlier: float | Literal["auto"] = F(
+        "auto",
         "prior: sequence -> a view's place evidence is (1 - this) x its single-view posterior + this, so one "
-        "misleading view moves the belief by at most log(1/this) (0 = eq. 4's likelihood as is)",
-        ge=0,
-        lt=1,
+        "misleading view moves the belief by at most log(1/this) (0 = eq. 4's likelihood as is); auto = 0.1 on "
+        "the directed chain, whose learnt moves hold the belief on the route (gardenspoint-day 0.900 -> 0.940, "
+        "nordland-a 0.942 -> 1.000), and 0.01 on the window chain over a map (laser logs: 0.05 lost aces 0.693 "
+        "-> 0.480)",
     )
     confidence_radius_m: float | None = F(
         3.0,

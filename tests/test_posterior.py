@@ -425,17 +425,21 @@ def test_match_views_runs_the_directed_chain_on_a_reference_without_poses():
     model = BernoulliMixture("views", random_state=0).fit(X)
     Z = model.predict_proba(X)
     out = match_views(model, Z, X[::-1], {"prior": "sequence"})
-    kw = {"window": 2, "floor": 0.01, "outlier": 0.01, "smoothing": True, "turn": 0.05}
-    want, _ = sequence_posteriors(out["log_likelihood"], np.arange(30), learn=(10, 0.1), **kw)
+    # sequence_outlier auto: 0.1 on the directed chain.
+    kw = {"window": 2, "floor": 0.01, "outlier": 0.1, "smoothing": True, "turn": 0.05}
+    want, _ = sequence_posteriors(out["log_likelihood"], np.arange(30), learn=(10, 0.1, 8), **kw)
     np.testing.assert_allclose(out["log_posterior"], want, atol=1e-9)
-    # The shares it learnt are kept with the matches; 0 passes = the uniform moves.
-    assert out["sequence_moves"].shape == (3,) and out["sequence_moves"].sum() == pytest.approx(1.0)
+    # The window, shares it learnt are kept with the matches; 0 passes = the uniform moves.
+    w = int(out["sequence_window"])
+    assert w in (1, 2, 3, 4, 6, 8)
+    assert out["sequence_moves"].shape == (w + 1,) and out["sequence_moves"].sum() == pytest.approx(1.0)
     fixed = match_views(model, Z, X[::-1], {"prior": "sequence", "sequence_learn_iter": 0})
     plain, _ = sequence_posteriors(fixed["log_likelihood"], np.arange(30), **kw)
     np.testing.assert_allclose(fixed["log_posterior"], plain, atol=1e-9)
     np.testing.assert_allclose(fixed["sequence_moves"], [1 / 3] * 3)
     assert fixed["sequence_turn"] == 0.05
-    for key in ("sequence_learn_iter", "sequence_learn_strength"):
+    assert int(fixed["sequence_window"]) == 2
+    for key in ("sequence_learn_iter", "sequence_learn_strength", "sequence_window_max"):
         with pytest.raises(ConfigError, match=key):
             match_views(model, Z, X, {"prior": "sequence", key: -1})
     poses = np.column_stack([np.arange(30.0), np.zeros(30), np.zeros(30)])
@@ -532,11 +536,15 @@ def test_baum_welch_counts_are_the_expected_transitions_over_every_path():
         for q in range(1, n):
             for key, Tk in typed.items():
                 want[key] += w * Tk[path[q - 1], path[q]] / T[path[q - 1], path[q]]
-    _, _, counts, turned = posterior._directed_pass(E, np.arange(n), 1, floor, turn, moves, True, False, count=True)
+    _, _, counts, turned, loglik = posterior._directed_pass(
+        E, np.arange(n), 1, floor, turn, moves, True, False, count=True
+    )
     for k in range(2):
         assert counts[k] == pytest.approx((want[("keep", k)] + want[("turn", k)]) / total, rel=1e-10)
     assert turned == pytest.approx(sum(want[("turn", k)] for k in range(2)) / total, rel=1e-10)
     assert counts.sum() + want["floor"] / total == pytest.approx(n - 1, rel=1e-10)
+    # The pass's log-likelihood is that of the evidence summed over every path.
+    assert loglik == pytest.approx(np.log(total), rel=1e-10)
 
 
 def test_learnt_moves_find_the_working_speed():
@@ -567,3 +575,45 @@ def test_learnt_moves_find_the_working_speed():
     online: dict = {}
     sequence_posteriors(S, np.arange(n), learn=(10, 0.1), info=online, **{**kw, "smoothing": False})
     np.testing.assert_allclose(online["sequence_moves"], 0.25)
+
+
+def test_candidate_windows_and_the_outlier_share_by_chain():
+    from bmmplace.model.posterior import candidate_windows, sequence_outlier
+
+    assert candidate_windows(2, 8) == [1, 2, 3, 4, 6, 8]
+    assert candidate_windows(2, 0) == [2] and candidate_windows(2, None) == [2]
+    assert candidate_windows(5, 4) == [1, 2, 3, 4, 5]
+    assert sequence_outlier({"sequence_outlier": "auto"}, directed=True) == 0.1
+    assert sequence_outlier({"sequence_outlier": "auto"}, directed=False) == 0.01
+    assert sequence_outlier({"sequence_outlier": 0.03}, directed=True) == 0.03
+    X = sp.csr_matrix(np.eye(6, dtype=np.uint8))
+    model = BernoulliMixture("views", random_state=0).fit(X)
+    with pytest.raises(ConfigError, match="sequence_outlier"):
+        match_views(model, model.predict_proba(X), X, {"prior": "sequence", "sequence_outlier": 1.5})
+
+
+def test_the_window_follows_a_working_log_at_another_frame_rate():
+    from bmmplace.model.posterior import sequence_posteriors
+
+    # The working views advance three reference places per view (a third of the reference's
+    # frame rate); a few views' bits point elsewhere as strongly.  A window of 2 cannot follow.
+    rng = np.random.default_rng(2)
+    K, n = 120, 36
+    S = np.full((n, K), -30.0)
+    S[np.arange(n), 3 * np.arange(n)] = 0.0
+    S[np.arange(0, n, 4), rng.integers(0, K, len(range(0, n, 4)))] = 0.0
+    kw = {"window": 2, "floor": 0.01, "outlier": 0.1, "smoothing": True, "turn": 0.05}
+    info: dict = {}
+    picked, _ = sequence_posteriors(S, np.arange(n), learn=(10, 0.1, 8), info=info, **kw)
+    assert int(info["sequence_window"]) in (3, 4) and info["sequence_moves"][3] > 0.8
+    assert np.array_equal(picked.argmax(axis=1), 3 * np.arange(n))
+    fixed: dict = {}
+    held, _ = sequence_posteriors(S, np.arange(n), learn=(10, 0.1, 0), info=fixed, **kw)
+    assert int(fixed["sequence_window"]) == 2
+    assert (held.argmax(axis=1) == 3 * np.arange(n)).mean() < 0.9
+    # One place a view: no wider window explains it better than its cost.
+    S1 = np.full((n, K), -30.0)
+    S1[np.arange(n), 10 + np.arange(n)] = 0.0
+    one: dict = {}
+    sequence_posteriors(S1, np.arange(n), learn=(10, 0.1, 8), info=one, **kw)
+    assert int(one["sequence_window"]) <= 2

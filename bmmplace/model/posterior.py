@@ -42,6 +42,7 @@ __all__ = [
     "directed_backward_step",
     "directed_prior_step",
     "directed_motion",
+    "sequence_outlier",
     "sequence_backward_step",
     "sequence_prior_step",
     "sequence_posteriors",
@@ -65,6 +66,7 @@ MATCH_DEFAULTS = {
             "sequence_turn",
             "sequence_learn_iter",
             "sequence_learn_strength",
+            "sequence_window_max",
             "confidence_radius_m",
             "sequence_floor",
             "sequence_smoothing",
@@ -506,16 +508,23 @@ def _normalised_log(a: np.ndarray) -> np.ndarray:
 
 
 def _directed_pass(E, order, window, floor, turn, moves, smoothing, progress, count: bool = False):
-    """One forward(-backward) pass of the directed chain; with ``count`` also Baum–Welch's
-    expected moves and turns summed over the sequence (``directed_move_counts``)."""
+    """One forward(-backward) pass of the directed chain: (log posterior, log prior, Baum–Welch's
+    expected moves and turns summed over the sequence when ``count``, see
+    ``directed_move_counts``, and the log-likelihood of the working views' evidence under the
+    chain, Σ_q log Σ_s prior_q(s)·e_q(s))."""
     n, K = E.shape
     log_prior2 = np.empty((n, 2, K))
     log_post = np.empty_like(E)
     filt = np.empty((n, 2, K)) if count else None
     lp = np.full((2, K), -np.log(2 * K))
+    loglik = 0.0
     for q in tqdm(order, disable=not progress, desc="sequence filter", unit="view"):
         log_prior2[q] = lp
-        row = _normalised_log(E[q][None, :] + lp)
+        row = E[q][None, :] + lp
+        mx = row.max()
+        z = mx + np.log(np.exp(row - mx).sum())
+        loglik += float(z)
+        row = row - z
         log_post[q] = np.logaddexp(row[0], row[1])
         if count:
             filt[q] = np.exp(row)
@@ -536,7 +545,7 @@ def _directed_pass(E, order, window, floor, turn, moves, smoothing, progress, co
                 turned += t
             with np.errstate(divide="ignore"):
                 lb = np.log(directed_backward_step(b, window, floor, turn, moves))
-    return log_post, np.logaddexp(log_prior2[:, 0], log_prior2[:, 1]), counts, turned
+    return log_post, np.logaddexp(log_prior2[:, 0], log_prior2[:, 1]), counts, turned, loglik
 
 
 def learn_directed_moves(
@@ -553,7 +562,7 @@ def learn_directed_moves(
     moves, t = m0.copy(), float(turn)
     pseudo = float(strength) * max(n - 1, 0)
     for _ in tqdm(range(int(iterations)), disable=not progress, desc="sequence moves (Baum-Welch)", unit="pass"):
-        _, _, counts, turned = _directed_pass(E, order, window, floor, t, moves, True, False, count=True)
+        _, _, counts, turned, _ = _directed_pass(E, order, window, floor, t, moves, True, False, count=True)
         total = counts.sum()
         if not total + pseudo > 0:
             break
@@ -562,29 +571,68 @@ def learn_directed_moves(
     return moves, t
 
 
+# Windows the directed chain tries when it learns its moves (``match.sequence_window_max``).
+WINDOW_CANDIDATES = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32)
+
+
+def candidate_windows(window: int, window_max: int | None) -> list[int]:
+    """The configured window and every ``WINDOW_CANDIDATES`` entry up to ``window_max``."""
+    out = {int(window)}
+    if window_max is not None and int(window_max) > 0:
+        out |= {w for w in WINDOW_CANDIDATES if w <= int(window_max)}
+    return sorted(out)
+
+
 def _directed_posteriors(
     S, order, window: int, floor: float, outlier: float, smoothing: bool, turn: float, progress, learn=None, info=None
 ):
     """``sequence_posteriors`` on the directed chain: states (direction, place), a place's
-    evidence shared by both directions; a place's posterior and prior sum the two.  ``learn``:
-    (iterations, strength) of ``learn_directed_moves`` (smoothing only: it reads the whole
-    working sequence); the moves and turn used go into ``info``."""
+    evidence shared by both directions; a place's posterior and prior sum the two.
+
+    ``learn`` (smoothing only: it reads the whole working sequence): (iterations, strength,
+    window_max) — for each of ``candidate_windows`` the moves and turn of
+    ``learn_directed_moves``, and the window whose learnt chain explains the working views best
+    by BIC: the log-likelihood of their evidence less ½·log(n − 1) per move share, so a wider
+    window wins only when the views advance further than the narrower one reaches (a working
+    log at a third of the reference's frame rate moves three places a view).  The window,
+    moves and turn used go into ``info``."""
     E = _view_evidence(S, outlier)
-    moves, t = None, turn
-    if learn is not None and smoothing and int(learn[0]) > 0 and len(order) > 1:
-        moves, t = learn_directed_moves(
-            E, order, window, floor, turn, iterations=int(learn[0]), strength=float(learn[1]), progress=progress
-        )
+    moves, t, w = None, turn, int(window)
+    n = len(order)
+    if learn is not None and smoothing and int(learn[0]) > 0 and n > 1:
+        iterations, strength = int(learn[0]), float(learn[1])
+        windows = candidate_windows(window, learn[2] if len(learn) > 2 else None)
+        best = None
+        for cand in tqdm(windows, disable=not progress or len(windows) < 2, desc="sequence windows", unit="window"):
+            m, tc = learn_directed_moves(
+                E,
+                order,
+                cand,
+                floor,
+                turn,
+                iterations=iterations,
+                strength=strength,
+                progress=progress and len(windows) < 2,
+            )
+            ll = _directed_pass(E, order, cand, floor, tc, m, False, False)[4]
+            bic = ll - 0.5 * cand * np.log(max(n - 1, 2))
+            log.debug("sequence prior: window %d, log-likelihood %.1f, BIC %.1f", cand, ll, bic)
+            if best is None or bic > best[0]:
+                best = (bic, cand, m, tc)
+        _, w, moves, t = best
         log.info(
-            "sequence prior: moves of 0..%d places learnt from the working views %s, turn %.3f",
-            window,
+            "sequence prior: window %d of %s; moves of 0..%d places learnt from the working views %s, turn %.3f",
+            w,
+            windows,
+            w,
             np.array2string(moves, precision=3),
             t,
         )
     if info is not None:
-        info["sequence_moves"] = _moves(window, moves)
+        info["sequence_window"] = np.int64(w)
+        info["sequence_moves"] = _moves(w, moves)
         info["sequence_turn"] = np.float64(t)
-    log_post, log_prior, _, _ = _directed_pass(E, order, window, floor, t, moves, smoothing, progress)
+    log_post, log_prior, _, _, _ = _directed_pass(E, order, w, floor, t, moves, smoothing, progress)
     return log_post, log_prior
 
 
@@ -594,6 +642,24 @@ def directed_motion(cfg: dict, transition: sp.csr_matrix | None) -> bool:
     config's ``sequence_transition``, is None: a route, then)."""
     motion = cfg.get("sequence_motion", "auto")
     return motion == "directed" or (motion == "auto" and transition is None)
+
+
+# sequence_outlier auto: the share on the directed chain (a route) and on the window chain (a map).
+OUTLIER_ROUTE = 0.1
+OUTLIER_MAP = 0.01
+
+
+def sequence_outlier(cfg: dict, directed: bool) -> float:
+    """The outlier share ε of a view's evidence (``match.sequence_outlier``; ``auto`` by chain).
+
+    On the directed chain the learnt moves and window hold the belief to the route, and a view
+    whose evidence disagrees with it is more often wrong than the chain: ε = 0.1 caps a view's
+    pull at 11:1.  On the window chain over a map, with the radius links, the belief spreads
+    and needs the views' evidence to settle: ε = 0.01 (100:1)."""
+    value = cfg.get("sequence_outlier", "auto")
+    if value == "auto":
+        return OUTLIER_ROUTE if directed else OUTLIER_MAP
+    return float(value)
 
 
 def match_settings(match_cfg: dict) -> dict:
@@ -615,10 +681,10 @@ def match_settings(match_cfg: dict) -> dict:
             f"match.sequence_floor must lie in [0, 1], not {cfg['sequence_floor']!r}",
             hint="e.g. match.sequence_floor 0.01",
         )
-    if not (0.0 <= float(cfg["sequence_outlier"]) < 1.0):
+    if cfg["sequence_outlier"] != "auto" and not (0.0 <= float(cfg["sequence_outlier"]) < 1.0):
         raise ConfigError(
             f"match.sequence_outlier must lie in [0, 1), not {cfg['sequence_outlier']!r}",
-            hint="e.g. match.sequence_outlier 0.01",
+            hint="e.g. match.sequence_outlier auto (or 0.01)",
         )
     if cfg["sequence_motion"] not in ("auto", "window", "directed"):
         raise ConfigError(
@@ -639,6 +705,11 @@ def match_settings(match_cfg: dict) -> dict:
         raise ConfigError(
             f"match.sequence_learn_strength must be >= 0, not {cfg['sequence_learn_strength']!r}",
             hint="e.g. match.sequence_learn_strength 0.1",
+        )
+    if cfg.get("sequence_window_max") is not None and int(cfg["sequence_window_max"]) < 0:
+        raise ConfigError(
+            f"match.sequence_window_max must be >= 0, not {cfg['sequence_window_max']!r}",
+            hint="e.g. match.sequence_window_max 8 (0 = sequence_window only)",
         )
     if int(cfg["sequence_window"]) < 0:
         raise ConfigError("match.sequence_window must be >= 0", hint="e.g. match.sequence_window 5")
@@ -831,12 +902,16 @@ def match_views(
             order,
             window=int(cfg["sequence_window"]),
             floor=float(cfg["sequence_floor"]),
-            outlier=float(cfg["sequence_outlier"]),
+            outlier=sequence_outlier(cfg, directed),
             smoothing=bool(cfg["sequence_smoothing"]),
             progress=progress,
             transition=None if directed else T,
             turn=float(cfg["sequence_turn"]) if directed else None,
-            learn=(int(cfg["sequence_learn_iter"]), float(cfg["sequence_learn_strength"])),
+            learn=(
+                int(cfg["sequence_learn_iter"]),
+                float(cfg["sequence_learn_strength"]),
+                int(cfg["sequence_window_max"] or 0),
+            ),
             info=info,
         )
         extra.update(info)
