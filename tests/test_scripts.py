@@ -50,3 +50,23 @@ def test_eval_model_options_applies_p_new_only_when_configured():
     assert with_p != without
     assert ev.score(out, truth, on, "csv")[1] == with_p
     assert ev.score(out, truth, off, "csv")[1] == without
+
+
+def test_sequence_variants_thin_cut_and_reverse_the_working_views(tmp_path):
+    sv = _script("sequence_variants")
+    v = sv.variants(100)
+    assert np.array_equal(v["every view"], np.arange(100))
+    assert np.array_equal(v["every 3rd"], np.arange(0, 100, 3))
+    assert len(v["40 cut out"]) == 60 and 33 not in v["40 cut out"] and 73 in v["40 cut out"]
+    assert np.array_equal(v["second half reversed"][50:], np.arange(99, 49, -1))
+    # --shrink writes a set of the same frames at another size, with its ground truth.
+    import cv2
+
+    src = tmp_path / "set"
+    for sub in ("ref", "query"):
+        (src / sub).mkdir(parents=True)
+        cv2.imwrite(str(src / sub / "a.png"), np.zeros((54, 96, 3), np.uint8))
+    (src / "ground_truth.csv").write_text("query,matches\na.png,a.png\n")
+    assert sv.main(["--shrink", "32x24", "--set", str(src), "--out", str(tmp_path / "small")]) == 0
+    assert cv2.imread(str(tmp_path / "small" / "query" / "a.png")).shape == (24, 32, 3)
+    assert (tmp_path / "small" / "ground_truth.csv").read_text() == "query,matches\na.png,a.png\n"

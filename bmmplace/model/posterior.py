@@ -287,16 +287,66 @@ def _move_reach(K: int, moves: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return cs[np.minimum(W, K - 1 - i)], cs[np.minimum(W, i)]
 
 
-def _shifted(x: np.ndarray, k: int) -> np.ndarray:
-    """y[j] = x[j − k], zero where j − k falls off the sequence."""
-    if k == 0:
-        return x
-    y = np.zeros_like(x)
-    if k > 0:
-        y[k:] = x[:-k]
-    else:
-        y[:k] = x[-k:]
-    return y
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    """Σ a·b over two equally shaped strided views, without copying them."""
+    return float(np.einsum("qi,qi->", a, b))
+
+
+class _DirectedChain:
+    """The directed chain's transition for K places (``directed_prior_step``), its moves'
+    reach computed once; each step is two short convolutions along the places."""
+
+    def __init__(self, K: int, window: int, floor: float, turn: float, moves=None):
+        self.K, self.floor, self.turn = K, float(floor), float(turn)
+        self.m = _moves(window, moves)
+        self.reach_up, self.reach_down = _move_reach(K, self.m)
+
+    def _ahead(self, x):  # y[j] = Σ_k m_k x[j − k]: moving up the reference
+        return np.convolve(x, self.m)[: self.K]
+
+    def _behind(self, x):  # y[j] = Σ_k m_k x[j + k]: moving down it
+        return np.convolve(x[::-1], self.m)[: self.K][::-1]
+
+    def predict(self, post: np.ndarray) -> np.ndarray:
+        """The linear prior of the next view (2 × K) from the belief ``post`` (sums to 1)."""
+        t = self.turn
+        up = ((1.0 - t) * post[0] + t * post[1]) / self.reach_up
+        down = ((1.0 - t) * post[1] + t * post[0]) / self.reach_down
+        pred = np.stack([self._ahead(up), self._behind(down)])
+        return (1.0 - self.floor) * pred / max(pred.sum(), 1e-300) + self.floor / (2 * self.K)
+
+    def backward(self, msg: np.ndarray) -> np.ndarray:
+        """β(s) = Σ_s' T(s → s')·msg(s'), normalised."""
+        t = self.turn
+        up = self._behind(msg[0]) / self.reach_up  # running up from i
+        down = self._ahead(msg[1]) / self.reach_down  # running down from i
+        out = np.stack([(1.0 - t) * up + t * down, (1.0 - t) * down + t * up])
+        out = (1.0 - self.floor) * out + self.floor * msg.sum() / (2 * self.K)
+        return out / max(out.sum(), 1e-300)
+
+    def counts(self, post: np.ndarray, msg: np.ndarray, prior_next: np.ndarray) -> tuple[np.ndarray, float]:
+        """``directed_move_counts`` on this chain: ``post``, ``msg`` and ``prior_next`` are
+        2 × K, or n × 2 × K for n consecutive pairs of views at once (their counts summed)."""
+        post, msg, prior_next = (
+            np.asarray(x, dtype=np.float64).reshape(-1, 2, self.K) for x in (post, msg, prior_next)
+        )
+        K, t = self.K, self.turn
+        z = np.maximum((prior_next * msg).sum(axis=(1, 2)), 1e-300)
+        # Σ_i a[i]·b[i + k] (up) and Σ_i a[i]·b[i − k] (down), per move k, for the sources
+        # that keep their direction and those that turn; each pair of views weighs 1 / z.
+        keep_up, keep_down = post[:, 0] / self.reach_up / z[:, None], post[:, 1] / self.reach_down / z[:, None]
+        flip_up, flip_down = post[:, 1] / self.reach_up / z[:, None], post[:, 0] / self.reach_down / z[:, None]
+        counts = np.zeros(self.m.size)
+        turned = 0.0
+        for k, share in enumerate(self.m):
+            n = K - k
+            if n <= 0:
+                break
+            keep = _dot(keep_up[:, :n], msg[:, 0, k:]) + _dot(keep_down[:, k:], msg[:, 1, :n])
+            flip = _dot(flip_up[:, :n], msg[:, 0, k:]) + _dot(flip_down[:, k:], msg[:, 1, :n])
+            counts[k] = (1.0 - self.floor) * share * ((1.0 - t) * keep + t * flip)
+            turned += (1.0 - self.floor) * share * t * flip
+        return counts, float(turned)
 
 
 def directed_prior_step(post: np.ndarray, window: int, floor: float, turn: float, moves=None) -> np.ndarray:
@@ -309,40 +359,15 @@ def directed_prior_step(post: np.ndarray, window: int, floor: float, turn: float
     with ``turn`` it turns round and moves the other way.  Then the uniform ``floor`` over the
     2K states.  Returns the log prior (2 × K).
     """
-    K = post.shape[1]
-    m = _moves(window, moves)
-    reach_up, reach_down = _move_reach(K, m)
-    up = ((1.0 - turn) * post[0] + turn * post[1]) / reach_up
-    down = ((1.0 - turn) * post[1] + turn * post[0]) / reach_down
-    pred = np.zeros((2, K))
-    for k, share in enumerate(m):
-        pred[0] += share * _shifted(up, k)
-        pred[1] += share * _shifted(down, -k)
-    pred = (1.0 - floor) * pred / max(pred.sum(), 1e-300) + floor / (2 * K)
+    pred = _DirectedChain(post.shape[1], window, floor, turn, moves).predict(post)
     with np.errstate(divide="ignore"):
         return np.log(pred)
-
-
-def _directed_pulls(msg: np.ndarray, m: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per move k: (share_k · msg running up from i, share_k · msg running down from i), each
-    over the moves that stay on the reference from i."""
-    K = msg.shape[1]
-    reach_up, reach_down = _move_reach(K, m)
-    return [
-        (share * _shifted(msg[0], -k) / reach_up, share * _shifted(msg[1], k) / reach_down) for k, share in enumerate(m)
-    ]
 
 
 def directed_backward_step(msg: np.ndarray, window: int, floor: float, turn: float, moves=None) -> np.ndarray:
     """The backward message of ``directed_prior_step``'s transition T (2 × K, normalised):
     β(s) = Σ_s' T(s → s')·msg(s')."""
-    K = msg.shape[1]
-    pulls = _directed_pulls(msg, _moves(window, moves))
-    up = sum(u for u, _ in pulls)  # running up from i
-    down = sum(d for _, d in pulls)  # running down from i
-    out = np.stack([(1.0 - turn) * up + turn * down, (1.0 - turn) * down + turn * up])
-    out = (1.0 - floor) * out + floor * msg.sum() / (2 * K)
-    return out / max(out.sum(), 1e-300)
+    return _DirectedChain(msg.shape[1], window, floor, turn, moves).backward(msg)
 
 
 def directed_move_counts(post: np.ndarray, msg: np.ndarray, prior_next: np.ndarray, floor: float, turn: float, moves):
@@ -354,15 +379,8 @@ def directed_move_counts(post: np.ndarray, msg: np.ndarray, prior_next: np.ndarr
     places, expected turns), the share of P(s_q, s_q+1 | every view) that took each; the
     ``floor``'s jumps are counted in neither.
     """
-    z = max(float((prior_next * msg).sum()), 1e-300)
-    counts = np.zeros(len(moves))
-    turned = 0.0
-    for k, (u, d) in enumerate(_directed_pulls(msg, np.asarray(moves, dtype=np.float64))):
-        keep = (1.0 - turn) * (post[0] @ u + post[1] @ d)
-        flip = turn * (post[1] @ u + post[0] @ d)
-        counts[k] = (1.0 - floor) * (keep + flip) / z
-        turned += (1.0 - floor) * flip / z
-    return counts, turned
+    m = np.asarray(moves, dtype=np.float64)
+    return _DirectedChain(post.shape[1], m.size - 1, floor, turn, m).counts(post, msg, prior_next)
 
 
 def sequence_transition(window: int, place_poses=None, radius_m: float | None = None) -> sp.csr_matrix | None:
@@ -507,45 +525,50 @@ def _normalised_log(a: np.ndarray) -> np.ndarray:
     return a - np.log(np.exp(a).sum())
 
 
-def _directed_pass(E, order, window, floor, turn, moves, smoothing, progress, count: bool = False):
+def _directed_pass(E, order, window, floor, turn, moves, smoothing, progress, count: bool = False, posteriors=True):
     """One forward(-backward) pass of the directed chain: (log posterior, log prior, Baum–Welch's
     expected moves and turns summed over the sequence when ``count``, see
     ``directed_move_counts``, and the log-likelihood of the working views' evidence under the
-    chain, Σ_q log Σ_s prior_q(s)·e_q(s))."""
+    chain, Σ_q log Σ_s prior_q(s)·e_q(s)).  In linear space (each row of E has its maximum at
+    0, and the floor keeps every prior positive); without ``posteriors`` the two posterior
+    arrays are None (learning passes need only the counts and the likelihood)."""
     n, K = E.shape
-    log_prior2 = np.empty((n, 2, K))
-    log_post = np.empty_like(E)
-    filt = np.empty((n, 2, K)) if count else None
-    lp = np.full((2, K), -np.log(2 * K))
+    chain = _DirectedChain(K, window, floor, turn, moves)
+    Ep = np.exp(E)
+    prior = np.empty((n, 2, K))
+    filt = np.empty((n, 2, K))
+    log_post = np.empty_like(E) if posteriors else None
+    msgs = np.empty((n, 2, K)) if count and smoothing else None  # e_q ∘ β_q, for the counts
+    pr = np.full((2, K), 1.0 / (2 * K))
     loglik = 0.0
     for q in tqdm(order, disable=not progress, desc="sequence filter", unit="view"):
-        log_prior2[q] = lp
-        row = E[q][None, :] + lp
-        mx = row.max()
-        z = mx + np.log(np.exp(row - mx).sum())
-        loglik += float(z)
-        row = row - z
-        log_post[q] = np.logaddexp(row[0], row[1])
-        if count:
-            filt[q] = np.exp(row)
-        lp = directed_prior_step(np.exp(row), window, floor, turn, moves)
+        prior[q] = pr
+        a = Ep[q][None, :] * pr
+        z = max(float(a.sum()), 1e-300)
+        loglik += float(np.log(z))
+        a /= z
+        filt[q] = a
+        pr = chain.predict(a)
     counts, turned = np.zeros(window + 1), 0.0
-    if smoothing:
-        lb = np.zeros((2, K))
-        for pos in tqdm(range(n - 1, -1, -1), disable=not progress, desc="sequence smoother", unit="view"):
-            q = order[pos]
-            row = _normalised_log(E[q][None, :] + log_prior2[q] + lb)
-            log_post[q] = np.logaddexp(row[0], row[1])
-            b = E[q][None, :] + lb
-            b = np.exp(b - b.max())
-            b /= b.sum()
-            if count and pos > 0:
-                c, t = directed_move_counts(filt[order[pos - 1]], b, np.exp(log_prior2[q]), floor, turn, moves)
-                counts += c
-                turned += t
-            with np.errstate(divide="ignore"):
-                lb = np.log(directed_backward_step(b, window, floor, turn, moves))
-    return log_post, np.logaddexp(log_prior2[:, 0], log_prior2[:, 1]), counts, turned, loglik
+    with np.errstate(divide="ignore"):
+        if smoothing:
+            beta = np.ones((2, K))
+            for pos in tqdm(range(n - 1, -1, -1), disable=not progress, desc="sequence smoother", unit="view"):
+                q = order[pos]
+                if posteriors:
+                    g = filt[q] * beta
+                    log_post[q] = np.log(g.sum(axis=0) / g.sum())
+                b = Ep[q][None, :] * beta
+                b /= max(float(b.sum()), 1e-300)
+                if count:
+                    msgs[q] = b
+                beta = chain.backward(b)
+            if count and n > 1:
+                counts, turned = chain.counts(filt[order[:-1]], msgs[order[1:]], prior[order[1:]])
+        elif posteriors:
+            log_post[:] = np.log(filt.sum(axis=1))
+        log_prior = np.log(prior.sum(axis=1)) if posteriors else None
+    return log_post, log_prior, counts, turned, loglik
 
 
 def learn_directed_moves(
@@ -556,21 +579,29 @@ def learn_directed_moves(
     the working views advance per view is the ratio of the two logs' speeds and frame rates,
     which no default knows.  ``strength`` s: a Dirichlet prior of s·(n − 1) pseudo-transitions
     at the uniform moves and the configured ``turn``, so a short or ambiguous log stays near
-    them.  Returns (moves, turn)."""
+    them.  Stops early once no share moves by ``LEARN_TOL`` in a pass.  Returns (moves, turn)."""
     n = len(order)
     m0 = _moves(window)
     moves, t = m0.copy(), float(turn)
     pseudo = float(strength) * max(n - 1, 0)
     for _ in tqdm(range(int(iterations)), disable=not progress, desc="sequence moves (Baum-Welch)", unit="pass"):
-        _, _, counts, turned, _ = _directed_pass(E, order, window, floor, t, moves, True, False, count=True)
+        _, _, counts, turned, _ = _directed_pass(
+            E, order, window, floor, t, moves, True, False, count=True, posteriors=False
+        )
         total = counts.sum()
         if not total + pseudo > 0:
             break
-        moves = (counts + pseudo * m0) / (total + pseudo)
-        t = float((turned + pseudo * turn) / (total + pseudo))
+        new_moves = (counts + pseudo * m0) / (total + pseudo)
+        new_t = float((turned + pseudo * turn) / (total + pseudo))
+        moved = max(float(np.abs(new_moves - moves).max()), abs(new_t - t))
+        moves, t = new_moves, new_t
+        if moved < LEARN_TOL:
+            break  # EM has settled: a further pass would not move any share by LEARN_TOL
     return moves, t
 
 
+# learn_directed_moves: EM stops when no share moves by more than this in a pass.
+LEARN_TOL = 1e-3
 # Windows the directed chain tries when it learns its moves (``match.sequence_window_max``).
 WINDOW_CANDIDATES = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32)
 
@@ -614,7 +645,7 @@ def _directed_posteriors(
                 strength=strength,
                 progress=progress and len(windows) < 2,
             )
-            ll = _directed_pass(E, order, cand, floor, tc, m, False, False)[4]
+            ll = _directed_pass(E, order, cand, floor, tc, m, False, False, posteriors=False)[4]
             bic = ll - 0.5 * cand * np.log(max(n - 1, 2))
             log.debug("sequence prior: window %d, log-likelihood %.1f, BIC %.1f", cand, ll, bic)
             if best is None or bic > best[0]:
