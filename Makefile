@@ -44,6 +44,7 @@ bench: $(STAMP)
 	$(BIN)/python scripts/bench_scale.py --e-step truncated
 	$(BIN)/python scripts/bench_parallel.py
 	$(BIN)/python scripts/bench_maps.py
+	$(BIN)/python scripts/bench_sequence.py
 
 sample: $(STAMP)
 	$(BIN)/python scripts/make_sample.py --out data_samples/floor

@@ -495,6 +495,13 @@ class Match(Section):
         "sequence_window only)",
         ge=0,
     )
+    sequence_learn_max_views: Int = F(
+        2000,
+        "prior: sequence_learn_iter -> learn the moves and window on at most this many consecutive working views "
+        "from the middle of the log, then apply them to every view (the search costs ~35 passes of the chain; "
+        "scripts/bench_sequence.py; 0 = every view)",
+        ge=0,
+    )
     sequence_learn_strength: float = F(
         0.1,
         "prior: sequence_learn_iter -> Dirichlet prior of this many pseudo-transitions per working view at the "

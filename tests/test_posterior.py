@@ -617,3 +617,22 @@ def test_the_window_follows_a_working_log_at_another_frame_rate():
     one: dict = {}
     sequence_posteriors(S1, np.arange(n), learn=(10, 0.1, 8), info=one, **kw)
     assert int(one["sequence_window"]) <= 2
+
+
+def test_moves_are_learnt_on_the_middle_of_a_long_log():
+    from bmmplace.model.posterior import sequence_posteriors
+
+    # A log that advances one place a view, then three for its middle third, then one again.
+    n = 36
+    step = np.r_[np.ones(12, int), np.full(12, 3), np.ones(12, int)]
+    place = np.concatenate([[0], np.cumsum(step[1:])])
+    K = int(place[-1]) + 5
+    S = np.full((n, K), -30.0)
+    S[np.arange(n), place] = 0.0
+    kw = {"window": 2, "floor": 0.01, "outlier": 0.1, "smoothing": True, "turn": 0.05}
+    middle: dict = {}
+    sequence_posteriors(S, np.arange(n), learn=(10, 0.1, 8, 12), info=middle, **kw)
+    assert int(middle["sequence_window"]) >= 3 and middle["sequence_moves"][3] > 0.6
+    every: dict = {}
+    sequence_posteriors(S, np.arange(n), learn=(10, 0.1, 8, 0), info=every, **kw)
+    assert every["sequence_moves"].argmax() == 1

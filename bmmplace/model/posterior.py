@@ -67,6 +67,7 @@ MATCH_DEFAULTS = {
             "sequence_learn_iter",
             "sequence_learn_strength",
             "sequence_window_max",
+            "sequence_learn_max_views",
             "confidence_radius_m",
             "sequence_floor",
             "sequence_smoothing",
@@ -532,42 +533,45 @@ def _directed_pass(E, order, window, floor, turn, moves, smoothing, progress, co
     chain, Σ_q log Σ_s prior_q(s)·e_q(s)).  In linear space (each row of E has its maximum at
     0, and the floor keeps every prior positive); without ``posteriors`` the two posterior
     arrays are None (learning passes need only the counts and the likelihood)."""
-    n, K = E.shape
+    K = E.shape[1]
+    order = np.asarray(order)
+    m = order.size  # the views of this pass, by position in ``order``
     chain = _DirectedChain(K, window, floor, turn, moves)
-    Ep = np.exp(E)
-    prior = np.empty((n, 2, K))
-    filt = np.empty((n, 2, K))
+    prior = np.empty((m, 2, K))
+    filt = np.empty((m, 2, K))
     log_post = np.empty_like(E) if posteriors else None
-    msgs = np.empty((n, 2, K)) if count and smoothing else None  # e_q ∘ β_q, for the counts
+    log_prior = np.empty_like(E) if posteriors else None
+    msgs = np.empty((m, 2, K)) if count and smoothing else None  # e_q ∘ β_q, for the counts
     pr = np.full((2, K), 1.0 / (2 * K))
     loglik = 0.0
-    for q in tqdm(order, disable=not progress, desc="sequence filter", unit="view"):
-        prior[q] = pr
-        a = Ep[q][None, :] * pr
+    for pos in tqdm(range(m), disable=not progress, desc="sequence filter", unit="view"):
+        prior[pos] = pr
+        a = np.exp(E[order[pos]])[None, :] * pr
         z = max(float(a.sum()), 1e-300)
         loglik += float(np.log(z))
         a /= z
-        filt[q] = a
+        filt[pos] = a
         pr = chain.predict(a)
     counts, turned = np.zeros(window + 1), 0.0
     with np.errstate(divide="ignore"):
         if smoothing:
             beta = np.ones((2, K))
-            for pos in tqdm(range(n - 1, -1, -1), disable=not progress, desc="sequence smoother", unit="view"):
+            for pos in tqdm(range(m - 1, -1, -1), disable=not progress, desc="sequence smoother", unit="view"):
                 q = order[pos]
                 if posteriors:
-                    g = filt[q] * beta
+                    g = filt[pos] * beta
                     log_post[q] = np.log(g.sum(axis=0) / g.sum())
-                b = Ep[q][None, :] * beta
+                b = np.exp(E[q])[None, :] * beta
                 b /= max(float(b.sum()), 1e-300)
                 if count:
-                    msgs[q] = b
+                    msgs[pos] = b
                 beta = chain.backward(b)
-            if count and n > 1:
-                counts, turned = chain.counts(filt[order[:-1]], msgs[order[1:]], prior[order[1:]])
+            if count and m > 1:
+                counts, turned = chain.counts(filt[:-1], msgs[1:], prior[1:])
         elif posteriors:
-            log_post[:] = np.log(filt.sum(axis=1))
-        log_prior = np.log(prior.sum(axis=1)) if posteriors else None
+            log_post[order] = np.log(filt.sum(axis=1))
+        if posteriors:
+            log_prior[order] = np.log(prior.sum(axis=1))
     return log_post, log_prior, counts, turned, loglik
 
 
@@ -621,7 +625,8 @@ def _directed_posteriors(
     evidence shared by both directions; a place's posterior and prior sum the two.
 
     ``learn`` (smoothing only: it reads the whole working sequence): (iterations, strength,
-    window_max) — for each of ``candidate_windows`` the moves and turn of
+    window_max[, max_views]) — on at most ``max_views`` consecutive views from the middle of
+    the log (0 = all), for each of ``candidate_windows`` the moves and turn of
     ``learn_directed_moves``, and the window whose learnt chain explains the working views best
     by BIC: the log-likelihood of their evidence less ½·log(n − 1) per move share, so a wider
     window wins only when the views advance further than the narrower one reaches (a working
@@ -633,6 +638,13 @@ def _directed_posteriors(
     if learn is not None and smoothing and int(learn[0]) > 0 and n > 1:
         iterations, strength = int(learn[0]), float(learn[1])
         windows = candidate_windows(window, learn[2] if len(learn) > 2 else None)
+        cap = int(learn[3]) if len(learn) > 3 and learn[3] else 0
+        full_order, order = order, order
+        if cap and n > cap:
+            # The moves are a property of the two logs, not of every view: learn them on the
+            # middle run of ``cap`` consecutive views, apply them to all.
+            lo = (n - cap) // 2
+            order = full_order[lo : lo + cap]
         best = None
         for cand in tqdm(windows, disable=not progress or len(windows) < 2, desc="sequence windows", unit="window"):
             m, tc = learn_directed_moves(
@@ -646,11 +658,12 @@ def _directed_posteriors(
                 progress=progress and len(windows) < 2,
             )
             ll = _directed_pass(E, order, cand, floor, tc, m, False, False, posteriors=False)[4]
-            bic = ll - 0.5 * cand * np.log(max(n - 1, 2))
+            bic = ll - 0.5 * cand * np.log(max(len(order) - 1, 2))
             log.debug("sequence prior: window %d, log-likelihood %.1f, BIC %.1f", cand, ll, bic)
             if best is None or bic > best[0]:
                 best = (bic, cand, m, tc)
         _, w, moves, t = best
+        order = full_order
         log.info(
             "sequence prior: window %d of %s; moves of 0..%d places learnt from the working views %s, turn %.3f",
             w,
@@ -736,6 +749,11 @@ def match_settings(match_cfg: dict) -> dict:
         raise ConfigError(
             f"match.sequence_learn_strength must be >= 0, not {cfg['sequence_learn_strength']!r}",
             hint="e.g. match.sequence_learn_strength 0.1",
+        )
+    if cfg.get("sequence_learn_max_views") is not None and int(cfg["sequence_learn_max_views"]) < 0:
+        raise ConfigError(
+            f"match.sequence_learn_max_views must be >= 0, not {cfg['sequence_learn_max_views']!r}",
+            hint="e.g. match.sequence_learn_max_views 2000 (0 = every view)",
         )
     if cfg.get("sequence_window_max") is not None and int(cfg["sequence_window_max"]) < 0:
         raise ConfigError(
@@ -942,6 +960,7 @@ def match_views(
                 int(cfg["sequence_learn_iter"]),
                 float(cfg["sequence_learn_strength"]),
                 int(cfg["sequence_window_max"] or 0),
+                int(cfg["sequence_learn_max_views"] or 0),
             ),
             info=info,
         )
