@@ -11,7 +11,12 @@ dense or sparse, e.g. ``predict_proba_sparse``), with the priors P(V = i) the pa
 allows for ("the prior probability of being at any state i"): uniform, given per place, or a
 sequence prior (a discrete Bayes filter along the reference sequence; by default smoothed
 forward-backward over the whole working sequence, with each view's evidence bounded by an
-outlier share so one misleading view cannot overrule its neighbours).
+outlier share so one misleading view cannot overrule its neighbours).  The sequence prior's
+chain is a map when the reference has poses (a window along it plus the places within a
+radius) and a route otherwise: the *directed* chain, whose state is the place and the way the
+working views run along it, with its move shares, turn share and window learnt from the
+working views themselves (Baum–Welch, the window by BIC: ``learn_directed_moves``,
+``candidate_windows``).
 
 What is fitted on top of the model — learnt block weights, a temperature, the new-place
 confidence ``p_new`` — lives in ``calibration``, which calls ``match_views`` with its block
