@@ -456,7 +456,7 @@ def sequence_posteriors(
     progress: bool = False,
     transition: sp.csr_matrix | None = None,
     turn: float | None = None,
-    learn: tuple[int, float] | None = None,
+    learn: tuple | None = None,
     info: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The sequence prior's place posteriors and the log prior each view was matched under.
@@ -475,8 +475,10 @@ def sequence_posteriors(
     ``transition``: a K × K row-stochastic T (``sequence_transition``) in place of the window
     along the sequence.  ``turn``: the directed chain instead (``directed_prior_step``), whose
     state is the place and the direction the working views run along the reference.  ``learn``
-    (directed, smoothing): (iterations, strength) of ``learn_directed_moves``, the chain's move
-    and turn shares re-estimated on the working views; ``info`` receives the shares used.
+    (directed, smoothing): (iterations, strength[, window_max[, max_views]]) — the chain's move
+    and turn shares re-estimated on the working views (``learn_directed_moves``) and, with
+    ``window_max``, its window chosen by BIC (``_directed_posteriors``); ``info`` receives the
+    window, shares and turn used.
     Returns (log posterior rows, forward log prior rows), both n_q × K.
     """
     if turn is not None:
