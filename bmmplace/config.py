@@ -489,10 +489,10 @@ class Match(Section):
     )
     sequence_window_max: Int = F(
         8,
-        "prior: sequence_learn_iter -> the directed chain also tries the windows 1, 2, 3, 4, 6, 8, ... up to this "
-        "and keeps the one whose learnt chain explains the working views best (BIC), so a working log at another "
-        "frame rate than the reference is followed (every third nordland-a frame: 0.06 -> 1.00; 0 = "
-        "sequence_window only)",
+        "prior: sequence_learn_iter -> the directed chain also tries the windows 3, 4, 6, 8, ... above "
+        "sequence_window up to this and keeps the one whose learnt chain explains the working views best (BIC), "
+        "so a working log at another frame rate than the reference is followed (every third nordland-a frame: "
+        "0.05 -> 1.00; narrower windows lost on short logs; 0 = sequence_window only)",
         ge=0,
     )
     sequence_learn_max_views: Int = F(

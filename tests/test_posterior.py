@@ -431,7 +431,7 @@ def test_match_views_runs_the_directed_chain_on_a_reference_without_poses():
     np.testing.assert_allclose(out["log_posterior"], want, atol=1e-9)
     # The window, shares it learnt are kept with the matches; 0 passes = the uniform moves.
     w = int(out["sequence_window"])
-    assert w in (1, 2, 3, 4, 6, 8)
+    assert w in (2, 3, 4, 6, 8)
     assert out["sequence_moves"].shape == (w + 1,) and out["sequence_moves"].sum() == pytest.approx(1.0)
     fixed = match_views(model, Z, X[::-1], {"prior": "sequence", "sequence_learn_iter": 0})
     plain, _ = sequence_posteriors(fixed["log_likelihood"], np.arange(30), **kw)
@@ -580,9 +580,9 @@ def test_learnt_moves_find_the_working_speed():
 def test_candidate_windows_and_the_outlier_share_by_chain():
     from bmmplace.model.posterior import candidate_windows, sequence_outlier
 
-    assert candidate_windows(2, 8) == [1, 2, 3, 4, 6, 8]
+    assert candidate_windows(2, 8) == [2, 3, 4, 6, 8]  # it only widens
     assert candidate_windows(2, 0) == [2] and candidate_windows(2, None) == [2]
-    assert candidate_windows(5, 4) == [1, 2, 3, 4, 5]
+    assert candidate_windows(5, 4) == [5] and candidate_windows(1, 3) == [1, 2, 3]
     assert sequence_outlier({"sequence_outlier": "auto"}, directed=True) == 0.1
     assert sequence_outlier({"sequence_outlier": "auto"}, directed=False) == 0.01
     assert sequence_outlier({"sequence_outlier": 0.03}, directed=True) == 0.03

@@ -618,10 +618,12 @@ WINDOW_CANDIDATES = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32)
 
 
 def candidate_windows(window: int, window_max: int | None) -> list[int]:
-    """The configured window and every ``WINDOW_CANDIDATES`` entry up to ``window_max``."""
+    """The configured window and every ``WINDOW_CANDIDATES`` entry above it up to ``window_max``:
+    the search only widens the window, as a log advancing fewer places a view than the
+    window reaches is followed by the learnt shares of the shorter moves already."""
     out = {int(window)}
     if window_max is not None and int(window_max) > 0:
-        out |= {w for w in WINDOW_CANDIDATES if w <= int(window_max)}
+        out |= {w for w in WINDOW_CANDIDATES if int(window) < w <= int(window_max)}
     return sorted(out)
 
 
