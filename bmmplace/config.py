@@ -498,7 +498,7 @@ class Match(Section):
     sequence_learn_max_views: Int = F(
         2000,
         "prior: sequence_learn_iter -> learn the moves and window on at most this many consecutive working views "
-        "from the middle of the log, then apply them to every view (the search costs ~35 passes of the chain; "
+        "from the middle of the log, then apply them to every view (the search costs some 10-30 passes of the chain; "
         "scripts/bench_sequence.py; 0 = every view)",
         ge=0,
     )
