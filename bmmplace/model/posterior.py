@@ -331,8 +331,13 @@ class _DirectedChain:
         return out / max(out.sum(), 1e-300)
 
     def counts(self, post: np.ndarray, msg: np.ndarray, prior_next: np.ndarray) -> tuple[np.ndarray, float]:
-        """``directed_move_counts`` on this chain: ``post``, ``msg`` and ``prior_next`` are
-        2 × K, or n × 2 × K for n consecutive pairs of views at once (their counts summed)."""
+        """Baum–Welch's expected transitions between consecutive working views q, q+1.
+
+        ``post``: the filter's belief at view q, ``msg``: view q+1's evidence times its backward
+        message, ``prior_next``: the predicted (linear) prior of view q+1 — each 2 × K, or
+        n × 2 × K for n pairs at once (their counts summed).  Returns (expected moves of
+        k = 0 … window places, expected turns): the share of P(s_q, s_q+1 | every view) that
+        took each; the ``floor``'s jumps are counted in neither."""
         post, msg, prior_next = (
             np.asarray(x, dtype=np.float64).reshape(-1, 2, self.K) for x in (post, msg, prior_next)
         )
@@ -374,19 +379,6 @@ def directed_backward_step(msg: np.ndarray, window: int, floor: float, turn: flo
     """The backward message of ``directed_prior_step``'s transition T (2 × K, normalised):
     β(s) = Σ_s' T(s → s')·msg(s')."""
     return _DirectedChain(msg.shape[1], window, floor, turn, moves).backward(msg)
-
-
-def directed_move_counts(post: np.ndarray, msg: np.ndarray, prior_next: np.ndarray, floor: float, turn: float, moves):
-    """Baum–Welch's expected transitions between two consecutive working views.
-
-    ``post`` (2 × K): the smoothed belief's forward part at view q (the filter's posterior),
-    ``msg`` (2 × K): view q+1's evidence times its backward message, ``prior_next`` (2 × K,
-    linear): the predicted prior of view q+1.  Returns (expected moves of k = 0 … window
-    places, expected turns), the share of P(s_q, s_q+1 | every view) that took each; the
-    ``floor``'s jumps are counted in neither.
-    """
-    m = np.asarray(moves, dtype=np.float64)
-    return _DirectedChain(post.shape[1], m.size - 1, floor, turn, m).counts(post, msg, prior_next)
 
 
 def sequence_transition(window: int, place_poses=None, radius_m: float | None = None) -> sp.csr_matrix | None:
@@ -528,15 +520,10 @@ def _view_evidence(S: np.ndarray, outlier: float) -> np.ndarray:
     return E
 
 
-def _normalised_log(a: np.ndarray) -> np.ndarray:
-    a = a - a.max()
-    return a - np.log(np.exp(a).sum())
-
-
 def _directed_pass(E, order, window, floor, turn, moves, smoothing, progress, count: bool = False, posteriors=True):
     """One forward(-backward) pass of the directed chain: (log posterior, log prior, Baum–Welch's
     expected moves and turns summed over the sequence when ``count``, see
-    ``directed_move_counts``, and the log-likelihood of the working views' evidence under the
+    ``_DirectedChain.counts``, and the log-likelihood of the working views' evidence under the
     chain, Σ_q log Σ_s prior_q(s)·e_q(s)).  In linear space (each row of E has its maximum at
     0, and the floor keeps every prior positive); without ``posteriors`` the two posterior
     arrays are None (learning passes need only the counts and the likelihood)."""
