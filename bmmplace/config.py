@@ -438,6 +438,41 @@ class Model(Section):
     )
 
 
+class Verify(Section):
+    enabled: bool | Literal["auto"] = F(
+        "auto",
+        "true | false | auto: with laser scans on both sides, align each working view's local submap to "
+        "those of its best places by ICP and add the overlap to eq. 4's scores (features/scanmatch.py); auto = "
+        "under the sequence prior only, as the working submap joins a view's neighbours in time and a "
+        "single-view run stays one view (with the sequence prior: fhw 0.384 -> 0.451, aces 0.693 -> 0.840, "
+        "acapulco 0.444 -> 0.574; freiburg-101 0.850 -> 0.750, killian 0.704 -> 0.694)",
+    )
+    candidates: Int = F(10, "places verified per working view, the best by eq. 4", ge=1)
+    weight: float = F(
+        1.5,
+        "a candidate's gain: this x its overlap above the view's worst candidate's x the view's standard "
+        "deviation of scores over the places (1-3 alike on fhw, aces; 5 and more lost on intel, edmonton)",
+        ge=0,
+    )
+    half: Int = F(
+        5,
+        "a submap is the view's scan and those within this many views of it along its sequence, placed by the "
+        "log's poses (0 = the scan alone: single working scans lost on infinite-corridor 0.486 -> 0.451)",
+        ge=0,
+    )
+    grid_m: float = F(0.1, "submaps are thinned to one point per cell of this side (m)", gt=0)
+    inlier_m: float = F(0.2, "an aligned working point within this distance (m) of a reference point overlaps", gt=0)
+    violation: float = F(
+        1.0,
+        "the overlap loses this x the share of aligned working points in the reference's free space (short "
+        "of a reference return by more than margin_m; orebro single view 0.425 -> 0.550 with the submaps)",
+        ge=0,
+    )
+    margin_m: float = F(0.3, "violation: a point this much (m) short of a reference return is in free space", gt=0)
+    headings: Int = F(8, "ICP starts from this many evenly spaced headings (a revisit comes from any direction)", ge=1)
+    iterations: Int = F(15, "ICP steps from the best two starts (3 from every start first)", ge=1)
+
+
 class Match(Section):
     prior: Literal["auto", "uniform", "sequence", "file"] = F(
         "auto",
@@ -532,6 +567,7 @@ class Match(Section):
     new_place_prior: float = F(
         0.1, "prior probability that a working view is a new place (background hypothesis of p_new)"
     )
+    verify: Verify = Verify()
     z_floor: float = F(1.0e-10, "responsibilities z_ij below this are dropped from eq. 4's sum over components")
     chunk_size: Int = F(256, "working views scored at a time (memory: chunk_size x nonzeros of Z)")
 

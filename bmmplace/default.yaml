@@ -174,6 +174,17 @@ match:
   sequence_outlier: auto      # prior: sequence -> a view's place evidence is (1 - this) x its single-view posterior + this, so one misleading view moves the belief by at most log(1/this) (0 = eq. 4's likelihood as is); auto = 0.1 on the directed chain, whose learnt moves hold the belief on the route (gardenspoint-day 0.900 -> 0.940, nordland-a 0.942 -> 1.000), and 0.01 on the window chain over a map (laser logs: 0.05 lost aces 0.693 -> 0.480)
   confidence_radius_m: 3.0    # a match's confidence: the posterior mass of the reference places within this many metres of the best one, by the reference poses — the probability that the working view was taken near the reported place (AUC-PR on the laser logs, e.g. aces 0.381 -> 0.458, killian 0.291 -> 0.309); null or no poses = the best place's own posterior
   new_place_prior: 0.1        # prior probability that a working view is a new place (background hypothesis of p_new)
+  verify:
+    enabled: auto             # true | false | auto: with laser scans on both sides, align each working view's local submap to those of its best places by ICP and add the overlap to eq. 4's scores (features/scanmatch.py); auto = under the sequence prior only, as the working submap joins a view's neighbours in time and a single-view run stays one view (with the sequence prior: fhw 0.384 -> 0.451, aces 0.693 -> 0.840, acapulco 0.444 -> 0.574; freiburg-101 0.850 -> 0.750, killian 0.704 -> 0.694)
+    candidates: 10            # places verified per working view, the best by eq. 4
+    weight: 1.5               # a candidate's gain: this x its overlap above the view's worst candidate's x the view's standard deviation of scores over the places (1-3 alike on fhw, aces; 5 and more lost on intel, edmonton)
+    half: 5                   # a submap is the view's scan and those within this many views of it along its sequence, placed by the log's poses (0 = the scan alone: single working scans lost on infinite-corridor 0.486 -> 0.451)
+    grid_m: 0.1               # submaps are thinned to one point per cell of this side (m)
+    inlier_m: 0.2             # an aligned working point within this distance (m) of a reference point overlaps
+    violation: 1.0            # the overlap loses this x the share of aligned working points in the reference's free space (short of a reference return by more than margin_m; orebro single view 0.425 -> 0.550 with the submaps)
+    margin_m: 0.3             # violation: a point this much (m) short of a reference return is in free space
+    headings: 8               # ICP starts from this many evenly spaced headings (a revisit comes from any direction)
+    iterations: 15            # ICP steps from the best two starts (3 from every start first)
   z_floor: 1.0e-10            # responsibilities z_ij below this are dropped from eq. 4's sum over components
   chunk_size: 256             # working views scored at a time (memory: chunk_size x nonzeros of Z)
 

@@ -47,7 +47,8 @@ STAGES: tuple[Stage, ...] = (
     Stage("fim", ("fim",), ("binarise", "extract")),  # extract: the reference poses
     # evaluate.radius_m: the calibration's true places by pose (calibration.ReferenceTruth).
     Stage("model", ("seed", "model", "evaluate.radius_m"), ("build-fim",)),
-    Stage("matches", ("match", "dataset.ordered"), ("build-fim", "train-em")),
+    # extract: the scans and poses of match.verify's submaps.
+    Stage("matches", ("match", "dataset.ordered"), ("build-fim", "train-em", "extract")),
     Stage("metrics", ("evaluate", "dataset.ground_truth"), ("extract", "match")),
 )
 STAGE_BY_NAME = {s.name: s for s in STAGES}

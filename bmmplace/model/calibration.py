@@ -479,13 +479,25 @@ class Calibration:
         return model.theta_log_likelihood(X, theta, self.block_weights).ravel()
 
     def match(
-        self, model, Z_ref, X_query, match_cfg: dict, *, query_order=None, progress: bool = False, engine=None
+        self,
+        model,
+        Z_ref,
+        X_query,
+        match_cfg: dict,
+        *,
+        query_order=None,
+        progress: bool = False,
+        engine=None,
+        rescore=None,
     ) -> dict:
         """Eq. 4 under this calibration (``posterior.match_views``) plus ``p_new`` (n_q,).
 
         ``engine`` (``bmmplace.parallel.Engine``): the place scores of each chunk of working
         views are computed as one task on its workers (they are independent from view to view);
         the prior, which may link the views along the sequence, is applied here after.
+        ``rescore``: a function of the (n_q × K) place scores and the engine returning new scores
+        and a dict of arrays to keep (the geometric verification, ``features.scanmatch.verify_scores``),
+        applied before the prior.
         """
         cfg = match_settings(match_cfg)
         weights = np.asarray(self.block_weights, float)
@@ -503,6 +515,11 @@ class Calibration:
             if len(chunks) >= 2:
                 shared = (model, Z_ref, cfg, weights)
                 scores = np.vstack(engine.map(_score_task, chunks, shared=shared, desc="eq. 4", progress=progress))
+        kept: dict = {}
+        if rescore is not None:
+            if scores is None:
+                scores = place_scores(model, Z_ref, X_query, cfg, block_weights=weights)
+            scores, kept = rescore(scores, engine)
         out = match_views(
             model,
             Z_ref,
@@ -515,6 +532,7 @@ class Calibration:
             scores=scores,
         )
         nq = out["log_posterior"].shape[0]
+        out.update(kept)
         out["block_weights"] = weights
         pn = float(cfg["new_place_prior"])
         if pn <= 0:

@@ -7,6 +7,9 @@ prior on time-ordered data and the uniform one otherwise (``resolve_prior``), re
 ``prior_used``.  Also stores the best place, the match's confidence (the posterior mass within
 ``match.confidence_radius_m`` of it by the reference poses, else its own posterior), and
 ``p_new``, the confidence that the view shows none of the reference places.
+
+With laser scans on both sides, ``match.verify`` first re-scores each working view's best places
+by how well its local submap lines up with theirs (``features.scanmatch``), before the prior.
 """
 
 from __future__ import annotations
@@ -78,6 +81,70 @@ def _read_prior_file(path, n_places: int) -> np.ndarray:
     return values / values.sum()
 
 
+def verify_enabled(cfg: dict) -> bool:
+    """Whether ``match.verify`` runs: ``true``, or ``auto`` under the sequence prior — the working
+    submap joins a view with its neighbours in time, which a single-view run must not use."""
+    mode = cfg["match"]["verify"]["enabled"]
+    return mode is True or (mode == "auto" and resolve_prior(cfg) == "sequence")
+
+
+def _verifier(ctx, place_ids, query_ids):
+    """The ``rescore`` of ``Calibration.match`` for this run, or None (off, or no laser on a side)."""
+    from bmmplace.features import scanmatch
+    from bmmplace.stages.extract import read_sequence
+
+    if not verify_enabled(ctx.cfg):
+        return None
+    v = ctx.cfg["match"]["verify"]
+    with schema.open_artifact(ctx.path("extract"), "features") as f:
+        seqs = {role: read_sequence(f, role) for role in ("reference", "working")}
+    if any(seqs[r]["laser"] is None for r in seqs):
+        if v["enabled"] is True:
+            log.info("match: no laser scans on both sides, so no geometric verification")
+        return None
+    order = {}
+    for role, ids in (("reference", place_ids), ("working", query_ids)):
+        pos = {x: i for i, x in enumerate(seqs[role]["ids"])}
+        if any(x not in pos for x in ids):
+            log.warning("match: the %s views differ from features.h5's, so no geometric verification", role)
+            return None
+        order[role] = np.array([pos[x] for x in ids], dtype=np.int64)
+
+    def submaps(role):
+        seq, sel = seqs[role], order[role]
+        L = seq["laser"]
+        angles = L["angles"][sel] if np.ndim(L["angles"]) == 2 else L["angles"]
+        max_range = np.broadcast_to(np.asarray(L["max_range"]).reshape(-1), (len(seq["ids"]),))[sel]
+        return scanmatch.Submaps(
+            L["ranges"][sel],
+            angles,
+            max_range,
+            np.asarray(seq["poses"]).reshape(-1, 3)[sel],
+            half=v["half"],
+            grid_m=v["grid_m"],
+        )
+
+    reference, working = submaps("reference"), submaps("working")
+
+    def rescore(S, engine=None):
+        return scanmatch.verify_scores(
+            S,
+            reference,
+            working,
+            candidates=v["candidates"],
+            weight=v["weight"],
+            progress=ctx.progress,
+            engine=engine,
+            headings=v["headings"],
+            iterations=v["iterations"],
+            inlier_m=v["inlier_m"],
+            violation=v["violation"],
+            margin_m=v["margin_m"],
+        )
+
+    return rescore
+
+
 def run(ctx, prov: schema.Provenance) -> None:
     with schema.open_artifact(ctx.path("build-fim"), "fim") as f:
         d = read_fim(f)
@@ -86,10 +153,17 @@ def run(ctx, prov: schema.Provenance) -> None:
     Xq = d["working"].T.tocsr()  # queries × features
     from bmmplace.parallel import Engine
 
+    rescore = _verifier(ctx, place_ids, d["query_ids"])
     with Engine(ctx.cfg) as engine:
         # Eq. 4's place scores per chunk of working views on the engine's workers.
         out = cal.match(
-            model, Z, Xq, match_config(ctx.cfg, len(place_ids), d["place_poses"]), progress=ctx.progress, engine=engine
+            model,
+            Z,
+            Xq,
+            match_config(ctx.cfg, len(place_ids), d["place_poses"]),
+            progress=ctx.progress,
+            engine=engine,
+            rescore=rescore,
         )
     logp = np.asarray(out["log_posterior"], dtype=np.float64)
     best = np.argmax(logp, axis=1).astype(np.int64) if logp.shape[1] else np.zeros(len(logp), np.int64)

@@ -1,0 +1,165 @@
+"""Geometric verification (features/scanmatch.py): ICP, submaps, free space, the re-scoring."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from bmmplace.features import scanmatch as SM
+
+
+def _room(step=0.05):
+    """Points on the walls of an L-shaped room (no symmetry, so one pose aligns it)."""
+    corners = [(0, 0), (6, 0), (6, 3), (3, 3), (3, 5), (0, 5), (0, 0)]
+    pts = []
+    for (x0, y0), (x1, y1) in zip(corners, corners[1:]):
+        n = int(np.hypot(x1 - x0, y1 - y0) / step)
+        t = np.linspace(0, 1, n, endpoint=False)[:, None]
+        pts.append(np.column_stack((x0 + t[:, 0] * (x1 - x0), y0 + t[:, 0] * (y1 - y0))))
+    return np.vstack(pts)
+
+
+def _moved(p, theta, t):
+    c, s = np.cos(theta), np.sin(theta)
+    return p @ np.array([[c, -s], [s, c]]).T + t
+
+
+def test_scan_points_keep_valid_returns_in_the_sensor_frame():
+    a = np.deg2rad([-90.0, 0.0, 45.0, 90.0])
+    p = SM.scan_points([2.0, 1.0, 81.0, 0.0], a, 80.0)  # 81 m: no return; 0: none either
+    np.testing.assert_allclose(p, [[0.0, -2.0], [1.0, 0.0]], atol=1e-12)
+
+
+def test_relative_puts_a_point_in_another_pose_frame():
+    # A point 1 m ahead of a robot at (1, 0) facing +y is at (1, 1) in the world; seen from
+    # the origin facing +x it is at (1, 1), from (2, 1) facing -x at (1, 0).
+    p = np.array([[1.0, 0.0]])
+    np.testing.assert_allclose(SM.relative(p, (1, 0, np.pi / 2), (0, 0, 0)), [[1.0, 1.0]], atol=1e-12)
+    np.testing.assert_allclose(SM.relative(p, (1, 0, np.pi / 2), (2, 1, np.pi)), [[1.0, 0.0]], atol=1e-12)
+
+
+def test_thin_keeps_one_point_per_cell():
+    p = np.array([[0.01, 0.01], [0.04, 0.02], [0.15, 0.0], [-0.01, 0.0]])
+    np.testing.assert_allclose(SM.thin(p, 0.1), [[-0.05, 0.05], [0.05, 0.05], [0.15, 0.05]])
+
+
+@pytest.mark.parametrize("theta", [0.3, np.pi - 0.2, -2.0])
+def test_align_recovers_a_rotated_and_shifted_room(theta):
+    dst = _room()
+    src = _moved(dst, -theta, (0.4, -0.3))[::3]  # every third point, moved away
+    score, aligned = SM.align(src, cKDTree(dst), dst, headings=8, iterations=30, inlier_m=0.05)
+    assert score == 1.0
+    # Aligned back onto the walls (point-to-point ICP creeps along them, so within 5 cm), and
+    # far from them before.
+    assert cKDTree(dst).query(aligned)[0].max() < 0.05
+    assert cKDTree(dst).query(src)[0].mean() > 0.2
+
+
+def test_overlap_of_another_room_is_low():
+    dst = _room()
+    other = np.column_stack((np.linspace(0, 6, 120), np.full(120, 1.5)))  # one wall across the room
+    other = np.vstack((other, np.column_stack((np.full(60, 4.5), np.linspace(0, 3, 60)))))
+    assert SM.overlap(other, cKDTree(dst), dst, inlier_m=0.2) < 0.7
+    assert SM.overlap(dst[::2], cKDTree(dst), dst, inlier_m=0.2) == 1.0
+
+
+def test_submaps_place_neighbour_scans_by_pose():
+    # Two scans of one point 2 m ahead; the second taken 1 m further on, so its point is the
+    # first's point 3 m ahead: in view 0's frame the submap holds (2, 0) and (3, 0).
+    angles = np.array([-0.1, 0.0, 0.1])
+    ranges = np.array([[np.inf, 2.0, np.inf], [np.inf, 2.0, np.inf]])
+    poses = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    sm = SM.Submaps(ranges, angles, [10.0, 10.0], poses, half=1, grid_m=0.01)
+    pts, _ = sm.get(0)
+    np.testing.assert_allclose(np.sort(pts[:, 0]), [2.005, 3.005], atol=1e-9)
+    alone = SM.Submaps(ranges, angles, [10.0, 10.0], np.full((2, 3), np.nan), half=1, grid_m=0.01)
+    assert len(alone.get(0)[0]) == 1  # without poses a submap is the scan alone
+
+
+def test_free_space_is_short_of_a_reference_return():
+    angles = np.deg2rad(np.arange(-90.0, 90.0, 1.0))
+    ranges = np.full((1, len(angles)), 4.0)  # a circle of wall 4 m round the sensor
+    ranges[0, 90] = np.inf  # straight ahead: no return, nothing known
+    sm = SM.Submaps(ranges, angles, [10.0], np.zeros((1, 3)), half=0, grid_m=0.1)
+    d = np.array([np.cos(np.pi / 4), np.sin(np.pi / 4)])  # 45 degrees to the left
+    pts = np.array([2.0 * d, 3.9 * d, 4.5 * d, [2.0, 0.0], [-1.0, 0.0]])
+    # 2 m out: seen through (the wall is at 4); 3.9: within the margin; 4.5: behind the wall;
+    # ahead: no return on that beam; behind the sensor: outside the field of view.
+    np.testing.assert_array_equal(sm.free_space(pts, 0, 0.3), [True, False, False, False, False])
+
+
+def test_rescore_by_hand():
+    S = np.array([[0.0, -1.0, -2.0, -3.0]])  # std over the 4 places: sqrt(1.25)
+    cand = np.array([[0, 1, 2]])
+    ov = np.array([[0.2, 0.6, 0.4]])
+    out = SM.rescore(S, cand, ov, 4.0)
+    sd = np.sqrt(1.25)
+    # gains 4 * sd * (ov - 0.2): 0, 1.6 sd, 0.8 sd; the place not verified keeps its score.
+    np.testing.assert_allclose(out, [[0.0, -1.0 + 1.6 * sd, -2.0 + 0.8 * sd, -3.0]])
+    assert np.argmax(out) == 1
+    np.testing.assert_array_equal(SM.rescore(S, cand, ov, 0.0), S)
+
+
+def test_top_candidates_best_first():
+    S = np.array([[0.1, 0.9, 0.5, 0.7], [3.0, 2.0, 1.0, 0.0]])
+    np.testing.assert_array_equal(SM.top_candidates(S, 3), [[1, 3, 2], [0, 1, 2]])
+    assert SM.top_candidates(S, 10).shape == (2, 4)
+
+
+def test_verify_scores_lift_the_place_whose_geometry_matches():
+    # Three reference rooms; the working scan is room 2, but eq. 4 ranks room 0 first.
+    rng = np.random.default_rng(0)
+    angles = np.deg2rad(np.arange(-90.0, 90.0, 1.0))
+
+    def scan(width):
+        # A corridor of the given width and a wall 5 m ahead, seen from its middle.
+        r = np.minimum(5.0 / np.maximum(np.cos(angles), 1e-9), (width / 2) / np.maximum(np.abs(np.sin(angles)), 1e-9))
+        return r + rng.normal(0, 0.005, len(r))
+
+    ref = np.stack([scan(1.5), scan(3.0), scan(6.0)])
+    work = np.stack([scan(6.0)])
+    rs = SM.Submaps(ref, angles, np.full(3, 30.0), np.zeros((3, 3)), half=0, grid_m=0.05)
+    ws = SM.Submaps(work, angles, [30.0], np.zeros((1, 3)), half=0, grid_m=0.05)
+    S = np.array([[0.0, -0.5, -1.0]])
+    out, kept = SM.verify_scores(S, rs, ws, candidates=3, weight=5.0, violation=1.0)
+    assert kept["verify_candidates"].tolist() == [[0, 1, 2]]
+    assert np.argmax(kept["verify_overlap"][0]) == 2
+    assert np.argmax(out[0]) == 2
+
+
+@pytest.mark.parametrize(
+    ("mode", "prior", "kind", "on"),
+    [
+        ("auto", "auto", "laser-log", True),
+        ("auto", "uniform", "laser-log", False),
+        ("auto", "auto", "image-folders", False),
+        ("true", "uniform", "laser-log", True),
+        ("false", "sequence", "laser-log", False),
+    ],
+)
+def test_verify_runs_under_the_sequence_prior_unless_told(mode, prior, kind, on):
+    from bmmplace.config import load
+    from bmmplace.stages.match import verify_enabled
+
+    cfg = load(None, [f"match.verify.enabled={mode}", f"match.prior={prior}", f"dataset.kind={kind}"])
+    assert verify_enabled(cfg) is on
+
+
+@pytest.mark.slow
+def test_verify_scores_on_workers_equal_one_process(intel):
+    """Pieces of the working views on two workers give the overlaps of one process, in order."""
+    from bmmplace import parallel
+    from bmmplace.io.laserlog import read_laser_log
+
+    log = read_laser_log(intel)
+    ranges, angles, poses, mr = log.ranges[:160], log.angles, log.poses[:160], log.max_range[:160]
+    ref = SM.Submaps(ranges[:80], angles, mr[:80], poses[:80], half=2, grid_m=0.1)
+    work = SM.Submaps(ranges[80:], angles, mr[80:], poses[80:], half=2, grid_m=0.1)
+    S = np.random.default_rng(1).normal(size=(80, 80))
+    one, kept_one = SM.verify_scores(S, ref, work, candidates=3, weight=1.5, violation=1.0)
+    with parallel.Engine({"parallel": {"jobs": 2}}) as eng:
+        two, kept_two = SM.verify_scores(S, ref, work, candidates=3, weight=1.5, violation=1.0, engine=eng)
+    np.testing.assert_array_equal(kept_one["verify_overlap"], kept_two["verify_overlap"])
+    np.testing.assert_array_equal(one, two)
+    assert kept_one["verify_overlap"].max() > 0.3
