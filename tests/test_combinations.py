@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from bmmplace import schema
 from bmmplace.cli import cli
 from bmmplace.errors import ConfigError
 from bmmplace.evaluation.combinations import choose_queries, plan_subsets, read_combinations, subset_name
@@ -109,6 +110,8 @@ def intel_run(tmp_path_factory):
             "dataset.max_views=200",
             "--set",
             "binarise.laser.polar.enabled=true",
+            "--set",
+            "match.verify.enabled=false",
             "-o",
             str(out),
             "--combinations",
@@ -179,6 +182,8 @@ def test_subset_row_equals_a_run_on_those_blocks(intel_run, tmp_path):
             "binarise.laser.polar.enabled=true",
             "--set",
             "fim.blocks=[laser/ranges]",
+            "--set",
+            "match.verify.enabled=false",
             "-o",
             str(out),
         ]
@@ -187,6 +192,37 @@ def test_subset_row_equals_a_run_on_those_blocks(intel_run, tmp_path):
     row = next(r for r in _csv(intel_run) if r["name"] == "laser/ranges" and r["method"] == "mixture")
     for k in ("recall_at_1", "recall_at_5", "auc_pr", "recall_at_100_precision"):
         assert float(row[k]) == pytest.approx(metrics[k], abs=1e-12), k
+
+
+@pytest.mark.slow
+def test_a_verified_run_fits_its_full_set_as_the_others(intel_run, tmp_path):
+    """match.verify re-scores the run's matches by the scans' geometry, which is no block's: the
+    table then fits the full set again, so its row is the unverified run's, not the run's."""
+    out = tmp_path / "verified"
+    _run(
+        [
+            "run",
+            "-q",
+            "-c",
+            "configs/laser-log.yaml",
+            "--set",
+            f"dataset.path={INTEL}",
+            "--set",
+            "dataset.max_views=200",
+            "--set",
+            "binarise.laser.polar.enabled=true",
+            "-o",
+            str(out),
+            "--combinations",
+        ]
+    )
+    with schema.open_artifact(out / "matches.h5", "matches") as g:
+        assert "verify_overlap" in g["extra"]
+    full = next(r for r in _csv(out) if r["name"] == "laser" and r["method"] == "mixture")
+    unverified = next(r for r in _csv(intel_run) if r["name"] == "laser" and r["method"] == "mixture")
+    assert full["status"] == "ok" and unverified["status"] == "from run"
+    for k in ("recall_at_1", "recall_at_5", "auc_pr"):
+        assert float(full[k]) == pytest.approx(float(unverified[k]), abs=1e-12), k
 
 
 @pytest.mark.slow
@@ -229,6 +265,8 @@ def test_explicit_units_and_per_subset_baselines_rerun_only_evaluate(intel_run, 
             "dataset.max_views=200",
             "--set",
             "binarise.laser.polar.enabled=true",
+            "--set",
+            "match.verify.enabled=false",
             "-o",
             str(run),
             "--combinations",

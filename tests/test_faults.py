@@ -43,6 +43,10 @@ def killian_args(run: Path) -> list[str]:
         f"dataset.path={need(KILLIAN)}",
         "--set",
         "dataset.max_views=2400",
+        # The geometric verification would add a minute to each of these runs and is not what
+        # they test (test_scanmatch, test_end_to_end); without it match still takes seconds.
+        "--set",
+        "match.verify.enabled=false",
         "-o",
         str(run),
     ]

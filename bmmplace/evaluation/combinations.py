@@ -30,7 +30,10 @@ them joined by ``+`` (``laser/lines+laser/boundary+laser/hu``).
 
 Either way at most ``evaluate.max_combinations`` subsets are fitted (a ``ConfigError``
 otherwise).  The subset with every block of the FIM is the run itself: its row is read from
-``matches.h5`` rather than fitted again (same data, config and seed give the same fit).
+``matches.h5`` rather than fitted again (same data, config and seed give the same fit) —
+unless the run re-scored its matches by the scans' geometry (``match.verify``), which belongs
+to no block: then that subset is fitted and matched as the others are, so every row scores
+the blocks alone.
 
 Baselines (``evaluate.baselines``) are rows on all of the FIM's rows; with
 ``evaluate.baselines_per_subset`` also on every subset.
@@ -340,6 +343,7 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict |
         d = read_fim(f)
     with schema.open_artifact(ctx.path("match"), "matches") as g:
         run_match = read_matches(g)
+        verified = "extra" in g and "verify_overlap" in g["extra"]
     fim, work = d["fim"], d["working"]
     fblock = np.asarray(d["feature_block"], dtype=object)
     available = list(dict.fromkeys(d["feature_block"]))
@@ -398,8 +402,9 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict |
     # seeded by the run's seed alone, so the table is the same for any engine or job count)
     # and come back in subset order.
     masks = {sub.name: np.isin(fblock, sub.blocks) for sub in subsets}
-    why_not = {sub.name: unfittable(fim[masks[sub.name]].T.tocsr()) for sub in subsets if sub.blocks != full}
-    to_fit = [sub for sub in subsets if sub.blocks != full and why_not[sub.name] is None]
+    from_run = {sub.name for sub in subsets if sub.blocks == full and not verified}
+    why_not = {sub.name: unfittable(fim[masks[sub.name]].T.tocsr()) for sub in subsets if sub.name not in from_run}
+    to_fit = [sub for sub in subsets if sub.name not in from_run and why_not[sub.name] is None]
     from bmmplace.parallel import Engine
 
     with Engine(cfg) as engine:
@@ -412,7 +417,7 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict |
             n_bits = int(masks[sub.name].sum())
             t0 = time.perf_counter()
             fit_seconds = 0.0
-            if sub.blocks == full:
+            if sub.name in from_run:
                 logp, p_new = run_match["log_posterior"], run_match["p_new"]
                 status = "from run"
             else:
