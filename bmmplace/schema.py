@@ -58,6 +58,11 @@ matches.h5 (match)
     ``query_ids``, ``place_ids`` str; ``log_posterior`` float64 (queries × places), eq. 4 in log
     space; ``best_place`` int64 index into ``place_ids``; ``confidence`` float64 posterior of
     ``best_place``; ``p_new`` float64 confidence that the view is a place not in the reference.
+    ``extra/`` what the match learnt or measured on the way: ``log_likelihood`` (eq. 4's
+    scores before the prior), ``block_weights``, the sequence prior's ``sequence_*``, and with
+    ``match.verify`` ``verify_candidates`` int64 (queries × k, indices into ``place_ids``, best
+    first) and ``verify_overlap`` float64 (the same shape: each candidate's submap overlap less
+    its free-space violations).
 
 Runs against a map (``bmmplace run --map``)
 ------------------------------------------
