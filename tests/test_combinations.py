@@ -93,30 +93,31 @@ def _run(args):
     return res
 
 
+# 200 views of the Intel log with the polar block: the runs of this module.
+INTEL_200 = (
+    "-c",
+    "configs/laser-log.yaml",
+    "--set",
+    f"dataset.path={INTEL}",
+    "--set",
+    "dataset.max_views=200",
+    "--set",
+    "binarise.laser.polar.enabled=true",
+)
+
+
+def _intel_run_args(out, *more: str) -> list[str]:
+    """``bmmplace run -q --combinations`` on ``INTEL_200`` into ``out``."""
+    return ["run", "-q", *INTEL_200, *more, "-o", str(out), "--combinations"]
+
+
 @pytest.fixture(scope="module")
 def intel_run(tmp_path_factory):
     if not INTEL.exists():
         pytest.skip(f"{INTEL} is not available")
     out = tmp_path_factory.mktemp("intel") / "run"
-    _run(
-        [
-            "run",
-            "-q",
-            "-c",
-            "configs/laser-log.yaml",
-            "--set",
-            f"dataset.path={INTEL}",
-            "--set",
-            "dataset.max_views=200",
-            "--set",
-            "binarise.laser.polar.enabled=true",
-            "--set",
-            "match.verify.enabled=false",
-            "-o",
-            str(out),
-            "--combinations",
-        ]
-    )
+    # Without the geometric verification, so the table's full-set row is the run's own.
+    _run(_intel_run_args(out, "--set", "match.verify.enabled=false"))
     return out
 
 
@@ -172,14 +173,7 @@ def test_subset_row_equals_a_run_on_those_blocks(intel_run, tmp_path):
         [
             "run",
             "-q",
-            "-c",
-            "configs/laser-log.yaml",
-            "--set",
-            f"dataset.path={INTEL}",
-            "--set",
-            "dataset.max_views=200",
-            "--set",
-            "binarise.laser.polar.enabled=true",
+            *INTEL_200,
             "--set",
             "fim.blocks=[laser/ranges]",
             "--set",
@@ -199,23 +193,7 @@ def test_a_verified_run_fits_its_full_set_as_the_others(intel_run, tmp_path):
     """match.verify re-scores the run's matches by the scans' geometry, which is no block's: the
     table then fits the full set again, so its row is the unverified run's, not the run's."""
     out = tmp_path / "verified"
-    _run(
-        [
-            "run",
-            "-q",
-            "-c",
-            "configs/laser-log.yaml",
-            "--set",
-            f"dataset.path={INTEL}",
-            "--set",
-            "dataset.max_views=200",
-            "--set",
-            "binarise.laser.polar.enabled=true",
-            "-o",
-            str(out),
-            "--combinations",
-        ]
-    )
+    _run(_intel_run_args(out))
     with schema.open_artifact(out / "matches.h5", "matches") as g:
         assert "verify_overlap" in g["extra"]
     full = next(r for r in _csv(out) if r["name"] == "laser" and r["method"] == "mixture")
@@ -257,14 +235,7 @@ def test_explicit_units_and_per_subset_baselines_rerun_only_evaluate(intel_run, 
         cli,
         [
             "run",
-            "-c",
-            "configs/laser-log.yaml",
-            "--set",
-            f"dataset.path={INTEL}",
-            "--set",
-            "dataset.max_views=200",
-            "--set",
-            "binarise.laser.polar.enabled=true",
+            *INTEL_200,
             "--set",
             "match.verify.enabled=false",
             "-o",
@@ -305,14 +276,7 @@ def test_bad_baseline_name_is_a_usage_error(intel_run, tmp_path):
         [
             "evaluate",
             "-q",
-            "-c",
-            "configs/laser-log.yaml",
-            "--set",
-            f"dataset.path={INTEL}",
-            "--set",
-            "dataset.max_views=200",
-            "--set",
-            "binarise.laser.polar.enabled=true",
+            *INTEL_200,
             "-o",
             str(run),
             "--combinations",
