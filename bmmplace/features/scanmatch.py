@@ -20,12 +20,8 @@ keep theirs, so an unverified place never rises above a verified one.
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 from scipy.spatial import cKDTree
-
-log = logging.getLogger(__name__)
 
 
 def scan_points(ranges, angles, max_range: float) -> np.ndarray:
