@@ -441,11 +441,13 @@ class Model(Section):
 class Verify(Section):
     enabled: bool | Literal["auto"] = F(
         "auto",
-        "true | false | auto: with laser scans on both sides, align each working view's local submap to "
-        "those of its best places by ICP and add the overlap to eq. 4's scores (features/scanmatch.py); auto = "
-        "under the sequence prior only, as the working submap joins a view's neighbours in time and a "
-        "single-view run stays one view (with the sequence prior: fhw 0.384 -> 0.451, aces 0.693 -> 0.840, "
-        "acapulco 0.444 -> 0.574; freiburg-101 0.850 -> 0.750, killian 0.704 -> 0.694)",
+        "true | false | auto: with laser scans on both sides, align each working view's scan (single view) or "
+        "local submap (sequence prior) to the reference submaps of its best places by ICP and add the overlap to "
+        "eq. 4's scores (features/scanmatch.py); auto = single view only where it lifts the reference's own "
+        "pseudo-queries (views apart, true places by pose) in mean reciprocal rank (single view: acapulco "
+        "0.352 -> 0.444, aces 0.640 -> 0.693, fhw 0.300 -> 0.350; off on infinite-corridor, where both lose), and "
+        "always under the sequence prior (fhw 0.384 -> 0.451, aces 0.693 -> 0.840, acapulco 0.444 -> 0.574; "
+        "freiburg-101 0.850 -> 0.750, killian 0.704 -> 0.694)",
     )
     candidates: Int = F(10, "places verified per working view, the best by eq. 4", ge=1)
     weight: float = F(
@@ -457,7 +459,7 @@ class Verify(Section):
     half: Int = F(
         5,
         "a submap is the view's scan and those within this many views of it along its sequence, placed by the "
-        "log's poses (0 = the scan alone: single working scans lost on infinite-corridor 0.486 -> 0.451)",
+        "log's poses (0 = the scan alone; a single-view run's working side is always the scan alone)",
         ge=0,
     )
     grid_m: float = F(0.1, "submaps are thinned to one point per cell of this side (m)", gt=0)

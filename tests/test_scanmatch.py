@@ -101,6 +101,22 @@ def test_rescore_by_hand():
     np.testing.assert_array_equal(SM.rescore(S, cand, ov, 0.0), S)
 
 
+def test_rescore_leaves_ruled_out_places_out_of_the_spread():
+    # A pseudo-query's own neighbours are -inf: the spread is that of the three others (std sqrt(2/3)).
+    S = np.array([[0.0, -1.0, -np.inf, -2.0]])
+    out = SM.rescore(S, np.array([[0, 1]]), np.array([[0.1, 0.4]]), 2.0)
+    sd = np.sqrt(2.0 / 3.0)
+    np.testing.assert_allclose(out, [[0.0, -1.0 + 0.6 * sd, -np.inf, -2.0]])
+
+
+def test_reciprocal_rank_by_hand():
+    S = np.array([[3.0, 2.0, 1.0], [3.0, 2.0, 1.0], [1.0, 2.0, 3.0], [1.0, 1.0, 1.0]])
+    truth = np.array([[True, False, False], [False, False, True], [False, True, True], [False, False, False]])
+    # ranks 0, 2 and 0 (the best true place of row 2 is first); row 3 has no true place.
+    assert SM.reciprocal_rank(S, truth) == pytest.approx((1 + 1 / 3 + 1) / 3)
+    assert np.isnan(SM.reciprocal_rank(S[3:], truth[3:]))
+
+
 def test_top_candidates_best_first():
     S = np.array([[0.1, 0.9, 0.5, 0.7], [3.0, 2.0, 1.0, 0.0]])
     np.testing.assert_array_equal(SM.top_candidates(S, 3), [[1, 3, 2], [0, 1, 2]])
@@ -132,13 +148,12 @@ def test_verify_scores_lift_the_place_whose_geometry_matches():
     ("mode", "prior", "kind", "on"),
     [
         ("auto", "auto", "laser-log", True),
-        ("auto", "uniform", "laser-log", False),
-        ("auto", "auto", "image-folders", False),
+        ("auto", "uniform", "laser-log", True),
         ("true", "uniform", "laser-log", True),
         ("false", "sequence", "laser-log", False),
     ],
 )
-def test_verify_runs_under_the_sequence_prior_unless_told(mode, prior, kind, on):
+def test_verify_runs_unless_told(mode, prior, kind, on):
     from bmmplace.config import load
     from bmmplace.stages.match import verify_enabled
 

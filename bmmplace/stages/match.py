@@ -9,7 +9,8 @@ prior on time-ordered data and the uniform one otherwise (``resolve_prior``), re
 ``p_new``, the confidence that the view shows none of the reference places.
 
 With laser scans on both sides, ``match.verify`` first re-scores each working view's best places
-by how well its local submap lines up with theirs (``features.scanmatch``), before the prior.
+by how well its scan (single view) or local submap (sequence prior) lines up with their
+reference submaps (``features.scanmatch``), before the prior.
 """
 
 from __future__ import annotations
@@ -82,14 +83,87 @@ def _read_prior_file(path, n_places: int) -> np.ndarray:
 
 
 def verify_enabled(cfg: dict) -> bool:
-    """Whether ``match.verify`` runs: ``true``, or ``auto`` under the sequence prior — the working
-    submap joins a view with its neighbours in time, which a single-view run must not use."""
+    """Whether ``match.verify`` runs: ``true``, or ``auto`` (the default).  Under ``auto`` a
+    single-view run verifies only when that lifts the reference's own pseudo-queries
+    (``_reference_gain``); under the sequence prior, always."""
     mode = cfg["match"]["verify"]["enabled"]
-    return mode is True or (mode == "auto" and resolve_prior(cfg) == "sequence")
+    return mode is True or mode == "auto"
 
 
-def _verifier(ctx, place_ids, query_ids):
-    """The ``rescore`` of ``Calibration.match`` for this run, or None (off, or no laser on a side)."""
+def _laser_submaps(seq, sel, *, half: int, grid_m: float):
+    """``scanmatch.Submaps`` of views ``sel`` (positions in ``seq``, the sequence of
+    ``read_sequence``), each from the scans of ``seq`` within ``half`` of it among ``sel``."""
+    from bmmplace.features import scanmatch
+
+    L = seq["laser"]
+    angles = L["angles"][sel] if np.ndim(L["angles"]) == 2 else L["angles"]
+    max_range = np.broadcast_to(np.asarray(L["max_range"]).reshape(-1), (len(seq["ids"]),))[sel]
+    return scanmatch.Submaps(
+        L["ranges"][sel], angles, max_range, np.asarray(seq["poses"]).reshape(-1, 3)[sel], half=half, grid_m=grid_m
+    )
+
+
+def _reference_gain(ctx, model, cal, Z, X_ref, place_poses, reference, ref_seq, ref_order, engine) -> tuple:
+    """Does single-scan verification lift the reference's own pseudo-queries?  Returns (yes, the
+    mean reciprocal rank of their true places without and with it).
+
+    A pseudo-query is a reference view with a true place (by pose, within ``evaluate.radius_m``)
+    more than ``model.learn_window`` views away — the views the block weights are learnt on — its
+    scan alone matched against the places more than ``learn_window + verify.half`` views away, so
+    no candidate's submap holds the scan itself.  At most ``model.learn_max_views`` of them (drawn
+    with ``seed``).  Measured on the ten logs: on every one where the pseudo-queries gained, the
+    working scans gained; on infinite-corridor (a corridor ICP slides along) both lost.
+    """
+    from bmmplace.features import scanmatch
+    from bmmplace.model.calibration import MIN_APART, ReferenceTruth
+    from bmmplace.model.posterior import place_scores
+
+    cfg, v = ctx.cfg, ctx.cfg["match"]["verify"]
+    n = X_ref.shape[0]
+    if place_poses is None or not np.isfinite(np.asarray(place_poses, float)[:, :2]).all():
+        return False, (float("nan"), float("nan"))
+    truth = ReferenceTruth(
+        n, window=cfg["model"]["learn_window"], place_poses=place_poses, radius_m=cfg["evaluate"]["radius_m"]
+    )
+    sel = np.flatnonzero(truth.apart())
+    if sel.size < MIN_APART:
+        log.info("match: %d reference views to test single-scan verification on, so none", sel.size)
+        return False, (float("nan"), float("nan"))
+    rng = np.random.default_rng(cfg.get("seed"))
+    if sel.size > cfg["model"]["learn_max_views"]:
+        sel = np.sort(rng.choice(sel, cfg["model"]["learn_max_views"], replace=False))
+    near = np.abs(sel[:, None] - np.arange(n)[None, :]) <= truth.window + int(v["half"])
+    tp = truth.true_places(sel) & ~near
+    keep = tp.any(axis=1)
+    sel, near, tp = sel[keep], near[keep], tp[keep]
+    if sel.size < MIN_APART:
+        return False, (float("nan"), float("nan"))
+    S = place_scores(model, Z, X_ref[sel], match_config(cfg, n, place_poses), block_weights=cal.block_weights)
+    S[near] = -np.inf
+    queries = _laser_submaps(ref_seq, ref_order[sel], half=0, grid_m=v["grid_m"])
+    verified, _ = scanmatch.verify_scores(S, reference, queries, engine=engine, **_verify_kw(v))
+    before, after = scanmatch.reciprocal_rank(S, tp), scanmatch.reciprocal_rank(verified, tp)
+    log.info(
+        "match: single-scan verification on %d reference pseudo-queries: mean reciprocal rank %.3f -> %.3f (%s)",
+        sel.size,
+        before,
+        after,
+        "verifying" if after > before else "not verifying",
+    )
+    return after > before, (before, after)
+
+
+def _verify_kw(v: dict) -> dict:
+    keys = ("candidates", "weight", "headings", "iterations", "inlier_m", "violation", "margin_m")
+    return {k: v[k] for k in keys}
+
+
+def _verifier(ctx, place_ids, query_ids, *, model, cal, Z, X_ref, place_poses):
+    """The ``rescore`` of ``Calibration.match`` for this run, or None (off, or no laser on a side).
+
+    Under the sequence prior the working side is each view's submap (its neighbours in time);
+    a single-view run uses the working scan alone, and under ``auto`` only when
+    ``_reference_gain`` finds it lifts the reference's own pseudo-queries."""
     from bmmplace.features import scanmatch
     from bmmplace.stages.extract import read_sequence
 
@@ -109,38 +183,22 @@ def _verifier(ctx, place_ids, query_ids):
             log.warning("match: the %s views differ from features.h5's, so no geometric verification", role)
             return None
         order[role] = np.array([pos[x] for x in ids], dtype=np.int64)
-
-    def submaps(role):
-        seq, sel = seqs[role], order[role]
-        L = seq["laser"]
-        angles = L["angles"][sel] if np.ndim(L["angles"]) == 2 else L["angles"]
-        max_range = np.broadcast_to(np.asarray(L["max_range"]).reshape(-1), (len(seq["ids"]),))[sel]
-        return scanmatch.Submaps(
-            L["ranges"][sel],
-            angles,
-            max_range,
-            np.asarray(seq["poses"]).reshape(-1, 3)[sel],
-            half=v["half"],
-            grid_m=v["grid_m"],
-        )
-
-    reference, working = submaps("reference"), submaps("working")
+    single = resolve_prior(ctx.cfg) != "sequence"
+    reference = _laser_submaps(seqs["reference"], order["reference"], half=v["half"], grid_m=v["grid_m"])
+    working = _laser_submaps(seqs["working"], order["working"], half=0 if single else v["half"], grid_m=v["grid_m"])
 
     def rescore(S, engine=None):
-        return scanmatch.verify_scores(
-            S,
-            reference,
-            working,
-            candidates=v["candidates"],
-            weight=v["weight"],
-            progress=ctx.progress,
-            engine=engine,
-            headings=v["headings"],
-            iterations=v["iterations"],
-            inlier_m=v["inlier_m"],
-            violation=v["violation"],
-            margin_m=v["margin_m"],
-        )
+        if single and v["enabled"] == "auto":
+            yes, gain = _reference_gain(
+                ctx, model, cal, Z, X_ref, place_poses, reference, seqs["reference"], order["reference"], engine
+            )
+            if not yes:
+                return S, {"verify_reference_gain": np.asarray(gain)}
+        kw = _verify_kw(v)
+        out, kept = scanmatch.verify_scores(S, reference, working, progress=ctx.progress, engine=engine, **kw)
+        if single and v["enabled"] == "auto":
+            kept["verify_reference_gain"] = np.asarray(gain)
+        return out, kept
 
     return rescore
 
@@ -153,7 +211,10 @@ def run(ctx, prov: schema.Provenance) -> None:
     Xq = d["working"].T.tocsr()  # queries × features
     from bmmplace.parallel import Engine
 
-    rescore = _verifier(ctx, place_ids, d["query_ids"])
+    X_ref = d["fim"].T.tocsr()
+    rescore = _verifier(
+        ctx, place_ids, d["query_ids"], model=model, cal=cal, Z=Z, X_ref=X_ref, place_poses=d["place_poses"]
+    )
     with Engine(ctx.cfg) as engine:
         # Eq. 4's place scores per chunk of working views on the engine's workers.
         out = cal.match(
