@@ -62,7 +62,9 @@ matches.h5 (match)
     scores before the prior), ``block_weights``, the sequence prior's ``sequence_*``, and with
     ``match.verify`` ``verify_candidates`` int64 (queries × k, indices into ``place_ids``, best
     first) and ``verify_overlap`` float64 (the same shape: each candidate's submap overlap less
-    its free-space violations).
+    its free-space violations); a single-view run under ``auto`` also ``verify_reference_gain``
+    float64 (2,): the reference pseudo-queries' mean reciprocal rank without and with the
+    verification — the candidates and overlaps are there only when the second is higher.
 
 Runs against a map (``bmmplace run --map``)
 ------------------------------------------

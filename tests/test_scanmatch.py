@@ -178,3 +178,45 @@ def test_verify_scores_on_workers_equal_one_process(intel):
     np.testing.assert_array_equal(kept_one["verify_overlap"], kept_two["verify_overlap"])
     np.testing.assert_array_equal(one, two)
     assert kept_one["verify_overlap"].max() > 0.3
+
+
+@pytest.mark.slow
+def test_single_view_verifies_where_the_reference_gains(intel, tmp_path):
+    """A single-view run of the Intel slice tests the verification on the reference's own
+    pseudo-queries and, as the building's scans line up, verifies; with the reference scans
+    shuffled among the views (the geometry no longer belongs to the places) it would not."""
+    from click.testing import CliRunner
+
+    from bmmplace import schema
+    from bmmplace.cli import cli
+    from bmmplace.config import load
+    from bmmplace.pipeline import Context
+    from bmmplace.stages import match
+    from bmmplace.stages.build_fim import read_fim
+    from bmmplace.stages.extract import read_sequence
+    from bmmplace.stages.train_em import read_model
+
+    sets = [f"dataset.path={intel}", "dataset.max_views=300", "match.prior=uniform"]
+    args = ["run", "-c", "configs/laser-log.yaml", "-o", str(tmp_path)]
+    res = CliRunner().invoke(cli, args + [a for s in sets for a in ("--set", s)])
+    assert res.exit_code == 0, res.output
+    with schema.open_artifact(tmp_path / "matches.h5", "matches") as f:
+        assert f.attrs["prior_used"] == "uniform"
+        before, after = f["extra/verify_reference_gain"][()]
+        assert 0 < before < after <= 1
+        assert f["extra/verify_overlap"].shape == (150, 10)
+
+    ctx = Context(load("configs/laser-log.yaml", sets), tmp_path, progress=False)
+    with schema.open_artifact(ctx.path("build-fim"), "fim") as f:
+        d = read_fim(f)
+    with schema.open_artifact(ctx.path("train-em"), "model") as h:
+        model, cal, Z, _ = read_model(h)
+    with schema.open_artifact(ctx.path("extract"), "features") as f:
+        ref = read_sequence(f, "reference")
+    order = np.arange(len(ref["ids"]))
+    shuffled = ref["laser"]["ranges"][np.random.default_rng(1).permutation(len(order))]
+    seq = dict(ref, laser=dict(ref["laser"], ranges=shuffled))
+    submaps = match._laser_submaps(seq, order, half=5, grid_m=0.1)
+    args = (ctx, model, cal, Z, d["fim"].T.tocsr(), d["place_poses"], submaps, seq, order, None)
+    yes, (b, a) = match._reference_gain(*args)
+    assert not yes and a <= b == pytest.approx(before)
