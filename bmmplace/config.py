@@ -444,12 +444,17 @@ class Verify(Section):
         "true | false | auto: with laser scans on both sides, align each working view's scan (single view) or "
         "local submap (sequence prior) to the reference submaps of its best places by ICP and add the overlap to "
         "eq. 4's scores (features/scanmatch.py); auto = single view only where it lifts the reference's own "
-        "pseudo-queries (views apart, true places by pose) in mean reciprocal rank (single view: acapulco "
-        "0.352 -> 0.444, aces 0.640 -> 0.693, fhw 0.300 -> 0.350; off on infinite-corridor, where both lose), and "
-        "always under the sequence prior (fhw 0.384 -> 0.451, aces 0.693 -> 0.840, acapulco 0.444 -> 0.574; "
-        "freiburg-101 0.850 -> 0.750, killian 0.704 -> 0.694)",
+        "pseudo-queries (views apart, true places by pose) in mean reciprocal rank by more than the gain's "
+        "standard error (single view: acapulco 0.352 -> 0.463, fhw 0.300 -> 0.376, intel 0.361 -> 0.417; off "
+        "on infinite-corridor, where both lose), and always under the sequence prior (fhw 0.384 -> 0.485, "
+        "aces 0.693 -> 0.840, acapulco 0.444 -> 0.556; freiburg-101 0.850 -> 0.800)",
     )
-    candidates: Int = F(10, "places verified per working view, the best by eq. 4", ge=1)
+    candidates: Int = F(
+        20,
+        "places verified per working view, the best by eq. 4 (20 against 10: fhw single view 0.350 -> 0.376, "
+        "with the sequence prior 0.451 -> 0.485, intel 0.648 -> 0.668; acapulco 0.574 -> 0.556; twice the cost)",
+        ge=1,
+    )
     weight: float = F(
         1.5,
         "a candidate's gain: this x its overlap above the view's worst candidate's x the view's standard "

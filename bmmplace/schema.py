@@ -63,8 +63,9 @@ matches.h5 (match)
     ``match.verify`` ``verify_candidates`` int64 (queries × k, indices into ``place_ids``, best
     first) and ``verify_overlap`` float64 (the same shape: each candidate's submap overlap less
     its free-space violations); a single-view run under ``auto`` also ``verify_reference_gain``
-    float64 (2,): the reference pseudo-queries' mean reciprocal rank without and with the
-    verification — the candidates and overlaps are there only when the second is higher.
+    float64 (3,): the reference pseudo-queries' mean reciprocal rank without and with the
+    verification and the standard error of the gain — the candidates and overlaps are there
+    only when the gain is more than its standard error.
 
 Runs against a map (``bmmplace run --map``)
 ------------------------------------------

@@ -57,11 +57,11 @@ def test_intel_slice(tmp_path):
         assert f["query_ids"].asstr()[0] == "150"
         best = f["best_place"][()]
         conf = f["confidence"][()]
-        # The laser log's sequence prior (match.prior auto) verified each view's 10 best places
+        # The laser log's sequence prior (match.prior auto) verified each view's 20 best places
         # by their submaps' overlap, and the match takes a verified place.
         assert f.attrs["prior_used"] == "sequence"
         ov, cand = f["extra/verify_overlap"][()], f["extra/verify_candidates"][()]
-        assert ov.shape == cand.shape == (150, 10)
+        assert ov.shape == cand.shape == (150, 20)
         assert np.all(ov <= 1.0) and ov.max() > 0.3
     with schema.open_artifact(run / "fim.h5", "fim") as f:
         assert set(f["sensor"].asstr()[()]) == {"laser"}

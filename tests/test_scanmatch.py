@@ -113,8 +113,8 @@ def test_reciprocal_rank_by_hand():
     S = np.array([[3.0, 2.0, 1.0], [3.0, 2.0, 1.0], [1.0, 2.0, 3.0], [1.0, 1.0, 1.0]])
     truth = np.array([[True, False, False], [False, False, True], [False, True, True], [False, False, False]])
     # ranks 0, 2 and 0 (the best true place of row 2 is first); row 3 has no true place.
-    assert SM.reciprocal_rank(S, truth) == pytest.approx((1 + 1 / 3 + 1) / 3)
-    assert np.isnan(SM.reciprocal_rank(S[3:], truth[3:]))
+    np.testing.assert_allclose(SM.reciprocal_ranks(S, truth), [1, 1 / 3, 1])
+    assert SM.reciprocal_ranks(S[3:], truth[3:]).size == 0
 
 
 def test_top_candidates_best_first():
@@ -202,9 +202,9 @@ def test_single_view_verifies_where_the_reference_gains(intel, tmp_path):
     assert res.exit_code == 0, res.output
     with schema.open_artifact(tmp_path / "matches.h5", "matches") as f:
         assert f.attrs["prior_used"] == "uniform"
-        before, after = f["extra/verify_reference_gain"][()]
-        assert 0 < before < after <= 1
-        assert f["extra/verify_overlap"].shape == (150, 10)
+        before, after, se = f["extra/verify_reference_gain"][()]
+        assert 0 < before < after <= 1 and after - before > se > 0
+        assert f["extra/verify_overlap"].shape == (150, 20)
 
     ctx = Context(load("configs/laser-log.yaml", sets), tmp_path, progress=False)
     with schema.open_artifact(ctx.path("build-fim"), "fim") as f:
@@ -218,5 +218,5 @@ def test_single_view_verifies_where_the_reference_gains(intel, tmp_path):
     seq = dict(ref, laser=dict(ref["laser"], ranges=shuffled))
     submaps = match._laser_submaps(seq, order, half=5, grid_m=0.1)
     args = (ctx, model, cal, Z, d["fim"].T.tocsr(), d["place_poses"], submaps, seq, order, None)
-    yes, (b, a) = match._reference_gain(*args)
+    yes, (b, a, _) = match._reference_gain(*args)
     assert not yes and a <= b == pytest.approx(before)

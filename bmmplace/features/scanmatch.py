@@ -17,7 +17,7 @@ scans' geometry lines up.  For each working view's best candidates by eq. 4 this
 worst candidate's, in units of the view's spread of scores over the places; the other places
 keep theirs, so an unverified place never rises above a verified one.
 
-``reciprocal_rank`` scores a re-ranking on views whose true places are known: the match stage
+``reciprocal_ranks`` scores a re-ranking on views whose true places are known: the match stage
 compares eq. 4 with and without the verification on the reference's own pseudo-queries
 (``stages.match``), as a single working scan helps on some buildings and not in others.
 """
@@ -244,17 +244,15 @@ def rescore(S: np.ndarray, candidates: np.ndarray, ov: np.ndarray, weight: float
     return out
 
 
-def reciprocal_rank(S: np.ndarray, truth: np.ndarray) -> float:
-    """The mean over the rows of 1 / (1 + the number of places scoring above the row's best true
-    place) — 1 when a true place comes first; rows without a true place are left out."""
+def reciprocal_ranks(S: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Per row with a true place: 1 / (1 + the number of places scoring above the row's best
+    true place) — 1 when a true place comes first; rows without a true place are left out."""
     S = np.asarray(S, dtype=np.float64)
     truth = np.asarray(truth, dtype=bool)
     has = truth.any(axis=1)
-    if not has.any():
-        return float("nan")
     S, truth = S[has], truth[has]
     best_true = np.where(truth, S, -np.inf).max(axis=1, keepdims=True)
-    return float(np.mean(1.0 / (1.0 + (S > best_true).sum(axis=1))))
+    return 1.0 / (1.0 + (S > best_true).sum(axis=1))
 
 
 def top_candidates(S: np.ndarray, k: int) -> np.ndarray:

@@ -105,7 +105,8 @@ def _laser_submaps(seq, sel, *, half: int, grid_m: float):
 
 def _reference_gain(ctx, model, cal, Z, X_ref, place_poses, reference, ref_seq, ref_order, engine) -> tuple:
     """Does single-scan verification lift the reference's own pseudo-queries?  Returns (yes, the
-    mean reciprocal rank of their true places without and with it).
+    mean reciprocal rank of their true places without and with it, the standard error of the
+    gain); yes when the gain is more than its standard error.
 
     A pseudo-query is a reference view with a true place (by pose, within ``evaluate.radius_m``)
     more than ``model.learn_window`` views away — the views the block weights are learnt on — its
@@ -121,14 +122,14 @@ def _reference_gain(ctx, model, cal, Z, X_ref, place_poses, reference, ref_seq, 
     cfg, v = ctx.cfg, ctx.cfg["match"]["verify"]
     n = X_ref.shape[0]
     if place_poses is None or not np.isfinite(np.asarray(place_poses, float)[:, :2]).all():
-        return False, (float("nan"), float("nan"))
+        return False, (float("nan"),) * 3
     truth = ReferenceTruth(
         n, window=cfg["model"]["learn_window"], place_poses=place_poses, radius_m=cfg["evaluate"]["radius_m"]
     )
     sel = np.flatnonzero(truth.apart())
     if sel.size < MIN_APART:
         log.info("match: %d reference views to test single-scan verification on, so none", sel.size)
-        return False, (float("nan"), float("nan"))
+        return False, (float("nan"),) * 3
     rng = np.random.default_rng(cfg.get("seed"))
     if sel.size > cfg["model"]["learn_max_views"]:
         sel = np.sort(rng.choice(sel, cfg["model"]["learn_max_views"], replace=False))
@@ -137,20 +138,28 @@ def _reference_gain(ctx, model, cal, Z, X_ref, place_poses, reference, ref_seq, 
     keep = tp.any(axis=1)
     sel, near, tp = sel[keep], near[keep], tp[keep]
     if sel.size < MIN_APART:
-        return False, (float("nan"), float("nan"))
+        return False, (float("nan"),) * 3
     S = place_scores(model, Z, X_ref[sel], match_config(cfg, n, place_poses), block_weights=cal.block_weights)
     S[near] = -np.inf
     queries = _laser_submaps(ref_seq, ref_order[sel], half=0, grid_m=v["grid_m"])
     verified, _ = scanmatch.verify_scores(S, reference, queries, engine=engine, **_verify_kw(v))
-    before, after = scanmatch.reciprocal_rank(S, tp), scanmatch.reciprocal_rank(verified, tp)
+    before, after = scanmatch.reciprocal_ranks(S, tp), scanmatch.reciprocal_ranks(verified, tp)
+    gain = after - before
+    # More than one standard error of the paired gain: on infinite-corridor the gain is 0.1–0.2
+    # of it either way (0.531 -> 0.528 … 0.532, with 10 or 20 candidates), on the logs that
+    # gain 1.2–4.5 of it.
+    se = float(gain.std(ddof=1) / np.sqrt(gain.size))
+    yes = bool(gain.mean() > se)
     log.info(
-        "match: single-scan verification on %d reference pseudo-queries: mean reciprocal rank %.3f -> %.3f (%s)",
-        sel.size,
-        before,
-        after,
-        "verifying" if after > before else "not verifying",
+        "match: single-scan verification on %d reference pseudo-queries: mean reciprocal rank %.3f -> %.3f "
+        "(standard error %.3f; %s)",
+        gain.size,
+        before.mean(),
+        after.mean(),
+        se,
+        "verifying" if yes else "not verifying",
     )
-    return after > before, (before, after)
+    return yes, (float(before.mean()), float(after.mean()), se)
 
 
 def _verify_kw(v: dict) -> dict:
