@@ -449,6 +449,10 @@ def extend(map_dir, run_dir, *, new_only: bool = False, cfg: dict | None = None,
             _unique_ids([str(x) for x in ref["ids"]], [str(x) for x in new["ids"]], schema.generation_name(number)),
             dtype=object,
         )
+        # Each night's poses are in its own frame: its views are a segment of their own, so no
+        # verification submap (features.scanmatch) joins scans across the seam.
+        ref["segment"] = np.asarray(ref.get("segment", np.zeros(n_old)), dtype=np.int64)
+        new["segment"] = np.full(len(new["ids"]), int(ref["segment"].max(initial=-1)) + 1, dtype=np.int64)
         grown = _concat(ref, new)
 
         def prov_of(name: str, extra: dict) -> schema.Provenance:

@@ -24,6 +24,8 @@ features.h5 (extract)
     ``<seq>/ids`` str (n,) view ids — a laser scan's 0-based position in its log, or an image's
     file name relative to its folder, or the ``view`` column of ``poses.csv``;
     ``<seq>/poses`` float64 (n, 3) x, y, theta (NaN when unknown); ``<seq>/timestamps`` (n,);
+    in a map grown by ``map extend``, ``reference/segment`` int64 (n,): the night each view came
+    from (0 for the map's first build), its poses in that night's frame;
     ``<seq>/camera/<name>/files`` str (n,); ``…/keypoints`` and ``…/descriptors`` ragged
     (see ``write_ragged``); ``…/ok`` bool (n,) false for a skipped frame or a view with no frame
     within ``dataset.sync_tolerance_s`` (its ``files`` entry is empty);

@@ -245,6 +245,9 @@ def test_extend_adds_the_nights_views_and_keeps_a_history(small, tmp_path):
         n_old = len(h5py.File(grown / "gen-0001" / "binary.h5", "r")["databases/laser/hu/entries"])
         assert len(h["databases/laser/hu/entries"]) > n_old  # new entries for the new places
     assert len(set(ids)) == 2 * SMALL
+    # The night's views are a segment of their own (its poses are in that night's frame).
+    with h5py.File(grown / "gen-0002" / "features.h5", "r") as f:
+        assert f["reference/segment"][()].tolist() == [0] * SMALL + [1] * SMALL
     # The same night twice is refused; the grown map matches the night's views to themselves.
     code, err = cli("map", "extend", grown, "--from", night)
     assert code == 2 and "already in the map" in err

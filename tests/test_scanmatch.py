@@ -77,6 +77,24 @@ def test_submaps_place_neighbour_scans_by_pose():
     assert len(alone.get(0)[0]) == 1  # without poses a submap is the scan alone
 
 
+def test_submaps_do_not_join_scans_across_segments():
+    # Views 0-1 are one night, 2-3 another whose poses are in a frame of their own: view 1's
+    # submap holds its own point and view 0's, never view 2's (which would land at (102, ...)).
+    angles = np.array([-0.1, 0.0, 0.1])
+    ranges = np.tile([np.inf, 2.0, np.inf], (4, 1))
+    poses = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-100.0, 0.0, 0.0], [-99.0, 0.0, 0.0]])
+    joined = SM.Submaps(ranges, angles, np.full(4, 10.0), poses, half=1, grid_m=0.01)
+    assert len(joined.get(1)[0]) == 3
+    split = SM.Submaps(ranges, angles, np.full(4, 10.0), poses, half=1, grid_m=0.01, segments=[0, 0, 1, 1])
+    np.testing.assert_allclose(np.sort(split.get(1)[0][:, 0]), [1.005, 2.005], atol=1e-9)
+    np.testing.assert_allclose(np.sort(split.get(2)[0][:, 0]), [2.005, 3.005], atol=1e-9)
+    # Free space too: (-100, 0) in view 1's frame is 1 m ahead of view 2, short of its return,
+    # and behind views 0 and 1: free only when view 2's beams are (wrongly) joined.
+    far = np.array([[-100.0, 0.0]])
+    assert joined.free_space(far, 1, 0.3).tolist() == [True]
+    assert split.free_space(far, 1, 0.3).tolist() == [False]
+
+
 def test_free_space_is_short_of_a_reference_return():
     angles = np.deg2rad(np.arange(-90.0, 90.0, 1.0))
     ranges = np.full((1, len(angles)), 4.0)  # a circle of wall 4 m round the sensor

@@ -129,9 +129,12 @@ def _inliers(src, tree, Rm, t, inlier_m: float) -> float:
 
 class Submaps:
     """Local submaps of one sequence: view i's scan and those within ``half`` views of it,
-    in view i's frame by the sequence's poses, thinned to ``grid_m`` (built once, on demand)."""
+    in view i's frame by the sequence's poses, thinned to ``grid_m`` (built once, on demand).
 
-    def __init__(self, ranges, angles, max_range, poses, *, half: int, grid_m: float):
+    ``segments`` (n,) ints: views of different segments never share a submap — a map grown by
+    ``map extend`` joins nights end to end, each night's poses in its own frame."""
+
+    def __init__(self, ranges, angles, max_range, poses, *, half: int, grid_m: float, segments=None):
         R = np.asarray(ranges, dtype=np.float64)
         A = np.asarray(angles, dtype=np.float64)
         M = np.broadcast_to(np.asarray(max_range, dtype=np.float64).reshape(-1), (len(R),))
@@ -141,7 +144,15 @@ class Submaps:
         known = np.isfinite(self.poses).all(axis=1)
         self.half = int(half) if known.all() else 0  # without poses a submap is the scan alone
         self.grid_m = float(grid_m)
+        self.segments = None if segments is None else np.asarray(segments).reshape(-1)
         self._cache: dict[int, tuple[np.ndarray, cKDTree]] = {}
+
+    def _neighbours(self, i: int) -> list[int]:
+        """View i's submap: the views within ``half`` of it in its own segment."""
+        lo, hi = max(0, i - self.half), min(len(self.points), i + self.half + 1)
+        if self.segments is None:
+            return list(range(lo, hi))
+        return [j for j in range(lo, hi) if self.segments[j] == self.segments[i]]
 
     def __len__(self) -> int:
         return len(self.points)
@@ -153,9 +164,8 @@ class Submaps:
 
     def get(self, i: int) -> tuple[np.ndarray, cKDTree]:
         if i not in self._cache:
-            lo, hi = max(0, i - self.half), min(len(self.points), i + self.half + 1)
             parts = [self.points[i]] + [
-                relative(self.points[j], self.poses[j], self.poses[i]) for j in range(lo, hi) if j != i
+                relative(self.points[j], self.poses[j], self.poses[i]) for j in self._neighbours(i) if j != i
             ]
             pts = thin(np.vstack(parts), self.grid_m)
             self._cache[i] = (pts, cKDTree(pts) if len(pts) else None)
@@ -166,8 +176,7 @@ class Submaps:
         of that scan's return on the beam towards them by more than ``margin_m`` — a wall the
         working side sees where the reference saw open space."""
         bad = np.zeros(len(points), dtype=bool)
-        lo, hi = max(0, i - self.half), min(len(self.points), i + self.half + 1)
-        for j in range(lo, hi):
+        for j in self._neighbours(i):
             p = points if j == i else relative(points, self.poses[i], self.poses[j])
             a = self.angles[j] if self.angles.ndim == 2 else self.angles
             if len(a) < 2:

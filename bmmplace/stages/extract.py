@@ -272,6 +272,7 @@ def read_sequence(f, role: str, *, ranges: bool = True, lazy: bool = False) -> d
         "ids": schema.read_strings(g, "ids"),
         "poses": g["poses"][()],
         "timestamps": g["timestamps"][()],
+        "segment": g["segment"][()] if "segment" in g else None,
         "cameras": {},
         "laser": None,
     }

@@ -92,15 +92,16 @@ def verify_enabled(cfg: dict) -> bool:
 
 def _laser_submaps(seq, sel, *, half: int, grid_m: float):
     """``scanmatch.Submaps`` of views ``sel`` (positions in ``seq``, the sequence of
-    ``read_sequence``), each from the scans of ``seq`` within ``half`` of it among ``sel``."""
+    ``read_sequence``), each from the scans of ``seq`` within ``half`` of it among ``sel`` and
+    of its ``segment`` (a grown map's night)."""
     from bmmplace.features import scanmatch
 
     L = seq["laser"]
     angles = L["angles"][sel] if np.ndim(L["angles"]) == 2 else L["angles"]
     max_range = np.broadcast_to(np.asarray(L["max_range"]).reshape(-1), (len(seq["ids"]),))[sel]
-    return scanmatch.Submaps(
-        L["ranges"][sel], angles, max_range, np.asarray(seq["poses"]).reshape(-1, 3)[sel], half=half, grid_m=grid_m
-    )
+    poses = np.asarray(seq["poses"]).reshape(-1, 3)[sel]
+    segments = None if seq.get("segment") is None else np.asarray(seq["segment"])[sel]
+    return scanmatch.Submaps(L["ranges"][sel], angles, max_range, poses, half=half, grid_m=grid_m, segments=segments)
 
 
 def _reference_gain(ctx, model, cal, Z, X_ref, place_poses, reference, ref_seq, ref_order, engine) -> tuple:
