@@ -223,18 +223,19 @@ def test_single_view_verifies_where_the_reference_gains(intel, tmp_path):
         before, after, se = f["extra/verify_reference_gain"][()]
         assert 0 < before < after <= 1 and after - before > se > 0
         assert f["extra/verify_overlap"].shape == (150, 20)
+        weights = f["extra/block_weights"][()]  # adapted on the working log, as the pseudo-queries'
 
     ctx = Context(load("configs/laser-log.yaml", sets), tmp_path, progress=False)
     with schema.open_artifact(ctx.path("build-fim"), "fim") as f:
         d = read_fim(f)
     with schema.open_artifact(ctx.path("train-em"), "model") as h:
-        model, cal, Z, _ = read_model(h)
+        model, _, Z, _ = read_model(h)
     with schema.open_artifact(ctx.path("extract"), "features") as f:
         ref = read_sequence(f, "reference")
     order = np.arange(len(ref["ids"]))
     shuffled = ref["laser"]["ranges"][np.random.default_rng(1).permutation(len(order))]
     seq = dict(ref, laser=dict(ref["laser"], ranges=shuffled))
     submaps = match._laser_submaps(seq, order, half=5, grid_m=0.1)
-    args = (ctx, model, cal, Z, d["fim"].T.tocsr(), d["place_poses"], submaps, seq, order, None)
+    args = (ctx, model, weights, Z, d["fim"].T.tocsr(), d["place_poses"], submaps, seq, order, None)
     yes, (b, a, _) = match._reference_gain(*args)
     assert not yes and a <= b == pytest.approx(before)

@@ -495,9 +495,9 @@ class Calibration:
         ``engine`` (``bmmplace.parallel.Engine``): the place scores of each chunk of working
         views are computed as one task on its workers (they are independent from view to view);
         the prior, which may link the views along the sequence, is applied here after.
-        ``rescore``: a function of the (n_q × K) place scores and the engine returning new scores
-        and a dict of arrays to keep (the geometric verification, ``features.scanmatch.verify_scores``),
-        applied before the prior.
+        ``rescore``: a function of the (n_q × K) place scores, the engine and the block weights
+        they were scored under, returning new scores and a dict of arrays to keep (the geometric
+        verification, ``features.scanmatch.verify_scores``), applied before the prior.
         """
         cfg = match_settings(match_cfg)
         weights = np.asarray(self.block_weights, float)
@@ -519,7 +519,7 @@ class Calibration:
         if rescore is not None:
             if scores is None:
                 scores = place_scores(model, Z_ref, X_query, cfg, block_weights=weights)
-            scores, kept = rescore(scores, engine)
+            scores, kept = rescore(scores, engine, weights)
         out = match_views(
             model,
             Z_ref,

@@ -104,7 +104,7 @@ def _laser_submaps(seq, sel, *, half: int, grid_m: float):
     return scanmatch.Submaps(L["ranges"][sel], angles, max_range, poses, half=half, grid_m=grid_m, segments=segments)
 
 
-def _reference_gain(ctx, model, cal, Z, X_ref, place_poses, reference, ref_seq, ref_order, engine) -> tuple:
+def _reference_gain(ctx, model, weights, Z, X_ref, place_poses, reference, ref_seq, ref_order, engine) -> tuple:
     """Does single-scan verification lift the reference's own pseudo-queries?  Returns (yes, the
     mean reciprocal rank of their true places without and with it, the standard error of the
     gain); yes when the gain is more than its standard error.
@@ -140,7 +140,7 @@ def _reference_gain(ctx, model, cal, Z, X_ref, place_poses, reference, ref_seq, 
     sel, near, tp = sel[keep], near[keep], tp[keep]
     if sel.size < MIN_APART:
         return False, (float("nan"),) * 3
-    S = place_scores(model, Z, X_ref[sel], match_config(cfg, n, place_poses), block_weights=cal.block_weights)
+    S = place_scores(model, Z, X_ref[sel], match_config(cfg, n, place_poses), block_weights=weights)
     S[near] = -np.inf
     queries = _laser_submaps(ref_seq, ref_order[sel], half=0, grid_m=v["grid_m"])
     verified, _ = scanmatch.verify_scores(S, reference, queries, engine=engine, **_verify_kw(v))
@@ -197,10 +197,12 @@ def _verifier(ctx, place_ids, query_ids, *, model, cal, Z, X_ref, place_poses):
     reference = _laser_submaps(seqs["reference"], order["reference"], half=v["half"], grid_m=v["grid_m"])
     working = _laser_submaps(seqs["working"], order["working"], half=0 if single else v["half"], grid_m=v["grid_m"])
 
-    def rescore(S, engine=None):
+    def rescore(S, engine=None, weights=None):
         if single and v["enabled"] == "auto":
+            # The pseudo-queries are scored under the working views' weights (adapt_weights).
+            weights = cal.block_weights if weights is None else weights
             yes, gain = _reference_gain(
-                ctx, model, cal, Z, X_ref, place_poses, reference, seqs["reference"], order["reference"], engine
+                ctx, model, weights, Z, X_ref, place_poses, reference, seqs["reference"], order["reference"], engine
             )
             if not yes:
                 return S, {"verify_reference_gain": np.asarray(gain)}
