@@ -113,8 +113,9 @@ def _reference_gain(ctx, model, weights, Z, X_ref, place_poses, reference, ref_s
     more than ``model.learn_window`` views away — the views the block weights are learnt on — its
     scan alone matched against the places more than ``learn_window + verify.half`` views away, so
     no candidate's submap holds the scan itself.  At most ``model.learn_max_views`` of them (drawn
-    with ``seed``).  Measured on the ten logs: on every one where the pseudo-queries gained, the
-    working scans gained; on infinite-corridor (a corridor ICP slides along) both lost.
+    with ``seed``).  Measured on the ten logs: where the pseudo-queries gained by more than a
+    standard error (1.2–4.5 of it), the working scans gained; on infinite-corridor (corridors ICP
+    slides along) they gained 0.1 of one and the working scans lost.
     """
     from bmmplace.features import scanmatch
     from bmmplace.model.calibration import MIN_APART, ReferenceTruth
