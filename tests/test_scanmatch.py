@@ -127,14 +127,6 @@ def test_rescore_leaves_ruled_out_places_out_of_the_spread():
     np.testing.assert_allclose(out, [[0.0, -1.0 + 0.6 * sd, -np.inf, -2.0]])
 
 
-def test_reciprocal_rank_by_hand():
-    S = np.array([[3.0, 2.0, 1.0], [3.0, 2.0, 1.0], [1.0, 2.0, 3.0], [1.0, 1.0, 1.0]])
-    truth = np.array([[True, False, False], [False, False, True], [False, True, True], [False, False, False]])
-    # ranks 0, 2 and 0 (the best true place of row 2 is first); row 3 has no true place.
-    np.testing.assert_allclose(SM.reciprocal_ranks(S, truth), [1, 1 / 3, 1])
-    assert SM.reciprocal_ranks(S[3:], truth[3:]).size == 0
-
-
 def test_top_candidates_best_first():
     S = np.array([[0.1, 0.9, 0.5, 0.7], [3.0, 2.0, 1.0, 0.0]])
     np.testing.assert_array_equal(SM.top_candidates(S, 3), [[1, 3, 2], [0, 1, 2]])

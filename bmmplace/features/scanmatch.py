@@ -17,9 +17,8 @@ scans' geometry lines up.  For each working view's best candidates by eq. 4 this
 worst candidate's, in units of the view's spread of scores over the places; the other places
 keep theirs, so an unverified place never rises above a verified one.
 
-``reciprocal_ranks`` scores a re-ranking on views whose true places are known: the match stage
-compares eq. 4 with and without the verification on the reference's own pseudo-queries
-(``stages.match``), as a single working scan helps on some buildings and not in others.
+Whether a single working scan is verified at all is the match stage's test on the reference's
+own pseudo-queries (``stages.match``): it helps on some buildings and not in others.
 """
 
 from __future__ import annotations
@@ -251,17 +250,6 @@ def rescore(S: np.ndarray, candidates: np.ndarray, ov: np.ndarray, weight: float
     rows = np.arange(len(S))[:, None]
     out[rows, candidates] = S[rows, candidates] + gain
     return out
-
-
-def reciprocal_ranks(S: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """Per row with a true place: 1 / (1 + the number of places scoring above the row's best
-    true place) — 1 when a true place comes first; rows without a true place are left out."""
-    S = np.asarray(S, dtype=np.float64)
-    truth = np.asarray(truth, dtype=bool)
-    has = truth.any(axis=1)
-    S, truth = S[has], truth[has]
-    best_true = np.where(truth, S, -np.inf).max(axis=1, keepdims=True)
-    return 1.0 / (1.0 + (S > best_true).sum(axis=1))
 
 
 def top_candidates(S: np.ndarray, k: int) -> np.ndarray:

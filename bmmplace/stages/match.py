@@ -21,7 +21,7 @@ import numpy as np
 
 from bmmplace import schema
 from bmmplace.errors import DataError
-from bmmplace.evaluation.metrics import posterior_confidence
+from bmmplace.evaluation.metrics import first_true_rank, posterior_confidence
 from bmmplace.model.posterior import place_neighbourhood
 from bmmplace.stages.build_fim import read_fim
 from bmmplace.stages.train_em import read_model
@@ -145,7 +145,7 @@ def _reference_gain(ctx, model, weights, Z, X_ref, place_poses, reference, ref_s
     S[near] = -np.inf
     queries = _laser_submaps(ref_seq, ref_order[sel], half=0, grid_m=v["grid_m"])
     verified, _ = scanmatch.verify_scores(S, reference, queries, engine=engine, **_verify_kw(v))
-    before, after = scanmatch.reciprocal_ranks(S, tp), scanmatch.reciprocal_ranks(verified, tp)
+    before, after = 1.0 / (1.0 + first_true_rank(S, tp)), 1.0 / (1.0 + first_true_rank(verified, tp))
     gain = after - before
     # More than one standard error of the paired gain: on infinite-corridor the gain is 0.1–0.2
     # of it either way (0.531 -> 0.528 … 0.532, with 10 or 20 candidates), on the logs that
