@@ -456,9 +456,10 @@ class Verify(Section):
         ge=1,
     )
     weight: float = F(
-        1.5,
+        4.0,
         "a candidate's gain: this x its overlap above the view's worst candidate's x the view's standard "
-        "deviation of scores over the places (1-3 alike on fhw, aces; 5 and more lost on intel, edmonton)",
+        "deviation of scores over the places (single view, 1.5 -> 4: fhw 0.468 -> 0.553, freiburg-101 "
+        "0.450 -> 0.950, aces 0.693 -> 0.733; infinite-corridor 0.525 -> 0.496, orebro 0.600 -> 0.575)",
         ge=0,
     )
     half: Int = F(
@@ -476,8 +477,22 @@ class Verify(Section):
         ge=0,
     )
     margin_m: float = F(0.3, "violation: a point this much (m) short of a reference return is in free space", gt=0)
-    headings: Int = F(8, "ICP starts from this many evenly spaced headings (a revisit comes from any direction)", ge=1)
-    iterations: Int = F(15, "ICP steps from the best two starts (3 from every start first)", ge=1)
+    headings: Int = F(
+        36, "the alignment searches this many evenly spaced headings (a revisit comes from any direction)", ge=1
+    )
+    search_m: float = F(
+        2.8,
+        "... and every shift within this (m) of the candidate's centre, on a grid of search_cell_m, before ICP "
+        "refines the best 3 (against ICP from 8 headings and no shift: orebro single view 0.500 -> 0.600)",
+        ge=0,
+    )
+    search_cell_m: float = F(0.4, "the shift grid of the search (m): a point scores next to a reference one", gt=0)
+    iterations: Int = F(12, "ICP steps from each of the best 3 poses of the search", ge=1)
+    relocate: bool = F(
+        True,
+        "a verified score goes to the reference view of the candidate's submap nearest where the alignment "
+        "stands the working view (a candidate a few metres off hands it to the true place)",
+    )
 
 
 class Match(Section):

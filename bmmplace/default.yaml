@@ -177,14 +177,17 @@ match:
   verify:
     enabled: auto             # true | false | auto: with laser scans on both sides, align each working view's scan (single view) or local submap (sequence prior) to the reference submaps of its best places by ICP and add the overlap to eq. 4's scores (features/scanmatch.py); auto = single view only where it lifts the reference's own pseudo-queries (views apart, true places by pose) in mean reciprocal rank by more than the gain's standard error (single view: acapulco 0.352 -> 0.463, fhw 0.300 -> 0.376, intel 0.361 -> 0.417; off on infinite-corridor, where both lose), and always under the sequence prior (fhw 0.384 -> 0.485, aces 0.693 -> 0.840, acapulco 0.444 -> 0.556; freiburg-101 0.850 -> 0.800)
     candidates: 20            # places verified per working view, the best by eq. 4 (20 against 10: fhw single view 0.350 -> 0.376, with the sequence prior 0.451 -> 0.485, intel 0.648 -> 0.668; acapulco 0.574 -> 0.556; twice the cost)
-    weight: 1.5               # a candidate's gain: this x its overlap above the view's worst candidate's x the view's standard deviation of scores over the places (1-3 alike on fhw, aces; 5 and more lost on intel, edmonton)
+    weight: 4.0               # a candidate's gain: this x its overlap above the view's worst candidate's x the view's standard deviation of scores over the places (single view, 1.5 -> 4: fhw 0.468 -> 0.553, freiburg-101 0.450 -> 0.950, aces 0.693 -> 0.733; infinite-corridor 0.525 -> 0.496, orebro 0.600 -> 0.575)
     half: 5                   # a submap is the view's scan and those within this many views of it along its sequence, placed by the log's poses (0 = the scan alone; a single-view run's working side is always the scan alone)
     grid_m: 0.1               # submaps are thinned to one point per cell of this side (m)
     inlier_m: 0.2             # an aligned working point within this distance (m) of a reference point overlaps
     violation: 1.0            # the overlap loses this x the share of aligned working points in the reference's free space (short of a reference return by more than margin_m; orebro single view 0.425 -> 0.550 with the submaps)
     margin_m: 0.3             # violation: a point this much (m) short of a reference return is in free space
-    headings: 8               # ICP starts from this many evenly spaced headings (a revisit comes from any direction)
-    iterations: 15            # ICP steps from the best two starts (3 from every start first)
+    headings: 36              # the alignment searches this many evenly spaced headings (a revisit comes from any direction)
+    search_m: 2.8             # ... and every shift within this (m) of the candidate's centre, on a grid of search_cell_m, before ICP refines the best 3 (against ICP from 8 headings and no shift: orebro single view 0.500 -> 0.600)
+    search_cell_m: 0.4        # the shift grid of the search (m): a point scores next to a reference one
+    iterations: 12            # ICP steps from each of the best 3 poses of the search
+    relocate: true            # a verified score goes to the reference view of the candidate's submap nearest where the alignment stands the working view (a candidate a few metres off hands it to the true place)
   z_floor: 1.0e-10            # responsibilities z_ij below this are dropped from eq. 4's sum over components
   chunk_size: 256             # working views scored at a time (memory: chunk_size x nonzeros of Z)
 

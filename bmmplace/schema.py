@@ -63,8 +63,10 @@ matches.h5 (match)
     ``extra/`` what the match learnt or measured on the way: ``log_likelihood`` (eq. 4's
     scores before the prior), ``block_weights``, the sequence prior's ``sequence_*``, and with
     ``match.verify`` ``verify_candidates`` int64 (queries × k, indices into ``place_ids``, best
-    first) and ``verify_overlap`` float64 (the same shape: each candidate's submap overlap less
-    its free-space violations); a single-view run under ``auto`` also ``verify_reference_gain``
+    first), ``verify_overlap`` float64 (the same shape: each candidate's submap overlap less
+    its free-space violations) and ``verify_place`` int64 (the same shape: the view of the
+    candidate's submap nearest where its alignment stands the working view, which takes the
+    verified score with ``match.verify.relocate``); a single-view run under ``auto`` also ``verify_reference_gain``
     float64 (3,): the reference pseudo-queries' mean reciprocal rank without and with the
     verification and the standard error of the gain — the candidates and overlaps are there
     only when the gain is more than its standard error.

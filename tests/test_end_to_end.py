@@ -63,6 +63,9 @@ def test_intel_slice(tmp_path):
         ov, cand = f["extra/verify_overlap"][()], f["extra/verify_candidates"][()]
         assert ov.shape == cand.shape == (150, 20)
         assert np.all(ov <= 1.0) and ov.max() > 0.3
+        # Each verified score went to the candidate or a view of its submap (within 5 of it).
+        moved = np.abs(f["extra/verify_place"][()] - cand)
+        assert moved.max() <= 5
     with schema.open_artifact(run / "fim.h5", "fim") as f:
         assert set(f["sensor"].asstr()[()]) == {"laser"}
         assert {"lines", "boundary", "hu", "ranges"} <= set(f["feature_type"].asstr()[()])

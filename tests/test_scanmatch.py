@@ -48,7 +48,7 @@ def test_thin_keeps_one_point_per_cell():
 def test_align_recovers_a_rotated_and_shifted_room(theta):
     dst = _room()
     src = _moved(dst, -theta, (0.4, -0.3))[::3]  # every third point, moved away
-    score, aligned = SM.align(src, cKDTree(dst), dst, headings=8, iterations=30, inlier_m=0.05)
+    score, aligned, _ = SM.align(src, cKDTree(dst), dst, iterations=30, inlier_m=0.05)
     assert score == 1.0
     # Aligned back onto the walls (point-to-point ICP creeps along them, so within 5 cm), and
     # far from them before.
@@ -56,11 +56,39 @@ def test_align_recovers_a_rotated_and_shifted_room(theta):
     assert cKDTree(dst).query(src)[0].mean() > 0.2
 
 
+@pytest.mark.parametrize(("theta", "at"), [(0.3, (2.0, -1.5)), (np.pi - 0.2, (-2.4, 0.9)), (-2.0, (1.2, 2.2))])
+def test_align_finds_a_view_metres_away_and_its_pose(theta, at):
+    # The room seen from a robot standing at `at` with heading theta in dst's frame: its points
+    # in that robot's frame.  The search returns that pose.
+    dst = _room()
+    c, s = np.cos(theta), np.sin(theta)
+    src = (dst[::3] - at) @ np.array([[c, -s], [s, c]])
+    score, aligned, pose = SM.align(src, cKDTree(dst), dst, iterations=30, inlier_m=0.05)
+    assert score == 1.0
+    np.testing.assert_allclose(pose[:2], at, atol=0.1)  # ICP creeps along walls a little
+    assert abs(np.angle(np.exp(1j * (pose[2] - theta)))) < 0.02
+    assert cKDTree(dst).query(aligned)[0].max() < 0.05
+
+
+def test_search_grid_marks_cells_next_to_points():
+    near, lo, shape, r, offsets, shifts, cell = SM.search_grid(np.array([[0.0, 0.0]]), 0.5, 1.0)
+    grid = near.reshape(shape)
+    assert r == 2 and grid.sum() == 5  # the point's cell and its four edge neighbours
+    i, j = np.floor((np.zeros(2) - lo) / cell).astype(int)
+    assert grid[i, j] and grid[i + 1, j] and grid[i, j - 1] and not grid[i + 1, j + 1]
+    assert len(offsets) == len(shifts) == 25 and np.abs(shifts).max() == 1.0
+    # The border is empty for 2r + 1 cells, so a point clipped into it misses at every shift.
+    assert not grid[: 2 * r + 1].any() and not grid[:, -(2 * r + 1) :].any()
+    assert grid[2 * r + 1].any()
+
+
 def test_overlap_of_another_room_is_low():
     dst = _room()
-    other = np.column_stack((np.linspace(0, 6, 120), np.full(120, 1.5)))  # one wall across the room
-    other = np.vstack((other, np.column_stack((np.full(60, 4.5), np.linspace(0, 3, 60)))))
-    assert SM.overlap(other, cKDTree(dst), dst, inlier_m=0.2) < 0.7
+    # A corridor 1 m wide and 6 m long: no two walls of the room are 1 m apart, so at most one of
+    # its walls (half its points) and a little of the other fit, wherever it is put.
+    x = np.linspace(0, 6, 120)
+    other = np.vstack((np.column_stack((x, np.zeros(120))), np.column_stack((x, np.ones(120)))))
+    assert SM.overlap(other, cKDTree(dst), dst, inlier_m=0.2) < 0.6
     assert SM.overlap(dst[::2], cKDTree(dst), dst, inlier_m=0.2) == 1.0
 
 
@@ -95,6 +123,21 @@ def test_submaps_do_not_join_scans_across_segments():
     assert split.free_space(far, 1, 0.3).tolist() == [False]
 
 
+def test_nearest_is_the_submap_view_where_the_alignment_stands():
+    # Views along a corridor at x = 0, 1.5, 3 facing +x, and a fourth facing back (-x) at 4.5.
+    angles = np.array([0.0])
+    ranges = np.full((4, 1), 2.0)
+    poses = np.array([[0.0, 0.0, 0.0], [1.5, 0.0, 0.0], [3.0, 0.0, 0.0], [4.5, 0.0, np.pi]])
+    sm = SM.Submaps(ranges, angles, np.full(4, 10.0), poses, half=1, grid_m=0.1)
+    assert sm.nearest(1, (0.1, 0.0)) == 1
+    assert sm.nearest(1, (1.4, 0.0)) == 2  # 1.4 m ahead of view 1: x = 2.9
+    assert sm.nearest(1, (-1.0, 0.0)) == 0
+    assert sm.nearest(3, (1.0, 0.0)) == 2  # 1 m ahead of the view facing back: x = 3.5
+    assert sm.nearest(1, (5.0, 0.0)) == 2  # only the submap's own views
+    alone = SM.Submaps(ranges, angles, np.full(4, 10.0), poses, half=0, grid_m=0.1)
+    assert alone.nearest(1, (1.4, 0.0)) == 1
+
+
 def test_free_space_is_short_of_a_reference_return():
     angles = np.deg2rad(np.arange(-90.0, 90.0, 1.0))
     ranges = np.full((1, len(angles)), 4.0)  # a circle of wall 4 m round the sensor
@@ -117,6 +160,22 @@ def test_rescore_by_hand():
     np.testing.assert_allclose(out, [[0.0, -1.0 + 1.6 * sd, -2.0 + 0.8 * sd, -3.0]])
     assert np.argmax(out) == 1
     np.testing.assert_array_equal(SM.rescore(S, cand, ov, 0.0), S)
+
+
+def test_rescore_hands_a_verified_score_to_where_the_alignment_stands():
+    S = np.array([[0.0, -1.0, -2.0, -3.0, -np.inf]])
+    cand = np.array([[0, 1, 2]])
+    ov = np.array([[0.2, 0.6, 0.4]])
+    sd = np.sqrt(1.25)  # the spread of the four places in play
+    # Candidate 1 stands the view at place 3 (not a candidate), candidate 2 at place 4 (ruled out,
+    # so it keeps it), candidate 0 at itself.
+    out = SM.rescore(S, cand, ov, 4.0, places=np.array([[0, 3, 4]]))
+    np.testing.assert_allclose(out, [[0.0, -1.0, -2.0 + 0.8 * sd, -1.0 + 1.6 * sd, -np.inf]])
+    assert np.argmax(out) == 3
+    # Two candidates on one place: the better verified score.
+    out = SM.rescore(S, cand, ov, 4.0, places=np.array([[2, 2, 2]]))
+    np.testing.assert_allclose(out, [[0.0, -1.0, -1.0 + 1.6 * sd, -3.0, -np.inf]])
+    np.testing.assert_array_equal(SM.rescore(S, cand, ov, 4.0, places=cand), SM.rescore(S, cand, ov, 4.0))
 
 
 def test_rescore_leaves_ruled_out_places_out_of_the_spread():
@@ -186,6 +245,10 @@ def test_verify_scores_on_workers_equal_one_process(intel):
     with parallel.Engine({"parallel": {"jobs": 2}}) as eng:
         two, kept_two = SM.verify_scores(S, ref, work, candidates=3, weight=1.5, violation=1.0, engine=eng)
     np.testing.assert_array_equal(kept_one["verify_overlap"], kept_two["verify_overlap"])
+    np.testing.assert_array_equal(kept_one["verify_place"], kept_two["verify_place"])
+    assert kept_one["verify_place"].dtype == np.int64
+    # Each place is its candidate's or a view of that candidate's submap (within 2 of it).
+    assert np.abs(kept_one["verify_place"] - kept_one["verify_candidates"]).max() <= 2
     np.testing.assert_array_equal(one, two)
     assert kept_one["verify_overlap"].max() > 0.3
 

@@ -24,6 +24,7 @@ own pseudo-queries (``stages.match``): it helps on some buildings and not in oth
 from __future__ import annotations
 
 import numpy as np
+from scipy.ndimage import binary_dilation
 from scipy.spatial import cKDTree
 
 
@@ -81,39 +82,88 @@ def icp(src: np.ndarray, tree: cKDTree, dst: np.ndarray, rotation, translation, 
     return Rm, t
 
 
+SEARCH_POINTS = 400  # at most this many points of the working side score the coarse search
+
+
+def search_grid(dst: np.ndarray, cell_m: float, reach_m: float) -> tuple:
+    """The coarse grid of ``align``'s correlative search over ``dst``: which ``cell_m`` cells lie
+    next to a ``dst`` point (the point's cell or one sharing an edge with it), flattened, with a border of empty cells
+    wide enough that every shift within ``reach_m`` of a point clipped into it stays empty."""
+    r = int(np.ceil(float(reach_m) / float(cell_m)))
+    pad = 2 * r + 2
+    lo = dst.min(axis=0) - pad * cell_m
+    ij = np.floor((dst - lo) / cell_m).astype(np.int64)
+    shape = ij.max(axis=0) + 1 + pad
+    occupied = np.zeros(shape, dtype=bool)
+    occupied[ij[:, 0], ij[:, 1]] = True
+    near = binary_dilation(occupied)  # the cell and its four edge neighbours
+    a = np.arange(-r, r + 1)
+    offsets = (a[:, None] * shape[1] + a[None, :]).ravel()
+    shifts = np.stack(np.meshgrid(a, a, indexing="ij"), axis=-1).reshape(-1, 2) * float(cell_m)
+    return near.ravel(), lo, shape, r, offsets, shifts, float(cell_m)
+
+
 def align(
     src: np.ndarray,
     tree: cKDTree,
     dst: np.ndarray,
     *,
-    headings: int = 8,
-    coarse_iterations: int = 3,
-    iterations: int = 15,
-    keep: int = 2,
-    max_pair_m: float = 1.0,
+    headings: int = 36,
+    search_m: float = 2.8,
+    search_cell_m: float = 0.4,
+    keep: int = 3,
+    iterations: int = 12,
+    max_pair_m: float = 0.6,
     inlier_m: float = 0.2,
-) -> tuple[float, np.ndarray]:
-    """The best share of ``src`` points within ``inlier_m`` of ``dst`` after ICP, and ``src``
-    so aligned.
+    grid: tuple | None = None,
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """The best share of ``src`` points within ``inlier_m`` of ``dst``, ``src`` so aligned, and the
+    pose (x, y, θ) of ``src``'s origin in ``dst``'s frame.
 
-    ICP converges only from a heading near the true one, so it starts from ``headings`` evenly
-    spaced ones; each runs ``coarse_iterations`` steps and the ``keep`` best continue to
-    ``iterations`` (the same optimum as running all to the end, at a fraction of the cost)."""
+    ICP alone converges only from near the true pose, and a working scan a few metres from its
+    candidate's centre never gets there from zero shift.  So first a correlative search (Olson
+    2009): every one of ``headings`` evenly spaced headings × every shift on a ``search_cell_m``
+    grid within ``search_m`` of the origin, scored at once by the share of ``src`` points that fall
+    next to a ``dst`` point on that grid (``search_grid``); the ``keep`` best distinct poses are
+    refined by ICP (``iterations`` steps) and scored at ``inlier_m``.  Against ICP from 8 headings
+    and zero shift, single view: orebro 0.500 -> 0.600, belgioioso 0.510 -> 0.673, at some 1.1× the
+    cost."""
     if len(src) < 3 or len(dst) < 3:
-        return 0.0, src
-    n = max(1, int(headings))
-    starts = []
-    for h in range(n):
-        Rm, t = icp(src, tree, dst, _rotation(2 * np.pi * h / n), (0.0, 0.0), coarse_iterations, max_pair_m)
-        starts.append((_inliers(src, tree, Rm, t, inlier_m), Rm, t))
-    starts.sort(key=lambda x: -x[0])
-    best = (starts[0][0], starts[0][1], starts[0][2])
-    for _, Rm, t in starts[: max(1, int(keep))]:
-        Rm, t = icp(src, tree, dst, Rm, t, max(0, iterations - coarse_iterations), max_pair_m)
+        return 0.0, src, np.zeros(3)
+    near, lo, shape, r, offsets, shifts, cell = (
+        grid if grid is not None else search_grid(dst, search_cell_m, search_m)
+    )
+    theta = 2 * np.pi * np.arange(max(1, int(headings))) / max(1, int(headings))
+    c, s = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    # The search only picks ICP's starts: a submap's thousand points say no more than every
+    # third of them (a single scan keeps all of its few hundred).
+    coarse = src[:: -(-len(src) // SEARCH_POINTS)]
+    px = c * coarse[None, :, 0] - s * coarse[None, :, 1]
+    py = s * coarse[None, :, 0] + c * coarse[None, :, 1]
+    # A point off the grid is clipped into its empty border, where every shift stays empty.
+    ix = np.clip(np.floor((px - lo[0]) / cell).astype(np.int64), r, shape[0] - 1 - r)
+    iy = np.clip(np.floor((py - lo[1]) / cell).astype(np.int64), r, shape[1] - 1 - r)
+    hits = near[(ix * shape[1] + iy)[:, None, :] + offsets[None, :, None]].sum(axis=2)  # headings × shifts
+    best = (-1.0, np.eye(2), np.zeros(2))
+    tried: list[tuple[int, int]] = []
+    for flat in np.argsort(-hits.ravel(), kind="stable"):
+        h, k = divmod(int(flat), hits.shape[1])
+        # Neighbours of a pose already refined lead ICP to the same optimum.
+        if any(
+            abs((h - h2 + len(theta) // 2) % len(theta) - len(theta) // 2) <= 1
+            and np.abs(shifts[k] - shifts[k2]).max() <= cell
+            for h2, k2 in tried
+        ):
+            continue
+        tried.append((h, k))
+        Rm, t = icp(src, tree, dst, _rotation(theta[h]), shifts[k], int(iterations), max_pair_m)
         score = _inliers(src, tree, Rm, t, inlier_m)
         if score > best[0]:
             best = (score, Rm, t)
-    return float(best[0]), src @ best[1].T + best[2]
+        if len(tried) >= max(1, int(keep)):
+            break
+    score, Rm, t = best
+    return float(score), src @ Rm.T + t, np.array([t[0], t[1], np.arctan2(Rm[1, 0], Rm[0, 0])])
 
 
 def overlap(src: np.ndarray, tree: cKDTree, dst: np.ndarray, **kw) -> float:
@@ -145,6 +195,7 @@ class Submaps:
         self.grid_m = float(grid_m)
         self.segments = None if segments is None else np.asarray(segments).reshape(-1)
         self._cache: dict[int, tuple[np.ndarray, cKDTree]] = {}
+        self._grids: dict[tuple, tuple] = {}
 
     def _neighbours(self, i: int) -> list[int]:
         """View i's submap: the views within ``half`` of it in its own segment."""
@@ -169,6 +220,23 @@ class Submaps:
             pts = thin(np.vstack(parts), self.grid_m)
             self._cache[i] = (pts, cKDTree(pts) if len(pts) else None)
         return self._cache[i]
+
+    def grid(self, i: int, cell_m: float, reach_m: float) -> tuple:
+        """``search_grid`` of view i's submap (built once)."""
+        key = (int(i), float(cell_m), float(reach_m))
+        if key not in self._grids:
+            self._grids[key] = search_grid(self.get(i)[0], cell_m, reach_m)
+        return self._grids[key]
+
+    def nearest(self, i: int, xy) -> int:
+        """The view of i's submap whose pose is nearest the point ``xy`` of view i's frame — where
+        an aligned working view stands, which may be a neighbour of the candidate rather than it."""
+        members = self._neighbours(i)
+        if len(members) == 1:
+            return int(i)
+        there = relative(np.asarray(xy, dtype=np.float64).reshape(1, 2), self.poses[i], (0.0, 0.0, 0.0))[0]
+        d = np.hypot(*(self.poses[members, :2] - there).T)
+        return int(members[int(np.argmin(d))])
 
     def free_space(self, points: np.ndarray, i: int, margin_m: float) -> np.ndarray:
         """Which ``points`` (in view i's frame) lie where a scan of i's submap saw through: short
@@ -212,31 +280,42 @@ def overlaps(
     margin_m: float = 0.3,
     progress: bool = False,
     **kw,
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """(n_q × k) overlap of each working view's submap with each of its candidate places',
-    less ``violation`` × the share of its aligned points in the candidate's free space."""
+    less ``violation`` × the share of its aligned points in the candidate's free space; and
+    (n_q × k) the place each alignment puts the working view at (``Submaps.nearest``)."""
     from tqdm import tqdm
 
     cand = np.asarray(candidates, dtype=np.int64)
     out = np.zeros(cand.shape, dtype=np.float64)
+    place = cand.copy()
+    cell, reach = kw.get("search_cell_m", 0.4), kw.get("search_m", 2.8)
     for q in tqdm(range(cand.shape[0]), desc="verify", unit="view", disable=not progress):
         src, _ = working.get(q)
         for k, i in enumerate(cand[q]):
             dst, tree = reference.get(int(i))
             if tree is None:
                 continue
-            score, aligned = align(src, tree, dst, **kw)
+            score, aligned, pose = align(src, tree, dst, grid=reference.grid(int(i), cell, reach), **kw)
             if violation > 0:
                 score -= violation * reference.free_space(aligned, int(i), margin_m).mean()
             out[q, k] = score
-    return out
+            place[q, k] = reference.nearest(int(i), pose[:2])
+    return out, place
 
 
-def rescore(S: np.ndarray, candidates: np.ndarray, ov: np.ndarray, weight: float) -> np.ndarray:
+def rescore(
+    S: np.ndarray, candidates: np.ndarray, ov: np.ndarray, weight: float, places: np.ndarray | None = None
+) -> np.ndarray:
     """Eq. 4's log-likelihoods with the verification added: each candidate gains ``weight`` ×
     its overlap above the worst candidate's × the view's standard deviation of scores over the
     places (so the weight means the same on a log whose scores spread over hundreds of nats as
-    on one over a few); the other places gain nothing."""
+    on one over a few); the other places gain nothing.
+
+    ``places`` (n_q × k, from ``overlaps``): where each alignment put the working view.  A
+    candidate whose alignment stands the view at a neighbour of its submap hands its verified
+    score to that place (the best such score, where several do) and keeps eq. 4's own; a place
+    ruled out (-inf) takes none."""
     S = np.asarray(S, dtype=np.float64)
     if S.size == 0 or candidates.shape[1] == 0:
         return S.copy()
@@ -246,9 +325,17 @@ def rescore(S: np.ndarray, candidates: np.ndarray, ov: np.ndarray, weight: float
     spread = np.nanstd(kept, axis=1, keepdims=True)
     spread[~np.isfinite(spread) | (spread <= 0)] = 1.0
     gain = float(weight) * spread * (ov - ov.min(axis=1, keepdims=True))
+    rows = np.broadcast_to(np.arange(len(S))[:, None], candidates.shape)
+    verified = S[rows, candidates] + gain
     out = S.copy()
-    rows = np.arange(len(S))[:, None]
-    out[rows, candidates] = S[rows, candidates] + gain
+    if places is None:
+        out[rows, candidates] = verified
+        return out
+    places = np.asarray(places, dtype=np.int64)
+    places = np.where(np.isfinite(S[rows, places]), places, candidates)
+    stays = places == candidates
+    out[rows[stays], candidates[stays]] = verified[stays]
+    np.maximum.at(out, (rows[~stays], places[~stays]), verified[~stays])
     return out
 
 
@@ -266,7 +353,7 @@ def _overlap_task(bounds, shared) -> np.ndarray:
     """The overlaps of working views ``bounds[0]:bounds[1]`` (a task of ``verify_scores``)."""
     reference, working, cand, kw = shared
     lo, hi = bounds
-    return overlaps(reference, working.view(lo, hi), cand[lo:hi], **kw)
+    return np.stack(overlaps(reference, working.view(lo, hi), cand[lo:hi], **kw))
 
 
 def verify_scores(
@@ -276,13 +363,15 @@ def verify_scores(
     *,
     candidates: int,
     weight: float,
+    relocate: bool = True,
     progress: bool = False,
     engine=None,
     **kw,
 ):
     """``rescore`` of eq. 4's scores ``S`` (working views × places, in the submaps' order) by the
     overlap of each view's ``candidates`` best places; returns the new scores and
-    ``{"verify_candidates", "verify_overlap"}`` (n_q × k each) for ``matches.h5``.
+    ``{"verify_candidates", "verify_overlap", "verify_place"}`` (n_q × k each) for ``matches.h5``.
+    ``relocate``: a verified score goes to the place the alignment stands the view at.
     ``engine`` (``bmmplace.parallel.Engine``): pieces of the working views on its workers."""
     cand = top_candidates(S, candidates)
     from bmmplace.parallel import split_even
@@ -291,7 +380,10 @@ def verify_scores(
     parts = split_even(len(cand), 4 * engine.workers) if engine is not None and len(cand) >= 64 else []
     if parts and not engine.runs_here(len(parts)):
         shared = (reference, working, cand, kw)
-        ov = np.vstack(list(engine.imap(_overlap_task, parts, shared=shared, desc="verify", progress=progress)))
+        pieces = list(engine.imap(_overlap_task, parts, shared=shared, desc="verify", progress=progress))
+        ov, place = (np.concatenate([p[j] for p in pieces]) for j in (0, 1))
+        place = place.astype(np.int64)
     else:
-        ov = overlaps(reference, working, cand, progress=progress, **kw)
-    return rescore(S, cand, ov, weight), {"verify_candidates": cand, "verify_overlap": ov}
+        ov, place = overlaps(reference, working, cand, progress=progress, **kw)
+    out = rescore(S, cand, ov, weight, place if relocate else None)
+    return out, {"verify_candidates": cand, "verify_overlap": ov, "verify_place": place}

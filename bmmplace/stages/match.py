@@ -165,7 +165,8 @@ def _reference_gain(ctx, model, weights, Z, X_ref, place_poses, reference, ref_s
 
 
 def _verify_kw(v: dict) -> dict:
-    keys = ("candidates", "weight", "headings", "iterations", "inlier_m", "violation", "margin_m")
+    keys = ("candidates", "weight", "headings", "search_m", "search_cell_m", "iterations", "inlier_m")
+    keys += ("violation", "margin_m", "relocate")
     return {k: v[k] for k in keys}
 
 
