@@ -45,6 +45,7 @@ bench: $(STAMP)
 	$(BIN)/python scripts/bench_parallel.py
 	$(BIN)/python scripts/bench_maps.py
 	$(BIN)/python scripts/bench_sequence.py
+	$(BIN)/python scripts/bench_verify.py
 
 sample: $(STAMP)
 	$(BIN)/python scripts/make_sample.py --out data_samples/floor

@@ -255,7 +255,7 @@ def test_verify_scores_on_workers_equal_one_process(intel):
 
 @pytest.mark.slow
 def test_single_view_verifies_where_the_reference_gains(intel, tmp_path):
-    """A single-view run of the Intel slice tests the verification on the reference's own
+    """A single-view run of the Intel slice under ``auto`` tests the verification on the reference's own
     pseudo-queries and, as the building's scans line up, verifies; with the reference scans
     shuffled among the views (the geometry no longer belongs to the places) it would not."""
     from click.testing import CliRunner
@@ -269,7 +269,7 @@ def test_single_view_verifies_where_the_reference_gains(intel, tmp_path):
     from bmmplace.stages.extract import read_sequence
     from bmmplace.stages.train_em import read_model
 
-    sets = [f"dataset.path={intel}", "dataset.max_views=300", "match.prior=uniform"]
+    sets = [f"dataset.path={intel}", "dataset.max_views=300", "match.prior=uniform", "match.verify.enabled=auto"]
     args = ["run", "-c", "configs/laser-log.yaml", "-o", str(tmp_path)]
     res = CliRunner().invoke(cli, args + [a for s in sets for a in ("--set", s)])
     assert res.exit_code == 0, res.output

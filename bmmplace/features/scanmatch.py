@@ -130,9 +130,7 @@ def align(
     cost."""
     if len(src) < 3 or len(dst) < 3:
         return 0.0, src, np.zeros(3)
-    near, lo, shape, r, offsets, shifts, cell = (
-        grid if grid is not None else search_grid(dst, search_cell_m, search_m)
-    )
+    near, lo, shape, r, offsets, shifts, cell = grid if grid is not None else search_grid(dst, search_cell_m, search_m)
     theta = 2 * np.pi * np.arange(max(1, int(headings))) / max(1, int(headings))
     c, s = np.cos(theta)[:, None], np.sin(theta)[:, None]
     # The search only picks ICP's starts: a submap's thousand points say no more than every
