@@ -482,7 +482,8 @@ class Verify(Section):
     search_m: float = F(
         2.8,
         "... and every shift within this (m) of the candidate's centre, on a grid of search_cell_m, before ICP "
-        "refines the best 3 (against ICP from 8 headings and no shift: orebro single view 0.500 -> 0.600)",
+        "refines the best 3 (against ICP from 8 headings and no shift at weight 1.5, single view: orebro "
+        "0.500 -> 0.575, belgioioso 0.510 -> 0.633, intel 0.417 -> 0.470)",
         ge=0,
     )
     search_cell_m: float = F(0.4, "the shift grid of the search (m): a point scores next to a reference one", gt=0)

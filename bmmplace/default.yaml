@@ -184,7 +184,7 @@ match:
     violation: 1.0            # the overlap loses this x the share of aligned working points in the reference's free space (short of a reference return by more than margin_m; orebro single view 0.425 -> 0.550 with the submaps)
     margin_m: 0.3             # violation: a point this much (m) short of a reference return is in free space
     headings: 36              # the alignment searches this many evenly spaced headings (a revisit comes from any direction)
-    search_m: 2.8             # ... and every shift within this (m) of the candidate's centre, on a grid of search_cell_m, before ICP refines the best 3 (against ICP from 8 headings and no shift: orebro single view 0.500 -> 0.600)
+    search_m: 2.8             # ... and every shift within this (m) of the candidate's centre, on a grid of search_cell_m, before ICP refines the best 3 (against ICP from 8 headings and no shift at weight 1.5, single view: orebro 0.500 -> 0.575, belgioioso 0.510 -> 0.633, intel 0.417 -> 0.470)
     search_cell_m: 0.4        # the shift grid of the search (m): a point scores next to a reference one
     iterations: 12            # ICP steps from each of the best 3 poses of the search
     relocate: true            # a verified score goes to the reference view of the candidate's submap nearest where the alignment stands the working view (a candidate a few metres off hands it to the true place)

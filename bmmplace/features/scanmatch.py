@@ -8,10 +8,13 @@ scans' geometry lines up.  For each working view's best candidates by eq. 4 this
   sequence, placed in its frame by the log's poses (only the relative motion over a few metres
   is used, which odometry gives as well), thinned to a grid — so a 180° scanner that passes a
   place the other way still shares walls with it;
-- aligns the working submap to the candidate's by point-to-point ICP (Besl & McKay 1992) from
-  several initial headings (a revisit can come from any direction), and
+- aligns the working submap to the candidate's: a correlative search over headings (a revisit
+  can come from any direction) and shifts of a few metres (Olson 2009), then point-to-point ICP
+  (Besl & McKay 1992) from its best poses;
 - scores the pair by the *overlap*: the share of the working submap's points that end within
-  ``inlier_m`` of a reference point.
+  ``inlier_m`` of a reference point, less those in the reference's free space, and
+- notes where the alignment stands the working view: the view of the candidate's submap
+  nearest it, which takes the verified score (``rescore``'s ``places``).
 
 ``rescore`` adds to eq. 4's log-likelihood of each candidate its overlap above the view's
 worst candidate's, in units of the view's spread of scores over the places; the other places
@@ -126,8 +129,8 @@ def align(
     grid within ``search_m`` of the origin, scored at once by the share of ``src`` points that fall
     next to a ``dst`` point on that grid (``search_grid``); the ``keep`` best distinct poses are
     refined by ICP (``iterations`` steps) and scored at ``inlier_m``.  Against ICP from 8 headings
-    and zero shift, single view: orebro 0.500 -> 0.600, belgioioso 0.510 -> 0.673, at some 1.1× the
-    cost."""
+    and zero shift, single view at weight 1.5: orebro 0.500 -> 0.575, belgioioso 0.510 -> 0.633,
+    intel 0.417 -> 0.470, at some 1.5× the cost (``scripts/bench_verify.py``)."""
     if len(src) < 3 or len(dst) < 3:
         return 0.0, src, np.zeros(3)
     near, lo, shape, r, offsets, shifts, cell = grid if grid is not None else search_grid(dst, search_cell_m, search_m)
