@@ -213,6 +213,43 @@ def test_verify_scores_lift_the_place_whose_geometry_matches():
     assert np.argmax(out[0]) == 2
 
 
+def _cast(pose, angles, corners=((0, 0), (6, 0), (6, 3), (3, 3), (3, 5), (0, 5), (0, 0))):
+    """Ranges of a scanner at ``pose`` (x, y, θ) inside the L-shaped room of ``_room``."""
+    x, y, th = pose
+    out = np.full(len(angles), np.inf)
+    for k, a in enumerate(angles):
+        d = np.array([np.cos(th + a), np.sin(th + a)])
+        for (x0, y0), (x1, y1) in zip(corners, corners[1:]):
+            e = np.array([x1 - x0, y1 - y0], float)
+            m = np.array([d, -e]).T
+            if abs(np.linalg.det(m)) < 1e-12:
+                continue
+            t, u = np.linalg.solve(m, [x0 - x, y0 - y])
+            if t > 1e-9 and 0 <= u <= 1:
+                out[k] = min(out[k], t)
+    return out
+
+
+def test_verify_scores_relocate_to_the_view_where_the_scan_stands():
+    # Three reference views 1.2 m apart along the room and a fourth of a round room elsewhere (a
+    # night of its own); the working scan is taken at view 2 (a little off and turned), but eq. 4
+    # offers views 0 and 3 only.  View 0's submap holds views 0-2.
+    angles = np.deg2rad(np.arange(-180.0, 180.0, 1.0))
+    poses = np.array([[1.0, 1.5, 0.0], [2.2, 1.5, 0.0], [3.4, 1.5, 0.0], [100.0, 100.0, 0.0]])
+    ref = np.stack([_cast(p, angles) for p in poses[:3]] + [np.full(len(angles), 1.5)])
+    work = _cast((3.45, 1.6, 0.3), angles)[None]
+    rs = SM.Submaps(ref, angles, np.full(4, 30.0), poses, half=2, grid_m=0.05, segments=[0, 0, 0, 1])
+    ws = SM.Submaps(work, angles, [30.0], np.zeros((1, 3)), half=0, grid_m=0.05)
+    S = np.array([[0.0, -5.0, -6.0, -1.0]])
+    out, kept = SM.verify_scores(S, rs, ws, candidates=2, weight=4.0, violation=1.0)
+    assert kept["verify_candidates"].tolist() == [[0, 3]]
+    assert kept["verify_overlap"][0, 0] > 0.9  # the search found the pose 2.4 m from view 0
+    assert kept["verify_place"].tolist() == [[2, 3]]
+    assert np.argmax(out[0]) == 2
+    plain, _ = SM.verify_scores(S, rs, ws, candidates=2, weight=4.0, violation=1.0, relocate=False)
+    assert np.argmax(plain[0]) == 0
+
+
 @pytest.mark.parametrize(
     ("mode", "prior", "kind", "on"),
     [

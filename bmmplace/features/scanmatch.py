@@ -20,8 +20,8 @@ scans' geometry lines up.  For each working view's best candidates by eq. 4 this
 worst candidate's, in units of the view's spread of scores over the places; the other places
 keep theirs, so an unverified place never rises above a verified one.
 
-Whether a single working scan is verified at all is the match stage's test on the reference's
-own pseudo-queries (``stages.match``): it helps on some buildings and not in others.
+Under ``match.verify.enabled: auto`` a single working scan is verified only where that lifts
+the reference's own pseudo-queries (``stages.match``).
 """
 
 from __future__ import annotations
@@ -86,12 +86,14 @@ def icp(src: np.ndarray, tree: cKDTree, dst: np.ndarray, rotation, translation, 
 
 
 SEARCH_POINTS = 400  # at most this many points of the working side score the coarse search
+SEARCH_M, SEARCH_CELL_M = 2.8, 0.4  # the search's reach and grid (match.verify.search_m, search_cell_m)
 
 
 def search_grid(dst: np.ndarray, cell_m: float, reach_m: float) -> tuple:
     """The coarse grid of ``align``'s correlative search over ``dst``: which ``cell_m`` cells lie
-    next to a ``dst`` point (the point's cell or one sharing an edge with it), flattened, with a border of empty cells
-    wide enough that every shift within ``reach_m`` of a point clipped into it stays empty."""
+    next to a ``dst`` point (the point's cell or one sharing an edge with it), flattened, with a
+    border of empty cells wide enough that every shift within ``reach_m`` of a point clipped into
+    it stays empty."""
     r = int(np.ceil(float(reach_m) / float(cell_m)))
     pad = 2 * r + 2
     lo = dst.min(axis=0) - pad * cell_m
@@ -112,8 +114,8 @@ def align(
     dst: np.ndarray,
     *,
     headings: int = 36,
-    search_m: float = 2.8,
-    search_cell_m: float = 0.4,
+    search_m: float = SEARCH_M,
+    search_cell_m: float = SEARCH_CELL_M,
     keep: int = 3,
     iterations: int = 12,
     max_pair_m: float = 0.6,
@@ -290,7 +292,7 @@ def overlaps(
     cand = np.asarray(candidates, dtype=np.int64)
     out = np.zeros(cand.shape, dtype=np.float64)
     place = cand.copy()
-    cell, reach = kw.get("search_cell_m", 0.4), kw.get("search_m", 2.8)
+    cell, reach = kw.get("search_cell_m", SEARCH_CELL_M), kw.get("search_m", SEARCH_M)
     for q in tqdm(range(cand.shape[0]), desc="verify", unit="view", disable=not progress):
         src, _ = working.get(q)
         for k, i in enumerate(cand[q]):
@@ -351,7 +353,8 @@ def top_candidates(S: np.ndarray, k: int) -> np.ndarray:
 
 
 def _overlap_task(bounds, shared) -> np.ndarray:
-    """The overlaps of working views ``bounds[0]:bounds[1]`` (a task of ``verify_scores``)."""
+    """The overlaps and places of working views ``bounds[0]:bounds[1]``, stacked (a task of
+    ``verify_scores``)."""
     reference, working, cand, kw = shared
     lo, hi = bounds
     return np.stack(overlaps(reference, working.view(lo, hi), cand[lo:hi], **kw))

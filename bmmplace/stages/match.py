@@ -83,7 +83,7 @@ def _read_prior_file(path, n_places: int) -> np.ndarray:
 
 
 def verify_enabled(cfg: dict) -> bool:
-    """Whether ``match.verify`` runs: ``true``, or ``auto`` (the default).  Under ``auto`` a
+    """Whether ``match.verify`` runs: ``true`` (the default), or ``auto``.  Under ``auto`` a
     single-view run verifies only when that lifts the reference's own pseudo-queries
     (``_reference_gain``); under the sequence prior, always."""
     mode = cfg["match"]["verify"]["enabled"]
@@ -113,9 +113,11 @@ def _reference_gain(ctx, model, weights, Z, X_ref, place_poses, reference, ref_s
     more than ``model.learn_window`` views away — the views the block weights are learnt on — its
     scan alone matched against the places more than ``learn_window + verify.half`` views away, so
     no candidate's submap holds the scan itself.  At most ``model.learn_max_views`` of them (drawn
-    with ``seed``).  Measured on the ten logs: where the pseudo-queries gained by more than a
-    standard error (1.2–4.5 of it), the working scans gained; on infinite-corridor (corridors ICP
-    slides along) they gained 0.1 of one and the working scans lost.
+    with ``seed``).  Measured on the ten logs with ICP from no shift: where the pseudo-queries
+    gained by more than a standard error (1.2–4.5 of it), the working scans gained; on
+    infinite-corridor they gained 0.1 of one and the working scans lost.  With the correlative
+    search every log's working scans gain, and this test turned killian off (its pseudo-queries
+    gained 0.1 of a standard error), so it is no longer the default (``match.verify.enabled``).
     """
     from bmmplace.features import scanmatch
     from bmmplace.model.calibration import MIN_APART, ReferenceTruth
