@@ -19,7 +19,8 @@ reproduce: $(STAMP)
 	$(BIN)/bmmplace report runs/sample
 
 # The results table over every dataset under ../shared/datasets (found by layout): bmmplace single
-# view and with the sequence prior against the raw-data peers and SeqSLAM -> runs/results.md, .csv.
+# view and with the sequence prior against the raw-data peers and SeqSLAM, and the fusion table (the
+# single-view combination table: all blocks against the best block and cosine NN) -> runs/results.md, .csv.
 SHARED ?= ../shared/datasets
 results: $(STAMP)
 	$(BIN)/python scripts/results.py --shared $(SHARED) --out runs

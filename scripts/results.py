@@ -18,7 +18,14 @@ bmmplace single view and with the sequence prior, every raw-data peer (single vi
 the ratios bmmplace / best single-view peer and bmmplace-sequence / SeqSLAM (recall@1), and the
 geometric mean of each ratio over the sets.
 
+The single-view run also writes the combination table (``--combinations``: every block alone,
+all blocks, and the FIM baselines, each scored by eq. 4 alone, without the geometric
+verification); it is kept as ``combinations-uniform.csv`` and gives the fusion table of
+``results.md``: the mixture on all blocks against cosine NN on the same FIM (recall@1 and
+AUC-PR) and against its best single block.
+
     python scripts/results.py [--shared ../shared/datasets] [--out runs] [--only NAME ...]
+                              [--no-combinations]
 """
 
 from __future__ import annotations
@@ -39,6 +46,16 @@ ROOT = Path(__file__).resolve().parent.parent
 IMAGE_EXT = {".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm", ".tif", ".tiff"}
 LASER_SUFFIXES = (".log", ".log.gz", ".g2o", ".g2o.gz")
 SINGLE_PEERS = ("sad", "bow", "scancontext", "range-hist", "d2")
+FUSION_KEYS = (
+    "all_recall_at_1",
+    "all_auc_pr",
+    "cosine_recall_at_1",
+    "cosine_auc_pr",
+    "best_block",
+    "best_block_recall_at_1",
+    "all_ge_block",
+    "mixture_ge_cosine",
+)
 
 
 def _images(folder: Path) -> list[Path]:
@@ -101,18 +118,72 @@ def find_sets(shared: Path) -> list[dict]:
     return sets
 
 
-def run_set(s: dict, run_dir: Path, bmmplace: str, extra=(), single_only: bool = False) -> dict:
-    """The set's runs; returns {"uniform": metrics, "sequence": metrics or None, "seconds": ...}.
+def _number(text):
+    try:
+        x = float(text)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
 
-    ``extra``: further ``--set`` overrides for every run; ``single_only``: no sequence-prior run.
+
+def fusion_figures(table: list[dict]) -> dict | None:
+    """The fusion targets from a combination table's rows (``combinations.csv`` as dicts).
+
+    ``all``: the mixture row on every block of the FIM (the most blocks); ``cosine``: cosine NN
+    on that FIM; ``best_block``: the mixture row of one block with the highest recall@1 (the
+    first in table order on a tie).  ``all_ge_block``: all blocks' recall@1 at least the best
+    block's; ``mixture_ge_cosine``: recall@1 at least cosine's and AUC-PR above it.  None when
+    the table has no mixture row on every block."""
+    mix = [r for r in table if r.get("method") == "mixture" and _number(r.get("recall_at_1")) is not None]
+    if not mix:
+        return None
+    nblocks = lambda r: len([b for b in str(r.get("blocks", "")).split(";") if b])  # noqa: E731
+    full = max(mix, key=nblocks)
+    singles = [r for r in mix if nblocks(r) == 1]
+    cos = next((r for r in table if r.get("method") == "cosine"), None)
+    best = max(singles, key=lambda r: _number(r["recall_at_1"])) if singles else None
+    out = {
+        "all_recall_at_1": _number(full["recall_at_1"]),
+        "all_auc_pr": _number(full.get("auc_pr")),
+        "cosine_recall_at_1": _number(cos["recall_at_1"]) if cos else None,
+        "cosine_auc_pr": _number(cos.get("auc_pr")) if cos else None,
+        "best_block": best["name"] if best else None,
+        "best_block_recall_at_1": _number(best["recall_at_1"]) if best else None,
+    }
+    a, c, b = out["all_recall_at_1"], out["cosine_recall_at_1"], out["best_block_recall_at_1"]
+    out["all_ge_block"] = None if b is None else bool(a >= b - 1e-12)
+    auc, cos_auc = out["all_auc_pr"], out["cosine_auc_pr"]
+    ok_auc = None if auc is None or cos_auc is None else auc > cos_auc
+    out["mixture_ge_cosine"] = None if c is None or ok_auc is None else bool(a >= c - 1e-12 and ok_auc)
+    return out
+
+
+def read_fusion(path: Path) -> dict | None:
+    """``fusion_figures`` of a ``combinations.csv``, or None when there is none."""
+    if not path.exists():
+        return None
+    with path.open(newline="") as fh:
+        return fusion_figures(list(csv.DictReader(fh)))
+
+
+def run_set(
+    s: dict, run_dir: Path, bmmplace: str, extra=(), single_only: bool = False, combinations: bool = True
+) -> dict:
+    """The set's runs; returns {"uniform": metrics, "sequence": metrics or None, "fusion": …,
+    "seconds": ...}.
+
+    ``extra``: further ``--set`` overrides for every run; ``single_only``: no sequence-prior run;
+    ``combinations``: the single-view run also writes the combination table (``fusion``).
     """
-    out = {"uniform": None, "sequence": None}
+    out = {"uniform": None, "sequence": None, "fusion": None}
     t0 = time.perf_counter()
     priors = ["uniform"] + (["sequence"] if s["ordered"] and not single_only else [])
     for prior in priors:
         cmd = [bmmplace, "run", "-q", "-c", s["config"], "-o", str(run_dir)]
         for item in s["sets"] + list(extra) + [f"match.prior={prior}"]:
             cmd += ["--set", item]
+        if prior == "uniform" and combinations:
+            cmd.append("--combinations")
         t = time.perf_counter()
         proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
         if proc.returncode not in (0, 3):  # 3: finished, some input skipped
@@ -120,6 +191,9 @@ def run_set(s: dict, run_dir: Path, bmmplace: str, extra=(), single_only: bool =
             raise SystemExit(f"results: {s['name']}: `{' '.join(cmd)}` failed (exit {proc.returncode})")
         shutil.copyfile(run_dir / "metrics.json", run_dir / f"metrics-{prior}.json")
         out[prior] = json.loads((run_dir / "metrics.json").read_text())
+        if prior == "uniform" and combinations and (run_dir / "combinations.csv").exists():
+            shutil.copyfile(run_dir / "combinations.csv", run_dir / "combinations-uniform.csv")
+            out["fusion"] = read_fusion(run_dir / "combinations-uniform.csv")
         print(
             f"results: {s['name']:<20} prior {prior:<8} recall@1 {_f(out[prior].get('recall_at_1'))} "
             f"({time.perf_counter() - t:.0f} s)",
@@ -181,6 +255,9 @@ def table_rows(sets: list[dict], results: dict) -> list[dict]:
         row["ratio_sequence"] = _ratio(row["bmmplace_sequence"], row["seqslam"])
         row["bmmplace_auc_pr"] = mu.get("auc_pr")
         row["bmmplace_sequence_auc_pr"] = (ms or {}).get("auc_pr")
+        fusion = r.get("fusion") or {}
+        for key in FUSION_KEYS:
+            row[f"fusion_{key}"] = fusion.get(key)
         row["seconds"] = round(r["seconds"], 1)
         rows.append(row)
     return rows
@@ -242,7 +319,60 @@ def markdown(rows: list[dict], wall: float) -> str:
         "A ratio against a peer of recall 0 is left out of the means. "
         f"Wall time {wall / 60:.1f} min (`make results`, one process at a time)."
     )
+    lines += fusion_markdown(rows)
     return "\n".join(lines) + "\n"
+
+
+def _mark(flag) -> str:
+    return "–" if flag is None else ("yes" if flag else "**no**")
+
+
+def fusion_markdown(rows: list[dict]) -> list[str]:
+    """The fusion table's lines (empty when no set has a combination table)."""
+    have = [r for r in rows if r.get("fusion_all_recall_at_1") is not None]
+    if not have:
+        return []
+    head = [
+        "set",
+        "all blocks",
+        "AUC-PR",
+        "cosine NN",
+        "AUC-PR",
+        "best block",
+        "all ≥ block",
+        "mixture ≥ cosine",
+    ]
+    lines = ["", "Fusion (the combination table of the single-view run; eq. 4 alone, no geometric verification):", ""]
+    lines += ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * 4 + ["---"] + ["---:"] * 2) + "|"]
+    for r in have:
+        block = r["fusion_best_block"]
+        block = "–" if block is None else f"{block} {_f(r['fusion_best_block_recall_at_1'])}"
+        lines.append(
+            "| "
+            + " | ".join(
+                [
+                    r["set"],
+                    _f(r["fusion_all_recall_at_1"]),
+                    _f(r["fusion_all_auc_pr"]),
+                    _f(r["fusion_cosine_recall_at_1"]),
+                    _f(r["fusion_cosine_auc_pr"]),
+                    block,
+                    _mark(r["fusion_all_ge_block"]),
+                    _mark(r["fusion_mixture_ge_cosine"]),
+                ]
+            )
+            + " |"
+        )
+    n_block = sum(1 for r in have if r["fusion_all_ge_block"] is not None)
+    n_cos = sum(1 for r in have if r["fusion_mixture_ge_cosine"] is not None)
+    lines += [
+        "",
+        f"All blocks at least the best single block (recall@1) on "
+        f"{sum(1 for r in have if r['fusion_all_ge_block'])} of {n_block} sets; the mixture at least cosine NN "
+        f"on its FIM (recall@1, and AUC-PR above) on {sum(1 for r in have if r['fusion_mixture_ge_cosine'])} "
+        f"of {n_cos}.",
+    ]
+    return lines
 
 
 def main(argv=None) -> int:
@@ -254,6 +384,9 @@ def main(argv=None) -> int:
         "--set", action="append", default=[], metavar="KEY=VALUE", help="config override for every run (repeatable)"
     )
     ap.add_argument("--single-only", action="store_true", help="single view only (no sequence-prior runs)")
+    ap.add_argument(
+        "--no-combinations", action="store_true", help="no combination table in the single-view runs (no fusion table)"
+    )
     args = ap.parse_args(argv)
     shared = (ROOT / args.shared).resolve() if not Path(args.shared).is_absolute() else Path(args.shared)
     out = ROOT / args.out
@@ -267,7 +400,12 @@ def main(argv=None) -> int:
         print(f"results: no dataset found under {shared}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    results = {s["name"]: run_set(s, out / "results" / s["name"], bmmplace, args.set, args.single_only) for s in sets}
+    results = {
+        s["name"]: run_set(
+            s, out / "results" / s["name"], bmmplace, args.set, args.single_only, not args.no_combinations
+        )
+        for s in sets
+    }
     wall = time.perf_counter() - t0
     rows = table_rows(sets, results)
     out.mkdir(parents=True, exist_ok=True)

@@ -101,3 +101,78 @@ def test_run_set_passes_overrides_and_can_skip_the_sequence_run(tmp_path, monkey
     calls.clear()
     r = mod.run_set(s, tmp_path / "log", "bmmplace", [], single_only=True)
     assert len(calls) == 1 and "match.prior=uniform" in calls[0] and r["sequence"] is None
+
+
+def _table(rows):
+    head = ["name", "method", "recall_at_1", "auc_pr", "blocks"]
+    return [dict(zip(head, r)) for r in rows]
+
+
+def test_fusion_figures_compare_all_blocks_with_the_best_block_and_cosine():
+    r = _script()
+    table = _table(
+        [
+            ("laser/d2", "mixture", "0.5", "0.2", "laser/d2"),
+            ("laser/pairs", "mixture", "0.6", "0.3", "laser/pairs"),
+            ("laser/d2+pairs", "mixture", "0.7", "0.1", "laser/d2;laser/pairs"),  # a pair, not all blocks
+            ("laser", "mixture", "0.55", "0.4", "laser/d2;laser/pairs;laser/hu"),
+            ("cosine (laser)", "cosine", "0.55", "0.35", "laser/d2;laser/pairs;laser/hu"),
+            ("d2 (raw data)", "peer", "0.9", "0.9", ""),  # peers take no part
+            ("laser/hu", "mixture", "", "", "laser/hu"),  # not fitted: left out
+        ]
+    )
+    f = r.fusion_figures(table)
+    assert f["all_recall_at_1"] == 0.55 and f["all_auc_pr"] == 0.4
+    assert f["best_block"] == "laser/pairs" and f["best_block_recall_at_1"] == 0.6
+    assert f["all_ge_block"] is False
+    # A tie at recall@1 holds; AUC-PR must be above cosine's.
+    assert f["mixture_ge_cosine"] is True
+    table[4]["auc_pr"] = "0.4"
+    assert r.fusion_figures(table)["mixture_ge_cosine"] is False
+    table[4]["auc_pr"], table[4]["recall_at_1"] = "0.1", "0.6"
+    assert r.fusion_figures(table)["mixture_ge_cosine"] is False
+    table[3]["recall_at_1"] = "0.6"
+    g = r.fusion_figures(table)
+    assert g["all_ge_block"] is True and g["mixture_ge_cosine"] is True
+    assert r.fusion_figures(_table([("cosine (laser)", "cosine", "0.5", "0.1", "laser/d2")])) is None
+
+
+def test_run_set_keeps_the_single_view_combination_table(tmp_path, monkeypatch):
+    import json
+
+    mod = _script()
+    calls = []
+
+    class Done:
+        returncode = 0
+        stderr = ""
+
+    def fake_run(cmd, **kw):
+        calls.append(cmd)
+        out = Path(cmd[cmd.index("-o") + 1])
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "metrics.json").write_text(json.dumps({"recall_at_1": 0.5}))
+        if "--combinations" in cmd:
+            (out / "combinations.csv").write_text(
+                "name,method,recall_at_1,auc_pr,blocks\n"
+                "laser/d2,mixture,0.4,0.2,laser/d2\n"
+                "laser,mixture,0.5,0.3,laser/d2;laser/hu\n"
+                "cosine (laser),cosine,0.45,0.25,laser/d2;laser/hu\n"
+            )
+        return Done()
+
+    monkeypatch.setattr(mod.subprocess, "run", fake_run)
+    s = {"name": "log", "config": "configs/laser-log.yaml", "sets": ["dataset.path=x"], "ordered": True}
+    res = mod.run_set(s, tmp_path / "log", "bmmplace")
+    assert "--combinations" in calls[0] and "--combinations" not in calls[1]
+    assert (tmp_path / "log" / "combinations-uniform.csv").exists()
+    assert res["fusion"]["best_block"] == "laser/d2" and res["fusion"]["all_ge_block"] is True
+    assert res["fusion"]["mixture_ge_cosine"] is True
+    sets = [dict(s, kind="laser")]
+    md = mod.markdown(mod.table_rows(sets, {"log": res}), 1.0)
+    assert "| log | 0.500 | 0.300 | 0.450 | 0.250 | laser/d2 0.400 | yes | yes |" in md
+    assert "on 1 of 1 sets; the mixture at least cosine NN on its FIM (recall@1, and AUC-PR above) on 1 of 1" in md
+    calls.clear()
+    res = mod.run_set(s, tmp_path / "other", "bmmplace", combinations=False)
+    assert all("--combinations" not in c for c in calls) and res["fusion"] is None
+    assert "Fusion" not in mod.markdown(mod.table_rows(sets, {"log": res}), 1.0)
