@@ -105,6 +105,31 @@ def test_submaps_place_neighbour_scans_by_pose():
     assert len(alone.get(0)[0]) == 1  # without poses a submap is the scan alone
 
 
+def test_submaps_keep_only_the_most_recently_used():
+    angles = np.array([-0.1, 0.0, 0.1])
+    ranges = np.array([[np.inf, 2.0, np.inf], [np.inf, 3.0, np.inf], [np.inf, 4.0, np.inf]])
+    poses = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    sm = SM.Submaps(ranges, angles, np.full(3, 10.0), poses, half=0, grid_m=0.01, cache=2)
+    first = sm.get(0)
+    assert sm.get(0) is first  # kept
+    sm.get(1)
+    sm.get(0)  # 0 is now the most recent, so 2 pushes out 1
+    sm.get(2)
+    assert list(sm._cache) == [0, 2] and sm.get(0) is first
+    g = sm.grid(1, 0.4, 2.8)
+    assert len(sm._cache) == 2 and len(sm._grids) == 1
+    for i in (0, 2):
+        sm.grid(i, 0.4, 2.8)
+    assert len(sm._grids) == 2 and (1, 0.4, 2.8) not in sm._grids
+    again = sm.grid(1, 0.4, 2.8)  # rebuilt the same
+    assert again is not g and all(np.array_equal(a, b) for a, b in zip(again, g) if isinstance(a, np.ndarray))
+    np.testing.assert_allclose(sm.get(1)[0], [[3.005, 0.005]], atol=1e-9)
+    import pickle
+
+    copy = pickle.loads(pickle.dumps(sm))  # a worker's copy starts empty, with the same bound
+    assert len(copy._cache) == 0 and copy._cache.size == 2 and copy.get(2)[0].shape == (1, 2)
+
+
 def test_submaps_do_not_join_scans_across_segments():
     # Views 0-1 are one night, 2-3 another whose poses are in a frame of their own: view 1's
     # submap holds its own point and view 0's, never view 2's (which would land at (102, ...)).

@@ -26,6 +26,8 @@ the reference's own pseudo-queries (``stages.match``).
 
 from __future__ import annotations
 
+from collections import OrderedDict
+
 import numpy as np
 from scipy.ndimage import binary_dilation
 from scipy.spatial import cKDTree
@@ -87,6 +89,32 @@ def icp(src: np.ndarray, tree: cKDTree, dst: np.ndarray, rotation, translation, 
 
 SEARCH_POINTS = 400  # at most this many points of the working side score the coarse search
 SEARCH_M, SEARCH_CELL_M = 2.8, 0.4  # the search's reach and grid (match.verify.search_m, search_cell_m)
+# Submaps built and kept at once, per side: a submap is a few thousand points with their KD-tree
+# and a search grid of about 65 KB (acapulco: 28 MB of grids for 430 places), so a day of
+# logging with 100,000 places would hold gigabytes.  The candidates of consecutive working
+# views are mostly the same places, so the most recently used ones are what is asked again.
+CACHE_SUBMAPS = 2048
+
+
+class _Recent(OrderedDict):
+    """A dict that keeps at most ``size`` entries, dropping the least recently used."""
+
+    def __init__(self, size: int):
+        super().__init__()
+        self.size = int(size)
+
+    def __reduce__(self):
+        # A worker starts empty: what one process built is not worth pickling to another.
+        return (type(self), (self.size,))
+
+    def fetch(self, key, build):
+        if key in self:
+            self.move_to_end(key)
+            return self[key]
+        value = self[key] = build()
+        if len(self) > self.size:
+            self.popitem(last=False)
+        return value
 
 
 def search_grid(dst: np.ndarray, cell_m: float, reach_m: float) -> tuple:
@@ -181,12 +209,15 @@ def _inliers(src, tree, Rm, t, inlier_m: float) -> float:
 
 class Submaps:
     """Local submaps of one sequence: view i's scan and those within ``half`` views of it,
-    in view i's frame by the sequence's poses, thinned to ``grid_m`` (built once, on demand).
+    in view i's frame by the sequence's poses, thinned to ``grid_m`` (built on demand; the
+    ``cache`` most recently used are kept).
 
     ``segments`` (n,) ints: views of different segments never share a submap — a map grown by
     ``map extend`` joins nights end to end, each night's poses in its own frame."""
 
-    def __init__(self, ranges, angles, max_range, poses, *, half: int, grid_m: float, segments=None):
+    def __init__(
+        self, ranges, angles, max_range, poses, *, half: int, grid_m: float, segments=None, cache: int = CACHE_SUBMAPS
+    ):
         R = np.asarray(ranges, dtype=np.float64)
         A = np.asarray(angles, dtype=np.float64)
         M = np.broadcast_to(np.asarray(max_range, dtype=np.float64).reshape(-1), (len(R),))
@@ -197,8 +228,9 @@ class Submaps:
         self.half = int(half) if known.all() else 0  # without poses a submap is the scan alone
         self.grid_m = float(grid_m)
         self.segments = None if segments is None else np.asarray(segments).reshape(-1)
-        self._cache: dict[int, tuple[np.ndarray, cKDTree]] = {}
-        self._grids: dict[tuple, tuple] = {}
+        # At most ``cache`` submaps (points and KD-tree) and as many search grids are kept.
+        self._cache = _Recent(cache)
+        self._grids = _Recent(cache)
 
     def _neighbours(self, i: int) -> list[int]:
         """View i's submap: the views within ``half`` of it in its own segment."""
@@ -216,20 +248,20 @@ class Submaps:
         return _Window(self, lo, hi)
 
     def get(self, i: int) -> tuple[np.ndarray, cKDTree]:
-        if i not in self._cache:
-            parts = [self.points[i]] + [
-                relative(self.points[j], self.poses[j], self.poses[i]) for j in self._neighbours(i) if j != i
-            ]
-            pts = thin(np.vstack(parts), self.grid_m)
-            self._cache[i] = (pts, cKDTree(pts) if len(pts) else None)
-        return self._cache[i]
+        """View i's submap: its points (thinned) and their KD-tree (None without points)."""
+        return self._cache.fetch(int(i), lambda: self._build(int(i)))
+
+    def _build(self, i: int) -> tuple[np.ndarray, cKDTree]:
+        parts = [self.points[i]] + [
+            relative(self.points[j], self.poses[j], self.poses[i]) for j in self._neighbours(i) if j != i
+        ]
+        pts = thin(np.vstack(parts), self.grid_m)
+        return pts, cKDTree(pts) if len(pts) else None
 
     def grid(self, i: int, cell_m: float, reach_m: float) -> tuple:
-        """``search_grid`` of view i's submap (built once)."""
+        """``search_grid`` of view i's submap (kept while among the ``cache`` most recent)."""
         key = (int(i), float(cell_m), float(reach_m))
-        if key not in self._grids:
-            self._grids[key] = search_grid(self.get(i)[0], cell_m, reach_m)
-        return self._grids[key]
+        return self._grids.fetch(key, lambda: search_grid(self.get(i)[0], cell_m, reach_m))
 
     def nearest(self, i: int, xy) -> int:
         """The view of i's submap whose pose is nearest the point ``xy`` of view i's frame — where
