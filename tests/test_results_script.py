@@ -75,10 +75,11 @@ def test_rows_take_the_best_single_view_peer_and_the_geometric_mean():
     assert "**0.87×** (2 sets)" in md and "**2.00×** (1 set)" in md
 
 
-def test_run_set_passes_overrides_and_can_skip_the_sequence_run(tmp_path, monkeypatch):
+def _fake_bmmplace(mod, monkeypatch, combinations_csv: str | None = None) -> list:
+    """``subprocess.run`` of the script replaced: each call is recorded and writes a
+    ``metrics.json`` (and, under ``--combinations``, ``combinations_csv``) into its ``-o``."""
     import json
 
-    mod = _script()
     calls = []
 
     class Done:
@@ -90,9 +91,17 @@ def test_run_set_passes_overrides_and_can_skip_the_sequence_run(tmp_path, monkey
         out = Path(cmd[cmd.index("-o") + 1])
         out.mkdir(parents=True, exist_ok=True)
         (out / "metrics.json").write_text(json.dumps({"recall_at_1": 0.5}))
+        if combinations_csv is not None and "--combinations" in cmd:
+            (out / "combinations.csv").write_text(combinations_csv)
         return Done()
 
     monkeypatch.setattr(mod.subprocess, "run", fake_run)
+    return calls
+
+
+def test_run_set_passes_overrides_and_can_skip_the_sequence_run(tmp_path, monkeypatch):
+    mod = _script()
+    calls = _fake_bmmplace(mod, monkeypatch)
     s = {"name": "log", "config": "configs/laser-log.yaml", "sets": ["dataset.path=x"], "ordered": True}
     r = mod.run_set(s, tmp_path / "log", "bmmplace", ["model.max_iter=3"])
     assert "match.prior=uniform" in calls[0]
@@ -138,30 +147,15 @@ def test_fusion_figures_compare_all_blocks_with_the_best_block_and_cosine():
 
 
 def test_run_set_keeps_the_single_view_combination_table(tmp_path, monkeypatch):
-    import json
-
     mod = _script()
-    calls = []
-
-    class Done:
-        returncode = 0
-        stderr = ""
-
-    def fake_run(cmd, **kw):
-        calls.append(cmd)
-        out = Path(cmd[cmd.index("-o") + 1])
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "metrics.json").write_text(json.dumps({"recall_at_1": 0.5}))
-        if "--combinations" in cmd:
-            (out / "combinations.csv").write_text(
-                "name,method,recall_at_1,auc_pr,blocks\n"
-                "laser/d2,mixture,0.4,0.2,laser/d2\n"
-                "laser,mixture,0.5,0.3,laser/d2;laser/hu\n"
-                "cosine (laser),cosine,0.45,0.25,laser/d2;laser/hu\n"
-            )
-        return Done()
-
-    monkeypatch.setattr(mod.subprocess, "run", fake_run)
+    calls = _fake_bmmplace(
+        mod,
+        monkeypatch,
+        "name,method,recall_at_1,auc_pr,blocks\n"
+        "laser/d2,mixture,0.4,0.2,laser/d2\n"
+        "laser,mixture,0.5,0.3,laser/d2;laser/hu\n"
+        "cosine (laser),cosine,0.45,0.25,laser/d2;laser/hu\n",
+    )
     s = {"name": "log", "config": "configs/laser-log.yaml", "sets": ["dataset.path=x"], "ordered": True}
     res = mod.run_set(s, tmp_path / "log", "bmmplace")
     assert "--combinations" in calls[0] and "--combinations" not in calls[1]
