@@ -130,7 +130,7 @@ def fusion_figures(table: list[dict]) -> dict | None:
     """The fusion targets from a combination table's rows (``combinations.csv`` as dicts).
 
     ``all``: the mixture row on every block of the FIM (the most blocks); ``cosine``: cosine NN
-    on that FIM; ``best_block``: the mixture row of one block with the highest recall@1 (the
+    on the same blocks; ``best_block``: the mixture row of one block with the highest recall@1 (the
     first in table order on a tie).  ``all_ge_block``: all blocks' recall@1 at least the best
     block's; ``mixture_ge_cosine``: recall@1 at least cosine's and AUC-PR above it.  None when
     the table has no mixture row on every block."""
@@ -140,7 +140,8 @@ def fusion_figures(table: list[dict]) -> dict | None:
     nblocks = lambda r: len([b for b in str(r.get("blocks", "")).split(";") if b])  # noqa: E731
     full = max(mix, key=nblocks)
     singles = [r for r in mix if nblocks(r) == 1]
-    cos = next((r for r in table if r.get("method") == "cosine"), None)
+    # With evaluate.baselines_per_subset there is a cosine row per subset: the one on every block.
+    cos = next((r for r in table if r.get("method") == "cosine" and r.get("blocks") == full.get("blocks")), None)
     best = max(singles, key=lambda r: _number(r["recall_at_1"])) if singles else None
     out = {
         "all_recall_at_1": _number(full["recall_at_1"]),

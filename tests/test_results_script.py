@@ -125,6 +125,7 @@ def test_fusion_figures_compare_all_blocks_with_the_best_block_and_cosine():
             ("laser/pairs", "mixture", "0.6", "0.3", "laser/pairs"),
             ("laser/d2+pairs", "mixture", "0.7", "0.1", "laser/d2;laser/pairs"),  # a pair, not all blocks
             ("laser", "mixture", "0.55", "0.4", "laser/d2;laser/pairs;laser/hu"),
+            ("cosine (laser/pairs)", "cosine", "0.9", "0.9", "laser/pairs"),  # a subset's baseline
             ("cosine (laser)", "cosine", "0.55", "0.35", "laser/d2;laser/pairs;laser/hu"),
             ("d2 (raw data)", "peer", "0.9", "0.9", ""),  # peers take no part
             ("laser/hu", "mixture", "", "", "laser/hu"),  # not fitted: left out
@@ -136,9 +137,9 @@ def test_fusion_figures_compare_all_blocks_with_the_best_block_and_cosine():
     assert f["all_ge_block"] is False
     # A tie at recall@1 holds; AUC-PR must be above cosine's.
     assert f["mixture_ge_cosine"] is True
-    table[4]["auc_pr"] = "0.4"
+    table[5]["auc_pr"] = "0.4"
     assert r.fusion_figures(table)["mixture_ge_cosine"] is False
-    table[4]["auc_pr"], table[4]["recall_at_1"] = "0.1", "0.6"
+    table[5]["auc_pr"], table[5]["recall_at_1"] = "0.1", "0.6"
     assert r.fusion_figures(table)["mixture_ge_cosine"] is False
     table[3]["recall_at_1"] = "0.6"
     g = r.fusion_figures(table)
