@@ -183,6 +183,17 @@ class ExtractLaser(Section):
         "laser/pairs: an end point's tangent joins its two neighbouring end points when both lie this close (m)",
         gt=0,
     )
+    shape_max_range: float = F(20.0, "laser/shape: returns within this range (m) make the contour", gt=0)
+    shape_gap: float = F(0.6, "laser/shape: the contour breaks where consecutive returns lie farther apart (m)", gt=0)
+    shape_step: float = F(0.1, "laser/shape: the contour is resampled every this many metres", gt=0)
+    shape_spacing: float = F(0.5, "laser/shape: one key point (descriptor) every this many metres of contour", gt=0)
+    shape_normal_radius: float = F(
+        0.3, "laser/shape: the wall's direction at a key point joins the contour this far (m) either side", gt=0
+    )
+    shape_radii: list[float] = F(
+        [0.3, 0.6, 1.0, 1.6, 2.5], "laser/shape: outer radii (m) of the rings of the polar grid around a key point"
+    )
+    shape_sectors: Int = F(12, "laser/shape: sectors of angle from the wall's normal", ge=1)
 
 
 class Extract(Section):
@@ -319,6 +330,20 @@ class LaserPairs(Section):
     )
 
 
+class LaserShape(Section):
+    enabled: bool = F(True, "laser/shape: emit the block (bag of words of the contour's local shape contexts)")
+    words: Int = F(1000, "laser/shape: words per vocabulary (k-means on the reference's shape contexts)", ge=1)
+    vocabularies: Int = F(
+        4,
+        "laser/shape: independent vocabularies (own k-means++ seeding), one bit per vocabulary and word "
+        "(1 vocabulary of 1000 words instead of 4: shape bits alone by cosine on 5 logs 0.23-0.53 against 0.32-0.64)",
+        ge=1,
+    )
+    fit_max_descriptors: Int = F(
+        50000, "laser/shape: k-means runs on at most this many reference descriptors (a seeded sample)", ge=1
+    )
+
+
 class BinariseLaser(Section):
     lines: LaserLines = LaserLines()
     boundary: LaserBoundary = LaserBoundary()
@@ -327,6 +352,7 @@ class BinariseLaser(Section):
     pairs: LaserPairs = LaserPairs()
     polar: LaserPolar = LaserPolar()
     hu: LaserHu = LaserHu()
+    shape: LaserShape = LaserShape()
 
 
 class Binarise(Section):

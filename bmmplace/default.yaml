@@ -65,6 +65,13 @@ extract:
     d2_step: 1                # laser/d2: every n-th valid return is an end point (pairs grow as 1/n^2; 1 = every return)
     pair_angle_bins: 6        # laser/pairs: bins of the angle (0-90 deg) between a pair of D2's end points and the wall's tangent at each end, times d2_bins distance bins (0 = no pair histogram)
     pair_tangent_gap: 0.5     # laser/pairs: an end point's tangent joins its two neighbouring end points when both lie this close (m)
+    shape_max_range: 20.0     # laser/shape: returns within this range (m) make the contour
+    shape_gap: 0.6            # laser/shape: the contour breaks where consecutive returns lie farther apart (m)
+    shape_step: 0.1           # laser/shape: the contour is resampled every this many metres
+    shape_spacing: 0.5        # laser/shape: one key point (descriptor) every this many metres of contour
+    shape_normal_radius: 0.3  # laser/shape: the wall's direction at a key point joins the contour this far (m) either side
+    shape_radii: [0.3, 0.6, 1.0, 1.6, 2.5]  # laser/shape: outer radii (m) of the rings of the polar grid around a key point
+    shape_sectors: 12         # laser/shape: sectors of angle from the wall's normal
 
 binarise:
   vision:
@@ -121,6 +128,11 @@ binarise:
       min_views: 1                  # drop entries seen in fewer reference views than this
       max_view_fraction: 0.25       # drop entries seen in more than this fraction of reference views (straight-wall stop words)
       invariants: 4                 # use Hu's first k invariants (h5-h7 are near 0 and flip sign on near-symmetric pieces)
+    shape:
+      enabled: true                 # laser/shape: emit the block (bag of words of the contour's local shape contexts)
+      words: 1000                   # laser/shape: words per vocabulary (k-means on the reference's shape contexts)
+      vocabularies: 4               # laser/shape: independent vocabularies (own k-means++ seeding), one bit per vocabulary and word (1 vocabulary of 1000 words instead of 4: shape bits alone by cosine on 5 logs 0.23-0.53 against 0.32-0.64)
+      fit_max_descriptors: 50000    # laser/shape: k-means runs on at most this many reference descriptors (a seeded sample)
 
 fim:
   blocks: null                # FIM row blocks to use, e.g. [laser/lines, camera1/sift] (null = all)

@@ -385,8 +385,9 @@ def _selected(run_dir: Path, n_work: int, new_only: bool, threshold: float) -> n
 def extend(map_dir, run_dir, *, new_only: bool = False, cfg: dict | None = None, progress: bool = True) -> dict:
     """``map extend``: the working views of ``run_dir`` (a run against this map) as new places."""
     from bmmplace.features.featuredb import continue_database
-    from bmmplace.features.laser import hu_vectors, laser_bits
+    from bmmplace.features.laser import hu_vectors, laser_bits, shape_vectors
     from bmmplace.features.vision import whole_image_code
+    from bmmplace.features.vocabulary import vocabulary_bits
     from bmmplace.model.base import ConvergenceWarning
     from bmmplace.model.calibration import split_config
     from bmmplace.model.mixture import BernoulliMixture
@@ -489,6 +490,10 @@ def extend(map_dir, run_dir, *, new_only: bool = False, cfg: dict | None = None,
                         db, [v[:, :k] for v in hu_vectors(new["laser"]["features"])], progress=progress
                     )
                     bit_names = [f"hu entry {i}" for i in range(bits.shape[1])]
+                elif sensor == "laser" and btype == "shape":
+                    # The vocabulary stays the map's: the new scans are coded by its words.
+                    new_bits = vocabulary_bits(db, shape_vectors(new["laser"]["features"]))
+                    bits = sp.vstack([old_bits, new_bits], format="csr")
                 elif sensor == "laser":
                     if laser is None:
                         laser = laser_bits(new["laser"]["features"], bcfg["laser"])

@@ -56,6 +56,8 @@ from scipy.spatial.distance import cdist
 from tqdm import tqdm
 
 from bmmplace.errors import ConfigError, DataError, rerun, setting
+from bmmplace.features.vocabulary import kmeans
+from bmmplace.features.vocabulary import nearest as _nearest
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +91,6 @@ SAD_SIZE = (32, 24)  # width, height
 SAD_PATCH = 4
 # BoW vocabulary.
 BOW_WORDS = 500
-BOW_ITERATIONS = 25
 # Kim & Kim 2018: 20 rings × 60 sectors (their 3D setting); 2D scans indoors: out to 20 m.
 SC_RINGS = 20
 SC_SECTORS = 60
@@ -145,54 +146,6 @@ def sad_scores(ref_thumbs, work_thumbs) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- BoW
-
-
-def _sq_dist(X: np.ndarray, C: np.ndarray, cn: np.ndarray | None = None) -> np.ndarray:
-    cn = (C * C).sum(axis=1) if cn is None else cn
-    return np.maximum((X * X).sum(axis=1)[:, None] - 2.0 * (X @ C.T) + cn[None, :], 0.0)
-
-
-def _nearest(X: np.ndarray, C: np.ndarray, block: int = 8192) -> np.ndarray:
-    cn = (C * C).sum(axis=1)
-    out = np.empty(len(X), dtype=np.int64)
-    for s in range(0, len(X), block):
-        out[s : s + block] = np.argmin(_sq_dist(X[s : s + block], C, cn), axis=1)
-    return out
-
-
-def kmeans(X, k: int, *, seed: int = 0, n_iter: int = BOW_ITERATIONS) -> np.ndarray:
-    """k centres of the rows of ``X``: k-means++ seeding (``seed``), then Lloyd's iterations.
-
-    Stops when no assignment changes or after ``n_iter`` iterations; an emptied cluster keeps
-    its centre.  ``k`` is capped by the number of distinct rows' count ``len(X)``.
-    """
-    X = np.asarray(X, dtype=np.float64)
-    n = len(X)
-    k = int(min(k, n))
-    if k <= 0:
-        return np.zeros((0, X.shape[1] if X.ndim == 2 else 0))
-    rng = np.random.default_rng(seed)
-    centres = np.empty((k, X.shape[1]))
-    centres[0] = X[rng.integers(n)]
-    d2 = _sq_dist(X, centres[:1]).ravel()
-    for i in range(1, k):
-        total = d2.sum()
-        # All points on chosen centres already (duplicates): any point will do.
-        j = int(rng.choice(n, p=d2 / total)) if total > 0 else int(rng.integers(n))
-        centres[i] = X[j]
-        d2 = np.minimum(d2, _sq_dist(X, centres[i : i + 1]).ravel())
-    labels = None
-    for _ in range(max(1, n_iter)):
-        new = _nearest(X, centres)
-        if labels is not None and np.array_equal(new, labels):
-            break
-        labels = new
-        counts = np.bincount(labels, minlength=k)
-        sums = np.zeros_like(centres)
-        np.add.at(sums, labels, X)
-        filled = counts > 0
-        centres[filled] = sums[filled] / counts[filled, None]
-    return centres
 
 
 def _word_histograms(descriptors, vocabulary: np.ndarray) -> np.ndarray:

@@ -68,6 +68,21 @@ blocks of bits (:func:`laser_bits`, config section ``binarise.laser``):
     Distance and angle both ignore the robot's position and heading, and the angle separates
     pairs across a corridor from pairs along one of its walls, which D2 counts alike.  Bits: a
     uniform thermometer code per cell, as D2's (``binarise.laser.pairs``).
+``laser/shape`` (beyond the paper)
+    Local shape contexts of the scan's contour (after Belongie et al. 2002), a bag of words.
+    Consecutive valid returns within ``shape_max_range`` form contour pieces (a piece breaks
+    where two returns lie more than ``shape_gap`` apart), resampled every ``shape_step`` metres
+    along the polyline so the beam density does not matter.  Every ``shape_spacing`` metres
+    along a piece a key point takes a frame of its own: the wall's normal there (the chord
+    ``shape_normal_radius`` either side along the piece, turned a quarter), pointing to the side
+    the scanner stands on.  The descriptor is the length of contour, in metres, in each cell of a
+    polar grid around the key point — rings out to each of ``shape_radii``, ``shape_sectors``
+    sectors of angle from the normal — square-rooted.  The frame moves with the wall, not with
+    the robot, so a corner or a doorway seen from another spot or another heading keeps its
+    descriptor, as long as the same stretch of wall is in view; the global histograms above
+    change with every part of the room that comes into or out of view.  Bits: the words of a
+    vocabulary fitted on the reference descriptors by k-means (``binarise.laser.shape``), one
+    per word a scan's descriptors fall nearest to.
 ``laser/polar`` (beyond the paper)
     A coarse polar occupancy grid: ``polar_sectors`` bearing sectors × rings between
     ``polar_ring_edges`` (the last ring is open and also takes the no-returns).  A cell's value is
@@ -98,6 +113,7 @@ log = logging.getLogger(__name__)
 
 _CHUNK = 512  # scans per vectorised block (bounds the memory of the window arrays)
 _HU_FLOOR = 1e-30  # |h| below this is taken as this before the log
+_PIECE_APART = 1e4  # laser/shape: metres between contour pieces on the resampling axis
 
 
 # ---------------------------------------------------------------------------------------------
@@ -472,6 +488,97 @@ def _soft_index(u: np.ndarray, bins: int):
     return np.minimum(lo + 1, bins + 1), np.minimum(lo + 2, bins + 1), 1.0 - frac, frac
 
 
+def _contour_samples(px, py, gap: float, step: float):
+    """Points every ``step`` m along the polyline pieces of one scan's returns (in beam order;
+    a piece breaks where consecutive returns lie more than ``gap`` apart): ((m, 2), piece id (m,))."""
+    if len(px) < 2:
+        return np.zeros((0, 2)), np.zeros(0, np.int64)
+    d = np.hypot(np.diff(px), np.diff(py))
+    brk = d > gap
+    piece = np.concatenate([[0], np.cumsum(brk)])
+    # Arc length along the pieces; each piece is moved this far from the last along the axis so
+    # that one interpolation over the whole scan never crosses a break.
+    s = np.concatenate([[0.0], np.cumsum(np.where(brk, 0.0, d))]) + piece * _PIECE_APART
+    first = np.flatnonzero(np.r_[True, brk])
+    last = np.r_[first[1:] - 1, len(px) - 1]
+    length = s[last] - s[first]
+    n = np.where(length >= step, np.floor(length / step + 1e-9).astype(np.int64) + 1, 0)
+    if n.sum() == 0:
+        return np.zeros((0, 2)), np.zeros(0, np.int64)
+    pid = np.repeat(np.arange(len(n)), n)
+    k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+    t = s[first][pid] + step * k
+    return np.stack([np.interp(t, s, px), np.interp(t, s, py)], axis=1), pid
+
+
+def shape_contexts(px, py, cfg) -> np.ndarray:
+    """The local shape contexts (``laser/shape``) of one scan's returns ``px, py`` (metres, the
+    scanner at the origin, in beam order): (k, rings × sectors) float64, ring-major."""
+    step = float(cfg["shape_step"])
+    radii = np.asarray(cfg["shape_radii"], np.float64)
+    sectors = int(cfg["shape_sectors"])
+    dim = len(radii) * sectors
+    P, pid = _contour_samples(px, py, cfg["shape_gap"], step)
+    if len(P) == 0:
+        return np.zeros((0, dim))
+    every = max(1, int(round(cfg["shape_spacing"] / step)))
+    half = max(1, int(round(cfg["shape_normal_radius"] / step)))
+    first = np.flatnonzero(np.r_[True, pid[1:] != pid[:-1]])
+    start = np.repeat(first, np.diff(np.r_[first, len(pid)]))
+    end = np.repeat(np.r_[first[1:], len(pid)] - 1, np.diff(np.r_[first, len(pid)]))
+    idx = np.arange(len(P))
+    keys = idx[(idx - start) % every == 0]
+    # The wall's direction at a key point: the chord between the samples `half` either side,
+    # within its piece (shorter at a piece's ends; a piece of one sample gives none and is left out).
+    chord = P[np.minimum(keys + half, end[keys])] - P[np.maximum(keys - half, start[keys])]
+    norm = np.hypot(chord[:, 0], chord[:, 1])
+    ok = norm >= 0.5 * step
+    keys, chord, norm = keys[ok], chord[ok], norm[ok]
+    if len(keys) == 0:
+        return np.zeros((0, dim))
+    nx, ny = -chord[:, 1] / norm, chord[:, 0] / norm
+    away = nx * P[keys, 0] + ny * P[keys, 1] > 0  # the normal points away from the scanner: turn it
+    nx, ny = np.where(away, -nx, nx), np.where(away, -ny, ny)
+    from scipy.spatial import cKDTree
+
+    near = cKDTree(P).query_ball_point(P[keys], radii[-1])
+    counts = np.fromiter((len(v) for v in near), np.int64, len(keys))
+    of = np.repeat(np.arange(len(keys)), counts)
+    nb = np.fromiter((j for v in near for j in v), np.int64, counts.sum())
+    vx, vy = P[nb, 0] - P[keys[of], 0], P[nb, 1] - P[keys[of], 1]
+    rr = np.hypot(vx, vy)
+    # Angle from the normal, counter-clockwise (tangent axis = the normal turned clockwise).
+    ang = np.arctan2(vx * ny[of] - vy * nx[of], vx * nx[of] + vy * ny[of])
+    ring = np.searchsorted(radii, rr, side="right")
+    sector = np.floor((ang + np.pi) / (2 * np.pi) * sectors).astype(np.int64) % sectors
+    inside = (rr > 1e-9) & (ring < len(radii))
+    H = np.bincount(of[inside] * dim + ring[inside] * sectors + sector[inside], minlength=len(keys) * dim).reshape(
+        len(keys), dim
+    )
+    return np.sqrt(H * step)
+
+
+def _shape_block(x, y, ret, r, cfg):
+    """Shape contexts of a block of scans: (scan index per descriptor, (P, rings × sectors))."""
+    radii = np.asarray(cfg["shape_radii"], np.float64)
+    if radii.ndim != 1 or len(radii) < 1 or radii[0] <= 0 or np.any(np.diff(radii) <= 0):
+        raise ConfigError(
+            f"extract.laser.shape_radii must be increasing positive numbers, not {radii.tolist()}",
+            hint="e.g. [0.3, 0.6, 1.0, 1.6, 2.5]",
+        )
+    dim = len(radii) * int(cfg["shape_sectors"])
+    use = ret & (r < cfg["shape_max_range"])
+    scans, rows = [], []
+    for i in range(x.shape[0]):
+        m = use[i]
+        D = shape_contexts(x[i, m], y[i, m], cfg)
+        scans.append(np.full(len(D), i, np.int64))
+        rows.append(D)
+    if not rows:
+        return np.zeros(0, np.int64), np.zeros((0, dim))
+    return np.concatenate(scans), np.concatenate(rows)
+
+
 def _d2_block(x, y, ret, r, cfg):
     """D2 shape distribution and pair-angle histogram of a block of scans, soft-binned, as shares.
 
@@ -560,6 +667,8 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
         long line, ``line_offsets`` (n+1,) int64 — scan i owns lines ``[off[i], off[i+1])``;
         ``boundary`` (n, 3) area m², MaxDim m, MinDim m;
         ``hu`` (H, 7) float32 and ``hu_offsets`` (n+1,) int64, the same CSR layout;
+        ``shape`` (K, rings × sectors) float32 and ``shape_offsets`` (n+1,) int64, the shape
+        contexts of ``laser/shape`` in the same layout;
         ``range_hist`` (n, hist_bins) share of valid returns per range bin;
         ``range_hist_soft`` (n, hist_bins) the same with each return split linearly between the
         two nearest bin centres;
@@ -580,7 +689,7 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
     S = R.shape[0]
     MR = np.broadcast_to(np.asarray(max_range, dtype=np.float64), (S,))
     cosA, sinA = np.cos(A), np.sin(A)
-    parts = {k: [] for k in ("ls", "ld", "ll", "la", "bd", "hs", "hu", "rh", "rs", "po", "d2", "pa")}
+    parts = {k: [] for k in ("ls", "ld", "ll", "la", "bd", "hs", "hu", "rh", "rs", "po", "d2", "pa", "ss", "sh")}
     for lo in tqdm(range(0, max(S, 1), _CHUNK), disable=not progress, desc="laser", unit="block"):
         hi = min(lo + _CHUNK, S)
         if hi <= lo:
@@ -603,6 +712,9 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
         d2, pa = _d2_block(x, y, ret, r, cfg)
         parts["d2"].append(d2)
         parts["pa"].append(pa)
+        ss, sh = _shape_block(x, y, ret, r, cfg)
+        parts["ss"].append(ss + lo)
+        parts["sh"].append(sh)
 
     def cat(key, shape):
         return np.concatenate(parts[key]) if parts[key] else np.zeros(shape)
@@ -612,6 +724,7 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
 
     ls = cat("ls", 0).astype(np.int64)
     hs = cat("hs", 0).astype(np.int64)
+    ss = cat("ss", 0).astype(np.int64)
     out = {
         "line_distance": cat("ld", 0).astype(np.float64),
         "line_length": cat("ll", 0).astype(np.float64),
@@ -620,6 +733,8 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
         "boundary": cat("bd", (0, 3)).astype(np.float64),
         "hu": cat("hu", (0, 7)).astype(np.float32),
         "hu_offsets": offsets(hs),
+        "shape": cat("sh", (0, len(cfg["shape_radii"]) * cfg["shape_sectors"])).astype(np.float32),
+        "shape_offsets": offsets(ss),
         "range_hist": cat("rh", (0, cfg["hist_bins"])).astype(np.float32),
         "range_hist_soft": cat("rs", (0, cfg["hist_bins"])).astype(np.float32),
         "polar": cat("po", (0, 0)).astype(np.float32),
@@ -631,6 +746,13 @@ def extract_laser_features(ranges, angles, max_range, cfg: dict, *, progress=Fal
     }
     log.debug("laser features: %d scans, %d long lines, %d Hu pieces", S, len(ls), len(hs))
     return out
+
+
+def shape_vectors(features) -> list[np.ndarray]:
+    """Per scan, its (k_i, d) float32 shape contexts, split from ``shape`` / ``shape_offsets``."""
+    off = np.asarray(features["shape_offsets"], dtype=np.int64)
+    sh = np.asarray(features["shape"], dtype=np.float32)
+    return [sh[off[i] : off[i + 1]] for i in range(len(off) - 1)]
 
 
 def hu_vectors(features) -> list[np.ndarray]:

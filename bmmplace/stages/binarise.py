@@ -51,13 +51,13 @@ def _database_block(ref_batches, work_batches, cfg, seed, progress, engine=None)
 
 
 def _slice_laser(features, a: int, b: int) -> dict:
-    """Scans ``a:b`` of ``extract_laser_features`` output (ragged ``line_*``/``hu`` by their offsets).
+    """Scans ``a:b`` of ``extract_laser_features`` output (ragged ``line_*``/``hu``/``shape`` by their offsets).
 
     ``features`` is a dict of arrays or the open ``features`` group of ``features.h5``: from a
     group only the slices are read, so a long log is binarised without loading its features.
     """
     spans = {}
-    for prefix, key in (("line_", "line_offsets"), ("hu", "hu_offsets")):
+    for prefix, key in (("line_", "line_offsets"), ("hu", "hu_offsets"), ("shape", "shape_offsets")):
         off = np.asarray(features[key][a : b + 1], np.int64)
         spans[prefix] = (int(off[0]), int(off[-1]))
     out = {}
@@ -287,7 +287,46 @@ def compute_blocks(
             log.info("binarise: laser/hu %s", res.info)
             del res
             trim_heap()
+        shape_cfg = bcfg["laser"]["shape"]
+        if shape_cfg["enabled"]:
+            blocks["laser/shape"] = _shape_block(ref, work, shape_cfg, seed)
     return dict(sorted(blocks.items()))
+
+
+def _shape_rows(features) -> list[np.ndarray]:
+    """Every scan's shape contexts (``laser.shape_vectors``); a log extracted before the block
+    existed has none and is told to extract again."""
+    from bmmplace.errors import DataError
+    from bmmplace.features.laser import shape_vectors
+
+    if "shape" not in features:
+        raise DataError(
+            "the laser features have no shape contexts (extracted by an older bmmplace)",
+            hint="re-run extract (bmmplace extract --force), or set binarise.laser.shape.enabled: false",
+        )
+    return shape_vectors(features)
+
+
+def _shape_block(ref: dict, work: dict | None, shape_cfg: dict, seed: int) -> dict:
+    """``laser/shape``: the words of vocabularies fitted on the reference's shape contexts."""
+    from bmmplace.features.vocabulary import fit_vocabularies, vocabulary_bits
+
+    ref_rows = _shape_rows(ref["laser"]["features"])
+    db = fit_vocabularies(ref_rows, shape_cfg, seed=seed)
+    sizes = np.asarray(db["sizes"])
+    names = [f"shape vocabulary {v} word {j}" for v, k in enumerate(sizes) for j in range(int(k))]
+    work_bits = (
+        vocabulary_bits(db, _shape_rows(work["laser"]["features"]))
+        if work is not None
+        else sp.csr_matrix((0, len(names)), dtype=bool)
+    )
+    block = {"reference": vocabulary_bits(db, ref_rows), "working": work_bits, "bit_names": names, "database": db}
+    log.info(
+        "binarise: laser/shape %d words, %.1f bits per reference view",
+        len(names),
+        block["reference"].sum() / max(1, block["reference"].shape[0]),
+    )
+    return block
 
 
 def map_blocks(h, work: dict, cfg: dict) -> dict:
@@ -316,6 +355,10 @@ def map_blocks(h, work: dict, cfg: dict) -> dict:
         if sensor == "laser" and kind == "hu":
             k = cfg["binarise"]["laser"]["hu"]["invariants"]
             bits = match_descriptors(db, [v[:, :k] for v in hu_vectors(work["laser"]["features"])])
+        elif sensor == "laser" and kind == "shape":
+            from bmmplace.features.vocabulary import vocabulary_bits
+
+            bits = vocabulary_bits(db, _shape_rows(work["laser"]["features"]))
         elif sensor == "laser":
             if laser is None:
                 # A chunk of scans at a time, as a combined run: the dense bits of a long log
