@@ -77,7 +77,7 @@ blocks of bits (:func:`laser_bits`, config section ``binarise.laser``):
     ``shape_normal_radius`` either side along the piece, turned a quarter), pointing to the side
     the scanner stands on.  The descriptor is the length of contour, in metres, in each cell of a
     polar grid around the key point — rings out to each of ``shape_radii``, ``shape_sectors``
-    sectors of angle from the normal — square-rooted.  The frame moves with the wall, not with
+    sectors of angle from the normal (the first centred on it, each sample split between the two nearest) — square-rooted.  The frame moves with the wall, not with
     the robot, so a corner or a doorway seen from another spot or another heading keeps its
     descriptor, as long as the same stretch of wall is in view; the global histograms above
     change with every part of the room that comes into or out of view.  Bits: the words of a
@@ -550,12 +550,20 @@ def shape_contexts(px, py, cfg) -> np.ndarray:
     # Angle from the normal, counter-clockwise (tangent axis = the normal turned clockwise).
     ang = np.arctan2(vx * ny[of] - vy * nx[of], vx * nx[of] + vy * ny[of])
     ring = np.searchsorted(radii, rr, side="right")
-    sector = np.floor((ang + np.pi) / (2 * np.pi) * sectors).astype(np.int64) % sectors
+    # Soft in angle: a sample's length is split linearly between the two sectors whose centres
+    # it lies between (sector k centred k * 360/sectors deg from the normal), so a wall at a
+    # sector's edge does not flip from scan to scan; the wall's own run, at +-90 deg, sits on a
+    # centre when ``sectors`` is a multiple of 4.
+    u = (ang + np.pi) / (2 * np.pi) * sectors
+    lo = np.floor(u)
+    frac = u - lo
+    lo = lo.astype(np.int64) % sectors
     inside = (rr > 1e-9) & (ring < len(radii))
-    H = np.bincount(of[inside] * dim + ring[inside] * sectors + sector[inside], minlength=len(keys) * dim).reshape(
-        len(keys), dim
-    )
-    return np.sqrt(H * step)
+    cell = of[inside] * dim + ring[inside] * sectors
+    n_cells = len(keys) * dim
+    H = np.bincount(cell + lo[inside], weights=1.0 - frac[inside], minlength=n_cells)
+    H += np.bincount(cell + (lo[inside] + 1) % sectors, weights=frac[inside], minlength=n_cells)
+    return np.sqrt(H.reshape(len(keys), dim) * step)
 
 
 def _shape_block(x, y, ret, r, cfg):
