@@ -191,7 +191,10 @@ class ExtractLaser(Section):
         0.3, "laser/shape: the wall's direction at a key point joins the contour this far (m) either side", gt=0
     )
     shape_radii: list[float] = F(
-        [0.3, 0.6, 1.0, 1.6, 2.5], "laser/shape: outer radii (m) of the rings of the polar grid around a key point"
+        [0.25, 0.55, 1.05, 1.65, 2.45],
+        "laser/shape: outer radii (m) of the rings of the polar grid around a key point; a sample is split between "
+        "the two rings whose mid-radii it lies between, and the last radius is a hard cut (between multiples of "
+        "shape_step, where a straight wall's samples lie)",
     )
     shape_sectors: Int = F(12, "laser/shape: sectors of angle from the wall's normal", ge=1)
 

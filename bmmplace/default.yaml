@@ -70,7 +70,7 @@ extract:
     shape_step: 0.1           # laser/shape: the contour is resampled every this many metres
     shape_spacing: 0.5        # laser/shape: one key point (descriptor) every this many metres of contour
     shape_normal_radius: 0.3  # laser/shape: the wall's direction at a key point joins the contour this far (m) either side
-    shape_radii: [0.3, 0.6, 1.0, 1.6, 2.5]  # laser/shape: outer radii (m) of the rings of the polar grid around a key point
+    shape_radii: [0.25, 0.55, 1.05, 1.65, 2.45]  # laser/shape: outer radii (m) of the rings of the polar grid around a key point; a sample is split between the two rings whose mid-radii it lies between, and the last radius is a hard cut (between multiples of shape_step, where a straight wall's samples lie)
     shape_sectors: 12         # laser/shape: sectors of angle from the wall's normal
 
 binarise:

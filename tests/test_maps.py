@@ -312,12 +312,24 @@ def test_a_grown_map_scores_as_a_map_built_from_scratch(tmp_path):
     assert g["n_places"] == s["n_places"] == 607
     assert abs(g["recall_at_1"] - s["recall_at_1"]) <= 0.02
     assert abs(g["auc_pr"] - s["auc_pr"]) <= 0.02
-    # Algorithm 1 continued gives the scratch map's databases and FIM.
+
+    # Algorithm 1 continued gives the scratch map's databases and FIM rows; the laser/shape
+    # vocabulary is the first build's, its words now coding the added scans too.
+    def rows_per_block(path):
+        with schema.open_artifact(path, "fim") as h:
+            blocks = schema.read_strings(h, "feature_block")
+        return {b: blocks.count(b) for b in set(blocks)}
+
+    grown = rows_per_block(tmp_path / "grown" / "gen-0002" / "fim.h5")
+    scratch = rows_per_block(tmp_path / "scratch" / "gen-0001" / "fim.h5")
+    assert grown.pop("laser/shape") > 0 and scratch.pop("laser/shape") > 0
+    assert grown == scratch
+    key = "databases/laser/shape/centres"
     with (
-        h5py.File(tmp_path / "grown" / "gen-0002" / "fim.h5") as a,
-        h5py.File(tmp_path / "scratch" / "gen-0001" / "fim.h5") as b,
+        h5py.File(tmp_path / "grown" / "gen-0001" / "binary.h5") as a,
+        h5py.File(tmp_path / "grown" / "gen-0002" / "binary.h5") as b,
     ):
-        assert tuple(a["fim/shape"][()]) == tuple(b["fim/shape"][()])
+        np.testing.assert_array_equal(a[key][()], b[key][()])
 
 
 def _bmm():

@@ -11,8 +11,9 @@ from bmmplace.errors import ConfigError, DataError
 from bmmplace.features.laser import extract_laser_features, shape_contexts, shape_vectors
 from bmmplace.features.vocabulary import fit_vocabularies, kmeans, vocabulary_bits
 
-# Ring edges between the 0.1 m samples, so that no sample sits on an edge.
-RADII = [0.25, 0.55, 1.05, 1.65, 2.45]
+# Three rings: mid-radii 0.1, 0.4 and 0.825 m (the ring edges 0.2, 0.6; the grid ends at 1.05 m,
+# between two of the 0.1 m samples).
+RADII = [0.2, 0.6, 1.05]
 
 
 def _cfg(**over):
@@ -31,19 +32,20 @@ def test_a_straight_wall_puts_its_length_beside_the_key_point_by_ring():
     px, py = _wall()
     D = shape_contexts(px, py, _cfg())
     # 6 m of wall resampled every 0.1 m: 61 samples, a key point every 5 from the first: 13.
-    assert D.shape == (13, 5 * 12)
-    mid = D[6].reshape(5, 12)  # the key point straight ahead, at (2, 0)
-    # The normal points at the scanner (-x); the wall runs at +-90 deg from it: sectors 3 and 9
-    # of 12 (sector k covers [-180 + 30k, -150 + 30k) deg).  By ring, the samples 0.1-0.2,
-    # 0.3-0.5, 0.6-1.0, 1.1-1.6 and 1.7-2.4 m away on each side: 2, 3, 5, 6 and 8 of them, each
-    # 0.1 m of contour; the descriptor is the square root of the length.
-    want = np.sqrt(np.array([2, 3, 5, 6, 8]) * 0.1)
+    assert D.shape == (13, 3 * 12)
+    mid = D[6].reshape(3, 12)  # the key point straight ahead, at (2, 0)
+    # The normal points at the scanner (-x); the wall runs at +-90 deg from it, the centres of
+    # sectors 3 and 9 of 12.  The samples 0.1 ... 1.0 m away on each side, 0.1 m of contour each,
+    # are split between the two rings whose mid-radii they lie between: 0.1 all to ring 0; 0.2
+    # and 0.3 thirds between rings 0 and 1; 0.4 all to ring 1; 0.5 ... 0.8 in 17ths (4, 8, 12, 16
+    # to ring 2); 0.9 and 1.0 all to ring 2.  Ring 0: 2 samples, ring 1: 62/17, ring 2: 74/17.
+    want = np.sqrt(np.array([2, 62 / 17, 74 / 17]) * 0.1)
     np.testing.assert_allclose(mid[:, 3], want, atol=1e-9)
     np.testing.assert_allclose(mid[:, 9], want, atol=1e-9)
     mid[:, [3, 9]] = 0
     assert not mid.any()
     # At the wall's end the key point sees it on one side only.
-    end = D[0].reshape(5, 12)
+    end = D[0].reshape(3, 12)
     assert end[:, 3].sum() == 0 and end[:, 9].sum() > 0
 
 
@@ -60,18 +62,23 @@ def test_shape_contexts_do_not_depend_on_the_heading():
     rx, ry = np.cos(a) * px - np.sin(a) * py, np.sin(a) * px + np.cos(a) * py
     D0, D1 = shape_contexts(px, py, _cfg()), shape_contexts(rx, ry, _cfg())
     assert len(D0) > 5
-    np.testing.assert_allclose(D0, D1, atol=1e-9)
+    np.testing.assert_allclose(D0, D1, atol=1e-6)  # sqrt of a ~1e-16 share of a sample: 1e-8
 
 
-def test_a_break_in_the_contour_starts_a_new_piece():
+def test_a_doorway_breaks_the_contour_and_shows_as_a_hole():
     px, py = _wall(half=1.0)
-    gap = np.abs(py) < 0.4  # a doorway 0.8 m wide: more than shape_gap (0.6 m)
-    D = shape_contexts(px[~gap], py[~gap], _cfg())
-    # Two pieces of 0.6 m: 7 samples each, key points at samples 0 and 5 of each.
+    door = np.abs(py) < 0.4  # 0.8 m wide: more than shape_gap (0.6 m)
+    D = shape_contexts(px[~door], py[~door], _cfg())
+    # Two pieces of 0.6 m, 7 samples each; key points at samples 0 and 5 of each piece:
+    # y = -1.0, -0.5, 0.4, 0.9.
     assert len(D) == 4
-    # The key point at the doorway's edge sees its own piece only, on one side.
-    edge = D[1].reshape(5, 12)
-    assert edge[:, 9].sum() == 0 or edge[:, 3].sum() == 0
+    edge = D[2].reshape(3, 12)  # the key point at the doorway's far jamb, (2, 0.4)
+    # Along its own piece (+y, sector 9): samples 0.1 ... 0.6 m away, split by ring as on a
+    # straight wall: ring 0 gets 2 samples, ring 1 2 + 22/17, ring 2 12/17.
+    np.testing.assert_allclose(edge[:, 9], np.sqrt(np.array([2, 2 + 22 / 17, 12 / 17]) * 0.1), atol=1e-9)
+    # Across the doorway (-y, sector 3) nothing nearer than 0.8 m: the hole is in the
+    # descriptor.  y = -0.4 (0.8 m: 1/17 to ring 1), -0.5 and -0.6 (ring 2); -0.7 is past 1.05 m.
+    np.testing.assert_allclose(edge[:, 3], np.sqrt(np.array([0, 1 / 17, 2 + 16 / 17]) * 0.1), atol=1e-9)
 
 
 def test_extraction_stores_every_scans_shape_contexts_in_its_ragged_layout():
@@ -81,7 +88,7 @@ def test_extraction_stores_every_scans_shape_contexts_in_its_ragged_layout():
     out = extract_laser_features(ranges, angles, 81.0, section_defaults("extract.laser", {}))
     rows = shape_vectors(out)
     assert len(rows) == 2 and len(rows[1]) == 0 and len(rows[0]) > 10
-    assert out["shape"].dtype == np.float32 and out["shape"].shape[1] == 5 * 12
+    assert out["shape"].dtype == np.float32 and out["shape"].shape[1] == 5 * 12  # the default grid
     assert list(out["shape_offsets"]) == [0, len(rows[0]), len(rows[0])]
 
 

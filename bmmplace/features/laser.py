@@ -77,12 +77,13 @@ blocks of bits (:func:`laser_bits`, config section ``binarise.laser``):
     ``shape_normal_radius`` either side along the piece, turned a quarter), pointing to the side
     the scanner stands on.  The descriptor is the length of contour, in metres, in each cell of a
     polar grid around the key point — rings out to each of ``shape_radii``, ``shape_sectors``
-    sectors of angle from the normal (the first centred on it, each sample split between the two nearest) — square-rooted.  The frame moves with the wall, not with
-    the robot, so a corner or a doorway seen from another spot or another heading keeps its
-    descriptor, as long as the same stretch of wall is in view; the global histograms above
-    change with every part of the room that comes into or out of view.  Bits: the words of a
-    vocabulary fitted on the reference descriptors by k-means (``binarise.laser.shape``), one
-    per word a scan's descriptors fall nearest to.
+    sectors of angle from the normal (the first centred on it, a sample split between the two
+    nearest) — square-rooted.  The frame moves with the wall, not with the robot, so a corner
+    or a doorway seen from another spot or another heading keeps its descriptor, as long as the
+    same stretch of wall is in view; the global histograms above change with every part of the
+    room that comes into or out of view.  Bits: the words of k-means vocabularies fitted on the
+    reference descriptors (``binarise.laser.shape``, ``features.vocabulary``), one per word of
+    each vocabulary that a scan's descriptors fall nearest to.
 ``laser/polar`` (beyond the paper)
     A coarse polar occupancy grid: ``polar_sectors`` bearing sectors × rings between
     ``polar_ring_edges`` (the last ring is open and also takes the no-returns).  A cell's value is
@@ -114,6 +115,7 @@ log = logging.getLogger(__name__)
 _CHUNK = 512  # scans per vectorised block (bounds the memory of the window arrays)
 _HU_FLOOR = 1e-30  # |h| below this is taken as this before the log
 _PIECE_APART = 1e4  # laser/shape: metres between contour pieces on the resampling axis
+_SCANS_APART = 1e4  # laser/shape: metres between a block's scans in the neighbour search
 
 
 # ---------------------------------------------------------------------------------------------
@@ -488,44 +490,49 @@ def _soft_index(u: np.ndarray, bins: int):
     return np.minimum(lo + 1, bins + 1), np.minimum(lo + 2, bins + 1), 1.0 - frac, frac
 
 
-def _contour_samples(px, py, gap: float, step: float):
-    """Points every ``step`` m along the polyline pieces of one scan's returns (in beam order;
-    a piece breaks where consecutive returns lie more than ``gap`` apart): ((m, 2), piece id (m,))."""
+def _contour_samples(px, py, scan, gap: float, step: float):
+    """Points every ``step`` m along the polyline pieces of the returns ``px, py`` (scans one
+    after another, each in beam order; ``scan`` their scan index, non-decreasing).  A piece
+    breaks where consecutive returns lie more than ``gap`` apart, and between scans.
+    Returns (points (m, 2), piece id (m,), scan of each point (m,))."""
+    empty = np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0, np.int64)
     if len(px) < 2:
-        return np.zeros((0, 2)), np.zeros(0, np.int64)
+        return empty
     d = np.hypot(np.diff(px), np.diff(py))
-    brk = d > gap
+    brk = (d > gap) | (np.diff(scan) != 0)
     piece = np.concatenate([[0], np.cumsum(brk)])
     # Arc length along the pieces; each piece is moved this far from the last along the axis so
-    # that one interpolation over the whole scan never crosses a break.
+    # that one interpolation over the whole block never crosses a break.
     s = np.concatenate([[0.0], np.cumsum(np.where(brk, 0.0, d))]) + piece * _PIECE_APART
     first = np.flatnonzero(np.r_[True, brk])
     last = np.r_[first[1:] - 1, len(px) - 1]
     length = s[last] - s[first]
     n = np.where(length >= step, np.floor(length / step + 1e-9).astype(np.int64) + 1, 0)
     if n.sum() == 0:
-        return np.zeros((0, 2)), np.zeros(0, np.int64)
+        return empty
     pid = np.repeat(np.arange(len(n)), n)
     k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
     t = s[first][pid] + step * k
-    return np.stack([np.interp(t, s, px), np.interp(t, s, py)], axis=1), pid
+    P = np.stack([np.interp(t, s, px), np.interp(t, s, py)], axis=1)
+    return P, pid, np.asarray(scan)[first][pid]
 
 
-def shape_contexts(px, py, cfg) -> np.ndarray:
-    """The local shape contexts (``laser/shape``) of one scan's returns ``px, py`` (metres, the
-    scanner at the origin, in beam order): (k, rings × sectors) float64, ring-major."""
+def _shape_contexts(px, py, scan, cfg) -> tuple[np.ndarray, np.ndarray]:
+    """The local shape contexts (``laser/shape``) of the returns ``px, py`` of a block of scans
+    (metres, each scan's scanner at its origin; see ``_contour_samples``): (scan of each
+    descriptor (k,), descriptors (k, rings × sectors) float64, ring-major)."""
     step = float(cfg["shape_step"])
     radii = np.asarray(cfg["shape_radii"], np.float64)
     sectors = int(cfg["shape_sectors"])
     dim = len(radii) * sectors
-    P, pid = _contour_samples(px, py, cfg["shape_gap"], step)
+    P, pid, pscan = _contour_samples(px, py, scan, cfg["shape_gap"], step)
     if len(P) == 0:
-        return np.zeros((0, dim))
+        return np.zeros(0, np.int64), np.zeros((0, dim))
     every = max(1, int(round(cfg["shape_spacing"] / step)))
     half = max(1, int(round(cfg["shape_normal_radius"] / step)))
     first = np.flatnonzero(np.r_[True, pid[1:] != pid[:-1]])
-    start = np.repeat(first, np.diff(np.r_[first, len(pid)]))
-    end = np.repeat(np.r_[first[1:], len(pid)] - 1, np.diff(np.r_[first, len(pid)]))
+    size = np.diff(np.r_[first, len(pid)])
+    start, end = np.repeat(first, size), np.repeat(first + size - 1, size)
     idx = np.arange(len(P))
     keys = idx[(idx - start) % every == 0]
     # The wall's direction at a key point: the chord between the samples `half` either side,
@@ -535,35 +542,52 @@ def shape_contexts(px, py, cfg) -> np.ndarray:
     ok = norm >= 0.5 * step
     keys, chord, norm = keys[ok], chord[ok], norm[ok]
     if len(keys) == 0:
-        return np.zeros((0, dim))
+        return np.zeros(0, np.int64), np.zeros((0, dim))
     nx, ny = -chord[:, 1] / norm, chord[:, 0] / norm
     away = nx * P[keys, 0] + ny * P[keys, 1] > 0  # the normal points away from the scanner: turn it
     nx, ny = np.where(away, -nx, nx), np.where(away, -ny, ny)
     from scipy.spatial import cKDTree
 
-    near = cKDTree(P).query_ball_point(P[keys], radii[-1])
-    counts = np.fromiter((len(v) for v in near), np.int64, len(keys))
-    of = np.repeat(np.arange(len(keys)), counts)
-    nb = np.fromiter((j for v in near for j in v), np.int64, counts.sum())
+    # One search for the whole block: each scan moved far from the others along x, so a key
+    # point's neighbours are its own scan's samples.
+    Q = P.copy()
+    Q[:, 0] += pscan * _SCANS_APART
+    pairs = cKDTree(Q[keys]).sparse_distance_matrix(cKDTree(Q), radii[-1], output_type="ndarray")
+    of, nb, rr = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64), pairs["v"]
     vx, vy = P[nb, 0] - P[keys[of], 0], P[nb, 1] - P[keys[of], 1]
-    rr = np.hypot(vx, vy)
     # Angle from the normal, counter-clockwise (tangent axis = the normal turned clockwise).
     ang = np.arctan2(vx * ny[of] - vy * nx[of], vx * nx[of] + vy * ny[of])
-    ring = np.searchsorted(radii, rr, side="right")
-    # Soft in angle: a sample's length is split linearly between the two sectors whose centres
-    # it lies between (sector k centred k * 360/sectors deg from the normal), so a wall at a
-    # sector's edge does not flip from scan to scan; the wall's own run, at +-90 deg, sits on a
-    # centre when ``sectors`` is a multiple of 4.
+    # Soft in both coordinates (bilinear): a sample's length is split between the two sectors
+    # whose centres it lies between (sector k centred k * 360/sectors deg from the normal) and
+    # between the two rings whose mid-radii it lies between (all of it to the first or last ring
+    # inside their mid-radii), so a wall at a cell's edge does not flip from scan to scan; the
+    # wall's own run, at +-90 deg, sits on a sector centre when ``sectors`` is a multiple of 4.
     u = (ang + np.pi) / (2 * np.pi) * sectors
     lo = np.floor(u)
     frac = u - lo
     lo = lo.astype(np.int64) % sectors
-    inside = (rr > 1e-9) & (ring < len(radii))
-    cell = of[inside] * dim + ring[inside] * sectors
-    n_cells = len(keys) * dim
-    H = np.bincount(cell + lo[inside], weights=1.0 - frac[inside], minlength=n_cells)
-    H += np.bincount(cell + (lo[inside] + 1) % sectors, weights=frac[inside], minlength=n_cells)
-    return np.sqrt(H.reshape(len(keys), dim) * step)
+    inside = (rr > 1e-9) & (rr < radii[-1])
+    mids = 0.5 * (radii + np.r_[0.0, radii[:-1]])
+    v = np.interp(rr, mids, np.arange(len(radii), dtype=np.float64))
+    r0 = np.minimum(np.floor(v).astype(np.int64), len(radii) - 1)
+    rf = v - r0
+    r1 = np.minimum(r0 + 1, len(radii) - 1)
+    of, lo, frac, r0, r1, rf = of[inside], lo[inside], frac[inside], r0[inside], r1[inside], rf[inside]
+    hi = (lo + 1) % sectors
+    c0, c1 = of * dim + r0 * sectors, of * dim + r1 * sectors
+    H = np.bincount(
+        np.concatenate([c0 + lo, c0 + hi, c1 + lo, c1 + hi]),
+        weights=np.concatenate([(1.0 - rf) * (1.0 - frac), (1.0 - rf) * frac, rf * (1.0 - frac), rf * frac]),
+        minlength=len(keys) * dim,
+    )
+    return pscan[keys], np.sqrt(H.reshape(len(keys), dim) * step)
+
+
+def shape_contexts(px, py, cfg) -> np.ndarray:
+    """The local shape contexts (``laser/shape``) of one scan's returns ``px, py`` (metres, the
+    scanner at the origin, in beam order): (k, rings × sectors) float64, ring-major."""
+    px, py = np.asarray(px, np.float64), np.asarray(py, np.float64)
+    return _shape_contexts(px, py, np.zeros(len(px), np.int64), cfg)[1]
 
 
 def _shape_block(x, y, ret, r, cfg):
@@ -572,19 +596,11 @@ def _shape_block(x, y, ret, r, cfg):
     if radii.ndim != 1 or len(radii) < 1 or radii[0] <= 0 or np.any(np.diff(radii) <= 0):
         raise ConfigError(
             f"extract.laser.shape_radii must be increasing positive numbers, not {radii.tolist()}",
-            hint="e.g. [0.3, 0.6, 1.0, 1.6, 2.5]",
+            hint="e.g. [0.25, 0.55, 1.05, 1.65, 2.45]",
         )
-    dim = len(radii) * int(cfg["shape_sectors"])
     use = ret & (r < cfg["shape_max_range"])
-    scans, rows = [], []
-    for i in range(x.shape[0]):
-        m = use[i]
-        D = shape_contexts(x[i, m], y[i, m], cfg)
-        scans.append(np.full(len(D), i, np.int64))
-        rows.append(D)
-    if not rows:
-        return np.zeros(0, np.int64), np.zeros((0, dim))
-    return np.concatenate(scans), np.concatenate(rows)
+    scan = np.broadcast_to(np.arange(x.shape[0])[:, None], x.shape)[use]
+    return _shape_contexts(x[use], y[use], scan, cfg)
 
 
 def _d2_block(x, y, ret, r, cfg):
