@@ -17,7 +17,16 @@ from conftest import CAMPUS, INTEL
 
 LASER = ["laser/boundary", "laser/hu", "laser/lines", "laser/polar", "laser/ranges"]
 # The blocks of the intel run below (polar on): the default laser blocks plus the D2 and pairs blocks.
-RUN_LASER = ["laser/boundary", "laser/d2", "laser/hu", "laser/lines", "laser/pairs", "laser/polar", "laser/ranges"]
+RUN_LASER = [
+    "laser/boundary",
+    "laser/d2",
+    "laser/hu",
+    "laser/lines",
+    "laser/pairs",
+    "laser/polar",
+    "laser/ranges",
+    "laser/shape",
+]
 ALL = ["camera1/sift", "camera2/sift", *LASER]
 
 

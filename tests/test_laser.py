@@ -373,8 +373,16 @@ def test_hu_and_the_camera_blocks_switch_off_from_the_config(cfg):
 
     seq = {"cameras": {}, "laser": {"features": feats(np.stack([room(), room()]), cfg[0])}}
     blocks = compute_blocks(seq, seq, config.load(None, []))
-    assert set(blocks) == {"laser/boundary", "laser/hu", "laser/lines", "laser/ranges", "laser/d2", "laser/pairs"}
-    off = config.load(None, ["binarise.laser.hu.enabled=false", "binarise.laser.lines.enabled=false"])
+    every = {"laser/boundary", "laser/hu", "laser/lines", "laser/ranges", "laser/d2", "laser/pairs", "laser/shape"}
+    assert set(blocks) == every
+    off = config.load(
+        None,
+        [
+            "binarise.laser.hu.enabled=false",
+            "binarise.laser.lines.enabled=false",
+            "binarise.laser.shape.enabled=false",
+        ],
+    )
     assert set(compute_blocks(seq, seq, off)) == {"laser/boundary", "laser/ranges", "laser/d2", "laser/pairs"}
     # Hu's first `invariants` (the schema's 4) are what the database matches on.
     db = compute_blocks(seq, seq, config.load(None, []))["laser/hu"]["database"]

@@ -296,13 +296,13 @@ def compute_blocks(
 def _shape_rows(features) -> list[np.ndarray]:
     """Every scan's shape contexts (``laser.shape_vectors``); a log extracted before the block
     existed has none and is told to extract again."""
-    from bmmplace.errors import DataError
+    from bmmplace.errors import DataError, rerun, setting
     from bmmplace.features.laser import shape_vectors
 
     if "shape" not in features:
         raise DataError(
             "the laser features have no shape contexts (extracted by an older bmmplace)",
-            hint="re-run extract (bmmplace extract --force), or set binarise.laser.shape.enabled: false",
+            hint=f"{rerun('extract')}, or {setting('binarise.laser.shape.enabled', 'false')}",
         )
     return shape_vectors(features)
 
