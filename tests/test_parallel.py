@@ -3,6 +3,7 @@ for value; bad parallel.* values and an unreachable scheduler are one Error: lin
 
 from __future__ import annotations
 
+import csv
 import math
 import os
 import time
@@ -215,8 +216,18 @@ def test_combination_fits_on_workers_equal_one_process(tmp_path):
         assert res.exit_code == 0, res.output
     for name in ("model.h5", "matches.h5"):
         assert_same_h5(tmp_path / "j1" / name, tmp_path / "j2" / name)
-    # The table's figures and posteriors; its timing column is the only thing allowed to differ.
-    assert_same_h5(tmp_path / "j1" / "combinations.h5", tmp_path / "j2" / "combinations.h5", skip=("seconds",))
+    # The table's posteriors: a subset's fit runs in a worker with --jobs 2, where its BLAS
+    # products (the laser/shape rows make some thousands of bits) may sum in another order, so
+    # they agree to rounding; its figures are the same exactly (the timing column aside).
+    assert_same_h5(
+        tmp_path / "j1" / "combinations.h5", tmp_path / "j2" / "combinations.h5", skip=("seconds",), rtol=1e-12
+    )
+
+    def figures(run):
+        with (run / "combinations.csv").open(newline="") as fh:
+            return [{k: v for k, v in row.items() if k != "seconds"} for row in csv.DictReader(fh)]
+
+    assert figures(tmp_path / "j1") == figures(tmp_path / "j2")
     rows1 = (tmp_path / "j1" / "combinations.md").read_text().count("\n")
     assert rows1 > 5
 

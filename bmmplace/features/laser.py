@@ -548,8 +548,8 @@ def _shape_contexts(px, py, scan, cfg) -> tuple[np.ndarray, np.ndarray]:
     nx, ny = np.where(away, -nx, nx), np.where(away, -ny, ny)
     from scipy.spatial import cKDTree
 
-    # One search for the whole block: each scan moved far from the others along x, so a key
-    # point's neighbours are its own scan's samples.
+    # One search over every scan given: each moved far from the others along x, so a key point's
+    # neighbours are its own scan's samples (``_shape_block`` gives one scan at a time).
     Q = P.copy()
     Q[:, 0] += pscan * _SCANS_APART
     pairs = cKDTree(Q[keys]).sparse_distance_matrix(cKDTree(Q), radii[-1], output_type="ndarray")
@@ -599,8 +599,19 @@ def _shape_block(x, y, ret, r, cfg):
             hint="e.g. [0.25, 0.55, 1.05, 1.65, 2.45]",
         )
     use = ret & (r < cfg["shape_max_range"])
-    scan = np.broadcast_to(np.arange(x.shape[0])[:, None], x.shape)[use]
-    return _shape_contexts(x[use], y[use], scan, cfg)
+    # Scan by scan: a scan's descriptors then come out bit for bit the same whichever block of
+    # scans it is extracted in (workers, checkpoint chunks), as every other laser feature does;
+    # one search over a whole block (each scan moved far along x) was 20 % faster but rounds
+    # the far-moved coordinates differently per block.
+    scans, rows = [], []
+    for i in range(x.shape[0]):
+        m = use[i]
+        sc, D = _shape_contexts(x[i, m], y[i, m], np.zeros(int(m.sum()), np.int64), cfg)
+        scans.append(sc + i)
+        rows.append(D)
+    if not rows:
+        return np.zeros(0, np.int64), np.zeros((0, len(radii) * int(cfg["shape_sectors"])))
+    return np.concatenate(scans), np.concatenate(rows)
 
 
 def _d2_block(x, y, ret, r, cfg):
