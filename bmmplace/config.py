@@ -339,7 +339,8 @@ class LaserShape(Section):
     vocabularies: Int = F(
         4,
         "laser/shape: independent vocabularies (own k-means++ seeding), one bit per vocabulary and word "
-        "(1 vocabulary of 1000 words instead of 4: shape bits alone by cosine on 5 logs 0.23-0.53 against 0.32-0.64)",
+        "(1 vocabulary of 500 words instead of 4 of 1000, hard cells: shape bits alone by cosine on 5 logs "
+        "0.24-0.46 against 0.32-0.64)",
         ge=1,
     )
     fit_max_descriptors: Int = F(

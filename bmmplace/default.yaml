@@ -131,7 +131,7 @@ binarise:
     shape:
       enabled: true                 # laser/shape: emit the block (bag of words of the contour's local shape contexts)
       words: 1000                   # laser/shape: words per vocabulary (k-means on the reference's shape contexts)
-      vocabularies: 4               # laser/shape: independent vocabularies (own k-means++ seeding), one bit per vocabulary and word (1 vocabulary of 1000 words instead of 4: shape bits alone by cosine on 5 logs 0.23-0.53 against 0.32-0.64)
+      vocabularies: 4               # laser/shape: independent vocabularies (own k-means++ seeding), one bit per vocabulary and word (1 vocabulary of 500 words instead of 4 of 1000, hard cells: shape bits alone by cosine on 5 logs 0.24-0.46 against 0.32-0.64)
       fit_max_descriptors: 50000    # laser/shape: k-means runs on at most this many reference descriptors (a seeded sample)
 
 fim:

@@ -115,7 +115,6 @@ log = logging.getLogger(__name__)
 _CHUNK = 512  # scans per vectorised block (bounds the memory of the window arrays)
 _HU_FLOOR = 1e-30  # |h| below this is taken as this before the log
 _PIECE_APART = 1e4  # laser/shape: metres between contour pieces on the resampling axis
-_SCANS_APART = 1e4  # laser/shape: metres between a block's scans in the neighbour search
 
 
 # ---------------------------------------------------------------------------------------------
@@ -490,19 +489,18 @@ def _soft_index(u: np.ndarray, bins: int):
     return np.minimum(lo + 1, bins + 1), np.minimum(lo + 2, bins + 1), 1.0 - frac, frac
 
 
-def _contour_samples(px, py, scan, gap: float, step: float):
-    """Points every ``step`` m along the polyline pieces of the returns ``px, py`` (scans one
-    after another, each in beam order; ``scan`` their scan index, non-decreasing).  A piece
-    breaks where consecutive returns lie more than ``gap`` apart, and between scans.
-    Returns (points (m, 2), piece id (m,), scan of each point (m,))."""
-    empty = np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0, np.int64)
+def _contour_samples(px, py, gap: float, step: float):
+    """Points every ``step`` m along the polyline pieces of one scan's returns ``px, py`` (in beam
+    order; a piece breaks where consecutive returns lie more than ``gap`` apart).
+    Returns (points (m, 2), piece id (m,))."""
+    empty = np.zeros((0, 2)), np.zeros(0, np.int64)
     if len(px) < 2:
         return empty
     d = np.hypot(np.diff(px), np.diff(py))
-    brk = (d > gap) | (np.diff(scan) != 0)
+    brk = d > gap
     piece = np.concatenate([[0], np.cumsum(brk)])
     # Arc length along the pieces; each piece is moved this far from the last along the axis so
-    # that one interpolation over the whole block never crosses a break.
+    # that one interpolation over the whole scan never crosses a break.
     s = np.concatenate([[0.0], np.cumsum(np.where(brk, 0.0, d))]) + piece * _PIECE_APART
     first = np.flatnonzero(np.r_[True, brk])
     last = np.r_[first[1:] - 1, len(px) - 1]
@@ -513,21 +511,20 @@ def _contour_samples(px, py, scan, gap: float, step: float):
     pid = np.repeat(np.arange(len(n)), n)
     k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
     t = s[first][pid] + step * k
-    P = np.stack([np.interp(t, s, px), np.interp(t, s, py)], axis=1)
-    return P, pid, np.asarray(scan)[first][pid]
+    return np.stack([np.interp(t, s, px), np.interp(t, s, py)], axis=1), pid
 
 
-def _shape_contexts(px, py, scan, cfg) -> tuple[np.ndarray, np.ndarray]:
-    """The local shape contexts (``laser/shape``) of the returns ``px, py`` of a block of scans
-    (metres, each scan's scanner at its origin; see ``_contour_samples``): (scan of each
-    descriptor (k,), descriptors (k, rings × sectors) float64, ring-major)."""
+def shape_contexts(px, py, cfg) -> np.ndarray:
+    """The local shape contexts (``laser/shape``) of one scan's returns ``px, py`` (metres, the
+    scanner at the origin, in beam order): (k, rings × sectors) float64, ring-major."""
+    px, py = np.asarray(px, np.float64), np.asarray(py, np.float64)
     step = float(cfg["shape_step"])
     radii = np.asarray(cfg["shape_radii"], np.float64)
     sectors = int(cfg["shape_sectors"])
     dim = len(radii) * sectors
-    P, pid, pscan = _contour_samples(px, py, scan, cfg["shape_gap"], step)
+    P, pid = _contour_samples(px, py, cfg["shape_gap"], step)
     if len(P) == 0:
-        return np.zeros(0, np.int64), np.zeros((0, dim))
+        return np.zeros((0, dim))
     every = max(1, int(round(cfg["shape_spacing"] / step)))
     half = max(1, int(round(cfg["shape_normal_radius"] / step)))
     first = np.flatnonzero(np.r_[True, pid[1:] != pid[:-1]])
@@ -542,17 +539,13 @@ def _shape_contexts(px, py, scan, cfg) -> tuple[np.ndarray, np.ndarray]:
     ok = norm >= 0.5 * step
     keys, chord, norm = keys[ok], chord[ok], norm[ok]
     if len(keys) == 0:
-        return np.zeros(0, np.int64), np.zeros((0, dim))
+        return np.zeros((0, dim))
     nx, ny = -chord[:, 1] / norm, chord[:, 0] / norm
     away = nx * P[keys, 0] + ny * P[keys, 1] > 0  # the normal points away from the scanner: turn it
     nx, ny = np.where(away, -nx, nx), np.where(away, -ny, ny)
     from scipy.spatial import cKDTree
 
-    # One search over every scan given: each moved far from the others along x, so a key point's
-    # neighbours are its own scan's samples (``_shape_block`` gives one scan at a time).
-    Q = P.copy()
-    Q[:, 0] += pscan * _SCANS_APART
-    pairs = cKDTree(Q[keys]).sparse_distance_matrix(cKDTree(Q), radii[-1], output_type="ndarray")
+    pairs = cKDTree(P[keys]).sparse_distance_matrix(cKDTree(P), radii[-1], output_type="ndarray")
     of, nb, rr = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64), pairs["v"]
     vx, vy = P[nb, 0] - P[keys[of], 0], P[nb, 1] - P[keys[of], 1]
     # Angle from the normal, counter-clockwise (tangent axis = the normal turned clockwise).
@@ -580,14 +573,7 @@ def _shape_contexts(px, py, scan, cfg) -> tuple[np.ndarray, np.ndarray]:
         weights=np.concatenate([(1.0 - rf) * (1.0 - frac), (1.0 - rf) * frac, rf * (1.0 - frac), rf * frac]),
         minlength=len(keys) * dim,
     )
-    return pscan[keys], np.sqrt(H.reshape(len(keys), dim) * step)
-
-
-def shape_contexts(px, py, cfg) -> np.ndarray:
-    """The local shape contexts (``laser/shape``) of one scan's returns ``px, py`` (metres, the
-    scanner at the origin, in beam order): (k, rings × sectors) float64, ring-major."""
-    px, py = np.asarray(px, np.float64), np.asarray(py, np.float64)
-    return _shape_contexts(px, py, np.zeros(len(px), np.int64), cfg)[1]
+    return np.sqrt(H.reshape(len(keys), dim) * step)
 
 
 def _shape_block(x, y, ret, r, cfg):
@@ -606,8 +592,8 @@ def _shape_block(x, y, ret, r, cfg):
     scans, rows = [], []
     for i in range(x.shape[0]):
         m = use[i]
-        sc, D = _shape_contexts(x[i, m], y[i, m], np.zeros(int(m.sum()), np.int64), cfg)
-        scans.append(sc + i)
+        D = shape_contexts(x[i, m], y[i, m], cfg)
+        scans.append(np.full(len(D), i, np.int64))
         rows.append(D)
     if not rows:
         return np.zeros(0, np.int64), np.zeros((0, len(radii) * int(cfg["shape_sectors"])))
