@@ -814,7 +814,13 @@ def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np
         out["laser/ranges"] = _ranges_bits(features, cfg, n)
     if cfg["d2"]["enabled"] and "d2" in features:
         out["laser/d2"] = _d2_bits(features, cfg, n)
-    if cfg["pairs"]["enabled"] and "pairs" in features and np.shape(features["pairs"])[-1] > 0:
+    if cfg["pairs"]["enabled"]:
+        if "pairs" not in features or np.shape(features["pairs"])[-1] == 0:
+            raise DataError(
+                "binarise.laser.pairs is enabled but the laser features have no pair histogram",
+                hint=f"{setting('extract.laser.pair_angle_bins', 6)} and {rerun('extract')}, "
+                f"or {setting('binarise.laser.pairs.enabled', 'false')}",
+            )
         out["laser/pairs"] = _pairs_bits(features, cfg, n)
     if cfg["polar"]["enabled"]:
         out["laser/polar"] = _polar_bits(features, cfg, n)
