@@ -473,7 +473,7 @@ def append_rows(group: h5py.Group, name: str, rows, *, compression: str | None =
         rows = np.asarray([str(v) for v in rows.ravel()], dtype=object)
     if name not in group:
         tail = rows.shape[1:]
-        if any(d == 0 for d in tail):  # zero-width rows hold nothing: only an empty sequence has them
+        if any(d == 0 for d in tail):  # zero-width rows (no pair histogram) hold no bytes: not chunked
             group.create_dataset(name, data=rows)
             return
         row_bytes = max(1, int(np.prod(tail, dtype=np.int64)) * (8 if is_str else rows.dtype.itemsize))
@@ -488,7 +488,13 @@ def append_rows(group: h5py.Group, name: str, rows, *, compression: str | None =
         )
     ds = group[name]
     n = ds.shape[0]
-    if len(rows):
+    if len(rows) and any(d == 0 for d in ds.shape[1:]):
+        # Zero-width rows (e.g. no pair histogram) hold no bytes, and HDF5 cannot chunk (nor so
+        # resize) a dataset with a zero dimension: only the row count grows, by re-creating it.
+        dtype, tail = ds.dtype, ds.shape[1:]
+        del group[name]
+        group.create_dataset(name, data=np.zeros((n + len(rows), *tail), dtype=dtype))
+    elif len(rows):
         ds.resize(n + len(rows), axis=0)
         ds[n:] = rows
 

@@ -177,6 +177,12 @@ def test_append_rows_in_chunks_equals_one_write(tmp_path):
         np.testing.assert_array_equal(f["x/offsets"][()], [0, 2, 5, 6, 6, 305, 306])
         assert f["x/data"].chunks is not None and f["x/data"].maxshape == (None, 7)
         assert f["names"].asstr()[()].tolist() == ["a", "bé"]
+    # Zero-width rows (a feature switched off, e.g. no pair histogram): only the count grows.
+    with h5py.File(path, "a") as f:
+        for k in (4, 0, 3):
+            schema.append_rows(f, "empty", np.zeros((k, 0), np.float32))
+    with h5py.File(path, "r") as f:
+        assert f["empty"].shape == (7, 0) and f["empty"].dtype == np.float32
 
 
 # --------------------------------------------------------------------------- artifacts
