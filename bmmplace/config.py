@@ -173,9 +173,9 @@ class ExtractLaser(Section):
         1, "laser/d2: every n-th valid return is an end point (pairs grow as 1/n^2; 1 = every return)", ge=1
     )
     pair_angle_bins: Int = F(
-        0,
+        6,
         "laser/pairs: bins of the angle (0-90 deg) between a pair of D2's end points and the wall's tangent at "
-        "each end, times d2_bins distance bins (0 = no pair histogram, the default: see binarise.laser.pairs)",
+        "each end, times d2_bins distance bins (0 = no pair histogram: then binarise.laser.pairs.enabled false)",
         ge=0,
     )
     pair_tangent_gap: float = F(
@@ -321,11 +321,7 @@ class LaserD2(Section):
 
 class LaserPairs(Section):
     enabled: bool = F(
-        False,
-        "laser/pairs: emit the block (pair distances by their angle to the walls, heading-invariant; needs "
-        "extract.laser.pair_angle_bins > 0; off by default: without it the fused laser blocks reach at least "
-        "the best single block, and the mixture at least cosine NN, on all 10 shared logs, e.g. fhw 0.342 -> "
-        "0.367, freiburg-101 0.650 -> 0.750, but killian 0.522 -> 0.494)",
+        True, "laser/pairs: emit the block (pair distances by their angle to the walls, heading-invariant)"
     )
     levels: Int = F(
         32, "laser/pairs: uniform thermometer bits per cell (Hamming = L1 distance in steps of top/levels)", ge=1

@@ -63,7 +63,7 @@ extract:
     d2_bins: 80               # laser/d2: bins of the D2 shape distribution (distances between pairs of end points; 80 bins of 0.25 m against 40 of 0.5 m: recall@1 up on 8 of the 10 shared logs, e.g. killian 0.429 -> 0.453)
     d2_max_range: 20.0        # laser/d2: returns within this range (m) take part; the bins cover [0, this) m
     d2_step: 1                # laser/d2: every n-th valid return is an end point (pairs grow as 1/n^2; 1 = every return)
-    pair_angle_bins: 0        # laser/pairs: bins of the angle (0-90 deg) between a pair of D2's end points and the wall's tangent at each end, times d2_bins distance bins (0 = no pair histogram, the default: see binarise.laser.pairs)
+    pair_angle_bins: 6        # laser/pairs: bins of the angle (0-90 deg) between a pair of D2's end points and the wall's tangent at each end, times d2_bins distance bins (0 = no pair histogram: then binarise.laser.pairs.enabled false)
     pair_tangent_gap: 0.5     # laser/pairs: an end point's tangent joins its two neighbouring end points when both lie this close (m)
     shape_max_range: 20.0     # laser/shape: returns within this range (m) make the contour
     shape_gap: 0.6            # laser/shape: the contour breaks where consecutive returns lie farther apart (m)
@@ -114,7 +114,7 @@ binarise:
       top: 0.1                      # laser/d2: the highest threshold, a share of the end-point pairs (near the 99th percentile of a 0.25 m bin on the shared logs; 64 levels instead of 32 lost on 7 of the 10)
       scales: [1]                   # laser/d2: bits for bins of k merged neighbours (thresholds times k)
     pairs:
-      enabled: false                # laser/pairs: emit the block (pair distances by their angle to the walls, heading-invariant; needs extract.laser.pair_angle_bins > 0; off by default: without it the fused laser blocks reach at least the best single block, and the mixture at least cosine NN, on all 10 shared logs, e.g. fhw 0.342 -> 0.367, freiburg-101 0.650 -> 0.750, but killian 0.522 -> 0.494)
+      enabled: true                 # laser/pairs: emit the block (pair distances by their angle to the walls, heading-invariant)
       levels: 32                    # laser/pairs: uniform thermometer bits per cell (Hamming = L1 distance in steps of top/levels)
       top: 0.02                     # laser/pairs: the highest threshold, a share of the pairs' ends (near the 99th percentile of a cell)
     polar:

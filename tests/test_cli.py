@@ -102,3 +102,25 @@ def test_inspect_shows_kind_and_datasets(tmp_path):
     assert "confidence  (2,)  float64" in res.output
     res = invoke(["inspect", str(tmp_path / "nothing.h5")])
     assert res.exit_code == 1 and res.stderr.startswith("Error: ")
+
+
+def test_pairs_block_without_a_pair_histogram_is_one_error_line(tmp_path):
+    from conftest import SHARED
+
+    log = SHARED / "laser" / "edmonton-corrected.log.gz"
+    if not log.exists():
+        pytest.skip("shared datasets absent")
+    run = tmp_path / "run"
+    common = ["-c", "configs/laser-log.yaml", "-o", str(run), "--set", f"dataset.path={log}"]
+    common += ["--set", "dataset.max_views=60", "--set", "extract.laser.pair_angle_bins=0"]
+    assert invoke(["extract", *common]).exit_code == 0
+    res = invoke(["binarise", *common])
+    assert res.exit_code == 1 and "Traceback" not in res.output
+    assert res.stderr.strip().splitlines()[-1] == (
+        f"Error: {run / 'features.h5'}: binarise.laser.pairs is enabled but the laser features have no pair "
+        "histogram (--set extract.laser.pair_angle_bins=6 and rerun `bmmplace extract` with --force, or "
+        "--set binarise.laser.pairs.enabled=false)"
+    )
+    assert not (run / "binary.h5").exists()
+    res = invoke(["binarise", *common, "--set", "binarise.laser.pairs.enabled=false"])
+    assert res.exit_code == 0 and (run / "binary.h5").exists()

@@ -16,12 +16,13 @@ from bmmplace.evaluation.combinations import choose_queries, plan_subsets, read_
 from conftest import CAMPUS, INTEL
 
 LASER = ["laser/boundary", "laser/hu", "laser/lines", "laser/polar", "laser/ranges"]
-# The blocks of the intel run below: the default laser blocks and polar (on in this run).
+# The blocks of the intel run below (polar on): the default laser blocks plus the D2 and pairs blocks.
 RUN_LASER = [
     "laser/boundary",
     "laser/d2",
     "laser/hu",
     "laser/lines",
+    "laser/pairs",
     "laser/polar",
     "laser/ranges",
     "laser/shape",

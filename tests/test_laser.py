@@ -310,8 +310,8 @@ def test_real_log_features_shapes(cfg):
     L = read_laser_log(DATA / "intel-corrected.log.gz")
     F = extract_laser_features(L.ranges, L.angles, L.max_range, cfg[0])
     B = laser_bits(F, cfg[1])
-    default = {"laser/lines", "laser/boundary", "laser/ranges", "laser/d2"}
-    assert set(B) == default  # polar and pairs are off by default
+    default = {"laser/lines", "laser/boundary", "laser/ranges", "laser/d2", "laser/pairs"}
+    assert set(B) == default  # polar is off by default
     cfg[1]["polar"]["enabled"] = True
     B = laser_bits(F, cfg[1])
     assert set(B) == default | {"laser/polar"}
@@ -360,20 +360,12 @@ def test_polar_is_off_and_every_block_can_be_switched_off(cfg):
     # The schema's defaults (default.yaml: polar off) are the library's: no block is on by a
     # default of its own.
     F = feats(room(), cfg[0])
-    assert set(laser_bits(F, cfg[1])) == {"laser/lines", "laser/boundary", "laser/ranges", "laser/d2"}
-    for block in ("lines", "boundary", "ranges", "d2"):
+    assert set(laser_bits(F, cfg[1])) == {"laser/lines", "laser/boundary", "laser/ranges", "laser/d2", "laser/pairs"}
+    for block in ("lines", "boundary", "ranges", "d2", "pairs"):
         off = config.section_defaults("binarise.laser", {block: {"enabled": False}})
         assert f"laser/{block}" not in laser_bits(F, off)
     on = config.section_defaults("binarise.laser", {"polar": {"enabled": True}})
     assert "laser/polar" in laser_bits(F, on)
-    # laser/pairs needs the pair histogram at extraction (extract.laser.pair_angle_bins, 0 by
-    # default): enabled without it is an error naming both settings, not a silent omission.
-    on = config.section_defaults("binarise.laser", {"pairs": {"enabled": True}})
-    with pytest.raises(DataError, match="no pair histogram") as err:
-        laser_bits(F, on)
-    assert "pair_angle_bins" in str(err.value.hint) and "pairs.enabled" in str(err.value.hint)
-    Fp = feats(room(), dict(cfg[0], pair_angle_bins=6))
-    assert "laser/pairs" in laser_bits(Fp, on) and "laser/pairs" not in laser_bits(Fp, cfg[1])
 
 
 def test_hu_and_the_camera_blocks_switch_off_from_the_config(cfg):
@@ -381,7 +373,7 @@ def test_hu_and_the_camera_blocks_switch_off_from_the_config(cfg):
 
     seq = {"cameras": {}, "laser": {"features": feats(np.stack([room(), room()]), cfg[0])}}
     blocks = compute_blocks(seq, seq, config.load(None, []))
-    every = {"laser/boundary", "laser/hu", "laser/lines", "laser/ranges", "laser/d2", "laser/shape"}
+    every = {"laser/boundary", "laser/hu", "laser/lines", "laser/ranges", "laser/d2", "laser/pairs", "laser/shape"}
     assert set(blocks) == every
     off = config.load(
         None,
@@ -391,7 +383,7 @@ def test_hu_and_the_camera_blocks_switch_off_from_the_config(cfg):
             "binarise.laser.shape.enabled=false",
         ],
     )
-    assert set(compute_blocks(seq, seq, off)) == {"laser/boundary", "laser/ranges", "laser/d2"}
+    assert set(compute_blocks(seq, seq, off)) == {"laser/boundary", "laser/ranges", "laser/d2", "laser/pairs"}
     # Hu's first `invariants` (the schema's 4) are what the database matches on.
     db = compute_blocks(seq, seq, config.load(None, []))["laser/hu"]["database"]
     assert np.asarray(db["entries"]).shape[1] == config.Config().binarise.laser.hu.invariants == 4
@@ -455,11 +447,16 @@ def test_pair_angles_of_three_points_on_a_wall_by_hand(cfg):
     assert not F["pairs"].any() and F["d2"].any()
     F0 = extract_laser_features(ranges, angles, [30.0], dict(ext, pair_angle_bins=0))
     assert F0["pairs"].shape == (1, 0)
-    assert "laser/pairs" not in laser_bits(F0, cfg[1]) and "laser/d2" in laser_bits(F0, cfg[1])
+    # No pair histogram extracted while the block is on: one error naming both settings, not a
+    # block silently missing from the FIM; with the block off, the other blocks as ever.
+    with pytest.raises(DataError, match="no pair histogram") as err:
+        laser_bits(F0, cfg[1])
+    assert "pair_angle_bins" in str(err.value.hint) and "pairs.enabled" in str(err.value.hint)
+    off = {**cfg[1], "pairs": {**cfg[1]["pairs"], "enabled": False}}
+    assert "laser/pairs" not in laser_bits(F0, off) and "laser/d2" in laser_bits(F0, off)
 
 
 def test_pairs_are_invariant_to_heading_and_their_bits_measure_l1(cfg):
-    cfg = (dict(cfg[0], pair_angle_bins=6), {**cfg[1], "pairs": {**cfg[1]["pairs"], "enabled": True}})
     r = room() + np.random.default_rng(5).normal(0, 0.01, 180)
     R = np.atleast_2d(r).astype(np.float32)
     F1 = extract_laser_features(R, ANGLES, [30.0], cfg[0])

@@ -140,9 +140,9 @@ def test_report_command_prints_the_table_and_the_path(intel_run):
     lines = res.output.strip().splitlines()
     assert lines[0].startswith("| combination | method | bits | recall@1")
     assert lines[-1] == f"report: {run / 'report' / 'report.html'}"
-    # The laser rows of the table of the seven default blocks and polar (on in this run): each
-    # alone, each left out, the paper's three, all.
-    assert sum(1 for line in lines if line.startswith("| laser")) == 16
+    # The laser rows of the table of the eight blocks (polar on, with D2, the pairs and the
+    # shape contexts): each alone, each left out, the paper's three, all.
+    assert sum(1 for line in lines if line.startswith("| laser")) == 18
 
 
 @pytest.mark.slow

@@ -38,6 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from bmmplace import schema
+from bmmplace.errors import DataError
 from bmmplace.parallel import trim_heap
 from bmmplace.stages.extract import read_sequence
 
@@ -393,20 +394,27 @@ def run(ctx, prov: schema.Provenance) -> None:
         # The laser features stay in the file (lazy): the blocks read them a chunk at a time.
         ref = read_sequence(f, "reference", ranges=False, lazy=True)
         work = read_sequence(f, "working", ranges=False, lazy=True) if "working" in ctx.roles else None
-        with Engine(ctx.cfg) as engine:
-            # The laser_bits blocks are made while the artifact is written, each chunk of scans
-            # going into the file as it is made: the other blocks first, then those.
-            blocks = compute_blocks(
-                ref, work, ctx.cfg, progress=ctx.progress, engine=engine, stacked=False, laser_tables=False
-            )
-            streamed = {}
-            if ref["laser"] is not None:
-                streamed["reference"] = ref["laser"]["features"]
-                if not map_build:
-                    streamed["working"] = work["laser"]["features"]
-            ref_ids, work_ids = ref["ids"], work["ids"] if work is not None else []
-            del ref, work  # the camera parts: not held while the artifact is written
-            _write(ctx, prov, blocks, ref_ids, work_ids, map_build, streamed, engine)
+        try:
+            with Engine(ctx.cfg) as engine:
+                # The laser_bits blocks are made while the artifact is written, each chunk of scans
+                # going into the file as it is made: the other blocks first, then those.
+                blocks = compute_blocks(
+                    ref, work, ctx.cfg, progress=ctx.progress, engine=engine, stacked=False, laser_tables=False
+                )
+                streamed = {}
+                if ref["laser"] is not None:
+                    streamed["reference"] = ref["laser"]["features"]
+                    if not map_build:
+                        streamed["working"] = work["laser"]["features"]
+                ref_ids, work_ids = ref["ids"], work["ids"] if work is not None else []
+                del ref, work  # the camera parts: not held while the artifact is written
+                _write(ctx, prov, blocks, ref_ids, work_ids, map_build, streamed, engine)
+        except DataError as err:
+            # What the features lack for the configured blocks (no shape contexts, no pair
+            # histogram) is about the file they were read from.
+            if err.path is None:
+                err.path = str(ctx.path("extract"))
+            raise
 
 
 # Elements up to which a database array is stored as it is (scalars, a block's few scales).
