@@ -802,6 +802,9 @@ def laser_bits(features: dict[str, np.ndarray], cfg: dict) -> dict[str, tuple[np
     Returns ``{block: (bool (n_scans, n_bits), bit names)}`` for each block whose
     ``binarise.laser.<block>.enabled`` is true: ``laser/lines`` (Table I), ``laser/boundary``
     (Table II), ``laser/ranges``, ``laser/d2``, ``laser/pairs`` and ``laser/polar`` (off by default).
+
+    Raises ``DataError`` when ``laser/pairs`` is enabled but the features carry no pair
+    histogram (extracted with ``pair_angle_bins: 0``, or by an older bmmplace).
     """
     off = np.asarray(features["line_offsets"], np.int64)
     n = len(off) - 1
