@@ -408,6 +408,13 @@ class Model(Section):
         "prior freiburg-101 0.750 -> 0.850, nordland-a 0.758 -> 0.782, belgioioso 0.469 -> 0.490, killian "
         "0.694 -> 0.704; single view within a query or two; 5 lost gardenspoint-day 0.765 -> 0.745)",
     )
+    noise_per_bit: list[str] = F(
+        [],
+        "blocks (names or fnmatch patterns, e.g. laser/shape, 'camera*/sift') whose false-positive rate is per "
+        "bit: the block's rate times the bit's share of reference views over the block's mean, so a common word "
+        "shared with a place counts for little and a rare one for much (as inverse document frequency); [] = one "
+        "rate per block",
+    )
     weighting: Literal["none", "per-bit", "learnt"] = F(
         "learnt",
         "none | per-bit | learnt: block weights on the log-likelihood (learnt: best or tied on "

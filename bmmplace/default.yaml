@@ -153,6 +153,7 @@ model:
   false_positive: 0.5         # channel p(seen | absent); estimated: an upper bound on the share of unset bits set noise_lag views later
   false_negative: 0.8         # fixed: channel p(missed | present); estimated: 1 - share of bits seen again noise_lag views later
   noise_lag: 3                # estimated: the rates come from reference views this many apart in the sequence, as a working view is a few metres and a day from its place's reference view (against 1, the next view: with the sequence prior freiburg-101 0.750 -> 0.850, nordland-a 0.758 -> 0.782, belgioioso 0.469 -> 0.490, killian 0.694 -> 0.704; single view within a query or two; 5 lost gardenspoint-day 0.765 -> 0.745)
+  noise_per_bit: []           # blocks (names or fnmatch patterns, e.g. laser/shape, 'camera*/sift') whose false-positive rate is per bit: the block's rate times the bit's share of reference views over the block's mean, so a common word shared with a place counts for little and a rare one for much (as inverse document frequency); [] = one rate per block
   weighting: learnt           # none | per-bit | learnt: block weights on the log-likelihood (learnt: best or tied on intel, aces, killian, campus, sample)
   learn_window: 2             # learnt: a reference view's true places are those within this many views of it (when the reference has no poses; else evaluate.radius_m)
   learn_max_views: 400        # learnt: reference views sampled for the leave-one-out weight search

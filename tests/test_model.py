@@ -14,6 +14,7 @@ from scipy.special import logsumexp
 
 from bmmplace import BernoulliMixture
 from bmmplace.errors import ConfigError, DataError, NotFittedError
+from bmmplace.model import base
 from bmmplace.model.base import (
     ConvergenceWarning,
     MixtureBase,
@@ -714,3 +715,49 @@ def test_noise_rates_from_views_a_lag_apart_by_hand():
         np.testing.assert_allclose(m.block_fn_, want)
     with pytest.raises(ConfigError, match="noise_lag"):
         BernoulliMixture("views", noise_lag=0).fit(Y)
+
+
+def test_per_bit_false_positives_by_hand():
+    # Block a: 4 bits over 3 views, set in 3, 1, 0, 0 of them; block b: 2 bits, rates per block.
+    X = sp.csr_matrix(np.array([[1, 1, 0, 0, 1, 0], [1, 0, 0, 0, 0, 1], [1, 0, 0, 0, 1, 1]], np.uint8))
+    ids = np.array([0, 0, 0, 0, 1, 1], np.int32)
+    labels = np.array(["a", "b"])
+    # Frequencies (count + 1/2) / 4 = 0.875, 0.375, 0.125, 0.125, mean 0.375: ratios 7/3, 1, 1/3,
+    # 1/3; 2·log2 of them rounds to 2, 0, -3, -3, three groups with those ratios.
+    g, gb, fp, fn = base.channel_groups(X, ids, labels, [0.03, 0.02], [0.6, 0.7], ["a"], [0.5, 0.5])
+    assert g[2] == g[3] and len({g[0], g[1], g[2], g[4]}) == 4 and g[4] == g[5]
+    np.testing.assert_array_equal(gb[g], ids)
+    np.testing.assert_allclose(fp[g], [0.07, 0.03, 0.01, 0.01, 0.02, 0.02])
+    np.testing.assert_allclose(fn[g], [0.6] * 4 + [0.7] * 2)
+    # The cap and fp + fn < 1 hold the common bit's rate; no pattern: one group per block.
+    assert base.channel_groups(X, ids, labels, [0.03, 0.02], [0.6, 0.7], ["a"], [0.05, 0.5])[2].max() == 0.05
+    assert base.channel_groups(X, ids, labels, [0.3, 0.02], [0.6, 0.7], ["a"], [1.0, 1.0])[2].max() == pytest.approx(
+        0.399
+    )
+    g, gb, fp, _ = base.channel_groups(X, ids, labels, [0.03, 0.02], [0.6, 0.7], [], [0.5, 0.5])
+    np.testing.assert_array_equal(g, ids)
+    np.testing.assert_allclose(fp, [0.03, 0.02])
+
+
+def test_per_bit_false_positives_rank_a_rare_shared_bit_above_a_common_one():
+    # Views 0-19 all show bit 0 (common); bit 1 only view 3 and bit 2 only view 7.  A working
+    # view with bits 0 and 1 is view 3 either way, but per bit the rare word 1 decides more.
+    rng = np.random.default_rng(1)
+    X = (rng.random((20, 40)) < 0.1).astype(np.uint8)
+    X[:, 0] = 1
+    X[:, 1:3] = 0
+    X[3, 1] = 1
+    X[7, 2] = 1
+    X = sp.csr_matrix(X)
+    q = sp.csr_matrix(([1, 1], ([0, 0], [0, 1])), shape=(1, 40))
+    plain = BernoulliMixture("views", random_state=0).fit(X)
+    per_bit = BernoulliMixture("views", random_state=0, noise_per_bit=["all"]).fit(X)
+    assert per_bit.channel_fp_.size > 1 and plain.channel_fp_.size == 1
+    gap = [np.sort(m.log_likelihood(q)[0])[-1] - np.sort(m.log_likelihood(q)[0])[-2] for m in (plain, per_bit)]
+    assert np.argmax(per_bit.log_likelihood(q)[0]) == 3
+    assert gap[1] > gap[0] + 0.5, gap
+    # Stored and restored, the groups give the same likelihoods.
+    back = BernoulliMixture.from_arrays(per_bit.to_arrays())
+    np.testing.assert_allclose(back.log_likelihood(q), per_bit.log_likelihood(q))
+    with pytest.raises(ConfigError, match="noise_per_bit"):
+        BernoulliMixture("views", noise_per_bit="laser/shape").fit(X)

@@ -53,6 +53,10 @@ CASES = {
         beta_prior=(1.3, 1.05),
     ),
     "80 components from k-means++": dict(n_components=80, init="kmeans++", random_state=3, noise="estimated"),
+    "per-bit false positives in one block": dict(noise="estimated", noise_per_bit=["a"]),
+    "per-bit false positives, 80 components": dict(
+        n_components=80, init="kmeans++", random_state=3, noise="estimated", noise_per_bit=["*"]
+    ),
 }
 
 
@@ -131,7 +135,7 @@ def test_views_with_almost_no_bits_take_the_closed_form_row(monkeypatch):
     np.testing.assert_allclose(sparse.lower_bounds_, dense.lower_bounds_, rtol=1e-9)
     ops = sparse.sparse_operands()
     off = ops.c + np.log(sparse.weights_)
-    R, ln = sparse_e_step_block(X, sparse.block_counts(X), ops, off)
+    R, ln = sparse_e_step_block(X, sparse.channel_counts(X), ops, off)
     # The empty view shares no stored bit with any component: its row is all closed form.
     assert R[11].sum() == pytest.approx(1.0) and X[11].nnz == 0
     np.testing.assert_allclose(ln, logsumexp(dense.log_likelihood(X), axis=1), rtol=1e-12)

@@ -131,11 +131,12 @@ def test_component_major_m_step_is_the_feature_major_one(monkeypatch, noisy, pri
         assert T.nnz > S.nnz  # the second step kept the first one's pattern
 
 
-@pytest.mark.parametrize("blocks", [None, BLOCKS])
-def test_truncated_with_every_component_a_candidate_is_the_exact_e_step(blocks):
+@pytest.mark.parametrize("blocks, per_bit", [(None, []), (BLOCKS, []), (BLOCKS, ["a"])])
+def test_truncated_with_every_component_a_candidate_is_the_exact_e_step(blocks, per_bit):
     X = route()
-    exact = fit(X, blocks, e_step="exact")
-    trunc = fit(X, blocks, e_step="truncated", candidates=X.shape[0], postings=10**6)
+    exact = fit(X, blocks, e_step="exact", noise_per_bit=per_bit)
+    trunc = fit(X, blocks, e_step="truncated", candidates=X.shape[0], postings=10**6, noise_per_bit=per_bit)
+    assert (exact.channel_fp_.size > 2) == bool(per_bit)
     np.testing.assert_allclose(trunc.lower_bounds_, exact.lower_bounds_, rtol=1e-10)
     np.testing.assert_allclose(trunc.weights_, exact.weights_, rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(trunc.theta_, exact.theta_, rtol=1e-9, atol=1e-12)

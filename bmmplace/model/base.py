@@ -292,6 +292,59 @@ def estimate_noise(
     return fp, np.clip(fn, 0.01, fn_max)
 
 
+# noise_per_bit: a block's bits are grouped by their reference frequency on a log scale, this
+# many groups an octave (a factor 2^(1/2) ≈ 1.41 between neighbouring groups' rates), and the
+# ratios are clipped to 2^±FREQUENCY_OCTAVES of the block's mean.
+FREQUENCY_STEPS_PER_OCTAVE = 2
+FREQUENCY_OCTAVES = 10
+
+
+def channel_groups(X, ids, labels, fp_b, fn_b, patterns, cap_b):
+    """The detector channel's groups of features: ``(group of each feature, block of each
+    group, fp per group, fn per group)``.
+
+    A block not named by ``patterns`` (``fnmatch`` patterns of block labels, e.g.
+    ``camera*/sift``) is one group with its block's rates.  In a named block the false-positive
+    rate is per bit (open problem 1): a bit the place does not show turns up in a view as often
+    as its word turns up by chance, which is about as often as it turns up in any reference view.
+    So bit d's rate is the block's fp_b times its reference frequency μ_d = (views with d + ½) /
+    (views + 1) over the block's mean frequency — the block's mean rate is unchanged, but a
+    common word shared with a place counts for little and a rare one for much, as inverse
+    document frequency weights them (Sivic & Zisserman 2003).  The bits are grouped by log₂ of
+    that ratio in steps of 1/``FREQUENCY_STEPS_PER_OCTAVE`` so that every group has one rate:
+    the sparse Θ keeps its closed form per (component, group) (``SparseTheta``), exactly as
+    the dense one.  Rates stay within [1e-6, min(``cap_b``, 1 − fn − 10⁻³)].
+    """
+    from fnmatch import fnmatchcase
+
+    N, nb = ids.size, labels.size
+    named = np.array([any(fnmatchcase(str(lab), p) for p in patterns) for lab in labels], bool)
+    span = 2 * FREQUENCY_STEPS_PER_OCTAVE * FREQUENCY_OCTAVES + 1
+    level = np.zeros(N, np.int64)
+    ratio = np.ones(N)
+    if named.any():
+        n = X.shape[0]
+        mu = (np.asarray(X.sum(axis=0), np.float64).ravel() + 0.5) / (n + 1)
+        width = np.maximum(np.bincount(ids, minlength=nb), 1)
+        mean_b = np.bincount(ids, weights=mu, minlength=nb) / width
+        lo, hi = 2.0**-FREQUENCY_OCTAVES, 2.0**FREQUENCY_OCTAVES
+        r = np.clip(mu / mean_b[ids], lo, hi)
+        step = np.rint(FREQUENCY_STEPS_PER_OCTAVE * np.log2(r)).astype(np.int64)
+        on = named[ids]
+        level[on] = step[on] + FREQUENCY_STEPS_PER_OCTAVE * FREQUENCY_OCTAVES + 1
+        ratio[on] = r[on]
+    keys, of_group = np.unique(ids.astype(np.int64) * (span + 1) + level, return_inverse=True)
+    of_group = of_group.astype(np.int32)
+    group_block = (keys // (span + 1)).astype(np.int32)
+    size = np.bincount(of_group, minlength=keys.size)
+    mean_ratio = np.bincount(of_group, weights=ratio, minlength=keys.size) / np.maximum(size, 1)
+    fp0 = np.asarray(fp_b, float)[group_block]
+    fn_g = np.asarray(fn_b, float)[group_block]
+    top = np.minimum(np.asarray(cap_b, float)[group_block], np.maximum(1.0 - fn_g - 1e-3, 1e-6))
+    fp_g = np.where(named[group_block] & (fp0 > 0), np.clip(fp0 * mean_ratio, 1e-6, top), fp0)
+    return of_group, group_block, fp_g, fn_g
+
+
 def loglik_operands(
     theta_t: np.ndarray, fp: np.ndarray, fn: np.ndarray, w: np.ndarray, noisy: bool
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -928,6 +981,9 @@ class MixtureBase:
     noise : "estimated" (fp, fn per block from reference views ``noise_lag`` apart), "fixed", or "none".
     false_positive, false_negative : channel rates for ``fixed`` (scalars or {block: rate});
         ``false_positive`` also bounds the estimate for ``estimated``.
+    noise_per_bit : block label patterns (``fnmatch``) whose false-positive rate is per bit,
+        the block's rate times the bit's reference frequency over the block's mean
+        (``channel_groups``); empty = one rate per block.
     weighting : "none" or "per-bit" (block weights of the fitted log-likelihood).
     resp_truncate : responsibilities below this are dropped from the M-step statistics.
     threads : worker threads for the sparse products (0 = all cores).
@@ -968,6 +1024,7 @@ class MixtureBase:
         false_positive=_DEFAULTS.false_positive,
         false_negative=_DEFAULTS.false_negative,
         noise_lag=_DEFAULTS.noise_lag,
+        noise_per_bit=tuple(_DEFAULTS.noise_per_bit),
         weighting="none",
         resp_truncate=_DEFAULTS.resp_truncate,
         threads=_DEFAULTS.threads,
@@ -989,6 +1046,7 @@ class MixtureBase:
         self.false_positive = false_positive
         self.false_negative = false_negative
         self.noise_lag = noise_lag
+        self.noise_per_bit = noise_per_bit
         self.weighting = weighting
         self.resp_truncate = resp_truncate
         self.threads = threads
@@ -1026,6 +1084,12 @@ class MixtureBase:
                 f"model.storage sparse is exact only for method em with mean_prior_strength 0 "
                 f"(here method {self.method}, mean_prior_strength {self.mean_prior_strength})",
                 hint="set model.storage to auto",
+            )
+        pats = self.noise_per_bit
+        if isinstance(pats, str) or not all(isinstance(x, str) for x in (pats or ())):
+            raise ConfigError(
+                f"model.noise_per_bit must be a list of block names or patterns, not {pats!r}",
+                hint="e.g. model.noise_per_bit [laser/shape, 'camera*/sift'], or [] for none",
             )
         for key in ("candidates", "postings", "noise_lag"):
             v = getattr(self, key)
@@ -1106,6 +1170,17 @@ class MixtureBase:
         labels, of_feature = block_ids(blocks, N)
         feature_mean = np.asarray(X.mean(axis=0)).ravel()
         fp_b, fn_b = self._noise_rates(X, labels, of_feature)
+        # The channel's groups (``channel_groups``): the blocks, or finer where fp is per bit.
+        # Everything below the labels — the channel, Θ's background, D's block terms — is per group.
+        of_group, group_block, fp_g, fn_g = channel_groups(
+            X,
+            of_feature,
+            labels,
+            fp_b,
+            fn_b,
+            tuple(self.noise_per_bit or ()) if self.noise != "none" else (),
+            self._per_block(self.false_positive, "false_positive", labels) if self.noise == "estimated" else fp_b,
+        )
         w_b = self._fit_block_weights(labels, of_feature, N)
         a, b = self._prior_from(feature_mean)
         sparse = M != "bic" and self._sparse_for(M, N)
@@ -1121,8 +1196,8 @@ class MixtureBase:
         dt = self._choose_dtype(N, n if M == "bic" else M, sparse) if gather_dense else np.dtype(np.float64)
         setup = FitSetup(
             dtype=dt,
-            fp=fp_b[of_feature],
-            fn=fn_b[of_feature],
+            fp=fp_g[of_group],
+            fn=fn_g[of_group],
             w=w_b[of_feature],
             a=a,
             b=b,
@@ -1130,18 +1205,18 @@ class MixtureBase:
             sparse=sparse,
             gather_dense=gather_dense,
             truncated=truncated,
-            ids=of_feature,
-            fp_b=np.asarray(fp_b, float),
-            fn_b=np.asarray(fn_b, float),
-            w_b=np.asarray(w_b, float),
+            ids=of_group,
+            fp_b=np.asarray(fp_g, float),
+            fn_b=np.asarray(fn_g, float),
+            w_b=np.asarray(w_b, float)[group_block],
         )
         rng = np.random.default_rng(self.random_state)
         n_threads = self.threads or os.cpu_count() or 1
-        ids = of_feature if sparse else None
+        ids = of_group if sparse else None
         if client is not None:
-            chunks = DaskChunks(X.astype(dt), client, n_threads, True, ids, labels.size)
+            chunks = DaskChunks(X.astype(dt), client, n_threads, True, ids, group_block.size)
         else:
-            chunks = Chunks(X.astype(dt), n_threads, with_transpose=True, ids=ids, n_blocks=labels.size)
+            chunks = Chunks(X.astype(dt), n_threads, with_transpose=True, ids=ids, n_blocks=group_block.size)
         log.info(
             "fitting %s components on %d views × %d features: %s Θ, %d chunk(s)%s",
             M,
@@ -1180,6 +1255,8 @@ class MixtureBase:
         self.per_view_ = self.n_components == "views"
         self.block_fp_ = np.asarray(fp_b, float)
         self.block_fn_ = np.asarray(fn_b, float)
+        self.channel_of_feature_, self.channel_block_ = of_group, group_block
+        self.channel_fp_, self.channel_fn_ = np.asarray(fp_g, float), np.asarray(fn_g, float)
         self.block_weights_ = np.asarray(w_b, float)
         if selection is not None:
             self.bic_candidates_, self.bic_values_ = selection
@@ -1445,8 +1522,24 @@ class MixtureBase:
     def _noisy(self):
         return bool(np.any(self.block_fp_ > 0) or np.any(self.block_fn_ > 0))
 
+    def _channel_per_feature(self) -> tuple[np.ndarray, np.ndarray]:
+        """(fp, fn) of every feature: its channel group's (``channel_groups``)."""
+        return self.channel_fp_[self.channel_of_feature_], self.channel_fn_[self.channel_of_feature_]
+
+    def _channel_onehot(self) -> sp.csr_matrix:
+        """Features × channel groups indicator: X @ it counts a view's bits per group (the
+        sparse Θ's closed form is per component and group)."""
+        return block_onehot(self.channel_of_feature_, self.channel_block_.size)
+
+    def channel_counts(self, X) -> np.ndarray:
+        """Bits of each view per channel group (n × G, float64): the counts the sparse
+        operands' background terms ``Dbg`` (M × G) take."""
+        self._check_fitted()
+        X = as_binary_csr(X, n_features=self.n_features_in_)
+        return np.asarray((X @ self._channel_onehot()).toarray(), np.float64)
+
     def _operands_for(self, theta_t, block_weights):
-        fp, fn = self.block_fp_[self.block_of_feature_], self.block_fn_[self.block_of_feature_]
+        fp, fn = self._channel_per_feature()
         return loglik_operands(theta_t, fp, fn, self._block_weight_per_feature(block_weights), self._noisy)
 
     def sparse_operands(self, block_weights=None) -> SparseOperands:
@@ -1469,7 +1562,9 @@ class MixtureBase:
             if self.sparse_theta_ is not None:
                 w = self.block_weights_ if block_weights is None else np.asarray(block_weights, float)
                 self._block_weight_per_feature(block_weights)  # checks the shape
-                D = sparse_operands(self.sparse_theta_, self.block_fp_, self.block_fn_, w, self._noisy)
+                D = sparse_operands(
+                    self.sparse_theta_, self.channel_fp_, self.channel_fn_, w[self.channel_block_], self._noisy
+                )
                 c = D.c
             else:
                 D, c = self._operands_for(self._theta_t, block_weights)
@@ -1501,7 +1596,7 @@ class MixtureBase:
         sparse product; a few hundred views at a time, so the temporaries stay small."""
         n, M = X.shape[0], offset.size
         out = np.empty((n, M))
-        onehot = block_onehot(self.block_of_feature_, self.block_labels_.size)
+        onehot = self._channel_onehot()
         DbgT = np.ascontiguousarray(ops.Dbg.T)
         step = max(1, (1 << 22) // max(M, 1))
         for s in range(0, n, step):
@@ -1537,7 +1632,7 @@ class MixtureBase:
         self._check_fitted()
         a, b = self.prior()
         nj = float(np.median(self.counts_))
-        fp, fn = self.block_fp_[self.block_of_feature_], self.block_fn_[self.block_of_feature_]
+        fp, fn = self._channel_per_feature()
         th = self._point_estimate(0.0, nj, a, b)  # the first M-step: no bit observed
         if self._noisy:
             for _ in range(max(int(self.n_iter_), 1) - 1):
@@ -1582,7 +1677,7 @@ class MixtureBase:
         keep = np.random.default_rng(0).random(Xs.nnz) >= SEARCH_CHECK_MISS
         Xs.data = keep.astype(Xs.data.dtype)
         Xs.eliminate_zeros()
-        nk = np.asarray((Xs @ block_onehot(self.block_of_feature_, self.block_labels_.size)).toarray(), np.float64)
+        nk = np.asarray((Xs @ self._channel_onehot()).toarray(), np.float64)
         tried = {}
         best = None
         for kind in ("index", "low-rank"):
@@ -1629,7 +1724,7 @@ class MixtureBase:
         cached = getattr(self, "_search", None)
         if cached is None or cached[0] is not D or cached[1] != kind:
             if kind == "low-rank":
-                search = LowRankSearch.build(D, self.block_of_feature_)
+                search = LowRankSearch.build(D, self.channel_of_feature_)
             else:
                 search = capped_index(D.dD, int(self.postings))
             self._search = (D, kind, search, TruncatedOperands.of(D))
@@ -1646,7 +1741,7 @@ class MixtureBase:
         X = as_binary_csr(X, n_features=self.n_features_in_)
         D, off, index, tops = self._search_ops(block_weights)
         offset = off if mixing else D.c
-        onehot = block_onehot(self.block_of_feature_, self.block_labels_.size)
+        onehot = self._channel_onehot()
         parts = []
         for s in range(0, X.shape[0], 4096):
             Xc = X[s : s + 4096]
@@ -1678,7 +1773,7 @@ class MixtureBase:
             L = self.candidate_log_likelihood(X, block_weights)
             return _row_softmax(L)
         X = as_binary_csr(X, n_features=self.n_features_in_)
-        onehot = block_onehot(self.block_of_feature_, self.block_labels_.size)
+        onehot = self._channel_onehot()
         parts = []
         for s in range(0, X.shape[0], 8192):
             Xc = X[s : s + 8192]
@@ -1734,6 +1829,10 @@ class MixtureBase:
             "block_of_feature": np.asarray(self.block_of_feature_, np.int32),
             "block_fp": self.block_fp_,
             "block_fn": self.block_fn_,
+            "channel_of_feature": np.asarray(self.channel_of_feature_, np.int32),
+            "channel_block": np.asarray(self.channel_block_, np.int32),
+            "channel_fp": np.asarray(self.channel_fp_, float),
+            "channel_fn": np.asarray(self.channel_fn_, float),
             "block_weights": np.asarray(self.block_weights_, float),
             "lower_bounds": np.asarray(self.lower_bounds_, float),
             "lower_bound": np.float64(self.lower_bound_),
@@ -1805,6 +1904,29 @@ class MixtureBase:
         m.block_of_feature_ = np.asarray(g["block_of_feature"], np.int32)
         m.weights_ = np.asarray(g["weights"], float)
         m.counts_ = np.asarray(g["counts"], float)
+        m.block_fp_ = np.asarray(g["block_fp"], float)
+        m.block_fn_ = np.asarray(g["block_fn"], float)
+        if all(k in g for k in ("channel_of_feature", "channel_block", "channel_fp", "channel_fn")):
+            m.channel_of_feature_ = np.asarray(g["channel_of_feature"], np.int32)
+            m.channel_block_ = np.asarray(g["channel_block"], np.int32)
+            m.channel_fp_ = np.asarray(g["channel_fp"], float)
+            m.channel_fn_ = np.asarray(g["channel_fn"], float)
+        else:  # a model fitted before per-bit rates: one channel group per block
+            m.channel_of_feature_ = m.block_of_feature_
+            m.channel_block_ = np.arange(m.block_labels_.size, dtype=np.int32)
+            m.channel_fp_, m.channel_fn_ = m.block_fp_, m.block_fn_
+        G = m.channel_block_.size
+        if (
+            m.channel_of_feature_.size != m.block_of_feature_.size
+            or m.channel_fp_.shape != (G,)
+            or m.channel_fn_.shape != (G,)
+            or (m.channel_of_feature_.size and (m.channel_of_feature_.min() < 0 or m.channel_of_feature_.max() >= G))
+            or np.any(m.block_of_feature_ != m.channel_block_[m.channel_of_feature_] if G else False)
+        ):
+            raise DataError(
+                "model arrays disagree: the channel groups do not fit the blocks",
+                hint="the model file is corrupt; rerun train-em",
+            )
         if "theta" in g:
             theta_t = np.ascontiguousarray(np.asarray(g["theta"]).T)
             if theta_t.dtype not in (np.float32, np.float64):
@@ -1815,7 +1937,7 @@ class MixtureBase:
             bg = np.asarray(g["theta_background"], np.float64)
             indptr = np.asarray(g["theta_indptr"], np.int64)
             nf = indptr.size - 1
-            if bg.ndim != 2 or bg.shape != (m.weights_.size, m.block_labels_.size) or nf != m.block_of_feature_.size:
+            if bg.ndim != 2 or bg.shape != (m.weights_.size, G) or nf != m.block_of_feature_.size:
                 raise DataError(
                     "model arrays disagree: the sparse theta does not fit the weights and blocks",
                     hint="the model file is corrupt; rerun train-em",
@@ -1824,11 +1946,9 @@ class MixtureBase:
                 (np.asarray(g["theta_data"], np.float64), np.asarray(g["theta_indices"]), indptr),
                 shape=(nf, bg.shape[0]),
             )
-            m._sparse_theta = SparseTheta(T=T, bg=bg, ids=m.block_of_feature_)
+            m._sparse_theta = SparseTheta(T=T, bg=bg, ids=m.channel_of_feature_)
             m.n_features_in_ = nf
         m.feature_mean_ = np.asarray(g["feature_mean"], float)
-        m.block_fp_ = np.asarray(g["block_fp"], float)
-        m.block_fn_ = np.asarray(g["block_fn"], float)
         m.block_weights_ = np.asarray(g["block_weights"], float)
         m.lower_bounds_ = np.asarray(g["lower_bounds"], float)
         m.lower_bound_ = float(s("lower_bound"))
