@@ -409,7 +409,7 @@ class Model(Section):
         "0.694 -> 0.704; single view within a query or two; 5 lost gardenspoint-day 0.765 -> 0.745)",
     )
     noise_per_bit: list[str] = F(
-        [],
+        ["laser/shape", "camera*/sift"],
         "blocks (names or fnmatch patterns, e.g. laser/shape, 'camera*/sift') whose false-positive rate is per "
         "bit: the block's rate times the bit's share of reference views over the block's mean, so a common word "
         "shared with a place counts for little and a rare one for much (as inverse document frequency); [] = one "
