@@ -409,11 +409,12 @@ class Model(Section):
         "0.694 -> 0.704; single view within a query or two; 5 lost gardenspoint-day 0.765 -> 0.745)",
     )
     noise_per_bit: list[str] = F(
-        ["laser/shape", "camera*/sift"],
-        "blocks (names or fnmatch patterns, e.g. laser/shape, 'camera*/sift') whose false-positive rate is per "
-        "bit: the block's rate times the bit's share of reference views over the block's mean, so a common word "
-        "shared with a place counts for little and a rare one for much (as inverse document frequency); [] = one "
-        "rate per block",
+        ["laser/shape"],
+        "blocks (names or fnmatch patterns, e.g. 'camera*/sift') whose false-positive rate is per bit: the "
+        "block's rate times the bit's share of reference views over the block's mean, so a common word shared "
+        "with a place counts for little and a rare one for much, as inverse document frequency ([] = one rate "
+        "per block: fusion below cosine NN on aces 0.653 / 0.680 and killian 0.522 / 0.524, laser/shape alone "
+        "fhw 0.363 -> 0.447, intel 0.366 -> 0.403, killian 0.411 -> 0.444; camera*/sift too: campus 1.000 -> 0.800)",
     )
     weighting: Literal["none", "per-bit", "learnt"] = F(
         "learnt",
