@@ -759,5 +759,13 @@ def test_per_bit_false_positives_rank_a_rare_shared_bit_above_a_common_one():
     # Stored and restored, the groups give the same likelihoods.
     back = BernoulliMixture.from_arrays(per_bit.to_arrays())
     np.testing.assert_allclose(back.log_likelihood(q), per_bit.log_likelihood(q))
+    # ... and keep the pattern list, so a refit of the restored model groups the bits alike
+    # (an empty list included: no block per bit).
+    assert back.noise_per_bit == ("all",)
+    np.testing.assert_allclose(back.fit(X).channel_fp_, per_bit.channel_fp_)
+    assert BernoulliMixture.from_arrays(plain.to_arrays()).noise_per_bit == tuple(plain.noise_per_bit)
+    assert BernoulliMixture.from_arrays(
+        BernoulliMixture("views", noise_per_bit=[]).fit(X).to_arrays()
+    ).noise_per_bit == ()
     with pytest.raises(ConfigError, match="noise_per_bit"):
         BernoulliMixture("views", noise_per_bit="laser/shape").fit(X)

@@ -47,6 +47,7 @@ to the end of the fit (``em.ComponentTheta``).
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import time
@@ -1843,6 +1844,9 @@ class MixtureBase:
             "method": np.str_(self.method),
             "noise": np.str_(self.noise),
             "weighting": np.str_(self.weighting),
+            # The per-bit pattern list as JSON (an empty list is a valid value): a refit of a
+            # reloaded model, e.g. ``map extend``'s warm start, groups the bits as the fit did.
+            "noise_per_bit": np.str_(json.dumps(list(self.noise_per_bit or ()))),
             "mean_prior_strength": np.float64(self.mean_prior_strength),
             "max_iter": np.int64(self.max_iter),
             "tol": np.float64(self.tol),
@@ -1892,6 +1896,8 @@ class MixtureBase:
             )
             if k in g
         }
+        if "noise_per_bit" in g:
+            opt["noise_per_bit"] = tuple(json.loads(str(s("noise_per_bit"))))
         m = cls(
             noise=str(s("noise")),
             weighting=str(s("weighting")),
