@@ -764,8 +764,8 @@ def test_per_bit_false_positives_rank_a_rare_shared_bit_above_a_common_one():
     assert back.noise_per_bit == ("all",)
     np.testing.assert_allclose(back.fit(X).channel_fp_, per_bit.channel_fp_)
     assert BernoulliMixture.from_arrays(plain.to_arrays()).noise_per_bit == tuple(plain.noise_per_bit)
-    assert BernoulliMixture.from_arrays(
-        BernoulliMixture("views", noise_per_bit=[]).fit(X).to_arrays()
-    ).noise_per_bit == ()
+    assert (
+        BernoulliMixture.from_arrays(BernoulliMixture("views", noise_per_bit=[]).fit(X).to_arrays()).noise_per_bit == ()
+    )
     with pytest.raises(ConfigError, match="noise_per_bit"):
         BernoulliMixture("views", noise_per_bit="laser/shape").fit(X)
