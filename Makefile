@@ -41,6 +41,7 @@ bench: $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[test,bench]'
 	$(BIN)/python scripts/bench_laser.py
 	$(BIN)/python scripts/bench_em.py
+	$(BIN)/python scripts/bench_train.py --shared $(SHARED)
 	$(BIN)/python scripts/bench_vision.py
 	$(BIN)/python scripts/bench_scale.py --e-step truncated
 	$(BIN)/python scripts/bench_parallel.py
