@@ -70,3 +70,27 @@ def test_sequence_variants_thin_cut_and_reverse_the_working_views(tmp_path):
     assert sv.main(["--shrink", "32x24", "--set", str(src), "--out", str(tmp_path / "small")]) == 0
     assert cv2.imread(str(tmp_path / "small" / "query" / "a.png")).shape == (24, 32, 3)
     assert (tmp_path / "small" / "ground_truth.csv").read_text() == "query,matches\na.png,a.png\n"
+
+
+def test_block_weights_table_by_hand():
+    bw = _script("block_weights")
+    # Three working views, query i at place i.  Block 0 gets views 0 and 1, block 1 view 2.
+    p0 = np.array([[0.0, -1, -1], [-1, 0, -1], [0, -1, -1]])
+    p1 = np.array([[-1.0, 0, -1], [-1, -1, 0], [-1, -1, 0]])
+    truth = np.eye(3, dtype=bool)
+    # Reference pseudo-queries: view i's true place is i + 1 (mod 3) and its own place is not allowed.
+    truth_r = np.roll(np.eye(3, dtype=bool), 1, axis=1)
+    allowed = ~np.eye(3, dtype=bool)
+    const = np.zeros(3)
+    rows = bw.block_table([p0, p1], [p0, p1], const, np.array([1.0, 0.5]), truth, truth_r, allowed)
+    assert [r["working"] for r in rows] == pytest.approx([2 / 3, 1 / 3, 2 / 3])
+    # Block 0 on the reference: view 0 -> place 1 (first of a tie, true), view 1 -> 0, view 2 -> 0 (true).
+    assert rows[0]["reference"] == pytest.approx(2 / 3)
+    # Each row of p0 has standard deviation sqrt(2/9); the spread is the weight times it.
+    assert rows[0]["spread"] == pytest.approx(np.sqrt(2 / 9))
+    assert rows[1]["spread"] == pytest.approx(0.5 * np.sqrt(2 / 9))
+    # The weights decide the fused row: block 1 heavier, views 0 and 1 are lost and 2 is won.
+    flipped = bw.block_table([p0, p1], [p0, p1], const, np.array([0.5, 1.0]), truth, truth_r, allowed)
+    assert flipped[-1]["working"] == pytest.approx(1 / 3)
+    # Without the reference's mask block 0's pseudo-queries fall to its own place: 1 of 3.
+    assert bw.recall_at_1(p0, truth_r) == pytest.approx(1 / 3)
