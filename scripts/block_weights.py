@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 from bmmplace import config, schema  # noqa: E402
 from bmmplace.model.calibration import ReferenceTruth, block_log_likelihoods  # noqa: E402
 from bmmplace.model.posterior import sparse_z  # noqa: E402
-from bmmplace.pipeline import Context, run_all  # noqa: E402
+from bmmplace.pipeline import Context, RunLock, run_all  # noqa: E402
 from bmmplace.stages.build_fim import read_fim  # noqa: E402
 from bmmplace.stages.evaluate import load_truth  # noqa: E402
 from bmmplace.stages.train_em import fit_model  # noqa: E402
@@ -100,9 +100,10 @@ def main() -> None:
     args = ap.parse_args()
     cfg = config.load(args.config, args.sets)
     ctx = Context(cfg, args.out, progress=False)
-    run_all(ctx, until="build-fim")
-    with schema.open_artifact(ctx.path("build-fim"), "fim") as f:
-        d = read_fim(f)
+    with RunLock(ctx.run_dir):  # as the command line: no other run writes the directory meanwhile
+        run_all(ctx, until="build-fim")
+        with schema.open_artifact(ctx.path("build-fim"), "fim") as f:
+            d = read_fim(f)
     X, Xq = d["fim"].T.tocsr(), d["working"].T.tocsr()
     model, cal, Z = fit_model(X, np.asarray(d["feature_block"], dtype=object), cfg, d["place_poses"])
     truth_q, source = load_truth(ctx, d["query_ids"], d["place_ids"])
