@@ -32,7 +32,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from bmmplace import config, schema  # noqa: E402
-from bmmplace.model.calibration import ReferenceTruth, block_log_likelihoods  # noqa: E402
+from bmmplace.evaluation.metrics import recall_at_k  # noqa: E402
+from bmmplace.model.calibration import ReferenceTruth, block_log_likelihoods, main_components  # noqa: E402
 from bmmplace.model.posterior import sparse_z  # noqa: E402
 from bmmplace.pipeline import Context, RunLock, run_all  # noqa: E402
 from bmmplace.stages.build_fim import read_fim  # noqa: E402
@@ -40,24 +41,13 @@ from bmmplace.stages.evaluate import load_truth  # noqa: E402
 from bmmplace.stages.train_em import fit_model  # noqa: E402
 
 
-def main_components(model, Z) -> tuple[np.ndarray, np.ndarray]:
-    """Each place's main component (largest z) and its constant log α + log z."""
-    Zs = sparse_z(Z, 1e-10)
-    rows = np.repeat(np.arange(Zs.shape[0]), np.diff(Zs.indptr))
-    main = np.lexsort((-Zs.data, rows))[Zs.indptr[:-1]]
-    return Zs.indices[main], np.log(model.weights_)[Zs.indices[main]] + np.log(Zs.data[main])
-
-
 def recall_at_1(S: np.ndarray, truth: np.ndarray, allowed: np.ndarray | None = None) -> float:
-    """Share of the rows with a true place whose best-scoring (allowed) place is true."""
+    """``metrics.recall_at_k`` at k = 1, among the ``allowed`` places only (the others neither
+    rank nor count as true)."""
     if allowed is not None:
         S = np.where(allowed, S, -np.inf)
         truth = truth & allowed
-    has = truth.any(axis=1)
-    if not has.any():
-        return float("nan")
-    best = np.argmax(S, axis=1)
-    return float(truth[np.arange(len(S)), best][has].mean())
+    return recall_at_k(S, truth, 1)
 
 
 def weighted_spread(w: float, P: np.ndarray) -> float:
@@ -109,7 +99,7 @@ def main() -> None:
     truth_q, source = load_truth(ctx, d["query_ids"], d["place_ids"])
     if truth_q is None:
         sys.exit(f"Error: {args.out}: the run has no ground truth (set dataset.ground_truth or give poses)")
-    cols, const = main_components(model, Z)
+    cols, const = main_components(model, sparse_z(Z, 1e-10))
     Pq = [L[:, cols] for L in block_log_likelihoods(model, Xq)]
     Pr = [L[:, cols] for L in block_log_likelihoods(model, X)]
     n = X.shape[0]

@@ -184,6 +184,17 @@ def block_log_likelihoods(model, X) -> list[np.ndarray]:
     return [model.log_likelihood(X, np.eye(nb)[b], mixing=False) for b in range(nb)]
 
 
+def main_components(model, Zs) -> tuple[np.ndarray, np.ndarray]:
+    """Each place's main component (its largest z; the only one with one component per place)
+    and the constant log α_j + log z_ij of its score: (components, constants), one per row of
+    the sparse responsibilities ``Zs`` (places × components, no empty row).  With these eq. 4's
+    place scores are linear in the block weights, as the weight searches need."""
+    rows = np.repeat(np.arange(Zs.shape[0]), np.diff(Zs.indptr))
+    main = np.lexsort((-Zs.data, rows))[Zs.indptr[:-1]]  # each row's largest z
+    cols = Zs.indices[main]
+    return cols, np.log(model.weights_)[cols] + np.log(Zs.data[main])
+
+
 def coherence_objective(u, const, Pb, A, u0, lam: float) -> tuple[float, np.ndarray]:
     """(J, ∂J/∂u) of ``Calibration.coherent_weights``: J(u) = −mean_q log c_q + λ‖u − u₀‖² with
     c_q = P_q · A P_{q+1}, P_q = softmax(const + Σ_b e^{u_b} Pb[b]_q) over places, rows of the
@@ -579,11 +590,7 @@ class Calibration:
             return None
         t0 = time.perf_counter()
         order = np.arange(nq) if query_order is None else np.asarray(query_order, dtype=np.int64)
-        # Each place by its main component (the only one, with one component per place).
-        rows = np.repeat(np.arange(K), np.diff(Zs.indptr))
-        main = np.lexsort((-Zs.data, rows))[Zs.indptr[:-1]]  # each row's largest z
-        cols = Zs.indices[main]
-        const = np.log(model.weights_)[cols] + np.log(Zs.data[main])
+        cols, const = main_components(model, Zs)
         Xo = X_query[order]
         Pb = [L[:, cols] for L in block_log_likelihoods(model, Xo)]
         A = sequence_links(K, int(cfg["sequence_window"]), cfg.get("place_poses"), cfg.get("sequence_radius_m"))
