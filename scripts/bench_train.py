@@ -6,8 +6,8 @@ grouped by reference frequency in half-octave steps, so the model's internals wo
 real data, against one rate per block (``noise_per_bit: []``) measured in the same run on the
 same FIM:
 
-  * the FIM of each log is built once through the command line (``bmmplace extract``, ``binarise`` and
-    ``build-fim`` stage by stage into ``--cache``; later runs reuse it);
+  * the FIM of each log is built once by the pipeline (extract, binarise, build-fim of
+    ``configs/laser-log.yaml`` into ``--cache``; later runs reuse it by the stages' cache check);
   * the estimator's ``fit`` (EM, the defaults) is timed ``--repeats`` times each way,
     alternating, and the medians, the iterations and the number of channel groups are printed
     with the ratio per-bit / per-block.
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import subprocess
 import sys
 import time
 import warnings
@@ -35,6 +34,7 @@ from bmmplace.config import load as load_config  # noqa: E402
 from bmmplace.model.base import ConvergenceWarning  # noqa: E402
 from bmmplace.model.calibration import split_config  # noqa: E402
 from bmmplace.model.mixture import BernoulliMixture  # noqa: E402
+from bmmplace.pipeline import Context, RunLock, run_all  # noqa: E402
 from bmmplace.stages.build_fim import read_fim  # noqa: E402
 
 
@@ -46,14 +46,13 @@ def find_log(shared: Path, name: str) -> Path:
 
 
 def build_fim(log: Path, run_dir: Path) -> Path:
-    fim = run_dir / "fim.h5"
+    """The log's FIM in ``run_dir``, brought up to date by the stages' own cache check."""
+    ctx = Context(load_config(ROOT / "configs/laser-log.yaml", [f"dataset.path={log}"]), run_dir, progress=False)
     t0 = time.perf_counter()
-    for stage in ("extract", "binarise", "build-fim"):
-        cmd = [sys.executable, "-m", "bmmplace.cli", stage, "-q", "-c", str(ROOT / "configs/laser-log.yaml")]
-        cmd += ["-o", str(run_dir), "--set", f"dataset.path={log}", "--set", "dataset.split=0.5"]
-        subprocess.run(cmd, check=True, cwd=ROOT)
-    print(f"  FIM ready in {time.perf_counter() - t0:.1f} s ({fim})")
-    return fim
+    with RunLock(ctx.run_dir):
+        run_all(ctx, until="build-fim")
+    print(f"  FIM ready in {time.perf_counter() - t0:.1f} s ({ctx.path('build-fim')})")
+    return ctx.path("build-fim")
 
 
 def fit_once(X, blocks, est_cfg: dict, seed: int) -> tuple[float, BernoulliMixture]:
