@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install reproduce results test test-fast lint bench sample clean
+.PHONY: install reproduce results stress test test-fast lint bench sample clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -24,6 +24,12 @@ reproduce: $(STAMP)
 SHARED ?= ../shared/datasets
 results: $(STAMP)
 	$(BIN)/python scripts/results.py --shared $(SHARED) --out runs
+
+# The same table on harder copies of the walk (scripts/stress_images.py): its working frames at
+# night and 640x360, at 640x360 alone, and both sides at 160x120 -> runs/stress/results.md.
+stress: $(STAMP)
+	$(BIN)/python scripts/stress_images.py $(SHARED)/images/gardenspoint-day -o runs/stress-data
+	$(BIN)/python scripts/results.py --shared runs/stress-data --out runs/stress --no-combinations
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -14,6 +14,12 @@ working log does.  For every block of the run's FIM this prints
 and recall@1 of all blocks under the learnt weights.  Eq. 4 here scores each place by its main
 component (``adapt_weights`` and the geometric verification left out), as the weight search does.
 
+``--ceiling`` also searches the weights on the working log's own ground truth (coordinate ascent on
+recall@1 over a grid of powers of two, and 0, from the learnt weights and from each block alone):
+the best any weighting of these blocks can do on this log, fitted on the very views it is scored
+on.  Where the ceiling is close to the best block alone, the blocks do not complement each other
+on the log and no weighting rule can lift fusion above that block; a new kind of evidence can.
+
     .venv/bin/python scripts/block_weights.py -c configs/laser-log.yaml -o runs/results/fhw \\
         --set dataset.path=../shared/datasets/laser/fhw-corrected.log.gz --set dataset.split=0.5
 
@@ -82,11 +88,52 @@ def block_table(Pq, Pr, const, weights, truth_q, truth_r, allowed_r) -> list[dic
     return rows
 
 
+CEILING_GRID = np.concatenate(([0.0], 2.0 ** np.arange(-14, 5)))
+
+
+def weight_ceiling(Pq, const, truth, starts, grid=CEILING_GRID, sweeps: int = 4) -> tuple[float, np.ndarray]:
+    """The best recall@1 of ``const + sum_b w_b Pq[b]`` found by coordinate ascent over ``grid``
+    from each of ``starts`` (weight vectors): one block's weight changes at a time, a change is
+    kept only if recall@1 rises, until a sweep changes nothing (at most ``sweeps``).  Returns
+    (recall@1, weights); a lower bound of the true maximum, the search being local."""
+    Pq = np.asarray(Pq, dtype=np.float64)
+    truth = np.asarray(truth, bool)
+
+    def score(w):
+        return recall_at_1(const + np.tensordot(w, Pq, axes=1), truth)
+
+    best, best_w = -1.0, None
+    for w0 in starts:
+        w = np.asarray(w0, dtype=np.float64).copy()
+        cur = score(w)
+        for _ in range(sweeps):
+            moved = False
+            for b in range(len(w)):
+                for g in grid:
+                    if g == w[b]:
+                        continue
+                    v = w.copy()
+                    v[b] = g
+                    if not v.any():
+                        continue
+                    r = score(v)
+                    if r > cur + 1e-12:
+                        w, cur, moved = v, r, True
+            if not moved:
+                break
+        if cur > best:
+            best, best_w = cur, w
+    return best, best_w
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("-c", "--config", type=Path, default=None)
     ap.add_argument("-o", "--out", type=Path, required=True, help="the run directory")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument(
+        "--ceiling", action="store_true", help="also the best weighting on the working log's own ground truth"
+    )
     args = ap.parse_args()
     cfg = config.load(args.config, args.sets)
     ctx = Context(cfg, args.out, progress=False)
@@ -117,6 +164,13 @@ def main() -> None:
     print(f"{'block':28s} {'weight':>8s} {'spread':>8s} {'working r@1':>12s} {'reference r@1':>14s}")
     for lab, r in zip(labels, rows):
         print(f"{lab:28s} {r['weight']:8.4f} {r['spread']:8.2f} {r['working']:12.3f} {r['reference']:14.3f}")
+    if args.ceiling:
+        nb = len(Pq)
+        starts = [np.asarray(cal.block_weights, float)] + [np.eye(nb)[b] for b in range(nb)]
+        best, w = weight_ceiling(Pq, const, np.asarray(truth_q, bool), starts)
+        alone = max(r["working"] for r in rows[:-1])
+        print(f"ceiling (weights fitted on the working truth): recall@1 {best:.3f} (best block alone {alone:.3f})")
+        print("  weights: " + ", ".join(f"{lab} {v:.3g}" for lab, v in zip(model.block_labels_, w)))
 
 
 if __name__ == "__main__":
