@@ -6,8 +6,8 @@ For every time-ordered image set under ``--runs`` (``RUN_DIR/results/<set>`` of
 the saved scores: every view, every 2nd, 3rd and 5th (a working log at a lower frame rate than
 the reference), 40 views cut out a third of the way in, and the second half reversed.  Each
 variant is scored (recall@1 over the views it keeps) under two settings of the directed chain:
-window 2 with ε = 0.01, and the defaults (``match.sequence_window_max`` and
-``match.sequence_outlier: auto``).  Prints a markdown table.
+window 2 with ε = 0.01, and the defaults (``match.sequence_window_max``,
+``match.sequence_evidence`` and ``match.sequence_outlier: auto``).  Prints a markdown table.
 
 ``--shrink WxH --out DIR``: instead, write a copy of an image set (``ref/``, ``query/``,
 ``ground_truth.csv``) with every frame resized to W × H, as another set for
@@ -81,6 +81,7 @@ def run_variants(run_dir: Path, s: dict) -> dict[str, tuple[float, float, int]]:
             outlier=P.sequence_outlier(mc, True),
             learn=(*learn, int(mc["sequence_window_max"] or 0)),
             info=info,
+            contrast=P.sequence_evidence_scale(mc, True),
             **kw,
         )
         out[name] = (

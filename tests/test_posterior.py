@@ -425,10 +425,17 @@ def test_match_views_runs_the_directed_chain_on_a_reference_without_poses():
     model = BernoulliMixture("views", random_state=0).fit(X)
     Z = model.predict_proba(X)
     out = match_views(model, Z, X[::-1], {"prior": "sequence"})
-    # sequence_outlier auto: 0.1 on the directed chain.
-    kw = {"window": 2, "floor": 0.01, "outlier": 0.1, "smoothing": True, "turn": 0.05}
+    # sequence_evidence auto: the contrast (0.3) on the directed chain, and no outlier share.
+    kw = {"window": 2, "floor": 0.01, "outlier": 0.0, "smoothing": True, "turn": 0.05, "contrast": 0.3}
     want, _ = sequence_posteriors(out["log_likelihood"], np.arange(30), learn=(10, 0.1, 8), **kw)
     np.testing.assert_allclose(out["log_posterior"], want, atol=1e-9)
+    assert out["sequence_contrast"] == 0.3
+    # The posteriors as evidence: sequence_outlier auto is 0.1 there.
+    post = match_views(model, Z, X[::-1], {"prior": "sequence", "sequence_evidence": "posterior"})
+    kw_post = {**kw, "outlier": 0.1, "contrast": None}
+    want, _ = sequence_posteriors(post["log_likelihood"], np.arange(30), learn=(10, 0.1, 8), **kw_post)
+    np.testing.assert_allclose(post["log_posterior"], want, atol=1e-9)
+    assert post["sequence_contrast"] == 0.0
     # The window, shares it learnt are kept with the matches; 0 passes = the uniform moves.
     w = int(out["sequence_window"])
     assert w in (2, 3, 4, 6, 8)
@@ -583,8 +590,12 @@ def test_candidate_windows_and_the_outlier_share_by_chain():
     assert candidate_windows(2, 8) == [2, 3, 4, 6, 8]  # it only widens
     assert candidate_windows(2, 0) == [2] and candidate_windows(2, None) == [2]
     assert candidate_windows(5, 4) == [5] and candidate_windows(1, 3) == [1, 2, 3]
-    assert sequence_outlier({"sequence_outlier": "auto"}, directed=True) == 0.1
+    post = {"sequence_outlier": "auto", "sequence_evidence": "posterior"}
+    assert sequence_outlier(post, directed=True) == 0.1
+    assert sequence_outlier(post, directed=False) == 0.01
     assert sequence_outlier({"sequence_outlier": "auto"}, directed=False) == 0.01
+    # auto evidence is the contrast on the directed chain, which takes no outlier share.
+    assert sequence_outlier({"sequence_outlier": "auto"}, directed=True) == 0.0
     assert sequence_outlier({"sequence_outlier": 0.03}, directed=True) == 0.03
     X = sp.csr_matrix(np.eye(6, dtype=np.uint8))
     model = BernoulliMixture("views", random_state=0).fit(X)
@@ -619,6 +630,35 @@ def test_the_window_follows_a_working_log_at_another_frame_rate():
     assert int(one["sequence_window"]) <= 2
 
 
+def test_the_window_follows_another_frame_rate_under_contrast_evidence():
+    from bmmplace.model.posterior import _view_evidence, sequence_posteriors
+
+    # Noisy scores, the true place 3 standard deviations up, three places a view.  Contrast
+    # evidence is a likelihood tempered by c, so BIC's penalty per move share is tempered alike:
+    # the same evidence given as plain scores (c·z, posterior mode, no outlier share) pays the
+    # full penalty, keeps the window of 2 and loses the route.
+    rng = np.random.default_rng(6)
+    K, n = 120, 36
+    S = rng.normal(0.0, 1.0, (n, K))
+    S[np.arange(n), 3 * np.arange(n)] += 3.0
+    kw = {"window": 2, "floor": 0.01, "outlier": 0.0, "smoothing": True, "turn": 0.05}
+    info: dict = {}
+    picked, _ = sequence_posteriors(S, np.arange(n), learn=(10, 0.1, 8), info=info, contrast=0.3, **kw)
+    assert int(info["sequence_window"]) >= 3
+    assert (picked.argmax(axis=1) == 3 * np.arange(n)).mean() > 0.9
+    plain: dict = {}
+    E = _view_evidence(S, 0.0, contrast=0.3)
+    held, _ = sequence_posteriors(E, np.arange(n), learn=(10, 0.1, 8), info=plain, **kw)
+    assert int(plain["sequence_window"]) == 2
+    assert (held.argmax(axis=1) == 3 * np.arange(n)).mean() < 0.5
+    # A log moving one place a view keeps the narrow window under contrast too.
+    S1 = rng.normal(0.0, 1.0, (n, K))
+    S1[np.arange(n), 10 + np.arange(n)] += 4.0
+    one: dict = {}
+    sequence_posteriors(S1, np.arange(n), learn=(10, 0.1, 8), info=one, contrast=0.3, **kw)
+    assert int(one["sequence_window"]) <= 2
+
+
 def test_moves_are_learnt_on_the_middle_of_a_long_log():
     from bmmplace.model.posterior import sequence_posteriors
 
@@ -636,3 +676,57 @@ def test_moves_are_learnt_on_the_middle_of_a_long_log():
     every: dict = {}
     sequence_posteriors(S, np.arange(n), learn=(10, 0.1, 8, 0), info=every, **kw)
     assert every["sequence_moves"].argmax() == 1
+
+
+def test_contrast_evidence_by_hand():
+    from bmmplace.model.posterior import _view_evidence
+
+    # Row [0, -2, -4]: standard deviation sqrt(8/3); the contrast puts the scores in its units.
+    S = np.array([[0.0, -2.0, -4.0], [5.0, 5.0, 5.0], [0.0, -np.inf, -3.0]])
+    E = _view_evidence(S, 0.0, contrast=0.5)
+    np.testing.assert_allclose(E[0], 0.5 * np.array([0.0, -2.0, -4.0]) / np.sqrt(8 / 3))
+    np.testing.assert_array_equal(E[1], 0.0)  # a flat row says nothing
+    # A ruled-out place stays ruled out and takes no part in the spread (sd of [0, -3] is 1.5).
+    assert E[2, 1] == -np.inf
+    np.testing.assert_allclose(E[2, [0, 2]], [0.0, -1.0])
+    # However many bits a view has (its scores times 40), it speaks alike; the posterior does not.
+    np.testing.assert_allclose(_view_evidence(40 * S[:1], 0.0, contrast=0.5), E[:1])
+    assert not np.allclose(_view_evidence(40 * S[:1], 0.0), _view_evidence(S[:1], 0.0))
+
+
+def test_sequence_evidence_settings_resolve_by_chain():
+    from bmmplace.model.posterior import sequence_evidence_scale
+
+    assert sequence_evidence_scale({}, directed=True) == 0.3
+    assert sequence_evidence_scale({}, directed=False) is None
+    assert sequence_evidence_scale({"sequence_evidence": "posterior"}, directed=True) is None
+    assert sequence_evidence_scale({"sequence_evidence": "contrast", "sequence_contrast": 2.0}, directed=False) == 2.0
+    X = sp.csr_matrix(np.eye(6, dtype=np.uint8))
+    model = BernoulliMixture("views", random_state=0).fit(X)
+    for key, bad in (("sequence_evidence", "loud"), ("sequence_contrast", 0.0)):
+        with pytest.raises(ConfigError, match=key):
+            match_views(model, model.predict_proba(X), X, {"prior": "sequence", key: bad})
+
+
+def test_contrast_evidence_holds_the_route_where_a_loud_view_pulls_the_posterior_off():
+    from bmmplace.model.posterior import sequence_posteriors
+
+    # The working views run up places 0..59; every view's true place leads its scores by 3
+    # standard deviations, but views 20-27 have many bits and a decoy 15 places ahead beats the
+    # truth by a wide margin in nats (a burst of similar-looking frames).  Their posterior is
+    # then all on the decoy, and eight of them in a row move the chain there even at 10:1 each
+    # (the outlier share); in units of each view's own spread the decoy leads by about one
+    # standard deviation, and the run of views around holds the route.
+    rng = np.random.default_rng(3)
+    K = n = 60
+    S = rng.normal(0.0, 1.0, (n, K))
+    S[np.arange(n), np.arange(n)] += 3.0
+    for q in range(20, 28):
+        S[q] *= 60.0
+        S[q, q + 15] = S[q].max() + 60.0
+    kw = {"window": 2, "floor": 0.01, "smoothing": True, "turn": 0.05}
+    post, _ = sequence_posteriors(S, np.arange(n), outlier=0.1, **kw)
+    con, _ = sequence_posteriors(S, np.arange(n), outlier=0.0, contrast=0.3, **kw)
+    burst = np.arange(20, 28)
+    assert (np.abs(con[burst].argmax(1) - burst) <= 1).all()
+    assert (np.abs(post[burst].argmax(1) - burst) > 1).any()

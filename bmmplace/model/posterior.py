@@ -47,6 +47,7 @@ __all__ = [
     "directed_backward_step",
     "directed_prior_step",
     "directed_motion",
+    "sequence_evidence_scale",
     "sequence_outlier",
     "sequence_backward_step",
     "sequence_prior_step",
@@ -77,6 +78,8 @@ MATCH_DEFAULTS = {
             "sequence_floor",
             "sequence_smoothing",
             "sequence_outlier",
+            "sequence_evidence",
+            "sequence_contrast",
             "new_place_prior",
             "z_floor",
             "chunk_size",
@@ -450,6 +453,7 @@ def sequence_posteriors(
     turn: float | None = None,
     learn: tuple | None = None,
     info: dict | None = None,
+    contrast: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The sequence prior's place posteriors and the log prior each view was matched under.
 
@@ -471,12 +475,16 @@ def sequence_posteriors(
     and turn shares re-estimated on the working views (``learn_directed_moves``) and, with
     ``window_max``, its window chosen by BIC (``_directed_posteriors``); ``info`` receives the
     window, shares and turn used.
+    ``contrast`` c: a view's log evidence is c × its scores in units of their own standard
+    deviation over the places (``_view_evidence``) instead of its posterior; None = the posterior.
     Returns (log posterior rows, forward log prior rows), both n_q × K.
     """
     if turn is not None:
-        return _directed_posteriors(S, order, window, floor, outlier, smoothing, float(turn), progress, learn, info)
+        return _directed_posteriors(
+            S, order, window, floor, outlier, smoothing, float(turn), progress, learn, info, contrast
+        )
     n, K = S.shape
-    E = _view_evidence(S, outlier)
+    E = _view_evidence(S, outlier, contrast)
     log_prior = np.empty_like(S)
     log_post = np.empty_like(S)
     lp = np.full(K, -np.log(K))
@@ -509,9 +517,22 @@ def sequence_posteriors(
     return log_post, log_prior
 
 
-def _view_evidence(S: np.ndarray, outlier: float) -> np.ndarray:
-    """log e_q(i): eq. 4's scores, each row shifted to max 0, mixed with the outlier share."""
+def _view_evidence(S: np.ndarray, outlier: float, contrast: float | None = None) -> np.ndarray:
+    """log e_q(i): eq. 4's scores, each row shifted to max 0, mixed with the outlier share.
+
+    With ``contrast`` c, a view's scores are first put in units of their own standard deviation
+    over the places and scaled by c, log e_q(i) = c (S_qi − max_j S_qj) / sd_j(S_qj): the local
+    contrast normalisation of SeqSLAM (Milford & Wyeth 2012), in which every view speaks with
+    the same strength — a few nats between its best and its typical place — however many bits
+    it has, so the chain weighs a run of views rather than the loudest one.  A view whose scores
+    do not vary over the places says nothing (a flat row)."""
     E = S - S.max(axis=1, keepdims=True)
+    if contrast is not None:
+        finite = np.isfinite(E)
+        kept = E if finite.all() else np.where(finite, E, np.nan)
+        sd = np.nanstd(kept, axis=1, keepdims=True)
+        ok = np.isfinite(sd) & (sd > 0)
+        E = np.where(ok, E / np.where(ok, sd, 1.0) * float(contrast), np.where(finite, 0.0, -np.inf))
     if outlier > 0:
         P = np.exp(E)
         P /= P.sum(axis=1, keepdims=True)
@@ -615,7 +636,17 @@ def candidate_windows(window: int, window_max: int | None) -> list[int]:
 
 
 def _directed_posteriors(
-    S, order, window: int, floor: float, outlier: float, smoothing: bool, turn: float, progress, learn=None, info=None
+    S,
+    order,
+    window: int,
+    floor: float,
+    outlier: float,
+    smoothing: bool,
+    turn: float,
+    progress,
+    learn=None,
+    info=None,
+    contrast=None,
 ):
     """``sequence_posteriors`` on the directed chain: states (direction, place), a place's
     evidence shared by both directions; a place's posterior and prior sum the two.
@@ -624,11 +655,12 @@ def _directed_posteriors(
     window_max[, max_views]) — on at most ``max_views`` consecutive views from the middle of
     the log (0 = all), for each of ``candidate_windows`` the moves and turn of
     ``learn_directed_moves``, and the window whose learnt chain explains the working views best
-    by BIC: the log-likelihood of their evidence less ½·log(n − 1) per move share, so a wider
+    by BIC: the log-likelihood of their evidence less ½·log(n − 1) per move share (times the
+    contrast c with ``contrast`` evidence), so a wider
     window wins only when the views advance further than the narrower one reaches (a working
     log at a third of the reference's frame rate moves three places a view).  The window,
     moves and turn used go into ``info``."""
-    E = _view_evidence(S, outlier)
+    E = _view_evidence(S, outlier, contrast)
     moves, t, w = None, turn, int(window)
     n = len(order)
     if learn is not None and smoothing and int(learn[0]) > 0 and n > 1:
@@ -654,7 +686,11 @@ def _directed_posteriors(
                 progress=progress and len(windows) < 2,
             )
             ll = _directed_pass(E, order, cand, floor, tc, m, False, False, posteriors=False)[4]
-            bic = ll - 0.5 * cand * np.log(max(len(order) - 1, 2))
+            # Contrast evidence is a tempered likelihood (c nats per standard deviation), so the
+            # penalty per move share is tempered alike: ½·c·log(n − 1).  Untempered, it kept the
+            # window of 2 on a night copy of the walk at every 5th frame (0.05 against 0.97).
+            scale = 1.0 if contrast is None else float(contrast)
+            bic = ll - scale * 0.5 * cand * np.log(max(len(order) - 1, 2))
             log.debug("sequence prior: window %d, log-likelihood %.1f, BIC %.1f", cand, ll, bic)
             if best is None or bic > best[0]:
                 best = (bic, cand, m, tc)
@@ -689,15 +725,35 @@ OUTLIER_ROUTE = 0.1
 OUTLIER_MAP = 0.01
 
 
+def sequence_evidence_scale(cfg: dict, directed: bool) -> float | None:
+    """The contrast c of a view's evidence (``match.sequence_evidence``), or None for its posterior.
+
+    ``auto``: the contrast on the directed chain, the posterior on the window chain.  Along a
+    route the chain can weigh a run of views, and each view's evidence in units of its own
+    spread (SeqSLAM's normalisation) lets it: on the image sets and their harder copies (night,
+    640x360, 160x120) the sequence prior rose on every one, none fell.  Over a map the belief
+    spreads through the radius links and needs the views' (verified) posteriors to settle it:
+    there the contrast at 0.3 lost on five of six laser logs (fhw 0.692 -> 0.489, aces 0.933 ->
+    0.493; edmonton 1.000 alike) and at 3 on three of them (aces 0.920, belgioioso 0.959)."""
+    mode = cfg.get("sequence_evidence", "auto")
+    if mode == "posterior" or (mode == "auto" and not directed):
+        return None
+    return float(cfg.get("sequence_contrast", 0.3))
+
+
 def sequence_outlier(cfg: dict, directed: bool) -> float:
     """The outlier share ε of a view's evidence (``match.sequence_outlier``; ``auto`` by chain).
 
     On the directed chain the learnt moves and window hold the belief to the route, and a view
     whose evidence disagrees with it is more often wrong than the chain: ε = 0.1 caps a view's
     pull at 11:1.  On the window chain over a map, with the radius links, the belief spreads
-    and needs the views' evidence to settle: ε = 0.01 (100:1)."""
+    and needs the views' evidence to settle: ε = 0.01 (100:1).  Contrast evidence
+    (``sequence_evidence_scale``) bounds each view's pull by itself, so ``auto`` mixes in no
+    share there (0.1 of a near-flat contrast row would drown it)."""
     value = cfg.get("sequence_outlier", "auto")
     if value == "auto":
+        if sequence_evidence_scale(cfg, directed) is not None:
+            return 0.0
         return OUTLIER_ROUTE if directed else OUTLIER_MAP
     return float(value)
 
@@ -725,6 +781,16 @@ def match_settings(match_cfg: dict) -> dict:
         raise ConfigError(
             f"match.sequence_outlier must lie in [0, 1), not {cfg['sequence_outlier']!r}",
             hint="e.g. match.sequence_outlier auto (or 0.01)",
+        )
+    if cfg["sequence_evidence"] not in ("auto", "posterior", "contrast"):
+        raise ConfigError(
+            f"match.sequence_evidence must be auto, posterior or contrast, not {cfg['sequence_evidence']!r}",
+            hint="set match.sequence_evidence to auto",
+        )
+    if not float(cfg["sequence_contrast"]) > 0:
+        raise ConfigError(
+            f"match.sequence_contrast must be > 0, not {cfg['sequence_contrast']!r}",
+            hint="e.g. match.sequence_contrast 0.3",
         )
     if cfg["sequence_motion"] not in ("auto", "window", "directed"):
         raise ConfigError(
@@ -941,6 +1007,7 @@ def match_views(
             )
         T = sequence_transition(int(cfg["sequence_window"]), cfg.get("place_poses"), cfg.get("sequence_radius_m"))
         directed = directed_motion(cfg, T)
+        contrast = sequence_evidence_scale(cfg, directed)
         info: dict = {}
         log_post, log_prior = sequence_posteriors(
             St,
@@ -959,8 +1026,10 @@ def match_views(
                 int(cfg["sequence_learn_max_views"] or 0),
             ),
             info=info,
+            contrast=contrast,
         )
         extra.update(info)
+        extra["sequence_contrast"] = np.float64(contrast or 0.0)  # 0: the posteriors were the evidence
         log_ref = None
     if log_ref is None or tau != 1.0:
         # The evidence in the model's own units (the new-place model compares against it).
