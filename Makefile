@@ -26,10 +26,12 @@ results: $(STAMP)
 	$(BIN)/python scripts/results.py --shared $(SHARED) --out runs
 
 # The same table on harder copies of the walk (scripts/stress_images.py): its working frames at
-# night and 640x360, at 640x360 alone, and both sides at 160x120 -> runs/stress/results.md.
+# night and 640x360, at 640x360 alone, and both sides at 160x120 -> runs/stress/results.md; then
+# the sequence prior on those runs at lower frame rates, cut and reversed (sequence_variants.py).
 stress: $(STAMP)
 	$(BIN)/python scripts/stress_images.py $(SHARED)/images/gardenspoint-day -o runs/stress-data
 	$(BIN)/python scripts/results.py --shared runs/stress-data --out runs/stress --no-combinations
+	$(BIN)/python scripts/sequence_variants.py --runs runs/stress --shared runs/stress-data
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -21,7 +21,6 @@ window 2 with ε = 0.01, and the defaults (``match.sequence_window_max``,
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
 from pathlib import Path
 
@@ -93,16 +92,9 @@ def run_variants(run_dir: Path, s: dict) -> dict[str, tuple[float, float, int]]:
 
 
 def shrink(src: Path, out: Path, size: tuple[int, int]) -> None:
-    import cv2
+    from stress_images import shrink_set
 
-    for sub in ("ref", "query"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
-        for p in sorted((src / sub).iterdir()):
-            im = cv2.imread(str(p))
-            if im is None:
-                continue
-            cv2.imwrite(str(out / sub / p.name), cv2.resize(im, size, interpolation=cv2.INTER_AREA))
-    shutil.copyfile(src / "ground_truth.csv", out / "ground_truth.csv")
+    shrink_set(src, out, size)
     print(f"wrote {out} ({size[0]}x{size[1]})")
 
 

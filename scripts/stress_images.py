@@ -84,6 +84,23 @@ def _copy_side(src: Path, dst: Path, transform) -> int:
     return len(frames)
 
 
+def shrink_set(src: Path, dst: Path, size: tuple[int, int]) -> None:
+    """``src``'s set with every frame of both sides resized to ``size`` (W, H), and its CSV
+    and text files, into ``dst`` (a set of the same place at a lower camera resolution)."""
+
+    def shrink(img):
+        return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+
+    _copy_side(src / "query", dst / "query", shrink)
+    _copy_side(src / "ref", dst / "ref", shrink)
+    _copy_extras(src, dst)
+
+
+def _copy_extras(src: Path, dst: Path) -> None:
+    for extra in sorted(src.glob("*.csv")) + sorted(src.glob("*.txt")):
+        shutil.copyfile(extra, dst / extra.name)
+
+
 def make_variant(src: Path, out: Path, variant: str, size: tuple[int, int], seed: int = 0) -> Path:
     """``src``'s set rewritten as ``variant`` into ``out/images/<name>-<variant>/``; returns it."""
     if variant not in VARIANTS:
@@ -104,10 +121,9 @@ def make_variant(src: Path, out: Path, variant: str, size: tuple[int, int], seed
         _copy_side(src / "query", tmp / "query", shrink)
         (tmp / "ref").symlink_to((src / "ref").resolve(), target_is_directory=True)
     else:
-        _copy_side(src / "query", tmp / "query", shrink)
-        _copy_side(src / "ref", tmp / "ref", shrink)
-    for extra in sorted(src.glob("*.csv")) + sorted(src.glob("*.txt")):
-        shutil.copyfile(extra, tmp / extra.name)
+        shrink_set(src, tmp, size)
+    if variant != "small":
+        _copy_extras(src, tmp)
     # Written whole, then moved into place: an interrupted run leaves no half set to be scored.
     shutil.rmtree(dst, ignore_errors=True)
     tmp.rename(dst)
