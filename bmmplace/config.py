@@ -376,7 +376,12 @@ class Model(Section):
     )
     bic_range: list[Int] = F([2, 64], "bic: smallest and largest number of components tried")
     max_iter: Int = F(100, "EM / VB iterations at most")
-    tol: float = F(0.0001, "stop when the lower bound changes by less than this (per view)")
+    tol: float = F(
+        0.001,
+        "stop when the lower bound changes by less than this (per view); 1e-3 against 1e-4: train-em on fhw "
+        "53 -> 32 EM iterations, aces 73 -> 35, recall@1 of every laser log's single view alike and fhw's "
+        "sequence prior 0.692 -> 0.688 (scripts/results.py --set model.tol=0.001)",
+    )
     n_init: Int = F(1, "random starts; the best lower bound is kept")
     init: Literal["auto", "views", "kmeans++", "random"] = F(
         "auto", "auto | views | kmeans++ | random (auto = views when M = number of views)"
