@@ -380,7 +380,7 @@ class Model(Section):
         0.001,
         "stop when the lower bound changes by less than this (per view); 1e-3 against 1e-4: train-em on fhw "
         "53 -> 32 EM iterations, aces 73 -> 35, recall@1 of every laser log's single view alike and fhw's "
-        "sequence prior 0.692 -> 0.688 (scripts/results.py --set model.tol=0.001)",
+        "sequence prior 0.692 -> 0.688 (one full results run of all 13 sets at each)",
     )
     n_init: Int = F(1, "random starts; the best lower bound is kept")
     init: Literal["auto", "views", "kmeans++", "random"] = F(

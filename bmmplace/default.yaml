@@ -143,7 +143,7 @@ model:
   n_components: views         # an integer, views (one component per reference view) or bic (search bic_range)
   bic_range: [2, 64]          # bic: smallest and largest number of components tried
   max_iter: 100               # EM / VB iterations at most
-  tol: 0.001                  # stop when the lower bound changes by less than this (per view); 1e-3 against 1e-4: train-em on fhw 53 -> 32 EM iterations, aces 73 -> 35, recall@1 of every laser log's single view alike and fhw's sequence prior 0.692 -> 0.688 (scripts/results.py --set model.tol=0.001)
+  tol: 0.001                  # stop when the lower bound changes by less than this (per view); 1e-3 against 1e-4: train-em on fhw 53 -> 32 EM iterations, aces 73 -> 35, recall@1 of every laser log's single view alike and fhw's sequence prior 0.692 -> 0.688 (one full results run of all 13 sets at each)
   n_init: 1                   # random starts; the best lower bound is kept
   init: auto                  # auto | views | kmeans++ | random (auto = views when M = number of views)
   beta_prior: [1.01, 1.01]    # em: Beta(a, b) smoothing of Theta in the M-step (MAP), keeps Theta off 0 and 1
