@@ -620,23 +620,22 @@ class Match(Section):
         "misleading view moves the belief by at most log(1/this) (0 = eq. 4's likelihood as is); auto = 0.1 on "
         "the directed chain, whose learnt moves hold the belief on the route (gardenspoint-day 0.900 -> 0.940, "
         "nordland-a 0.942 -> 1.000), and 0.01 on the window chain over a map (laser logs: 0.05 lost aces 0.693 "
-        "-> 0.480); 0 where sequence_evidence is contrast, which bounds each view's pull by itself",
+        "-> 0.480); 0 on the directed chain under contrast evidence, which bounds each view's pull by itself",
     )
-    sequence_evidence: Literal["auto", "posterior", "contrast"] = F(
+    sequence_evidence: Literal["contrast", "posterior"] = F(
+        "contrast",
+        "prior: sequence -> what a view tells the chain: contrast = its scores in units of their own standard "
+        "deviation over the places, times sequence_contrast (SeqSLAM's local contrast: every view speaks alike, "
+        "however many bits it has); posterior = its single-view posterior, with the outlier share",
+    )
+    sequence_contrast: float | Literal["auto"] = F(
         "auto",
-        "prior: sequence -> what a view tells the chain: posterior = its single-view posterior (with the outlier "
-        "share); contrast = its scores in units of their own standard deviation over the places, times "
-        "sequence_contrast (SeqSLAM's local contrast: every view speaks alike, so the chain weighs a run of views); "
-        "auto = contrast on the directed chain (a route), posterior on the window chain (a map; laser logs at "
-        "contrast 0.3: fhw 0.692 -> 0.489, aces 0.933 -> 0.493)",
-    )
-    sequence_contrast: float = F(
-        0.3,
-        "prior: sequence_evidence contrast -> nats per standard deviation of a view's scores (image sets, against "
-        "the posterior: gardenspoint-day 0.945 -> 0.980, at night / 640x360 / 160x120 0.910 / 0.860 / 0.910 -> "
-        "0.975 / 0.955 / 0.970, nordland-a 1.000 alike; 0.1 won more on the walk but lost nordland-a's exact "
-        "frames, 1.000 -> 0.904; 0.03 lost the route on nordland-a)",
-        gt=0,
+        "prior: sequence_evidence contrast -> nats per standard deviation of a view's scores; auto = 0.3 on the "
+        "directed chain (a route: gardenspoint-day 0.945 -> 0.980, its copies at night / 640x360 / 160x120 0.910 / "
+        "0.860 / 0.910 -> 0.975 / 0.955 / 0.970, nordland-a 1.000 alike; 0.1 lost nordland-a's exact frames, 0.03 "
+        "its route) and 12 on the window chain (a map: laser logs fhw 0.688 -> 0.738, belgioioso 0.980 -> 1.000, "
+        "intel 0.772 -> 0.777, killian 0.712 -> 0.714, the other six alike; 10 and 15 each lost a query somewhere, "
+        "0.3 lost five of six)",
     )
     confidence_radius_m: float | None = F(
         3.0,

@@ -272,10 +272,17 @@ def test_match_views_sequence_settings_reach_the_posterior():
             "sequence_motion": "window",
         }
         out = match_views(model, Z, Q, cfg)
-        want, _ = sequence_posteriors(
-            out["log_likelihood"], np.arange(30), window=2, floor=0.01, outlier=outlier, smoothing=smoothing
-        )
+        # sequence_contrast auto: 12 on the window chain.
+        kw = {"window": 2, "floor": 0.01, "outlier": outlier, "smoothing": smoothing}
+        want, _ = sequence_posteriors(out["log_likelihood"], np.arange(30), contrast=12.0, **kw)
         np.testing.assert_allclose(out["log_posterior"], want, atol=1e-9)
+        assert out["sequence_contrast"] == 12.0
+        post = match_views(model, Z, Q, {**cfg, "sequence_evidence": "posterior"})
+        want, _ = sequence_posteriors(post["log_likelihood"], np.arange(30), **kw)
+        np.testing.assert_allclose(post["log_posterior"], want, atol=1e-9)
+        own = match_views(model, Z, Q, {**cfg, "sequence_contrast": 2.0})
+        want, _ = sequence_posteriors(own["log_likelihood"], np.arange(30), contrast=2.0, **kw)
+        np.testing.assert_allclose(own["log_posterior"], want, atol=1e-9)
 
 
 def test_sequence_transition_by_the_reference_poses_by_hand():
@@ -339,7 +346,14 @@ def test_match_views_passes_the_reference_poses_to_the_sequence_prior():
     T = sequence_transition(2, poses, 1.0)
     assert T[0, 15] > 0 and T[0, 5] == 0
     want, _ = sequence_posteriors(
-        out["log_likelihood"], np.arange(30), window=2, floor=0.01, outlier=0.01, smoothing=True, transition=T
+        out["log_likelihood"],
+        np.arange(30),
+        window=2,
+        floor=0.01,
+        outlier=0.01,
+        smoothing=True,
+        transition=T,
+        contrast=12.0,
     )
     np.testing.assert_allclose(out["log_posterior"], want, atol=1e-9)
     off = match_views(model, Z, X[::-1], {**cfg, "sequence_radius_m": None})
@@ -697,13 +711,14 @@ def test_contrast_evidence_by_hand():
 def test_sequence_evidence_settings_resolve_by_chain():
     from bmmplace.model.posterior import sequence_evidence_scale
 
-    assert sequence_evidence_scale({}, directed=True) == 0.3
-    assert sequence_evidence_scale({}, directed=False) is None
+    assert sequence_evidence_scale({}, directed=True) == 0.3  # a route
+    assert sequence_evidence_scale({}, directed=False) == 12.0  # a map
     assert sequence_evidence_scale({"sequence_evidence": "posterior"}, directed=True) is None
-    assert sequence_evidence_scale({"sequence_evidence": "contrast", "sequence_contrast": 2.0}, directed=False) == 2.0
+    assert sequence_evidence_scale({"sequence_evidence": "posterior"}, directed=False) is None
+    assert sequence_evidence_scale({"sequence_contrast": 2.0}, directed=False) == 2.0
     X = sp.csr_matrix(np.eye(6, dtype=np.uint8))
     model = BernoulliMixture("views", random_state=0).fit(X)
-    for key, bad in (("sequence_evidence", "loud"), ("sequence_contrast", 0.0)):
+    for key, bad in (("sequence_evidence", "loud"), ("sequence_contrast", 0.0), ("sequence_contrast", "big")):
         with pytest.raises(ConfigError, match=key):
             match_views(model, model.predict_proba(X), X, {"prior": "sequence", key: bad})
 

@@ -725,20 +725,30 @@ OUTLIER_ROUTE = 0.1
 OUTLIER_MAP = 0.01
 
 
-def sequence_evidence_scale(cfg: dict, directed: bool) -> float | None:
-    """The contrast c of a view's evidence (``match.sequence_evidence``), or None for its posterior.
+# sequence_contrast auto: nats per standard deviation of a view's scores on the directed chain
+# (a route) and on the window chain (a map).
+CONTRAST_ROUTE = 0.3
+CONTRAST_MAP = 12.0
 
-    ``auto``: the contrast on the directed chain, the posterior on the window chain.  Along a
-    route the chain can weigh a run of views, and each view's evidence in units of its own
-    spread (SeqSLAM's normalisation) lets it: on the image sets and their harder copies (night,
-    640x360, 160x120) the sequence prior rose on every one, none fell.  Over a map the belief
-    spreads through the radius links and needs the views' (verified) posteriors to settle it:
-    there the contrast at 0.3 lost on five of six laser logs (fhw 0.692 -> 0.489, aces 0.933 ->
-    0.493; edmonton 1.000 alike) and at 3 on three of them (aces 0.920, belgioioso 0.959)."""
-    mode = cfg.get("sequence_evidence", "auto")
-    if mode == "posterior" or (mode == "auto" and not directed):
+
+def sequence_evidence_scale(cfg: dict, directed: bool) -> float | None:
+    """The contrast c of a view's evidence (``match.sequence_evidence``, ``sequence_contrast``),
+    or None where the evidence is the view's posterior (``sequence_evidence: posterior``).
+
+    ``sequence_contrast: auto`` is c = 0.3 on the directed chain and 12 on the window chain.
+    Along a route the chain can weigh a run of views, and a weak voice per view lets it: on the
+    image sets and their harder copies (night, 640x360, 160x120) the sequence prior rose on
+    every one, none fell.  Over a map the belief spreads through the radius links and needs
+    each view's (verified) evidence to settle it, so a view speaks far louder there — but every
+    view alike: at 12 the laser logs' sequence prior rose on 4 of 10 (fhw 0.688 -> 0.738) and
+    fell on none, where at 0.3 it fell on 5 of 6 (fhw 0.489) and at 10 or 15 it lost a query on
+    one or two logs."""
+    if cfg.get("sequence_evidence", "contrast") == "posterior":
         return None
-    return float(cfg.get("sequence_contrast", 0.3))
+    value = cfg.get("sequence_contrast", "auto")
+    if value == "auto":
+        return CONTRAST_ROUTE if directed else CONTRAST_MAP
+    return float(value)
 
 
 def sequence_outlier(cfg: dict, directed: bool) -> float:
@@ -746,16 +756,23 @@ def sequence_outlier(cfg: dict, directed: bool) -> float:
 
     On the directed chain the learnt moves and window hold the belief to the route, and a view
     whose evidence disagrees with it is more often wrong than the chain: ε = 0.1 caps a view's
-    pull at 11:1.  On the window chain over a map, with the radius links, the belief spreads
-    and needs the views' evidence to settle: ε = 0.01 (100:1).  Contrast evidence
-    (``sequence_evidence_scale``) bounds each view's pull by itself, so ``auto`` mixes in no
-    share there (0.1 of a near-flat contrast row would drown it)."""
+    pull at 11:1 on the posterior evidence; the contrast evidence (``sequence_evidence_scale``)
+    bounds each view's pull by itself there, so ``auto`` mixes in no share (0.1 of a near-flat
+    contrast row would drown it).  On the window chain over a map, with the radius links, the
+    belief spreads and needs the views' evidence to settle: ε = 0.01 (100:1) on either."""
     value = cfg.get("sequence_outlier", "auto")
     if value == "auto":
-        if sequence_evidence_scale(cfg, directed) is not None:
-            return 0.0
-        return OUTLIER_ROUTE if directed else OUTLIER_MAP
+        if not directed:
+            return OUTLIER_MAP
+        return 0.0 if sequence_evidence_scale(cfg, directed) is not None else OUTLIER_ROUTE
     return float(value)
+
+
+def _positive(value) -> bool:
+    try:
+        return float(value) > 0
+    except (TypeError, ValueError):
+        return False
 
 
 def match_settings(match_cfg: dict) -> dict:
@@ -782,15 +799,15 @@ def match_settings(match_cfg: dict) -> dict:
             f"match.sequence_outlier must lie in [0, 1), not {cfg['sequence_outlier']!r}",
             hint="e.g. match.sequence_outlier auto (or 0.01)",
         )
-    if cfg["sequence_evidence"] not in ("auto", "posterior", "contrast"):
+    if cfg["sequence_evidence"] not in ("contrast", "posterior"):
         raise ConfigError(
-            f"match.sequence_evidence must be auto, posterior or contrast, not {cfg['sequence_evidence']!r}",
-            hint="set match.sequence_evidence to auto",
+            f"match.sequence_evidence must be contrast or posterior, not {cfg['sequence_evidence']!r}",
+            hint="set match.sequence_evidence to contrast",
         )
-    if not float(cfg["sequence_contrast"]) > 0:
+    if cfg["sequence_contrast"] != "auto" and not _positive(cfg["sequence_contrast"]):
         raise ConfigError(
-            f"match.sequence_contrast must be > 0, not {cfg['sequence_contrast']!r}",
-            hint="e.g. match.sequence_contrast 0.3",
+            f"match.sequence_contrast must be auto or > 0, not {cfg['sequence_contrast']!r}",
+            hint="e.g. match.sequence_contrast auto (or 0.3)",
         )
     if cfg["sequence_motion"] not in ("auto", "window", "directed"):
         raise ConfigError(
