@@ -10,8 +10,9 @@ see ``base.SparseOperands``) and the reference views' responsibilities Z (places
 dense or sparse, e.g. ``predict_proba_sparse``), with the priors P(V = i) the paper
 allows for ("the prior probability of being at any state i"): uniform, given per place, or a
 sequence prior (a discrete Bayes filter along the reference sequence; by default smoothed
-forward-backward over the whole working sequence, with each view's evidence bounded by an
-outlier share so one misleading view cannot overrule its neighbours).  The sequence prior's
+forward-backward over the whole working sequence, each view's evidence its scores in units of
+their own spread over the places, ``_view_evidence``'s contrast, so that every view speaks
+alike and one loud view cannot overrule its neighbours).  The sequence prior's
 chain is a map when the reference has poses (a window along it plus the places within a
 radius) and a route otherwise: the *directed* chain, whose state is the place and the way the
 working views run along it, with its move shares, turn share and window learnt from the
