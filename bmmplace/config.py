@@ -133,8 +133,21 @@ class ExtractVision(Section):
     whole_image: WholeImage = WholeImage()
 
 
+class Render(Section):
+    headings_deg: list[float] = F(
+        [180.0],
+        "rendered reference views: for each reference scan, one view rendered from the reference scans around "
+        "it at its heading plus each of these offsets (deg), a reference place of its own (a revisit from the "
+        "other way sees what the reference scan had behind it; empty = none)",
+    )
+    radius_m: float = F(10.0, "rendered views: the reference scans within this distance (m) by pose take part", gt=0)
+    join_m: float = F(0.3, "rendered views: consecutive returns closer than this (m) ... are one wall", ge=0)
+    join_share: float = F(0.05, "... plus this share of their range (a farther step is a depth jump)", ge=0)
+
+
 class ExtractLaser(Section):
     enabled: bool = F(True, "extract laser features, when the dataset has a laser")
+    render: Render = Render()
     flaser_max_range: float = F(
         81.0, "reader: a FLASER reading at or beyond this (m) is a no-return (Intel writes 81.83)"
     )

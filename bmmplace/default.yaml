@@ -43,6 +43,11 @@ extract:
       cell: 8                       # HOG cell side (pixels): 8 gives 8 x 6 cells, 7 x 5 blocks of 36 values
   laser:
     enabled: true             # extract laser features, when the dataset has a laser
+    render:
+      headings_deg: [180.0]         # rendered reference views: for each reference scan, one view rendered from the reference scans around it at its heading plus each of these offsets (deg), a reference place of its own (a revisit from the other way sees what the reference scan had behind it; empty = none)
+      radius_m: 10.0                # rendered views: the reference scans within this distance (m) by pose take part
+      join_m: 0.3                   # rendered views: consecutive returns closer than this (m) ... are one wall
+      join_share: 0.05              # ... plus this share of their range (a farther step is a depth jump)
     flaser_max_range: 81.0    # reader: a FLASER reading at or beyond this (m) is a no-return (Intel writes 81.83)
     segment_max_points: 6     # Sec. III-A: incremental short segments hold 2 to this many points
     segment_max_residual: 0.05  # a segment stops growing when a point lies farther than this (m) from its TLS line

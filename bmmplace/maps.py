@@ -454,6 +454,9 @@ def extend(map_dir, run_dir, *, new_only: bool = False, cfg: dict | None = None,
         # verification submap (features.scanmatch) joins scans across the seam.
         ref["segment"] = np.asarray(ref.get("segment", np.zeros(n_old)), dtype=np.int64)
         new["segment"] = np.full(len(new["ids"]), int(ref["segment"].max(initial=-1)) + 1, dtype=np.int64)
+        if "rendered_from" in ref:
+            # The new views are scanned ones (the map's rendered views stay as they were built).
+            new["rendered_from"] = np.full(len(new["ids"]), -1, dtype=np.int64)
         grown = _concat(ref, new)
 
         def prov_of(name: str, extra: dict) -> schema.Provenance:

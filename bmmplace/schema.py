@@ -26,6 +26,9 @@ features.h5 (extract)
     ``<seq>/poses`` float64 (n, 3) x, y, theta (NaN when unknown); ``<seq>/timestamps`` (n,);
     in a map grown by ``map extend``, ``reference/segment`` int64 (n,): the night each view came
     from (0 for the map's first build), its poses in that night's frame;
+    with rendered views (``extract.laser.render``, ``features.render``), ``reference/rendered_from``
+    int64 (n,): -1 for a scanned view, else the index of the scanned view it was rendered from
+    (it follows that view; its id is ``<id>@<offset deg>``, its scan the rendered ranges);
     ``<seq>/camera/<name>/files`` str (n,); ``…/keypoints`` and ``…/descriptors`` ragged
     (see ``write_ragged``); ``…/ok`` bool (n,) false for a skipped frame or a view with no frame
     within ``dataset.sync_tolerance_s`` (its ``files`` entry is empty);

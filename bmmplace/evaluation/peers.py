@@ -439,6 +439,7 @@ def load_peer_data(features_path, *, progress: bool = False, dataset_cfg: dict |
                 dataset = {**dataset_cfg["dataset"], **rec.get("dataset", {})}
                 sources[role] = {"dataset": dataset, "extract": rec.get("extract", dataset_cfg["extract"])}
             d = {"n": len(schema.read_strings(g, "ids")), "cameras": {}, "laser": None}
+            d["rendered_from"] = g["rendered_from"][()] if "rendered_from" in g else None
             if "camera" in g:
                 for name in sorted(g["camera"]):
                     c = g["camera"][name]
@@ -528,6 +529,32 @@ def _peer(name: str, ref: dict, work: dict, seed: int) -> np.ndarray:
     raise ValueError(f"not a single-view peer: {name!r}")
 
 
+def scanned_views(ref: dict) -> tuple[dict, np.ndarray | None]:
+    """The reference as it was scanned, and the column of its scores each place takes.
+
+    A peer works on the raw data, so it never sees the reference views bmmplace renders
+    (``features.render``): it scores the scanned views, and each rendered place takes its source
+    view's score (a tie that ranks the source first).  ``(ref, None)`` when nothing was rendered.
+    """
+    rf = ref.get("rendered_from")
+    if rf is None or not (np.asarray(rf) >= 0).any():
+        return ref, None
+    rf = np.asarray(rf, dtype=np.int64)
+    scanned = np.flatnonzero(rf < 0)
+    column = np.full(len(rf), -1, np.int64)
+    column[scanned] = np.arange(len(scanned))
+    columns = np.where(rf < 0, column, column[np.maximum(rf, 0)])
+    # Views with a camera are never rendered (``stages.extract.with_rendered``): only the laser.
+    out = {**ref, "n": len(scanned), "rendered_from": None}
+    if ref["laser"] is not None:
+        las = dict(ref["laser"])
+        for key in ("ranges", "max_range", "range_hist"):
+            if las.get(key) is not None:
+                las[key] = np.asarray(las[key])[scanned]
+        out["laser"] = las
+    return out, columns
+
+
 def best_peer(results: dict) -> str | None:
     """The single-view peer of highest recall@1 (then AUC-PR) among ``{name: metrics}``.
 
@@ -555,10 +582,13 @@ def compute_peers(
     from bmmplace.evaluation.metrics import evaluate_scores
 
     ref, work = data["reference"], data["working"]
+    ref, columns = scanned_views(ref)
     out: dict = {}
+    scanned: dict = {}  # each peer's scores over the scanned reference views
     for name in tqdm([n for n in names if n not in SEQUENCE_PEERS], disable=not progress, desc="peers", unit="peer"):
         t0 = time.perf_counter()
-        s = _peer(name, ref, work, seed)
+        scanned[name] = _peer(name, ref, work, seed)
+        s = scanned[name] if columns is None else scanned[name][:, columns]
         m, c = evaluate_scores(s, truth, radius_m=radius_m, ks=ks, return_curve=True)
         out[name] = {"metrics": m, "curve": c, "scores": s, "seconds": time.perf_counter() - t0}
         log.info("peer %-11s recall@1 %s (%.1f s)", name, _fmt(m.get("recall_at_1")), out[name]["seconds"])
@@ -566,7 +596,9 @@ def compute_peers(
         front = best_peer({n: r["metrics"] for n, r in out.items()})
         if front is not None:
             t0 = time.perf_counter()
-            s = seqslam_scores(-out[front]["scores"])
+            # Along the scanned reference (its straight lines are in scanned views per view).
+            s = seqslam_scores(-scanned[front])
+            s = s if columns is None else s[:, columns]
             m, c = evaluate_scores(s, truth, radius_m=radius_m, ks=ks, return_curve=True)
             m["front_end"] = front
             out["seqslam"] = {"metrics": m, "curve": c, "scores": s, "seconds": time.perf_counter() - t0}
@@ -587,7 +619,7 @@ def _fmt(value) -> str:
 
 PEERS_FILE = "peers.h5"
 # Part of peers.h5's cache key: raise it when a peer's scores change, so old caches are redone.
-PEERS_VERSION = 3
+PEERS_VERSION = 4
 
 
 def summary(metrics: dict) -> dict:

@@ -37,7 +37,7 @@ def load_truth(ctx, query_ids, place_ids):
     pp = _known_poses(ctx, ref, "reference", uses_poses)
     if truth == "auto" and qp is None and not edges and not csv_path:
         return None, "none"
-    return build_truth(
+    t, source = build_truth(
         ctx.cfg["evaluate"],
         query_ids=query_ids,
         place_ids=place_ids,
@@ -46,6 +46,14 @@ def load_truth(ctx, query_ids, place_ids):
         loop_edges=edges or None,
         csv_path=csv_path,
     )
+    if source != "poses" and ref.get("rendered_from") is not None:
+        # Loop edges and CSVs name scanned views: a rendered place is true where its source is.
+        t = np.asarray(t).copy()
+        col = {x: i for i, x in enumerate(place_ids)}
+        for i, src in enumerate(ref["rendered_from"]):
+            if src >= 0 and ref["ids"][i] in col and ref["ids"][src] in col:
+                t[:, col[ref["ids"][i]]] = t[:, col[ref["ids"][src]]]
+    return t, source
 
 
 def _known_poses(ctx, seq: dict, role: str, needed: bool):

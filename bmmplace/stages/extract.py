@@ -3,7 +3,9 @@
 Cameras: OpenCV SIFT keypoints and descriptors per frame (``vision.extract_sift``).
 Laser: the scan's ranges plus the continuous laser features of Section III (long lines,
 scan boundary, Hu-moment contour vectors, range histogram, polar occupancy) from
-``laser.extract_laser_features``.  Nothing is binarised here, so the binarise stage can be
+``laser.extract_laser_features``; with ``extract.laser.render`` the reference also gets views
+rendered from its scans at other headings (``features.render``, ``with_rendered``), extracted as
+the scanned ones are.  Nothing is binarised here, so the binarise stage can be
 re-tuned without re-extracting.
 """
 
@@ -16,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from bmmplace import schema
-from bmmplace.io.datasets import Dataset, load_dataset
+from bmmplace.features.render import render_reference, rendered_id
+from bmmplace.io.datasets import Dataset, LaserData, Sequence, load_dataset
 from bmmplace.stages.extract_tasks import _camera_arrays, _camera_task, _laser_task  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
@@ -136,6 +139,9 @@ def _run(ctx, prov: schema.Provenance, engine) -> None:
     on_bad = cfg["dataset"]["on_bad_input"]
     use_vision = cfg["extract"]["vision"]["enabled"]
     use_laser = cfg["extract"]["laser"]["enabled"]
+    rendered_from = None
+    if use_laser and "reference" in ctx.roles:
+        data.reference, rendered_from = with_rendered(data.reference, cfg["extract"]["laser"]["render"], ctx.progress)
     seqs = {role: getattr(data, role) for role in ctx.roles}
     if not any((use_vision and seq.cameras) or (use_laser and seq.laser is not None) for seq in seqs.values()):
         from bmmplace.errors import ConfigError
@@ -219,6 +225,8 @@ def _run(ctx, prov: schema.Provenance, engine) -> None:
             schema.write_strings(g, "ids", seq.ids)
             g.create_dataset("poses", data=np.asarray(seq.poses, dtype=np.float64).reshape(-1, 3))
             g.create_dataset("timestamps", data=np.asarray(seq.timestamps, dtype=np.float64))
+            if role == "reference" and rendered_from is not None:
+                g.create_dataset("rendered_from", data=rendered_from)
             if use_vision:
                 for name, paths in seq.cameras.items():
                     camera(g.create_group(f"camera/{name}"), role, name, paths)
@@ -250,6 +258,52 @@ def _run(ctx, prov: schema.Provenance, engine) -> None:
     )
 
 
+def with_rendered(seq: Sequence, rcfg: dict, progress: bool = False) -> tuple[Sequence, np.ndarray | None]:
+    """The reference sequence with its rendered views (``features.render``), each right after
+    its source view, and ``rendered_from`` (n,): -1 for a scanned view, the index of the source
+    view (in the returned sequence) for a rendered one.
+
+    ``(seq, None)`` when nothing is rendered: no offsets, no laser, no known pose — or a camera,
+    whose frame a rendered view would not have (its place would lack the camera's bits).
+    """
+    if not rcfg["headings_deg"] or seq.laser is None or len(seq) == 0:
+        return seq, None
+    if seq.cameras:
+        log.info("extract: no rendered reference views: the views have a camera, which a rendered view lacks")
+        return seq, None
+    las = seq.laser
+    r, mr, poses, src = render_reference(las.ranges, las.angles, las.max_range, seq.poses, rcfg, progress=progress)
+    if len(src) == 0:
+        return seq, None
+    n_each = len(src) // len(rcfg["headings_deg"])
+    offsets = np.repeat(np.asarray(rcfg["headings_deg"], dtype=np.float64), n_each)
+    # Each source view, then its rendered views in the order of the offsets: the sequence stays
+    # in time order (a rendered view takes its source's time, the walls as the reference saw them).
+    n = len(seq)
+    key = np.concatenate([np.arange(n) * 1.0, src + (1 + np.arange(len(src)) // n_each) / (len(offsets) + 2.0)])
+    order = np.argsort(key, kind="stable")
+    is_rendered = order >= n
+    new_pos = np.empty(len(order), np.int64)
+    new_pos[order] = np.arange(len(order))
+    ids = np.asarray(list(seq.ids) + [rendered_id(seq.ids[k], o) for k, o in zip(src, offsets)], dtype=object)
+    rendered_from = np.full(len(order), -1, np.int64)
+    rendered_from[is_rendered] = new_pos[src[order[is_rendered] - n]]
+    times = np.asarray(seq.timestamps, dtype=np.float64)
+    laser = LaserData(
+        ranges=np.concatenate([np.asarray(las.ranges, dtype=np.float32), r])[order],
+        angles=las.angles,
+        max_range=np.concatenate([np.asarray(las.max_range, dtype=np.float32), mr])[order],
+    )
+    out = Sequence(
+        ids=[str(x) for x in ids[order]],
+        poses=np.concatenate([np.asarray(seq.poses, dtype=np.float64), poses])[order],
+        timestamps=np.concatenate([times, times[src]])[order],
+        laser=laser,
+    )
+    log.info("extract: %d rendered reference views at %s deg", len(src), rcfg["headings_deg"])
+    return out, rendered_from
+
+
 # --------------------------------------------------------------------------- readers
 
 
@@ -273,6 +327,7 @@ def read_sequence(f, role: str, *, ranges: bool = True, lazy: bool = False) -> d
         "poses": g["poses"][()],
         "timestamps": g["timestamps"][()],
         "segment": g["segment"][()] if "segment" in g else None,
+        "rendered_from": g["rendered_from"][()] if "rendered_from" in g else None,
         "cameras": {},
         "laser": None,
     }

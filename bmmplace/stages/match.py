@@ -100,6 +100,8 @@ def _laser_submaps(seq, sel, *, half: int, grid_m: float):
     angles = L["angles"][sel] if np.ndim(L["angles"]) == 2 else L["angles"]
     max_range = np.broadcast_to(np.asarray(L["max_range"]).reshape(-1), (len(seq["ids"]),))[sel]
     poses = np.asarray(seq["poses"]).reshape(-1, 3)[sel]
+    # Rendered reference views (``features.render``) follow their source view and show the same
+    # walls from the other way: a submap takes them in with the scans around them.
     segments = None if seq.get("segment") is None else np.asarray(seq["segment"])[sel]
     return scanmatch.Submaps(L["ranges"][sel], angles, max_range, poses, half=half, grid_m=grid_m, segments=segments)
 
