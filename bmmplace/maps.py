@@ -391,7 +391,7 @@ def extend(map_dir, run_dir, *, new_only: bool = False, cfg: dict | None = None,
     from bmmplace.model.base import ConvergenceWarning
     from bmmplace.model.calibration import split_config
     from bmmplace.model.mixture import BernoulliMixture
-    from bmmplace.stages.build_fim import assemble, read_fim
+    from bmmplace.stages.build_fim import assemble, read_fim, scanned_positions
     from bmmplace.stages.train_em import fit_model, read_model, write_model
 
     map_dir, run_dir = Path(map_dir), Path(run_dir)
@@ -544,6 +544,7 @@ def extend(map_dir, run_dir, *, new_only: bool = False, cfg: dict | None = None,
             blocks, used, fcfg["drop_constant"], with_columns=True
         )
         poses = np.asarray(grown["poses"], np.float64).reshape(-1, 3)
+        positions = scanned_positions(grown.get("rendered_from", np.full(len(ids), -1)))
 
         def fill_fim(f):
             schema.write_csr(f, "fim", fim)
@@ -560,6 +561,7 @@ def extend(map_dir, run_dir, *, new_only: bool = False, cfg: dict | None = None,
                 schema.write_strings(f, key, values)
             f.create_dataset("feature_column", data=columns)
             f.create_dataset("place_poses", data=poses)
+            f.create_dataset("place_sequence", data=positions)
 
         fim_key = schema.write_artifact(gen_dir / "fim.h5", "fim", prov_of("fim.h5", {"binary.h5": bin_key}), fill_fim)
 
@@ -596,7 +598,9 @@ def extend(map_dir, run_dir, *, new_only: bool = False, cfg: dict | None = None,
         with warnings.catch_warnings():
             # Stopping at the cap is the point of the warm start, not a failure to converge.
             warnings.simplefilter("ignore", ConvergenceWarning)
-            model, cal, Z = fit_model(X, np.asarray(bnames, dtype=object), full_cfg, poses, initial_resp=R0)
+            model, cal, Z = fit_model(
+                X, np.asarray(bnames, dtype=object), full_cfg, poses, initial_resp=R0, place_sequence=positions
+            )
         log.info("map: warm start, %d EM iterations (cap map.extend_max_iter %d)", model.n_iter_, iters)
         write_model(gen_dir / "model.h5", prov_of("model.h5", {"fim.h5": fim_key}), model, cal, Z, ids, bnames)
 

@@ -142,7 +142,9 @@ def main() -> None:
         with schema.open_artifact(ctx.path("build-fim"), "fim") as f:
             d = read_fim(f)
     X, Xq = d["fim"].T.tocsr(), d["working"].T.tocsr()
-    model, cal, Z = fit_model(X, np.asarray(d["feature_block"], dtype=object), cfg, d["place_poses"])
+    model, cal, Z = fit_model(
+        X, np.asarray(d["feature_block"], dtype=object), cfg, d["place_poses"], place_sequence=d["place_sequence"]
+    )
     truth_q, source = load_truth(ctx, d["query_ids"], d["place_ids"])
     if truth_q is None:
         sys.exit(f"Error: {args.out}: the run has no ground truth (set dataset.ground_truth or give poses)")

@@ -8,7 +8,7 @@ import pytest
 import scipy.sparse as sp
 
 from bmmplace import BernoulliMixture
-from bmmplace.errors import ConfigError
+from bmmplace.errors import ConfigError, DataError
 from bmmplace.model.calibration import Calibration, ReferenceTruth, split_config
 
 
@@ -136,6 +136,27 @@ def test_apart_views_by_hand():
     idx = np.arange(300)
     want = (t.true_places(idx) & (np.abs(idx[:, None] - idx[None, :]) > 2)).any(axis=1)
     assert 0 < want.sum() < 300 and np.array_equal(t.apart(), want)
+
+
+def test_rendered_views_count_at_their_sources_moment_by_hand():
+    from bmmplace.stages.build_fim import scanned_positions
+
+    # Scanned views 0, 1, 2, 3 (x = 0, 0.5, 1.0, 1.5 m), each followed by its rendered view.
+    rf = np.array([-1, 0, -1, 2, -1, 4, -1, 6])
+    pos = scanned_positions(rf)
+    assert pos.tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
+    x = np.repeat([0.0, 0.5, 1.0, 1.5], 2)
+    poses = np.column_stack([x, 0 * x, 0 * x])
+    t = ReferenceTruth(8, window=2, place_poses=poses, radius_m=1.5, positions=pos)
+    # A view's rendered twin is the same moment: not a true place of it (as it is not of
+    # itself), and view 0 is apart from view 3 (three scans later), as without rendering; by
+    # index view 0 would be "apart" from its neighbour's twin, three places on.
+    assert t.true_places(np.array([0]))[0].tolist() == [False, False, True, True, True, True, True, True]
+    assert t.apart().tolist() == [True, True, False, False, False, False, True, True]
+    plain = ReferenceTruth(8, window=2, place_poses=poses, radius_m=1.5)
+    assert plain.apart().tolist() == [True, True, True, True, True, True, True, True]
+    with pytest.raises(DataError, match="3 sequence positions for 8"):
+        ReferenceTruth(8, window=2, positions=[0, 1, 2])
 
 
 def test_learning_on_views_apart_favours_the_block_that_holds_over_metres():

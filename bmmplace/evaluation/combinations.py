@@ -260,11 +260,13 @@ def unfittable(X) -> str | None:
     return None
 
 
-def _fit_and_match(X, Xq, blocks, cfg: dict, mcfg: dict, place_poses=None) -> tuple[np.ndarray, np.ndarray]:
+def _fit_and_match(
+    X, Xq, blocks, cfg: dict, mcfg: dict, place_poses=None, place_sequence=None
+) -> tuple[np.ndarray, np.ndarray]:
     """train-em and match for one subset of rows, as the stages do: (log posterior, p_new)."""
     from bmmplace.stages.train_em import fit_model
 
-    model, cal, Z = fit_model(X, blocks, cfg, place_poses)
+    model, cal, Z = fit_model(X, blocks, cfg, place_poses, place_sequence=place_sequence)
     out = cal.match(model, Z, Xq, mcfg)
     logp = np.asarray(out["log_posterior"], dtype=np.float64)
     p_new = np.asarray(out.get("p_new", np.zeros(len(logp))), dtype=np.float64)
@@ -318,9 +320,9 @@ def choose_queries(n_queries: int, truth=None, wanted=None, query_ids=None) -> l
 def _fit_task(job, shared) -> tuple[np.ndarray, np.ndarray, float]:
     """Worker task: ``_fit_and_match`` of one subset, with the seconds it took."""
     X, Xq, blocks = job
-    cfg, mcfg, place_poses = shared
+    cfg, mcfg, place_poses, place_sequence = shared
     t0 = time.perf_counter()
-    logp, p_new = _fit_and_match(X, Xq, blocks, cfg, mcfg, place_poses)
+    logp, p_new = _fit_and_match(X, Xq, blocks, cfg, mcfg, place_poses, place_sequence)
     return logp, p_new, time.perf_counter() - t0
 
 
@@ -411,7 +413,7 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict |
         fits = engine.imap(
             _fit_task,
             [(fim[masks[s.name]].T.tocsr(), work[masks[s.name]].T.tocsr(), fblock[masks[s.name]]) for s in to_fit],
-            shared=(cfg, mcfg, d["place_poses"]),
+            shared=(cfg, mcfg, d["place_poses"], d.get("place_sequence")),
         )
         for sub in tqdm(subsets, disable=not ctx.progress, desc="combinations", unit="subset"):
             n_bits = int(masks[sub.name].sum())

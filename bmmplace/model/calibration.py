@@ -90,11 +90,20 @@ class ReferenceTruth:
 
     ``place_poses`` (n × 2 or more, x and y in metres, all finite) with ``radius_m``: the places
     within the radius; otherwise the places within ``window`` views in the sequence.
+    ``positions`` (n,): each place's position in the sequence (default 0…n−1); a rendered view
+    (``features.render``) has its source's, so it is neither its source's neighbour nor apart
+    from it: the same moment, seen the other way.
     """
 
-    def __init__(self, n: int, *, window: int, place_poses=None, radius_m=None):
+    def __init__(self, n: int, *, window: int, place_poses=None, radius_m=None, positions=None):
         self.n = n
         self.window = max(1, int(window))
+        self.pos = np.arange(n) if positions is None else np.asarray(positions, dtype=np.int64).reshape(-1)
+        if self.pos.shape != (n,):
+            raise DataError(
+                f"{self.pos.size} sequence positions for {n} reference places",
+                hint="give one position per reference view",
+            )
         self.xy = None
         if place_poses is not None:
             P = np.asarray(place_poses, dtype=np.float64)
@@ -113,7 +122,7 @@ class ReferenceTruth:
         self.source = "poses" if self.xy is not None else "window"
 
     def _dist(self, idx):
-        return np.abs(idx[:, None] - np.arange(self.n)[None, :])
+        return np.abs(self.pos[idx][:, None] - self.pos[None, :])
 
     def true_places(self, idx) -> np.ndarray:
         """(len(idx) × n) bool: place i shows the place of view idx[r]."""
@@ -158,7 +167,7 @@ class ReferenceTruth:
         from scipy.spatial import cKDTree
 
         pairs = cKDTree(self.xy).query_pairs(self.radius, output_type="ndarray")
-        far = pairs[np.abs(pairs[:, 0] - pairs[:, 1]) > self.window]
+        far = pairs[np.abs(self.pos[pairs[:, 0]] - self.pos[pairs[:, 1]]) > self.window]
         out[far.ravel()] = True
         return out
 
@@ -248,12 +257,15 @@ class Calibration:
         temperature: str = "none",
         place_poses=None,
         radius_m=None,
+        place_sequence=None,
         seed=None,
     ) -> Calibration:
         """Calibrate ``model`` on its reference views ``X`` (places × features, sequence order).
 
         ``place_poses`` (places × 3) with ``radius_m`` decide the true places when given and
-        finite, else ``learn_window``.  ``seed`` draws the ``learn_max_views`` pseudo-queries.
+        finite, else ``learn_window``; ``place_sequence`` (places,) each place's position in the
+        scanned sequence (``ReferenceTruth``'s ``positions``; None: 0…n−1).  ``seed`` draws the
+        ``learn_max_views`` pseudo-queries.
         """
         if temperature not in TEMPERATURES:
             raise ConfigError(
@@ -266,7 +278,9 @@ class Calibration:
                 hint="set model.learn_pairs to neighbours",
             )
         n = X.shape[0]
-        truth = ReferenceTruth(n, window=learn_window, place_poses=place_poses, radius_m=radius_m)
+        truth = ReferenceTruth(
+            n, window=learn_window, place_poses=place_poses, radius_m=radius_m, positions=place_sequence
+        )
         cal = cls.identity(model)
         cal.truth = truth.source
         rng = np.random.default_rng(seed)
@@ -326,7 +340,7 @@ class Calibration:
             const = logw[cols] + np.log(Zs.data)
             Pb = [L[:, cols] for L in Lb]
         target = truth.true_places(idx)
-        other = np.arange(n)[None, :] != idx[:, None]
+        other = truth._dist(idx) > 0  # not itself, nor a view of the same moment
         if revisits is not None and np.any(revisits):
             # A working view comes from another pass: its own pass is not among the candidates.
             rv = np.asarray(revisits, bool)
@@ -403,7 +417,7 @@ class Calibration:
             return S
         bg = self.new_place_log_likelihood(model, Xs)
         seen_rows = truth.true_places(idx).any(axis=1)
-        other = np.arange(n)[None, :] != idx[:, None]
+        other = truth._dist(idx) > 0  # not itself, nor a view of the same moment
         d = []
         for rows, mask in ((seen_rows, other), (np.ones(len(idx), bool), far)):
             cnt = mask.sum(axis=1)
@@ -446,7 +460,7 @@ class Calibration:
         n = S.shape[1]
         target = truth.true_places(idx)
         rows = target.any(axis=1)
-        other = np.arange(n)[None, :] != idx[:, None]
+        other = truth._dist(idx) > 0  # not itself, nor a view of the same moment
         P = np.where(other, S, -np.inf)[rows]
         best = np.argmax(P, axis=1)
         y = target[rows][np.arange(best.size), best]

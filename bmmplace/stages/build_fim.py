@@ -132,6 +132,7 @@ def run(ctx, prov: schema.Provenance) -> None:
         ref_ids, work_ids = schema.read_strings(h, "reference_ids"), schema.read_strings(h, "working_ids")
         with schema.open_artifact(ctx.path("extract"), "features") as f:
             place_poses = _poses_of(ref_ids, *read_poses(f, "reference"))
+            place_sequence = sequence_positions(ref_ids, f["reference"])
         names = select_blocks(schema.read_strings(h, "block_names"), ctx.cfg["fim"]["blocks"])
         plan = _plan(h, names, ctx.cfg["fim"]["drop_constant"])
         n_rows = sum(len(p["keep"]) for p in plan)
@@ -166,6 +167,7 @@ def run(ctx, prov: schema.Provenance) -> None:
             schema.write_strings(f, "place_ids", ref_ids)
             schema.write_strings(f, "query_ids", work_ids)
             f.create_dataset("place_poses", data=place_poses)
+            f.create_dataset("place_sequence", data=place_sequence)
 
         schema.write_artifact(ctx.path("build-fim"), "fim", prov, fill)
     log.info(
@@ -437,6 +439,24 @@ def _poses_of(ids, seq_ids, seq_poses) -> np.ndarray:
     return out
 
 
+def scanned_positions(rendered_from) -> np.ndarray:
+    """(n,) int64 positions of a reference sequence's views among its scanned ones; a rendered
+    view takes its source's (``rendered_from``: -1 for a scanned view, else its source's index)."""
+    rf = np.asarray(rendered_from, dtype=np.int64).reshape(-1)
+    scanned = np.cumsum(rf < 0) - 1
+    return np.where(rf < 0, scanned, scanned[np.maximum(rf, 0)]).astype(np.int64)
+
+
+def sequence_positions(ids, ref_group) -> np.ndarray:
+    """(len(ids),) int64: each of the places ``ids``' position in the reference as scanned — 0,
+    1, … over the scanned views in order; a rendered view (``reference/rendered_from``) takes its
+    source's position, the moment it shows.  Places not in the group keep their own index."""
+    seq_ids = schema.read_strings(ref_group, "ids")
+    pos = scanned_positions(ref_group["rendered_from"][()] if "rendered_from" in ref_group else np.full(len(seq_ids), -1))
+    at = {str(v): i for i, v in enumerate(seq_ids)}
+    return np.array([pos[at[str(v)]] if str(v) in at else k for k, v in enumerate(ids)], dtype=np.int64)
+
+
 def read_fim(f) -> dict:
     return {
         "fim": schema.read_csr(f, "fim", bool),
@@ -448,4 +468,5 @@ def read_fim(f) -> dict:
         "place_ids": schema.read_strings(f, "place_ids"),
         "query_ids": schema.read_strings(f, "query_ids"),
         "place_poses": f["place_poses"][()] if "place_poses" in f else None,
+        "place_sequence": f["place_sequence"][()] if "place_sequence" in f else None,
     }

@@ -123,14 +123,21 @@ def _reference_gain(ctx, model, weights, Z, X_ref, place_poses, reference, ref_s
     """
     from bmmplace.features import scanmatch
     from bmmplace.model.calibration import MIN_APART, ReferenceTruth
+    from bmmplace.stages.build_fim import scanned_positions
     from bmmplace.model.posterior import place_scores
 
     cfg, v = ctx.cfg, ctx.cfg["match"]["verify"]
     n = X_ref.shape[0]
     if place_poses is None or not np.isfinite(np.asarray(place_poses, float)[:, :2]).all():
         return False, (float("nan"),) * 3
+    rf = ref_seq.get("rendered_from")
+    positions = None if rf is None else scanned_positions(rf)[ref_order]
     truth = ReferenceTruth(
-        n, window=cfg["model"]["learn_window"], place_poses=place_poses, radius_m=cfg["evaluate"]["radius_m"]
+        n,
+        window=cfg["model"]["learn_window"],
+        place_poses=place_poses,
+        radius_m=cfg["evaluate"]["radius_m"],
+        positions=positions,
     )
     sel = np.flatnonzero(truth.apart())
     if sel.size < MIN_APART:

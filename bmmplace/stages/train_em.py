@@ -27,9 +27,10 @@ def _takes_client(fit) -> bool:
         return False
 
 
-def fit_model(X, blocks, cfg: dict, place_poses=None, *, initial_resp=None, engine=None):
+def fit_model(X, blocks, cfg: dict, place_poses=None, *, initial_resp=None, engine=None, place_sequence=None):
     """The mixture of the ``model`` config fitted to places × features ``X`` and calibrated:
-    (model, calibration, Z).  ``place_poses``: the reference poses (places × 3), or None.
+    (model, calibration, Z).  ``place_poses``: the reference poses (places × 3), or None;
+    ``place_sequence``: each place's position in the scanned sequence (fim.h5's), or None.
     ``initial_resp``: a starting Z (places × components) instead of the config's ``init`` — the
     warm start of ``map extend`` from the components it already has.  ``engine``: a
     ``bmmplace.parallel.Engine``; with ``parallel.engine: dask`` its client runs the estimator's
@@ -52,7 +53,13 @@ def fit_model(X, blocks, cfg: dict, place_poses=None, *, initial_resp=None, engi
     # ---------------------------------------------------------------------------------------
     model.fit(X, **fit_kwargs)
     cal = Calibration.fit(
-        model, X, **cal_cfg, place_poses=place_poses, radius_m=cfg["evaluate"]["radius_m"], seed=cfg["seed"]
+        model,
+        X,
+        **cal_cfg,
+        place_poses=place_poses,
+        radius_m=cfg["evaluate"]["radius_m"],
+        place_sequence=place_sequence,
+        seed=cfg["seed"],
     )
     return model, cal, cal.responsibilities(model, X)
 
@@ -65,7 +72,12 @@ def run(ctx, prov: schema.Provenance) -> None:
     X = d["fim"].T.tocsr()  # places × features
     with Engine(ctx.cfg) as engine:
         model, cal, Z = fit_model(
-            X, np.asarray(d["feature_block"], dtype=object), ctx.cfg, d["place_poses"], engine=engine
+            X,
+            np.asarray(d["feature_block"], dtype=object),
+            ctx.cfg,
+            d["place_poses"],
+            engine=engine,
+            place_sequence=d["place_sequence"],
         )
     write_model(ctx.path("train-em"), prov, model, cal, Z, d["place_ids"], d["feature_block"])
 
