@@ -53,7 +53,9 @@ fim.h5 (build-fim)
     same feature rows (features × queries); ``sensor``, ``feature_type``, ``feature_name``
     str per row; ``feature_column`` int64 per row, the bit's column within its block of
     binary.h5; ``place_ids``, ``query_ids``; ``block_names`` str; ``place_poses`` float64
-    (places × 3) x, y, theta of the reference views from features.h5 (NaN when unknown).
+    (places × 3) x, y, theta of the reference views from features.h5 (NaN when unknown);
+    ``place_sequence`` int64 (places,): each place's position among the scanned reference views
+    (0, 1, …; a rendered view its source's), the sequence the learnt weights' windows count in.
 model.h5 (train-em)
     ``model/…`` the arrays of ``MixtureBase.to_arrays()`` (``method`` names the estimator);
     ``calibration/…`` those of ``Calibration.to_arrays()`` (block weights, temperature, p_new's

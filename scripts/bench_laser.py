@@ -1,7 +1,9 @@
 """Benchmark: laser log reading and laser feature extraction on killian.g2o.gz (3,873 scans).
 
 Prints scans per second on one core (median of repeats) for the reader, the extraction and the
-binarisation, and the extraction's ratio to the 500 scans/s target.
+binarisation, and the extraction's ratio to the 500 scans/s target; and the rendered reference
+views (``extract.laser.render``, every scan of the log as the reference): views per second and
+the time they add to the extraction (rendering them, then extracting their features as well).
 
     .venv/bin/python scripts/bench_laser.py [--repeats 5] [--log PATH]
 """
@@ -28,6 +30,7 @@ def main() -> int:
         os.environ.setdefault(var, "1")  # one core
     from bmmplace import config
     from bmmplace.features.laser import extract_laser_features, laser_bits
+    from bmmplace.features.render import render_reference
     from bmmplace.io.laserlog import read_laser_log
 
     if not args.log.exists():
@@ -36,7 +39,7 @@ def main() -> int:
     cfg = config.defaults()
     ext, binz = cfg["extract"]["laser"], cfg["binarise"]["laser"]
 
-    t_read, t_ext, t_bits = [], [], []
+    t_read, t_ext, t_bits, t_render = [], [], [], []
     for _ in range(args.repeats):
         t0 = time.perf_counter()
         log = read_laser_log(args.log)
@@ -48,6 +51,8 @@ def main() -> int:
         t_read.append(t1 - t0)
         t_ext.append(t2 - t1)
         t_bits.append(t3 - t2)
+        render_reference(log.ranges, log.angles, log.max_range, log.poses, ext["render"])
+        t_render.append(time.perf_counter() - t3)
     n = log.n_scans
     med = statistics.median
     ext_rate = n / med(t_ext)
@@ -62,6 +67,14 @@ def main() -> int:
         f"reader + extraction: {n / (med(t_read) + med(t_ext)):,.0f} scans/s, "
         f"ratio to target {n / (med(t_read) + med(t_ext)) / TARGET:.2f}x"
     )
+    m = n * len(ext["render"]["headings_deg"])
+    if m:
+        # The rendered views' own extraction costs what a scan's does (the same code).
+        extra = med(t_render) + med(t_ext) * m / n
+        print(
+            f"render:      {med(t_render):.3f} s  ({m / med(t_render):,.0f} views/s at {ext['render']['headings_deg']} deg); "
+            f"with their extraction the reference costs {(med(t_ext) + extra) / med(t_ext):.2f}x the extraction alone"
+        )
     print(f"features: {len(feats['line_distance'])} long lines, {len(feats['hu'])} Hu pieces")
     return 0
 

@@ -77,17 +77,23 @@ def render_scan(segments: np.ndarray, pose, angles, max_range: float, min_range:
         return out
     # The bearings a segment subtends: the shorter arc between its ends (it misses the origin).
     f0 = np.arctan2(p0[:, 1], p0[:, 0])
-    df = np.angle(np.exp(1j * (np.arctan2(p1[:, 1], p1[:, 0]) - f0)))
+    df = (np.arctan2(p1[:, 1], p1[:, 0]) - f0 + np.pi) % (2 * np.pi) - np.pi
     lo = f0 + np.minimum(df, 0.0)
     hi = lo + np.abs(df)
     seg_parts, beam_parts = [], []
     for shift in (-2 * np.pi, 0.0, 2 * np.pi):  # an arc may lie past +-pi of the beams' bearings
-        j0 = np.maximum(np.ceil((lo + shift - a[0]) / step), 0).astype(np.int64)
-        j1 = np.minimum(np.floor((hi + shift - a[0]) / step), len(a) - 1).astype(np.int64)
-        n = np.maximum(j1 - j0 + 1, 0)
-        seg = np.repeat(np.arange(len(p0)), n)
-        seg_parts.append(seg)
-        beam_parts.append(j0[seg] + np.arange(len(seg)) - np.repeat(np.cumsum(n) - n, n))
+        j0 = np.ceil((lo + shift - a[0]) / step)
+        j1 = np.floor((hi + shift - a[0]) / step)
+        live = np.flatnonzero((j1 >= 0) & (j0 <= len(a) - 1) & (j1 >= j0))  # arcs within the beams
+        if live.size == 0:
+            continue
+        j0 = np.maximum(j0[live], 0).astype(np.int64)
+        n = np.minimum(j1[live], len(a) - 1).astype(np.int64) - j0 + 1
+        at = np.repeat(np.arange(live.size), n)
+        seg_parts.append(live[at])
+        beam_parts.append(j0[at] + np.arange(at.size) - np.repeat(np.cumsum(n) - n, n))
+    if not seg_parts:
+        return out
     seg, beam = np.concatenate(seg_parts), np.concatenate(beam_parts)
     if len(seg) == 0:
         return out
