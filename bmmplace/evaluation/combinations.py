@@ -356,7 +356,7 @@ def write_combinations(ctx, *, truth, source: str, cache_key: str, peers: dict |
     use_p_new = ecfg["use_p_new"]
     from bmmplace.stages.match import match_config
 
-    mcfg = match_config(cfg, n_p, d.get("place_poses"))
+    mcfg = match_config(cfg, n_p, d.get("place_poses"), d.get("place_sequence"))
     near = place_neighbourhood(d.get("place_poses"), cfg["match"].get("confidence_radius_m"))
 
     keep_all = n_q * n_p <= FULL_POSTERIOR_LIMIT

@@ -776,6 +776,51 @@ def _positive(value) -> bool:
         return False
 
 
+class PlaceViews:
+    """The reference views of each place: a scanned view and the views rendered from it share a
+    place (``place_sequence``, fim.h5: its position among the scanned views).  Without rendered
+    views every view is its own place and both maps are the identity."""
+
+    def __init__(self, place_sequence, n_views: int):
+        g = np.arange(n_views) if place_sequence is None else np.asarray(place_sequence, dtype=np.int64)
+        if g.shape != (n_views,):
+            raise DataError(
+                f"{g.size} place positions for {n_views} reference views",
+                hint="run build-fim again (bmmplace build-fim --force)",
+            )
+        self.group = np.unique(g, return_inverse=True)[1].reshape(-1)
+        self.n = int(self.group.max(initial=-1)) + 1
+        self.identity = self.n == n_views
+        order = np.argsort(self.group, kind="stable")
+        starts = np.searchsorted(self.group[order], np.arange(self.n))
+        # Each place's first view (its scanned one: the rendered ones follow it) gives its pose.
+        self.first = order[starts]
+        self.rank = np.empty(n_views, np.int64)
+        self.rank[order] = np.arange(n_views) - starts[self.group[order]]
+        self.size = np.bincount(self.group, minlength=self.n)
+
+    def places(self, S: np.ndarray) -> np.ndarray:
+        """(n_q × places) the log-sum over each place's views of ``S`` (n_q × views)."""
+        if self.identity:
+            return S
+        out = np.full((S.shape[0], self.n), -np.inf)
+        for k in range(int(self.size.max())):  # the k-th view of every place that has one
+            sel = np.flatnonzero(self.rank == k)
+            out[:, self.group[sel]] = np.logaddexp(out[:, self.group[sel]], S[:, sel])
+        return out
+
+    def expand(self, S: np.ndarray, log_post: np.ndarray, log_prior: np.ndarray):
+        """The places' log posterior and log prior back on the views: a place's posterior split in
+        proportion to its views' exp(S), its prior evenly (so each still sums to 1 over views)."""
+        if self.identity:
+            return log_post, log_prior
+        size = np.log(self.size)[self.group][None, :]
+        with np.errstate(invalid="ignore"):
+            share = S - self.places(S)[:, self.group]
+        share = np.where(np.isfinite(share), share, -size)
+        return log_post[:, self.group] + share, log_prior[:, self.group] - size
+
+
 def match_settings(match_cfg: dict) -> dict:
     """The ``match`` section with its defaults filled in, checked."""
     cfg = dict(MATCH_DEFAULTS)
@@ -783,7 +828,8 @@ def match_settings(match_cfg: dict) -> dict:
         {
             k: v
             for k, v in (match_cfg or {}).items()
-            if v is not None or k in ("prior_weights", "place_poses", "sequence_radius_m", "confidence_radius_m")
+            if v is not None
+            or k in ("prior_weights", "place_poses", "place_sequence", "sequence_radius_m", "confidence_radius_m")
         }
     )
     if cfg["prior"] not in ("uniform", "sequence", "file"):
@@ -1023,12 +1069,18 @@ def match_views(
                 f"query_order must be a permutation of the {nq} working views",
                 hint="pass each working view's index once, in time order",
             )
-        T = sequence_transition(int(cfg["sequence_window"]), cfg.get("place_poses"), cfg.get("sequence_radius_m"))
+        # Rendered reference views (``features.render``) share their source's place: the chain
+        # runs over places, each place's evidence the log-sum of its views' scores (eq. 4 sums
+        # over a place's views), and a place's posterior is shared out by those scores after.
+        views = PlaceViews(cfg.get("place_sequence"), K)
+        poses = cfg.get("place_poses")
+        poses = None if poses is None else np.asarray(poses)[views.first]
+        T = sequence_transition(int(cfg["sequence_window"]), poses, cfg.get("sequence_radius_m"))
         directed = directed_motion(cfg, T)
         contrast = sequence_evidence_scale(cfg, directed)
         info: dict = {}
         log_post, log_prior = sequence_posteriors(
-            St,
+            views.places(St),
             order,
             window=int(cfg["sequence_window"]),
             floor=float(cfg["sequence_floor"]),
@@ -1046,6 +1098,7 @@ def match_views(
             info=info,
             contrast=contrast,
         )
+        log_post, log_prior = views.expand(St, log_post, log_prior)
         extra.update(info)
         extra["sequence_contrast"] = np.float64(contrast or 0.0)  # 0: the posteriors were the evidence
         log_ref = None

@@ -414,6 +414,7 @@ def _run_against_map(ctx, prov: schema.Provenance) -> None:
         copied["block_names"] = schema.read_strings(m, "block_names")
         copied["place_ids"] = schema.read_strings(m, "place_ids")
         columns, poses, shape = m["feature_column"][()], m["place_poses"][()], m["fim"]["shape"][()]
+        sequence = m["place_sequence"][()] if "place_sequence" in m else None
 
     def fill(f):
         f["fim"] = schema.map_link(ctx.map_path("build-fim"), "fim")
@@ -423,6 +424,8 @@ def _run_against_map(ctx, prov: schema.Provenance) -> None:
         f.create_dataset("feature_column", data=columns)
         schema.write_strings(f, "query_ids", work_ids)
         f.create_dataset("place_poses", data=poses)
+        if sequence is not None:
+            f.create_dataset("place_sequence", data=sequence)
 
     schema.write_artifact(ctx.path("build-fim"), "fim", prov, fill)
     log.info("build-fim: %d working views in the map's %d features x %d places", work.shape[1], *shape)

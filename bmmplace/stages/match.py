@@ -50,13 +50,15 @@ def resolve_prior(cfg: dict) -> str:
     return prior
 
 
-def match_config(cfg: dict, n_places: int, place_poses=None) -> dict:
+def match_config(cfg: dict, n_places: int, place_poses=None, place_sequence=None) -> dict:
     """The ``match`` section as ``Calibration.match`` takes it (``auto`` resolved, a file prior
-    read in, the reference poses for the sequence prior's ``sequence_radius_m``, whether the
-    working views are time-ordered for ``adapt_weights``)."""
+    read in, the reference poses for the sequence prior's ``sequence_radius_m``, each view's
+    place among the scanned ones (fim.h5's ``place_sequence``: rendered views share their
+    source's), whether the working views are time-ordered for ``adapt_weights``)."""
     mcfg = dict(cfg["match"])
     mcfg["prior"] = resolve_prior(cfg)
     mcfg["place_poses"] = place_poses
+    mcfg["place_sequence"] = place_sequence
     mcfg["ordered"] = time_ordered(cfg)
     if mcfg["prior"] == "file":
         mcfg["prior_weights"] = _read_prior_file(mcfg["prior_file"], n_places)
@@ -246,7 +248,7 @@ def run(ctx, prov: schema.Provenance) -> None:
             model,
             Z,
             Xq,
-            match_config(ctx.cfg, len(place_ids), d["place_poses"]),
+            match_config(ctx.cfg, len(place_ids), d["place_poses"], d["place_sequence"]),
             progress=ctx.progress,
             engine=engine,
             rescore=rescore,
