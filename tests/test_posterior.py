@@ -362,6 +362,43 @@ def test_match_views_passes_the_reference_poses_to_the_sequence_prior():
         match_views(model, Z, X, {**cfg, "sequence_radius_m": -1.0})
 
 
+def test_place_views_by_hand():
+    from bmmplace.model.posterior import PlaceViews
+
+    v = PlaceViews(np.array([0, 0, 1, 1, 2]), 5)  # two places with a rendered view, one without
+    assert v.first.tolist() == [0, 2, 4] and v.rank.tolist() == [0, 1, 0, 1, 0]
+    S = np.log([[1.0, 3.0, 2.0, 2.0, 4.0]])
+    np.testing.assert_allclose(np.exp(v.places(S)), [[4.0, 4.0, 4.0]])
+    post, prior = v.expand(S, np.log([[0.5, 0.3, 0.2]]), np.log([[0.2, 0.3, 0.5]]))
+    # A place's posterior shared by its views' scores (1 : 3, 2 : 2), its prior evenly.
+    np.testing.assert_allclose(np.exp(post), [[0.125, 0.375, 0.15, 0.15, 0.2]])
+    np.testing.assert_allclose(np.exp(prior), [[0.1, 0.1, 0.15, 0.15, 0.5]])
+    assert PlaceViews(None, 4).identity and PlaceViews(np.arange(4), 4).identity
+    with pytest.raises(DataError, match="3 place positions for 5"):
+        PlaceViews(np.arange(3), 5)
+
+
+def test_sequence_prior_over_places_ignores_a_rendered_twin_that_adds_nothing():
+    # Every reference view gets a twin with the very same scores, as a rendered view that looks
+    # alike: the chain over places must give each place the posterior it had without twins, and
+    # the twins half of it each; a chain over views would spread the belief over twice the states.
+    rng = np.random.default_rng(1)
+    X = sp.csr_matrix((rng.random((30, 60)) < 0.2).astype(np.uint8))
+    model = BernoulliMixture("views", random_state=0).fit(X)
+    Z = model.predict_proba(X)
+    poses = np.column_stack([np.tile(np.arange(15.0) * 3, 2), np.zeros(30), np.zeros(30)])
+    cfg = {"prior": "sequence", "place_poses": poses, "sequence_radius_m": 1.0}
+    one = match_views(model, Z, X[::-1], cfg)
+    S2 = np.repeat(one["log_likelihood"], 2, axis=1)  # view k, then its twin
+    cfg2 = {**cfg, "place_poses": np.repeat(poses, 2, axis=0), "place_sequence": np.repeat(np.arange(30), 2)}
+    two = match_views(model, Z, X[::-1], cfg2, scores=S2)
+    np.testing.assert_allclose(two["log_posterior"][:, 0::2], one["log_posterior"] - np.log(2), atol=1e-9)
+    np.testing.assert_allclose(two["log_posterior"][:, 1::2], one["log_posterior"] - np.log(2), atol=1e-9)
+    np.testing.assert_allclose(np.exp(two["log_posterior"]).sum(axis=1), 1.0)
+    flat = match_views(model, Z, X[::-1], {**cfg2, "place_sequence": None}, scores=S2)
+    assert not np.allclose(flat["log_posterior"][:, 0::2], two["log_posterior"][:, 0::2])
+
+
 def test_directed_chain_moves_by_hand():
     from bmmplace.model.posterior import directed_backward_step, directed_prior_step
 
