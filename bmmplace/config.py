@@ -135,10 +135,10 @@ class ExtractVision(Section):
 
 class Render(Section):
     headings_deg: list[float] = F(
-        [180.0],
+        [],
         "rendered reference views: for each reference scan, one view rendered from the reference scans around "
         "it at its heading plus each of these offsets (deg), a reference place of its own (a revisit from the "
-        "other way sees what the reference scan had behind it; empty = none)",
+        "other way sees what the reference scan had behind it; e.g. [180.0]; empty = none)",
     )
     radius_m: float = F(10.0, "rendered views: the reference scans within this distance (m) by pose take part", gt=0)
     join_m: float = F(0.3, "rendered views: consecutive returns closer than this (m) ... are one wall", ge=0)

@@ -44,7 +44,7 @@ extract:
   laser:
     enabled: true             # extract laser features, when the dataset has a laser
     render:
-      headings_deg: [180.0]         # rendered reference views: for each reference scan, one view rendered from the reference scans around it at its heading plus each of these offsets (deg), a reference place of its own (a revisit from the other way sees what the reference scan had behind it; empty = none)
+      headings_deg: []              # rendered reference views: for each reference scan, one view rendered from the reference scans around it at its heading plus each of these offsets (deg), a reference place of its own (a revisit from the other way sees what the reference scan had behind it; e.g. [180.0]; empty = none)
       radius_m: 10.0                # rendered views: the reference scans within this distance (m) by pose take part
       join_m: 0.3                   # rendered views: consecutive returns closer than this (m) ... are one wall
       join_share: 0.05              # ... plus this share of their range (a farther step is a depth jump)

@@ -200,10 +200,7 @@ def test_jobs_2_artifacts_equal_jobs_1_on_a_real_laser_log(tmp_path):
         assert f["reference/laser/features/polar_ring_edges"].shape == (
             len(config.defaults()["extract"]["laser"]["polar_ring_edges"]),
         )
-        # 60 scanned reference views, each followed by the view rendered at 180 deg.
-        assert f["reference/laser/features/line_offsets"].shape == (121,)
-        assert (f["reference/rendered_from"][()] < 0).sum() == 60
-        assert f["working/laser/features/line_offsets"].shape == (61,)
+        assert f["reference/laser/features/line_offsets"].shape == (61,)
 
 
 @pytest.mark.slow

@@ -161,3 +161,40 @@ def test_peers_score_the_scanned_views_and_rendered_places_take_their_sources_sc
     seq_s = P.seqslam_scores(-plain)
     assert np.array_equal(got["seqslam"]["scores"][:, 0::2], seq_s)
     assert np.array_equal(got["seqslam"]["scores"][:, 1::2], seq_s)
+
+
+def test_a_run_with_rendered_views_through_the_command_line(tmp_path):
+    from click.testing import CliRunner
+
+    from bmmplace import schema
+    from bmmplace.cli import cli
+
+    # A corridor driven +x (the reference), then back -x (the working half).
+    walls = np.vstack([_box(-1.0, -1.5, 20.0, 1.5), [[6.0, 1.5, 6.0, 0.9]], [[12.0, -1.5, 12.0, -0.7]]])
+    xs = np.linspace(0.0, 15.0, 16)
+    poses = [(x, 0.0, 0.0) for x in xs] + [(x, 0.0, np.pi) for x in xs[::-1]]
+    lines = []
+    for t, p in enumerate(poses):
+        r = " ".join(f"{v:.3f}" if v > 0 else "81.830" for v in _scan_of(walls, p))
+        lines.append(f"FLASER 180 {r} {p[0]:.3f} {p[1]:.3f} {p[2]:.6f} {p[0]:.3f} {p[1]:.3f} {p[2]:.6f} {t}.0 h {t}.0")
+    log = tmp_path / "corridor.log"
+    log.write_text("\n".join(lines) + "\n")
+    run = tmp_path / "run"
+    args = ["run", "-q", "-c", "configs/laser-log.yaml", "--set", f"dataset.path={log}", "-o", str(run)]
+    res = CliRunner().invoke(cli, [*args, "--set", "extract.laser.render.headings_deg=[180.0]"])
+    assert res.exit_code == 0, res.output
+    with schema.open_artifact(run / "features.h5", "features") as f:
+        ids = f["reference/ids"].asstr()[()].tolist()
+        assert ids[:4] == ["0", "0@180", "1", "1@180"] and len(ids) == 32
+        assert f["reference/rendered_from"][()].tolist() == [x for k in range(16) for x in (-1, 2 * k)]
+        assert f["working/ids"].shape == (16,)
+    with schema.open_artifact(run / "fim.h5", "fim") as f:
+        assert f["place_sequence"][()].tolist() == [k for k in range(16) for _ in range(2)]
+    with schema.open_artifact(run / "matches.h5", "matches") as f:
+        logp = f["log_posterior"][()]
+        assert logp.shape == (16, 32) and f.attrs["prior_used"] == "sequence"
+        np.testing.assert_allclose(np.exp(logp).sum(axis=1), 1.0, rtol=1e-9)
+    # The peers scored the scanned views alone: a rendered place ties its source, which ranks first.
+    cached = P.read_peers(run)
+    assert cached is not None and len(cached["names"]) >= 2
+    assert (np.asarray(cached["best_place"]) % 2 == 0).all()

@@ -263,9 +263,7 @@ def test_bad_scans_are_kept_masked_and_listed_in_skip_mode(tmp_path):
             f"{p}:8: scan 7 has no valid return (every reading is no-return, zero, negative, NaN or inf) "
             "(kept, invalid readings masked)",
         ]
-        # 10 scanned reference views, each followed by the view rendered from its neighbours.
-        assert f["reference/ids"].shape == (20,) and f["working/ids"].shape == (10,)
-        assert (f["reference/rendered_from"][()] < 0).sum() == 10
+        assert f["reference/ids"].shape == (10,) and f["working/ids"].shape == (10,)
         for key, ds in f["reference/laser/features"].items():  # masked: no NaN leaks into features
             if ds.dtype.kind == "f":
                 assert not np.isnan(ds[()]).any(), key
@@ -324,8 +322,7 @@ def test_out_of_order_timestamps_in_a_laser_log_are_a_warning(tmp_path):
     assert f"{p}: 3 timestamps are earlier than the one before; keeping file order" in stderr
     with schema.open_artifact(run / "features.h5", "features") as f:
         assert int(f.attrs["stat_n_unordered_timestamps"]) == 3
-        ids = f["reference/ids"].asstr()[()].tolist()
-        assert ids == [x for i in range(10) for x in (str(i), f"{i}@180")]  # file order
+        assert f["reference/ids"].asstr()[()].tolist() == [str(i) for i in range(10)]  # file order
 
 
 def test_real_intel_log_with_unordered_timestamps_loads_by_default():
