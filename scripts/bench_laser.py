@@ -39,6 +39,8 @@ def main() -> int:
     cfg = config.defaults()
     ext, binz = cfg["extract"]["laser"], cfg["binarise"]["laser"]
 
+    # The rendered views at the config's offsets, or at 180 deg when it renders none (the default).
+    rcfg = {**ext["render"], "headings_deg": ext["render"]["headings_deg"] or [180.0]}
     t_read, t_ext, t_bits, t_render = [], [], [], []
     for _ in range(args.repeats):
         t0 = time.perf_counter()
@@ -51,7 +53,7 @@ def main() -> int:
         t_read.append(t1 - t0)
         t_ext.append(t2 - t1)
         t_bits.append(t3 - t2)
-        render_reference(log.ranges, log.angles, log.max_range, log.poses, ext["render"])
+        render_reference(log.ranges, log.angles, log.max_range, log.poses, rcfg)
         t_render.append(time.perf_counter() - t3)
     n = log.n_scans
     med = statistics.median
@@ -67,12 +69,13 @@ def main() -> int:
         f"reader + extraction: {n / (med(t_read) + med(t_ext)):,.0f} scans/s, "
         f"ratio to target {n / (med(t_read) + med(t_ext)) / TARGET:.2f}x"
     )
-    m = n * len(ext["render"]["headings_deg"])
+    m = n * len(rcfg["headings_deg"])
     if m:
         # The rendered views' own extraction costs what a scan's does (the same code).
         extra = med(t_render) + med(t_ext) * m / n
+        rate = m / med(t_render)
         print(
-            f"render:      {med(t_render):.3f} s  ({m / med(t_render):,.0f} views/s at {ext['render']['headings_deg']} deg); "
+            f"render:      {med(t_render):.3f} s  ({rate:,.0f} views/s at {rcfg['headings_deg']} deg); "
             f"with their extraction the reference costs {(med(t_ext) + extra) / med(t_ext):.2f}x the extraction alone"
         )
     print(f"features: {len(feats['line_distance'])} long lines, {len(feats['hu'])} Hu pieces")

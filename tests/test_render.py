@@ -66,8 +66,9 @@ def test_wall_segments_join_returns_but_not_across_a_depth_jump():
 
 def _corridor_run(n=12):
     """A robot driving +x along a 3 m wide corridor closed at x = -1 and x = 20, scanning ahead."""
-    walls = np.vstack([[[-1.0, -1.5, 20.0, -1.5]], [[-1.0, 1.5, 20.0, 1.5]], [[-1.0, -1.5, -1.0, 1.5]],
-                       [[20.0, -1.5, 20.0, 1.5]]])
+    walls = np.vstack(
+        [[[-1.0, -1.5, 20.0, -1.5]], [[-1.0, 1.5, 20.0, 1.5]], [[-1.0, -1.5, -1.0, 1.5]], [[20.0, -1.5, 20.0, 1.5]]]
+    )
     poses = np.column_stack([np.linspace(0.0, 11.0, n), np.zeros(n), np.zeros(n)])
     ranges = np.array([_scan_of(walls, p) for p in poses], dtype=np.float32)
     return walls, poses, ranges

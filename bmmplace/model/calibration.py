@@ -407,7 +407,6 @@ class Calibration:
     def _fit_new_place(self, model, X, idx, truth: ReferenceTruth):
         """Scale and offset of p_new's log-likelihood ratio (module docs); returns the
         pseudo-queries' place scores (len(idx) × n) for the temperature."""
-        n = X.shape[0]
         Xs = X[idx]
         S = place_log_scores(
             model.log_likelihood(Xs, self.block_weights), sparse_z(model.predict_proba(X, self.block_weights), 1e-10)
@@ -457,7 +456,6 @@ class Calibration:
 
     def _fit_temperature(self, S, idx, truth: ReferenceTruth) -> None:
         """τ minimising the log loss of "the best place is a true place" under P_best(τ)."""
-        n = S.shape[1]
         target = truth.true_places(idx)
         rows = target.any(axis=1)
         other = truth._dist(idx) > 0  # not itself, nor a view of the same moment

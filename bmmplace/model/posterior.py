@@ -34,7 +34,7 @@ import scipy.sparse as sp
 from tqdm import tqdm
 
 from bmmplace.config import Config
-from bmmplace.errors import ConfigError, DataError
+from bmmplace.errors import ConfigError, DataError, rerun
 
 log = logging.getLogger(__name__)
 
@@ -786,7 +786,7 @@ class PlaceViews:
         if g.shape != (n_views,):
             raise DataError(
                 f"{g.size} place positions for {n_views} reference views",
-                hint="run build-fim again (bmmplace build-fim --force)",
+                hint=rerun("build-fim"),
             )
         self.group = np.unique(g, return_inverse=True)[1].reshape(-1)
         self.n = int(self.group.max(initial=-1)) + 1

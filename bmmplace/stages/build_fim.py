@@ -455,7 +455,9 @@ def sequence_positions(ids, ref_group) -> np.ndarray:
     1, … over the scanned views in order; a rendered view (``reference/rendered_from``) takes its
     source's position, the moment it shows.  Places not in the group keep their own index."""
     seq_ids = schema.read_strings(ref_group, "ids")
-    pos = scanned_positions(ref_group["rendered_from"][()] if "rendered_from" in ref_group else np.full(len(seq_ids), -1))
+    pos = scanned_positions(
+        ref_group["rendered_from"][()] if "rendered_from" in ref_group else np.full(len(seq_ids), -1)
+    )
     at = {str(v): i for i, v in enumerate(seq_ids)}
     return np.array([pos[at[str(v)]] if str(v) in at else k for k, v in enumerate(ids)], dtype=np.int64)
 

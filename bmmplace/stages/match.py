@@ -125,8 +125,8 @@ def _reference_gain(ctx, model, weights, Z, X_ref, place_poses, reference, ref_s
     """
     from bmmplace.features import scanmatch
     from bmmplace.model.calibration import MIN_APART, ReferenceTruth
-    from bmmplace.stages.build_fim import scanned_positions
     from bmmplace.model.posterior import place_scores
+    from bmmplace.stages.build_fim import scanned_positions
 
     cfg, v = ctx.cfg, ctx.cfg["match"]["verify"]
     n = X_ref.shape[0]
