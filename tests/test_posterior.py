@@ -332,16 +332,26 @@ def test_sequence_posteriors_through_the_pose_transition_are_the_exact_marginals
     np.testing.assert_allclose(linked, plain, atol=1e-12)
 
 
+def _two_laps(seed: int):
+    """A model of 30 random views of a reference that drives 15 places twice (place k and k + 15
+    are the same spot), and the sequence prior's config with those poses."""
+    rng = np.random.default_rng(seed)
+    X = sp.csr_matrix((rng.random((30, 60)) < 0.2).astype(np.uint8))
+    model = BernoulliMixture("views", random_state=0).fit(X)
+    poses = np.column_stack([np.tile(np.arange(15.0) * 3, 2), np.zeros(30), np.zeros(30)])
+    return (
+        X,
+        model,
+        model.predict_proba(X),
+        poses,
+        {"prior": "sequence", "place_poses": poses, "sequence_radius_m": 1.0},
+    )
+
+
 def test_match_views_passes_the_reference_poses_to_the_sequence_prior():
     from bmmplace.model.posterior import sequence_posteriors, sequence_transition
 
-    rng = np.random.default_rng(0)
-    X = sp.csr_matrix((rng.random((30, 60)) < 0.2).astype(np.uint8))
-    model = BernoulliMixture("views", random_state=0).fit(X)
-    Z = model.predict_proba(X)
-    # A reference that drives 15 places twice: place k and k + 15 are the same spot.
-    poses = np.column_stack([np.tile(np.arange(15.0) * 3, 2), np.zeros(30), np.zeros(30)])
-    cfg = {"prior": "sequence", "place_poses": poses, "sequence_radius_m": 1.0}
+    X, model, Z, poses, cfg = _two_laps(0)
     out = match_views(model, Z, X[::-1], cfg)
     T = sequence_transition(2, poses, 1.0)
     assert T[0, 15] > 0 and T[0, 5] == 0
@@ -382,12 +392,7 @@ def test_sequence_prior_over_places_ignores_a_rendered_twin_that_adds_nothing():
     # Every reference view gets a twin with the very same scores, as a rendered view that looks
     # alike: the chain over places must give each place the posterior it had without twins, and
     # the twins half of it each; a chain over views would spread the belief over twice the states.
-    rng = np.random.default_rng(1)
-    X = sp.csr_matrix((rng.random((30, 60)) < 0.2).astype(np.uint8))
-    model = BernoulliMixture("views", random_state=0).fit(X)
-    Z = model.predict_proba(X)
-    poses = np.column_stack([np.tile(np.arange(15.0) * 3, 2), np.zeros(30), np.zeros(30)])
-    cfg = {"prior": "sequence", "place_poses": poses, "sequence_radius_m": 1.0}
+    X, model, Z, poses, cfg = _two_laps(1)
     one = match_views(model, Z, X[::-1], cfg)
     S2 = np.repeat(one["log_likelihood"], 2, axis=1)  # view k, then its twin
     cfg2 = {**cfg, "place_poses": np.repeat(poses, 2, axis=0), "place_sequence": np.repeat(np.arange(30), 2)}
