@@ -275,12 +275,13 @@ def with_rendered(seq: Sequence, rcfg: dict, progress: bool = False) -> tuple[Se
     r, mr, poses, src = render_reference(las.ranges, las.angles, las.max_range, seq.poses, rcfg, progress=progress)
     if len(src) == 0:
         return seq, None
-    n_each = len(src) // len(rcfg["headings_deg"])
+    k = len(rcfg["headings_deg"])
+    n_each = len(src) // k  # render_reference: the same views at every offset, offset by offset
     offsets = np.repeat(np.asarray(rcfg["headings_deg"], dtype=np.float64), n_each)
     # Each source view, then its rendered views in the order of the offsets: the sequence stays
     # in time order (a rendered view takes its source's time, the walls as the reference saw them).
     n = len(seq)
-    key = np.concatenate([np.arange(n) * 1.0, src + (1 + np.arange(len(src)) // n_each) / (len(offsets) + 2.0)])
+    key = np.concatenate([np.arange(n) * 1.0, src + (1 + np.arange(len(src)) // n_each) / (k + 1.0)])
     order = np.argsort(key, kind="stable")
     is_rendered = order >= n
     new_pos = np.empty(len(order), np.int64)
