@@ -596,7 +596,7 @@ def compute_peers(
         front = best_peer({n: r["metrics"] for n, r in out.items()})
         if front is not None:
             t0 = time.perf_counter()
-            # Along the scanned reference (its straight lines are in scanned views per view).
+            # SeqSLAM's lines run along the scanned reference (velocities in scanned views per view).
             s = seqslam_scores(-scanned[front])
             s = s if columns is None else s[:, columns]
             m, c = evaluate_scores(s, truth, radius_m=radius_m, ks=ks, return_curve=True)
@@ -619,7 +619,7 @@ def _fmt(value) -> str:
 
 PEERS_FILE = "peers.h5"
 # Part of peers.h5's cache key: raise it when a peer's scores change, so old caches are redone.
-PEERS_VERSION = 4
+PEERS_VERSION = 3
 
 
 def summary(metrics: dict) -> dict:
